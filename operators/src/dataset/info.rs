@@ -1,0 +1,167 @@
+//! `meta/info.json` and the rows of the episodes table, with the mapping between Arrow types
+//! and LeRobot feature descriptors.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use indexmap::IndexMap;
+use serde::{Deserialize, Serialize};
+
+use super::stats::FeatureStats;
+use crate::error::{Error, Location, Result};
+use crate::schema;
+
+/// One feature (column) of `info.json`: `dtype`, `shape`, `names`.
+///
+/// Scalars have shape `[1]`, fixed-length vectors `[n]`, variable-length lists `[-1]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Feature {
+    /// `float32`, `float64`, `int64`, `int32`, `bool` or `string`.
+    pub dtype: String,
+    /// Shape of one row's value.
+    pub shape: Vec<i64>,
+    /// Names of the vector's components, or null.
+    #[serde(default)]
+    pub names: Option<Vec<String>>,
+}
+
+/// What produced a dataset: one record per stage, oldest first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageRecord {
+    /// Stage name (`collect`, `label`, `events`, ...).
+    pub stage: String,
+    /// The stage's resolved configuration.
+    pub config: serde_json::Value,
+    /// Fingerprint of this stage's output: its config and its input's fingerprint.
+    pub fingerprint: String,
+}
+
+/// `meta/info.json`, as LeRobot v3 writes it, plus wksp's provenance under `wksp_stages`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetInfo {
+    /// LeRobot format version, `v3.0`.
+    pub codebase_version: String,
+    /// Robot name, or null.
+    pub robot_type: Option<String>,
+    /// Number of episodes.
+    pub total_episodes: usize,
+    /// Number of frames over all episodes.
+    pub total_frames: usize,
+    /// Rows of `meta/tasks.parquet`.
+    pub total_tasks: usize,
+    /// Files per chunk directory.
+    pub chunks_size: usize,
+    /// Bound on a data file's size in MB.
+    pub data_files_size_in_mb: u64,
+    /// Bound on a video file's size in MB (no videos are written).
+    pub video_files_size_in_mb: u64,
+    /// Frames per second.
+    pub fps: u32,
+    /// Named episode ranges, `{"train": "0:N"}`.
+    pub splits: BTreeMap<String, String>,
+    /// Template of data file paths.
+    pub data_path: String,
+    /// Template of video paths (null: images are stored in the frame files).
+    pub video_path: Option<String>,
+    /// Every column of the frame files, in column order.
+    pub features: IndexMap<String, Feature>,
+    /// The stages that produced this dataset, oldest first.
+    #[serde(default)]
+    pub wksp_stages: Vec<StageRecord>,
+}
+
+impl DatasetInfo {
+    /// Reads and parses `info.json` at `path`.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        serde_json::from_str(&text).map_err(|e| Error::Json { path: path.to_path_buf(), source: e })
+    }
+
+    /// The fingerprint of the dataset: its last stage's, or a hash of the info text.
+    pub fn fingerprint(&self) -> String {
+        match self.wksp_stages.last() {
+            Some(s) => s.fingerprint.clone(),
+            None => super::fingerprint(&[&serde_json::to_string(self).unwrap_or_default()]),
+        }
+    }
+
+    /// The Arrow schema the features describe.
+    pub fn arrow_schema(&self, path: &Path) -> Result<SchemaRef> {
+        let fields = self
+            .features
+            .iter()
+            .map(|(name, f)| {
+                let ty = feature_type(f).ok_or_else(|| {
+                    Error::schema(Location::file(path).column(name), format!("unsupported feature dtype '{}' with shape {:?}", f.dtype, f.shape))
+                })?;
+                let key = schema::FRAME_KEY_COLUMNS.contains(&name.as_str());
+                Ok(Field::new(name, ty, !key))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Arc::new(Schema::new(fields)))
+    }
+}
+
+/// The feature descriptor of an Arrow field, with component names where known.
+pub fn feature_of(field: &Field, names: Option<Vec<String>>) -> Result<Feature> {
+    let unsupported = || Error::schema(Location::default().column(field.name()), format!("type {} has no LeRobot feature", field.data_type()));
+    let (dtype, shape) = match field.data_type() {
+        DataType::FixedSizeList(item, n) => (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![i64::from(*n)]),
+        DataType::List(item) => (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![-1]),
+        other => (scalar_dtype(other).ok_or_else(unsupported)?, vec![1]),
+    };
+    Ok(Feature { dtype: dtype.to_string(), shape, names })
+}
+
+fn scalar_dtype(ty: &DataType) -> Option<&'static str> {
+    Some(match ty {
+        DataType::Float32 => "float32",
+        DataType::Float64 => "float64",
+        DataType::Int64 => "int64",
+        DataType::Int32 => "int32",
+        DataType::Boolean => "bool",
+        DataType::Utf8 => "string",
+        _ => return None,
+    })
+}
+
+fn feature_type(f: &Feature) -> Option<DataType> {
+    let scalar = match f.dtype.as_str() {
+        "float32" => DataType::Float32,
+        "float64" => DataType::Float64,
+        "int64" => DataType::Int64,
+        "int32" => DataType::Int32,
+        "bool" => DataType::Boolean,
+        "string" => DataType::Utf8,
+        _ => return None,
+    };
+    match f.shape.as_slice() {
+        [1] => Some(scalar),
+        [-1] => Some(DataType::List(Arc::new(Field::new_list_field(scalar, true)))),
+        [n] if *n > 0 => Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *n as i32)),
+        _ => None,
+    }
+}
+
+/// One row of the episodes table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Episode index.
+    pub episode_index: i64,
+    /// Task texts of the episode.
+    pub tasks: Vec<String>,
+    /// Number of frames.
+    pub length: usize,
+    /// Chunk of the data file holding the episode.
+    pub data_chunk_index: usize,
+    /// Index of that data file within its chunk.
+    pub data_file_index: usize,
+    /// Global index of the episode's first frame.
+    pub dataset_from_index: i64,
+    /// Global index one past the episode's last frame.
+    pub dataset_to_index: i64,
+    /// Per-feature statistics of the episode (numeric and boolean features).
+    pub stats: IndexMap<String, FeatureStats>,
+}

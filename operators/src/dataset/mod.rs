@@ -1,0 +1,61 @@
+//! Datasets in the LeRobot v3 layout: metadata, statistics, a writer and a reader.
+//!
+//! ```text
+//! DIR/
+//!   meta/info.json                          fps, features, totals, path templates, provenance
+//!   meta/stats.json                         per feature: min, max, mean, std, count
+//!   meta/tasks.parquet                      task_index -> task text
+//!   meta/episodes/chunk-000/file-000.parquet  one row per episode
+//!   data/chunk-000/file-000.parquet         frames, many episodes per file, bounded size
+//! ```
+//!
+//! A dataset is complete exactly when `DIR/meta/info.json` exists: the writer builds everything
+//! under `DIR.partial/` and renames it into place last, so a killed writer never leaves a
+//! dataset that reads as complete, and a rerun resumes from the files it had closed.
+
+pub mod info;
+pub mod reader;
+pub mod stats;
+pub mod writer;
+
+pub use info::{DatasetInfo, EpisodeRecord, Feature, StageRecord};
+pub use reader::Dataset;
+pub use stats::FeatureStats;
+pub use writer::{DatasetWriter, WriterOptions};
+
+/// `meta/info.json`.
+pub const INFO_PATH: &str = "meta/info.json";
+/// `meta/stats.json`.
+pub const STATS_PATH: &str = "meta/stats.json";
+/// `meta/tasks.parquet`.
+pub const TASKS_PATH: &str = "meta/tasks.parquet";
+/// The episodes table (one file: episode rows are small).
+pub const EPISODES_PATH: &str = "meta/episodes/chunk-000/file-000.parquet";
+/// Template of data file paths, as LeRobot writes it into `info.json`.
+pub const DATA_PATH_TEMPLATE: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+/// LeRobot dataset format version.
+pub const CODEBASE_VERSION: &str = "v3.0";
+/// Files per chunk directory (LeRobot's default).
+pub const DEFAULT_CHUNKS_SIZE: usize = 1000;
+/// Data file size bound in MB (LeRobot's default).
+pub const DEFAULT_DATA_FILE_SIZE_MB: u64 = 100;
+/// Suffix of the staging directory of a dataset being written.
+pub const PARTIAL_SUFFIX: &str = ".partial";
+
+/// The relative path of data file `file_index` in chunk `chunk_index`.
+pub fn data_file_path(chunk_index: usize, file_index: usize) -> String {
+    format!("data/chunk-{chunk_index:03}/file-{file_index:03}.parquet")
+}
+
+/// A stable 64-bit FNV-1a hash as hex: an identity for configs and inputs, not a security
+/// measure.
+pub fn fingerprint(parts: &[&str]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for part in parts {
+        for b in part.bytes().chain([0xff]) {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    format!("{h:016x}")
+}

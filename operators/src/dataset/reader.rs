@@ -1,0 +1,308 @@
+//! Opens a dataset, validates it against its metadata, and reads it one episode at a time.
+//!
+//! # Schema
+//! Out: one batch per episode, in the schema `meta/info.json` describes (types as wksp writes
+//! them: files whose lists came back as variable lists from DuckDB or pyarrow are cast).
+//!
+//! # Validation
+//! [`Dataset::open`] reads only metadata and Parquet footers: every data file must hold every
+//! feature of `info.json` with a compatible type and no column `info.json` does not declare,
+//! and the totals of `info.json`, the episodes table and the files must agree. Reading then
+//! rejects NaN in `action` and `observation.state`, naming the episode and frame.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow::array::{Array, AsArray, RecordBatch, RecordBatchReader};
+use arrow::datatypes::{DataType, Float32Type, SchemaRef};
+use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
+
+use super::info::{DatasetInfo, EpisodeRecord};
+use super::writer::{partial_dir, read_episode_rows};
+use super::{data_file_path, EPISODES_PATH, INFO_PATH, TASKS_PATH};
+use crate::batch;
+use crate::error::{Error, Location, Result};
+use crate::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE};
+
+/// An opened, validated dataset.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    root: PathBuf,
+    info: DatasetInfo,
+    schema: SchemaRef,
+    tasks: Vec<String>,
+    episodes: Vec<EpisodeRecord>,
+    files: Vec<PathBuf>,
+}
+
+impl Dataset {
+    /// Opens the dataset at `root` and validates its metadata against the files' footers.
+    pub fn open(root: &Path) -> Result<Self> {
+        let info_path = root.join(INFO_PATH);
+        if !info_path.exists() {
+            let why = if partial_dir(root).exists() {
+                format!("incomplete: it is being written, or its writer was interrupted ({} exists); rerun the command that writes it to resume", partial_dir(root).display())
+            } else {
+                "not a dataset: meta/info.json is missing".to_string()
+            };
+            return Err(Error::data(Location::file(root), why));
+        }
+        let info = DatasetInfo::load(&info_path)?;
+        let schema = info.arrow_schema(&info_path)?;
+        let tasks = read_tasks(&root.join(TASKS_PATH))?;
+        let episodes_path = root.join(EPISODES_PATH);
+        let episodes = read_episode_rows(&read_whole(&episodes_path)?, &episodes_path)?;
+        check_totals(&info, &info_path, &episodes, &episodes_path)?;
+        let mut files: Vec<PathBuf> = Vec::new();
+        for e in &episodes {
+            let f = root.join(data_file_path(e.data_chunk_index, e.data_file_index));
+            if files.last() != Some(&f) {
+                if files.contains(&f) {
+                    return Err(Error::data(Location::file(&episodes_path).episode(e.episode_index), "episodes of one data file are not contiguous"));
+                }
+                files.push(f);
+            }
+        }
+        let mut rows = 0;
+        for f in &files {
+            rows += check_file_schema(f, &schema)?;
+        }
+        if rows != info.total_frames {
+            return Err(Error::data(Location::file(&info_path), format!("total_frames is {} but the data files hold {rows} rows", info.total_frames)));
+        }
+        Ok(Self { root: root.to_path_buf(), info, schema, tasks, episodes, files })
+    }
+
+    /// The dataset's directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+    /// `meta/info.json`.
+    pub fn info(&self) -> &DatasetInfo {
+        &self.info
+    }
+    /// The frame schema.
+    pub fn schema(&self) -> &SchemaRef {
+        &self.schema
+    }
+    /// Task texts by `task_index`.
+    pub fn tasks(&self) -> &[String] {
+        &self.tasks
+    }
+    /// Episode rows, in order.
+    pub fn episodes(&self) -> &[EpisodeRecord] {
+        &self.episodes
+    }
+
+    /// Reads the episodes one batch each, in order, validating as it goes.
+    pub fn read_episodes(&self) -> EpisodeReader<'_> {
+        EpisodeReader { dataset: self, file: 0, reader: None, pending: Vec::new(), pending_episode: None, ready: Default::default(), next_episode: 0, failed: false }
+    }
+}
+
+/// Iterator over the episodes of a [`Dataset`]; see [`Dataset::read_episodes`].
+pub struct EpisodeReader<'a> {
+    dataset: &'a Dataset,
+    file: usize,
+    reader: Option<ParquetRecordBatchReader>,
+    /// Slices of the episode being assembled.
+    pending: Vec<RecordBatch>,
+    /// Episode of the slices in `pending`.
+    pending_episode: Option<i64>,
+    /// Complete episodes not yet returned.
+    ready: std::collections::VecDeque<RecordBatch>,
+    /// Position in the episodes table of the next episode to emit.
+    next_episode: usize,
+    /// Set after an error: the iterator then ends.
+    failed: bool,
+}
+
+impl EpisodeReader<'_> {
+    fn path(&self) -> &Path {
+        &self.dataset.files[self.file.min(self.dataset.files.len().saturating_sub(1))]
+    }
+
+    /// Emits the assembled episode after checking it against its episode row.
+    fn emit(&mut self) -> Result<RecordBatch> {
+        let frames = batch::concat(&self.dataset.schema, &std::mem::take(&mut self.pending))?;
+        self.pending_episode = None;
+        let episode = batch::episode_of(&frames)?;
+        let path = self.path().to_path_buf();
+        let loc = Location::file(&path).episode(episode);
+        let expected = self.dataset.episodes.get(self.next_episode).ok_or_else(|| Error::data(loc.clone(), "episode is not in the episodes table"))?;
+        if expected.episode_index != episode || expected.length != frames.num_rows() {
+            return Err(Error::data(
+                loc,
+                format!("expected episode {} with {} frames (meta/episodes), found episode {episode} with {} frames", expected.episode_index, expected.length, frames.num_rows()),
+            ));
+        }
+        for (f, &frame) in batch::frame_indices(&frames)?.iter().enumerate() {
+            if frame != f as i64 {
+                return Err(Error::data(loc.column(FRAME_INDEX).frame(frame), format!("frame_index should be {f}: frames must be stored in order from 0")));
+            }
+        }
+        self.next_episode += 1;
+        Ok(frames)
+    }
+
+    fn next_slice(&mut self) -> Result<Option<RecordBatch>> {
+        loop {
+            if self.reader.is_none() {
+                if self.file >= self.dataset.files.len() {
+                    return Ok(None);
+                }
+                let path = &self.dataset.files[self.file];
+                let file = File::open(path).map_err(|e| Error::io(path, e))?;
+                let reader = ParquetRecordBatchReaderBuilder::try_new(file).and_then(|b| b.build()).map_err(|e| Error::parquet(path, e))?;
+                self.reader = Some(reader);
+            }
+            let path = self.dataset.files[self.file].clone();
+            match self.reader.as_mut().and_then(|r| r.next()) {
+                Some(Ok(raw)) => return conform(raw, &self.dataset.schema, &path).map(Some),
+                Some(Err(e)) => return Err(Error::Parquet { path, source: e.into() }),
+                None => {
+                    self.reader = None;
+                    self.file += 1;
+                }
+            }
+        }
+    }
+}
+
+impl EpisodeReader<'_> {
+    /// Reads slices until an episode is complete (the next slice starts another episode or the
+    /// files end).
+    fn next_episode(&mut self) -> Result<Option<RecordBatch>> {
+        loop {
+            if let Some(done) = self.ready.pop_front() {
+                return Ok(Some(done));
+            }
+            let Some(slice) = self.next_slice()? else {
+                return if self.pending.is_empty() { Ok(None) } else { self.emit().map(Some) };
+            };
+            for (episode, run) in batch::split_by_episode(&slice)? {
+                if self.pending_episode.is_some_and(|p| p != episode) {
+                    let done = self.emit()?;
+                    self.ready.push_back(done);
+                }
+                self.pending_episode = Some(episode);
+                self.pending.push(run);
+            }
+        }
+    }
+}
+
+impl Iterator for EpisodeReader<'_> {
+    type Item = Result<RecordBatch>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.failed {
+            return None;
+        }
+        let next = self.next_episode().transpose();
+        self.failed = matches!(next, Some(Err(_)));
+        next
+    }
+}
+
+/// Reads a whole small Parquet file into one batch.
+fn read_whole(path: &Path) -> Result<RecordBatch> {
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file).and_then(|b| b.build()).map_err(|e| Error::parquet(path, e))?;
+    let schema = reader.schema();
+    let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| Error::Parquet { path: path.to_path_buf(), source: e.into() })?;
+    batch::concat(&schema, &batches)
+}
+
+fn read_tasks(path: &Path) -> Result<Vec<String>> {
+    let tasks = read_whole(path)?;
+    let index = batch::i64_column(&tasks, "task_index").map_err(|_| Error::schema(Location::file(path).column("task_index"), "missing or not int64"))?;
+    let text = tasks
+        .column_by_name("task")
+        .and_then(|c| c.as_string_opt::<i32>())
+        .ok_or_else(|| Error::schema(Location::file(path).column("task"), "missing or not a string column"))?;
+    let mut out = vec![String::new(); tasks.num_rows()];
+    for r in 0..tasks.num_rows() {
+        let i = index.value(r) as usize;
+        let slot = out.get_mut(i).ok_or_else(|| Error::data(Location::file(path).column("task_index"), format!("task_index {i} out of range")))?;
+        *slot = text.value(r).to_string();
+    }
+    Ok(out)
+}
+
+fn check_totals(info: &DatasetInfo, info_path: &Path, episodes: &[EpisodeRecord], episodes_path: &Path) -> Result<()> {
+    if episodes.len() != info.total_episodes {
+        return Err(Error::data(Location::file(info_path), format!("total_episodes is {} but {} lists {} episodes", info.total_episodes, episodes_path.display(), episodes.len())));
+    }
+    let frames: usize = episodes.iter().map(|e| e.length).sum();
+    if frames != info.total_frames {
+        return Err(Error::data(Location::file(info_path), format!("total_frames is {} but the episode lengths in {} add up to {frames}", info.total_frames, episodes_path.display())));
+    }
+    Ok(())
+}
+
+/// Checks a data file's footer schema against the features; returns its row count.
+fn check_file_schema(path: &Path, expected: &SchemaRef) -> Result<usize> {
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
+    let found = builder.schema();
+    for field in expected.fields() {
+        let loc = Location::file(path).column(field.name());
+        let Ok(f) = found.field_with_name(field.name()) else {
+            return Err(Error::schema(loc, "declared in meta/info.json but missing from the data file"));
+        };
+        if !schema::types_compatible(field.data_type(), f.data_type()) {
+            return Err(Error::schema(loc, format!("meta/info.json declares {}, the file holds {}", field.data_type(), f.data_type())));
+        }
+    }
+    if let Some(extra) = found.fields().iter().find(|f| expected.field_with_name(f.name()).is_err()) {
+        return Err(Error::schema(Location::file(path).column(extra.name()), "in the data file but not declared in meta/info.json features"));
+    }
+    Ok(builder.metadata().file_metadata().num_rows() as usize)
+}
+
+/// Reorders and casts a file's batch to the dataset schema, then rejects nulls in key columns
+/// and NaN in `action` and `observation.state`.
+fn conform(raw: RecordBatch, schema: &SchemaRef, path: &Path) -> Result<RecordBatch> {
+    let mut columns = Vec::with_capacity(schema.fields().len());
+    for field in schema.fields() {
+        let loc = Location::file(path).column(field.name());
+        let col = raw.column_by_name(field.name()).ok_or_else(|| Error::schema(loc.clone(), "missing from the data file"))?;
+        let col = if col.data_type() == field.data_type() {
+            col.clone()
+        } else {
+            arrow::compute::cast(col, field.data_type()).map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?
+        };
+        if !field.is_nullable() && col.null_count() > 0 {
+            let row = (0..col.len()).find(|&r| col.is_null(r)).unwrap_or(0);
+            return Err(Error::data(at_row(&raw, row, loc), "null in a key column"));
+        }
+        columns.push(col);
+    }
+    let out = RecordBatch::try_new(schema.clone(), columns)?;
+    for name in [ACTION, OBSERVATION_STATE] {
+        let Some(col) = out.column_by_name(name) else { continue };
+        let DataType::FixedSizeList(_, n) = col.data_type() else { continue };
+        let list = col.as_fixed_size_list();
+        let values = list.values().as_primitive_opt::<Float32Type>();
+        let Some(values) = values else { continue };
+        let n = *n as usize;
+        if let Some(i) = values.values().iter().position(|v| v.is_nan()) {
+            let loc = at_row(&out, i / n, Location::file(path).column(name));
+            return Err(Error::data(loc, format!("NaN in component {}", i % n)));
+        }
+    }
+    Ok(out)
+}
+
+fn at_row(batch: &RecordBatch, row: usize, loc: Location) -> Location {
+    let get = |name: &str| batch::i64_column(batch, name).ok().filter(|c| c.is_valid(row)).map(|c| c.value(row));
+    let loc = match get(EPISODE_INDEX) {
+        Some(e) => loc.episode(e),
+        None => loc,
+    };
+    match get(FRAME_INDEX) {
+        Some(f) => loc.frame(f),
+        None => loc,
+    }
+}

@@ -1,0 +1,173 @@
+//! Per-feature statistics (`min`, `max`, `mean`, `std`, `count`) as LeRobot's `stats.json` holds
+//! them: per component for vectors, over non-null values, population standard deviation.
+//!
+//! Episode statistics are computed from the episode's columns ([`FeatureStats::of_column`]);
+//! dataset statistics are merged from episode statistics ([`FeatureStats::merge`]), so a
+//! resumed writer never rereads data it has already written.
+
+use arrow::array::{Array, ArrayRef, AsArray};
+use arrow::datatypes::{DataType, Float32Type, Float64Type, Int32Type, Int64Type};
+use serde::{Deserialize, Serialize};
+
+/// Statistics of one feature.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureStats {
+    /// Minimum per component.
+    pub min: Vec<f64>,
+    /// Maximum per component.
+    pub max: Vec<f64>,
+    /// Mean per component.
+    pub mean: Vec<f64>,
+    /// Population standard deviation per component.
+    pub std: Vec<f64>,
+    /// Number of non-null rows, as a one-element list (LeRobot's layout).
+    pub count: Vec<u64>,
+}
+
+impl FeatureStats {
+    /// Statistics of a column, or `None` for types without statistics (strings, lists).
+    pub fn of_column(column: &ArrayRef) -> Option<Self> {
+        let (values, dims) = numeric_values(column)?;
+        let rows = if dims == 0 { 0 } else { values.len() / dims };
+        let mut acc = Accumulator::new(dims);
+        for r in 0..rows {
+            if column.is_valid(r) {
+                acc.push(&values[r * dims..(r + 1) * dims]);
+            }
+        }
+        Some(acc.finish())
+    }
+
+    /// Number of non-null rows.
+    pub fn rows(&self) -> u64 {
+        self.count.first().copied().unwrap_or(0)
+    }
+
+    /// Merges statistics of disjoint parts (means weighted by count, pooled variance).
+    pub fn merge(parts: &[&FeatureStats]) -> Option<Self> {
+        let dims = parts.first()?.mean.len();
+        let total: u64 = parts.iter().map(|p| p.rows()).sum();
+        let mut out = FeatureStats {
+            min: vec![f64::INFINITY; dims],
+            max: vec![f64::NEG_INFINITY; dims],
+            mean: vec![0.0; dims],
+            std: vec![0.0; dims],
+            count: vec![total],
+        };
+        if total == 0 {
+            out.min.fill(0.0);
+            out.max.fill(0.0);
+            return Some(out);
+        }
+        for d in 0..dims {
+            let mut mean = 0.0;
+            for p in parts.iter().filter(|p| p.rows() > 0) {
+                mean += p.mean[d] * p.rows() as f64;
+                out.min[d] = out.min[d].min(p.min[d]);
+                out.max[d] = out.max[d].max(p.max[d]);
+            }
+            mean /= total as f64;
+            let var: f64 = parts.iter().map(|p| p.rows() as f64 * (p.std[d].powi(2) + (p.mean[d] - mean).powi(2))).sum::<f64>() / total as f64;
+            out.mean[d] = mean;
+            out.std[d] = var.max(0.0).sqrt();
+        }
+        Some(out)
+    }
+}
+
+/// Row-major f64 copies of a numeric column's values and the number of components per row.
+fn numeric_values(column: &ArrayRef) -> Option<(Vec<f64>, usize)> {
+    match column.data_type() {
+        DataType::FixedSizeList(_, n) => {
+            let list = column.as_fixed_size_list();
+            let (values, _) = numeric_values(list.values())?;
+            // Slices of a fixed-size list keep their parent's values; take this slice's window.
+            let n = *n as usize;
+            let start = list.offset() * n;
+            Some((values[start..start + list.len() * n].to_vec(), n))
+        }
+        DataType::Float32 => Some((column.as_primitive::<Float32Type>().values().iter().map(|&v| f64::from(v)).collect(), 1)),
+        DataType::Float64 => Some((column.as_primitive::<Float64Type>().values().to_vec(), 1)),
+        DataType::Int64 => Some((column.as_primitive::<Int64Type>().values().iter().map(|&v| v as f64).collect(), 1)),
+        DataType::Int32 => Some((column.as_primitive::<Int32Type>().values().iter().map(|&v| f64::from(v)).collect(), 1)),
+        DataType::Boolean => Some((column.as_boolean().values().iter().map(|b| if b { 1.0 } else { 0.0 }).collect(), 1)),
+        _ => None,
+    }
+}
+
+/// Welford accumulation per component.
+struct Accumulator {
+    n: u64,
+    min: Vec<f64>,
+    max: Vec<f64>,
+    mean: Vec<f64>,
+    m2: Vec<f64>,
+}
+
+impl Accumulator {
+    fn new(dims: usize) -> Self {
+        Self { n: 0, min: vec![f64::INFINITY; dims], max: vec![f64::NEG_INFINITY; dims], mean: vec![0.0; dims], m2: vec![0.0; dims] }
+    }
+    fn push(&mut self, row: &[f64]) {
+        self.n += 1;
+        for (d, &v) in row.iter().enumerate() {
+            self.min[d] = self.min[d].min(v);
+            self.max[d] = self.max[d].max(v);
+            let delta = v - self.mean[d];
+            self.mean[d] += delta / self.n as f64;
+            self.m2[d] += delta * (v - self.mean[d]);
+        }
+    }
+    fn finish(mut self) -> FeatureStats {
+        if self.n == 0 {
+            self.min.fill(0.0);
+            self.max.fill(0.0);
+        }
+        let n = self.n.max(1) as f64;
+        FeatureStats {
+            std: self.m2.iter().map(|m| (m / n).sqrt()).collect(),
+            min: self.min,
+            max: self.max,
+            mean: self.mean,
+            count: vec![self.n],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{BooleanArray, Float32Array};
+    use std::sync::Arc;
+
+    fn brute(values: &[f64]) -> (f64, f64) {
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+        (mean, var.sqrt())
+    }
+
+    #[test]
+    fn merged_episode_stats_equal_whole_column_stats() {
+        let all: Vec<f32> = (0..50).map(|i| ((i * 37) % 11) as f32 * 0.5 - 2.0).collect();
+        let whole = FeatureStats::of_column(&(Arc::new(Float32Array::from(all.clone())) as ArrayRef)).unwrap();
+        let parts: Vec<FeatureStats> = [&all[..7], &all[7..30], &all[30..]]
+            .iter()
+            .map(|p| FeatureStats::of_column(&(Arc::new(Float32Array::from(p.to_vec())) as ArrayRef)).unwrap())
+            .collect();
+        let merged = FeatureStats::merge(&parts.iter().collect::<Vec<_>>()).unwrap();
+        let (mean, std) = brute(&all.iter().map(|&v| f64::from(v)).collect::<Vec<_>>());
+        for s in [&whole, &merged] {
+            assert!((s.mean[0] - mean).abs() < 1e-12 && (s.std[0] - std).abs() < 1e-12);
+            assert_eq!((s.min[0], s.max[0], s.count[0]), (-2.0, 3.0, 50));
+        }
+    }
+
+    #[test]
+    fn nulls_are_not_counted() {
+        let col: ArrayRef = Arc::new(BooleanArray::from(vec![Some(true), None, Some(false), Some(true)]));
+        let s = FeatureStats::of_column(&col).unwrap();
+        assert_eq!(s.count, vec![3]);
+        assert!((s.mean[0] - 2.0 / 3.0).abs() < 1e-12);
+    }
+}

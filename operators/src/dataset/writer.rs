@@ -1,0 +1,439 @@
+//! Writes a dataset, one episode at a time, atomically and resumably.
+//!
+//! # Schema
+//! In: one-episode batches, all of the writer's schema, episodes in increasing order. The
+//! `index` column is (re)assigned here: the global frame index in dataset order.
+//! Out: the LeRobot v3 layout of [`crate::dataset`].
+//!
+//! # Atomicity and resume
+//! Everything is written under `DIR.partial/`. A data file is written as `*.parquet.tmp` and
+//! renamed when closed; then `progress.json` (rewritten atomically) records it with its
+//! episodes. [`DatasetWriter::finish`] writes the metadata and renames `DIR.partial` to `DIR`.
+//! A writer created again with the same fingerprint keeps the closed files and reports their
+//! episodes in [`DatasetWriter::committed`], so the caller skips them; with another
+//! fingerprint the stale staging directory is discarded.
+
+use std::collections::{BTreeSet, HashMap};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, Float64Builder, Int64Array, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt64Builder};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use indexmap::IndexMap;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde::{Deserialize, Serialize};
+
+use super::info::{feature_of, DatasetInfo, EpisodeRecord, StageRecord};
+use super::stats::FeatureStats;
+use super::{data_file_path, CODEBASE_VERSION, DATA_PATH_TEMPLATE, EPISODES_PATH, INFO_PATH, PARTIAL_SUFFIX, STATS_PATH, TASKS_PATH};
+use crate::batch;
+use crate::error::{Error, Location, Result};
+use crate::schema::{EPISODE_INDEX, INDEX};
+
+/// Size bounds of the files a writer produces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WriterOptions {
+    /// A data file is closed once it holds at least this many bytes (checked between episodes,
+    /// so an episode never spans two files).
+    pub data_file_bytes: u64,
+    /// Data files per chunk directory.
+    pub chunks_size: usize,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        Self { data_file_bytes: super::DEFAULT_DATA_FILE_SIZE_MB * 1024 * 1024, chunks_size: super::DEFAULT_CHUNKS_SIZE }
+    }
+}
+
+/// Dataset-level facts the writer records beside the frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetMeta {
+    /// Frames per second.
+    pub fps: u32,
+    /// Robot name.
+    pub robot_type: Option<String>,
+    /// Task texts; `task_index` points into this list.
+    pub tasks: Vec<String>,
+    /// Component names of vector features, by column.
+    pub names: HashMap<String, Vec<String>>,
+    /// The stages that produced the data, oldest first; the last one's fingerprint identifies
+    /// the output for resuming.
+    pub stages: Vec<StageRecord>,
+}
+
+impl DatasetMeta {
+    /// The metadata of an input dataset, to which a stage appends its own record.
+    pub fn derived_from(info: &DatasetInfo, tasks: Vec<String>, stage: StageRecord) -> Self {
+        let names = info.features.iter().filter_map(|(k, f)| f.names.clone().map(|n| (k.clone(), n))).collect();
+        let mut stages = info.wksp_stages.clone();
+        stages.push(stage);
+        Self { fps: info.fps, robot_type: info.robot_type.clone(), tasks, names, stages }
+    }
+
+    fn fingerprint(&self) -> String {
+        self.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default()
+    }
+}
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct Progress {
+    fingerprint: String,
+    /// Closed data files, as (chunk, file).
+    files: Vec<(usize, usize)>,
+    /// Episodes in the closed files, in order.
+    episodes: Vec<EpisodeRecord>,
+}
+
+struct OpenFile {
+    chunk: usize,
+    file: usize,
+    tmp: PathBuf,
+    writer: ArrowWriter<File>,
+    episodes: Vec<EpisodeRecord>,
+}
+
+/// Writes one dataset; see the module docs.
+pub struct DatasetWriter {
+    root: PathBuf,
+    staging: PathBuf,
+    schema: SchemaRef,
+    meta: DatasetMeta,
+    options: WriterOptions,
+    progress: Progress,
+    open: Option<OpenFile>,
+}
+
+impl DatasetWriter {
+    /// Starts (or resumes) writing the dataset `root` with frames of `schema`.
+    pub fn create(root: &Path, schema: SchemaRef, meta: DatasetMeta, options: WriterOptions) -> Result<Self> {
+        if root.join(INFO_PATH).exists() {
+            return Err(Error::Config(format!("{} already holds a dataset; remove it or choose another output", root.display())));
+        }
+        for key in crate::schema::FRAME_KEY_COLUMNS {
+            if schema.column_with_name(key).is_none() {
+                return Err(Error::schema(Location::default().column(key), "the dataset writer needs every key column"));
+            }
+        }
+        let staging = partial_dir(root);
+        let fingerprint = meta.fingerprint();
+        let progress = match read_progress(&staging)? {
+            Some(p) if p.fingerprint == fingerprint => {
+                discard_uncommitted(&staging, &p)?;
+                p
+            }
+            _ => {
+                if staging.exists() {
+                    std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+                }
+                std::fs::create_dir_all(staging.join("meta")).map_err(|e| Error::io(&staging, e))?;
+                let p = Progress { fingerprint, ..Progress::default() };
+                write_progress(&staging, &p)?;
+                p
+            }
+        };
+        Ok(Self { root: root.to_path_buf(), staging, schema, meta, options, progress, open: None })
+    }
+
+    /// Episodes already written by an earlier, interrupted writer of the same output.
+    pub fn committed(&self) -> &[EpisodeRecord] {
+        &self.progress.episodes
+    }
+
+    /// The schema of the frames.
+    pub fn schema(&self) -> &SchemaRef {
+        &self.schema
+    }
+
+    fn last_episode(&self) -> Option<&EpisodeRecord> {
+        self.open.as_ref().and_then(|o| o.episodes.last()).or(self.progress.episodes.last())
+    }
+
+    /// Appends one episode's frames.
+    pub fn write_episode(&mut self, frames: &RecordBatch) -> Result<()> {
+        if frames.schema().fields() != self.schema.fields() {
+            return Err(Error::Internal(format!("episode batch schema {:?} differs from the writer's {:?}", frames.schema(), self.schema)));
+        }
+        let episode = batch::episode_of(frames)?;
+        let (from, last) = match self.last_episode() {
+            Some(r) => (r.dataset_to_index, Some(r.episode_index)),
+            None => (0, None),
+        };
+        if last.is_some_and(|l| episode <= l) {
+            return Err(Error::data(Location::default().column(EPISODE_INDEX).episode(episode), format!("episodes must be written in increasing order; {} came before", last.unwrap_or(0))));
+        }
+        let n = frames.num_rows();
+        let frames = with_index(frames, from)?;
+        let stats = frames
+            .schema()
+            .fields()
+            .iter()
+            .zip(frames.columns())
+            .filter_map(|(f, c)| FeatureStats::of_column(c).map(|s| (f.name().clone(), s)))
+            .collect::<IndexMap<_, _>>();
+        let tasks = self.episode_tasks(&frames, episode)?;
+        if self.open.is_none() {
+            self.open = Some(self.open_file()?);
+        }
+        let open = self.open.as_mut().ok_or_else(|| Error::Internal("no open data file".into()))?;
+        open.writer.write(&frames).map_err(|e| Error::parquet(&open.tmp, e))?;
+        open.episodes.push(EpisodeRecord {
+            episode_index: episode,
+            tasks,
+            length: n,
+            data_chunk_index: open.chunk,
+            data_file_index: open.file,
+            dataset_from_index: from,
+            dataset_to_index: from + n as i64,
+            stats,
+        });
+        if open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
+            self.close_file()?;
+        }
+        Ok(())
+    }
+
+    fn episode_tasks(&self, frames: &RecordBatch, episode: i64) -> Result<Vec<String>> {
+        let indices: BTreeSet<i64> = batch::i64_column(frames, crate::schema::TASK_INDEX)?.values().iter().copied().collect();
+        indices
+            .into_iter()
+            .map(|i| {
+                self.meta.tasks.get(i as usize).cloned().ok_or_else(|| {
+                    Error::data(Location::default().column(crate::schema::TASK_INDEX).episode(episode), format!("task_index {i} but only {} tasks are known", self.meta.tasks.len()))
+                })
+            })
+            .collect()
+    }
+
+    fn open_file(&self) -> Result<OpenFile> {
+        let n = self.progress.files.len();
+        let (chunk, file) = (n / self.options.chunks_size, n % self.options.chunks_size);
+        let path = self.staging.join(data_file_path(chunk, file));
+        let dir = path.parent().ok_or_else(|| Error::Internal("data path has no parent".into()))?;
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let tmp = path.with_extension("parquet.tmp");
+        let f = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
+        let writer = ArrowWriter::try_new(f, self.schema.clone(), Some(props)).map_err(|e| Error::parquet(&tmp, e))?;
+        Ok(OpenFile { chunk, file, tmp, writer, episodes: Vec::new() })
+    }
+
+    fn close_file(&mut self) -> Result<()> {
+        let Some(open) = self.open.take() else { return Ok(()) };
+        let file = open.writer.into_inner().map_err(|e| Error::parquet(&open.tmp, e))?;
+        file.sync_all().map_err(|e| Error::io(&open.tmp, e))?;
+        let path = self.staging.join(data_file_path(open.chunk, open.file));
+        std::fs::rename(&open.tmp, &path).map_err(|e| Error::io(&path, e))?;
+        self.progress.files.push((open.chunk, open.file));
+        self.progress.episodes.extend(open.episodes);
+        write_progress(&self.staging, &self.progress)
+    }
+
+    /// Closes the last data file, writes the metadata and moves the dataset into place.
+    pub fn finish(mut self) -> Result<DatasetInfo> {
+        self.close_file()?;
+        let episodes = &self.progress.episodes;
+        let total_frames = episodes.last().map_or(0, |e| e.dataset_to_index) as usize;
+        let features = self
+            .schema
+            .fields()
+            .iter()
+            .map(|f| Ok((f.name().clone(), feature_of(f, self.meta.names.get(f.name()).cloned())?)))
+            .collect::<Result<IndexMap<_, _>>>()?;
+        let info = DatasetInfo {
+            codebase_version: CODEBASE_VERSION.into(),
+            robot_type: self.meta.robot_type.clone(),
+            total_episodes: episodes.len(),
+            total_frames,
+            total_tasks: self.meta.tasks.len(),
+            chunks_size: self.options.chunks_size,
+            data_files_size_in_mb: self.options.data_file_bytes.div_ceil(1024 * 1024),
+            video_files_size_in_mb: super::DEFAULT_DATA_FILE_SIZE_MB * 2,
+            fps: self.meta.fps,
+            splits: [("train".to_string(), format!("0:{}", episodes.len()))].into(),
+            data_path: DATA_PATH_TEMPLATE.into(),
+            video_path: None,
+            features,
+            wksp_stages: self.meta.stages.clone(),
+        };
+        write_parquet(&self.staging.join(TASKS_PATH), &tasks_batch(&self.meta.tasks)?)?;
+        write_parquet(&self.staging.join(EPISODES_PATH), &episodes_batch(episodes)?)?;
+        let mut stats = IndexMap::new();
+        for name in info.features.keys() {
+            let parts: Vec<&FeatureStats> = episodes.iter().filter_map(|e| e.stats.get(name)).collect();
+            if let Some(s) = FeatureStats::merge(&parts) {
+                stats.insert(name.clone(), s);
+            }
+        }
+        write_json(&self.staging.join(STATS_PATH), &stats)?;
+        write_json(&self.staging.join(INFO_PATH), &info)?;
+        let progress = self.staging.join("progress.json");
+        std::fs::remove_file(&progress).map_err(|e| Error::io(&progress, e))?;
+        std::fs::rename(&self.staging, &self.root).map_err(|e| Error::io(&self.root, e))?;
+        Ok(info)
+    }
+}
+
+/// The staging directory of a dataset being written at `root`.
+pub fn partial_dir(root: &Path) -> PathBuf {
+    let mut name = root.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(PARTIAL_SUFFIX);
+    root.with_file_name(name)
+}
+
+fn with_index(frames: &RecordBatch, from: i64) -> Result<RecordBatch> {
+    let (i, _) = frames.schema().column_with_name(INDEX).ok_or_else(|| Error::Internal("no index column".into()))?;
+    let mut columns = frames.columns().to_vec();
+    columns[i] = Arc::new(Int64Array::from_iter_values(from..from + frames.num_rows() as i64));
+    Ok(RecordBatch::try_new(frames.schema(), columns)?)
+}
+
+fn read_progress(staging: &Path) -> Result<Option<Progress>> {
+    let path = staging.join("progress.json");
+    match std::fs::read_to_string(&path) {
+        Ok(text) => Ok(serde_json::from_str(&text).ok()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+fn write_progress(staging: &Path, progress: &Progress) -> Result<()> {
+    write_json(&staging.join("progress.json"), progress)
+}
+
+/// Removes data files that `progress` does not list (a half-written file of a killed writer).
+fn discard_uncommitted(staging: &Path, progress: &Progress) -> Result<()> {
+    let keep: BTreeSet<PathBuf> = progress.files.iter().map(|&(c, f)| staging.join(data_file_path(c, f))).collect();
+    let data = staging.join("data");
+    let Ok(chunks) = std::fs::read_dir(&data) else { return Ok(()) };
+    for chunk in chunks.flatten() {
+        for file in std::fs::read_dir(chunk.path()).map_err(|e| Error::io(chunk.path(), e))?.flatten() {
+            if !keep.contains(&file.path()) {
+                std::fs::remove_file(file.path()).map_err(|e| Error::io(file.path(), e))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Writes `value` as pretty JSON atomically (temp file, then rename).
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| Error::Json { path: path.to_path_buf(), source: e })?;
+    write_atomic(path, text.as_bytes())
+}
+
+/// Writes `bytes` to `path` atomically (temp file in the same directory, fsync, rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Writes one batch as a Parquet file, atomically.
+pub fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
+    let mut bytes = Vec::new();
+    let mut writer = ArrowWriter::try_new(&mut bytes, batch.schema(), None).map_err(|e| Error::parquet(path, e))?;
+    writer.write(batch).map_err(|e| Error::parquet(path, e))?;
+    writer.close().map_err(|e| Error::parquet(path, e))?;
+    write_atomic(path, &bytes)
+}
+
+/// `meta/tasks.parquet`: `task_index`, and `task` marked as the pandas index, as LeRobot reads it.
+fn tasks_batch(tasks: &[String]) -> Result<RecordBatch> {
+    let pandas = serde_json::json!({
+        "index_columns": ["task"],
+        "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": null}
+        ],
+        "creator": {"library": "wksp", "version": env!("CARGO_PKG_VERSION")},
+        "pandas_version": "2.2.3"
+    });
+    let schema = Schema::new(vec![Field::new("task_index", DataType::Int64, false), Field::new("task", DataType::Utf8, false)])
+        .with_metadata(HashMap::from([("pandas".to_string(), pandas.to_string())]));
+    Ok(RecordBatch::try_new(
+        Arc::new(schema),
+        vec![Arc::new(Int64Array::from_iter_values(0..tasks.len() as i64)), Arc::new(StringArray::from_iter_values(tasks))],
+    )?)
+}
+
+/// The episodes table: LeRobot's columns, with `stats/<feature>/<stat>` as lists.
+fn episodes_batch(episodes: &[EpisodeRecord]) -> Result<RecordBatch> {
+    let mut fields = Vec::new();
+    let mut columns: Vec<ArrayRef> = Vec::new();
+    let mut int = |name: &str, f: &dyn Fn(&EpisodeRecord) -> i64, fields: &mut Vec<Field>| {
+        fields.push(Field::new(name, DataType::Int64, false));
+        columns.push(Arc::new(Int64Array::from_iter_values(episodes.iter().map(f))));
+    };
+    int("episode_index", &|e| e.episode_index, &mut fields);
+    int("length", &|e| e.length as i64, &mut fields);
+    int("data/chunk_index", &|e| e.data_chunk_index as i64, &mut fields);
+    int("data/file_index", &|e| e.data_file_index as i64, &mut fields);
+    int("dataset_from_index", &|e| e.dataset_from_index, &mut fields);
+    int("dataset_to_index", &|e| e.dataset_to_index, &mut fields);
+    int("meta/episodes/chunk_index", &|_| 0, &mut fields);
+    int("meta/episodes/file_index", &|_| 0, &mut fields);
+    let mut tasks = ListBuilder::new(StringBuilder::new());
+    for e in episodes {
+        tasks.append_value(e.tasks.iter().map(Some));
+    }
+    let tasks = tasks.finish();
+    fields.insert(1, Field::new("tasks", tasks.data_type().clone(), true));
+    columns.insert(1, Arc::new(tasks));
+
+    let features: Vec<String> = episodes.first().map(|e| e.stats.keys().cloned().collect()).unwrap_or_default();
+    for feature in features {
+        for stat in ["min", "max", "mean", "std"] {
+            let mut b = ListBuilder::new(Float64Builder::new());
+            for e in episodes {
+                let s = e.stats.get(&feature);
+                let v = s.map(|s| match stat {
+                    "min" => &s.min,
+                    "max" => &s.max,
+                    "mean" => &s.mean,
+                    _ => &s.std,
+                });
+                b.append_option(v.map(|v| v.iter().map(|x| Some(*x))));
+            }
+            let a = b.finish();
+            fields.push(Field::new(format!("stats/{feature}/{stat}"), a.data_type().clone(), true));
+            columns.push(Arc::new(a));
+        }
+        let mut b = ListBuilder::new(UInt64Builder::new());
+        for e in episodes {
+            b.append_option(e.stats.get(&feature).map(|s| s.count.iter().map(|x| Some(*x))));
+        }
+        let a = b.finish();
+        fields.push(Field::new(format!("stats/{feature}/count"), a.data_type().clone(), true));
+        columns.push(Arc::new(a));
+    }
+    Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?)
+}
+
+/// Episode rows of an episodes table written by [`DatasetWriter`] (stats are not read back).
+pub fn read_episode_rows(batch: &RecordBatch, path: &Path) -> Result<Vec<EpisodeRecord>> {
+    let col = |name: &str| {
+        batch::i64_column(batch, name).map_err(|_| Error::schema(Location::file(path).column(name), "missing or not int64 in the episodes table"))
+    };
+    let (ep, len, chunk, file, from, to) = (col("episode_index")?, col("length")?, col("data/chunk_index")?, col("data/file_index")?, col("dataset_from_index")?, col("dataset_to_index")?);
+    Ok((0..batch.num_rows())
+        .map(|r| EpisodeRecord {
+            episode_index: ep.value(r),
+            tasks: Vec::new(),
+            length: len.value(r) as usize,
+            data_chunk_index: chunk.value(r) as usize,
+            data_file_index: file.value(r) as usize,
+            dataset_from_index: from.value(r),
+            dataset_to_index: to.value(r),
+            stats: IndexMap::new(),
+        })
+        .collect())
+}

@@ -1,0 +1,149 @@
+//! The one error type of wksp stages.
+//!
+//! Expected failures name what was wrong and where: the file, the column and, where it
+//! applies, the episode and frame ([`Location`]). [`Error::Internal`] is reserved for broken
+//! invariants, that is for bugs in wksp itself.
+
+use std::fmt;
+use std::path::PathBuf;
+
+/// Where in a dataset a problem was found. Every part is optional; [`fmt::Display`] prints the
+/// parts that are known, as `file: column 'c', episode 3, frame 17`.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Location {
+    /// File the data came from.
+    pub file: Option<PathBuf>,
+    /// Column (feature) name.
+    pub column: Option<String>,
+    /// Episode index.
+    pub episode: Option<i64>,
+    /// Frame index within the episode.
+    pub frame: Option<i64>,
+}
+
+impl Location {
+    /// A location in a file.
+    pub fn file(path: impl Into<PathBuf>) -> Self {
+        Self { file: Some(path.into()), ..Self::default() }
+    }
+    /// The same location, narrowed to a column.
+    pub fn column(mut self, column: impl Into<String>) -> Self {
+        self.column = Some(column.into());
+        self
+    }
+    /// The same location, narrowed to an episode.
+    pub fn episode(mut self, episode: i64) -> Self {
+        self.episode = Some(episode);
+        self
+    }
+    /// The same location, narrowed to a frame.
+    pub fn frame(mut self, frame: i64) -> Self {
+        self.frame = Some(frame);
+        self
+    }
+}
+
+impl fmt::Display for Location {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mut parts = Vec::new();
+        if let Some(c) = &self.column {
+            parts.push(format!("column '{c}'"));
+        }
+        if let Some(e) = self.episode {
+            parts.push(format!("episode {e}"));
+        }
+        if let Some(fr) = self.frame {
+            parts.push(format!("frame {fr}"));
+        }
+        match (&self.file, parts.is_empty()) {
+            (Some(p), true) => write!(f, "{}", p.display()),
+            (Some(p), false) => write!(f, "{}: {}", p.display(), parts.join(", ")),
+            (None, _) => write!(f, "{}", parts.join(", ")),
+        }
+    }
+}
+
+/// Errors of wksp stages, by category.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The data does not have the columns or types a stage or the dataset metadata requires.
+    #[error("schema error: {location}: {message}")]
+    Schema {
+        /// Where.
+        location: Location,
+        /// What.
+        message: String,
+    },
+    /// A value in the data is invalid (NaN, out of range, out of order).
+    #[error("invalid data: {location}: {message}")]
+    Data {
+        /// Where.
+        location: Location,
+        /// What.
+        message: String,
+    },
+    /// A configuration value is invalid.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// Reading or writing a file failed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A Parquet file could not be read or written.
+    #[error("{}: parquet: {source}", path.display())]
+    Parquet {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: parquet::errors::ParquetError,
+    },
+    /// A JSON metadata file could not be parsed.
+    #[error("{}: {source}", path.display())]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: serde_json::Error,
+    },
+    /// An Arrow kernel failed.
+    #[error("arrow: {0}")]
+    Arrow(#[from] arrow::error::ArrowError),
+    /// The dataflow runtime failed.
+    #[error("dataflow: {0}")]
+    Dataflow(String),
+    /// A broken invariant: a bug in wksp, never a problem with the input.
+    #[error("internal error (a bug in wksp): {0}")]
+    Internal(String),
+}
+
+/// `Result` with [`Error`] as the default error.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// A schema error at `location`.
+    pub fn schema(location: Location, message: impl Into<String>) -> Self {
+        Self::Schema { location, message: message.into() }
+    }
+    /// A data error at `location`.
+    pub fn data(location: Location, message: impl Into<String>) -> Self {
+        Self::Data { location, message: message.into() }
+    }
+    /// An I/O error on `path`.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io { path: path.into(), source }
+    }
+    /// A Parquet error on `path`.
+    pub fn parquet(path: impl Into<PathBuf>, source: parquet::errors::ParquetError) -> Self {
+        Self::Parquet { path: path.into(), source }
+    }
+}
+
+/// Builds an [`Error::Config`] from a format string and returns it.
+#[macro_export]
+macro_rules! config_err {
+    ($($arg:tt)*) => { return Err($crate::Error::Config(format!($($arg)*))) };
+}

@@ -1,0 +1,19 @@
+//! wksp stages: the dataset format, the operator contract and its dataflow adapters, tasks,
+//! labelers and event post-processing.
+//!
+//! Every stage is a core with no I/O ([`op::BatchOp`]) built by a validated plan node
+//! ([`op::Stage`]); [`dataflow`] runs stages on timely workers, and [`op::drive_episodes`]
+//! runs them in-process, as the reference.
+
+pub mod batch;
+pub mod collect;
+pub mod dataflow;
+pub mod dataset;
+pub mod error;
+pub mod events;
+pub mod label;
+pub mod op;
+pub mod schema;
+pub mod tasks;
+
+pub use error::{Error, Location, Result};

@@ -1,0 +1,123 @@
+//! The operator contract: a stage's core ([`BatchOp`]), with no I/O, and the plan node that
+//! builds it ([`Stage`]), validated against its input schema before any data flows.
+//!
+//! # The contract
+//! - Every batch holds frames of exactly one episode, in frame order.
+//! - `process` may see batches of several open episodes interleaved (one per timely worker
+//!   they are routed to), but the batches of one episode arrive in frame order, split anywhere.
+//! - `end_episode(e)` is called once all of episode `e`'s frames were passed to `process`;
+//!   whatever the stage still holds for `e` must be returned then.
+//! - Output batches are one-episode batches of [`BatchOp::output_schema`]. Splitting the input
+//!   differently may split the output differently, but never changes its rows.
+//!
+//! Adapters: [`drive_episodes`] runs a stage in-process over whole episodes (the offline
+//! reference); [`crate::dataflow`] runs it inside a timely dataflow on N workers; the online
+//! source of [`crate::dataflow`] feeds it frames as they arrive.
+
+use std::sync::Arc;
+
+use arrow::array::RecordBatch;
+use arrow::datatypes::SchemaRef;
+
+use crate::error::Result;
+
+/// A stage's per-batch core. One instance runs on each worker.
+pub trait BatchOp: Send {
+    /// The stage name, for logs and errors.
+    fn name(&self) -> &'static str;
+    /// The schema of every output batch.
+    fn output_schema(&self) -> SchemaRef;
+    /// Takes frames of one episode; returns the output frames that are ready.
+    fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>>;
+    /// All frames of `episode` were processed; returns what remains of its output.
+    fn end_episode(&mut self, _episode: i64) -> Result<Vec<RecordBatch>> {
+        Ok(Vec::new())
+    }
+}
+
+/// A stage as a plan node: configuration that builds a validated [`BatchOp`] for an input
+/// schema.
+pub trait Stage: Send + Sync {
+    /// The stage name, recorded in the output dataset's provenance.
+    fn name(&self) -> &'static str;
+    /// The resolved configuration, recorded in the output dataset's provenance.
+    fn config_json(&self) -> serde_json::Value;
+    /// Builds the core for `input`, failing with a schema error if a needed column is missing
+    /// or has the wrong type.
+    fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>>;
+}
+
+/// A shareable stage.
+pub type StageRef = Arc<dyn Stage>;
+
+/// Stages run one after another, as one [`BatchOp`].
+pub struct Chain {
+    ops: Vec<Box<dyn BatchOp>>,
+    schema: SchemaRef,
+}
+
+impl Chain {
+    /// Builds `stages` in order over `input`, each validated against its predecessor's
+    /// output.
+    pub fn build(stages: &[StageRef], input: &SchemaRef) -> Result<Self> {
+        let mut schema = input.clone();
+        let mut ops = Vec::with_capacity(stages.len());
+        for stage in stages {
+            let op = stage.build(&schema)?;
+            schema = op.output_schema();
+            ops.push(op);
+        }
+        Ok(Self { ops, schema })
+    }
+}
+
+impl BatchOp for Chain {
+    fn name(&self) -> &'static str {
+        "chain"
+    }
+    fn output_schema(&self) -> SchemaRef {
+        self.schema.clone()
+    }
+    fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
+        let mut carry = vec![frames];
+        for op in &mut self.ops {
+            let mut next = Vec::new();
+            for b in carry {
+                next.extend(op.process(b)?);
+            }
+            carry = next;
+        }
+        Ok(carry)
+    }
+    fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
+        // What a stage releases at the end of an episode is still part of that episode for the
+        // next stage: feed it in before ending the episode there.
+        let mut carry = Vec::new();
+        for op in &mut self.ops {
+            let mut next = Vec::new();
+            for b in carry {
+                next.extend(op.process(b)?);
+            }
+            next.extend(op.end_episode(episode)?);
+            carry = next;
+        }
+        Ok(carry)
+    }
+}
+
+/// Runs `op` over whole episodes, in-process, calling `sink` with each episode's output
+/// (concatenated into one batch). This is the reference every other adapter must match.
+pub fn drive_episodes(op: &mut dyn BatchOp, episodes: impl IntoIterator<Item = Result<RecordBatch>>, mut sink: impl FnMut(RecordBatch) -> Result<()>) -> Result<()> {
+    let schema = op.output_schema();
+    for frames in episodes {
+        let frames = frames?;
+        let episode = crate::batch::episode_of(&frames)?;
+        let mut out = op.process(frames)?;
+        out.extend(op.end_episode(episode)?);
+        let out: Vec<RecordBatch> = out.into_iter().filter(|b| b.num_rows() > 0).collect();
+        if !out.is_empty() {
+            sink(crate::batch::concat(&schema, &out)?)?;
+        }
+    }
+    Ok(())
+}

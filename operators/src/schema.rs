@@ -1,0 +1,118 @@
+//! Column names and Arrow types, defined once for every stage.
+//!
+//! Frame columns use LeRobot's names where LeRobot has one. Derived columns added by stages live
+//! in dotted namespaces (`label.*`, `event.*`); simulator ground truth lives under
+//! `privileged.*` and is read only by the oracle labeler and by failure analysis, never by a
+//! policy.
+//!
+//! | column | Arrow type | written by |
+//! |---|---|---|
+//! | `index` | Int64 | the dataset writer: global frame index, 0.. in dataset order |
+//! | `episode_index` | Int64 | the source |
+//! | `frame_index` | Int64 | the source, 0.. within an episode |
+//! | `timestamp` | Float32 | the source, `frame_index / fps` seconds |
+//! | `task_index` | Int64 | the source, row of `meta/tasks.parquet` |
+//! | `observation.state` | FixedSizeList<Float32, n> | the source |
+//! | `action` | FixedSizeList<Float32, n> | the source |
+//! | `privileged.event` | Boolean | the source: ground truth of the task's event question |
+//! | `label.event` | Boolean, null where not sampled | the labeler |
+//! | `event.index` | Int32, null where not an event | post-processing: ordinal of the event |
+//! | `event.memory` | List<Int64> | post-processing: event frames remembered at this frame |
+
+use std::sync::Arc;
+
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+
+use crate::error::{Error, Location, Result};
+
+/// Global frame index within the dataset.
+pub const INDEX: &str = "index";
+/// Episode index.
+pub const EPISODE_INDEX: &str = "episode_index";
+/// Frame index within its episode.
+pub const FRAME_INDEX: &str = "frame_index";
+/// Seconds since the episode started.
+pub const TIMESTAMP: &str = "timestamp";
+/// Row of `meta/tasks.parquet`.
+pub const TASK_INDEX: &str = "task_index";
+/// Proprioceptive / low-dimensional observation.
+pub const OBSERVATION_STATE: &str = "observation.state";
+/// The commanded action.
+pub const ACTION: &str = "action";
+/// Prefix of simulator ground truth columns.
+pub const PRIVILEGED_PREFIX: &str = "privileged.";
+/// Ground truth of the task's event question ("is the goal shown in this frame?").
+pub const PRIVILEGED_EVENT: &str = "privileged.event";
+/// Event answer of a labeler; null where the frame was not sampled.
+pub const LABEL_EVENT: &str = "label.event";
+/// Ordinal of the event at this frame (0 for the first event); null on other frames.
+pub const EVENT_INDEX: &str = "event.index";
+/// Frame indices of the events remembered at this frame (those at or before it).
+pub const EVENT_MEMORY: &str = "event.memory";
+
+/// The columns every frame row carries, in order.
+pub const FRAME_KEY_COLUMNS: [&str; 5] = [INDEX, EPISODE_INDEX, FRAME_INDEX, TIMESTAMP, TASK_INDEX];
+
+/// Float vector type `FixedSizeList<Float32, n>` with LeRobot's nullable `item` child.
+pub fn f32_vector(n: usize) -> DataType {
+    DataType::FixedSizeList(Arc::new(Field::new_list_field(DataType::Float32, true)), n as i32)
+}
+
+/// Variable-length `List<Int64>`.
+pub fn i64_list() -> DataType {
+    DataType::List(Arc::new(Field::new_list_field(DataType::Int64, true)))
+}
+
+/// The key fields (`index` .. `task_index`), non-nullable.
+pub fn frame_key_fields() -> Vec<Field> {
+    vec![
+        Field::new(INDEX, DataType::Int64, false),
+        Field::new(EPISODE_INDEX, DataType::Int64, false),
+        Field::new(FRAME_INDEX, DataType::Int64, false),
+        Field::new(TIMESTAMP, DataType::Float32, false),
+        Field::new(TASK_INDEX, DataType::Int64, false),
+    ]
+}
+
+/// `schema` with `fields` appended; an existing column of the same name is an error, since a
+/// stage never overwrites its input.
+pub fn with_appended(schema: &Schema, fields: Vec<Field>, stage: &str) -> Result<SchemaRef> {
+    let mut all: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+    for f in fields {
+        if schema.field_with_name(f.name()).is_ok() {
+            return Err(Error::schema(
+                Location::default().column(f.name()),
+                format!("stage '{stage}' adds this column but its input already has it (label the raw dataset, not a labeled one)"),
+            ));
+        }
+        all.push(f);
+    }
+    Ok(Arc::new(Schema::new_with_metadata(all, schema.metadata().clone())))
+}
+
+/// Checks that `schema` has `column` with a type accepted by `accept`, naming the stage that
+/// needs it in the error.
+pub fn require(schema: &Schema, column: &str, stage: &str, expected: &str, accept: impl Fn(&DataType) -> bool) -> Result<usize> {
+    let loc = Location::default().column(column);
+    let (i, field) = schema
+        .column_with_name(column)
+        .ok_or_else(|| Error::schema(loc.clone(), format!("missing; stage '{stage}' needs it ({expected})")))?;
+    if !accept(field.data_type()) {
+        return Err(Error::schema(loc, format!("stage '{stage}' needs {expected}, found {}", field.data_type())));
+    }
+    Ok(i)
+}
+
+/// Whether two types match the way analytics tools round-trip them: list kinds, child names
+/// and nullability are ignored (DuckDB reads fixed-size lists back as lists, pyarrow names list
+/// children `element`), element types and fixed lengths are not.
+pub fn types_compatible(expected: &DataType, found: &DataType) -> bool {
+    use DataType::*;
+    match (expected, found) {
+        (FixedSizeList(a, n), FixedSizeList(b, m)) => n == m && types_compatible(a.data_type(), b.data_type()),
+        (FixedSizeList(a, _), List(b) | LargeList(b)) => types_compatible(a.data_type(), b.data_type()),
+        (List(a), List(b) | LargeList(b)) => types_compatible(a.data_type(), b.data_type()),
+        (Utf8, Utf8 | LargeUtf8 | Utf8View) => true,
+        (a, b) => a == b,
+    }
+}
