@@ -152,11 +152,13 @@ mod tests {
         let c = KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 3, max_events: 2 };
         let y = Some(true);
         let n = Some(false);
-        // Rising at 1; 2..=3 skipped by the cooldown; 4 is yes after yes (no edge); 6 and 9 rise.
-        let labels = [n, y, y, n, y, n, y, y, n, y];
+        // Rising at 1; 2..=3 skipped by the cooldown; 4 is yes after yes (no edge: the answer
+        // before the cooldown still counts); 6 rises; 7..=8 skipped; 9 is no; 10 rises and
+        // evicts 1 from the FIFO.
+        let labels = [n, y, y, n, y, n, y, y, n, n, y, n];
         let (keyframes, memory) = run(&c, &labels);
-        assert_eq!(keyframes, vec![1, 6, 9]);
-        assert_eq!(memory, vec![6, 9]);
+        assert_eq!(keyframes, vec![1, 6, 10]);
+        assert_eq!(memory, vec![6, 10]);
     }
 
     #[test]

@@ -1,0 +1,138 @@
+//! The incremental Wksp rule (differential dataflow) against the batch rule, over seeded random
+//! sequences of label insertions and retractions, on 1 and 2 workers; and a check that a change
+//! recomputes only the episode it touches.
+
+use std::cell::RefCell;
+use std::collections::{BTreeMap, BTreeSet};
+use std::rc::Rc;
+use std::sync::{Arc, Mutex};
+
+use differential_dataflow::input::Input;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use timely::dataflow::operators::capture::{Capture, Extract};
+use wksp_operators::events::incremental::wksp_events_incremental;
+use wksp_operators::events::wksp::wksp_events;
+use wksp_operators::events::WkspEventsConfig;
+
+type Update = ((i64, i64), u64, isize);
+
+/// Rounds of random relabelings: each inserts or retracts positives (never below zero).
+fn random_updates(seed: u64, rounds: u64) -> Vec<Update> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut present: BTreeSet<(i64, i64)> = BTreeSet::new();
+    let mut updates = Vec::new();
+    for round in 0..rounds {
+        for _ in 0..rng.random_range(1..12) {
+            let key = (rng.random_range(0..6), rng.random_range(0..60));
+            if present.remove(&key) {
+                updates.push((key, round, -1));
+            } else {
+                present.insert(key);
+                updates.push((key, round, 1));
+            }
+        }
+    }
+    updates
+}
+
+/// Events per episode after each round, recomputed from scratch.
+fn batch_rule(updates: &[Update], rounds: u64, config: &WkspEventsConfig) -> Vec<BTreeMap<i64, Vec<i64>>> {
+    (0..rounds)
+        .map(|round| {
+            let mut count: BTreeMap<(i64, i64), isize> = BTreeMap::new();
+            for &(key, t, d) in updates.iter().filter(|u| u.1 <= round) {
+                let _ = t;
+                *count.entry(key).or_default() += d;
+            }
+            let mut by_episode: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
+            for ((e, f), c) in count {
+                if c > 0 {
+                    by_episode.entry(e).or_default().push(f);
+                }
+            }
+            by_episode.into_iter().map(|(e, fs)| (e, wksp_events(&fs, config.min_event_separation_steps, config.max_events))).collect()
+        })
+        .collect()
+}
+
+/// Events per episode after each round, from the differential dataflow's output changes.
+fn differential_rule(updates: Vec<Update>, rounds: u64, config: WkspEventsConfig, workers: usize) -> Vec<BTreeMap<i64, Vec<i64>>> {
+    let (send, recv) = std::sync::mpsc::channel();
+    let send = Arc::new(Mutex::new(send));
+    timely::execute(timely::Config::process(workers), move |worker| {
+        let send = send.lock().unwrap().clone();
+        let mut input = worker.dataflow::<u64, _, _>(|scope| {
+            let (input, positives) = scope.new_collection();
+            wksp_events_incremental(positives, config.clone(), |_| {}).inner.capture_into(send);
+            input
+        });
+        if worker.index() == 0 {
+            for round in 0..rounds {
+                for &(key, _, diff) in updates.iter().filter(|u| u.1 == round) {
+                    input.update(key, diff);
+                }
+                input.advance_to(round + 1);
+            }
+        }
+    })
+    .unwrap();
+    let changes: Vec<((i64, Vec<i64>), u64, isize)> = recv.extract().into_iter().flat_map(|(_, v)| v).collect();
+    (0..rounds)
+        .map(|round| {
+            let mut acc: BTreeMap<(i64, Vec<i64>), isize> = BTreeMap::new();
+            for (kv, _, d) in changes.iter().filter(|c| c.1 <= round) {
+                *acc.entry(kv.clone()).or_default() += d;
+            }
+            acc.into_iter().filter(|(_, c)| *c != 0).map(|((e, ev), c)| {
+                assert_eq!(c, 1, "episode {e} has events with multiplicity {c}");
+                (e, ev)
+            }).collect()
+        })
+        .collect()
+}
+
+#[test]
+fn incremental_equals_batch_on_random_relabelings() {
+    let config = WkspEventsConfig { min_event_separation_steps: 4, max_events: 3 };
+    for seed in 0..4 {
+        let rounds = 15;
+        let updates = random_updates(seed, rounds);
+        let expected = batch_rule(&updates, rounds, &config);
+        for workers in [1, 2] {
+            let got = differential_rule(updates.clone(), rounds, config.clone(), workers);
+            assert_eq!(got, expected, "seed {seed}, {workers} workers");
+        }
+    }
+}
+
+#[test]
+fn relabeling_one_frame_recomputes_only_its_episode() {
+    let recomputed: Vec<(u64, i64)> = timely::execute_directly(|worker| {
+        let log: Rc<RefCell<Vec<(u64, i64)>>> = Rc::default();
+        let round = Rc::new(RefCell::new(0u64));
+        let (mut input, probe) = worker.dataflow::<u64, _, _>(|scope| {
+            let (input, positives) = scope.new_collection();
+            let (r, log) = (round.clone(), log.clone());
+            let out = wksp_events_incremental(positives, WkspEventsConfig::default(), move |e| log.borrow_mut().push((*r.borrow(), e)));
+            (input, out.probe().0)
+        });
+        for episode in 0..5 {
+            input.update((episode, 10), 1);
+            input.update((episode, 11), 1);
+        }
+        input.advance_to(1);
+        input.flush();
+        worker.step_while(|| probe.less_than(input.time()));
+        *round.borrow_mut() = 1;
+        input.update((3, 40), 1); // a new positive frame in episode 3
+        input.advance_to(2);
+        input.flush();
+        worker.step_while(|| probe.less_than(input.time()));
+        log.take()
+    });
+    let later: BTreeSet<i64> = recomputed.iter().filter(|(r, _)| *r == 1).map(|(_, e)| *e).collect();
+    assert_eq!(later, BTreeSet::from([3]));
+    let first: BTreeSet<i64> = recomputed.iter().filter(|(r, _)| *r == 0).map(|(_, e)| *e).collect();
+    assert_eq!(first, (0..5).collect());
+}

@@ -1,0 +1,100 @@
+//! The keystone: the same episodes fed whole, or in random batch splits, or frame by frame,
+//! through the online channel source, on 1 and on 2 workers, give identical output episodes
+//! to the in-process reference ([`drive_episodes`]), for several seeds.
+
+use std::sync::Arc;
+
+use arrow::array::RecordBatch;
+use wksp_operators::dataflow::{self, CollectSink, EpisodesSource, RunOptions, Split};
+use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
+use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+use wksp_operators::tasks::Task;
+
+fn demos(seed: u64, episodes: i64) -> (arrow::datatypes::SchemaRef, Vec<RecordBatch>) {
+    let task = PointGoal::new(PointGoalConfig { horizon: 24, ..Default::default() }).unwrap();
+    (task.schema(), (0..episodes).map(|e| task.demonstrate(seed, e).unwrap().frames).collect())
+}
+
+fn pipelines(seed: u64) -> Vec<Vec<StageRef>> {
+    let noisy = OracleLabelerConfig { false_positive_rate: 0.15, false_negative_rate: 0.1, sample_rate: 2, seed };
+    vec![
+        vec![Arc::new(noisy.clone())],
+        vec![Arc::new(noisy.clone()), Arc::new(WkspEventsConfig { min_event_separation_steps: 3, max_events: 2 })],
+        vec![Arc::new(noisy), Arc::new(KeyframeConfig { ignore_before: 1, sample_rate: 2, cooldown: 4, max_events: 2 })],
+    ]
+}
+
+fn reference(schema: &arrow::datatypes::SchemaRef, stages: &[StageRef], episodes: &[RecordBatch]) -> Vec<RecordBatch> {
+    let mut chain = Chain::build(stages, schema).unwrap();
+    let mut out = Vec::new();
+    drive_episodes(&mut chain, episodes.iter().cloned().map(Ok), |b| {
+        out.push(b);
+        Ok(())
+    })
+    .unwrap();
+    out
+}
+
+fn run_dataflow(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[StageRef], episodes: &[RecordBatch], split: Split) -> Vec<RecordBatch> {
+    let (sink, out) = CollectSink::new();
+    let source = Arc::new(EpisodesSource::new(schema.clone(), episodes.to_vec()));
+    dataflow::run(timely::Config::process(workers), source, stages.to_vec(), || Ok(Box::new(sink)), RunOptions { split, max_in_flight: 3 }).unwrap();
+    let out = out.lock().unwrap().clone();
+    out
+}
+
+fn run_online(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[StageRef], episodes: &[RecordBatch], seed: u64) -> Vec<RecordBatch> {
+    let (sender, source) = dataflow::online(schema.clone());
+    let episodes = episodes.to_vec();
+    let feeder = std::thread::spawn(move || {
+        // Frames arrive in random-length pieces, as a robot streams them.
+        let mut at = seed as usize % 5;
+        for frames in &episodes {
+            let mut row = 0;
+            while row < frames.num_rows() {
+                let len = (1 + at % 7).min(frames.num_rows() - row);
+                sender.send_frames(frames.slice(row, len)).unwrap();
+                row += len;
+                at = (at * 31 + 17) % 1009;
+            }
+            sender.end_episode(wksp_operators::batch::episode_of(frames).unwrap()).unwrap();
+        }
+    });
+    let (sink, out) = CollectSink::new();
+    dataflow::run(timely::Config::process(workers), Arc::new(source), stages.to_vec(), || Ok(Box::new(sink)), RunOptions::default()).unwrap();
+    feeder.join().unwrap();
+    let out = out.lock().unwrap().clone();
+    out
+}
+
+#[test]
+fn whole_split_and_online_feeds_on_one_and_two_workers_agree() {
+    for seed in [1u64, 7, 42] {
+        let (schema, episodes) = demos(seed, 9);
+        for stages in pipelines(seed) {
+            let expected = reference(&schema, &stages, &episodes);
+            assert_eq!(expected.len(), episodes.len());
+            for workers in [1, 2] {
+                for split in [Split::Whole, Split::Random { seed }, Split::FrameByFrame] {
+                    let got = run_dataflow(workers, &schema, &stages, &episodes, split);
+                    assert_eq!(got, expected, "seed {seed}, {} stages, {workers} workers, {split:?}", stages.len());
+                }
+                let got = run_online(workers, &schema, &stages, &episodes, seed);
+                assert_eq!(got, expected, "online, seed {seed}, {} stages, {workers} workers", stages.len());
+            }
+        }
+    }
+}
+
+#[test]
+fn a_schema_error_stops_the_run_before_any_worker_starts() {
+    // Event rules need labels: running one on raw demonstrations names the missing column.
+    let (schema, episodes) = demos(3, 2);
+    let stages: Vec<StageRef> = vec![Arc::new(WkspEventsConfig::default())];
+    let (sink, _) = CollectSink::new();
+    let err = dataflow::run(timely::Config::process(2), Arc::new(EpisodesSource::new(schema, episodes)), stages, || Ok(Box::new(sink)), RunOptions::default()).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("label.event") && msg.contains("wksp label"), "{msg}");
+}
