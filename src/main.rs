@@ -1,1 +1,452 @@
-fn main() {}
+//! The `wksp` command line.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::{ArgAction, Args, Parser, Subcommand, ValueEnum};
+use indexmap::IndexMap;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::de::DeserializeOwned;
+use wksp::operators::dataset::{Dataset, FeatureStats, WriterOptions, STATS_PATH};
+use wksp::operators::events::report::EventReport;
+use wksp::operators::schema::{EVENT_INDEX, EVENT_MEMORY, LABEL_EVENT, PRIVILEGED_EVENT};
+use wksp::pipelines::{run_pipeline, CollectConfig, EventsConfig, LabelConfig, PipelineConfig, Progress, RunSummary, SourceConfig, StageConfig};
+
+#[derive(Parser)]
+#[command(name = "wksp", version, about = "Workspace models: VLM-distilled memory for robot policies, as Arrow dataflows", propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the built-in PointGoal job: collect, label with noise, post-process with both event rules, compare.
+    Quickstart(QuickstartArgs),
+    /// Record expert demonstrations of a task as a LeRobot v3 dataset.
+    Collect(CollectArgs),
+    /// Label a dataset's frames with answers to the task's event question.
+    Label(LabelArgs),
+    /// Post-process event labels into events (Wksp median rule or Keyframe rising edges).
+    Events(EventsArgs),
+    /// Summarize a dataset: episodes, frames, features, label coverage, events.
+    Info(InfoArgs),
+    /// Run a whole pipeline described by a TOML file as one timely dataflow.
+    Run(RunArgs),
+}
+
+/// Workers and processes of the timely dataflow (timely's own -n/-p/-h options).
+#[derive(Args, Clone)]
+struct DataflowArgs {
+    /// Worker threads per process.
+    #[arg(short = 'w', long, default_value_t = 1)]
+    workers: usize,
+    /// Number of processes (each runs this same command with its own --process).
+    #[arg(short = 'n', long, default_value_t = 1)]
+    processes: usize,
+    /// Index of this process, 0..processes.
+    #[arg(short = 'p', long, default_value_t = 0)]
+    process: usize,
+    /// File with one host:port per line, one line per process (default: localhost:2101+i).
+    #[arg(short = 'h', long)]
+    hostfile: Option<PathBuf>,
+    /// Bound on a data file's size, MB.
+    #[arg(long, default_value_t = 100)]
+    data_file_mb: u64,
+    /// Print help.
+    #[arg(long, action = ArgAction::Help)]
+    help: Option<bool>,
+}
+
+impl DataflowArgs {
+    fn timely(&self) -> Result<timely::Config> {
+        if self.workers == 0 || self.processes == 0 {
+            bail!("--workers and --processes must be at least 1");
+        }
+        let communication = if self.processes > 1 {
+            if self.process >= self.processes {
+                bail!("--process {} is not below --processes {}", self.process, self.processes);
+            }
+            let addresses = match &self.hostfile {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path).with_context(|| format!("reading hostfile {}", path.display()))?;
+                    let hosts: Vec<String> = text.lines().map(str::trim).filter(|l| !l.is_empty()).take(self.processes).map(String::from).collect();
+                    if hosts.len() < self.processes {
+                        bail!("{}: {} addresses for --processes {}", path.display(), hosts.len(), self.processes);
+                    }
+                    hosts
+                }
+                None => (0..self.processes).map(|i| format!("localhost:{}", 2101 + i)).collect(),
+            };
+            timely::CommunicationConfig::Cluster { threads: self.workers, process: self.process, addresses, report: false, zerocopy: false }
+        } else if self.workers > 1 {
+            timely::CommunicationConfig::Process(self.workers)
+        } else {
+            timely::CommunicationConfig::Thread
+        };
+        Ok(timely::Config { communication, worker: timely::WorkerConfig::default() })
+    }
+    fn writer(&self) -> WriterOptions {
+        WriterOptions { data_file_bytes: self.data_file_mb.max(1) * 1024 * 1024, ..WriterOptions::default() }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TaskName {
+    /// The 1D memory task of the paper's section 2.
+    PointGoal,
+}
+
+#[derive(Args)]
+#[command(disable_help_flag = true)]
+struct CollectArgs {
+    /// Task to collect.
+    #[arg(long, value_enum)]
+    task: Option<TaskName>,
+    /// PointGoal: episode length L (steps until the goal must be reached).
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// PointGoal: steps the expert takes to move to the goal at the end.
+    #[arg(long)]
+    move_steps: Option<usize>,
+    /// Number of episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Dataset seed (episode e depends only on the seed and e).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// TOML file with the same keys as these flags (task, horizon, episodes, seed, ...); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum LabelerName {
+    /// Answers from privileged simulator state, with seeded noise.
+    Oracle,
+}
+
+#[derive(Args)]
+#[command(disable_help_flag = true)]
+struct LabelArgs {
+    /// Input dataset.
+    input: PathBuf,
+    /// Labeler.
+    #[arg(long, value_enum)]
+    labeler: Option<LabelerName>,
+    /// Oracle: probability that a true "no" is answered "yes".
+    #[arg(long)]
+    false_positive_rate: Option<f64>,
+    /// Oracle: probability that a true "yes" is answered "no".
+    #[arg(long)]
+    false_negative_rate: Option<f64>,
+    /// Label every k-th frame (frame_index % k == 0).
+    #[arg(long)]
+    sample_rate: Option<usize>,
+    /// Seed of the oracle's noise.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// TOML file with the same keys as these flags (labeler, false_positive_rate, ...); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RuleName {
+    /// Median frame of each run of positives (offline, paper appendix C.2).
+    Wksp,
+    /// Rising edges with cooldown and a FIFO (causal, the Keyframe baseline).
+    Keyframe,
+}
+
+#[derive(Args)]
+#[command(disable_help_flag = true)]
+struct EventsArgs {
+    /// Input dataset with `label.event`.
+    input: PathBuf,
+    /// Post-processing rule.
+    #[arg(long, value_enum)]
+    rule: Option<RuleName>,
+    /// Wksp: a gap larger than this between positives starts a new event.
+    #[arg(long)]
+    min_event_separation_steps: Option<i64>,
+    /// Wksp: keep the first N events; Keyframe: FIFO capacity.
+    #[arg(long)]
+    max_events: Option<usize>,
+    /// Keyframe: never classify frames before this one.
+    #[arg(long)]
+    ignore_before: Option<i64>,
+    /// Keyframe: frames skipped after a keyframe.
+    #[arg(long)]
+    cooldown: Option<i64>,
+    /// Keyframe: classify every k-th frame.
+    #[arg(long)]
+    sample_rate: Option<i64>,
+    /// TOML file with the same keys as these flags (rule, max_events, ...); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+#[derive(Args)]
+struct InfoArgs {
+    /// Dataset directory.
+    dir: PathBuf,
+}
+
+#[derive(Args)]
+#[command(disable_help_flag = true)]
+struct RunArgs {
+    /// Pipeline file (TOML: source, stages, output).
+    pipeline: PathBuf,
+    /// Override the pipeline's output directory.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+#[derive(Args)]
+#[command(disable_help_flag = true)]
+struct QuickstartArgs {
+    /// Directory for the quickstart's datasets.
+    #[arg(long, default_value = "wksp-quickstart")]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+/// A config from an optional TOML file with the CLI flags that were given laid over it.
+fn merged<T: DeserializeOwned>(file: Option<&Path>, overrides: Vec<(&str, Option<toml::Value>)>) -> Result<T> {
+    let mut table = match file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            text.parse::<toml::Table>().with_context(|| format!("parsing {}", path.display()))?
+        }
+        None => toml::Table::new(),
+    };
+    for (key, value) in overrides {
+        if let Some(v) = value {
+            table.insert(key.to_string(), v);
+        }
+    }
+    let origin = file.map_or_else(|| "command-line flags".to_string(), |p| p.display().to_string());
+    T::deserialize(toml::Value::Table(table)).map_err(|e| anyhow::anyhow!("{origin}: {e}"))
+}
+
+fn int<T: TryInto<i64>>(v: Option<T>) -> Option<toml::Value> {
+    v.and_then(|v| v.try_into().ok()).map(toml::Value::Integer)
+}
+fn float(v: Option<f64>) -> Option<toml::Value> {
+    v.map(toml::Value::Float)
+}
+fn text(v: Option<&str>) -> Option<toml::Value> {
+    v.map(|s| toml::Value::String(s.to_string()))
+}
+
+fn progress_bar(label: &str) -> (ProgressBar, Progress) {
+    let bar = ProgressBar::new(0);
+    bar.set_style(ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    bar.set_prefix(label.to_string());
+    let b = bar.clone();
+    (bar, Arc::new(move |done, total| {
+        b.set_length(total as u64);
+        b.set_position(done as u64);
+    }))
+}
+
+fn run_with_progress(label: &str, config: &PipelineConfig, dataflow: &DataflowArgs) -> Result<RunSummary> {
+    let (bar, progress) = progress_bar(label);
+    let summary = run_pipeline(config, dataflow.timely()?, dataflow.writer(), Some(progress));
+    bar.finish_and_clear();
+    let summary = summary?;
+    if summary.up_to_date {
+        println!("{}: up to date (same pipeline and input); nothing to do", summary.output.display());
+    } else if let Some(info) = &summary.info {
+        let resumed = if summary.resumed_episodes > 0 { format!(", resumed after {} episodes", summary.resumed_episodes) } else { String::new() };
+        println!("{}: wrote {} episodes, {} frames{resumed}", summary.output.display(), info.total_episodes, info.total_frames);
+    }
+    if let Some((ok, n)) = summary.expert_success.filter(|(_, n)| *n > 0) {
+        println!("expert success: {ok}/{n} = {:.1}%", 100.0 * ok as f64 / n as f64);
+    }
+    Ok(summary)
+}
+
+fn collect(args: &CollectArgs) -> Result<()> {
+    let config: CollectConfig = merged(
+        args.config.as_deref(),
+        vec![
+            ("task", text(args.task.map(|_| "point-goal"))),
+            ("horizon", int(args.horizon)),
+            ("move_steps", int(args.move_steps)),
+            ("episodes", int(args.episodes)),
+            ("seed", int(args.seed)),
+        ],
+    )
+    .or_else(|e| if args.task.is_none() && args.config.is_none() { bail!("--task is required (e.g. --task point-goal): {e}") } else { Err(e) })?;
+    let pipeline = PipelineConfig { source: SourceConfig::Collect(config), stages: vec![], output: args.out.clone() };
+    run_with_progress("collect", &pipeline, &args.dataflow).map(|_| ())
+}
+
+fn label(args: &LabelArgs) -> Result<()> {
+    let config: LabelConfig = merged(
+        args.config.as_deref(),
+        vec![
+            ("labeler", Some(toml::Value::String(args.labeler.map_or("oracle", |_| "oracle").into()))),
+            ("false_positive_rate", float(args.false_positive_rate)),
+            ("false_negative_rate", float(args.false_negative_rate)),
+            ("sample_rate", int(args.sample_rate)),
+            ("seed", int(args.seed)),
+        ],
+    )?;
+    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Label(config)], output: args.out.clone() };
+    let summary = run_with_progress("label", &pipeline, &args.dataflow)?;
+    print_info(&Dataset::open(&summary.output)?, false)
+}
+
+fn events(args: &EventsArgs) -> Result<()> {
+    let rule = args.rule.map(|r| match r {
+        RuleName::Wksp => "wksp",
+        RuleName::Keyframe => "keyframe",
+    });
+    let rule_name = rule.unwrap_or("wksp");
+    let wksp_only = [("min_event_separation_steps", args.min_event_separation_steps.is_some())];
+    let keyframe_only = [("ignore_before", args.ignore_before.is_some()), ("cooldown", args.cooldown.is_some()), ("sample_rate", args.sample_rate.is_some())];
+    let misplaced = if rule_name == "wksp" { &keyframe_only[..] } else { &wksp_only[..] };
+    if let Some((flag, _)) = misplaced.iter().find(|(_, given)| *given) {
+        bail!("--{} does not apply to --rule {rule_name}", flag.replace('_', "-"));
+    }
+    let config: EventsConfig = merged(
+        args.config.as_deref(),
+        vec![
+            ("rule", text(rule).or_else(|| args.config.is_none().then(|| toml::Value::String("wksp".into())))),
+            ("min_event_separation_steps", int(args.min_event_separation_steps)),
+            ("max_events", int(args.max_events)),
+            ("ignore_before", int(args.ignore_before)),
+            ("cooldown", int(args.cooldown)),
+            ("sample_rate", int(args.sample_rate)),
+        ],
+    )?;
+    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Events(config)], output: args.out.clone() };
+    let summary = run_with_progress("events", &pipeline, &args.dataflow)?;
+    print_info(&Dataset::open(&summary.output)?, false)
+}
+
+fn run(args: &RunArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.pipeline).with_context(|| format!("reading {}", args.pipeline.display()))?;
+    let mut config = PipelineConfig::from_toml(&text, &args.pipeline.display().to_string())?;
+    if let Some(out) = &args.out {
+        config.output = out.clone();
+    }
+    let summary = run_with_progress("run", &config, &args.dataflow)?;
+    if summary.info.is_some() {
+        print_info(&Dataset::open(&summary.output)?, false)?;
+    }
+    Ok(())
+}
+
+/// Prints a dataset summary; with `full`, also its features and provenance.
+fn print_info(dataset: &Dataset, full: bool) -> Result<()> {
+    let info = dataset.info();
+    let root = dataset.root();
+    println!("{}: {} episodes, {} frames at {} fps, {} task(s)", root.display(), info.total_episodes, info.total_frames, info.fps, info.total_tasks);
+    if full {
+        for (i, t) in dataset.tasks().iter().enumerate() {
+            println!("  task {i}: {t}");
+        }
+        println!("features:");
+        for (name, f) in &info.features {
+            let names = f.names.as_ref().map(|n| format!(" {n:?}")).unwrap_or_default();
+            println!("  {name:<28} {:<8} {:?}{names}", f.dtype, f.shape);
+        }
+        println!("produced by:");
+        for s in &info.wksp_stages {
+            println!("  {:<8} {}  {}", s.stage, s.fingerprint, s.config);
+        }
+    }
+    let stats_path = root.join(STATS_PATH);
+    let stats: IndexMap<String, FeatureStats> = serde_json::from_str(&std::fs::read_to_string(&stats_path).with_context(|| format!("reading {}", stats_path.display()))?).with_context(|| format!("parsing {}", stats_path.display()))?;
+    if let Some(s) = stats.get(LABEL_EVENT) {
+        let labeled = s.rows();
+        println!(
+            "labels: {labeled} of {} frames labeled ({:.1}% coverage), {:.1}% of them positive",
+            info.total_frames,
+            100.0 * labeled as f64 / info.total_frames.max(1) as f64,
+            100.0 * s.mean.first().copied().unwrap_or(0.0)
+        );
+    }
+    if let Some(s) = stats.get(EVENT_INDEX) {
+        println!("events: {} over {} episodes ({:.2} per episode)", s.rows(), info.total_episodes, s.rows() as f64 / info.total_episodes.max(1) as f64);
+    }
+    if info.features.contains_key(EVENT_MEMORY) && info.features.contains_key(PRIVILEGED_EVENT) {
+        println!("{}", EventReport::of_dataset(dataset)?.render());
+    }
+    Ok(())
+}
+
+fn quickstart(args: &QuickstartArgs) -> Result<()> {
+    println!("PointGoal (paper section 2): collect expert demos, label them with a noisy oracle, post-process events with both rules.\n");
+    let out = &args.out;
+    let collect = PipelineConfig { source: SourceConfig::Collect(quick_collect()), stages: vec![], output: out.join("demos") };
+    run_with_progress("collect", &collect, &args.dataflow)?;
+    let mut table = Vec::new();
+    for (noise, name) in [(0.0, "clean"), (0.1, "noisy")] {
+        let label = wksp::operators::label::OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate: 1, seed: 7 };
+        let labeled = out.join(format!("labels-{name}"));
+        let config = PipelineConfig { source: SourceConfig::Dataset { path: collect.output.clone() }, stages: vec![StageConfig::Label(LabelConfig::Oracle(label))], output: labeled.clone() };
+        run_with_progress("label", &config, &args.dataflow)?;
+        for (rule, events) in wksp::pipelines::config::point_goal_rules() {
+            let output = out.join(format!("events-{name}-{rule}"));
+            let config = PipelineConfig { source: SourceConfig::Dataset { path: labeled.clone() }, stages: vec![StageConfig::Events(events)], output: output.clone() };
+            run_with_progress("events", &config, &args.dataflow)?;
+            let report = EventReport::of_dataset(&Dataset::open(&output)?)?;
+            table.push((name, noise, rule, report));
+        }
+    }
+    println!("\n| labels | FP = FN rate | rule | mean event-time error (frames) | exact | missed | spurious | error, misses = L |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for (name, noise, rule, r) in &table {
+        println!("| {name} | {noise} | {rule} | {:.3} | {}/{} | {} | {} | {:.3} |", r.mean_abs_error(), r.exact, r.truth_events, r.missed(), r.spurious(), r.mean_penalized_error());
+    }
+    println!("\nDatasets are under {}/ (read them with DuckDB, Polars or pandas; `wksp info DIR` summarizes one).", out.display());
+    Ok(())
+}
+
+fn quick_collect() -> CollectConfig {
+    CollectConfig {
+        task: wksp::pipelines::TaskConfig::PointGoal(wksp::operators::tasks::point_goal::PointGoalConfig { horizon: 32, ..Default::default() }),
+        episodes: 200,
+        seed: 1,
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Quickstart(a) => quickstart(a),
+        Command::Collect(a) => collect(a),
+        Command::Label(a) => label(a),
+        Command::Events(a) => events(a),
+        Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),
+        Command::Run(a) => run(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,1 +1,9 @@
-//! pipes
+//! wksp pipelines: plain functions that compose stages into one timely dataflow, and the
+//! configs that describe them (TOML files for `wksp run`, flags for the other verbs).
+
+pub mod config;
+pub mod run;
+pub mod source;
+
+pub use config::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, SourceConfig, StageConfig, TaskConfig};
+pub use run::{run_pipeline, Progress, RunSummary};

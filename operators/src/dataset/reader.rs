@@ -12,9 +12,10 @@
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use arrow::array::{Array, AsArray, RecordBatch, RecordBatchReader};
-use arrow::datatypes::{DataType, Float32Type, SchemaRef};
+use arrow::datatypes::{DataType, Field, Float32Type, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 
 use super::info::{DatasetInfo, EpisodeRecord};
@@ -63,6 +64,12 @@ impl Dataset {
                 files.push(f);
             }
         }
+        // LeRobot writes shape [1] for scalars; wksp also for one-component vectors. The first
+        // file says which one this dataset holds.
+        let schema = match files.first() {
+            Some(first) => resolve_unit_shapes(&schema, first)?,
+            None => schema,
+        };
         let mut rows = 0;
         for f in &files {
             rows += check_file_schema(f, &schema)?;
@@ -239,6 +246,24 @@ fn check_totals(info: &DatasetInfo, info_path: &Path, episodes: &[EpisodeRecord]
         return Err(Error::data(Location::file(info_path), format!("total_frames is {} but the episode lengths in {} add up to {frames}", info.total_frames, episodes_path.display())));
     }
     Ok(())
+}
+
+/// `schema` with each scalar column that `path` stores as a one-element fixed-size list of the
+/// same type turned into that list type.
+fn resolve_unit_shapes(schema: &SchemaRef, path: &Path) -> Result<SchemaRef> {
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let found = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?.schema().clone();
+    let fields = schema
+        .fields()
+        .iter()
+        .map(|f| match found.field_with_name(f.name()).map(|g| g.data_type().clone()) {
+            Ok(DataType::FixedSizeList(item, 1)) if item.data_type() == f.data_type() => {
+                f.as_ref().clone().with_data_type(DataType::FixedSizeList(Arc::new(Field::new_list_field(item.data_type().clone(), true)), 1))
+            }
+            _ => f.as_ref().clone(),
+        })
+        .collect::<Vec<_>>();
+    Ok(Arc::new(Schema::new(fields)))
 }
 
 /// Checks a data file's footer schema against the features; returns its row count.

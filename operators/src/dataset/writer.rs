@@ -66,14 +66,6 @@ pub struct DatasetMeta {
 }
 
 impl DatasetMeta {
-    /// The metadata of an input dataset, to which a stage appends its own record.
-    pub fn derived_from(info: &DatasetInfo, tasks: Vec<String>, stage: StageRecord) -> Self {
-        let names = info.features.iter().filter_map(|(k, f)| f.names.clone().map(|n| (k.clone(), n))).collect();
-        let mut stages = info.wksp_stages.clone();
-        stages.push(stage);
-        Self { fps: info.fps, robot_type: info.robot_type.clone(), tasks, names, stages }
-    }
-
     fn fingerprint(&self) -> String {
         self.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default()
     }
@@ -136,6 +128,12 @@ impl DatasetWriter {
             }
         };
         Ok(Self { root: root.to_path_buf(), staging, schema, meta, options, progress, open: None })
+    }
+
+    /// Episodes a writer of `root` with `fingerprint` would resume from, read without touching
+    /// anything (for processes that do not write).
+    pub fn committed_in(root: &Path, fingerprint: &str) -> Result<Vec<EpisodeRecord>> {
+        Ok(read_progress(&partial_dir(root))?.filter(|p| p.fingerprint == fingerprint).map(|p| p.episodes).unwrap_or_default())
     }
 
     /// Episodes already written by an earlier, interrupted writer of the same output.

@@ -1,0 +1,199 @@
+//! Pipeline configuration: a source, stages, an output. Every struct has defaults, so a TOML
+//! file names only what differs.
+//!
+//! ```toml
+//! output = "out/point-goal-events"
+//! [source]
+//! kind = "collect"
+//! task = "point-goal"
+//! horizon = 32
+//! episodes = 200
+//! seed = 1
+//! [[stages]]
+//! stage = "label"
+//! labeler = "oracle"
+//! false_positive_rate = 0.1
+//! [[stages]]
+//! stage = "events"
+//! rule = "wksp"
+//! max_events = 1
+//! ```
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
+use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::op::StageRef;
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+use wksp_operators::tasks::Task;
+use wksp_operators::{Error, Result};
+
+/// A whole pipeline, as `wksp run` reads it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Where the frames come from.
+    pub source: SourceConfig,
+    /// Stages, in order.
+    #[serde(default)]
+    pub stages: Vec<StageConfig>,
+    /// The output dataset directory.
+    pub output: PathBuf,
+}
+
+impl PipelineConfig {
+    /// Parses a TOML pipeline file.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        toml::from_str(text).map_err(|e| Error::Config(format!("{origin}: {e}")))
+    }
+}
+
+/// A pipeline's source.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum SourceConfig {
+    /// Record expert demonstrations of a task.
+    Collect(CollectConfig),
+    /// Read a dataset.
+    Dataset {
+        /// Its directory.
+        path: PathBuf,
+    },
+}
+
+/// Tasks that can be collected.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "task", rename_all = "kebab-case")]
+pub enum TaskConfig {
+    /// The 1D memory task of the paper's section 2.
+    PointGoal(PointGoalConfig),
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        Self::PointGoal(PointGoalConfig::default())
+    }
+}
+
+impl TaskConfig {
+    /// The validated task.
+    pub fn build(&self) -> Result<Arc<dyn Task>> {
+        match self {
+            Self::PointGoal(c) => Ok(Arc::new(PointGoal::new(c.clone())?)),
+        }
+    }
+}
+
+/// Collection parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CollectConfig {
+    /// The task and its parameters.
+    #[serde(flatten)]
+    pub task: TaskConfig,
+    /// Number of episodes.
+    #[serde(default = "default_episodes")]
+    pub episodes: usize,
+    /// Dataset seed; episode e is a pure function of (seed, e).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_episodes() -> usize {
+    200
+}
+
+impl Default for CollectConfig {
+    fn default() -> Self {
+        Self { task: TaskConfig::default(), episodes: default_episodes(), seed: 0 }
+    }
+}
+
+/// A stage of a pipeline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "stage", rename_all = "kebab-case")]
+pub enum StageConfig {
+    /// Event labeling.
+    Label(LabelConfig),
+    /// Event post-processing.
+    Events(EventsConfig),
+}
+
+/// Labelers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "labeler", rename_all = "kebab-case")]
+pub enum LabelConfig {
+    /// Answers from privileged state, with seeded noise.
+    Oracle(OracleLabelerConfig),
+}
+
+/// Event rules.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "rule", rename_all = "kebab-case")]
+pub enum EventsConfig {
+    /// Median of each run of positives (offline).
+    Wksp(WkspEventsConfig),
+    /// Rising edges, cooldown, FIFO (causal).
+    Keyframe(KeyframeConfig),
+}
+
+impl StageConfig {
+    /// The stage as a plan node.
+    pub fn to_stage(&self) -> StageRef {
+        match self {
+            Self::Label(LabelConfig::Oracle(c)) => Arc::new(c.clone()),
+            Self::Events(EventsConfig::Wksp(c)) => Arc::new(c.clone()),
+            Self::Events(EventsConfig::Keyframe(c)) => Arc::new(c.clone()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_documented_example_parses() {
+        let text = r#"
+output = "out/point-goal-events"
+[source]
+kind = "collect"
+task = "point-goal"
+horizon = 32
+episodes = 200
+seed = 1
+[[stages]]
+stage = "label"
+labeler = "oracle"
+false_positive_rate = 0.1
+[[stages]]
+stage = "events"
+rule = "wksp"
+max_events = 1
+"#;
+        let c = PipelineConfig::from_toml(text, "example").unwrap();
+        let SourceConfig::Collect(collect) = &c.source else { panic!() };
+        assert_eq!((collect.episodes, collect.seed), (200, 1));
+        assert_eq!(collect.task, TaskConfig::PointGoal(PointGoalConfig { horizon: 32, ..Default::default() }));
+        assert_eq!(c.stages[0], StageConfig::Label(LabelConfig::Oracle(OracleLabelerConfig { false_positive_rate: 0.1, ..Default::default() })));
+        assert_eq!(c.stages[1], StageConfig::Events(EventsConfig::Wksp(WkspEventsConfig { max_events: 1, ..Default::default() })));
+    }
+
+    #[test]
+    fn an_unknown_key_is_named() {
+        let text = "output = 'x'\n[source]\nkind = 'dataset'\npath = 'd'\n[[stages]]\nstage = 'label'\nlabeler = 'oracle'\nfalse_positiv_rate = 0.1\n";
+        let err = PipelineConfig::from_toml(text, "p.toml").unwrap_err().to_string();
+        assert!(err.contains("p.toml") && err.contains("false_positiv_rate"), "{err}");
+    }
+}
+
+/// The event rules for PointGoal's one-frame event, as the quickstart compares them: one event
+/// per episode for both; Wksp merges positives closer than a quarter of the default horizon,
+/// Keyframe samples every labeled frame with no cooldown beyond the next frame.
+pub fn point_goal_rules() -> Vec<(&'static str, EventsConfig)> {
+    vec![
+        ("wksp", EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 8, max_events: 1 })),
+        ("keyframe", EventsConfig::Keyframe(KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 })),
+    ]
+}

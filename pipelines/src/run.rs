@@ -1,0 +1,163 @@
+//! Runs a [`PipelineConfig`] as one timely dataflow: source -> stages -> dataset writer.
+//!
+//! The output records its provenance (each stage's config and a fingerprint chained from the
+//! input's), which makes reruns cheap: an output with the same fingerprint is up to date and
+//! is left alone, and an interrupted run with the same fingerprint resumes from the data files
+//! it had closed.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use arrow::array::RecordBatch;
+use wksp_operators::collect::CollectSource;
+use wksp_operators::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
+use wksp_operators::dataset::writer::DatasetMeta;
+use wksp_operators::dataset::{fingerprint, Dataset, DatasetInfo, DatasetWriter, StageRecord, WriterOptions, INFO_PATH};
+use wksp_operators::tasks::Task;
+use wksp_operators::op::StageRef;
+use wksp_operators::{Error, Result};
+
+use crate::config::{PipelineConfig, SourceConfig};
+use crate::source::DatasetSource;
+
+/// Called with (episodes written, episodes expected) as the writer progresses.
+pub type Progress = Arc<dyn Fn(usize, usize) + Send + Sync>;
+
+/// What a pipeline run did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunSummary {
+    /// The output dataset.
+    pub output: PathBuf,
+    /// The output already existed with the same fingerprint; nothing was run.
+    pub up_to_date: bool,
+    /// Episodes kept from an interrupted earlier run.
+    pub resumed_episodes: usize,
+    /// The output's `info.json` (None in processes other than 0, which do not write).
+    pub info: Option<DatasetInfo>,
+    /// Expert (successes, episodes) recorded by this run, for collection.
+    pub expert_success: Option<(usize, usize)>,
+}
+
+/// The planned source: what it reads, before resuming decides which episodes to skip.
+enum Planned {
+    Collect(Arc<dyn Task>, usize, u64),
+    Read(Dataset),
+}
+
+impl Planned {
+    fn source(self, skip: &[i64]) -> (Arc<dyn FrameSource>, Option<Arc<CollectSource>>) {
+        match self {
+            Self::Collect(task, episodes, seed) => {
+                let source = Arc::new(CollectSource::shared(task, episodes, seed).skipping(skip.iter().copied()));
+                (source.clone(), Some(source))
+            }
+            Self::Read(dataset) => (Arc::new(DatasetSource::new(dataset, skip.iter().copied())), None),
+        }
+    }
+}
+
+/// The source, the output's metadata (provenance chained through `stages`) and the number of
+/// episodes expected.
+fn plan(config: &PipelineConfig, stages: &[StageRef]) -> Result<(Planned, DatasetMeta, usize)> {
+    let (planned, mut meta, expected) = match &config.source {
+        SourceConfig::Collect(c) => {
+            let task = c.task.build()?;
+            let config_json = serde_json::json!({ "task": task.name(), "config": task.config_json(), "episodes": c.episodes, "seed": c.seed });
+            let record = StageRecord { stage: "collect".into(), fingerprint: fingerprint(&["collect", &config_json.to_string()]), config: config_json };
+            let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages: vec![record] };
+            (Planned::Collect(task, c.episodes, c.seed), meta, c.episodes)
+        }
+        SourceConfig::Dataset { path } => {
+            let dataset = Dataset::open(path)?;
+            let info = dataset.info();
+            let names = info.features.iter().filter_map(|(k, f)| f.names.clone().map(|n| (k.clone(), n))).collect();
+            let meta = DatasetMeta { fps: info.fps, robot_type: info.robot_type.clone(), tasks: dataset.tasks().to_vec(), names, stages: info.wksp_stages.clone() };
+            let expected = dataset.episodes().len();
+            (Planned::Read(dataset), meta, expected)
+        }
+    };
+    let mut previous = match &planned {
+        Planned::Read(d) => d.info().fingerprint(),
+        Planned::Collect(..) => meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default(),
+    };
+    for s in stages {
+        let config = s.config_json();
+        let fp = fingerprint(&[&previous, s.name(), &config.to_string()]);
+        meta.stages.push(StageRecord { stage: s.name().into(), config, fingerprint: fp.clone() });
+        previous = fp;
+    }
+    Ok((planned, meta, expected))
+}
+
+struct WriterSink {
+    writer: DatasetWriter,
+    written: usize,
+    expected: usize,
+    progress: Option<Progress>,
+    info: Arc<Mutex<Option<DatasetInfo>>>,
+}
+
+impl EpisodeSink for WriterSink {
+    fn episode(&mut self, frames: RecordBatch) -> Result<()> {
+        self.writer.write_episode(&frames)?;
+        self.written += 1;
+        if let Some(p) = &self.progress {
+            p(self.written, self.expected);
+        }
+        Ok(())
+    }
+    fn finish(self: Box<Self>) -> Result<()> {
+        let info = self.writer.finish()?;
+        *self.info.lock().map_err(|_| Error::Internal("info slot poisoned".into()))? = Some(info);
+        Ok(())
+    }
+}
+
+/// Runs `config` on the workers and processes of `timely`. Only process 0 writes; the other
+/// processes return `info: None`.
+pub fn run_pipeline(config: &PipelineConfig, timely: timely::Config, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
+    let stages: Vec<StageRef> = config.stages.iter().map(|s| s.to_stage()).collect();
+    let (planned, meta, expected) = plan(config, &stages)?;
+    let output = config.output.clone();
+    let wanted = meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default();
+    let info_path = output.join(INFO_PATH);
+    if info_path.exists() {
+        let existing = DatasetInfo::load(&info_path)?;
+        if existing.fingerprint() == wanted {
+            return Ok(RunSummary { output, up_to_date: true, resumed_episodes: 0, info: Some(existing), expert_success: None });
+        }
+        return Err(Error::Config(format!(
+            "{} already holds a dataset made by another pipeline (fingerprint {}, this one is {wanted}); remove it or choose another output",
+            output.display(),
+            existing.fingerprint()
+        )));
+    }
+    let schema = dataflow::validate(&planned_schema(&planned), &stages)?;
+    let process_zero = !matches!(&timely.communication, timely::CommunicationConfig::Cluster { process, .. } if *process != 0);
+    // Episodes an interrupted run already wrote: every process skips them alike.
+    let (writer, committed) = if process_zero {
+        let writer = DatasetWriter::create(&output, schema, meta, writer_options)?;
+        let committed: Vec<i64> = writer.committed().iter().map(|e| e.episode_index).collect();
+        (Some(writer), committed)
+    } else {
+        (None, DatasetWriter::committed_in(&output, &wanted)?.iter().map(|e| e.episode_index).collect())
+    };
+    let (source, collect) = planned.source(&committed);
+    let info_slot = Arc::new(Mutex::new(None));
+    let slot = info_slot.clone();
+    let resumed = committed.len();
+    let make_sink = move || -> Result<Box<dyn EpisodeSink>> {
+        let writer = writer.ok_or_else(|| Error::Internal("process 0 has no writer".into()))?;
+        Ok(Box::new(WriterSink { writer, written: resumed, expected, progress, info: slot }))
+    };
+    dataflow::run(timely, source, stages, make_sink, RunOptions::default())?;
+    let info = info_slot.lock().map_err(|_| Error::Internal("info slot poisoned".into()))?.take();
+    Ok(RunSummary { output, up_to_date: false, resumed_episodes: resumed, info, expert_success: collect.map(|c| c.successes()) })
+}
+
+fn planned_schema(planned: &Planned) -> arrow::datatypes::SchemaRef {
+    match planned {
+        Planned::Collect(task, ..) => task.schema(),
+        Planned::Read(d) => d.schema().clone(),
+    }
+}
