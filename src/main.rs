@@ -51,9 +51,9 @@ struct DataflowArgs {
     /// File with one host:port per line, one line per process (default: localhost:2101+i).
     #[arg(short = 'h', long)]
     hostfile: Option<PathBuf>,
-    /// Bound on a data file's size, MB.
-    #[arg(long, default_value_t = 100)]
-    data_file_mb: u64,
+    /// Bound on a data file's size, MB (a new file is started once one holds this much).
+    #[arg(long, default_value_t = 100.0)]
+    data_file_mb: f64,
     /// Print help.
     #[arg(long, action = ArgAction::Help)]
     help: Option<bool>,
@@ -88,7 +88,7 @@ impl DataflowArgs {
         Ok(timely::Config { communication, worker: timely::WorkerConfig::default() })
     }
     fn writer(&self) -> WriterOptions {
-        WriterOptions { data_file_bytes: self.data_file_mb.max(1) * 1024 * 1024, ..WriterOptions::default() }
+        WriterOptions { data_file_bytes: (self.data_file_mb.max(0.0) * 1024.0 * 1024.0) as u64, ..WriterOptions::default() }
     }
 }
 

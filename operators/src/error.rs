@@ -94,7 +94,7 @@ pub enum Error {
         source: std::io::Error,
     },
     /// A Parquet file could not be read or written.
-    #[error("{}: parquet: {source}", path.display())]
+    #[error("{}: {source}", path.display())]
     Parquet {
         /// The file.
         path: PathBuf,

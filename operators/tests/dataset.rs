@@ -1,0 +1,287 @@
+//! The dataset format: round trip, file rotation, atomic finish, resume after a killed writer,
+//! and a clear one-line error for each kind of bad input.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, AsArray, Float32Array, RecordBatch};
+use arrow::datatypes::{DataType, Field, Schema};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use wksp_operators::dataset::writer::DatasetMeta;
+use wksp_operators::dataset::{Dataset, DatasetWriter, StageRecord, WriterOptions, INFO_PATH};
+use wksp_operators::tasks::point_goal::{f32_rows, PointGoal, PointGoalConfig};
+use wksp_operators::tasks::Task;
+
+fn task() -> PointGoal {
+    PointGoal::new(PointGoalConfig { horizon: 16, ..Default::default() }).unwrap()
+}
+
+fn meta(fingerprint: &str) -> DatasetMeta {
+    let t = task();
+    DatasetMeta {
+        fps: t.fps(),
+        robot_type: None,
+        tasks: vec![t.description()],
+        names: t.names(),
+        stages: vec![StageRecord { stage: "collect".into(), config: serde_json::json!({}), fingerprint: fingerprint.into() }],
+    }
+}
+
+/// Small files: a new data file after every episode or two.
+fn small_files() -> WriterOptions {
+    WriterOptions { data_file_bytes: 1000, chunks_size: 3 }
+}
+
+/// Files of a few episodes each, so that a killed writer has an open, uncommitted file.
+fn few_episode_files() -> WriterOptions {
+    WriterOptions { data_file_bytes: 1500, chunks_size: 3 }
+}
+
+fn write(root: &Path, episodes: std::ops::Range<i64>, options: WriterOptions) {
+    let t = task();
+    let mut w = DatasetWriter::create(root, t.schema(), meta("fp"), options).unwrap();
+    for e in episodes {
+        w.write_episode(&t.demonstrate(5, e).unwrap().frames).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+fn data_files(root: &Path) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = glob(&root.join("data"));
+    files.sort();
+    files
+}
+
+fn glob(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        if entry.path().is_dir() {
+            out.extend(glob(&entry.path()));
+        } else {
+            out.push(entry.path());
+        }
+    }
+    out
+}
+
+#[test]
+fn round_trip_with_many_files_and_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("d");
+    write(&root, 0..12, small_files());
+    let files = data_files(&root);
+    assert!(files.len() >= 4, "{files:?}");
+    assert!(files.iter().any(|f| f.to_string_lossy().contains("chunk-001")), "{files:?}");
+    let ds = Dataset::open(&root).unwrap();
+    assert_eq!((ds.info().total_episodes, ds.info().total_frames), (12, 192));
+    let t = task();
+    for (e, frames) in ds.read_episodes().enumerate() {
+        let frames = frames.unwrap();
+        let original = t.demonstrate(5, e as i64).unwrap().frames;
+        // Everything but the global index, which the writer assigns.
+        for name in ["episode_index", "frame_index", "observation.state", "action", "privileged.event"] {
+            assert_eq!(frames.column_by_name(name), original.column_by_name(name), "{name}, episode {e}");
+        }
+        let index = frames.column_by_name("index").unwrap().as_primitive::<arrow::datatypes::Int64Type>();
+        assert_eq!(index.values().to_vec(), ((e as i64 * 16)..(e as i64 * 16 + 16)).collect::<Vec<_>>());
+        let rec = &ds.episodes()[e];
+        assert_eq!((rec.dataset_from_index, rec.dataset_to_index, rec.length), (e as i64 * 16, e as i64 * 16 + 16, 16));
+    }
+}
+
+#[test]
+fn a_killed_writer_leaves_no_complete_dataset_and_a_rerun_resumes_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let reference = dir.path().join("reference");
+    write(&reference, 0..10, few_episode_files());
+
+    let root = dir.path().join("resumed");
+    let t = task();
+    let staging = dir.path().join("resumed.partial");
+    {
+        let mut w = DatasetWriter::create(&root, t.schema(), meta("fp"), few_episode_files()).unwrap();
+        for e in 0..7 {
+            w.write_episode(&t.demonstrate(5, e).unwrap().frames).unwrap();
+        }
+        // Dropped without finish: as if the process were killed mid-file.
+    }
+    assert!(glob(&staging).iter().any(|f| f.to_string_lossy().ends_with(".parquet.tmp")), "a half-written file is left");
+    let err = Dataset::open(&root).unwrap_err().to_string();
+    assert!(err.contains("incomplete") && err.contains("resume"), "{err}");
+
+    // Another config's writer does not resume: it starts over.
+    let other = DatasetWriter::create(&root, t.schema(), meta("other"), few_episode_files()).unwrap();
+    assert!(other.committed().is_empty());
+    drop(other);
+
+    // Kill again after 7 episodes, then resume with the same config: the closed files are
+    // kept, the open one is redone.
+    {
+        let mut w = DatasetWriter::create(&root, t.schema(), meta("fp"), few_episode_files()).unwrap();
+        for e in 0..7 {
+            w.write_episode(&t.demonstrate(5, e).unwrap().frames).unwrap();
+        }
+    }
+    let mut w = DatasetWriter::create(&root, t.schema(), meta("fp"), few_episode_files()).unwrap();
+    let next = w.committed().len() as i64;
+    assert!(next > 0 && next < 7, "{next} episodes kept");
+    assert!(!glob(&staging).iter().any(|f| f.to_string_lossy().ends_with(".tmp")), "the half-written file is discarded");
+    for e in next..10 {
+        w.write_episode(&t.demonstrate(5, e).unwrap().frames).unwrap();
+    }
+    w.finish().unwrap();
+    assert!(!staging.exists());
+
+    let (a, b) = (data_files(&reference), data_files(&root));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(std::fs::read(x).unwrap(), std::fs::read(y).unwrap(), "{} differs", y.display());
+    }
+    for meta_file in ["meta/info.json", "meta/stats.json", "meta/episodes/chunk-000/file-000.parquet"] {
+        assert_eq!(std::fs::read(reference.join(meta_file)).unwrap(), std::fs::read(root.join(meta_file)).unwrap(), "{meta_file}");
+    }
+}
+
+#[test]
+fn out_of_order_episodes_and_existing_outputs_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("d");
+    let t = task();
+    let mut w = DatasetWriter::create(&root, t.schema(), meta("fp"), WriterOptions::default()).unwrap();
+    w.write_episode(&t.demonstrate(5, 3).unwrap().frames).unwrap();
+    let err = w.write_episode(&t.demonstrate(5, 2).unwrap().frames).unwrap_err().to_string();
+    assert!(err.contains("episode 2") && err.contains("increasing"), "{err}");
+    w.finish().unwrap();
+    let err = DatasetWriter::create(&root, t.schema(), meta("fp"), WriterOptions::default()).err().unwrap().to_string();
+    assert!(err.contains("already holds a dataset"), "{err}");
+}
+
+// ---- bad inputs ----
+
+fn good_dataset(dir: &Path) -> PathBuf {
+    let root = dir.join("d");
+    write(&root, 0..4, WriterOptions::default());
+    root
+}
+
+fn data_file(root: &Path) -> PathBuf {
+    root.join("data/chunk-000/file-000.parquet")
+}
+
+fn read_file(path: &Path) -> RecordBatch {
+    let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(path).unwrap()).unwrap().build().unwrap();
+    let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
+    arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap()
+}
+
+fn rewrite(path: &Path, batch: &RecordBatch) {
+    let mut w = ArrowWriter::try_new(std::fs::File::create(path).unwrap(), batch.schema(), None).unwrap();
+    w.write(batch).unwrap();
+    w.close().unwrap();
+}
+
+/// Replaces (or, with `None`, drops) a column of the data file.
+fn edit_column(root: &Path, name: &str, column: Option<(Field, ArrayRef)>) {
+    let batch = read_file(&data_file(root));
+    let (mut fields, mut columns) = (Vec::new(), Vec::new());
+    for (f, c) in batch.schema().fields().iter().zip(batch.columns()) {
+        if f.name() == name {
+            if let Some((nf, nc)) = column.clone() {
+                fields.push(nf);
+                columns.push(nc);
+            }
+        } else {
+            fields.push(f.as_ref().clone());
+            columns.push(c.clone());
+        }
+    }
+    rewrite(&data_file(root), &RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap());
+}
+
+fn open_and_read(root: &Path) -> String {
+    let result = Dataset::open(root).and_then(|d| d.read_episodes().collect::<wksp_operators::Result<Vec<_>>>().map(|_| ()));
+    let msg = result.expect_err("bad input must be refused").to_string();
+    assert!(!msg.contains('\n'), "one line: {msg}");
+    msg
+}
+
+#[test]
+fn a_missing_column_is_named_with_its_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = good_dataset(dir.path());
+    edit_column(&root, "action", None);
+    let msg = open_and_read(&root);
+    assert!(msg.contains("file-000.parquet") && msg.contains("'action'") && msg.contains("missing"), "{msg}");
+}
+
+#[test]
+fn a_wrong_dtype_is_named_with_both_types() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = good_dataset(dir.path());
+    let rows = read_file(&data_file(&root)).num_rows();
+    let wrong: ArrayRef = Arc::new(arrow::array::Float64Array::from(vec![0.5; rows]));
+    edit_column(&root, "privileged.goal", Some((Field::new("privileged.goal", DataType::Float64, false), wrong)));
+    let msg = open_and_read(&root);
+    assert!(msg.contains("file-000.parquet") && msg.contains("'privileged.goal'") && msg.contains("Float32") && msg.contains("Float64"), "{msg}");
+}
+
+#[test]
+fn a_truncated_parquet_file_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = good_dataset(dir.path());
+    let bytes = std::fs::read(data_file(&root)).unwrap();
+    std::fs::write(data_file(&root), &bytes[..bytes.len() / 2]).unwrap();
+    let msg = open_and_read(&root);
+    assert!(msg.contains("file-000.parquet") && msg.contains("parquet"), "{msg}");
+}
+
+#[test]
+fn info_json_totals_that_disagree_with_the_data_are_named() {
+    for (key, delta) in [("total_frames", 1i64), ("total_episodes", -1)] {
+        let dir = tempfile::tempdir().unwrap();
+        let root = good_dataset(dir.path());
+        let path = root.join(INFO_PATH);
+        let mut info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        info[key] = serde_json::json!(info[key].as_i64().unwrap() + delta);
+        std::fs::write(&path, info.to_string()).unwrap();
+        let msg = open_and_read(&root);
+        assert!(msg.contains("info.json") && msg.contains(key), "{msg}");
+    }
+}
+
+#[test]
+fn nan_in_action_or_state_names_episode_and_frame() {
+    for (column, dims) in [("action", 1usize), ("observation.state", 3)] {
+        let dir = tempfile::tempdir().unwrap();
+        let root = good_dataset(dir.path());
+        let batch = read_file(&data_file(&root));
+        let values = batch.column_by_name(column).unwrap().as_fixed_size_list().values().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec();
+        let mut values = values;
+        let row = 2 * 16 + 5; // episode 2, frame 5
+        values[row * dims + dims - 1] = f32::NAN;
+        let field = batch.schema().field_with_name(column).unwrap().clone();
+        edit_column(&root, column, Some((field, Arc::new(f32_rows(values, dims).unwrap()))));
+        let msg = open_and_read(&root);
+        assert!(msg.contains(&format!("'{column}'")) && msg.contains("episode 2") && msg.contains("frame 5") && msg.contains("NaN"), "{msg}");
+    }
+}
+
+#[test]
+fn an_undeclared_column_and_a_missing_info_json_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = good_dataset(dir.path());
+    let rows = read_file(&data_file(&root)).num_rows();
+    edit_column(&root, "extra", None);
+    let batch = read_file(&data_file(&root));
+    let mut fields: Vec<Field> = batch.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    let mut columns = batch.columns().to_vec();
+    fields.push(Field::new("extra", DataType::Float32, true));
+    columns.push(Arc::new(Float32Array::from(vec![1.0; rows])));
+    rewrite(&data_file(&root), &RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap());
+    let msg = open_and_read(&root);
+    assert!(msg.contains("'extra'") && msg.contains("not declared"), "{msg}");
+
+    let msg = open_and_read(&dir.path().join("nowhere"));
+    assert!(msg.contains("nowhere") && msg.contains("info.json"), "{msg}");
+}

@@ -1,0 +1,202 @@
+//! End-to-end tests of the `wksp` binary: what a user types, and what the spine promises
+//! (worker- and process-count independence, resume after a kill, clean event recovery, the
+//! median rule's robustness, one-line errors for bad inputs).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use wksp::operators::dataset::Dataset;
+use wksp::operators::events::report::EventReport;
+
+fn wksp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_wksp")).args(args).output().expect("wksp runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = wksp(args);
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "wksp {args:?} failed:\n{}\n{stdout}", String::from_utf8_lossy(&out.stderr));
+    stdout
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = wksp(args);
+    assert!(!out.status.success(), "wksp {args:?} should fail");
+    let stderr = String::from_utf8_lossy(&out.stderr).trim().to_string();
+    assert_eq!(stderr.lines().count(), 1, "one line: {stderr}");
+    stderr
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Every file of a dataset, relative path -> bytes.
+fn files(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    fn walk(dir: &Path, root: &Path, out: &mut Vec<(PathBuf, Vec<u8>)>) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            if e.path().is_dir() {
+                walk(&e.path(), root, out);
+            } else {
+                out.push((e.path().strip_prefix(root).unwrap().to_path_buf(), std::fs::read(e.path()).unwrap()));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(root, root, &mut out);
+    out.sort();
+    out
+}
+
+fn assert_same_dataset(a: &Path, b: &Path) {
+    let (fa, fb) = (files(a), files(b));
+    assert_eq!(fa.iter().map(|f| &f.0).collect::<Vec<_>>(), fb.iter().map(|f| &f.0).collect::<Vec<_>>());
+    for ((name, x), (_, y)) in fa.iter().zip(&fb) {
+        assert!(x == y, "{} differs between {} and {}", name.display(), a.display(), b.display());
+    }
+}
+
+#[test]
+fn collect_label_events_on_one_and_two_workers_write_identical_datasets() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    for w in ["1", "2"] {
+        let out = ok(&["collect", "--task", "point-goal", "--horizon", "16", "--episodes", "40", "--seed", "1", "--workers", w, "--out", s(&d(&format!("demos{w}")))]);
+        assert!(out.contains("expert success: 40/40"), "{out}");
+        ok(&["label", s(&d(&format!("demos{w}"))), "--labeler", "oracle", "--false-positive-rate", "0.1", "--false-negative-rate", "0.1", "--workers", w, "--out", s(&d(&format!("labels{w}")))]);
+        ok(&["events", s(&d(&format!("labels{w}"))), "--rule", "wksp", "--max-events", "1", "--workers", w, "--out", s(&d(&format!("events{w}")))]);
+    }
+    for stage in ["demos", "labels", "events"] {
+        assert_same_dataset(&d(&format!("{stage}1")), &d(&format!("{stage}2")));
+    }
+    let info = ok(&["info", s(&d("events1"))]);
+    assert!(info.contains("40 episodes, 640 frames") && info.contains("100.0% coverage") && info.contains("event.memory"), "{info}");
+    // A rerun with the same pipeline is a no-op; another pipeline into the same output is refused.
+    assert!(ok(&["events", s(&d("labels1")), "--rule", "wksp", "--max-events", "1", "--out", s(&d("events1"))]).contains("up to date"));
+    let err = fails(&["events", s(&d("labels1")), "--rule", "keyframe", "--out", s(&d("events1"))]);
+    assert!(err.contains("another pipeline"), "{err}");
+}
+
+#[test]
+fn a_pipeline_file_runs_as_one_dataflow_on_any_worker_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = dir.path().join("p.toml");
+    std::fs::write(
+        &pipeline,
+        "output = 'unused'\n[source]\nkind = 'collect'\ntask = 'point-goal'\nhorizon = 12\nepisodes = 30\nseed = 4\n\
+         [[stages]]\nstage = 'label'\nlabeler = 'oracle'\nfalse_positive_rate = 0.2\nsample_rate = 2\n\
+         [[stages]]\nstage = 'events'\nrule = 'keyframe'\ncooldown = 3\nmax_events = 2\n",
+    )
+    .unwrap();
+    for w in ["1", "2"] {
+        ok(&["run", s(&pipeline), "--workers", w, "--out", s(&dir.path().join(format!("out{w}")))]);
+    }
+    assert_same_dataset(&dir.path().join("out1"), &dir.path().join("out2"));
+    let ds = Dataset::open(&dir.path().join("out1")).unwrap();
+    assert_eq!(ds.info().wksp_stages.iter().map(|s| s.stage.as_str()).collect::<Vec<_>>(), ["collect", "label", "events"]);
+}
+
+#[test]
+fn two_processes_write_the_same_dataset_as_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = 20000 + (std::process::id() % 20000) as u16;
+    let hostfile = dir.path().join("hosts");
+    std::fs::write(&hostfile, format!("localhost:{base}\nlocalhost:{}\n", base + 1)).unwrap();
+    let single = dir.path().join("single");
+    ok(&["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "--out", s(&single)]);
+    let multi = dir.path().join("multi");
+    let spawn = |p: &str| {
+        Command::new(env!("CARGO_BIN_EXE_wksp"))
+            .args(["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "-n", "2", "-p", p, "-h", s(&hostfile), "--out", s(&multi)])
+            .output()
+    };
+    let (a, b) = std::thread::scope(|scope| {
+        let a = scope.spawn(|| spawn("0"));
+        let b = scope.spawn(|| spawn("1"));
+        (a.join().unwrap().unwrap(), b.join().unwrap().unwrap())
+    });
+    assert!(a.status.success() && b.status.success(), "{}\n{}", String::from_utf8_lossy(&a.stderr), String::from_utf8_lossy(&b.stderr));
+    assert_same_dataset(&single, &multi);
+}
+
+#[test]
+fn a_killed_collection_resumes_to_the_same_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = |out: &Path| -> Vec<String> {
+        ["collect", "--task", "point-goal", "--horizon", "64", "--episodes", "6000", "--seed", "2", "--data-file-mb", "0.05", "--out", s(out)].iter().map(|a| a.to_string()).collect()
+    };
+    let reference = dir.path().join("reference");
+    ok(&args(&reference).iter().map(String::as_str).collect::<Vec<_>>());
+    let out = dir.path().join("killed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wksp")).args(args(&out)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let progress = dir.path().join("killed.partial/progress.json");
+    let start = std::time::Instant::now();
+    // Kill once the writer has closed at least two files.
+    while start.elapsed().as_secs() < 60 {
+        let closed = std::fs::read_to_string(&progress).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()).map_or(0, |p| p["files"].as_array().map_or(0, Vec::len));
+        if closed >= 2 {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!out.join("meta/info.json").exists(), "killed before finishing: no complete dataset");
+    let resumed = ok(&args(&out).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(resumed.contains("resumed after"), "{resumed}");
+    assert_same_dataset(&reference, &out);
+}
+
+#[test]
+fn oracle_events_recover_t_s_exactly_and_the_median_rule_beats_rising_edges_under_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    ok(&["collect", "--task", "point-goal", "--horizon", "32", "--episodes", "200", "--seed", "1", "--out", s(&d("demos"))]);
+    ok(&["label", s(&d("demos")), "--labeler", "oracle", "--out", s(&d("clean"))]);
+    ok(&["events", s(&d("clean")), "--rule", "wksp", "--out", s(&d("clean-wksp"))]);
+    let clean = EventReport::of_dataset(&Dataset::open(&d("clean-wksp")).unwrap()).unwrap();
+    assert_eq!((clean.exact, clean.truth_events, clean.spurious()), (200, 200, 0));
+
+    ok(&["label", s(&d("demos")), "--false-positive-rate", "0.1", "--false-negative-rate", "0.1", "--sample-rate", "1", "--seed", "7", "--out", s(&d("noisy"))]);
+    ok(&["events", s(&d("noisy")), "--rule", "wksp", "--min-event-separation-steps", "8", "--max-events", "1", "--out", s(&d("noisy-wksp"))]);
+    ok(&["events", s(&d("noisy")), "--rule", "keyframe", "--cooldown", "1", "--max-events", "1", "--out", s(&d("noisy-keyframe"))]);
+    let wksp = EventReport::of_dataset(&Dataset::open(&d("noisy-wksp")).unwrap()).unwrap();
+    let keyframe = EventReport::of_dataset(&Dataset::open(&d("noisy-keyframe")).unwrap()).unwrap();
+    assert!(wksp.mean_penalized_error() < keyframe.mean_penalized_error(), "wksp {} vs keyframe {}", wksp.render(), keyframe.render());
+}
+
+#[test]
+fn bad_inputs_fail_with_one_line_naming_what_and_where() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    ok(&["collect", "--task", "point-goal", "--horizon", "8", "--episodes", "3", "--out", s(&demos)]);
+    // A stage that needs a column the input lacks.
+    let err = fails(&["events", s(&demos), "--out", s(&dir.path().join("e"))]);
+    assert!(err.contains("label.event") && err.contains("wksp label"), "{err}");
+    // Invalid settings.
+    let err = fails(&["collect", "--task", "point-goal", "--horizon", "3", "--episodes", "1", "--out", s(&dir.path().join("x"))]);
+    assert!(err.contains("horizon"), "{err}");
+    let err = fails(&["label", s(&demos), "--false-positive-rate", "1.5", "--out", s(&dir.path().join("y"))]);
+    assert!(err.contains("false_positive_rate"), "{err}");
+    let err = fails(&["events", s(&demos), "--rule", "wksp", "--cooldown", "3", "--out", s(&dir.path().join("z"))]);
+    assert!(err.contains("--cooldown"), "{err}");
+    // A truncated data file.
+    let file = demos.join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&file).unwrap();
+    std::fs::write(&file, &bytes[..bytes.len() - 20]).unwrap();
+    let err = fails(&["label", s(&demos), "--out", s(&dir.path().join("l"))]);
+    assert!(err.contains("file-000.parquet"), "{err}");
+}
+
+#[test]
+fn config_files_set_defaults_that_flags_override() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("collect.toml");
+    std::fs::write(&config, "task = 'point-goal'\nhorizon = 9\nepisodes = 5\nseed = 3\n").unwrap();
+    ok(&["collect", "--config", s(&config), "--episodes", "7", "--out", s(&dir.path().join("d"))]);
+    let ds = Dataset::open(&dir.path().join("d")).unwrap();
+    assert_eq!((ds.info().total_episodes, ds.info().total_frames), (7, 63));
+    std::fs::write(&config, "task = 'point-goal'\nhorizn = 9\n").unwrap();
+    let err = fails(&["collect", "--config", s(&config), "--out", s(&dir.path().join("e"))]);
+    assert!(err.contains("collect.toml") && err.contains("horizn"), "{err}");
+}
