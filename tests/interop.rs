@@ -1,0 +1,25 @@
+//! Python's analytics tools read what wksp writes: `tests/interop/read_dataset.py` checks a
+//! labeled, post-processed dataset with pyarrow, DuckDB and pandas (installed by `.ci/run`).
+
+use std::process::Command;
+
+#[test]
+fn pyarrow_duckdb_and_pandas_read_the_dataset_as_info_json_describes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let wksp = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_wksp")).args(args).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    wksp(&["collect", "--task", "point-goal", "--horizon", "32", "--episodes", "200", "--seed", "1", "--data-file-mb", "0.05", "--out", &d("demos")]);
+    wksp(&["label", &d("demos"), "--false-positive-rate", "0.1", "--sample-rate", "2", "--out", &d("labels")]);
+    wksp(&["events", &d("labels"), "--rule", "keyframe", "--out", &d("events")]);
+    for dataset in ["demos", "events"] {
+        let out = Command::new("python3")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/interop/read_dataset.py"))
+            .arg(d(dataset))
+            .output()
+            .expect("python3 runs (bash .ci/run installs pyarrow, duckdb and pandas)");
+        assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    }
+}
