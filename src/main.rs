@@ -30,6 +30,8 @@ enum Command {
     Label(LabelArgs),
     /// Post-process event labels into events (Wksp median rule or Keyframe rising edges).
     Events(EventsArgs),
+    /// Build salient sets S_t (events persist, transients at their frame) from post-processed events.
+    Salient(SalientArgs),
     /// Summarize a dataset: episodes, frames, features, label coverage, events.
     Info(InfoArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
@@ -204,6 +206,27 @@ struct EventsArgs {
 }
 
 #[derive(Args)]
+#[command(disable_help_flag = true)]
+struct SalientArgs {
+    /// Input dataset with `event.memory`.
+    input: PathBuf,
+    /// m: the most members a salient set may have (the set decoder's slots).
+    #[arg(long)]
+    max_size: Option<usize>,
+    /// Add the current observation as a transient token every k frames (0: never).
+    #[arg(long)]
+    tracking_interval: Option<i64>,
+    /// TOML file with the same keys as these flags; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+#[derive(Args)]
 struct InfoArgs {
     /// Dataset directory.
     dir: PathBuf,
@@ -347,6 +370,13 @@ fn events(args: &EventsArgs) -> Result<()> {
     print_info(&Dataset::open(&summary.output)?, false)
 }
 
+fn salient(args: &SalientArgs) -> Result<()> {
+    let config = merged(args.config.as_deref(), vec![("max_size", int(args.max_size)), ("tracking_interval", int(args.tracking_interval))])?;
+    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Salient(config)], output: args.out.clone() };
+    let summary = run_with_progress("salient", &pipeline, &args.dataflow)?;
+    print_info(&Dataset::open(&summary.output)?, false)
+}
+
 fn run(args: &RunArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.pipeline).with_context(|| format!("reading {}", args.pipeline.display()))?;
     let mut config = PipelineConfig::from_toml(&text, &args.pipeline.display().to_string())?;
@@ -442,6 +472,7 @@ fn main() {
         Command::Collect(a) => collect(a),
         Command::Label(a) => label(a),
         Command::Events(a) => events(a),
+        Command::Salient(a) => salient(a),
         Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),
         Command::Run(a) => run(a),
     };

@@ -12,7 +12,9 @@ pub mod dataset;
 pub mod error;
 pub mod events;
 pub mod label;
+pub mod models;
 pub mod op;
+pub mod salient;
 pub mod schema;
 pub mod tasks;
 

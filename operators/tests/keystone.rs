@@ -9,6 +9,7 @@ use wksp_operators::dataflow::{self, CollectSink, EpisodesSource, RunOptions, Sp
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
 
@@ -22,7 +23,12 @@ fn pipelines(seed: u64) -> Vec<Vec<StageRef>> {
     vec![
         vec![Arc::new(noisy.clone())],
         vec![Arc::new(noisy.clone()), Arc::new(WkspEventsConfig { min_event_separation_steps: 3, max_events: 2 })],
-        vec![Arc::new(noisy), Arc::new(KeyframeConfig { ignore_before: 1, sample_rate: 2, cooldown: 4, max_events: 2 })],
+        vec![Arc::new(noisy.clone()), Arc::new(KeyframeConfig { ignore_before: 1, sample_rate: 2, cooldown: 4, max_events: 2 })],
+        vec![
+            Arc::new(noisy),
+            Arc::new(WkspEventsConfig { min_event_separation_steps: 2, max_events: 3 }),
+            Arc::new(SalientSetsConfig { max_size: 3, tracking_interval: 3 }),
+        ],
     ]
 }
 

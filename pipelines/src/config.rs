@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::op::StageRef;
+use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
@@ -118,6 +119,8 @@ pub enum StageConfig {
     Label(LabelConfig),
     /// Event post-processing.
     Events(EventsConfig),
+    /// Salient sets from remembered events.
+    Salient(SalientSetsConfig),
 }
 
 /// Labelers.
@@ -145,6 +148,7 @@ impl StageConfig {
             Self::Label(LabelConfig::Oracle(c)) => Arc::new(c.clone()),
             Self::Events(EventsConfig::Wksp(c)) => Arc::new(c.clone()),
             Self::Events(EventsConfig::Keyframe(c)) => Arc::new(c.clone()),
+            Self::Salient(c) => Arc::new(c.clone()),
         }
     }
 }

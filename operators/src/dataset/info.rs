@@ -18,7 +18,7 @@ use crate::schema;
 /// Scalars have shape `[1]`, fixed-length vectors `[n]`, variable-length lists `[-1]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Feature {
-    /// `float32`, `float64`, `int64`, `int32`, `bool` or `string`.
+    /// `float32`, `float64`, `int64`, `int32`, `int8`, `bool` or `string`.
     pub dtype: String,
     /// Shape of one row's value.
     pub shape: Vec<i64>,
@@ -121,6 +121,7 @@ fn scalar_dtype(ty: &DataType) -> Option<&'static str> {
         DataType::Float64 => "float64",
         DataType::Int64 => "int64",
         DataType::Int32 => "int32",
+        DataType::Int8 => "int8",
         DataType::Boolean => "bool",
         DataType::Utf8 => "string",
         _ => return None,
@@ -133,6 +134,7 @@ fn feature_type(f: &Feature) -> Option<DataType> {
         "float64" => DataType::Float64,
         "int64" => DataType::Int64,
         "int32" => DataType::Int32,
+        "int8" => DataType::Int8,
         "bool" => DataType::Boolean,
         "string" => DataType::Utf8,
         _ => return None,

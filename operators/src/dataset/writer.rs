@@ -110,6 +110,10 @@ impl DatasetWriter {
                 return Err(Error::schema(Location::default().column(key), "the dataset writer needs every key column"));
             }
         }
+        // Every column must have a LeRobot feature: fail now, not after the data is written.
+        for f in schema.fields() {
+            feature_of(f, None)?;
+        }
         let staging = partial_dir(root);
         let fingerprint = meta.fingerprint();
         let progress = match read_progress(&staging)? {
