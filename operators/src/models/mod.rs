@@ -1,5 +1,8 @@
-//! Model pieces of the learning core that need no tensor library: assignment for the set
-//! decoder's loss, and the diffusion noise schedule.
+//! The learning core's models: candle layers with gradients everywhere ([`transformer`]), the
+//! workspace encoder and set decoder ([`workspace`]), exact assignment for the set loss
+//! ([`matching`]) and the diffusion noise schedule ([`noise_scheduler`]).
 
 pub mod matching;
 pub mod noise_scheduler;
+pub mod transformer;
+pub mod workspace;

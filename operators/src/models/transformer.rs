@@ -1,0 +1,231 @@
+//! Transformer layers in candle with gradients everywhere: layer norm and softmax are composed
+//! from differentiable ops (candle's fused `LayerNorm` and `softmax_last_dim` have no backward),
+//! and self-attention keeps a KV cache for step-by-step decoding.
+//!
+//! Shapes: `B` batch, `T` tokens, `D` model width, `H` heads, `D/H` head width.
+
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::{linear, Init, Linear, Module, VarBuilder};
+
+/// Layer norm over the last dimension, `y = (x − mean) / √(var + eps) · weight + bias`.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    /// Weight 1 and bias 0 at `vb` (`weight`, `bias`), as PyTorch initializes them.
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?, bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))? })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+    }
+}
+
+/// Two-layer MLP with GELU: `fc2(gelu(fc1(x)))`.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    /// `input -> hidden -> output` at `vb.pp("fc1")`, `vb.pp("fc2")`.
+    pub fn new(input: usize, hidden: usize, output: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { fc1: linear(input, hidden, vb.pp("fc1"))?, fc2: linear(hidden, output, vb.pp("fc2"))? })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// Multi-head attention with separate query and key/value inputs.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    heads: usize,
+}
+
+/// Keys and values of the tokens seen so far, `[B, H, T, D/H]` each.
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    kv: Option<(Tensor, Tensor)>,
+}
+
+impl KvCache {
+    /// Tokens cached.
+    pub fn len(&self) -> usize {
+        self.kv.as_ref().map_or(0, |(k, _)| k.dim(2).unwrap_or(0))
+    }
+    /// Whether nothing is cached.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl Attention {
+    /// `dim` wide with `heads` heads at `vb` (`q`, `k`, `v`, `o`).
+    pub fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        if heads == 0 || dim % heads != 0 {
+            candle_core::bail!("attention width {dim} is not divisible by {heads} heads");
+        }
+        Ok(Self { q: linear(dim, dim, vb.pp("q"))?, k: linear(dim, dim, vb.pp("k"))?, v: linear(dim, dim, vb.pp("v"))?, o: linear(dim, dim, vb.pp("o"))?, heads })
+    }
+
+    /// `[B, T, D] -> [B, H, T, D/H]`.
+    fn split(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        x.reshape((b, t, self.heads, d / self.heads))?.transpose(1, 2)?.contiguous()
+    }
+
+    fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        let (b, h, tq, hd) = q.dims4()?;
+        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
+        let scores = match mask {
+            Some(m) => scores.broadcast_add(m)?,
+            None => scores,
+        };
+        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let out = probs.matmul(v)?.transpose(1, 2)?.reshape((b, tq, h * hd))?;
+        self.o.forward(&out)
+    }
+
+    /// Queries `[B, Tq, D]` attend to `kv` `[B, Tk, D]`; `mask` is additive `[Tq, Tk]`
+    /// (0 allowed, −inf blocked). Returns `[B, Tq, D]`.
+    pub fn forward(&self, x: &Tensor, kv: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        let q = self.split(&self.q.forward(x)?)?;
+        let k = self.split(&self.k.forward(kv)?)?;
+        let v = self.split(&self.v.forward(kv)?)?;
+        self.attend(&q, &k, &v, mask)
+    }
+
+    /// Self-attention of new tokens `[B, n, D]` over the cache plus themselves (causally
+    /// among the new ones), extending the cache.
+    pub fn step(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
+        let q = self.split(&self.q.forward(x)?)?;
+        let (k_new, v_new) = (self.split(&self.k.forward(x)?)?, self.split(&self.v.forward(x)?)?);
+        let (k, v) = match cache.kv.take() {
+            Some((k, v)) => (Tensor::cat(&[&k, &k_new], 2)?, Tensor::cat(&[&v, &v_new], 2)?),
+            None => (k_new, v_new),
+        };
+        let n = x.dim(1)?;
+        let past = k.dim(2)? - n;
+        let mask = causal_mask(n, past, x.device())?;
+        let out = self.attend(&q, &k, &v, Some(&mask))?;
+        cache.kv = Some((k, v));
+        Ok(out)
+    }
+}
+
+/// Additive mask for `n` new tokens after `past` cached ones: token i sees every cached token
+/// and new tokens 0..=i. `[n, past + n]`.
+pub fn causal_mask(n: usize, past: usize, device: &Device) -> Result<Tensor> {
+    let total = past + n;
+    let values: Vec<f32> = (0..n).flat_map(|i| (0..total).map(move |j| if j <= past + i { 0.0 } else { f32::NEG_INFINITY })).collect();
+    Tensor::from_vec(values, (n, total), device)
+}
+
+/// Pre-norm self-attention block: `x + attn(ln1(x))`, then `x + mlp(ln2(x))`.
+#[derive(Debug, Clone)]
+pub struct SelfAttentionBlock {
+    ln1: LayerNorm,
+    attn: Attention,
+    ln2: LayerNorm,
+    mlp: Mlp,
+    dropout: f32,
+}
+
+impl SelfAttentionBlock {
+    /// A block of width `dim`, MLP width `dim · mlp_ratio`.
+    pub fn new(dim: usize, heads: usize, mlp_ratio: f64, dropout: f32, vb: VarBuilder) -> Result<Self> {
+        let hidden = (dim as f64 * mlp_ratio).round() as usize;
+        Ok(Self { ln1: LayerNorm::new(dim, vb.pp("ln1"))?, attn: Attention::new(dim, heads, vb.pp("attn"))?, ln2: LayerNorm::new(dim, vb.pp("ln2"))?, mlp: Mlp::new(dim, hidden, dim, vb.pp("mlp"))?, dropout })
+    }
+
+    /// `[B, T, D] -> [B, T, D]` under an additive `[T, T]` mask.
+    pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let h = self.ln1.forward(x)?;
+        let x = (x + dropout(&self.attn.forward(&h, &h, mask)?, self.dropout, train)?)?;
+        let h = self.mlp.forward(&self.ln2.forward(&x)?)?;
+        &x + dropout(&h, self.dropout, train)?
+    }
+
+    /// New tokens `[B, n, D]` through the block with a KV cache (inference).
+    pub fn step(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
+        let x = (x + self.attn.step(&self.ln1.forward(x)?, cache)?)?;
+        &x + self.mlp.forward(&self.ln2.forward(&x)?)?
+    }
+}
+
+/// DETR decoder layer: queries self-attend, cross-attend to one memory token, then an MLP
+/// (pre-norm).
+///
+/// Attention over a single key puts all weight on it whatever the query, so cross-attention to
+/// one token is `o(v(memory))` for every query: query and key projections (and a norm of the
+/// queries before them) would receive no gradient and are left out; `cross_attn.v` and
+/// `cross_attn.o` keep `Attention`'s key names.
+#[derive(Debug, Clone)]
+pub struct CrossAttentionBlock {
+    ln1: LayerNorm,
+    self_attn: Attention,
+    cross_v: Linear,
+    cross_o: Linear,
+    ln2: LayerNorm,
+    mlp: Mlp,
+    dropout: f32,
+}
+
+impl CrossAttentionBlock {
+    /// A layer of width `dim`, MLP width `dim · mlp_ratio`.
+    pub fn new(dim: usize, heads: usize, mlp_ratio: f64, dropout: f32, vb: VarBuilder) -> Result<Self> {
+        let hidden = (dim as f64 * mlp_ratio).round() as usize;
+        Ok(Self {
+            ln1: LayerNorm::new(dim, vb.pp("ln1"))?,
+            self_attn: Attention::new(dim, heads, vb.pp("self_attn"))?,
+            cross_v: linear(dim, dim, vb.pp("cross_attn.v"))?,
+            cross_o: linear(dim, dim, vb.pp("cross_attn.o"))?,
+            ln2: LayerNorm::new(dim, vb.pp("ln2"))?,
+            mlp: Mlp::new(dim, hidden, dim, vb.pp("mlp"))?,
+            dropout,
+        })
+    }
+
+    /// Queries `[B, Q, D]` over one memory token `[B, 1, D]` -> `[B, Q, D]`.
+    pub fn forward(&self, q: &Tensor, memory: &Tensor, train: bool) -> Result<Tensor> {
+        let h = self.ln1.forward(q)?;
+        let q = (q + dropout(&self.self_attn.forward(&h, &h, None)?, self.dropout, train)?)?;
+        let attended = self.cross_o.forward(&self.cross_v.forward(memory)?)?.broadcast_as(q.shape())?;
+        let q = (&q + dropout(&attended, self.dropout, train)?)?;
+        &q + dropout(&self.mlp.forward(&self.ln2.forward(&q)?)?, self.dropout, train)?
+    }
+}
+
+/// Dropout in training, identity otherwise.
+pub fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
+    if train && p > 0.0 { candle_nn::ops::dropout(x, p) } else { Ok(x.clone()) }
+}
+
+/// Fixed sinusoidal embedding of positions `0..n`, `[n, dim]` (sin on even, cos on odd
+/// components, Vaswani et al.).
+pub fn sinusoidal(n: usize, dim: usize, device: &Device) -> Result<Tensor> {
+    let mut values = vec![0f32; n * dim];
+    for p in 0..n {
+        for i in 0..dim {
+            let freq = (10000f64).powf(-((i / 2 * 2) as f64) / dim as f64);
+            let angle = p as f64 * freq;
+            values[p * dim + i] = if i % 2 == 0 { angle.sin() } else { angle.cos() } as f32;
+        }
+    }
+    Tensor::from_vec(values, (n, dim), device)?.to_dtype(DType::F32)
+}

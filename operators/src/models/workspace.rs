@@ -1,0 +1,333 @@
+//! The workspace model (paper section 3, appendix B.2): a causal encoder that turns the history
+//! of observations into workspace tokens w_t, and a DETR-style set decoder that reconstructs the
+//! salient set S_t from w_t, trained with a Hungarian-matched set loss.
+//!
+//! Encoder tokens per timestep t, in order: the observation token (a cross-attention pooler with
+//! one learned query over the patch tokens, or a linear map of a state observation), the
+//! proprio token (an MLP), and the input slot z_t ~ N(0, I). A learned embedding marks the
+//! position within the timestep, a fixed sinusoid the timestep; a causal transformer runs over
+//! the 3T tokens and its output at slot t is w_t. [`WorkspaceEncoder::step`] does the same one
+//! timestep at a time with a KV cache.
+//!
+//! `VarBuilder` paths are the checkpoint keys: `encoder.obs_proj`, `encoder.pooler.*`,
+//! `encoder.proprio.*`, `encoder.within_step`, `encoder.blocks.{i}.*`, `encoder.ln_f`,
+//! `decoder.queries`, `decoder.layers.{i}.*`, `decoder.ln`, `decoder.trunk.{i}`,
+//! `decoder.feature`, `decoder.existence`.
+
+use candle_core::{Device, IndexOp, Result, Tensor, D};
+use candle_nn::{linear, Init, Linear, Module, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::matching::match_slots;
+use super::transformer::{causal_mask, sinusoidal, Attention, CrossAttentionBlock, KvCache, LayerNorm, Mlp, SelfAttentionBlock};
+
+/// How observations enter the encoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum ObservationInput {
+    /// A state vector per timestep, `[B, T, dim]`, mapped linearly to one token.
+    State {
+        /// Its width.
+        dim: usize,
+    },
+    /// Patch tokens per timestep, `[B, T, patches, dim]`, pooled by one learned query.
+    Patches {
+        /// Patches per image.
+        patches: usize,
+        /// Width of a patch token.
+        dim: usize,
+    },
+}
+
+/// Workspace model sizes (paper table "Hyperparameters for Workspace Training").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkspaceModelConfig {
+    /// Observation input.
+    pub observation: ObservationInput,
+    /// Width of the proprio vector.
+    pub proprio_dim: usize,
+    /// Encoder width D (also the width of w_t).
+    pub hidden: usize,
+    /// Encoder layers.
+    pub layers: usize,
+    /// Encoder attention heads.
+    pub heads: usize,
+    /// Pooler attention heads.
+    pub pooler_heads: usize,
+    /// MLP width as a multiple of the layer width.
+    pub mlp_ratio: f64,
+    /// Dropout in training.
+    pub dropout: f32,
+    /// m: decoder slots, the largest salient set.
+    pub slots: usize,
+    /// Decoder layers.
+    pub decoder_layers: usize,
+    /// Decoder attention heads.
+    pub decoder_heads: usize,
+    /// Width of the per-slot trunk MLP.
+    pub trunk_hidden: usize,
+    /// Layers of the trunk MLP.
+    pub trunk_layers: usize,
+    /// Width of a reconstructed salient element (the patch width, or the state width).
+    pub feature_dim: usize,
+}
+
+impl WorkspaceModelConfig {
+    /// A small model for state tasks such as PointGoal.
+    pub fn state(obs_dim: usize, proprio_dim: usize) -> Self {
+        Self {
+            observation: ObservationInput::State { dim: obs_dim },
+            proprio_dim,
+            hidden: 64,
+            layers: 2,
+            heads: 4,
+            pooler_heads: 4,
+            mlp_ratio: 2.0,
+            dropout: 0.0,
+            slots: 4,
+            decoder_layers: 2,
+            decoder_heads: 4,
+            trunk_hidden: 64,
+            trunk_layers: 2,
+            feature_dim: obs_dim,
+        }
+    }
+}
+
+enum ObsTokenizer {
+    State(Linear),
+    Patches { proj: Linear, query: Tensor, attn: Attention },
+}
+
+/// The causal workspace encoder f_φ.
+pub struct WorkspaceEncoder {
+    config: WorkspaceModelConfig,
+    tokenizer: ObsTokenizer,
+    proprio: Mlp,
+    within_step: Tensor,
+    blocks: Vec<SelfAttentionBlock>,
+    ln_f: LayerNorm,
+}
+
+impl WorkspaceEncoder {
+    /// The encoder at `vb` (conventionally `vb.pp("encoder")`).
+    pub fn new(config: &WorkspaceModelConfig, vb: VarBuilder) -> Result<Self> {
+        let d = config.hidden;
+        let tokenizer = match config.observation {
+            ObservationInput::State { dim } => ObsTokenizer::State(linear(dim, d, vb.pp("obs_proj"))?),
+            ObservationInput::Patches { dim, .. } => ObsTokenizer::Patches {
+                proj: linear(dim, d, vb.pp("obs_proj"))?,
+                query: vb.get_with_hints((1, 1, d), "pooler.query", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+                attn: Attention::new(d, config.pooler_heads, vb.pp("pooler.attn"))?,
+            },
+        };
+        let blocks = (0..config.layers).map(|i| SelfAttentionBlock::new(d, config.heads, config.mlp_ratio, config.dropout, vb.pp(format!("blocks.{i}")))).collect::<Result<_>>()?;
+        Ok(Self {
+            config: config.clone(),
+            tokenizer,
+            proprio: Mlp::new(config.proprio_dim, d, d, vb.pp("proprio"))?,
+            within_step: vb.get_with_hints((3, d), "within_step", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            blocks,
+            ln_f: LayerNorm::new(d, vb.pp("ln_f"))?,
+        })
+    }
+
+    /// Observation tokens: `[B, T, F]` (state) or `[B, T, P, F]` (patches) -> `[B, T, D]`.
+    fn observation_tokens(&self, obs: &Tensor) -> Result<Tensor> {
+        match &self.tokenizer {
+            ObsTokenizer::State(proj) => proj.forward(obs),
+            ObsTokenizer::Patches { proj, query, attn } => {
+                let (b, t, p, f) = obs.dims4()?;
+                let kv = proj.forward(&obs.reshape((b * t, p, f))?)?;
+                let q = query.broadcast_as((b * t, 1, self.config.hidden))?.contiguous()?;
+                attn.forward(&q, &kv, None)?.reshape((b, t, self.config.hidden))
+            }
+        }
+    }
+
+    /// The 3 tokens of each of T timesteps starting at `t0`, `[B, 3T, D]`.
+    fn tokens(&self, obs: &Tensor, proprio: &Tensor, z: &Tensor, t0: usize) -> Result<Tensor> {
+        let o = self.observation_tokens(obs)?;
+        let p = self.proprio.forward(proprio)?;
+        let (b, t, d) = o.dims3()?;
+        let step = sinusoidal(t0 + t, d, o.device())?.i(t0..t0 + t)?.unsqueeze(1)?; // [T, 1, D]
+        let x = Tensor::stack(&[&o, &p, z], 2)?; // [B, T, 3, D]
+        let x = x.broadcast_add(&self.within_step)?.broadcast_add(&step)?;
+        x.reshape((b, 3 * t, d))
+    }
+
+    /// Workspace tokens of a whole history: obs, proprio `[B, T, p]`, slots z `[B, T, D]` ->
+    /// w `[B, T, D]`.
+    pub fn forward(&self, obs: &Tensor, proprio: &Tensor, z: &Tensor, train: bool) -> Result<Tensor> {
+        let mut x = self.tokens(obs, proprio, z, 0)?;
+        let (b, n, d) = x.dims3()?;
+        let mask = causal_mask(n, 0, x.device())?;
+        for block in &self.blocks {
+            x = block.forward(&x, Some(&mask), train)?;
+        }
+        self.ln_f.forward(&x.reshape((b, n / 3, 3, d))?.i((.., .., 2))?)
+    }
+
+    /// Fresh per-layer caches for [`WorkspaceEncoder::step`].
+    pub fn new_cache(&self) -> Vec<KvCache> {
+        vec![KvCache::default(); self.blocks.len()]
+    }
+
+    /// One timestep t (= the number of steps already in `cache`): obs `[B, 1, ..]`, proprio
+    /// `[B, 1, p]`, z `[B, 1, D]` -> w_t `[B, 1, D]`, equal to `forward`'s output at t.
+    pub fn step(&self, obs: &Tensor, proprio: &Tensor, z: &Tensor, cache: &mut [KvCache]) -> Result<Tensor> {
+        let t = cache.first().map_or(0, |c| c.len() / 3);
+        let mut x = self.tokens(obs, proprio, z, t)?;
+        for (block, c) in self.blocks.iter().zip(cache.iter_mut()) {
+            x = block.step(&x, c)?;
+        }
+        self.ln_f.forward(&x.i((.., 2..3))?)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &WorkspaceModelConfig {
+        &self.config
+    }
+}
+
+/// The set decoder g_ψ: m learned queries cross-attend to w_t; per slot a trunk MLP, a feature
+/// head and an existence logit.
+pub struct SetDecoder {
+    queries: Tensor,
+    layers: Vec<CrossAttentionBlock>,
+    ln: LayerNorm,
+    trunk: Vec<Linear>,
+    feature: Linear,
+    existence: Linear,
+}
+
+impl SetDecoder {
+    /// The decoder at `vb` (conventionally `vb.pp("decoder")`).
+    pub fn new(config: &WorkspaceModelConfig, vb: VarBuilder) -> Result<Self> {
+        let d = config.hidden;
+        let layers = (0..config.decoder_layers).map(|i| CrossAttentionBlock::new(d, config.decoder_heads, config.mlp_ratio, config.dropout, vb.pp(format!("layers.{i}")))).collect::<Result<_>>()?;
+        let mut trunk = Vec::new();
+        let mut width = d;
+        for i in 0..config.trunk_layers {
+            trunk.push(linear(width, config.trunk_hidden, vb.pp(format!("trunk.{i}")))?);
+            width = config.trunk_hidden;
+        }
+        Ok(Self {
+            queries: vb.get_with_hints((config.slots, d), "queries", Init::Randn { mean: 0.0, stdev: 1.0 })?,
+            layers,
+            ln: LayerNorm::new(d, vb.pp("ln"))?,
+            trunk,
+            feature: linear(width, config.feature_dim, vb.pp("feature"))?,
+            existence: linear(width, 1, vb.pp("existence"))?,
+        })
+    }
+
+    /// w `[N, D]` -> (features `[N, m, F]`, existence logits `[N, m]`).
+    pub fn forward(&self, w: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let (n, d) = w.dims2()?;
+        let (m, _) = self.queries.dims2()?;
+        let memory = w.unsqueeze(1)?;
+        let mut q = self.queries.unsqueeze(0)?.broadcast_as((n, m, d))?.contiguous()?;
+        for layer in &self.layers {
+            q = layer.forward(&q, &memory, train)?;
+        }
+        let mut h = self.ln.forward(&q)?;
+        for l in &self.trunk {
+            h = l.forward(&h)?.gelu_erf()?;
+        }
+        Ok((self.feature.forward(&h)?, self.existence.forward(&h)?.squeeze(D::Minus1)?))
+    }
+}
+
+/// Weights and costs of the set loss (paper eq. for L_feat, L_active and the matching cost).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SetLossConfig {
+    /// λ1, weight of L_feat.
+    pub feature_weight: f64,
+    /// λ2, weight of L_active.
+    pub existence_weight: f64,
+    /// Weight of the feature distance in the matching cost.
+    pub feature_cost: f64,
+    /// λ0, weight of the existence cross-entropy in the matching cost.
+    pub existence_cost: f64,
+}
+
+impl Default for SetLossConfig {
+    fn default() -> Self {
+        Self { feature_weight: 1.0, existence_weight: 1.0, feature_cost: 1.0, existence_cost: 1.0 }
+    }
+}
+
+/// The set loss of one batch and its parts.
+pub struct SetLoss {
+    /// λ1·L_feat + λ2·L_active, averaged over the N sets.
+    pub total: Tensor,
+    /// Mean L_feat.
+    pub feature: f32,
+    /// Mean L_active.
+    pub active: f32,
+}
+
+fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// The set loss for predictions of N sets against their targets (`targets[n]`: the set's
+/// elements, each `F` wide, at most m). Matching runs without gradient; `‖·‖²` is the mean
+/// squared error over the F components; sets with no element contribute only to L_active.
+pub fn set_loss(features: &Tensor, logits: &Tensor, targets: &[Vec<Vec<f32>>], config: &SetLossConfig) -> Result<SetLoss> {
+    let (n, m, f) = features.dims3()?;
+    if targets.len() != n {
+        candle_core::bail!("{} target sets for {n} predictions", targets.len());
+    }
+    let pred: Vec<Vec<Vec<f32>>> = features.detach().to_vec3()?;
+    let beta: Vec<Vec<f32>> = logits.detach().to_vec2()?;
+    let mut matched = vec![0f32; n * m * f];
+    let mut active = vec![0f32; n * m];
+    let mut inv_size = vec![0f32; n];
+    for s in 0..n {
+        let set = &targets[s];
+        let cost = |i: Option<usize>, j: usize| {
+            let l = f64::from(beta[s][j]);
+            match i {
+                // CE(β; 1) = softplus(−logit); CE(β; 0) = softplus(logit).
+                Some(i) => {
+                    let mse = set[i].iter().zip(&pred[s][j]).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / f as f64;
+                    config.feature_cost * mse + config.existence_cost * softplus(-l)
+                }
+                None => config.existence_cost * softplus(l),
+            }
+        };
+        let sigma = match_slots(m, set.len(), cost).map_err(candle_core::Error::wrap)?;
+        for (j, i) in sigma.into_iter().enumerate() {
+            if let Some(i) = i {
+                matched[(s * m + j) * f..(s * m + j + 1) * f].copy_from_slice(&set[i]);
+                active[s * m + j] = 1.0;
+            }
+        }
+        inv_size[s] = if set.is_empty() { 0.0 } else { 1.0 / set.len() as f32 };
+    }
+    let device = features.device();
+    let matched = Tensor::from_vec(matched, (n, m, f), device)?;
+    let active = Tensor::from_vec(active, (n, m), device)?;
+    let inv_size = Tensor::from_vec(inv_size, (n, 1), device)?;
+    // L_feat = (1/|S|) Σ_j y(σ(j)) ‖p̂_j − p_σ(j)‖²
+    let sq = (features - &matched)?.sqr()?.mean(D::Minus1)?; // [N, m]
+    let l_feat = (sq * &active)?.broadcast_mul(&inv_size)?.sum(D::Minus1)?; // [N]
+    // L_active = (1/m) Σ_j CE(β_j; y(σ(j))) with logits: softplus(l) − y·l
+    let l_active = (softplus_tensor(logits)? - (logits * &active)?)?.mean(D::Minus1)?; // [N]
+    let total = ((l_feat.clone() * config.feature_weight)? + (l_active.clone() * config.existence_weight)?)?.mean_all()?;
+    Ok(SetLoss { total, feature: l_feat.mean_all()?.to_scalar()?, active: l_active.mean_all()?.to_scalar()? })
+}
+
+/// softplus(x) = max(x, 0) + ln(1 + e^{−|x|}), from ops with gradients.
+fn softplus_tensor(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// Standard-normal slots z `[B, T, D]`.
+pub fn sample_slots(b: usize, t: usize, d: usize, device: &Device) -> Result<Tensor> {
+    Tensor::randn(0f32, 1f32, (b, t, d), device)
+}
