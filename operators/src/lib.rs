@@ -17,5 +17,6 @@ pub mod op;
 pub mod salient;
 pub mod schema;
 pub mod tasks;
+pub mod train_encoder;
 
 pub use error::{Error, Location, Result};

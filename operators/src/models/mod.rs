@@ -4,5 +4,7 @@
 
 pub mod matching;
 pub mod noise_scheduler;
+pub mod optim;
+pub mod seeded_init;
 pub mod transformer;
 pub mod workspace;

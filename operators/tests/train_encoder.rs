@@ -1,0 +1,83 @@
+//! The workspace encoder learns to remember PointGoal's goal: trained on salient sets from clean
+//! oracle events, its decoder reports an element only once the goal was shown, carrying the
+//! goal's sign, long after the observation stopped showing it. And a stopped run resumes to the
+//! same weights as an uninterrupted one.
+
+use std::sync::Arc;
+
+use arrow::array::RecordBatch;
+use wksp_operators::events::WkspEventsConfig;
+use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+use wksp_operators::tasks::Task;
+use wksp_operators::train_encoder::{decode_episode, episode_from_batch, train_encoder, EncoderEpisode, EncoderTrainingConfig, WorkspaceModel};
+
+fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<(f32, usize)>) {
+    let task = PointGoal::new(PointGoalConfig { horizon, ..Default::default() }).unwrap();
+    let stages: Vec<StageRef> = vec![
+        Arc::new(OracleLabelerConfig::default()),
+        Arc::new(WkspEventsConfig { min_event_separation_steps: 1, max_events: 1 }),
+        Arc::new(SalientSetsConfig { max_size: 2, tracking_interval: 0 }),
+    ];
+    let mut chain = Chain::build(&stages, &task.schema()).unwrap();
+    let mut out: Vec<RecordBatch> = Vec::new();
+    let mut truth = Vec::new();
+    let demos: Vec<_> = (0..episodes).map(|e| task.demonstrate(3, e).unwrap()).collect();
+    for d in &demos {
+        let env = task.reset(wksp_operators::tasks::episode_seed(3, wksp_operators::batch::episode_of(&d.frames).unwrap()));
+        truth.push((env.goal(), env.salient_step()));
+    }
+    drive_episodes(&mut chain, demos.into_iter().map(|d| Ok(d.frames)), |b| {
+        out.push(b);
+        Ok(())
+    })
+    .unwrap();
+    (out.iter().map(|b| episode_from_batch(b).unwrap()).collect(), truth)
+}
+
+#[test]
+fn the_decoder_recalls_the_goal_only_after_it_was_shown() {
+    let (episodes, truth) = salient_episodes(16, 160);
+    let dir = tempfile::tempdir().unwrap();
+    let config = EncoderTrainingConfig::preset("test").unwrap();
+    let state = train_encoder(&episodes, &config, dir.path(), |_, _, _| true).unwrap();
+    let (best, _) = state.best_val.unwrap();
+    let first_val = state.metrics.iter().find(|m| m.1 == "val").unwrap().2;
+    assert!(best < first_val, "validation loss improved: {first_val} -> {best}");
+    assert!(dir.path().join("metrics.parquet").exists() && dir.path().join("model.safetensors").exists());
+
+    let model = WorkspaceModel::load(dir.path()).unwrap();
+    let (mut right, mut total) = (0, 0);
+    for (episode, (goal, t_s)) in episodes.iter().zip(&truth).take(80) {
+        let slots = decode_episode(&model, episode, config.proprio_dims, 0).unwrap();
+        for (t, slots) in slots.iter().enumerate() {
+            let (p, feature) = slots.iter().cloned().fold((0.0, vec![]), |a, b| if b.0 > a.0 { b } else { a });
+            let ok = if t < *t_s { p < 0.5 } else { p > 0.5 && feature[1].signum() == goal.signum() };
+            right += usize::from(ok);
+            total += 1;
+        }
+    }
+    let accuracy = right as f64 / total as f64;
+    eprintln!("decoder accuracy {:.1}% over {total} steps; best val loss {best:.4} (first {first_val:.4})", 100.0 * accuracy);
+    assert!(accuracy > 0.9, "decoder reads the remembered goal correctly at {:.1}% of steps", 100.0 * accuracy);
+}
+
+#[test]
+fn a_stopped_run_resumes_to_the_same_weights() {
+    let (episodes, _) = salient_episodes(8, 30);
+    let config = EncoderTrainingConfig { max_steps: 30, eval_every: 10, batch_size: 4, ..EncoderTrainingConfig::preset("test").unwrap() };
+    let straight = tempfile::tempdir().unwrap();
+    train_encoder(&episodes, &config, straight.path(), |_, _, _| true).unwrap();
+    let resumed = tempfile::tempdir().unwrap();
+    let stopped = train_encoder(&episodes, &config, resumed.path(), |step, _, _| step < 15).unwrap();
+    assert_eq!(stopped.step, 15);
+    let done = train_encoder(&episodes, &config, resumed.path(), |_, _, _| true).unwrap();
+    assert_eq!(done.step, 30);
+    for file in ["model.safetensors", "last/model.safetensors", "last/optimizer.safetensors"] {
+        let a = std::fs::read(straight.path().join(file)).unwrap();
+        let b = std::fs::read(resumed.path().join(file)).unwrap();
+        assert!(a == b, "{file} differs");
+    }
+}
