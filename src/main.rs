@@ -32,6 +32,8 @@ enum Command {
     Events(EventsArgs),
     /// Build salient sets S_t (events persist, transients at their frame) from post-processed events.
     Salient(SalientArgs),
+    /// Train the workspace encoder and set decoder on a dataset with salient sets.
+    TrainEncoder(TrainEncoderArgs),
     /// Summarize a dataset: episodes, frames, features, label coverage, events.
     Info(InfoArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
@@ -227,6 +229,33 @@ struct SalientArgs {
 }
 
 #[derive(Args)]
+struct TrainEncoderArgs {
+    /// Input dataset with `salient.step` (from `wksp salient`).
+    input: PathBuf,
+    /// Starting configuration: test (seconds), quick (minutes on 2 cores), paper (the paper's sizes, for a GPU).
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// Training steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Episodes per batch.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Peak learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Seed of the split, batches, slots and initialization.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// TOML file with EncoderTrainingConfig keys laid over the preset; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run directory (config.json, model.safetensors, metrics.parquet, last/); an interrupted run there resumes.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
 struct InfoArgs {
     /// Dataset directory.
     dir: PathBuf,
@@ -256,13 +285,17 @@ struct QuickstartArgs {
 
 /// A config from an optional TOML file with the CLI flags that were given laid over it.
 fn merged<T: DeserializeOwned>(file: Option<&Path>, overrides: Vec<(&str, Option<toml::Value>)>) -> Result<T> {
-    let mut table = match file {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            text.parse::<toml::Table>().with_context(|| format!("parsing {}", path.display()))?
-        }
-        None => toml::Table::new(),
-    };
+    merged_over(toml::Table::new(), file, overrides)
+}
+
+/// As [`merged`], over a base table (a preset): the file's keys replace the base's, table by
+/// table.
+fn merged_over<T: DeserializeOwned>(mut table: toml::Table, file: Option<&Path>, overrides: Vec<(&str, Option<toml::Value>)>) -> Result<T> {
+    if let Some(path) = file {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let from_file = text.parse::<toml::Table>().with_context(|| format!("parsing {}", path.display()))?;
+        overlay(&mut table, from_file);
+    }
     for (key, value) in overrides {
         if let Some(v) = value {
             table.insert(key.to_string(), v);
@@ -270,6 +303,17 @@ fn merged<T: DeserializeOwned>(file: Option<&Path>, overrides: Vec<(&str, Option
     }
     let origin = file.map_or_else(|| "command-line flags".to_string(), |p| p.display().to_string());
     T::deserialize(toml::Value::Table(table)).map_err(|e| anyhow::anyhow!("{origin}: {e}"))
+}
+
+fn overlay(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => overlay(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
 }
 
 fn int<T: TryInto<i64>>(v: Option<T>) -> Option<toml::Value> {
@@ -377,6 +421,37 @@ fn salient(args: &SalientArgs) -> Result<()> {
     print_info(&Dataset::open(&summary.output)?, false)
 }
 
+fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
+    use wksp::operators::train_encoder::{load_episodes, train_encoder, EncoderTrainingConfig};
+    let preset = EncoderTrainingConfig::preset(&args.preset)?;
+    let base = toml::Table::try_from(&preset).context("preset as TOML")?;
+    let config: EncoderTrainingConfig = merged_over(
+        base,
+        args.config.as_deref(),
+        vec![("max_steps", int(args.max_steps)), ("batch_size", int(args.batch_size)), ("lr", float(args.lr)), ("seed", int(args.seed))],
+    )?;
+    let dataset = Dataset::open(&args.input)?;
+    let episodes = load_episodes(&dataset)?;
+    let bar = ProgressBar::new(config.max_steps);
+    bar.set_style(ProgressStyle::with_template("train-encoder [{bar:30}] {pos}/{len} steps {msg} {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    let started = std::time::Instant::now();
+    let state = train_encoder(&episodes, &config, &args.out, |step, _, loss| {
+        bar.set_position(step);
+        bar.set_message(format!("loss {loss:.4}"));
+        true
+    })?;
+    bar.finish_and_clear();
+    let (best, at) = state.best_val.unwrap_or((f64::NAN, 0));
+    println!(
+        "{}: {} steps on {} episodes in {:.1} s; best validation loss {best:.4} at step {at} (model.safetensors); metrics in metrics.parquet",
+        args.out.display(),
+        state.step,
+        episodes.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
 fn run(args: &RunArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.pipeline).with_context(|| format!("reading {}", args.pipeline.display()))?;
     let mut config = PipelineConfig::from_toml(&text, &args.pipeline.display().to_string())?;
@@ -473,6 +548,7 @@ fn main() {
         Command::Label(a) => label(a),
         Command::Events(a) => events(a),
         Command::Salient(a) => salient(a),
+        Command::TrainEncoder(a) => train_encoder(a),
         Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),
         Command::Run(a) => run(a),
     };
