@@ -7,4 +7,5 @@ pub mod noise_scheduler;
 pub mod optim;
 pub mod seeded_init;
 pub mod transformer;
+pub mod unet;
 pub mod workspace;

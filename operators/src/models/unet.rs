@@ -1,0 +1,253 @@
+//! Diffusion Policy's noise-prediction network: a 1D conditional U-Net with FiLM (Chi et al.),
+//! as LeRobot's `DiffusionConditionalUnet1d` builds it; `VarBuilder` paths equal its
+//! `state_dict` keys, so its weights load as they are (golden parity:
+//! `data/golden/make_unet_golden.py`).
+//!
+//! ```text
+//! step k -> sinusoid -> Linear(4x) -> Mish -> Linear = e_k;  cond = [e_k, global_cond]
+//! x [B, T, A] -> per level: Res(FiLM) x2, Conv1d(k3, s2)  (not after the last level)
+//!             -> mid: Res x2
+//!             -> per level up: cat skip, Res x2, ConvTranspose1d(k4, s2)
+//!             -> Conv1dBlock -> Conv1d(1x1) -> [B, T, A]
+//! ```
+//! T must be divisible by 2^(levels − 1). candle's `conv_transpose1d` has no backward, so the
+//! transposed convolution is computed as zero insertion, padding and a `conv1d` with the
+//! flipped, transposed kernel, which has one.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{conv1d, linear, Conv1d, Conv1dConfig, GroupNorm, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// U-Net sizes (the paper's table: step embedding 64, dims [64, 128, 256], 8 groups).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnetConfig {
+    /// Action width A.
+    pub action_dim: usize,
+    /// Width of the global conditioning vector.
+    pub global_cond_dim: usize,
+    /// Width of the diffusion-step embedding.
+    pub step_embed_dim: usize,
+    /// Channels per level.
+    pub down_dims: Vec<usize>,
+    /// Convolution kernel size (odd).
+    pub kernel_size: usize,
+    /// GroupNorm groups.
+    pub n_groups: usize,
+    /// FiLM predicts a scale as well as a bias.
+    pub film_scale: bool,
+}
+
+impl UnetConfig {
+    /// The horizons this U-Net accepts are the multiples of this.
+    pub fn horizon_multiple(&self) -> usize {
+        1 << self.down_dims.len().saturating_sub(1)
+    }
+
+    /// Checks a prediction horizon against the down-sampling.
+    pub fn check_horizon(&self, horizon: usize) -> std::result::Result<(), String> {
+        let m = self.horizon_multiple();
+        if horizon == 0 || horizon % m != 0 {
+            return Err(format!("prediction horizon {horizon} must be a positive multiple of {m} for a U-Net with {} levels", self.down_dims.len()));
+        }
+        Ok(())
+    }
+}
+
+fn mish(x: &Tensor) -> Result<Tensor> {
+    // x · tanh(softplus(x)), softplus(x) = max(x, 0) + ln(1 + e^{−|x|})
+    let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    x * softplus.tanh()?
+}
+
+/// Conv1d -> GroupNorm -> Mish (`block.0`, `block.1`).
+struct ConvBlock {
+    conv: Conv1d,
+    norm: GroupNorm,
+}
+
+impl ConvBlock {
+    fn new(cin: usize, cout: usize, k: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
+        let conv = conv1d(cin, cout, k, Conv1dConfig { padding: k / 2, ..Default::default() }, vb.pp("block.0"))?;
+        let norm = candle_nn::group_norm(groups, cout, 1e-5, vb.pp("block.1"))?;
+        Ok(Self { conv, norm })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        mish(&self.norm.forward(&self.conv.forward(x)?)?)
+    }
+}
+
+/// Residual block with FiLM: conv1 -> scale·x + bias from the condition -> conv2, + residual.
+struct ResBlock {
+    conv1: ConvBlock,
+    cond: Linear,
+    conv2: ConvBlock,
+    residual: Option<Conv1d>,
+    out: usize,
+    film_scale: bool,
+}
+
+impl ResBlock {
+    fn new(cin: usize, cout: usize, c: &UnetConfig, cond_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            conv1: ConvBlock::new(cin, cout, c.kernel_size, c.n_groups, vb.pp("conv1"))?,
+            cond: linear(cond_dim, if c.film_scale { 2 * cout } else { cout }, vb.pp("cond_encoder.1"))?,
+            conv2: ConvBlock::new(cout, cout, c.kernel_size, c.n_groups, vb.pp("conv2"))?,
+            residual: if cin != cout { Some(conv1d(cin, cout, 1, Default::default(), vb.pp("residual_conv"))?) } else { None },
+            out: cout,
+            film_scale: c.film_scale,
+        })
+    }
+    /// x `[B, Cin, T]`, cond `[B, cond_dim]` -> `[B, Cout, T]`.
+    fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor> {
+        let h = self.conv1.forward(x)?;
+        let film = self.cond.forward(&mish(cond)?)?.unsqueeze(D::Minus1)?;
+        let h = if self.film_scale {
+            let (scale, bias) = (film.narrow(1, 0, self.out)?, film.narrow(1, self.out, self.out)?);
+            h.broadcast_mul(&scale)?.broadcast_add(&bias)?
+        } else {
+            h.broadcast_add(&film)?
+        };
+        let h = self.conv2.forward(&h)?;
+        match &self.residual {
+            Some(r) => h + r.forward(x)?,
+            None => h + x,
+        }
+    }
+}
+
+/// ConvTranspose1d(C, C, kernel 4, stride 2, padding 1), with PyTorch's weight layout
+/// `[in, out, k]`, computed by ops that have gradients.
+struct Upsample {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Upsample {
+    fn new(c: usize, vb: VarBuilder) -> Result<Self> {
+        let bound = 1.0 / ((c * 4) as f64).sqrt();
+        Ok(Self {
+            weight: vb.get_with_hints((c, c, 4), "weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?,
+            bias: vb.get_with_hints(c, "bias", candle_nn::Init::Uniform { lo: -bound, up: bound })?,
+        })
+    }
+    /// `[B, C, L] -> [B, C, 2L]`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, l) = x.dims3()?;
+        // Insert one zero after every element (stride 2), drop the trailing one, pad k−1−p = 2.
+        let stuffed = Tensor::stack(&[x, &x.zeros_like()?], 3)?.reshape((b, c, 2 * l))?.narrow(2, 0, 2 * l - 1)?;
+        let padded = stuffed.pad_with_zeros(2, 2, 2)?;
+        let flip = Tensor::new(&[3u32, 2, 1, 0], x.device())?;
+        let kernel = self.weight.transpose(0, 1)?.contiguous()?.index_select(&flip, 2)?; // [out, in, k]
+        padded.conv1d(&kernel, 0, 1, 1, 1)?.broadcast_add(&self.bias.reshape((1, c, 1))?)
+    }
+}
+
+enum Resample {
+    Down(Conv1d),
+    Up(Upsample),
+    Identity,
+}
+
+impl Resample {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Down(c) => c.forward(x),
+            Self::Up(u) => u.forward(x),
+            Self::Identity => Ok(x.clone()),
+        }
+    }
+}
+
+/// The conditional U-Net.
+pub struct ConditionalUnet1d {
+    config: UnetConfig,
+    step_fc1: Linear,
+    step_fc2: Linear,
+    down: Vec<(ResBlock, ResBlock, Resample)>,
+    mid: Vec<ResBlock>,
+    up: Vec<(ResBlock, ResBlock, Resample)>,
+    final_block: ConvBlock,
+    final_conv: Conv1d,
+}
+
+impl ConditionalUnet1d {
+    /// The network at `vb` with LeRobot's parameter names.
+    pub fn new(config: &UnetConfig, vb: VarBuilder) -> Result<Self> {
+        let c = config;
+        if c.down_dims.is_empty() || c.kernel_size % 2 == 0 || c.down_dims.iter().any(|d| d % c.n_groups != 0) {
+            candle_core::bail!("U-Net: need at least one level, an odd kernel and channels divisible by {} groups", c.n_groups);
+        }
+        let e = c.step_embed_dim;
+        let cond_dim = e + c.global_cond_dim;
+        let mut levels = vec![(c.action_dim, c.down_dims[0])];
+        levels.extend(c.down_dims.windows(2).map(|w| (w[0], w[1])));
+        let mut down = Vec::new();
+        for (i, &(cin, cout)) in levels.iter().enumerate() {
+            let v = vb.pp(format!("down_modules.{i}"));
+            let last = i + 1 == levels.len();
+            let resample = if last { Resample::Identity } else { Resample::Down(conv1d(cout, cout, 3, Conv1dConfig { padding: 1, stride: 2, ..Default::default() }, v.pp("2"))?) };
+            down.push((ResBlock::new(cin, cout, c, cond_dim, v.pp("0"))?, ResBlock::new(cout, cout, c, cond_dim, v.pp("1"))?, resample));
+        }
+        let deepest = *c.down_dims.last().unwrap_or(&1);
+        let mid = (0..2).map(|j| ResBlock::new(deepest, deepest, c, cond_dim, vb.pp(format!("mid_modules.{j}")))).collect::<Result<_>>()?;
+        let mut up = Vec::new();
+        for (i, &(cout, cin)) in levels[1..].iter().rev().enumerate() {
+            let v = vb.pp(format!("up_modules.{i}"));
+            up.push((ResBlock::new(cin * 2, cout, c, cond_dim, v.pp("0"))?, ResBlock::new(cout, cout, c, cond_dim, v.pp("1"))?, Resample::Up(Upsample::new(cout, v.pp("2"))?)));
+        }
+        Ok(Self {
+            config: c.clone(),
+            step_fc1: linear(e, 4 * e, vb.pp("diffusion_step_encoder.1"))?,
+            step_fc2: linear(4 * e, e, vb.pp("diffusion_step_encoder.3"))?,
+            down,
+            mid,
+            up,
+            final_block: ConvBlock::new(c.down_dims[0], c.down_dims[0], c.kernel_size, c.n_groups, vb.pp("final_conv.0"))?,
+            final_conv: conv1d(c.down_dims[0], c.action_dim, 1, Default::default(), vb.pp("final_conv.1"))?,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &UnetConfig {
+        &self.config
+    }
+
+    /// Sinusoidal embedding of diffusion steps `[B]` -> `[B, E]` (`sin` half, then `cos`).
+    fn step_embedding(&self, steps: &Tensor) -> Result<Tensor> {
+        let half = self.config.step_embed_dim / 2;
+        let scale = (10000f64).ln() / (half as f64 - 1.0).max(1.0);
+        let freqs: Vec<f32> = (0..half).map(|i| (-(i as f64) * scale).exp() as f32).collect();
+        let freqs = Tensor::from_vec(freqs, (1, half), steps.device())?;
+        let angles = steps.to_dtype(candle_core::DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
+        Tensor::cat(&[angles.sin()?, angles.cos()?], 1)
+    }
+
+    /// Predicted noise: x `[B, T, A]`, diffusion steps `[B]`, global condition `[B, G]` ->
+    /// `[B, T, A]`.
+    pub fn forward(&self, x: &Tensor, steps: &Tensor, global_cond: &Tensor) -> Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        if let Err(msg) = self.config.check_horizon(t) {
+            candle_core::bail!("{msg}");
+        }
+        let e = self.step_fc2.forward(&mish(&self.step_fc1.forward(&self.step_embedding(steps)?)?)?)?;
+        let cond = Tensor::cat(&[&e, global_cond], 1)?;
+        let mut h = x.transpose(1, 2)?.contiguous()?;
+        let mut skips = Vec::new();
+        for (r1, r2, resample) in &self.down {
+            h = r2.forward(&r1.forward(&h, &cond)?, &cond)?;
+            skips.push(h.clone());
+            h = resample.forward(&h)?;
+        }
+        for r in &self.mid {
+            h = r.forward(&h, &cond)?;
+        }
+        for (r1, r2, resample) in &self.up {
+            let skip = skips.pop().ok_or_else(|| candle_core::Error::Msg("U-Net skip stack empty".into()))?;
+            h = Tensor::cat(&[&h, &skip], 1)?;
+            h = resample.forward(&r2.forward(&r1.forward(&h, &cond)?, &cond)?)?;
+        }
+        let out = self.final_conv.forward(&self.final_block.forward(&h)?)?;
+        out.transpose(1, 2)?.contiguous()
+    }
+}
