@@ -2,6 +2,9 @@
 //! workspace encoder and set decoder ([`workspace`]), exact assignment for the set loss
 //! ([`matching`]) and the diffusion noise schedule ([`noise_scheduler`]).
 
+pub mod conv;
+pub mod diffusion_policy;
+pub mod ema;
 pub mod matching;
 pub mod noise_scheduler;
 pub mod optim;

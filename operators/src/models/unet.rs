@@ -11,11 +11,14 @@
 //!             -> Conv1dBlock -> Conv1d(1x1) -> [B, T, A]
 //! ```
 //! T must be divisible by 2^(levels − 1). candle's `conv_transpose1d` has no backward, so the
-//! transposed convolution is computed as zero insertion, padding and a `conv1d` with the
-//! flipped, transposed kernel, which has one.
+//! transposed convolution is computed as zero insertion, padding and a convolution with the
+//! flipped, transposed kernel; convolutions use [`super::conv`], whose kernel gradients are
+//! right (candle's are not).
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{conv1d, linear, Conv1d, Conv1dConfig, GroupNorm, Linear, VarBuilder};
+use candle_nn::{linear, GroupNorm, Linear, VarBuilder};
+
+use super::conv::{conv1d, Conv1d};
 use serde::{Deserialize, Serialize};
 
 /// U-Net sizes (the paper's table: step embedding 64, dims [64, 128, 256], 8 groups).
@@ -68,7 +71,7 @@ struct ConvBlock {
 
 impl ConvBlock {
     fn new(cin: usize, cout: usize, k: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
-        let conv = conv1d(cin, cout, k, Conv1dConfig { padding: k / 2, ..Default::default() }, vb.pp("block.0"))?;
+        let conv = Conv1d::new(cin, cout, k, k / 2, 1, vb.pp("block.0"))?;
         let norm = candle_nn::group_norm(groups, cout, 1e-5, vb.pp("block.1"))?;
         Ok(Self { conv, norm })
     }
@@ -93,7 +96,7 @@ impl ResBlock {
             conv1: ConvBlock::new(cin, cout, c.kernel_size, c.n_groups, vb.pp("conv1"))?,
             cond: linear(cond_dim, if c.film_scale { 2 * cout } else { cout }, vb.pp("cond_encoder.1"))?,
             conv2: ConvBlock::new(cout, cout, c.kernel_size, c.n_groups, vb.pp("conv2"))?,
-            residual: if cin != cout { Some(conv1d(cin, cout, 1, Default::default(), vb.pp("residual_conv"))?) } else { None },
+            residual: if cin != cout { Some(Conv1d::new(cin, cout, 1, 0, 1, vb.pp("residual_conv"))?) } else { None },
             out: cout,
             film_scale: c.film_scale,
         })
@@ -139,7 +142,7 @@ impl Upsample {
         let padded = stuffed.pad_with_zeros(2, 2, 2)?;
         let flip = Tensor::new(&[3u32, 2, 1, 0], x.device())?;
         let kernel = self.weight.transpose(0, 1)?.contiguous()?.index_select(&flip, 2)?; // [out, in, k]
-        padded.conv1d(&kernel, 0, 1, 1, 1)?.broadcast_add(&self.bias.reshape((1, c, 1))?)
+        conv1d(&padded, &kernel, &self.bias, 0, 1)
     }
 }
 
@@ -186,7 +189,7 @@ impl ConditionalUnet1d {
         for (i, &(cin, cout)) in levels.iter().enumerate() {
             let v = vb.pp(format!("down_modules.{i}"));
             let last = i + 1 == levels.len();
-            let resample = if last { Resample::Identity } else { Resample::Down(conv1d(cout, cout, 3, Conv1dConfig { padding: 1, stride: 2, ..Default::default() }, v.pp("2"))?) };
+            let resample = if last { Resample::Identity } else { Resample::Down(Conv1d::new(cout, cout, 3, 1, 2, v.pp("2"))?) };
             down.push((ResBlock::new(cin, cout, c, cond_dim, v.pp("0"))?, ResBlock::new(cout, cout, c, cond_dim, v.pp("1"))?, resample));
         }
         let deepest = *c.down_dims.last().unwrap_or(&1);
@@ -204,7 +207,7 @@ impl ConditionalUnet1d {
             mid,
             up,
             final_block: ConvBlock::new(c.down_dims[0], c.down_dims[0], c.kernel_size, c.n_groups, vb.pp("final_conv.0"))?,
-            final_conv: conv1d(c.down_dims[0], c.action_dim, 1, Default::default(), vb.pp("final_conv.1"))?,
+            final_conv: Conv1d::new(c.down_dims[0], c.action_dim, 1, 0, 1, vb.pp("final_conv.1"))?,
         })
     }
 
@@ -214,12 +217,12 @@ impl ConditionalUnet1d {
     }
 
     /// Sinusoidal embedding of diffusion steps `[B]` -> `[B, E]` (`sin` half, then `cos`).
-    fn step_embedding(&self, steps: &Tensor) -> Result<Tensor> {
+    fn step_embedding(&self, steps: &Tensor, dtype: candle_core::DType) -> Result<Tensor> {
         let half = self.config.step_embed_dim / 2;
         let scale = (10000f64).ln() / (half as f64 - 1.0).max(1.0);
         let freqs: Vec<f32> = (0..half).map(|i| (-(i as f64) * scale).exp() as f32).collect();
-        let freqs = Tensor::from_vec(freqs, (1, half), steps.device())?;
-        let angles = steps.to_dtype(candle_core::DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
+        let freqs = Tensor::from_vec(freqs, (1, half), steps.device())?.to_dtype(dtype)?;
+        let angles = steps.to_dtype(dtype)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
         Tensor::cat(&[angles.sin()?, angles.cos()?], 1)
     }
 
@@ -230,7 +233,7 @@ impl ConditionalUnet1d {
         if let Err(msg) = self.config.check_horizon(t) {
             candle_core::bail!("{msg}");
         }
-        let e = self.step_fc2.forward(&mish(&self.step_fc1.forward(&self.step_embedding(steps)?)?)?)?;
+        let e = self.step_fc2.forward(&mish(&self.step_fc1.forward(&self.step_embedding(steps, x.dtype())?)?)?)?;
         let cond = Tensor::cat(&[&e, global_cond], 1)?;
         let mut h = x.transpose(1, 2)?.contiguous()?;
         let mut skips = Vec::new();
