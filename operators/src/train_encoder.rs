@@ -34,7 +34,7 @@ use crate::dataset::writer::{write_json, write_parquet};
 use crate::dataset::Dataset;
 use crate::error::{Error, Location, Result};
 use crate::label::mix;
-use crate::models::seeded_init::SeededVarMap;
+use crate::models::seeded_init::{normals, SeededVarMap};
 use crate::models::optim::{clip_grad_norm, AdamW, AdamWConfig, WarmupCosine};
 use crate::models::workspace::{set_loss, ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig};
 use crate::salient::SALIENT_STEP;
@@ -224,16 +224,6 @@ fn model_err(e: candle_core::Error) -> Error {
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     serde_json::from_str(&text).map_err(|e| Error::Json { path: path.to_path_buf(), source: e })
-}
-
-/// Standard normals from a seeded generator (Box–Muller), so slots are reproducible.
-fn normals(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    (0..n)
-        .map(|_| {
-            let (u, v): (f64, f64) = (rng.random_range(f64::EPSILON..1.0), rng.random());
-            ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
-        })
-        .collect()
 }
 
 /// Inputs of a batch of episodes of equal length: obs `[B, T, F]`, proprio `[B, T, p]`, z, and

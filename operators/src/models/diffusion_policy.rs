@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::seeded_init::normals;
 use super::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
 use super::unet::{ConditionalUnet1d, UnetConfig};
 
@@ -83,16 +84,6 @@ impl MinMax {
         let d = self.min.len();
         values.iter().enumerate().map(|(k, &v)| if self.scale(k % d) == 0.0 { self.min[k % d] } else { (v + 1.0) / self.scale(k % d) + self.min[k % d] }).collect()
     }
-}
-
-/// Standard normals from a seeded generator (Box–Muller).
-pub fn normals(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    (0..n)
-        .map(|_| {
-            let (u, v): (f64, f64) = (rng.random_range(f64::EPSILON..1.0), rng.random());
-            ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
-        })
-        .collect()
 }
 
 /// The policy: network and schedule.

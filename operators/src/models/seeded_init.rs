@@ -1,6 +1,7 @@
 //! Reproducible parameter initialization: a `VarBuilder` backend that fills a `VarMap` following
-//! each parameter's `Init` hint from a generator seeded by (seed, parameter name). candle's own
-//! initialization draws from a global RNG that cannot be seeded on CPU.
+//! each parameter's `Init` hint from a generator seeded by (seed, parameter name), and seeded
+//! normal draws for everything else. candle's own random tensors come from a global RNG that
+//! cannot be seeded on CPU.
 
 use candle_core::{DType, Device, Result, Shape, Tensor, Var};
 use candle_nn::init::{Init, NormalOrUniform};
@@ -22,9 +23,15 @@ impl SeededVarMap {
     }
 }
 
-fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
+/// A standard normal from a seeded generator (Box–Muller).
+pub fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
     let (u, v): (f64, f64) = (rng.random_range(f64::EPSILON..1.0), rng.random());
     (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+}
+
+/// `n` standard normals as f32 (slots, diffusion noise).
+pub fn normals(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| standard_normal(rng) as f32).collect()
 }
 
 impl SimpleBackend for SeededVarMap {

@@ -14,7 +14,7 @@
 //! `decoder.queries`, `decoder.layers.{i}.*`, `decoder.ln`, `decoder.trunk.{i}`,
 //! `decoder.feature`, `decoder.existence`.
 
-use candle_core::{Device, IndexOp, Result, Tensor, D};
+use candle_core::{IndexOp, Result, Tensor, D};
 use candle_nn::{linear, Init, Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -325,9 +325,4 @@ pub fn set_loss(features: &Tensor, logits: &Tensor, targets: &[Vec<Vec<f32>>], c
 /// softplus(x) = max(x, 0) + ln(1 + e^{−|x|}), from ops with gradients.
 fn softplus_tensor(x: &Tensor) -> Result<Tensor> {
     x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
-}
-
-/// Standard-normal slots z `[B, T, D]`.
-pub fn sample_slots(b: usize, t: usize, d: usize, device: &Device) -> Result<Tensor> {
-    Tensor::randn(0f32, 1f32, (b, t, d), device)
 }
