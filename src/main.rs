@@ -34,6 +34,8 @@ enum Command {
     Salient(SalientArgs),
     /// Train the workspace encoder and set decoder on a dataset with salient sets.
     TrainEncoder(TrainEncoderArgs),
+    /// Embed every frame with a trained encoder (adds `workspace.token`).
+    Encode(EncodeArgs),
     /// Summarize a dataset: episodes, frames, features, label coverage, events.
     Info(InfoArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
@@ -256,6 +258,24 @@ struct TrainEncoderArgs {
 }
 
 #[derive(Args)]
+#[command(disable_help_flag = true)]
+struct EncodeArgs {
+    /// Input dataset with `observation.state`.
+    input: PathBuf,
+    /// A `wksp train-encoder` run directory.
+    #[arg(long)]
+    run: PathBuf,
+    /// Seed of the slots z.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+#[derive(Args)]
 struct InfoArgs {
     /// Dataset directory.
     dir: PathBuf,
@@ -452,6 +472,13 @@ fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     Ok(())
 }
 
+fn encode(args: &EncodeArgs) -> Result<()> {
+    let stage = StageConfig::Encode(wksp::operators::encode::EncodeConfig { run: args.run.clone(), seed: args.seed });
+    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![stage], output: args.out.clone() };
+    let summary = run_with_progress("encode", &pipeline, &args.dataflow)?;
+    print_info(&Dataset::open(&summary.output)?, false)
+}
+
 fn run(args: &RunArgs) -> Result<()> {
     let text = std::fs::read_to_string(&args.pipeline).with_context(|| format!("reading {}", args.pipeline.display()))?;
     let mut config = PipelineConfig::from_toml(&text, &args.pipeline.display().to_string())?;
@@ -549,6 +576,7 @@ fn main() {
         Command::Events(a) => events(a),
         Command::Salient(a) => salient(a),
         Command::TrainEncoder(a) => train_encoder(a),
+        Command::Encode(a) => encode(a),
         Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),
         Command::Run(a) => run(a),
     };

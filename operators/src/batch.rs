@@ -6,7 +6,7 @@
 
 use std::sync::{Arc, OnceLock};
 
-use arrow::array::{AsArray, Int64Array, RecordBatch};
+use arrow::array::{Array, AsArray, Int64Array, RecordBatch};
 use arrow::datatypes::{Int64Type, SchemaRef};
 use arrow::ipc::reader::StreamReader;
 use arrow::ipc::writer::StreamWriter;
@@ -47,6 +47,17 @@ pub fn split_by_episode(batch: &RecordBatch) -> Result<Vec<(i64, RecordBatch)>> 
         }
     }
     Ok(runs)
+}
+
+/// The rows of a `FixedSizeList<Float32, n>` column, row-major, and n; a schema error naming
+/// the column otherwise.
+pub fn f32_vector_rows(batch: &RecordBatch, name: &str) -> Result<(Vec<f32>, usize)> {
+    let loc = Location::default().column(name);
+    let list = batch.column_by_name(name).and_then(|c| c.as_fixed_size_list_opt()).ok_or_else(|| Error::schema(loc.clone(), "missing or not a fixed-size float vector"))?;
+    let dim = list.value_length() as usize;
+    let values = list.values().as_primitive_opt::<arrow::datatypes::Float32Type>().ok_or_else(|| Error::schema(loc, "must hold float32"))?;
+    let start = list.offset() * dim;
+    Ok((values.values()[start..start + list.len() * dim].to_vec(), dim))
 }
 
 /// Concatenates batches of one schema (an empty batch for none).

@@ -9,6 +9,7 @@ pub mod batch;
 pub mod collect;
 pub mod dataflow;
 pub mod dataset;
+pub mod encode;
 pub mod error;
 pub mod events;
 pub mod label;

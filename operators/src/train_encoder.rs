@@ -21,8 +21,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{Array, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
-use arrow::datatypes::{DataType, Field, Float32Type, Int64Type, Schema};
+use arrow::array::{AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Int64Type, Schema};
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
 use rand::seq::SliceRandom;
@@ -30,6 +30,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::batch;
 use crate::dataset::writer::{write_json, write_parquet};
 use crate::dataset::Dataset;
 use crate::error::{Error, Location, Result};
@@ -142,16 +143,12 @@ pub fn load_episodes(dataset: &Dataset) -> Result<Vec<EncoderEpisode>> {
 
 /// One episode's batch (with `observation.state` and `salient.step`) as training data.
 pub fn episode_from_batch(frames: &RecordBatch) -> Result<EncoderEpisode> {
-    let episode = crate::batch::episode_of(frames)?;
+    let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
-    let state = frames
-        .column_by_name(OBSERVATION_STATE)
-        .and_then(|c| c.as_fixed_size_list_opt())
-        .ok_or_else(|| Error::schema(loc.clone().column(OBSERVATION_STATE), "encoder training needs a float vector observation.state"))?;
-    let dim = state.value_length() as usize;
-    let values = state.values().as_primitive_opt::<Float32Type>().ok_or_else(|| Error::schema(loc.clone().column(OBSERVATION_STATE), "must hold float32"))?;
-    let start = state.offset() * dim;
-    let obs = values.values()[start..start + frames.num_rows() * dim].to_vec();
+    let (obs, dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| match e {
+        Error::Schema { message, .. } => Error::schema(loc.clone().column(OBSERVATION_STATE), format!("encoder training needs observation.state: {message}")),
+        other => other,
+    })?;
     let steps = frames
         .column_by_name(SALIENT_STEP)
         .and_then(|c| c.as_list_opt::<i32>())

@@ -81,3 +81,27 @@ fn a_stopped_run_resumes_to_the_same_weights() {
         assert!(a == b, "{file} differs");
     }
 }
+
+#[test]
+fn encoding_a_dataset_is_the_same_on_one_and_two_workers() {
+    use wksp_operators::dataflow::{self, CollectSink, EpisodesSource, RunOptions};
+    use wksp_operators::encode::{EncodeConfig, WORKSPACE_TOKEN};
+    let (episodes, _) = salient_episodes(8, 12);
+    let config = EncoderTrainingConfig { max_steps: 10, eval_every: 10, batch_size: 4, ..EncoderTrainingConfig::preset("test").unwrap() };
+    let run = tempfile::tempdir().unwrap();
+    train_encoder(&episodes, &config, run.path(), |_, _, _| true).unwrap();
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let demos: Vec<RecordBatch> = (0..12).map(|e| task.demonstrate(3, e).unwrap().frames).collect();
+    let stages: Vec<StageRef> = vec![Arc::new(EncodeConfig { run: run.path().to_path_buf(), seed: 5 })];
+    let mut outs = Vec::new();
+    for workers in [1, 2] {
+        let (sink, out) = CollectSink::new();
+        let source = Arc::new(EpisodesSource::new(task.schema(), demos.clone()));
+        dataflow::run(timely::Config::process(workers), source, stages.clone(), || Ok(Box::new(sink)), RunOptions::default()).unwrap();
+        outs.push(out.lock().unwrap().clone());
+    }
+    assert_eq!(outs[0], outs[1]);
+    assert_eq!(outs[0].len(), 12);
+    let tokens = outs[0][0].column_by_name(WORKSPACE_TOKEN).unwrap();
+    assert_eq!(tokens.data_type(), &wksp_operators::schema::f32_vector(config.model.hidden));
+}

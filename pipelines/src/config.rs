@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::op::StageRef;
+use wksp_operators::encode::EncodeConfig;
 use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
@@ -121,6 +122,8 @@ pub enum StageConfig {
     Events(EventsConfig),
     /// Salient sets from remembered events.
     Salient(SalientSetsConfig),
+    /// Workspace tokens from a trained encoder.
+    Encode(EncodeConfig),
 }
 
 /// Labelers.
@@ -149,6 +152,7 @@ impl StageConfig {
             Self::Events(EventsConfig::Wksp(c)) => Arc::new(c.clone()),
             Self::Events(EventsConfig::Keyframe(c)) => Arc::new(c.clone()),
             Self::Salient(c) => Arc::new(c.clone()),
+            Self::Encode(c) => Arc::new(c.clone()),
         }
     }
 }

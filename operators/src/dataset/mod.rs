@@ -50,9 +50,15 @@ pub fn data_file_path(chunk_index: usize, file_index: usize) -> String {
 /// A stable 64-bit FNV-1a hash as hex: an identity for configs and inputs, not a security
 /// measure.
 pub fn fingerprint(parts: &[&str]) -> String {
+    let parts: Vec<&[u8]> = parts.iter().map(|p| p.as_bytes()).collect();
+    fingerprint_bytes(&parts)
+}
+
+/// [`fingerprint`] of byte strings (file contents).
+pub fn fingerprint_bytes(parts: &[&[u8]]) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for part in parts {
-        for b in part.bytes().chain([0xff]) {
+        for &b in part.iter().chain(&[0xff]) {
             h ^= u64::from(b);
             h = h.wrapping_mul(0x0100_0000_01b3);
         }
