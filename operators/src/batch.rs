@@ -65,6 +65,26 @@ pub fn concat(schema: &SchemaRef, batches: &[RecordBatch]) -> Result<RecordBatch
     Ok(arrow::compute::concat_batches(schema, batches)?)
 }
 
+/// Holds the batches of episodes that are still open, for stages that need a whole episode
+/// (a segment's median, a causal pass over all frames).
+#[derive(Debug, Default)]
+pub struct EpisodeBuffer {
+    open: std::collections::HashMap<i64, Vec<RecordBatch>>,
+}
+
+impl EpisodeBuffer {
+    /// Keeps a one-episode batch until its episode ends.
+    pub fn push(&mut self, frames: RecordBatch) -> Result<()> {
+        let episode = episode_of(&frames)?;
+        self.open.entry(episode).or_default().push(frames);
+        Ok(())
+    }
+    /// The whole episode as one batch of `schema`, or None if nothing was held for it.
+    pub fn take(&mut self, episode: i64, schema: &SchemaRef) -> Result<Option<RecordBatch>> {
+        self.open.remove(&episode).map(|held| concat(schema, &held)).transpose()
+    }
+}
+
 /// Frame indices of a batch.
 pub fn frame_indices(batch: &RecordBatch) -> Result<&[i64]> {
     Ok(i64_column(batch, FRAME_INDEX)?.values())

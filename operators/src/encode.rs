@@ -12,7 +12,6 @@
 //! Per episode: frames are held until the episode ends, then encoded in one causal pass (equal
 //! to the step-by-step KV-cached encoding, `operators/tests/workspace_model.rs`).
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -65,7 +64,7 @@ impl Stage for EncodeConfig {
         schema::require(input, OBSERVATION_STATE, "encode", &format!("FixedSizeList<Float32, {dim}> like the encoder was trained on"), |t| matches!(t, DataType::FixedSizeList(f, n) if f.data_type() == &DataType::Float32 && *n as usize == dim))?;
         let model = WorkspaceModel::load(&self.run)?;
         let output = schema::with_appended(input, vec![Field::new(WORKSPACE_TOKEN, schema::f32_vector(training.model.hidden), false)], "encode")?;
-        Ok(Box::new(Encode { model, proprio_dims: training.proprio_dims, seed: self.seed, input: input.clone(), output, open: HashMap::new() }))
+        Ok(Box::new(Encode { model, proprio_dims: training.proprio_dims, seed: self.seed, input: input.clone(), output, open: batch::EpisodeBuffer::default() }))
     }
 }
 
@@ -76,7 +75,7 @@ pub struct Encode {
     seed: u64,
     input: SchemaRef,
     output: SchemaRef,
-    open: HashMap<i64, Vec<RecordBatch>>,
+    open: batch::EpisodeBuffer,
 }
 
 impl Encode {
@@ -106,13 +105,11 @@ impl BatchOp for Encode {
         self.output.clone()
     }
     fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
-        let episode = batch::episode_of(&frames)?;
-        self.open.entry(episode).or_default().push(frames);
+        self.open.push(frames)?;
         Ok(Vec::new())
     }
     fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
-        let Some(held) = self.open.remove(&episode) else { return Ok(Vec::new()) };
-        let frames = batch::concat(&self.input, &held)?;
+        let Some(frames) = self.open.take(episode, &self.input)? else { return Ok(Vec::new()) };
         let tokens = self.tokens(&frames, episode)?;
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(f32_rows(tokens, self.model.config.hidden)?));

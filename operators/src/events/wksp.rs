@@ -10,8 +10,6 @@
 //! # State
 //! Per episode: the episode is held until it ends, since a segment's median needs all of it.
 
-use std::collections::HashMap;
-
 use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
 use serde::{Deserialize, Serialize};
@@ -82,7 +80,7 @@ impl Stage for WkspEventsConfig {
             return Err(Error::Config("wksp rule: min_event_separation_steps must be >= 0".into()));
         }
         let output = super::output_schema(input, "events (wksp)")?;
-        Ok(Box::new(WkspEvents { config: self.clone(), input: input.clone(), output, open: HashMap::new() }))
+        Ok(Box::new(WkspEvents { config: self.clone(), input: input.clone(), output, open: batch::EpisodeBuffer::default() }))
     }
 }
 
@@ -91,8 +89,8 @@ pub struct WkspEvents {
     config: WkspEventsConfig,
     input: SchemaRef,
     output: SchemaRef,
-    /// Frames and positives of episodes not yet ended.
-    open: HashMap<i64, (Vec<RecordBatch>, Vec<i64>)>,
+    /// Frames of episodes not yet ended.
+    open: batch::EpisodeBuffer,
 }
 
 impl BatchOp for WkspEvents {
@@ -103,17 +101,12 @@ impl BatchOp for WkspEvents {
         self.output.clone()
     }
     fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
-        let episode = batch::episode_of(&frames)?;
-        let positives = super::positives(&frames)?;
-        let (held, pos) = self.open.entry(episode).or_default();
-        pos.extend(positives);
-        held.push(frames);
+        self.open.push(frames)?;
         Ok(Vec::new())
     }
     fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
-        let Some((held, positives)) = self.open.remove(&episode) else { return Ok(Vec::new()) };
-        let frames = batch::concat(&self.input, &held)?;
-        let events = wksp_events(&positives, self.config.min_event_separation_steps, self.config.max_events);
+        let Some(frames) = self.open.take(episode, &self.input)? else { return Ok(Vec::new()) };
+        let events = wksp_events(&super::positives(&frames)?, self.config.min_event_separation_steps, self.config.max_events);
         let (index, memory) = event_columns(batch::frame_indices(&frames)?, &events);
         Ok(vec![super::with_event_columns(&frames, &self.output, index, memory)?])
     }
