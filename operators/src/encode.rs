@@ -26,7 +26,7 @@ use crate::batch;
 use crate::error::{Error, Location, Result};
 use crate::models::seeded_init::normals;
 use crate::models::workspace::ObservationInput;
-use crate::op::{BatchOp, Stage};
+use crate::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
 use crate::schema::{self, OBSERVATION_STATE};
 use crate::tasks::point_goal::f32_rows;
 use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
@@ -64,7 +64,7 @@ impl Stage for EncodeConfig {
         schema::require(input, OBSERVATION_STATE, "encode", &format!("FixedSizeList<Float32, {dim}> like the encoder was trained on"), |t| matches!(t, DataType::FixedSizeList(f, n) if f.data_type() == &DataType::Float32 && *n as usize == dim))?;
         let model = WorkspaceModel::load(&self.run)?;
         let output = schema::with_appended(input, vec![Field::new(WORKSPACE_TOKEN, schema::f32_vector(training.model.hidden), false)], "encode")?;
-        Ok(Box::new(Encode { model, proprio_dims: training.proprio_dims, seed: self.seed, input: input.clone(), output, open: batch::EpisodeBuffer::default() }))
+        Ok(Box::new(WholeEpisodes::new(Encode { model, proprio_dims: training.proprio_dims, seed: self.seed, output }, input)))
     }
 }
 
@@ -73,9 +73,7 @@ pub struct Encode {
     model: WorkspaceModel,
     proprio_dims: usize,
     seed: u64,
-    input: SchemaRef,
     output: SchemaRef,
-    open: batch::EpisodeBuffer,
 }
 
 impl Encode {
@@ -97,22 +95,17 @@ impl Encode {
     }
 }
 
-impl BatchOp for Encode {
+impl EpisodeKernel for Encode {
     fn name(&self) -> &'static str {
         "Encode"
     }
     fn output_schema(&self) -> SchemaRef {
         self.output.clone()
     }
-    fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
-        self.open.push(frames)?;
-        Ok(Vec::new())
-    }
-    fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
-        let Some(frames) = self.open.take(episode, &self.input)? else { return Ok(Vec::new()) };
+    fn episode(&mut self, frames: RecordBatch, episode: i64) -> Result<RecordBatch> {
         let tokens = self.tokens(&frames, episode)?;
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(f32_rows(tokens, self.model.config.hidden)?));
-        Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?])
+        Ok(RecordBatch::try_new(self.output.clone(), columns)?)
     }
 }

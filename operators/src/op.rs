@@ -47,6 +47,50 @@ pub trait Stage: Send + Sync {
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>>;
 }
 
+/// The core of a stage that needs all of an episode's frames at once (a segment's median, a
+/// causal pass over the episode); [`WholeEpisodes`] turns it into a [`BatchOp`].
+pub trait EpisodeKernel: Send {
+    /// The stage name, for logs and errors.
+    fn name(&self) -> &'static str;
+    /// The schema of every output batch.
+    fn output_schema(&self) -> SchemaRef;
+    /// All frames of `episode`, in order, as one batch -> its output frames.
+    fn episode(&mut self, frames: RecordBatch, episode: i64) -> Result<RecordBatch>;
+}
+
+/// Holds each episode's batches until it ends, then hands the whole episode to the kernel.
+pub struct WholeEpisodes<K> {
+    kernel: K,
+    input: SchemaRef,
+    open: crate::batch::EpisodeBuffer,
+}
+
+impl<K: EpisodeKernel> WholeEpisodes<K> {
+    /// `kernel` over frames of `input`.
+    pub fn new(kernel: K, input: &SchemaRef) -> Self {
+        Self { kernel, input: input.clone(), open: Default::default() }
+    }
+}
+
+impl<K: EpisodeKernel> BatchOp for WholeEpisodes<K> {
+    fn name(&self) -> &'static str {
+        self.kernel.name()
+    }
+    fn output_schema(&self) -> SchemaRef {
+        self.kernel.output_schema()
+    }
+    fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
+        self.open.push(frames)?;
+        Ok(Vec::new())
+    }
+    fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
+        match self.open.take(episode, &self.input)? {
+            Some(frames) => Ok(vec![self.kernel.episode(frames, episode)?]),
+            None => Ok(Vec::new()),
+        }
+    }
+}
+
 /// A shareable stage.
 pub type StageRef = Arc<dyn Stage>;
 

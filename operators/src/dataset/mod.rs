@@ -39,6 +39,8 @@ pub const CODEBASE_VERSION: &str = "v3.0";
 pub const DEFAULT_CHUNKS_SIZE: usize = 1000;
 /// Data file size bound in MB (LeRobot's default).
 pub const DEFAULT_DATA_FILE_SIZE_MB: u64 = 100;
+/// Video file size bound in MB (LeRobot's default; wksp writes no videos yet).
+pub const DEFAULT_VIDEO_FILE_SIZE_MB: u64 = 200;
 /// Suffix of the staging directory of a dataset being written.
 pub const PARTIAL_SUFFIX: &str = ".partial";
 

@@ -253,7 +253,7 @@ impl DatasetWriter {
             total_tasks: self.meta.tasks.len(),
             chunks_size: self.options.chunks_size,
             data_files_size_in_mb: self.options.data_file_bytes.div_ceil(1024 * 1024),
-            video_files_size_in_mb: super::DEFAULT_DATA_FILE_SIZE_MB * 2,
+            video_files_size_in_mb: super::DEFAULT_VIDEO_FILE_SIZE_MB,
             fps: self.meta.fps,
             splits: [("train".to_string(), format!("0:{}", episodes.len()))].into(),
             data_path: DATA_PATH_TEMPLATE.into(),

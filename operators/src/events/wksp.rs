@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch;
 use crate::error::{Error, Result};
-use crate::op::{BatchOp, Stage};
+use crate::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
 
 /// Wksp rule parameters (defaults: the paper's CubeDrop row).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -80,35 +80,27 @@ impl Stage for WkspEventsConfig {
             return Err(Error::Config("wksp rule: min_event_separation_steps must be >= 0".into()));
         }
         let output = super::output_schema(input, "events (wksp)")?;
-        Ok(Box::new(WkspEvents { config: self.clone(), input: input.clone(), output, open: batch::EpisodeBuffer::default() }))
+        Ok(Box::new(WholeEpisodes::new(WkspEvents { config: self.clone(), output }, input)))
     }
 }
 
 /// The Wksp rule's core; see the module docs.
 pub struct WkspEvents {
     config: WkspEventsConfig,
-    input: SchemaRef,
     output: SchemaRef,
-    /// Frames of episodes not yet ended.
-    open: batch::EpisodeBuffer,
 }
 
-impl BatchOp for WkspEvents {
+impl EpisodeKernel for WkspEvents {
     fn name(&self) -> &'static str {
         "WkspEvents"
     }
     fn output_schema(&self) -> SchemaRef {
         self.output.clone()
     }
-    fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
-        self.open.push(frames)?;
-        Ok(Vec::new())
-    }
-    fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
-        let Some(frames) = self.open.take(episode, &self.input)? else { return Ok(Vec::new()) };
+    fn episode(&mut self, frames: RecordBatch, _episode: i64) -> Result<RecordBatch> {
         let events = wksp_events(&super::positives(&frames)?, self.config.min_event_separation_steps, self.config.max_events);
         let (index, memory) = event_columns(batch::frame_indices(&frames)?, &events);
-        Ok(vec![super::with_event_columns(&frames, &self.output, index, memory)?])
+        super::with_event_columns(&frames, &self.output, index, memory)
     }
 }
 
