@@ -1,5 +1,7 @@
 //! The `wksp` command line.
 
+mod bench;
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -22,7 +24,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the built-in PointGoal job: collect, label with noise, post-process with both event rules, compare.
+    /// Run the main job on built-in defaults: the PointGoal experiment's quick preset (all four methods, L in 8..64).
     Quickstart(QuickstartArgs),
     /// Record expert demonstrations of a task as a LeRobot v3 dataset.
     Collect(CollectArgs),
@@ -36,6 +38,14 @@ enum Command {
     TrainEncoder(TrainEncoderArgs),
     /// Embed every frame with a trained encoder (adds `workspace.token`).
     Encode(EncodeArgs),
+    /// Train a diffusion policy for one method (vanilla-dp, history-dp, keyframe, wksp) on a dataset.
+    TrainPolicy(TrainPolicyArgs),
+    /// Roll a trained policy out in closed loop: success rate with a 95% interval, per-episode Parquet.
+    Eval(EvalArgs),
+    /// Run a whole experiment: `point-goal` (success vs. horizon, all methods) or `label-noise` (event rules under noisy labels).
+    Experiment(ExperimentArgs),
+    /// Time one encoder training step, one policy training step and one replan, in candle and in PyTorch CPU.
+    Bench(BenchArgs),
     /// Summarize a dataset: episodes, frames, features, label coverage, events.
     Info(InfoArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
@@ -294,13 +304,152 @@ struct RunArgs {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct QuickstartArgs {
-    /// Directory for the quickstart's datasets.
+    /// Directory of the experiment (datasets, runs, report.md, success_vs_horizon.png).
     #[arg(long, default_value = "wksp-quickstart")]
     out: PathBuf,
-    #[command(flatten)]
-    dataflow: DataflowArgs,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodName {
+    /// Current and previous observation.
+    VanillaDp,
+    /// Strided history of observations.
+    HistoryDp,
+    /// Keyframes from the Keyframe rule, in context.
+    Keyframe,
+    /// Frozen workspace tokens and proprio.
+    Wksp,
+}
+
+#[derive(Args)]
+struct TrainPolicyArgs {
+    /// Input dataset (`observation.state`, `action`; keyframe: `event.memory` of the Keyframe rule; wksp: `workspace.token`).
+    input: PathBuf,
+    /// What the policy is conditioned on.
+    #[arg(long, value_enum)]
+    method: MethodName,
+    /// history-dp: observations in context.
+    #[arg(long, default_value_t = 8)]
+    history_frames: usize,
+    /// history-dp: steps between them.
+    #[arg(long, default_value_t = 1)]
+    history_stride: usize,
+    /// keyframe: keyframe slots in context.
+    #[arg(long, default_value_t = 1)]
+    keyframes: usize,
+    /// Starting configuration: test (seconds), quick (tens of seconds on 2 cores), paper (the paper's table, for a GPU).
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// Training steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Windows per batch.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Peak learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Seed of initialization, batches and noise.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// TOML file with PolicyTrainingConfig keys laid over the preset; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run directory (config.json, model.safetensors = EMA weights, metrics.parquet, last/); an interrupted run there resumes.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// A `wksp train-policy` run directory.
+    policy: PathBuf,
+    /// Task to roll out in.
+    #[arg(long, value_enum, default_value = "point-goal")]
+    task: TaskName,
+    /// PointGoal: episode length L (as in the training demos).
+    #[arg(long, default_value_t = 32)]
+    horizon: usize,
+    /// wksp: the encoder run whose tokens the policy was trained on.
+    #[arg(long)]
+    encoder: Option<PathBuf>,
+    /// Rollouts.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of the environments and of sampling.
+    #[arg(long, default_value_t = 1_000_003)]
+    seed: u64,
+    /// keyframe: false-positive rate of the labeler in the loop.
+    #[arg(long, default_value_t = 0.0)]
+    false_positive_rate: f64,
+    /// keyframe: false-negative rate of the labeler in the loop.
+    #[arg(long, default_value_t = 0.0)]
+    false_negative_rate: f64,
+    /// keyframe: the Keyframe rule's settings (as in training): frames never classified.
+    #[arg(long, default_value_t = 0)]
+    ignore_before: i64,
+    /// keyframe: classify every this many frames.
+    #[arg(long, default_value_t = 1)]
+    sample_rate: i64,
+    /// keyframe: frames skipped after a keyframe.
+    #[arg(long, default_value_t = 1)]
+    cooldown: i64,
+    /// keyframe: FIFO capacity.
+    #[arg(long, default_value_t = 1)]
+    max_events: usize,
+    /// Output directory (episodes.parquet, summary.json).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Sizes: quick (the PointGoal experiment's), paper (the paper's tables; slow on a CPU).
+    #[arg(long, value_delimiter = ',', default_value = "quick,paper")]
+    presets: Vec<String>,
+    /// Timed steps per case (the median is reported).
+    #[arg(long, default_value_t = 10)]
+    repeats: usize,
+    /// Threads for both candle (RAYON_NUM_THREADS) and PyTorch (torch.set_num_threads).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Python with torch, lerobot, diffusers and scipy.
+    #[arg(long, default_value = "python3")]
+    python: String,
+    /// Time candle only.
+    #[arg(long)]
+    rust_only: bool,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ExperimentName {
+    /// Success vs. horizon L for all four methods (paper section 2).
+    PointGoal,
+    /// Event-time error of the Wksp and Keyframe rules, clean and noisy labels.
+    LabelNoise,
+}
+
+#[derive(Args)]
+struct ExperimentArgs {
+    /// Which experiment.
+    #[arg(value_enum)]
+    experiment: ExperimentName,
+    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos).
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// point-goal: TOML file with PointGoalExperimentConfig keys laid over the preset.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// point-goal: horizons to run (comma-separated), instead of the preset's.
+    #[arg(long, value_delimiter = ',')]
+    horizons: Option<Vec<usize>>,
+    /// point-goal: threads running horizons side by side.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Output directory; a rerun into it resumes.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 /// A config from an optional TOML file with the CLI flags that were given laid over it.
@@ -532,20 +681,116 @@ fn print_info(dataset: &Dataset, full: bool) -> Result<()> {
 }
 
 fn quickstart(args: &QuickstartArgs) -> Result<()> {
+    println!("PointGoal (paper section 2): does each method remember a goal shown once, as the horizon L grows?");
+    println!("Collect, label, events, salient sets, workspace encoder, four diffusion policies, closed-loop rollouts (preset quick).\n");
+    point_goal_experiment(&ExperimentArgs { experiment: ExperimentName::PointGoal, preset: "quick".into(), config: None, horizons: None, jobs: None, out: args.out.clone() })
+}
+
+fn experiment(args: &ExperimentArgs) -> Result<()> {
+    match args.experiment {
+        ExperimentName::PointGoal => point_goal_experiment(args),
+        ExperimentName::LabelNoise => label_noise(&args.out, &DataflowArgs { workers: 1, processes: 1, process: 0, hostfile: None, data_file_mb: 100.0, help: None }),
+    }
+}
+
+fn point_goal_experiment(args: &ExperimentArgs) -> Result<()> {
+    use wksp::pipelines::experiment::{render_markdown, run_point_goal_experiment, PointGoalExperimentConfig};
+    let preset = PointGoalExperimentConfig::preset(&args.preset)?;
+    let base = toml::Table::try_from(&preset).context("preset as TOML")?;
+    let horizons = args.horizons.as_ref().map(|h| toml::Value::Array(h.iter().map(|&l| toml::Value::Integer(l as i64)).collect()));
+    let config: PointGoalExperimentConfig = merged_over(base, args.config.as_deref(), vec![("horizons", horizons), ("jobs", int(args.jobs))])?;
+    let started = std::time::Instant::now();
+    let log = |line: &str| println!("[{:>5.0} s] {line}", started.elapsed().as_secs_f64());
+    let report = run_point_goal_experiment(&config, &args.out, &log)?;
+    println!("\n{}", render_markdown(&report));
+    println!("Report: {0}/report.md, {0}/report.json; plot: {0}/success_vs_horizon.png", args.out.display());
+    Ok(())
+}
+
+fn method_of(args: &TrainPolicyArgs) -> wksp::operators::policy::Method {
+    use wksp::operators::policy::Method;
+    match args.method {
+        MethodName::VanillaDp => Method::VanillaDp,
+        MethodName::HistoryDp => Method::HistoryDp { frames: args.history_frames, stride: args.history_stride },
+        MethodName::Keyframe => Method::Keyframe { keyframes: args.keyframes },
+        MethodName::Wksp => Method::Wksp,
+    }
+}
+
+fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
+    use wksp::operators::policy::train::{load_episodes, train_policy, PolicyTrainingConfig};
+    let preset = PolicyTrainingConfig::preset(&args.preset, method_of(args))?;
+    let base = toml::Table::try_from(&preset).context("preset as TOML")?;
+    let config: PolicyTrainingConfig = merged_over(
+        base,
+        args.config.as_deref(),
+        vec![("max_steps", int(args.max_steps)), ("batch_size", int(args.batch_size)), ("lr", float(args.lr)), ("seed", int(args.seed))],
+    )?;
+    let dataset = Dataset::open(&args.input)?;
+    let (episodes, normalizers) = load_episodes(&dataset, &config.method)?;
+    let bar = ProgressBar::new(config.max_steps);
+    bar.set_style(ProgressStyle::with_template("train-policy [{bar:30}] {pos}/{len} steps {msg} {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    let started = std::time::Instant::now();
+    let state = train_policy(&episodes, &normalizers, &config, &args.out, |step, _, loss| {
+        bar.set_position(step);
+        bar.set_message(format!("loss {loss:.4}"));
+        true
+    })?;
+    bar.finish_and_clear();
+    let last = state.metrics.last().map_or(f64::NAN, |m| m.1);
+    println!("{}: {} {} steps on {} episodes in {:.1} s; last loss {last:.4}; EMA weights in model.safetensors", args.out.display(), config.method.name(), state.step, episodes.len(), started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn eval(args: &EvalArgs) -> Result<()> {
+    use wksp::operators::policy::rollout::{evaluate, write_results, Deployment, EvalConfig};
+    use wksp::operators::policy::train::TrainedPolicy;
+    let policy = TrainedPolicy::load(&args.policy)?;
+    let task = match args.task {
+        TaskName::PointGoal => wksp::operators::tasks::point_goal::PointGoal::new(wksp::operators::tasks::point_goal::PointGoalConfig { horizon: args.horizon, ..Default::default() })?,
+    };
+    let deployment = Deployment::for_method(&policy.run.conditioning.method, args.encoder.as_deref())?;
+    let config = EvalConfig {
+        episodes: args.episodes,
+        seed: args.seed,
+        labeler: wksp::operators::label::OracleLabelerConfig { false_positive_rate: args.false_positive_rate, false_negative_rate: args.false_negative_rate, sample_rate: 1, seed: args.seed },
+        keyframe: wksp::operators::events::KeyframeConfig { ignore_before: args.ignore_before, sample_rate: args.sample_rate, cooldown: args.cooldown, max_events: args.max_events },
+    };
+    let bar = ProgressBar::new(args.episodes as u64);
+    bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    let (results, summary) = evaluate(&task, &policy, &deployment, &config, |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    write_results(&args.out, &results, &summary)?;
+    println!(
+        "{}: {} success {}/{} = {:.1}% (95% interval {:.1}% to {:.1}%), outcomes {:?}, {:.2} ms per replan; per episode: {}",
+        args.policy.display(),
+        summary.method,
+        summary.successes,
+        summary.episodes,
+        100.0 * summary.success_rate,
+        100.0 * summary.interval[0],
+        100.0 * summary.interval[1],
+        summary.outcomes,
+        summary.mean_replan_ms,
+        args.out.join("episodes.parquet").display()
+    );
+    Ok(())
+}
+
+fn label_noise(out: &Path, dataflow: &DataflowArgs) -> Result<()> {
     println!("PointGoal (paper section 2): collect expert demos, label them with a noisy oracle, post-process events with both rules.\n");
-    let out = &args.out;
     let collect = PipelineConfig { source: SourceConfig::Collect(quick_collect()), stages: vec![], output: out.join("demos") };
-    run_with_progress("collect", &collect, &args.dataflow)?;
+    run_with_progress("collect", &collect, dataflow)?;
     let mut table = Vec::new();
     for (noise, name) in [(0.0, "clean"), (0.1, "noisy")] {
         let label = wksp::operators::label::OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate: 1, seed: 7 };
         let labeled = out.join(format!("labels-{name}"));
         let config = PipelineConfig { source: SourceConfig::Dataset { path: collect.output.clone() }, stages: vec![StageConfig::Label(LabelConfig::Oracle(label))], output: labeled.clone() };
-        run_with_progress("label", &config, &args.dataflow)?;
+        run_with_progress("label", &config, dataflow)?;
         for (rule, events) in wksp::pipelines::config::point_goal_rules() {
             let output = out.join(format!("events-{name}-{rule}"));
             let config = PipelineConfig { source: SourceConfig::Dataset { path: labeled.clone() }, stages: vec![StageConfig::Events(events)], output: output.clone() };
-            run_with_progress("events", &config, &args.dataflow)?;
+            run_with_progress("events", &config, dataflow)?;
             let report = EventReport::of_dataset(&Dataset::open(&output)?)?;
             table.push((name, noise, rule, report));
         }
@@ -567,8 +812,27 @@ fn quick_collect() -> CollectConfig {
     }
 }
 
+/// Experiments run their cells on parallel threads (`jobs`), so each candle op runs on one
+/// thread: measured on 2 cores with 2 jobs, a policy step takes 104 ms this way and 158 ms with
+/// candle's 2-thread pool spinning against the other job (`examples/policy_step_timing.rs`).
+/// `wksp bench --threads N` runs candle's pool on N threads.
+fn candle_threads_for(command: &Command) {
+    let threads = match command {
+        Command::Quickstart(_) | Command::Experiment(_) if std::env::var_os("RAYON_NUM_THREADS").is_none() => 1,
+        Command::Bench(a) => a.threads.max(1),
+        _ => return,
+    };
+    // SAFETY: called at the start of `main`, before this process starts any thread, so no
+    // other thread can read the environment concurrently.
+    #[allow(unsafe_code)]
+    unsafe {
+        std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    }
+}
+
 fn main() {
     let cli = Cli::parse();
+    candle_threads_for(&cli.command);
     let result = match &cli.command {
         Command::Quickstart(a) => quickstart(a),
         Command::Collect(a) => collect(a),
@@ -577,6 +841,10 @@ fn main() {
         Command::Salient(a) => salient(a),
         Command::TrainEncoder(a) => train_encoder(a),
         Command::Encode(a) => encode(a),
+        Command::TrainPolicy(a) => train_policy(a),
+        Command::Eval(a) => eval(a),
+        Command::Experiment(a) => experiment(a),
+        Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
         Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),
         Command::Run(a) => run(a),
     };

@@ -200,3 +200,36 @@ fn config_files_set_defaults_that_flags_override() {
     let err = fails(&["collect", "--config", s(&config), "--out", s(&dir.path().join("e"))]);
     assert!(err.contains("collect.toml") && err.contains("horizn"), "{err}");
 }
+
+#[test]
+fn the_point_goal_experiment_writes_its_report_and_a_rerun_reuses_every_cell() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    // Tiny on purpose: this checks the plumbing (datasets, encoder, policies, rollouts, report,
+    // plot, resume), not the success rates (operators/tests/policy.rs and the quick preset do).
+    std::fs::write(&config, "demos = [12]\nmethods = [\"keyframe\", \"wksp\"]\n[encoder]\nmax_steps = 4\neval_every = 2\n[policy]\nmax_steps = 3\n[eval]\nepisodes = 5\n").unwrap();
+    let out = dir.path().join("exp");
+    let first = ok(&["experiment", "point-goal", "--preset", "test", "--config", s(&config), "--out", s(&out)]);
+    assert!(first.contains("| 8 | 12 |"), "{first}");
+    for file in ["report.json", "report.md", "success_vs_horizon.png", "L8-N12/wksp/eval/episodes.parquet", "L8-N12/keyframe/policy/model.safetensors", "L8-N12/encoder/model.safetensors"] {
+        assert!(out.join(file).exists(), "{file} missing");
+    }
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let cells = report["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 2);
+    assert_eq!(cells[1]["method"], "wksp");
+    assert_eq!(cells[1]["eval"]["episodes"], 5);
+    assert_eq!(cells[1]["training_steps"], 3 + 4, "policy steps plus encoder steps");
+    let png = std::fs::read(out.join("success_vs_horizon.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let again = ok(&["experiment", "point-goal", "--preset", "test", "--config", s(&config), "--out", s(&out)]);
+    assert_eq!(again.matches("reused").count(), 2, "{again}");
+    // The parts run alone: train-policy and eval on the experiment's keyframe demos.
+    let run = dir.path().join("policy");
+    let trained = ok(&["train-policy", s(&out.join("L8-N12/demos-keyframe")), "--method", "keyframe", "--preset", "test", "--max-steps", "3", "--out", s(&run)]);
+    assert!(trained.contains("keyframe 3 steps"), "{trained}");
+    let evaluated = ok(&["eval", s(&run), "--horizon", "8", "--episodes", "4", "--out", s(&dir.path().join("eval"))]);
+    assert!(evaluated.contains("success") && evaluated.contains("/4"), "{evaluated}");
+    let err = fails(&["train-policy", s(&out.join("L8-N12/demos-keyframe")), "--method", "wksp", "--preset", "test", "--out", s(&dir.path().join("p2"))]);
+    assert!(err.contains("workspace.token"), "{err}");
+}

@@ -15,6 +15,7 @@ pub mod events;
 pub mod label;
 pub mod models;
 pub mod op;
+pub mod policy;
 pub mod salient;
 pub mod schema;
 pub mod tasks;

@@ -75,7 +75,7 @@ impl EncoderTrainingConfig {
     /// A named preset: `test` (seconds), `quick` (minutes on 2 cores) or `paper` (the paper's
     /// CubeDrop column, for a GPU).
     pub fn preset(name: &str) -> Result<Self> {
-        let small = WorkspaceModelConfig::state(1, 1);
+        let small = WorkspaceModelConfig::state(1, 2);
         let base = Self {
             model: small.clone(),
             loss: SetLossConfig::default(),
@@ -87,7 +87,7 @@ impl EncoderTrainingConfig {
             grad_clip: 1.0,
             val_fraction: 0.2,
             eval_every: 50,
-            proprio_dims: 1,
+            proprio_dims: 2,
             seed: 0,
         };
         Ok(match name {
@@ -247,6 +247,7 @@ pub fn train_encoder(episodes: &[EncoderEpisode], config: &EncoderTrainingConfig
     let mut config = config.clone();
     config.model.observation = ObservationInput::State { dim: first.obs_dim };
     config.model.feature_dim = first.obs_dim;
+    config.model.proprio_dim = config.proprio_dims;
     if config.proprio_dims == 0 || config.proprio_dims > first.obs_dim {
         return Err(Error::Config(format!("proprio_dims must be in 1..={}", first.obs_dim)));
     }

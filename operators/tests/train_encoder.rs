@@ -54,7 +54,7 @@ fn the_decoder_recalls_the_goal_only_after_it_was_shown() {
         let slots = decode_episode(&model, episode, config.proprio_dims, 0).unwrap();
         for (t, slots) in slots.iter().enumerate() {
             let (p, feature) = slots.iter().cloned().fold((0.0, vec![]), |a, b| if b.0 > a.0 { b } else { a });
-            let ok = if t < *t_s { p < 0.5 } else { p > 0.5 && feature[1].signum() == goal.signum() };
+            let ok = if t < *t_s { p < 0.5 } else { p > 0.5 && feature[2].signum() == goal.signum() };
             right += usize::from(ok);
             total += 1;
         }

@@ -2,6 +2,8 @@
 //! configs that describe them (TOML files for `wksp run`, flags for the other verbs).
 
 pub mod config;
+pub mod experiment;
+pub mod plot;
 pub mod run;
 pub mod source;
 

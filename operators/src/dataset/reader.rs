@@ -20,7 +20,7 @@ use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchR
 
 use super::info::{DatasetInfo, EpisodeRecord};
 use super::writer::{partial_dir, read_episode_rows};
-use super::{data_file_path, EPISODES_PATH, INFO_PATH, TASKS_PATH};
+use super::{data_file_path, FeatureStats, EPISODES_PATH, INFO_PATH, STATS_PATH, TASKS_PATH};
 use crate::batch;
 use crate::error::{Error, Location, Result};
 use crate::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE};
@@ -99,6 +99,18 @@ impl Dataset {
     /// Episode rows, in order.
     pub fn episodes(&self) -> &[EpisodeRecord] {
         &self.episodes
+    }
+
+    /// `meta/stats.json`: statistics per feature.
+    pub fn stats(&self) -> Result<std::collections::BTreeMap<String, FeatureStats>> {
+        let path = self.root.join(STATS_PATH);
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        serde_json::from_str(&text).map_err(|e| Error::Json { path, source: e })
+    }
+
+    /// Statistics of one feature, or an error naming the feature and the stats file.
+    pub fn feature_stats(&self, feature: &str) -> Result<FeatureStats> {
+        self.stats()?.remove(feature).ok_or_else(|| Error::data(Location::file(self.root.join(STATS_PATH)).column(feature), "no statistics for this feature"))
     }
 
     /// Reads the episodes one batch each, in order, validating as it goes.

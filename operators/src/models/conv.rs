@@ -56,7 +56,9 @@ pub fn conv1d(x: &Tensor, weight: &Tensor, bias: &Tensor, padding: usize, stride
         cols
     };
     let n = cols.dim(3)?;
-    let cols = cols.reshape((b, c * k, n))?;
-    let w = weight.reshape((1, o, c * k))?.broadcast_as((b, o, c * k))?;
-    w.matmul(&cols)?.broadcast_add(&bias.reshape((1, o, 1))?)
+    // One [O, C·K] x [C·K, B·N] product rather than B small ones: the batched form with a
+    // broadcast kernel is several times slower, mostly in its backward.
+    let cols = cols.permute((1, 2, 0, 3))?.reshape((c * k, b * n))?;
+    let y = weight.reshape((o, c * k))?.matmul(&cols)?.broadcast_add(&bias.reshape((o, 1))?)?;
+    y.reshape((o, b, n))?.transpose(0, 1)?.contiguous()
 }

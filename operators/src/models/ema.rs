@@ -62,6 +62,24 @@ impl Ema {
         self.shadow.iter().map(|(_, t)| t.clone()).collect()
     }
 
+    /// Updates folded in so far.
+    pub fn steps(&self) -> u64 {
+        self.step
+    }
+
+    /// Restores the average and the update count of an interrupted run (tensors in the order
+    /// of [`Ema::averaged`]).
+    pub fn restore(&mut self, averaged: Vec<Tensor>, step: u64) -> Result<()> {
+        if averaged.len() != self.shadow.len() {
+            candle_core::bail!("EMA state holds {} tensors, the model {}", averaged.len(), self.shadow.len());
+        }
+        for ((_, avg), saved) in self.shadow.iter_mut().zip(averaged) {
+            *avg = saved;
+        }
+        self.step = step;
+        Ok(())
+    }
+
     /// Swaps the averaged weights into the variables (and the live ones into the shadow), so
     /// that evaluation uses the average; call again to swap back.
     pub fn swap(&mut self) -> Result<()> {

@@ -5,6 +5,7 @@
 pub mod conv;
 pub mod diffusion_policy;
 pub mod ema;
+pub mod fused;
 pub mod matching;
 pub mod noise_scheduler;
 pub mod optim;

@@ -1,10 +1,10 @@
-//! Transformer layers in candle with gradients everywhere: layer norm and softmax are composed
-//! from differentiable ops (candle's fused `LayerNorm` and `softmax_last_dim` have no backward),
-//! and self-attention keeps a KV cache for step-by-step decoding.
+//! Transformer layers in candle with gradients everywhere: layer norm and softmax are our fused
+//! ops with their own backward ([`super::fused`]; candle's fused `LayerNorm` and
+//! `softmax_last_dim` have none), and self-attention keeps a KV cache for step-by-step decoding.
 //!
 //! Shapes: `B` batch, `T` tokens, `D` model width, `H` heads, `D/H` head width.
 
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{linear, Init, Linear, Module, VarBuilder};
 
 /// Layer norm over the last dimension, `y = (x − mean) / √(var + eps) · weight + bias`.
@@ -23,7 +23,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+        super::fused::layer_norm(x, &self.weight, &self.bias, 1e-5)
     }
 }
 
@@ -96,7 +96,7 @@ impl Attention {
             Some(m) => scores.broadcast_add(m)?,
             None => scores,
         };
-        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let probs = super::fused::softmax_last_dim(&scores)?;
         let out = probs.matmul(v)?.transpose(1, 2)?.reshape((b, tq, h * hd))?;
         self.o.forward(&out)
     }

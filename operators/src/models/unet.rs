@@ -57,10 +57,9 @@ impl UnetConfig {
     }
 }
 
+/// Mish, fused with its own backward ([`super::fused::mish`]); inputs made contiguous first.
 fn mish(x: &Tensor) -> Result<Tensor> {
-    // x · tanh(softplus(x)), softplus(x) = max(x, 0) + ln(1 + e^{−|x|})
-    let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    x * softplus.tanh()?
+    super::fused::mish(&x.contiguous()?)
 }
 
 /// Conv1d -> GroupNorm -> Mish (`block.0`, `block.1`).

@@ -10,6 +10,7 @@ use std::collections::HashMap;
 
 use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
+use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
 
@@ -38,6 +39,48 @@ pub trait Task: Send + Sync {
     fn names(&self) -> HashMap<String, Vec<String>>;
     /// The expert's episode `episode` under dataset seed `seed`: a pure function of both.
     fn demonstrate(&self, seed: u64, episode: i64) -> Result<Demonstration>;
+    /// A fresh closed-loop environment for episode seed `seed` (see [`episode_seed`]), with the
+    /// observation and action schema of the demonstrations.
+    fn env(&self, seed: u64) -> Box<dyn Env>;
+}
+
+/// How an evaluation episode ended (the paper's failure classes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Outcome {
+    /// The success predicate holds.
+    Success,
+    /// The right skill in the wrong mode (PointGoal: ended on the wrong side, or never left).
+    MemoryError,
+    /// The right mode, but a skill failed (PointGoal: right side, outside the tolerance).
+    ControlError,
+}
+
+impl Outcome {
+    /// Its name in reports and Parquet.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Success => "success",
+            Self::MemoryError => "memory-error",
+            Self::ControlError => "control-error",
+        }
+    }
+}
+
+/// One episode of a task, driven by a policy: the evaluation environment.
+pub trait Env: Send {
+    /// `observation.state` now.
+    fn observation(&self) -> Vec<f32>;
+    /// The true answer to the task's event question now (what the oracle labeler is asked).
+    fn event(&self) -> bool;
+    /// Applies one `action` row and advances one policy step.
+    fn step(&mut self, action: &[f32]);
+    /// Policy steps taken.
+    fn t(&self) -> usize;
+    /// Whether the episode is over (success, failure or the length cap).
+    fn done(&self) -> bool;
+    /// The outcome, meaningful once [`Env::done`].
+    fn outcome(&self) -> Outcome;
 }
 
 /// The seed of episode `episode` of a dataset seeded with `seed` (splitmix64 of both), so

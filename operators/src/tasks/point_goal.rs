@@ -13,13 +13,16 @@
 //! # Schema
 //! | column | type | meaning |
 //! |---|---|---|
-//! | `observation.state` | f32 x 3 | `[x, goal_signal, phase]`, `phase = t / L` |
+//! | `observation.state` | f32 x 3 | `[x, phase, goal_signal]`, `phase = t / L`; `[x, phase]` is the proprio part |
 //! | `action` | f32 x 1 | absolute target position; the agent moves toward it by at most `max_step` |
 //! | `privileged.goal` | f32 | `g` |
 //! | `privileged.salient_step` | i64 | `t_s` |
 //! | `privileged.event` | bool | `t == t_s`: the event question "is the goal shown?" |
 //!
-//! Success: `|x_L - g| <= tolerance`.
+//! Success: `|x_L - g| <= tolerance`. The default tolerance, 0.25 (a quarter of the way from 0
+//! to g, one expert step), judges memory: a policy that goes the right way and nearly arrives
+//! succeeds; a diffusion policy's last action is off by a few hundredths to about 0.15 after a
+//! short CPU training, so a tighter tolerance would mostly measure sampling precision.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -30,7 +33,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{episode_seed, Demonstration, Task};
+use super::{episode_seed, Demonstration, Outcome, Task};
 use crate::error::{Error, Result};
 use crate::schema::{self, ACTION, OBSERVATION_STATE, PRIVILEGED_EVENT};
 
@@ -49,7 +52,7 @@ pub struct PointGoalConfig {
     pub move_steps: usize,
     /// Largest position change per step.
     pub max_step: f32,
-    /// Largest final distance to g that counts as success.
+    /// Largest final distance to g that counts as success (see the module docs).
     pub tolerance: f32,
     /// Policy rate, Hz (only timestamps depend on it).
     pub fps: u32,
@@ -57,7 +60,7 @@ pub struct PointGoalConfig {
 
 impl Default for PointGoalConfig {
     fn default() -> Self {
-        Self { horizon: 32, move_steps: 4, max_step: 0.5, tolerance: 0.1, fps: 20 }
+        Self { horizon: 32, move_steps: 4, max_step: 0.5, tolerance: 0.25, fps: 20 }
     }
 }
 
@@ -114,10 +117,10 @@ pub struct PointGoalEnv {
 }
 
 impl PointGoalEnv {
-    /// `[x, goal_signal, phase]` at the current step.
+    /// `[x, phase, goal_signal]` at the current step.
     pub fn observation(&self) -> [f32; 3] {
         let signal = if self.t == self.salient_step { self.goal } else { 0.0 };
-        [self.x, signal, self.t as f32 / self.config.horizon as f32]
+        [self.x, self.t as f32 / self.config.horizon as f32, signal]
     }
     /// The expert's absolute target: 0 until the last `move_steps` steps, then a straight line
     /// to g.
@@ -176,7 +179,7 @@ impl Task for PointGoal {
     }
     fn names(&self) -> HashMap<String, Vec<String>> {
         HashMap::from([
-            (OBSERVATION_STATE.to_string(), vec!["x".into(), "goal_signal".into(), "phase".into()]),
+            (OBSERVATION_STATE.to_string(), vec!["x".into(), "phase".into(), "goal_signal".into()]),
             (ACTION.to_string(), vec!["target_x".into()]),
         ])
     }
@@ -206,6 +209,36 @@ impl Task for PointGoal {
         ];
         Ok(Demonstration { frames: RecordBatch::try_new(self.schema.clone(), columns)?, success: env.success() })
     }
+    fn env(&self, seed: u64) -> Box<dyn super::Env> {
+        Box::new(self.reset(seed))
+    }
+}
+
+impl super::Env for PointGoalEnv {
+    fn observation(&self) -> Vec<f32> {
+        PointGoalEnv::observation(self).to_vec()
+    }
+    fn event(&self) -> bool {
+        self.t == self.salient_step
+    }
+    fn step(&mut self, action: &[f32]) {
+        PointGoalEnv::step(self, action);
+    }
+    fn t(&self) -> usize {
+        self.t
+    }
+    fn done(&self) -> bool {
+        PointGoalEnv::done(self)
+    }
+    fn outcome(&self) -> Outcome {
+        if self.success() {
+            Outcome::Success
+        } else if self.x * self.goal <= 0.0 {
+            Outcome::MemoryError
+        } else {
+            Outcome::ControlError
+        }
+    }
 }
 
 /// Row-major values as a `FixedSizeList<Float32, dims>` column.
@@ -226,12 +259,12 @@ mod tests {
             let mut shown = Vec::new();
             while !env.done() {
                 let obs = env.observation();
-                if obs[1] != 0.0 {
-                    shown.push((env.t(), obs[1]));
+                if obs[2] != 0.0 {
+                    shown.push((env.t(), obs[2]));
                 }
                 // Holding still until the move: the current observation never reveals g then.
                 if env.t() >= 8 - 4 {
-                    assert_eq!(obs[1] == 0.0 || env.t() == env.salient_step(), true);
+                    assert_eq!(obs[2] == 0.0 || env.t() == env.salient_step(), true);
                 }
                 let a = env.expert_action();
                 env.step(&a);

@@ -1,0 +1,257 @@
+//! Fused ops with their own backward pass, for the hot paths on CPU: Mish (the U-Net's
+//! activation), softmax over the last dimension and layer norm (the transformers').
+//!
+//! Composed from candle ops, each is five to nine kernels forward and as many temporaries in
+//! backward (candle's own fused `softmax_last_dim` and `LayerNorm` have no backward at all);
+//! fused, each is one pass each way. Checked against the composed definitions, values and
+//! gradients, in the tests below.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+
+/// `mish(x) = x · tanh(softplus(x))` (f32), with gradient
+/// `tanh(sp) + x · (1 − tanh²(sp)) · sigmoid(x)`.
+pub fn mish(x: &Tensor) -> Result<Tensor> {
+    x.apply_op1(Mish)
+}
+
+/// `(tanh(softplus(x)), sigmoid(x))` from one exponential: with `e = exp(x)` and
+/// `n = e·(e + 2)`, `tanh(ln(1 + e)) = n / (n + 2)` (libm's tanh and log1p cost several times
+/// more, and Mish runs on every U-Net activation).
+fn tanh_softplus_and_sigmoid(x: f32) -> (f32, f32) {
+    if x > 20.0 {
+        return (1.0, 1.0);
+    }
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    (n / (n + 2.0), e / (1.0 + e))
+}
+
+fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(values) = storage else { candle_core::bail!("{op}: only f32 is supported") };
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&values[start..end]),
+        None => candle_core::bail!("{op}: the input must be contiguous"),
+    }
+}
+
+struct Mish;
+
+impl CustomOp1 for Mish {
+    fn name(&self) -> &'static str {
+        "mish"
+    }
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, "mish")?;
+        Ok((CpuStorage::F32(x.iter().map(|&v| v * tanh_softplus_and_sigmoid(v).0).collect()), layout.shape().clone()))
+    }
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let derivative = arg.contiguous()?.apply_op1_no_bwd(&MishDerivative)?;
+        Ok(Some(grad_res.mul(&derivative)?))
+    }
+}
+
+struct MishDerivative;
+
+impl CustomOp1 for MishDerivative {
+    fn name(&self) -> &'static str {
+        "mish-derivative"
+    }
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, "mish-derivative")?;
+        let d = x
+            .iter()
+            .map(|&v| {
+                let (t, sigmoid) = tanh_softplus_and_sigmoid(v);
+                t + v * (1.0 - t * t) * sigmoid
+            })
+            .collect();
+        Ok((CpuStorage::F32(d), layout.shape().clone()))
+    }
+}
+
+/// Softmax over the last dimension (f32), with gradient `y ⊙ (g − Σ g ⊙ y)`.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Softmax)
+}
+
+/// Layer norm over the last dimension: `(x − mean) / √(var + eps) · weight + bias` (f32).
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Normalize { eps })?.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+fn rows_of(layout: &Layout) -> Result<usize> {
+    layout.shape().dims().last().copied().filter(|&n| n > 0).ok_or_else(|| candle_core::Error::Msg("fused op: empty last dimension".into()))
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim"
+    }
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, "softmax")?;
+        let n = rows_of(layout)?;
+        let mut y = vec![0f32; x.len()];
+        for (row, out) in x.chunks(n).zip(y.chunks_mut(n)) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0;
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o = (v - max).exp();
+                sum += *o;
+            }
+            out.iter_mut().for_each(|o| *o /= sum);
+        }
+        Ok((CpuStorage::F32(y), layout.shape().clone()))
+    }
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad_res.contiguous()?.apply_op2_no_bwd(res, &SoftmaxBackward)?))
+    }
+}
+
+/// `dx = y ⊙ (g − Σ g ⊙ y)` per row, from (g, y).
+struct SoftmaxBackward;
+
+impl CustomOp2 for SoftmaxBackward {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim-backward"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (g, y) = (f32_slice(s1, l1, "softmax backward")?, f32_slice(s2, l2, "softmax backward")?);
+        let n = rows_of(l1)?;
+        let mut dx = vec![0f32; g.len()];
+        for ((g, y), out) in g.chunks(n).zip(y.chunks(n)).zip(dx.chunks_mut(n)) {
+            let dot: f32 = g.iter().zip(y).map(|(a, b)| a * b).sum();
+            for ((o, &gi), &yi) in out.iter_mut().zip(g).zip(y) {
+                *o = yi * (gi - dot);
+            }
+        }
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// `x̂ = (x − mean) / √(var + eps)` per row of the last dimension.
+struct Normalize {
+    eps: f32,
+}
+
+fn moments(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp1 for Normalize {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, "layer norm")?;
+        let n = rows_of(layout)?;
+        let mut y = vec![0f32; x.len()];
+        for (row, out) in x.chunks(n).zip(y.chunks_mut(n)) {
+            let (mean, inv) = moments(row, self.eps);
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o = (v - mean) * inv;
+            }
+        }
+        Ok((CpuStorage::F32(y), layout.shape().clone()))
+    }
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad_res.contiguous()?.apply_op2_no_bwd(&arg.contiguous()?, &NormalizeBackward { eps: self.eps })?))
+    }
+}
+
+/// `dx = inv_std · (g − mean(g) − x̂ · mean(g ⊙ x̂))` per row, from (g, x).
+struct NormalizeBackward {
+    eps: f32,
+}
+
+impl CustomOp2 for NormalizeBackward {
+    fn name(&self) -> &'static str {
+        "layer-norm-backward"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (g, x) = (f32_slice(s1, l1, "layer norm backward")?, f32_slice(s2, l2, "layer norm backward")?);
+        let n = rows_of(l1)?;
+        let mut dx = vec![0f32; g.len()];
+        for ((g, x), out) in g.chunks(n).zip(x.chunks(n)).zip(dx.chunks_mut(n)) {
+            let (mean, inv) = moments(x, self.eps);
+            let (mut g_mean, mut gx_mean) = (0.0, 0.0);
+            for (&gi, &xi) in g.iter().zip(x) {
+                g_mean += gi;
+                gx_mean += gi * (xi - mean) * inv;
+            }
+            g_mean /= n as f32;
+            gx_mean /= n as f32;
+            for ((o, &gi), &xi) in out.iter_mut().zip(g).zip(x) {
+                *o = inv * (gi - g_mean - (xi - mean) * inv * gx_mean);
+            }
+        }
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn composed(x: &Tensor) -> Result<Tensor> {
+        let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+        x * softplus.tanh()?
+    }
+
+    #[test]
+    fn mish_matches_its_composed_definition_in_value_and_gradient() {
+        let values: Vec<f32> = (0..200).map(|i| (i as f32 - 100.0) / 9.0).collect();
+        let x = Var::new(values.as_slice(), &Device::Cpu).unwrap();
+        let weights = Tensor::new((0..200).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<_>>().as_slice(), &Device::Cpu).unwrap();
+        let fused = mish(x.as_tensor()).unwrap();
+        let reference = composed(x.as_tensor()).unwrap();
+        let gap = (&fused - &reference).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(gap < 1e-5, "values differ by {gap}");
+        let g_fused = (fused * &weights).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().clone();
+        let g_ref = (reference * &weights).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().clone();
+        let gap = (g_fused - g_ref).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(gap < 1e-5, "gradients differ by {gap}");
+    }
+
+    fn max_gap(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// Values and the gradients of `Σ w ⊙ f(x)` for a fused and a composed `f`.
+    fn compare(fused: impl Fn(&Tensor) -> Result<Tensor>, composed: impl Fn(&Tensor) -> Result<Tensor>, x: &Var, w: &Tensor) -> (f32, f32) {
+        let (a, b) = (fused(x.as_tensor()).unwrap(), composed(x.as_tensor()).unwrap());
+        let ga = (&a * w).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().clone();
+        let gb = (&b * w).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().clone();
+        (max_gap(&a, &b), max_gap(&ga, &gb))
+    }
+
+    fn inputs(rows: usize, n: usize) -> (Var, Tensor) {
+        let values: Vec<f32> = (0..rows * n).map(|i| ((i * 37 % 101) as f32 - 50.0) / 13.0).collect();
+        let weights: Vec<f32> = (0..rows * n).map(|i| ((i * 53 % 17) as f32 - 8.0) / 5.0).collect();
+        (Var::from_vec(values, (rows, n), &Device::Cpu).unwrap(), Tensor::from_vec(weights, (rows, n), &Device::Cpu).unwrap())
+    }
+
+    #[test]
+    fn softmax_matches_candle_in_value_and_gradient_with_masked_entries() {
+        let (x, w) = inputs(6, 9);
+        // A causal-style mask: −inf entries must get probability 0 and gradient 0.
+        let mask: Vec<f32> = (0..54).map(|i| if i % 9 > i / 9 + 2 { f32::NEG_INFINITY } else { 0.0 }).collect();
+        let mask = Tensor::from_vec(mask, (6, 9), &Device::Cpu).unwrap();
+        let (v, g) = compare(|t| softmax_last_dim(&t.broadcast_add(&mask)?), |t| candle_nn::ops::softmax(&t.broadcast_add(&mask)?, candle_core::D::Minus1), &x, &w);
+        assert!(v < 1e-6 && g < 1e-5, "value gap {v}, gradient gap {g}");
+    }
+
+    #[test]
+    fn layer_norm_matches_candle_in_value_and_gradient() {
+        let (x, w) = inputs(5, 12);
+        let weight = Tensor::from_vec((0..12).map(|i| 0.5 + i as f32 / 10.0).collect::<Vec<_>>(), 12, &Device::Cpu).unwrap();
+        let bias = Tensor::from_vec((0..12).map(|i| i as f32 / 7.0 - 0.5).collect::<Vec<_>>(), 12, &Device::Cpu).unwrap();
+        let (v, g) = compare(|t| layer_norm(t, &weight, &bias, 1e-5), |t| candle_nn::ops::layer_norm_slow(t, &weight, &bias, 1e-5), &x, &w);
+        assert!(v < 1e-5 && g < 1e-4, "value gap {v}, gradient gap {g}");
+    }
+}

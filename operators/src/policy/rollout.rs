@@ -1,0 +1,323 @@
+//! Closed-loop evaluation (Diffusion Policy's env runner): receding horizon with action chunks.
+//! Every `action_horizon` steps the policy samples `pred_horizon` actions and executes
+//! `a_t .. a_{t+Ta-1}`; episodes run side by side and replan in one batch.
+//!
+//! At deployment each method builds its own [`History`] from what a robot would have:
+//! VanillaDP and HistoryDP the observations; Keyframe also runs its labeler in the loop (the
+//! oracle, with its noise) and the causal Keyframe rule, the cost workspace models remove;
+//! Wksp runs the frozen encoder one step at a time with its KV cache and no labeler.
+//!
+//! # Output
+//! Per episode ([`EpisodeResult`], `episodes.parquet`): `episode`, `env_seed`, `outcome`
+//! (success, memory-error, control-error), `success`, `steps`, `replans`, `replan_ms`.
+//! Summary ([`EvalSummary`], `summary.json`): success rate with a 95% Wilson interval, outcome
+//! counts, mean replan latency.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Schema};
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::train::TrainedPolicy;
+use super::{History, Method};
+use crate::dataset::writer::{write_json, write_parquet};
+use crate::error::{Error, Result};
+use crate::events::KeyframeConfig;
+use crate::label::{mix, OracleLabelerConfig};
+use crate::events::keyframe::KeyframeState;
+use crate::models::seeded_init::normals;
+use crate::models::transformer::KvCache;
+use crate::tasks::{episode_seed, Env, Outcome, Task};
+use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
+
+/// Evaluation parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Rollouts.
+    pub episodes: usize,
+    /// Seed of the environments (episode i gets `episode_seed(seed, i)`) and of sampling.
+    pub seed: u64,
+    /// Keyframe: the labeler queried in the loop.
+    pub labeler: OracleLabelerConfig,
+    /// Keyframe: the rule run on its answers (as in training).
+    pub keyframe: KeyframeConfig,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { episodes: 100, seed: 1_000_003, labeler: OracleLabelerConfig::default(), keyframe: KeyframeConfig::default() }
+    }
+}
+
+/// One rollout's result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    /// Rollout index.
+    pub episode: i64,
+    /// The environment's seed.
+    pub env_seed: u64,
+    /// How it ended.
+    pub outcome: Outcome,
+    /// Policy steps taken.
+    pub steps: usize,
+    /// Chunks sampled.
+    pub replans: usize,
+    /// Wall time of this episode's share of its replans (batch time / batch size), ms.
+    pub replan_ms: f64,
+}
+
+/// Success rate and its interval over a set of rollouts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    /// The method evaluated.
+    pub method: String,
+    /// Rollouts.
+    pub episodes: usize,
+    /// Successful rollouts.
+    pub successes: usize,
+    /// `successes / episodes`.
+    pub success_rate: f64,
+    /// 95% Wilson score interval of the success rate.
+    pub interval: [f64; 2],
+    /// Rollouts per outcome.
+    pub outcomes: BTreeMap<String, usize>,
+    /// Mean wall time per replan and episode, ms (policy, encoder and in-loop labeler).
+    pub mean_replan_ms: f64,
+}
+
+/// The 95% Wilson score interval of `k` successes in `n` trials.
+pub fn wilson_interval(k: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let (z, n, p) = (1.959_963_984_540_054_f64, n as f64, k as f64 / n as f64);
+    let center = (p + z * z / (2.0 * n)) / (1.0 + z * z / n);
+    let half = z / (1.0 + z * z / n) * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
+    [(center - half).max(0.0), (center + half).min(1.0)]
+}
+
+/// What a method needs besides the policy at deployment.
+pub enum Deployment {
+    /// VanillaDP, HistoryDP: nothing.
+    Observations,
+    /// Keyframe: the in-loop labeler and rule.
+    Keyframe,
+    /// Wksp: the frozen encoder (a `wksp train-encoder` run) and its slot seed.
+    Wksp {
+        /// The encoder.
+        model: WorkspaceModel,
+        /// Its proprio width.
+        proprio_dims: usize,
+    },
+}
+
+impl Deployment {
+    /// Loads what `method` needs; `encoder` is the encoder run of a Wksp policy.
+    pub fn for_method(method: &Method, encoder: Option<&Path>) -> Result<Self> {
+        Ok(match method {
+            Method::VanillaDp | Method::HistoryDp { .. } => Self::Observations,
+            Method::Keyframe { .. } => Self::Keyframe,
+            Method::Wksp => {
+                let run = encoder.ok_or_else(|| Error::Config("a wksp policy needs its encoder run (--encoder DIR)".into()))?;
+                let path = run.join("config.json");
+                let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+                let training: EncoderTrainingConfig = serde_json::from_str(&text).map_err(|e| Error::Json { path, source: e })?;
+                Self::Wksp { model: WorkspaceModel::load(run)?, proprio_dims: training.proprio_dims }
+            }
+        })
+    }
+}
+
+/// One rollout in progress.
+struct Rollout {
+    episode: i64,
+    env_seed: u64,
+    env: Box<dyn Env>,
+    history: History,
+    keyframes: KeyframeState,
+    cache: Vec<KvCache>,
+    z_rng: ChaCha8Rng,
+    queue: std::collections::VecDeque<Vec<f32>>,
+    replans: usize,
+    replan_ms: f64,
+}
+
+/// Runs `config.episodes` rollouts of `policy` on `task`; `progress(done, total)` after each
+/// replan.
+pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment, config: &EvalConfig, mut progress: impl FnMut(usize, usize)) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
+    let conditioning = &policy.run.conditioning;
+    let norm = &policy.run.normalizers;
+    let pc = &policy.run.training.policy;
+    if let Deployment::Wksp { model, .. } = deployment {
+        if model.config.hidden != conditioning.token_dim {
+            return Err(Error::Config(format!("the encoder's tokens are {} wide but the policy was trained on {}-wide tokens", model.config.hidden, conditioning.token_dim)));
+        }
+    }
+    let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
+    let mut rollouts: Vec<Rollout> = (0..config.episodes as i64)
+        .map(|episode| {
+            let env_seed = episode_seed(config.seed, episode);
+            let cache = match deployment {
+                Deployment::Wksp { model, .. } => model.encoder.new_cache(),
+                _ => Vec::new(),
+            };
+            Rollout {
+                episode,
+                env_seed,
+                env: task.env(env_seed),
+                history: History::default(),
+                keyframes: KeyframeState::new(&config.keyframe),
+                cache,
+                z_rng: ChaCha8Rng::seed_from_u64(mix(config.seed, episode as u64, 3)),
+                queue: Default::default(),
+                replans: 0,
+                replan_ms: 0.0,
+            }
+        })
+        .collect();
+    let mut replan_round = 0u64;
+    loop {
+        // Observe: every live rollout records step t.
+        let live: Vec<usize> = (0..rollouts.len()).filter(|&i| !rollouts[i].env.done()).collect();
+        if live.is_empty() {
+            break;
+        }
+        let mut observe_ms = vec![0.0; rollouts.len()];
+        for &i in &live {
+            let started = Instant::now();
+            let r = &mut rollouts[i];
+            let t = r.env.t();
+            let raw = r.env.observation();
+            if raw.len() != conditioning.obs_dim {
+                return Err(Error::Config(format!("the environment's observations are {} wide, the policy's {}", raw.len(), conditioning.obs_dim)));
+            }
+            r.history.obs.push(norm.obs.normalize(&raw));
+            match deployment {
+                Deployment::Observations => {}
+                Deployment::Keyframe => {
+                    let sampled = t % config.labeler.sample_rate.max(1) == 0;
+                    let label = sampled.then(|| config.labeler.answer(r.env.event(), r.episode, t as i64));
+                    r.keyframes.push(&config.keyframe, t as i64, label);
+                    r.history.memory.push(r.keyframes.memory());
+                }
+                Deployment::Wksp { model, proprio_dims } => {
+                    let hidden = model.config.hidden;
+                    let mut step = || -> candle_core::Result<Vec<f32>> {
+                        let obs = Tensor::from_slice(&raw, (1, 1, raw.len()), &Device::Cpu)?;
+                        let proprio = obs.narrow(2, 0, *proprio_dims)?.contiguous()?;
+                        let z = Tensor::from_vec(normals(&mut r.z_rng, hidden), (1, 1, hidden), &Device::Cpu)?;
+                        model.encoder.step(&obs, &proprio, &z, &mut r.cache)?.flatten_all()?.to_vec1::<f32>()
+                    };
+                    let token = step().map_err(model_err)?;
+                    let token_norm = norm.token.as_ref().ok_or_else(|| Error::Internal("wksp policy without a token normalizer".into()))?;
+                    r.history.tokens.push(token_norm.normalize(&token));
+                }
+            }
+            observe_ms[i] = started.elapsed().as_secs_f64() * 1e3;
+        }
+        // Replan, in one batch, the rollouts whose chunk is used up.
+        let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].queue.is_empty()).collect();
+        if !needy.is_empty() {
+            let started = Instant::now();
+            let mut cond = Vec::with_capacity(needy.len() * conditioning.cond_dim());
+            for &i in &needy {
+                let r = &rollouts[i];
+                conditioning.condition(&r.history, r.env.t(), &mut cond);
+            }
+            let chunks = policy.act(&cond, mix(config.seed, replan_round, 5))?;
+            replan_round += 1;
+            let share = started.elapsed().as_secs_f64() * 1e3 / needy.len() as f64;
+            for (&i, chunk) in needy.iter().zip(chunks) {
+                let r = &mut rollouts[i];
+                let start = pc.obs_horizon - 1;
+                r.queue.extend(chunk.into_iter().skip(start).take(pc.action_horizon));
+                r.replans += 1;
+                r.replan_ms += share + observe_ms[i];
+            }
+            progress(rollouts.iter().filter(|r| r.env.done()).count(), rollouts.len());
+        } else {
+            for &i in &live {
+                rollouts[i].replan_ms += observe_ms[i];
+            }
+        }
+        for &i in &live {
+            let r = &mut rollouts[i];
+            let action = r.queue.pop_front().ok_or_else(|| Error::Internal("empty action queue after a replan".into()))?;
+            r.env.step(&action);
+        }
+    }
+    let results: Vec<EpisodeResult> = rollouts
+        .iter()
+        .map(|r| EpisodeResult { episode: r.episode, env_seed: r.env_seed, outcome: r.env.outcome(), steps: r.env.t(), replans: r.replans, replan_ms: r.replan_ms / r.replans.max(1) as f64 })
+        .collect();
+    let summary = summarize(conditioning.method.name(), &results);
+    Ok((results, summary))
+}
+
+/// The summary of a set of rollouts.
+pub fn summarize(method: &str, results: &[EpisodeResult]) -> EvalSummary {
+    let successes = results.iter().filter(|r| r.outcome == Outcome::Success).count();
+    let mut outcomes = BTreeMap::new();
+    for r in results {
+        *outcomes.entry(r.outcome.as_str().to_string()).or_insert(0) += 1;
+    }
+    let n = results.len();
+    EvalSummary {
+        method: method.to_string(),
+        episodes: n,
+        successes,
+        success_rate: if n == 0 { 0.0 } else { successes as f64 / n as f64 },
+        interval: wilson_interval(successes, n),
+        outcomes,
+        mean_replan_ms: if n == 0 { 0.0 } else { results.iter().map(|r| r.replan_ms).sum::<f64>() / n as f64 },
+    }
+}
+
+/// Writes `DIR/episodes.parquet` and `DIR/summary.json` (atomically).
+pub fn write_results(dir: &Path, results: &[EpisodeResult], summary: &EvalSummary) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let schema = Schema::new(vec![
+        Field::new("episode", DataType::Int64, false),
+        Field::new("env_seed", DataType::Int64, false),
+        Field::new("outcome", DataType::Utf8, false),
+        Field::new("success", DataType::Boolean, false),
+        Field::new("steps", DataType::Int64, false),
+        Field::new("replans", DataType::Int64, false),
+        Field::new("replan_ms", DataType::Float64, false),
+    ]);
+    let columns: Vec<Arc<dyn Array>> = vec![
+        Arc::new(Int64Array::from_iter_values(results.iter().map(|r| r.episode))),
+        // Parquet has no unsigned 64-bit logical type every reader understands; the bits are kept.
+        Arc::new(Int64Array::from_iter_values(results.iter().map(|r| r.env_seed as i64))),
+        Arc::new(StringArray::from_iter_values(results.iter().map(|r| r.outcome.as_str()))),
+        Arc::new(BooleanArray::from_iter(results.iter().map(|r| Some(r.outcome == Outcome::Success)))),
+        Arc::new(Int64Array::from_iter_values(results.iter().map(|r| r.steps as i64))),
+        Arc::new(Int64Array::from_iter_values(results.iter().map(|r| r.replans as i64))),
+        Arc::new(Float64Array::from_iter_values(results.iter().map(|r| r.replan_ms))),
+    ];
+    write_parquet(&dir.join("episodes.parquet"), &RecordBatch::try_new(Arc::new(schema), columns)?)?;
+    write_json(&dir.join("summary.json"), summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_interval_matches_hand_computed_values() {
+        // k = 95, n = 100: the textbook value [0.8883, 0.9785].
+        let [lo, hi] = wilson_interval(95, 100);
+        assert!((lo - 0.88826).abs() < 1e-4 && (hi - 0.97845).abs() < 1e-4, "{lo} {hi}");
+        let [lo, hi] = wilson_interval(0, 10);
+        assert!(lo == 0.0 && (hi - 0.27753).abs() < 1e-4, "{hi}");
+        assert_eq!(wilson_interval(10, 10)[1], 1.0);
+    }
+}

@@ -1,0 +1,97 @@
+//! Policy training and closed-loop evaluation on PointGoal: a Keyframe policy trained on clean
+//! keyframes remembers the goal and a VanillaDP policy cannot; a stopped run resumes to the
+//! same weights; a missing conditioning column is named with its episode.
+
+use std::sync::Arc;
+
+use arrow::array::RecordBatch;
+use wksp_operators::dataset::FeatureStats;
+use wksp_operators::events::KeyframeConfig;
+use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::models::diffusion_policy::MinMax;
+use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::policy::rollout::{evaluate, Deployment, EvalConfig};
+use wksp_operators::policy::train::{episode_from_batch, train_policy, PolicyEpisode, PolicyTrainingConfig, TrainedPolicy};
+use wksp_operators::policy::{Method, Normalizers};
+use wksp_operators::schema::{ACTION, OBSERVATION_STATE};
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+use wksp_operators::tasks::Task;
+
+const KEYFRAME: KeyframeConfig = KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 };
+
+/// Labeled demos with the Keyframe rule's `event.memory`, and their normalizers.
+fn demos(task: &PointGoal, episodes: i64) -> (Vec<RecordBatch>, Normalizers) {
+    let stages: Vec<StageRef> = vec![Arc::new(OracleLabelerConfig::default()), Arc::new(KEYFRAME)];
+    let mut chain = Chain::build(&stages, &task.schema()).unwrap();
+    let mut out = Vec::new();
+    drive_episodes(&mut chain, (0..episodes).map(|e| Ok(task.demonstrate(5, e).unwrap().frames)), |b| {
+        out.push(b);
+        Ok(())
+    })
+    .unwrap();
+    let stats = |column: &str| {
+        let parts: Vec<FeatureStats> = out.iter().map(|b| FeatureStats::of_column(b.column_by_name(column).unwrap()).unwrap()).collect();
+        let s = FeatureStats::merge(&parts.iter().collect::<Vec<_>>()).unwrap();
+        MinMax::new(s.min.iter().map(|&v| v as f32).collect(), s.max.iter().map(|&v| v as f32).collect())
+    };
+    let norm = Normalizers { obs: stats(OBSERVATION_STATE), action: stats(ACTION), token: None };
+    (out, norm)
+}
+
+fn episodes(batches: &[RecordBatch], method: &Method, norm: &Normalizers) -> Vec<PolicyEpisode> {
+    batches.iter().map(|b| episode_from_batch(b, method, norm).unwrap()).collect()
+}
+
+#[test]
+fn a_keyframe_policy_remembers_the_goal_and_a_vanilla_one_cannot() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 64);
+    let eval = EvalConfig { episodes: 60, keyframe: KEYFRAME, ..Default::default() };
+    let mut rates = Vec::new();
+    for method in [Method::Keyframe { keyframes: 1 }, Method::VanillaDp] {
+        let dir = tempfile::tempdir().unwrap();
+        let config = PolicyTrainingConfig::preset("test", method.clone()).unwrap();
+        train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
+        assert!(dir.path().join("metrics.parquet").exists());
+        let policy = TrainedPolicy::load(dir.path()).unwrap();
+        let deployment = Deployment::for_method(&method, None).unwrap();
+        let (results, summary) = evaluate(&task, &policy, &deployment, &eval, |_, _| {}).unwrap();
+        assert_eq!(results.len(), 60);
+        assert!(results.iter().all(|r| r.steps == 8 && r.replans == 2), "8 steps in chunks of 4");
+        eprintln!("{}: {:.0}% success, outcomes {:?}", summary.method, 100.0 * summary.success_rate, summary.outcomes);
+        rates.push(summary.success_rate);
+    }
+    let (keyframe, vanilla) = (rates[0], rates[1]);
+    assert!(keyframe >= 0.8, "keyframe success {keyframe}");
+    assert!(vanilla <= 0.7, "vanilla success {vanilla}: it cannot know a goal shown before its last replan");
+    assert!(keyframe > vanilla + 0.15, "keyframe {keyframe} vs vanilla {vanilla}");
+}
+
+#[test]
+fn a_stopped_policy_run_resumes_to_the_same_weights() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 8);
+    let method = Method::HistoryDp { frames: 4, stride: 2 };
+    let data = episodes(&batches, &method, &norm);
+    let config = PolicyTrainingConfig { max_steps: 12, checkpoint_every: 4, batch_size: 8, ..PolicyTrainingConfig::preset("test", method).unwrap() };
+    let straight = tempfile::tempdir().unwrap();
+    train_policy(&data, &norm, &config, straight.path(), |_, _, _| true).unwrap();
+    let resumed = tempfile::tempdir().unwrap();
+    assert_eq!(train_policy(&data, &norm, &config, resumed.path(), |step, _, _| step < 6).unwrap().step, 6);
+    assert_eq!(train_policy(&data, &norm, &config, resumed.path(), |_, _, _| true).unwrap().step, 12);
+    for file in ["model.safetensors", "last/model.safetensors", "last/ema.safetensors", "last/optimizer.safetensors"] {
+        let (a, b) = (std::fs::read(straight.path().join(file)).unwrap(), std::fs::read(resumed.path().join(file)).unwrap());
+        assert!(a == b, "{file} differs");
+    }
+}
+
+#[test]
+fn a_missing_conditioning_column_is_named_with_its_episode() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let demo = task.demonstrate(5, 3).unwrap().frames;
+    let (_, norm) = demos(&task, 2);
+    let err = episode_from_batch(&demo, &Method::Keyframe { keyframes: 1 }, &norm).unwrap_err().to_string();
+    assert!(err.contains("event.memory") && err.contains("episode 3") && err.contains("wksp events"), "{err}");
+    let err = episode_from_batch(&demo, &Method::Wksp, &Normalizers { token: Some(norm.obs.clone()), ..norm }).unwrap_err().to_string();
+    assert!(err.contains("workspace.token") && err.contains("wksp encode"), "{err}");
+}

@@ -1,0 +1,312 @@
+//! The PointGoal experiment (paper section 2 and its figure "synthetic"): for each horizon L and
+//! demo count N, collect demos, label them, post-process events with both rules, train the
+//! workspace encoder, then train and roll out the four methods on the same demos.
+//!
+//! ```text
+//! collect -> label -> events (wksp) -> salient -> train-encoder -> encode -> train-policy wksp
+//!                                                                 \-----> train-policy vanilla-dp, history-dp
+//!                  \-> events (keyframe) -----------------------------> train-policy keyframe
+//! every policy -> eval (closed loop, 95% interval)
+//! ```
+//!
+//! # Output
+//! ```text
+//! DIR/L{L}-N{N}/{demos-wksp, demos-keyframe, demos-encoded}   datasets (LeRobot v3)
+//! DIR/L{L}-N{N}/encoder/                                      the encoder run
+//! DIR/L{L}-N{N}/{method}/policy/, {method}/eval/              policy run, rollouts (episodes.parquet, summary.json)
+//! DIR/L{L}-N{N}/{method}/cell.json                            the finished cell (reused by a rerun)
+//! DIR/report.json, DIR/report.md, DIR/success_vs_horizon.png
+//! ```
+//! Every step resumes: datasets by their fingerprints, training runs from `last/`, and a cell
+//! whose `cell.json` matches the configuration is not run again.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use wksp_operators::dataset::writer::write_json;
+use wksp_operators::dataset::{Dataset, WriterOptions};
+use wksp_operators::encode::EncodeConfig;
+use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
+use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::policy::rollout::{evaluate, write_results, Deployment, EvalConfig, EvalSummary};
+use wksp_operators::policy::train::{load_episodes, train_policy, PolicyTrainingConfig, TrainedPolicy};
+use wksp_operators::policy::Method;
+use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+use wksp_operators::models::workspace::WorkspaceModelConfig;
+use wksp_operators::train_encoder::{self, EncoderTrainingConfig};
+use wksp_operators::{Error, Result};
+
+use crate::config::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, SourceConfig, StageConfig, TaskConfig};
+use crate::run::run_pipeline;
+
+/// The methods, in report order.
+pub const METHODS: [&str; 4] = ["vanilla-dp", "history-dp", "keyframe", "wksp"];
+
+/// Experiment parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PointGoalExperimentConfig {
+    /// Horizons L.
+    pub horizons: Vec<usize>,
+    /// Demo counts N.
+    pub demos: Vec<usize>,
+    /// Methods to run (of [`METHODS`]).
+    pub methods: Vec<String>,
+    /// Seed of the demonstrations.
+    pub seed: u64,
+    /// The labeler of the training demos (the oracle; noise rates as wanted).
+    pub labeler: OracleLabelerConfig,
+    /// The Wksp event rule.
+    pub wksp_events: WkspEventsConfig,
+    /// The Keyframe rule, in training and in the loop.
+    pub keyframe: KeyframeConfig,
+    /// Salient sets.
+    pub salient: SalientSetsConfig,
+    /// Encoder training.
+    pub encoder: EncoderTrainingConfig,
+    /// Policy training (the method is set per run).
+    pub policy: PolicyTrainingConfig,
+    /// Rollouts (the Keyframe labeler in the loop is `labeler` with this config's seed).
+    pub eval: EvalConfig,
+    /// Run the cells of different horizons on this many threads.
+    pub jobs: usize,
+}
+
+impl PointGoalExperimentConfig {
+    /// `test` (seconds, for the test suite), `quick` (the README's first command: L in
+    /// {8, 16, 32, 64}, 200 demos) or `paper` (adds L = 128 and demo counts 50 to 400, with the
+    /// quick models, for a long CPU run).
+    pub fn preset(name: &str) -> Result<Self> {
+        let encoder = EncoderTrainingConfig::preset(if name == "test" { "test" } else { "quick" })?;
+        let policy = PolicyTrainingConfig::preset(if name == "test" { "test" } else { "quick" }, Method::VanillaDp)?;
+        let base = Self {
+            horizons: vec![8, 16, 32, 64],
+            demos: vec![200],
+            methods: METHODS.iter().map(|m| m.to_string()).collect(),
+            seed: 1,
+            labeler: OracleLabelerConfig::default(),
+            wksp_events: WkspEventsConfig { min_event_separation_steps: 4, max_events: 1 },
+            keyframe: KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 },
+            salient: SalientSetsConfig { max_size: 2, tracking_interval: 1 },
+            // PointGoal needs a small encoder: the test preset's widths (32), 300 steps of 16 episodes.
+            encoder: EncoderTrainingConfig { model: WorkspaceModelConfig { hidden: 32, trunk_hidden: 32, slots: 2, ..encoder.model.clone() }, max_steps: 300, batch_size: 16, eval_every: 50, ..encoder },
+            policy,
+            eval: EvalConfig { episodes: 100, ..Default::default() },
+            jobs: 2,
+        };
+        Ok(match name {
+            "test" => Self { horizons: vec![8], demos: vec![64], eval: EvalConfig { episodes: 40, ..base.eval.clone() }, jobs: 1, ..base },
+            "quick" => base,
+            "paper" => Self { horizons: vec![8, 16, 32, 64, 128], demos: vec![50, 100, 200, 400], eval: EvalConfig { episodes: 200, ..base.eval.clone() }, ..base },
+            other => return Err(Error::Config(format!("unknown experiment preset '{other}' (test, quick, paper)"))),
+        })
+    }
+
+    fn method(&self, name: &str, horizon: usize) -> Result<Method> {
+        Ok(match name {
+            "vanilla-dp" => Method::VanillaDp,
+            // The full history: every step since the start is in context.
+            "history-dp" => Method::HistoryDp { frames: horizon, stride: 1 },
+            "keyframe" => Method::Keyframe { keyframes: self.keyframe.max_events },
+            "wksp" => Method::Wksp,
+            other => return Err(Error::Config(format!("unknown method '{other}' ({})", METHODS.join(", ")))),
+        })
+    }
+}
+
+/// One (method, L, N) result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    /// The method.
+    pub method: String,
+    /// L.
+    pub horizon: usize,
+    /// N: demonstrations trained on.
+    pub demos: usize,
+    /// Rollout results.
+    pub eval: EvalSummary,
+    /// Policy training steps (plus the encoder's, for Wksp).
+    pub training_steps: u64,
+    /// Seconds of training and evaluation (for Wksp including the encoder's training, shared
+    /// by nothing else).
+    pub wall_seconds: f64,
+    /// Fingerprint of the configuration that produced it.
+    pub fingerprint: String,
+}
+
+/// The experiment's report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// The configuration.
+    pub config: PointGoalExperimentConfig,
+    /// Every cell, by horizon, then demos, then method.
+    pub cells: Vec<Cell>,
+    /// Seconds the whole run took (a rerun that reuses cells takes less).
+    pub wall_seconds: f64,
+}
+
+/// Progress of the experiment, one line per finished step.
+pub type Log<'a> = &'a (dyn Fn(&str) + Sync);
+
+/// Runs the experiment into `out`, resuming whatever an earlier run finished.
+pub fn run_point_goal_experiment(config: &PointGoalExperimentConfig, out: &Path, log: Log) -> Result<Report> {
+    let started = Instant::now();
+    for m in &config.methods {
+        config.method(m, 1)?;
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    write_json(&out.join("config.json"), config)?;
+    let work: Vec<(usize, usize)> = config.horizons.iter().flat_map(|&l| config.demos.iter().map(move |&n| (l, n))).collect();
+    // The costliest cells (long horizons, many demos) start first, so that threads finish together.
+    let mut order: Vec<usize> = (0..work.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(work[i].0 * (work[i].1 + 200)));
+    let jobs = config.jobs.clamp(1, work.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: std::sync::Mutex<Vec<(usize, Result<Vec<Cell>>)>> = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| loop {
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let Some(&i) = order.get(k) else { break };
+                let (l, n) = work[i];
+                let r = run_horizon(config, l, n, &out.join(format!("L{l}-N{n}")), log);
+                let failed = r.is_err();
+                results.lock().expect("results lock").push((i, r));
+                if failed {
+                    break;
+                }
+            });
+        }
+    });
+    let mut results = results.into_inner().map_err(|_| Error::Internal("results lock poisoned".into()))?;
+    results.sort_by_key(|r| r.0);
+    let mut cells = Vec::new();
+    for (_, r) in results {
+        cells.extend(r?);
+    }
+    if cells.len() != work.len() * config.methods.len() {
+        return Err(Error::Internal("a horizon's worker stopped without a result".into()));
+    }
+    let report = Report { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64() };
+    write_json(&out.join("report.json"), &report)?;
+    wksp_operators::dataset::writer::write_atomic(&out.join("report.md"), render_markdown(&report).as_bytes())?;
+    crate::plot::success_vs_horizon(&report, &out.join("success_vs_horizon.png"))?;
+    Ok(report)
+}
+
+fn dataflow_config() -> timely::Config {
+    timely::Config::thread()
+}
+
+fn pipeline(source: SourceConfig, stages: Vec<StageConfig>, output: PathBuf) -> Result<PathBuf> {
+    let config = PipelineConfig { source, stages, output: output.clone() };
+    run_pipeline(&config, dataflow_config(), WriterOptions::default(), None)?;
+    Ok(output)
+}
+
+/// All methods at one (L, N).
+fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize, dir: &Path, log: Log) -> Result<Vec<Cell>> {
+    let task_config = PointGoalConfig { horizon, ..Default::default() };
+    let task = PointGoal::new(task_config.clone())?;
+    let collect = SourceConfig::Collect(CollectConfig { task: TaskConfig::PointGoal(task_config), episodes: demos, seed: config.seed });
+    let label = StageConfig::Label(LabelConfig::Oracle(config.labeler.clone()));
+    let tag = format!("L={horizon} N={demos}");
+    let mut cells = Vec::new();
+    let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&serde_json::to_string(config).unwrap_or_default(), method, &horizon.to_string(), &demos.to_string()]);
+    let reuse = |method: &str| -> Option<Cell> {
+        let text = std::fs::read_to_string(dir.join(method).join("cell.json")).ok()?;
+        serde_json::from_str::<Cell>(&text).ok().filter(|c| c.fingerprint == fingerprint_of(method))
+    };
+    // Datasets are made only when a method that needs them has to run.
+    let mut wksp_data: Option<(PathBuf, PathBuf, f64, u64)> = None;
+    for name in &config.methods {
+        if let Some(cell) = reuse(name) {
+            log(&format!("{tag} {name}: reused ({:.0}% success)", 100.0 * cell.eval.success_rate));
+            cells.push(cell);
+            continue;
+        }
+        let started = Instant::now();
+        let method = config.method(name, horizon)?;
+        let (data, encoder, extra_seconds, extra_steps) = match name.as_str() {
+            "keyframe" => {
+                let events = StageConfig::Events(EventsConfig::Keyframe(config.keyframe.clone()));
+                (pipeline(collect.clone(), vec![label.clone(), events], dir.join("demos-keyframe"))?, None, 0.0, 0)
+            }
+            _ => {
+                if wksp_data.is_none() {
+                    let t0 = Instant::now();
+                    let events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events.clone()));
+                    let salient = pipeline(collect.clone(), vec![label.clone(), events, StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"))?;
+                    let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?)?;
+                    let encoder_dir = dir.join("encoder");
+                    let state = train_encoder::train_encoder(&episodes, &config.encoder, &encoder_dir, |_, _, _| true)?;
+                    let encoded = pipeline(SourceConfig::Dataset { path: salient }, vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })], dir.join("demos-encoded"))?;
+                    log(&format!("{tag} encoder: {} steps, best val loss {:.4} ({:.0} s)", state.step, state.best_val.map_or(f64::NAN, |b| b.0), t0.elapsed().as_secs_f64()));
+                    wksp_data = Some((encoded, encoder_dir, t0.elapsed().as_secs_f64(), state.step));
+                }
+                let (encoded, encoder_dir, seconds, steps) = wksp_data.clone().ok_or_else(|| Error::Internal("wksp data missing".into()))?;
+                if method == Method::Wksp { (encoded, Some(encoder_dir), seconds, steps) } else { (encoded, None, 0.0, 0) }
+            }
+        };
+        let method_dir = dir.join(name);
+        let dataset = Dataset::open(&data)?;
+        let (episodes, normalizers) = load_episodes(&dataset, &method)?;
+        let training = PolicyTrainingConfig { method: method.clone(), ..config.policy.clone() };
+        let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
+        let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
+        let deployment = Deployment::for_method(&method, encoder.as_deref())?;
+        let eval = EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe.clone(), ..config.eval.clone() };
+        let (results, summary) = evaluate(&task, &policy, &deployment, &eval, |_, _| {})?;
+        write_results(&method_dir.join("eval"), &results, &summary)?;
+        let cell = Cell {
+            method: name.clone(),
+            horizon,
+            demos,
+            eval: summary,
+            training_steps: state.step + extra_steps,
+            wall_seconds: started.elapsed().as_secs_f64() + extra_seconds,
+            fingerprint: fingerprint_of(name),
+        };
+        write_json(&method_dir.join("cell.json"), &cell)?;
+        log(&format!("{tag} {name}: {:.0}% success [{:.0}%, {:.0}%] ({:.0} s)", 100.0 * cell.eval.success_rate, 100.0 * cell.eval.interval[0], 100.0 * cell.eval.interval[1], cell.wall_seconds));
+        cells.push(cell);
+    }
+    Ok(cells)
+}
+
+/// The report as a Markdown table: one row per (L, N), one column per method.
+pub fn render_markdown(report: &Report) -> String {
+    let c = &report.config;
+    let mut s = String::from("# PointGoal: success versus horizon\n\n");
+    s.push_str(&format!(
+        "Success rate over {} closed-loop rollouts per cell, with its 95% Wilson interval. Demos seed {}, labels: oracle (false positive {}, false negative {}). Wall time {:.0} s.\n\n",
+        c.eval.episodes, c.seed, c.labeler.false_positive_rate, c.labeler.false_negative_rate, report.wall_seconds
+    ));
+    s.push_str("| L | demos |");
+    for m in &c.methods {
+        s.push_str(&format!(" {m} |"));
+    }
+    s.push_str("\n|---|---|");
+    s.push_str(&"---|".repeat(c.methods.len()));
+    s.push('\n');
+    for &l in &c.horizons {
+        for &n in &c.demos {
+            s.push_str(&format!("| {l} | {n} |"));
+            for m in &c.methods {
+                match report.cells.iter().find(|x| x.horizon == l && x.demos == n && &x.method == m) {
+                    Some(x) => s.push_str(&format!(" {:.0}% [{:.0}, {:.0}] |", 100.0 * x.eval.success_rate, 100.0 * x.eval.interval[0], 100.0 * x.eval.interval[1])),
+                    None => s.push_str(" - |"),
+                }
+            }
+            s.push('\n');
+        }
+    }
+    s.push_str("\n| L | demos | method | memory errors | control errors | training steps | wall s | replan ms |\n|---|---|---|---|---|---|---|---|\n");
+    for x in &report.cells {
+        let get = |k: &str| x.eval.outcomes.get(k).copied().unwrap_or(0);
+        s.push_str(&format!("| {} | {} | {} | {} | {} | {} | {:.0} | {:.2} |\n", x.horizon, x.demos, x.method, get("memory-error"), get("control-error"), x.training_steps, x.wall_seconds, x.eval.mean_replan_ms));
+    }
+    s
+}

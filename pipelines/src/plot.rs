@@ -1,0 +1,72 @@
+//! The experiment's figure: success rate versus horizon L, one line per method (per demo
+//! count when there are several), with the 95% interval as error bars. PNG via plotters; text
+//! is drawn with DejaVu Sans, shipped in `data/fonts/` so that no system font is needed.
+
+use std::path::Path;
+
+use plotters::prelude::*;
+use plotters::style::{register_font, FontStyle};
+use wksp_operators::{Error, Result};
+
+use crate::experiment::Report;
+
+static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSans.ttf");
+const COLORS: [RGBColor; 4] = [RGBColor(128, 128, 128), RGBColor(31, 119, 180), RGBColor(200, 0, 200), RGBColor(214, 39, 40)];
+
+fn plot_err(e: impl std::fmt::Display) -> Error {
+    Error::Internal(format!("plot: {e}"))
+}
+
+/// Draws `report` into the PNG `path` (written next to it, then renamed into place).
+pub fn success_vs_horizon(report: &Report, path: &Path) -> Result<()> {
+    // Registering twice is harmless; the font is the same bytes.
+    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
+    let tmp = path.with_extension("png.tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (900, 560)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let horizons = &report.config.horizons;
+        let (lo, hi) = (*horizons.iter().min().unwrap_or(&1) as f64, *horizons.iter().max().unwrap_or(&1) as f64);
+        let mut chart = ChartBuilder::on(&root)
+            .caption("PointGoal: success vs. horizon L", ("sans-serif", 26))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(64)
+            .build_cartesian_2d((lo * 0.8).log2()..(hi * 1.25).log2(), 0.0f64..1.05)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("horizon L (log scale)")
+            .y_desc("success rate")
+            .x_labels(horizons.len())
+            .x_label_formatter(&|v| format!("{:.0}", v.exp2()))
+            .y_label_formatter(&|v| format!("{:.0}%", v * 100.0))
+            .label_style(("sans-serif", 16))
+            .draw()
+            .map_err(plot_err)?;
+        let many = report.config.demos.len() > 1;
+        for (mi, method) in report.config.methods.iter().enumerate() {
+            for (ni, &n) in report.config.demos.iter().enumerate() {
+                let color = COLORS[mi % COLORS.len()].mix(1.0 - 0.6 * ni as f64 / report.config.demos.len().max(1) as f64);
+                let mut points: Vec<(f64, f64, [f64; 2])> = report
+                    .cells
+                    .iter()
+                    .filter(|c| &c.method == method && c.demos == n)
+                    .map(|c| ((c.horizon as f64).log2(), c.eval.success_rate, c.eval.interval))
+                    .collect();
+                points.sort_by(|a, b| a.0.total_cmp(&b.0));
+                let label = if many { format!("{method} (N={n})") } else { method.clone() };
+                chart
+                    .draw_series(LineSeries::new(points.iter().map(|p| (p.0, p.1)), color.stroke_width(3)))
+                    .map_err(plot_err)?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3)));
+                chart.draw_series(points.iter().map(|p| Circle::new((p.0, p.1), 4, color.filled()))).map_err(plot_err)?;
+                chart.draw_series(points.iter().map(|p| PathElement::new(vec![(p.0, p.2[0]), (p.0, p.2[1])], color.stroke_width(1)))).map_err(plot_err)?;
+            }
+        }
+        chart.configure_series_labels().label_font(("sans-serif", 16)).background_style(WHITE.mix(0.9)).border_style(BLACK).position(SeriesLabelPosition::LowerLeft).draw().map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}

@@ -1,0 +1,215 @@
+//! `wksp bench`: milliseconds per encoder training step, policy training step and policy
+//! replan (DDIM), in candle and in PyTorch CPU on the same machine, at the PointGoal
+//! experiment's sizes (`quick`) and the paper's (`paper`: table B.2's CubeDrop encoder on 49
+//! DINOv3 patches of 768, table B.1's U-Net with a 10-D end-effector action). The cases are
+//! defined once, here; `bench/pytorch_step_times.py` reads them from a JSON file.
+//!
+//! The paper-size encoder runs on 16-step windows (the paper trains on whole episodes on a GPU;
+//! a CPU step over hundreds of steps of 49 patches would take minutes).
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor, Var};
+use candle_nn::VarMap;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::{json, Value};
+use wksp::operators::models::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
+use wksp::operators::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
+use wksp::operators::models::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use wksp::operators::models::seeded_init::{normals, SeededVarMap};
+use wksp::operators::models::unet::{ConditionalUnet1d, UnetConfig};
+use wksp::operators::models::workspace::{set_loss, ObservationInput, SetLossConfig, WorkspaceModelConfig};
+use wksp::operators::train_encoder::WorkspaceModel;
+
+/// All cases, as the JSON both sides read.
+pub fn cases(presets: &[String], repeats: usize) -> Vec<Value> {
+    let mut out = Vec::new();
+    for preset in presets {
+        let paper = preset == "paper";
+        let (warmup, reps) = if paper { (1, repeats.clamp(1, 3)) } else { (3, repeats) };
+        let encoder = if paper {
+            json!({"patches": 49, "obs_dim": 768, "proprio_dim": 10, "hidden": 768, "layers": 2, "heads": 4, "pooler_heads": 4, "mlp_ratio": 2.0, "slots": 8, "decoder_layers": 2, "decoder_heads": 4, "trunk_hidden": 768, "trunk_layers": 2, "feature_dim": 768, "batch": 32, "steps_per_episode": 16, "set_size": 4})
+        } else {
+            json!({"obs_dim": 3, "proprio_dim": 2, "hidden": 32, "layers": 2, "heads": 4, "pooler_heads": 4, "mlp_ratio": 2.0, "slots": 2, "decoder_layers": 2, "decoder_heads": 4, "trunk_hidden": 32, "trunk_layers": 2, "feature_dim": 3, "batch": 16, "steps_per_episode": 32, "set_size": 2})
+        };
+        let unet = if paper {
+            json!({"down_dims": [64, 128, 256], "step_embed_dim": 64, "kernel_size": 5, "n_groups": 8, "action_dim": 10, "horizon": 16, "cond_dim": 2 * (768 + 10)})
+        } else {
+            json!({"down_dims": [32, 64, 128], "step_embed_dim": 32, "kernel_size": 3, "n_groups": 8, "action_dim": 1, "horizon": 8, "cond_dim": 2 * (32 + 2)})
+        };
+        let with = |base: &Value, extra: Value| {
+            let mut v = base.clone();
+            for (k, x) in extra.as_object().into_iter().flatten() {
+                v[k] = x.clone();
+            }
+            v
+        };
+        out.push(with(&encoder, json!({"kind": "encoder", "name": format!("encoder train step ({preset})"), "warmup": warmup, "repeats": reps})));
+        out.push(with(&unet, json!({"kind": "policy-train", "name": format!("policy train step ({preset})"), "batch": if paper { 128 } else { 64 }, "warmup": warmup, "repeats": reps})));
+        out.push(with(&unet, json!({"kind": "replan", "name": format!("policy replan, DDIM 10 ({preset})"), "batch": 1, "inference_steps": 10, "warmup": warmup, "repeats": reps})));
+    }
+    out
+}
+
+fn median_ms(mut step: impl FnMut() -> candle_core::Result<()>, warmup: usize, repeats: usize) -> candle_core::Result<f64> {
+    for _ in 0..warmup {
+        step()?;
+    }
+    let mut times = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let t0 = Instant::now();
+        step()?;
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+fn u(c: &Value, k: &str) -> usize {
+    c[k].as_u64().unwrap_or(0) as usize
+}
+
+fn unet_config(c: &Value) -> UnetConfig {
+    UnetConfig {
+        action_dim: u(c, "action_dim"),
+        global_cond_dim: u(c, "cond_dim"),
+        step_embed_dim: u(c, "step_embed_dim"),
+        down_dims: c["down_dims"].as_array().into_iter().flatten().filter_map(Value::as_u64).map(|d| d as usize).collect(),
+        kernel_size: u(c, "kernel_size"),
+        n_groups: u(c, "n_groups"),
+        film_scale: true,
+    }
+}
+
+fn policy(c: &Value) -> candle_core::Result<(DiffusionPolicy, VarMap)> {
+    let config = DiffusionPolicyConfig { unet: unet_config(c), scheduler: NoiseSchedulerConfig::default(), obs_horizon: 2, action_horizon: 8.min(u(c, "horizon") - 1), pred_horizon: u(c, "horizon"), sampler: Sampler::Ddim, inference_steps: u(c, "inference_steps").max(1) };
+    let map = VarMap::new();
+    let unet = ConditionalUnet1d::new(&config.unet, SeededVarMap::builder(&map, 0, &Device::Cpu))?;
+    let scheduler = NoiseScheduler::new(config.scheduler.clone()).map_err(candle_core::Error::wrap)?;
+    Ok((DiffusionPolicy { unet, scheduler, config }, map))
+}
+
+/// Runs one case in candle; milliseconds per step.
+pub fn run_case(c: &Value) -> candle_core::Result<f64> {
+    let (warmup, repeats) = (u(c, "warmup"), u(c, "repeats"));
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let dev = Device::Cpu;
+    match c["kind"].as_str().unwrap_or("") {
+        "encoder" => {
+            let (b, t, f) = (u(c, "batch"), u(c, "steps_per_episode"), u(c, "obs_dim"));
+            let patches = u(c, "patches");
+            let observation = if patches > 0 { ObservationInput::Patches { patches, dim: f } } else { ObservationInput::State { dim: f } };
+            let config = WorkspaceModelConfig {
+                observation,
+                proprio_dim: u(c, "proprio_dim"),
+                hidden: u(c, "hidden"),
+                layers: u(c, "layers"),
+                heads: u(c, "heads"),
+                pooler_heads: u(c, "pooler_heads"),
+                mlp_ratio: c["mlp_ratio"].as_f64().unwrap_or(2.0),
+                dropout: 0.0,
+                slots: u(c, "slots"),
+                decoder_layers: u(c, "decoder_layers"),
+                decoder_heads: u(c, "decoder_heads"),
+                trunk_hidden: u(c, "trunk_hidden"),
+                trunk_layers: u(c, "trunk_layers"),
+                feature_dim: u(c, "feature_dim"),
+            };
+            let model = WorkspaceModel::new(&config, 0).map_err(candle_core::Error::wrap)?;
+            let named: HashMap<String, Var> = model.vars.data().lock().map_err(|_| candle_core::Error::Msg("lock".into()))?.clone();
+            let vars: Vec<Var> = named.values().cloned().collect();
+            let mut opt = AdamW::new(named, AdamWConfig::default())?;
+            let obs_shape: Vec<usize> = if patches > 0 { vec![b, t, patches, f] } else { vec![b, t, f] };
+            let obs = Tensor::from_vec(normals(&mut rng, obs_shape.iter().product()), obs_shape, &dev)?;
+            let proprio = Tensor::from_vec(normals(&mut rng, b * t * config.proprio_dim), (b, t, config.proprio_dim), &dev)?;
+            let z = Tensor::from_vec(normals(&mut rng, b * t * config.hidden), (b, t, config.hidden), &dev)?;
+            let k = u(c, "set_size");
+            let targets: Vec<Vec<Vec<f32>>> = (0..b * t).map(|_| (0..k).map(|_| normals(&mut rng, config.feature_dim)).collect()).collect();
+            median_ms(
+                || {
+                    let w = model.encoder.forward(&obs, &proprio, &z, true)?;
+                    let (features, logits) = model.decoder.forward(&w.reshape((b * t, config.hidden))?, true)?;
+                    let loss = set_loss(&features, &logits, &targets, &SetLossConfig::default())?;
+                    let mut grads = loss.total.backward()?;
+                    clip_grad_norm(&mut grads, &vars, 1.0)?;
+                    opt.step(&grads, 1e-4)
+                },
+                warmup,
+                repeats,
+            )
+        }
+        "policy-train" => {
+            let (p, map) = policy(c)?;
+            let named: HashMap<String, Var> = map.data().lock().map_err(|_| candle_core::Error::Msg("lock".into()))?.clone();
+            let vars: Vec<Var> = named.values().cloned().collect();
+            let mut opt = AdamW::new(named, AdamWConfig::default())?;
+            let (b, h, a, g) = (u(c, "batch"), u(c, "horizon"), u(c, "action_dim"), u(c, "cond_dim"));
+            let actions = Tensor::from_vec(normals(&mut rng, b * h * a), (b, h, a), &dev)?;
+            let cond = Tensor::from_vec(normals(&mut rng, b * g), (b, g), &dev)?;
+            let mut seed = 0;
+            median_ms(
+                || {
+                    seed += 1;
+                    let mut grads = p.loss(&actions, &cond, seed)?.backward()?;
+                    clip_grad_norm(&mut grads, &vars, 1.0)?;
+                    opt.step(&grads, 1e-4)
+                },
+                warmup,
+                repeats,
+            )
+        }
+        "replan" => {
+            let (p, _map) = policy(c)?;
+            let (b, g) = (u(c, "batch"), u(c, "cond_dim"));
+            let cond = Tensor::from_vec(normals(&mut rng, b * g), (b, g), &dev)?;
+            let mut seed = 0;
+            median_ms(
+                || {
+                    seed += 1;
+                    p.sample(&cond, seed).map(|_| ())
+                },
+                warmup,
+                repeats,
+            )
+        }
+        other => candle_core::bail!("unknown bench case kind '{other}'"),
+    }
+}
+
+/// Runs every case in candle, then (unless `rust_only`) in PyTorch, and prints one table.
+pub fn bench(presets: &[String], repeats: usize, threads: usize, python: &str, rust_only: bool) -> Result<()> {
+    let cases = cases(presets, repeats);
+    let mut rust = Vec::new();
+    for c in &cases {
+        let ms = run_case(c).with_context(|| format!("bench case {}", c["name"]))?;
+        eprintln!("candle  {:<40} {ms:>10.2} ms", c["name"].as_str().unwrap_or(""));
+        rust.push(ms);
+    }
+    let torch: Option<Value> = if rust_only {
+        None
+    } else {
+        let spec = tempfile::NamedTempFile::new()?;
+        std::fs::write(spec.path(), serde_json::to_vec(&json!({"threads": threads, "cases": cases}))?)?;
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/pytorch_step_times.py");
+        let out = std::process::Command::new(python).arg(script).arg(spec.path()).output().with_context(|| format!("running {python} {script}"))?;
+        if !out.status.success() {
+            anyhow::bail!("{script} failed (pip install torch lerobot diffusers scipy; or pass --rust-only):\n{}", String::from_utf8_lossy(&out.stderr));
+        }
+        Some(serde_json::from_slice(&out.stdout).context("parsing the PyTorch timings")?)
+    };
+    println!("| case | candle ms | PyTorch ms | candle / PyTorch |\n|---|---|---|---|");
+    for (c, ms) in cases.iter().zip(&rust) {
+        let name = c["name"].as_str().unwrap_or("");
+        match torch.as_ref().and_then(|t| t["ms"][name].as_f64()) {
+            Some(pt) => println!("| {name} | {ms:.2} | {pt:.2} | {:.2}x |", ms / pt),
+            None => println!("| {name} | {ms:.2} | - | - |"),
+        }
+    }
+    if let Some(t) = &torch {
+        println!("\nPyTorch {} on {} threads; candle on {threads} (RAYON_NUM_THREADS); medians of {repeats} steps (paper: up to 3).", t["torch"].as_str().unwrap_or("?"), t["threads"]);
+    }
+    Ok(())
+}
