@@ -4,13 +4,18 @@
 //! Composed from candle ops, each is five to nine kernels forward and as many temporaries in
 //! backward (candle's own fused `softmax_last_dim` and `LayerNorm` have no backward at all);
 //! fused, each is one pass each way. Checked against the composed definitions, values and
-//! gradients, in the tests below.
+//! gradients, in the tests below. The kernels are f32; other dtypes (the f64 gradient checks)
+//! take the composed definitions.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 
 /// `mish(x) = x · tanh(softplus(x))` (f32), with gradient
 /// `tanh(sp) + x · (1 − tanh²(sp)) · sigmoid(x)`.
 pub fn mish(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() != DType::F32 {
+        let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+        return x * softplus.tanh()?;
+    }
     x.apply_op1(Mish)
 }
 
@@ -71,11 +76,17 @@ impl CustomOp1 for MishDerivative {
 
 /// Softmax over the last dimension (f32), with gradient `y ⊙ (g − Σ g ⊙ y)`.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() != DType::F32 {
+        return candle_nn::ops::softmax(x, D::Minus1);
+    }
     x.contiguous()?.apply_op1(Softmax)
 }
 
 /// Layer norm over the last dimension: `(x − mean) / √(var + eps) · weight + bias` (f32).
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+    if x.dtype() != DType::F32 {
+        return candle_nn::ops::layer_norm_slow(x, weight, bias, eps);
+    }
     x.contiguous()?.apply_op1(Normalize { eps })?.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
@@ -199,8 +210,8 @@ mod tests {
     use candle_core::{Device, Var};
 
     fn composed(x: &Tensor) -> Result<Tensor> {
-        let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-        x * softplus.tanh()?
+        // The dtype switch of `mish` itself: the composed path in f64, back to f32.
+        mish(&x.to_dtype(DType::F64)?)?.to_dtype(DType::F32)
     }
 
     #[test]

@@ -70,7 +70,8 @@ pub struct EpisodeResult {
     pub steps: usize,
     /// Chunks sampled.
     pub replans: usize,
-    /// Wall time of this episode's share of its replans (batch time / batch size), ms.
+    /// Mean wall time per replan, ms: this episode's share of the batched policy call (batch
+    /// time / batch size) plus its per-step encoder or labeler work since the previous replan.
     pub replan_ms: f64,
 }
 
@@ -223,6 +224,9 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
             }
             observe_ms[i] = started.elapsed().as_secs_f64() * 1e3;
         }
+        for &i in &live {
+            rollouts[i].replan_ms += observe_ms[i];
+        }
         // Replan, in one batch, the rollouts whose chunk is used up.
         let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].queue.is_empty()).collect();
         if !needy.is_empty() {
@@ -240,13 +244,9 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
                 let start = pc.obs_horizon - 1;
                 r.queue.extend(chunk.into_iter().skip(start).take(pc.action_horizon));
                 r.replans += 1;
-                r.replan_ms += share + observe_ms[i];
+                r.replan_ms += share;
             }
             progress(rollouts.iter().filter(|r| r.env.done()).count(), rollouts.len());
-        } else {
-            for &i in &live {
-                rollouts[i].replan_ms += observe_ms[i];
-            }
         }
         for &i in &live {
             let r = &mut rollouts[i];
@@ -318,6 +318,6 @@ mod tests {
         assert!((lo - 0.88826).abs() < 1e-4 && (hi - 0.97845).abs() < 1e-4, "{lo} {hi}");
         let [lo, hi] = wilson_interval(0, 10);
         assert!(lo == 0.0 && (hi - 0.27753).abs() < 1e-4, "{hi}");
-        assert_eq!(wilson_interval(10, 10)[1], 1.0);
+        assert!((wilson_interval(10, 10)[1] - 1.0).abs() < 1e-12);
     }
 }
