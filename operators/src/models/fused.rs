@@ -90,6 +90,18 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Resul
     x.contiguous()?.apply_op1(Normalize { eps })?.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
+/// `(x − mean) / √(var + eps)` over the last dimension, without an affine part (GroupNorm's
+/// core once groups are rows).
+pub fn normalize_last_dim(x: &Tensor, eps: f32) -> Result<Tensor> {
+    if x.dtype() != DType::F32 {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centered = x.broadcast_sub(&mean)?;
+        let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+        return centered.broadcast_div(&(var + f64::from(eps))?.sqrt()?);
+    }
+    x.contiguous()?.apply_op1(Normalize { eps })
+}
+
 fn rows_of(layout: &Layout) -> Result<usize> {
     layout.shape().dims().last().copied().filter(|&n| n > 0).ok_or_else(|| candle_core::Error::Msg("fused op: empty last dimension".into()))
 }

@@ -16,7 +16,7 @@
 //! right (candle's are not).
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, GroupNorm, Linear, VarBuilder};
+use candle_nn::{linear, Init, Linear, VarBuilder};
 
 use super::conv::{conv1d, Conv1d};
 use serde::{Deserialize, Serialize};
@@ -62,6 +62,28 @@ fn mish(x: &Tensor) -> Result<Tensor> {
     super::fused::mish(&x.contiguous()?)
 }
 
+/// GroupNorm over `[B, C, T]` (PyTorch's `weight`, `bias` of `[C]`): each group of C/G
+/// channels is normalized by the fused per-row op of [`super::fused::normalize_last_dim`].
+struct GroupNorm {
+    weight: Tensor,
+    bias: Tensor,
+    groups: usize,
+}
+
+impl GroupNorm {
+    fn new(groups: usize, channels: usize, vb: VarBuilder) -> Result<Self> {
+        if groups == 0 || channels % groups != 0 {
+            candle_core::bail!("GroupNorm: {channels} channels are not divisible into {groups} groups");
+        }
+        Ok(Self { weight: vb.get_with_hints(channels, "weight", Init::Const(1.0))?, bias: vb.get_with_hints(channels, "bias", Init::Const(0.0))?, groups })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, t) = x.dims3()?;
+        let normalized = super::fused::normalize_last_dim(&x.reshape((b, self.groups, c / self.groups * t))?, 1e-5)?.reshape((b, c, t))?;
+        normalized.broadcast_mul(&self.weight.reshape((1, c, 1))?)?.broadcast_add(&self.bias.reshape((1, c, 1))?)
+    }
+}
+
 /// Conv1d -> GroupNorm -> Mish (`block.0`, `block.1`).
 struct ConvBlock {
     conv: Conv1d,
@@ -71,7 +93,7 @@ struct ConvBlock {
 impl ConvBlock {
     fn new(cin: usize, cout: usize, k: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
         let conv = Conv1d::new(cin, cout, k, k / 2, 1, vb.pp("block.0"))?;
-        let norm = candle_nn::group_norm(groups, cout, 1e-5, vb.pp("block.1"))?;
+        let norm = GroupNorm::new(groups, cout, vb.pp("block.1"))?;
         Ok(Self { conv, norm })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {

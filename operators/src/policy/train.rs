@@ -112,9 +112,11 @@ impl PolicyTrainingConfig {
         };
         Ok(match name {
             "test" => Self { max_steps: 500, ..base },
-            // Measured on PointGoal L = 32, Keyframe, 200 demos (2 cores): dims [16, 32, 64] at
-            // 1200 steps reach 87% success in 48 s; [32, 64, 128] reach 89% in 101 s.
-            "quick" => Self { max_steps: 1200, batch_size: 64, checkpoint_every: 400, ..base },
+            // Measured on PointGoal (200 demos, 2 cores): at L = 32 (Keyframe), dims [16, 32, 64]
+            // and 1200 steps reach 87% success in 48 s, dims [32, 64, 128] 89% in 101 s; at L = 64
+            // (Wksp) 1200 steps reach 62%, 3600 steps 90%: longer training sharpens when the move
+            // starts. 2000 steps keep the whole quick experiment near 12 minutes.
+            "quick" => Self { max_steps: 2000, batch_size: 64, checkpoint_every: 500, ..base },
             "paper" => Self {
                 policy: DiffusionPolicyConfig { unet: unet(vec![64, 128, 256], 64, 5), action_horizon: 8, pred_horizon: 16, sampler: Sampler::Ddpm, inference_steps: 100, ..small },
                 optimizer: AdamWConfig { weight_decay: 1e-6, beta1: 0.95, ..Default::default() },
