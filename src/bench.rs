@@ -38,7 +38,7 @@ pub fn cases(presets: &[String], repeats: usize) -> Vec<Value> {
         let unet = if paper {
             json!({"down_dims": [64, 128, 256], "step_embed_dim": 64, "kernel_size": 5, "n_groups": 8, "action_dim": 10, "horizon": 16, "cond_dim": 2 * (768 + 10)})
         } else {
-            json!({"down_dims": [32, 64, 128], "step_embed_dim": 32, "kernel_size": 3, "n_groups": 8, "action_dim": 1, "horizon": 8, "cond_dim": 2 * (32 + 2)})
+            json!({"down_dims": [16, 32, 64], "step_embed_dim": 16, "kernel_size": 3, "n_groups": 8, "action_dim": 1, "horizon": 8, "cond_dim": 2 * (32 + 2)})
         };
         let with = |base: &Value, extra: Value| {
             let mut v = base.clone();

@@ -233,3 +233,13 @@ fn the_point_goal_experiment_writes_its_report_and_a_rerun_reuses_every_cell() {
     let err = fails(&["train-policy", s(&out.join("L8-N12/demos-keyframe")), "--method", "wksp", "--preset", "test", "--out", s(&dir.path().join("p2"))]);
     assert!(err.contains("workspace.token"), "{err}");
 }
+
+#[test]
+fn bench_times_every_quick_case_in_candle() {
+    let out = ok(&["bench", "--presets", "quick", "--repeats", "1", "--threads", "1", "--rust-only"]);
+    for case in ["encoder train step (quick)", "policy train step (quick)", "policy replan, DDIM 10 (quick)"] {
+        let row = out.lines().find(|l| l.contains(case)).unwrap_or_else(|| panic!("{case} missing:\n{out}"));
+        let ms: f64 = row.split('|').nth(2).unwrap().trim().parse().unwrap();
+        assert!(ms > 0.0, "{row}");
+    }
+}

@@ -43,3 +43,23 @@ fn autograd_matches_central_differences() {
     }
     assert!(worst.0 < 1e-4, "{}", worst.1);
 }
+
+#[test]
+fn every_unet_parameter_receives_a_nonzero_gradient_in_f32() {
+    // The f32 path is the fused one (Mish, GroupNorm); a parameter cut off from the loss would
+    // train silently without moving.
+    let config = UnetConfig { action_dim: 2, global_cond_dim: 3, step_embed_dim: 8, down_dims: vec![8, 16, 32], kernel_size: 3, n_groups: 4, film_scale: true };
+    let map = VarMap::new();
+    let net = ConditionalUnet1d::new(&config, VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu)).unwrap();
+    let x = Tensor::randn(0f32, 1., (3, 8, 2), &Device::Cpu).unwrap();
+    let steps = Tensor::new(&[3f32, 40., 99.], &Device::Cpu).unwrap();
+    let cond = Tensor::randn(0f32, 1., (3, 3), &Device::Cpu).unwrap();
+    let grads = net.forward(&x, &steps, &cond).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+    let vars = map.data().lock().unwrap().clone();
+    assert!(vars.len() > 40, "{} parameters", vars.len());
+    for (name, var) in vars {
+        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name} has no gradient"));
+        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm² {norm}");
+    }
+}
