@@ -215,13 +215,16 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
     let label = StageConfig::Label(LabelConfig::Oracle(config.labeler.clone()));
     let tag = format!("L={horizon} N={demos}");
     let mut cells = Vec::new();
-    let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&serde_json::to_string(config).unwrap_or_default(), method, &horizon.to_string(), &demos.to_string()]);
+    // `jobs` changes how cells are scheduled, not what they compute.
+    let identity = serde_json::to_string(&PointGoalExperimentConfig { jobs: 0, ..config.clone() }).unwrap_or_default();
+    let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, method, &horizon.to_string(), &demos.to_string()]);
     let reuse = |method: &str| -> Option<Cell> {
         let text = std::fs::read_to_string(dir.join(method).join("cell.json")).ok()?;
         serde_json::from_str::<Cell>(&text).ok().filter(|c| c.fingerprint == fingerprint_of(method))
     };
-    // Datasets are made only when a method that needs them has to run.
-    let mut wksp_data: Option<(PathBuf, PathBuf, f64, u64)> = None;
+    // Datasets are made only when a method that needs them runs (a finished one is up to date).
+    let wksp_events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events.clone()));
+    let salient = || pipeline(collect.clone(), vec![label.clone(), wksp_events.clone(), StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"));
     for name in &config.methods {
         if let Some(cell) = reuse(name) {
             log(&format!("{tag} {name}: reused ({:.0}% success)", 100.0 * cell.eval.success_rate));
@@ -230,25 +233,21 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         }
         let started = Instant::now();
         let method = config.method(name, horizon)?;
-        let (data, encoder, extra_seconds, extra_steps) = match name.as_str() {
-            "keyframe" => {
+        let (data, encoder, extra_seconds, extra_steps) = match method {
+            Method::Keyframe { .. } => {
                 let events = StageConfig::Events(EventsConfig::Keyframe(config.keyframe.clone()));
                 (pipeline(collect.clone(), vec![label.clone(), events], dir.join("demos-keyframe"))?, None, 0.0, 0)
             }
-            _ => {
-                if wksp_data.is_none() {
-                    let t0 = Instant::now();
-                    let events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events.clone()));
-                    let salient = pipeline(collect.clone(), vec![label.clone(), events, StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"))?;
-                    let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?)?;
-                    let encoder_dir = dir.join("encoder");
-                    let state = train_encoder::train_encoder(&episodes, &config.encoder, &encoder_dir, |_, _, _| true)?;
-                    let encoded = pipeline(SourceConfig::Dataset { path: salient }, vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })], dir.join("demos-encoded"))?;
-                    log(&format!("{tag} encoder: {} steps, best val loss {:.4} ({:.0} s)", state.step, state.best_val.map_or(f64::NAN, |b| b.0), t0.elapsed().as_secs_f64()));
-                    wksp_data = Some((encoded, encoder_dir, t0.elapsed().as_secs_f64(), state.step));
-                }
-                let (encoded, encoder_dir, seconds, steps) = wksp_data.clone().ok_or_else(|| Error::Internal("wksp data missing".into()))?;
-                if method == Method::Wksp { (encoded, Some(encoder_dir), seconds, steps) } else { (encoded, None, 0.0, 0) }
+            Method::VanillaDp | Method::HistoryDp { .. } => (salient()?, None, 0.0, 0),
+            Method::Wksp => {
+                let t0 = Instant::now();
+                let salient = salient()?;
+                let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?)?;
+                let encoder_dir = dir.join("encoder");
+                let state = train_encoder::train_encoder(&episodes, &config.encoder, &encoder_dir, |_, _, _| true)?;
+                let encoded = pipeline(SourceConfig::Dataset { path: salient }, vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })], dir.join("demos-encoded"))?;
+                log(&format!("{tag} encoder: {} steps, best val loss {:.4} ({:.0} s)", state.step, state.best_val.map_or(f64::NAN, |b| b.0), t0.elapsed().as_secs_f64()));
+                (encoded, Some(encoder_dir), t0.elapsed().as_secs_f64(), state.step)
             }
         };
         let method_dir = dir.join(name);
