@@ -72,7 +72,7 @@ struct GroupNorm {
 
 impl GroupNorm {
     fn new(groups: usize, channels: usize, vb: VarBuilder) -> Result<Self> {
-        if groups == 0 || channels % groups != 0 {
+        if groups == 0 || !channels.is_multiple_of(groups) {
             candle_core::bail!("GroupNorm: {channels} channels are not divisible into {groups} groups");
         }
         Ok(Self { weight: vb.get_with_hints(channels, "weight", Init::Const(1.0))?, bias: vb.get_with_hints(channels, "bias", Init::Const(0.0))?, groups })

@@ -114,7 +114,7 @@ pub enum Deployment {
     /// Wksp: the frozen encoder (a `wksp train-encoder` run) and its slot seed.
     Wksp {
         /// The encoder.
-        model: WorkspaceModel,
+        model: Box<WorkspaceModel>,
         /// Its proprio width.
         proprio_dims: usize,
     },
@@ -131,7 +131,7 @@ impl Deployment {
                 let path = run.join("config.json");
                 let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
                 let training: EncoderTrainingConfig = serde_json::from_str(&text).map_err(|e| Error::Json { path, source: e })?;
-                Self::Wksp { model: WorkspaceModel::load(run)?, proprio_dims: training.proprio_dims }
+                Self::Wksp { model: Box::new(WorkspaceModel::load(run)?), proprio_dims: training.proprio_dims }
             }
         })
     }
@@ -157,10 +157,10 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
     let conditioning = &policy.run.conditioning;
     let norm = &policy.run.normalizers;
     let pc = &policy.run.training.policy;
-    if let Deployment::Wksp { model, .. } = deployment {
-        if model.config.hidden != conditioning.token_dim {
-            return Err(Error::Config(format!("the encoder's tokens are {} wide but the policy was trained on {}-wide tokens", model.config.hidden, conditioning.token_dim)));
-        }
+    if let Deployment::Wksp { model, .. } = deployment
+        && model.config.hidden != conditioning.token_dim
+    {
+        return Err(Error::Config(format!("the encoder's tokens are {} wide but the policy was trained on {}-wide tokens", model.config.hidden, conditioning.token_dim)));
     }
     let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
     let mut rollouts: Vec<Rollout> = (0..config.episodes as i64)
@@ -204,7 +204,7 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
             match deployment {
                 Deployment::Observations => {}
                 Deployment::Keyframe => {
-                    let sampled = t % config.labeler.sample_rate.max(1) == 0;
+                    let sampled = t.is_multiple_of(config.labeler.sample_rate.max(1));
                     let label = sampled.then(|| config.labeler.answer(r.env.event(), r.episode, t as i64));
                     r.keyframes.push(&config.keyframe, t as i64, label);
                     r.history.memory.push(r.keyframes.memory());
