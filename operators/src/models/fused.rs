@@ -39,6 +39,12 @@ fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&
     }
 }
 
+/// `f` of every element of a contiguous f32 tensor.
+fn per_element(storage: &CpuStorage, layout: &Layout, op: &str, f: impl Fn(f32) -> f32) -> Result<(CpuStorage, Shape)> {
+    let x = f32_slice(storage, layout, op)?;
+    Ok((CpuStorage::F32(x.iter().map(|&v| f(v)).collect()), layout.shape().clone()))
+}
+
 struct Mish;
 
 impl CustomOp1 for Mish {
@@ -46,8 +52,7 @@ impl CustomOp1 for Mish {
         "mish"
     }
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(storage, layout, "mish")?;
-        Ok((CpuStorage::F32(x.iter().map(|&v| v * tanh_softplus_and_sigmoid(v).0).collect()), layout.shape().clone()))
+        per_element(storage, layout, "mish", |v| v * tanh_softplus_and_sigmoid(v).0)
     }
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
         let derivative = arg.contiguous()?.apply_op1_no_bwd(&MishDerivative)?;
@@ -62,15 +67,10 @@ impl CustomOp1 for MishDerivative {
         "mish-derivative"
     }
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(storage, layout, "mish-derivative")?;
-        let d = x
-            .iter()
-            .map(|&v| {
-                let (t, sigmoid) = tanh_softplus_and_sigmoid(v);
-                t + v * (1.0 - t * t) * sigmoid
-            })
-            .collect();
-        Ok((CpuStorage::F32(d), layout.shape().clone()))
+        per_element(storage, layout, "mish-derivative", |v| {
+            let (t, sigmoid) = tanh_softplus_and_sigmoid(v);
+            t + v * (1.0 - t * t) * sigmoid
+        })
     }
 }
 
@@ -102,8 +102,33 @@ pub fn normalize_last_dim(x: &Tensor, eps: f32) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Normalize { eps })
 }
 
-fn rows_of(layout: &Layout) -> Result<usize> {
-    layout.shape().dims().last().copied().filter(|&n| n > 0).ok_or_else(|| candle_core::Error::Msg("fused op: empty last dimension".into()))
+/// Runs `kernel(row, out)` over each last-dimension row of a contiguous f32 tensor.
+fn per_row(storage: &CpuStorage, layout: &Layout, op: &str, kernel: impl Fn(&[f32], &mut [f32])) -> Result<(CpuStorage, Shape)> {
+    let x = f32_slice(storage, layout, op)?;
+    let n = row_len(layout, op)?;
+    let mut y = vec![0f32; x.len()];
+    for (row, out) in x.chunks(n).zip(y.chunks_mut(n)) {
+        kernel(row, out);
+    }
+    Ok((CpuStorage::F32(y), layout.shape().clone()))
+}
+
+/// Runs `kernel(a_row, b_row, out)` over the rows of two contiguous f32 tensors of one shape.
+fn per_row_pair(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, op: &str, kernel: impl Fn(&[f32], &[f32], &mut [f32])) -> Result<(CpuStorage, Shape)> {
+    if l1.shape() != l2.shape() {
+        candle_core::bail!("{op}: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
+    }
+    let (a, b) = (f32_slice(s1, l1, op)?, f32_slice(s2, l2, op)?);
+    let n = row_len(l1, op)?;
+    let mut y = vec![0f32; a.len()];
+    for ((a, b), out) in a.chunks(n).zip(b.chunks(n)).zip(y.chunks_mut(n)) {
+        kernel(a, b, out);
+    }
+    Ok((CpuStorage::F32(y), l1.shape().clone()))
+}
+
+fn row_len(layout: &Layout, op: &str) -> Result<usize> {
+    layout.shape().dims().last().copied().filter(|&n| n > 0).ok_or_else(|| candle_core::Error::Msg(format!("{op}: empty last dimension")))
 }
 
 struct Softmax;
@@ -113,10 +138,7 @@ impl CustomOp1 for Softmax {
         "softmax-last-dim"
     }
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(storage, layout, "softmax")?;
-        let n = rows_of(layout)?;
-        let mut y = vec![0f32; x.len()];
-        for (row, out) in x.chunks(n).zip(y.chunks_mut(n)) {
+        per_row(storage, layout, "softmax", |row, out| {
             let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let mut sum = 0.0;
             for (o, &v) in out.iter_mut().zip(row) {
@@ -124,8 +146,7 @@ impl CustomOp1 for Softmax {
                 sum += *o;
             }
             out.iter_mut().for_each(|o| *o /= sum);
-        }
-        Ok((CpuStorage::F32(y), layout.shape().clone()))
+        })
     }
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
         Ok(Some(grad_res.contiguous()?.apply_op2_no_bwd(res, &SoftmaxBackward)?))
@@ -140,16 +161,12 @@ impl CustomOp2 for SoftmaxBackward {
         "softmax-last-dim-backward"
     }
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (g, y) = (f32_slice(s1, l1, "softmax backward")?, f32_slice(s2, l2, "softmax backward")?);
-        let n = rows_of(l1)?;
-        let mut dx = vec![0f32; g.len()];
-        for ((g, y), out) in g.chunks(n).zip(y.chunks(n)).zip(dx.chunks_mut(n)) {
+        per_row_pair(s1, l1, s2, l2, "softmax backward", |g, y, out| {
             let dot: f32 = g.iter().zip(y).map(|(a, b)| a * b).sum();
             for ((o, &gi), &yi) in out.iter_mut().zip(g).zip(y) {
                 *o = yi * (gi - dot);
             }
-        }
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+        })
     }
 }
 
@@ -170,16 +187,12 @@ impl CustomOp1 for Normalize {
         "layer-norm"
     }
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(storage, layout, "layer norm")?;
-        let n = rows_of(layout)?;
-        let mut y = vec![0f32; x.len()];
-        for (row, out) in x.chunks(n).zip(y.chunks_mut(n)) {
+        per_row(storage, layout, "layer norm", |row, out| {
             let (mean, inv) = moments(row, self.eps);
             for (o, &v) in out.iter_mut().zip(row) {
                 *o = (v - mean) * inv;
             }
-        }
-        Ok((CpuStorage::F32(y), layout.shape().clone()))
+        })
     }
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
         Ok(Some(grad_res.contiguous()?.apply_op2_no_bwd(&arg.contiguous()?, &NormalizeBackward { eps: self.eps })?))
@@ -196,23 +209,20 @@ impl CustomOp2 for NormalizeBackward {
         "layer-norm-backward"
     }
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (g, x) = (f32_slice(s1, l1, "layer norm backward")?, f32_slice(s2, l2, "layer norm backward")?);
-        let n = rows_of(l1)?;
-        let mut dx = vec![0f32; g.len()];
-        for ((g, x), out) in g.chunks(n).zip(x.chunks(n)).zip(dx.chunks_mut(n)) {
+        per_row_pair(s1, l1, s2, l2, "layer norm backward", |g, x, out| {
             let (mean, inv) = moments(x, self.eps);
+            let n = g.len() as f32;
             let (mut g_mean, mut gx_mean) = (0.0, 0.0);
             for (&gi, &xi) in g.iter().zip(x) {
                 g_mean += gi;
                 gx_mean += gi * (xi - mean) * inv;
             }
-            g_mean /= n as f32;
-            gx_mean /= n as f32;
+            g_mean /= n;
+            gx_mean /= n;
             for ((o, &gi), &xi) in out.iter_mut().zip(g).zip(x) {
                 *o = inv * (gi - g_mean - (xi - mean) * inv * gx_mean);
             }
-        }
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+        })
     }
 }
 
