@@ -27,6 +27,7 @@ use crate::error::{Error, Location, Result};
 use crate::models::seeded_init::normals;
 use crate::models::workspace::ObservationInput;
 use crate::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
+use crate::run_dir::read_json;
 use crate::schema::{self, OBSERVATION_STATE};
 use crate::tasks::point_goal::f32_rows;
 use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
@@ -56,8 +57,7 @@ impl Stage for EncodeConfig {
     }
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
         let config_path = self.run.join("config.json");
-        let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
-        let training: EncoderTrainingConfig = serde_json::from_str(&text).map_err(|e| Error::Json { path: config_path.clone(), source: e })?;
+        let training: EncoderTrainingConfig = read_json(&config_path)?;
         let ObservationInput::State { dim } = training.model.observation else {
             return Err(Error::Config(format!("{}: only state-observation encoders can embed datasets so far", config_path.display())));
         };

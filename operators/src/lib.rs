@@ -16,6 +16,7 @@ pub mod label;
 pub mod models;
 pub mod op;
 pub mod policy;
+pub mod run_dir;
 pub mod salient;
 pub mod schema;
 pub mod tasks;

@@ -18,7 +18,7 @@
 //! as an uninterrupted one. Dropout, whose candle kernel draws from a global RNG, is off in the
 //! presets for that reason.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
@@ -38,6 +38,7 @@ use crate::label::mix;
 use crate::models::seeded_init::{normals, SeededVarMap};
 use crate::models::optim::{clip_grad_norm, AdamW, AdamWConfig, WarmupCosine};
 use crate::models::workspace::{set_loss, ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig};
+use crate::run_dir::{read_json, save_optimizer, save_vars};
 use crate::salient::SALIENT_STEP;
 use crate::schema::OBSERVATION_STATE;
 
@@ -218,10 +219,6 @@ fn model_err(e: candle_core::Error) -> Error {
     Error::Internal(format!("model: {e}"))
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::Json { path: path.to_path_buf(), source: e })
-}
 
 /// Inputs of a batch of episodes of equal length: obs `[B, T, F]`, proprio `[B, T, p]`, z, and
 /// the targets of every (b, t) in order.
@@ -323,8 +320,7 @@ pub fn train_encoder(episodes: &[EncoderEpisode], config: &EncoderTrainingConfig
                 save_vars(&model.vars, &run.join("model.safetensors"))?;
             }
             save_vars(&model.vars, &run.join("last/model.safetensors"))?;
-            optimizer.save(&run.join("last/optimizer.safetensors.tmp")).map_err(model_err)?;
-            rename(&run.join("last/optimizer.safetensors.tmp"), &run.join("last/optimizer.safetensors"))?;
+            save_optimizer(&optimizer, &run.join("last/optimizer.safetensors"))?;
             write_json(&run.join("last/state.json"), &state)?;
             write_parquet(&run.join("metrics.parquet"), &metrics_batch(&state.metrics)?)?;
         }
@@ -335,16 +331,7 @@ pub fn train_encoder(episodes: &[EncoderEpisode], config: &EncoderTrainingConfig
     Ok(state)
 }
 
-fn rename(from: &Path, to: &Path) -> Result<()> {
-    std::fs::rename(from, to).map_err(|e| Error::io(to, e))
-}
 
-/// Saves weights atomically (temp file, then rename).
-fn save_vars(vars: &VarMap, path: &Path) -> Result<()> {
-    let tmp: PathBuf = path.with_extension("safetensors.tmp");
-    vars.save(&tmp).map_err(model_err)?;
-    rename(&tmp, path)
-}
 
 fn metrics_batch(rows: &[(u64, String, f64, f64, f64, f64)]) -> Result<RecordBatch> {
     let schema = Schema::new(vec![

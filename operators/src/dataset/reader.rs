@@ -108,9 +108,14 @@ impl Dataset {
         serde_json::from_str(&text).map_err(|e| Error::Json { path, source: e })
     }
 
-    /// Statistics of one feature, or an error naming the feature and the stats file.
-    pub fn feature_stats(&self, feature: &str) -> Result<FeatureStats> {
-        self.stats()?.remove(feature).ok_or_else(|| Error::data(Location::file(self.root.join(STATS_PATH)).column(feature), "no statistics for this feature"))
+    /// Statistics of the given features (one read of `stats.json`), or an error naming the
+    /// first feature without them and the stats file.
+    pub fn feature_stats(&self, features: &[&str]) -> Result<Vec<FeatureStats>> {
+        let mut stats = self.stats()?;
+        features
+            .iter()
+            .map(|&f| stats.remove(f).ok_or_else(|| Error::data(Location::file(self.root.join(STATS_PATH)).column(f), "no statistics for this feature")))
+            .collect()
     }
 
     /// Reads the episodes one batch each, in order, validating as it goes.

@@ -35,7 +35,7 @@ use crate::events::keyframe::KeyframeState;
 use crate::models::seeded_init::normals;
 use crate::models::transformer::KvCache;
 use crate::tasks::{episode_seed, Env, Outcome, Task};
-use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
+use crate::train_encoder::WorkspaceModel;
 
 /// Evaluation parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -111,12 +111,11 @@ pub enum Deployment {
     Observations,
     /// Keyframe: the in-loop labeler and rule.
     Keyframe,
-    /// Wksp: the frozen encoder (a `wksp train-encoder` run) and its slot seed.
+    /// Wksp: the frozen encoder (a `wksp train-encoder` run; its proprio input is the first
+    /// `config.proprio_dim` observation components).
     Wksp {
         /// The encoder.
         model: Box<WorkspaceModel>,
-        /// Its proprio width.
-        proprio_dims: usize,
     },
 }
 
@@ -128,10 +127,7 @@ impl Deployment {
             Method::Keyframe { .. } => Self::Keyframe,
             Method::Wksp => {
                 let run = encoder.ok_or_else(|| Error::Config("a wksp policy needs its encoder run (--encoder DIR)".into()))?;
-                let path = run.join("config.json");
-                let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-                let training: EncoderTrainingConfig = serde_json::from_str(&text).map_err(|e| Error::Json { path, source: e })?;
-                Self::Wksp { model: Box::new(WorkspaceModel::load(run)?), proprio_dims: training.proprio_dims }
+                Self::Wksp { model: Box::new(WorkspaceModel::load(run)?) }
             }
         })
     }
@@ -209,11 +205,11 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
                     r.keyframes.push(&config.keyframe, t as i64, label);
                     r.history.memory.push(r.keyframes.memory());
                 }
-                Deployment::Wksp { model, proprio_dims } => {
-                    let hidden = model.config.hidden;
+                Deployment::Wksp { model } => {
+                    let (hidden, proprio_dims) = (model.config.hidden, model.config.proprio_dim);
                     let mut step = || -> candle_core::Result<Vec<f32>> {
                         let obs = Tensor::from_slice(&raw, (1, 1, raw.len()), &Device::Cpu)?;
-                        let proprio = obs.narrow(2, 0, *proprio_dims)?.contiguous()?;
+                        let proprio = obs.narrow(2, 0, proprio_dims)?.contiguous()?;
                         let z = Tensor::from_vec(normals(&mut r.z_rng, hidden), (1, 1, hidden), &Device::Cpu)?;
                         model.encoder.step(&obs, &proprio, &z, &mut r.cache)?.flatten_all()?.to_vec1::<f32>()
                     };

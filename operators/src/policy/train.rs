@@ -22,7 +22,7 @@
 //! Batches and noise are drawn from (seed, step), so a resumed run equals an uninterrupted one.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{Array, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch};
@@ -46,6 +46,7 @@ use crate::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampl
 use crate::models::optim::{clip_grad_norm, AdamW, AdamWConfig, WarmupCosine};
 use crate::models::seeded_init::SeededVarMap;
 use crate::models::unet::{ConditionalUnet1d, UnetConfig};
+use crate::run_dir::{read_json, save_optimizer, save_tensors, save_vars};
 use crate::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
 
 /// Policy training parameters.
@@ -119,7 +120,6 @@ impl PolicyTrainingConfig {
             "quick" => Self { max_steps: 2000, batch_size: 64, checkpoint_every: 500, ..base },
             "paper" => Self {
                 policy: DiffusionPolicyConfig { unet: unet(vec![64, 128, 256], 64, 5), action_horizon: 8, pred_horizon: 16, sampler: Sampler::Ddpm, inference_steps: 100, ..small },
-                optimizer: AdamWConfig { weight_decay: 1e-6, beta1: 0.95, ..Default::default() },
                 lr: 1e-4,
                 warmup_steps: 500,
                 max_steps: 500_000,
@@ -165,11 +165,12 @@ fn rows(values: Vec<f32>, dim: usize, norm: &MinMax) -> Vec<Vec<f32>> {
 
 /// The normalizers of `dataset` for `method` (from `meta/stats.json`).
 pub fn normalizers(dataset: &Dataset, method: &Method) -> Result<Normalizers> {
-    let token = match method {
-        Method::Wksp => Some(minmax(&dataset.feature_stats(WORKSPACE_TOKEN)?)),
-        _ => None,
-    };
-    Ok(Normalizers { obs: minmax(&dataset.feature_stats(OBSERVATION_STATE)?), action: minmax(&dataset.feature_stats(ACTION)?), token })
+    let mut features = vec![OBSERVATION_STATE, ACTION];
+    if *method == Method::Wksp {
+        features.push(WORKSPACE_TOKEN);
+    }
+    let stats = dataset.feature_stats(&features)?;
+    Ok(Normalizers { obs: minmax(&stats[0]), action: minmax(&stats[1]), token: stats.get(2).map(minmax) })
 }
 
 /// One episode's batch as training data for `method`.
@@ -284,10 +285,6 @@ fn model_err(e: candle_core::Error) -> Error {
     Error::Internal(format!("policy model: {e}"))
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::Json { path: path.to_path_buf(), source: e })
-}
 
 /// The condition and action window of frame `t` of `episode`, appended to `cond` and `actions`.
 pub fn window(conditioning: &Conditioning, config: &DiffusionPolicyConfig, episode: &PolicyEpisode, t: usize, cond: &mut Vec<f32>, actions: &mut Vec<f32>) {
@@ -371,8 +368,7 @@ pub fn train_policy(episodes: &[PolicyEpisode], normalizers: &Normalizers, confi
             save_vars(&model.vars, &dir.join("last/model.safetensors"))?;
             let averaged: HashMap<String, Tensor> = sorted.iter().map(|(n, _)| n.clone()).zip(ema.averaged()).collect();
             save_tensors(&averaged, &dir.join("last/ema.safetensors"))?;
-            optimizer.save(&dir.join("last/optimizer.safetensors.tmp")).map_err(model_err)?;
-            rename(&dir.join("last/optimizer.safetensors.tmp"), &dir.join("last/optimizer.safetensors"))?;
+            save_optimizer(&optimizer, &dir.join("last/optimizer.safetensors"))?;
             write_json(&dir.join("last/state.json"), &state)?;
             write_parquet(&dir.join("metrics.parquet"), &metrics_batch(&state.metrics)?)?;
             if state.step == config.max_steps {
@@ -386,21 +382,8 @@ pub fn train_policy(episodes: &[PolicyEpisode], normalizers: &Normalizers, confi
     Ok(state)
 }
 
-fn rename(from: &Path, to: &Path) -> Result<()> {
-    std::fs::rename(from, to).map_err(|e| Error::io(to, e))
-}
 
-fn save_vars(vars: &VarMap, path: &Path) -> Result<()> {
-    let tmp: PathBuf = path.with_extension("safetensors.tmp");
-    vars.save(&tmp).map_err(model_err)?;
-    rename(&tmp, path)
-}
 
-fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    let tmp: PathBuf = path.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(tensors, &tmp).map_err(model_err)?;
-    rename(&tmp, path)
-}
 
 fn metrics_batch(rows: &[(u64, f64, f64)]) -> Result<RecordBatch> {
     let schema = Schema::new(vec![Field::new("step", DataType::Int64, false), Field::new("loss", DataType::Float32, false), Field::new("lr", DataType::Float64, false)]);
