@@ -244,27 +244,56 @@ struct SalientArgs {
 struct TrainEncoderArgs {
     /// Input dataset with `salient.step` (from `wksp salient`).
     input: PathBuf,
-    /// Starting configuration: test (seconds), quick (minutes on 2 cores), paper (the paper's sizes, for a GPU).
+    #[command(flatten)]
+    training: TrainingFlags,
+}
+
+/// The flags `train-encoder` and `train-policy` share.
+#[derive(Args)]
+struct TrainingFlags {
+    /// Starting configuration: test (seconds), quick (the PointGoal experiment's sizes, CPU), paper (the paper's sizes, for a GPU).
     #[arg(long, default_value = "quick")]
     preset: String,
     /// Training steps.
     #[arg(long)]
     max_steps: Option<u64>,
-    /// Episodes per batch.
+    /// Batch size: episodes (train-encoder) or windows (train-policy).
     #[arg(long)]
     batch_size: Option<usize>,
     /// Peak learning rate.
     #[arg(long)]
     lr: Option<f64>,
-    /// Seed of the split, batches, slots and initialization.
+    /// Seed of initialization, batches and noise (and of the encoder's split and slots).
     #[arg(long)]
     seed: Option<u64>,
-    /// TOML file with EncoderTrainingConfig keys laid over the preset; flags override it.
+    /// TOML file with the training config's keys laid over the preset; flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Run directory (config.json, model.safetensors, metrics.parquet, last/); an interrupted run there resumes.
     #[arg(long)]
     out: PathBuf,
+}
+
+impl TrainingFlags {
+    /// `preset` with the config file and the flags laid over it.
+    fn resolve<T: serde::Serialize + DeserializeOwned>(&self, preset: &T) -> Result<T> {
+        let base = toml::Table::try_from(preset).context("preset as TOML")?;
+        merged_over(base, self.config.as_deref(), vec![("max_steps", int(self.max_steps)), ("batch_size", int(self.batch_size)), ("lr", float(self.lr)), ("seed", int(self.seed))])
+    }
+}
+
+/// Runs `train` with a progress bar over `steps` showing the loss; returns its result and the seconds it took.
+fn with_step_bar<S>(label: &str, steps: u64, train: impl FnOnce(&mut dyn FnMut(u64, u64, f64) -> bool) -> wksp::operators::Result<S>) -> Result<(S, f64)> {
+    let bar = ProgressBar::new(steps);
+    bar.set_style(ProgressStyle::with_template(&format!("{label} [{{bar:30}}] {{pos}}/{{len}} steps {{msg}} {{elapsed}}")).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    let started = std::time::Instant::now();
+    let result = train(&mut |step, _, loss| {
+        bar.set_position(step);
+        bar.set_message(format!("loss {loss:.4}"));
+        true
+    });
+    bar.finish_and_clear();
+    Ok((result?, started.elapsed().as_secs_f64()))
 }
 
 #[derive(Args)]
@@ -338,27 +367,8 @@ struct TrainPolicyArgs {
     /// keyframe: keyframe slots in context.
     #[arg(long, default_value_t = 1)]
     keyframes: usize,
-    /// Starting configuration: test (seconds), quick (tens of seconds on 2 cores), paper (the paper's table, for a GPU).
-    #[arg(long, default_value = "quick")]
-    preset: String,
-    /// Training steps.
-    #[arg(long)]
-    max_steps: Option<u64>,
-    /// Windows per batch.
-    #[arg(long)]
-    batch_size: Option<usize>,
-    /// Peak learning rate.
-    #[arg(long)]
-    lr: Option<f64>,
-    /// Seed of initialization, batches and noise.
-    #[arg(long)]
-    seed: Option<u64>,
-    /// TOML file with PolicyTrainingConfig keys laid over the preset; flags override it.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Run directory (config.json, model.safetensors = EMA weights, metrics.parquet, last/); an interrupted run there resumes.
-    #[arg(long)]
-    out: PathBuf,
+    #[command(flatten)]
+    training: TrainingFlags,
 }
 
 #[derive(Args)]
@@ -592,31 +602,17 @@ fn salient(args: &SalientArgs) -> Result<()> {
 
 fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     use wksp::operators::train_encoder::{load_episodes, train_encoder, EncoderTrainingConfig};
-    let preset = EncoderTrainingConfig::preset(&args.preset)?;
-    let base = toml::Table::try_from(&preset).context("preset as TOML")?;
-    let config: EncoderTrainingConfig = merged_over(
-        base,
-        args.config.as_deref(),
-        vec![("max_steps", int(args.max_steps)), ("batch_size", int(args.batch_size)), ("lr", float(args.lr)), ("seed", int(args.seed))],
-    )?;
+    let flags = &args.training;
+    let config: EncoderTrainingConfig = flags.resolve(&EncoderTrainingConfig::preset(&flags.preset)?)?;
     let dataset = Dataset::open(&args.input)?;
     let episodes = load_episodes(&dataset)?;
-    let bar = ProgressBar::new(config.max_steps);
-    bar.set_style(ProgressStyle::with_template("train-encoder [{bar:30}] {pos}/{len} steps {msg} {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
-    let started = std::time::Instant::now();
-    let state = train_encoder(&episodes, &config, &args.out, |step, _, loss| {
-        bar.set_position(step);
-        bar.set_message(format!("loss {loss:.4}"));
-        true
-    })?;
-    bar.finish_and_clear();
+    let (state, seconds) = with_step_bar("train-encoder", config.max_steps, |progress| train_encoder(&episodes, &config, &flags.out, progress))?;
     let (best, at) = state.best_val.unwrap_or((f64::NAN, 0));
     println!(
-        "{}: {} steps on {} episodes in {:.1} s; best validation loss {best:.4} at step {at} (model.safetensors); metrics in metrics.parquet",
-        args.out.display(),
+        "{}: {} steps on {} episodes in {seconds:.1} s; best validation loss {best:.4} at step {at} (model.safetensors); metrics in metrics.parquet",
+        flags.out.display(),
         state.step,
         episodes.len(),
-        started.elapsed().as_secs_f64()
     );
     Ok(())
 }
@@ -719,26 +715,13 @@ fn method_of(args: &TrainPolicyArgs) -> wksp::operators::policy::Method {
 
 fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
     use wksp::operators::policy::train::{load_episodes, train_policy, PolicyTrainingConfig};
-    let preset = PolicyTrainingConfig::preset(&args.preset, method_of(args))?;
-    let base = toml::Table::try_from(&preset).context("preset as TOML")?;
-    let config: PolicyTrainingConfig = merged_over(
-        base,
-        args.config.as_deref(),
-        vec![("max_steps", int(args.max_steps)), ("batch_size", int(args.batch_size)), ("lr", float(args.lr)), ("seed", int(args.seed))],
-    )?;
+    let flags = &args.training;
+    let config: PolicyTrainingConfig = flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?)?;
     let dataset = Dataset::open(&args.input)?;
     let (episodes, normalizers) = load_episodes(&dataset, &config.method)?;
-    let bar = ProgressBar::new(config.max_steps);
-    bar.set_style(ProgressStyle::with_template("train-policy [{bar:30}] {pos}/{len} steps {msg} {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
-    let started = std::time::Instant::now();
-    let state = train_policy(&episodes, &normalizers, &config, &args.out, |step, _, loss| {
-        bar.set_position(step);
-        bar.set_message(format!("loss {loss:.4}"));
-        true
-    })?;
-    bar.finish_and_clear();
+    let (state, seconds) = with_step_bar("train-policy", config.max_steps, |progress| train_policy(&episodes, &normalizers, &config, &flags.out, progress))?;
     let last = state.metrics.last().map_or(f64::NAN, |m| m.1);
-    println!("{}: {} {} steps on {} episodes in {:.1} s; last loss {last:.4}; EMA weights in model.safetensors", args.out.display(), config.method.name(), state.step, episodes.len(), started.elapsed().as_secs_f64());
+    println!("{}: {} {} steps on {} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors", flags.out.display(), config.method.name(), state.step, episodes.len());
     Ok(())
 }
 
