@@ -28,6 +28,8 @@ enum Command {
     Quickstart(QuickstartArgs),
     /// Record expert demonstrations of a task as a LeRobot v3 dataset.
     Collect(CollectArgs),
+    /// Run a frozen backbone over a camera column once: adds `tokens.<camera>` ([patches, dim] per frame).
+    Tokenize(TokenizeArgs),
     /// Label a dataset's frames with answers to the task's event question.
     Label(LabelArgs),
     /// Post-process event labels into events (Wksp median rule or Keyframe rising edges).
@@ -224,6 +226,30 @@ struct LabelArgs {
     #[arg(long)]
     seed: Option<u64>,
     /// TOML file with the same keys as these flags (labeler, false_positive_rate, ...); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
+}
+
+#[derive(Args)]
+#[command(disable_help_flag = true)]
+struct TokenizeArgs {
+    /// Input dataset with an image column.
+    input: PathBuf,
+    /// Backbone: `builtin` (seeded convolutional patch encoder, no weights), `dinov2:PATH` or `dinov3:PATH` (a Hugging Face model directory).
+    #[arg(long)]
+    backbone: Option<String>,
+    /// Image column to tokenize.
+    #[arg(long)]
+    camera: Option<String>,
+    /// Frames per backbone call.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// TOML file with the tokenize stage's keys (backbone, camera, batch_size); flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Output dataset directory.
@@ -692,6 +718,17 @@ fn render(args: &RenderArgs) -> Result<()> {
     Ok(())
 }
 
+fn tokenize(args: &TokenizeArgs) -> Result<()> {
+    use wksp::operators::vision::{BackboneConfig, TokenizeConfig};
+    let mut config: TokenizeConfig = merged(args.config.as_deref(), vec![("camera", text(args.camera.as_deref())), ("batch_size", int(args.batch_size))])?;
+    if let Some(b) = &args.backbone {
+        config.backbone = BackboneConfig::parse(b)?;
+    }
+    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Tokenize(config)], output: args.out.clone() };
+    let summary = run_with_progress("tokenize", &pipeline, &args.dataflow)?;
+    print_info(&Dataset::open(&summary.output)?, false)
+}
+
 fn label(args: &LabelArgs) -> Result<()> {
     let config: LabelConfig = merged(
         args.config.as_deref(),
@@ -965,6 +1002,7 @@ fn main() {
     let result = match &cli.command {
         Command::Quickstart(a) => quickstart(a),
         Command::Collect(a) => collect(a),
+        Command::Tokenize(a) => tokenize(a),
         Command::Label(a) => label(a),
         Command::Events(a) => events(a),
         Command::Salient(a) => salient(a),

@@ -22,5 +22,6 @@ pub mod schema;
 pub mod sim;
 pub mod tasks;
 pub mod train_encoder;
+pub mod vision;
 
 pub use error::{Error, Location, Result};

@@ -68,6 +68,12 @@ pub fn f32_vector(n: usize) -> DataType {
     DataType::FixedSizeList(Arc::new(Field::new_list_field(DataType::Float32, true)), n as i32)
 }
 
+/// A `[rows, cols]` float tensor per frame: `FixedSizeList<FixedSizeList<Float32, cols>, rows>`
+/// (DuckDB reads it as `FLOAT[cols][rows]`, pandas as arrays of arrays).
+pub fn tensor_type(rows: usize, cols: usize) -> DataType {
+    DataType::FixedSizeList(Arc::new(Field::new_list_field(f32_vector(cols), true)), rows as i32)
+}
+
 /// LeRobot's image type, `Struct<bytes: Binary, path: Utf8>`: encoded image bytes (PNG here)
 /// and a path that is null when the bytes are inline.
 pub fn image_type() -> DataType {

@@ -28,6 +28,7 @@ use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::op::StageRef;
 use wksp_operators::encode::EncodeConfig;
 use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::vision::TokenizeConfig;
 use wksp_operators::tasks::balance_bar::{BalanceBar, BalanceBarConfig};
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::drawer_recall::{DrawerRecall, DrawerRecallConfig};
@@ -132,6 +133,8 @@ impl Default for CollectConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "stage", rename_all = "kebab-case")]
 pub enum StageConfig {
+    /// Patch tokens from a frozen backbone.
+    Tokenize(TokenizeConfig),
     /// Event labeling.
     Label(LabelConfig),
     /// Event post-processing.
@@ -164,6 +167,7 @@ impl StageConfig {
     /// The stage as a plan node.
     pub fn to_stage(&self) -> StageRef {
         match self {
+            Self::Tokenize(c) => Arc::new(c.clone()),
             Self::Label(LabelConfig::Oracle(c)) => Arc::new(c.clone()),
             Self::Events(EventsConfig::Wksp(c)) => Arc::new(c.clone()),
             Self::Events(EventsConfig::Keyframe(c)) => Arc::new(c.clone()),

@@ -1,7 +1,7 @@
 //! `meta/info.json` and the rows of the episodes table, with the mapping between Arrow types
 //! and LeRobot feature descriptors.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -25,6 +25,10 @@ pub struct Feature {
     /// Names of the vector's components, or null.
     #[serde(default)]
     pub names: Option<Vec<String>>,
+    /// wksp's field metadata (`wksp.*` keys other than the image shape, e.g. a token column's
+    /// patch grid), as JSON values; absent when there is none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub info: Option<BTreeMap<String, serde_json::Value>>,
 }
 
 /// What produced a dataset: one record per stage, oldest first.
@@ -100,7 +104,8 @@ impl DatasetInfo {
                 if f.dtype == "image" {
                     return Ok(schema::image_field(name, f.shape[0] as usize, f.shape[1] as usize).with_nullable(true));
                 }
-                Ok(Field::new(name, ty, !key))
+                let metadata: HashMap<String, String> = f.info.iter().flatten().map(|(k, v)| (k.clone(), v.as_str().map_or_else(|| v.to_string(), String::from))).collect();
+                Ok(Field::new(name, ty, !key).with_metadata(metadata))
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Arc::new(Schema::new(fields)))
@@ -112,14 +117,25 @@ pub fn feature_of(field: &Field, names: Option<Vec<String>>) -> Result<Feature> 
     let unsupported = || Error::schema(Location::default().column(field.name()), format!("type {} has no LeRobot feature", field.data_type()));
     if let Some([h, w, c]) = schema::image_shape(field) {
         let names = Some(vec!["height".to_string(), "width".to_string(), "channels".to_string()]);
-        return Ok(Feature { dtype: "image".to_string(), shape: vec![h as i64, w as i64, c as i64], names });
+        return Ok(Feature { dtype: "image".to_string(), shape: vec![h as i64, w as i64, c as i64], names, info: None });
     }
+    let info: BTreeMap<String, serde_json::Value> = field
+        .metadata()
+        .iter()
+        .filter(|(k, _)| k.starts_with("wksp.") && k.as_str() != schema::IMAGE_SHAPE_METADATA)
+        .map(|(k, v)| (k.clone(), serde_json::from_str(v).unwrap_or_else(|_| serde_json::Value::String(v.clone()))))
+        .collect();
+    let info = (!info.is_empty()).then_some(info);
     let (dtype, shape) = match field.data_type() {
+        DataType::FixedSizeList(outer, rows) if matches!(outer.data_type(), DataType::FixedSizeList(..)) => {
+            let DataType::FixedSizeList(item, cols) = outer.data_type() else { unreachable!("matched above") };
+            (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![i64::from(*rows), i64::from(*cols)])
+        }
         DataType::FixedSizeList(item, n) => (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![i64::from(*n)]),
         DataType::List(item) => (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![-1]),
         other => (scalar_dtype(other).ok_or_else(unsupported)?, vec![1]),
     };
-    Ok(Feature { dtype: dtype.to_string(), shape, names })
+    Ok(Feature { dtype: dtype.to_string(), shape, names, info })
 }
 
 fn scalar_dtype(ty: &DataType) -> Option<&'static str> {
@@ -153,6 +169,10 @@ fn feature_type(f: &Feature) -> Option<DataType> {
         [1] => Some(scalar),
         [-1] => Some(DataType::List(Arc::new(Field::new_list_field(scalar, true)))),
         [n] if *n > 0 => Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *n as i32)),
+        [rows, cols] if *rows > 0 && *cols > 0 => {
+            let row = DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *cols as i32);
+            Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(row, true)), *rows as i32))
+        }
         _ => None,
     }
 }

@@ -78,6 +78,8 @@ impl FeatureStats {
 /// Row-major f64 copies of a numeric column's values and the number of components per row.
 fn numeric_values(column: &ArrayRef) -> Option<(Vec<f64>, usize)> {
     match column.data_type() {
+        // Tensor columns (patch tokens) have no per-component stats: too many components to be useful.
+        DataType::FixedSizeList(item, _) if matches!(item.data_type(), DataType::FixedSizeList(..)) => None,
         DataType::FixedSizeList(_, n) => {
             let list = column.as_fixed_size_list();
             let (values, _) = numeric_values(list.values())?;

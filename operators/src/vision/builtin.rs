@@ -1,0 +1,180 @@
+//! The built-in backbone: a seeded, frozen convolutional patch encoder that needs no
+//! downloaded weights. Random convolutional features keep what a patch looks like (a random
+//! projection of its pixels preserves distances) and, through a 3x3 mixing layer, a little of
+//! its neighbourhood; that is enough for a workspace model to reconstruct which patch it saw.
+//!
+//! # Shapes
+//! Frames `[B, H, W, 3]` u8 -> normalized `[B, 3, H, W]` -> patch embedding (a `p x p`
+//! convolution with stride `p`, as a matmul over patchified pixels) `[B, P, D]` -> GELU ->
+//! `h + GELU(conv3x3(h))` on the `H/p x W/p` grid -> per-token layer norm (no affine):
+//! `[B, P, D]`, `P = (H/p) (W/p)`.
+//!
+//! Weights are drawn from (seed, layer name), so the same config gives the same tokens on
+//! every machine.
+
+use candle_core::{DType, Device, Module, Tensor, D};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{candle, Backbone, RgbImage, TokenGrid};
+use crate::error::{Error, Result};
+use crate::models::seeded_init::normals;
+
+/// Built-in backbone parameters.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BuiltinConfig {
+    /// Patch side in pixels (frames must be a multiple of it).
+    pub patch_size: usize,
+    /// Token width.
+    pub dim: usize,
+    /// Seed of the frozen weights.
+    pub seed: u64,
+}
+
+impl Default for BuiltinConfig {
+    fn default() -> Self {
+        Self { patch_size: 8, dim: 64, seed: 0 }
+    }
+}
+
+/// The built-in backbone; see the module docs.
+pub struct BuiltinBackbone {
+    config: BuiltinConfig,
+    /// `[3 p p, D]`, rows in (channel, dy, dx) order.
+    embed: Tensor,
+    /// `[D, D, 3, 3]`.
+    mix: candle_nn::Conv2d,
+}
+
+/// Per-channel normalization of [0, 1] pixels (ImageNet's statistics).
+const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+fn seeded(seed: u64, name: &str, shape: &[usize], fan_in: usize) -> Result<Tensor> {
+    let mut rng = ChaCha8Rng::seed_from_u64(crate::label::mix(seed, u64::from_str_radix(&crate::dataset::fingerprint(&[name]), 16).unwrap_or(0), 11));
+    let n = shape.iter().product();
+    let scale = (1.0 / fan_in as f32).sqrt();
+    let values: Vec<f32> = normals(&mut rng, n).into_iter().map(|v| v * scale).collect();
+    Tensor::from_vec(values, shape, &Device::Cpu).map_err(candle("builtin backbone weights"))
+}
+
+impl BuiltinBackbone {
+    /// Draws the frozen weights.
+    pub fn new(config: BuiltinConfig) -> Result<Self> {
+        if config.patch_size == 0 || config.dim == 0 {
+            return Err(Error::Config("builtin backbone: patch_size and dim must be at least 1".into()));
+        }
+        let (p, d) = (config.patch_size, config.dim);
+        let embed = seeded(config.seed, "embed", &[3 * p * p, d], 3 * p * p)?;
+        let mix_weight = seeded(config.seed, "mix", &[d, d, 3, 3], 9 * d)?;
+        let mix = candle_nn::Conv2d::new(mix_weight, None, candle_nn::Conv2dConfig { padding: 1, ..Default::default() });
+        Ok(Self { config, embed, mix })
+    }
+
+    /// Patchified, normalized pixels `[B * P, 3 p p]` in (channel, dy, dx) order.
+    fn patches(&self, images: &[RgbImage], grid: &TokenGrid) -> Vec<f32> {
+        let p = self.config.patch_size;
+        let [rows, cols] = grid.grid;
+        let width = images[0].width;
+        let mut out = Vec::with_capacity(images.len() * rows * cols * 3 * p * p);
+        for image in images {
+            for r in 0..rows {
+                for c in 0..cols {
+                    for ch in 0..3 {
+                        for dy in 0..p {
+                            let row = (r * p + dy) * width;
+                            for dx in 0..p {
+                                let v = f32::from(image.pixels[(row + c * p + dx) * 3 + ch]) / 255.0;
+                                out.push((v - MEAN[ch]) / STD[ch]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+impl Backbone for BuiltinBackbone {
+    fn name(&self) -> &str {
+        "builtin"
+    }
+    fn dim(&self) -> usize {
+        self.config.dim
+    }
+    fn grid(&self, height: usize, width: usize) -> Result<TokenGrid> {
+        let p = self.config.patch_size;
+        if height == 0 || width == 0 || height % p != 0 || width % p != 0 {
+            return Err(Error::Config(format!("builtin backbone: a {height}x{width} frame is not a whole number of {p}x{p} patches (set patch_size to a divisor of both)")));
+        }
+        Ok(TokenGrid::full([height / p, width / p]))
+    }
+    fn tokens(&self, images: &[RgbImage]) -> Result<Tensor> {
+        let Some(first) = images.first() else {
+            return Tensor::zeros((0, 0, self.config.dim), DType::F32, &Device::Cpu).map_err(candle("builtin backbone"));
+        };
+        let grid = self.grid(first.height, first.width)?;
+        let [rows, cols] = grid.grid;
+        let (b, p, d) = (images.len(), self.config.patch_size, self.config.dim);
+        let err = candle("builtin backbone");
+        let pixels = Tensor::from_vec(self.patches(images, &grid), (b * rows * cols, 3 * p * p), &Device::Cpu).map_err(&err)?;
+        let h = pixels.matmul(&self.embed).and_then(|h| h.gelu_erf()).map_err(&err)?;
+        // [B P, D] -> [B, D, rows, cols] for the 3x3 mixing.
+        let grid_major = h.reshape((b, rows, cols, d)).and_then(|h| h.permute((0, 3, 1, 2))).and_then(|h| h.contiguous()).map_err(&err)?;
+        let mixed = self.mix.forward(&grid_major).and_then(|m| m.gelu_erf()).and_then(|m| m + &grid_major).map_err(&err)?;
+        let tokens = mixed.permute((0, 2, 3, 1)).and_then(|t| t.reshape((b, rows * cols, d))).map_err(&err)?;
+        layer_norm(&tokens).map_err(err)
+    }
+}
+
+/// Layer norm over the last axis without affine parameters.
+fn layer_norm(x: &Tensor) -> candle_core::Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    centred.broadcast_div(&(var + 1e-6)?.sqrt()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image(width: usize, height: usize, f: impl Fn(usize, usize, usize) -> u8) -> RgbImage {
+        let mut pixels = Vec::new();
+        for y in 0..height {
+            for x in 0..width {
+                for c in 0..3 {
+                    pixels.push(f(x, y, c));
+                }
+            }
+        }
+        RgbImage { pixels, width, height }
+    }
+
+    #[test]
+    fn tokens_are_seeded_local_and_normalized() {
+        let b = BuiltinBackbone::new(BuiltinConfig::default()).unwrap();
+        let plain = image(32, 16, |_, _, c| [200, 30, 30][c]);
+        // A bright square inside patch (row 1, col 2) only.
+        let marked = image(32, 16, |x, y, c| if (16..24).contains(&x) && (8..16).contains(&y) { 255 } else { [200, 30, 30][c] });
+        let t = b.tokens(&[plain.clone(), marked]).unwrap();
+        assert_eq!(t.dims(), &[2, 8, 64]);
+        let t: Vec<Vec<Vec<f32>>> = t.to_vec3().unwrap();
+        let moved: Vec<usize> = (0..8).filter(|&i| t[0][i].iter().zip(&t[1][i]).any(|(a, b)| (a - b).abs() > 1e-4)).collect();
+        // The marked patch (index 1 * 4 + 2 = 6) and, through the 3x3 mix, its grid neighbours.
+        assert!(moved.contains(&6), "{moved:?}");
+        assert!(moved.iter().all(|&i| [1, 2, 3, 5, 6, 7].contains(&i)), "{moved:?}");
+        let row = &t[0][0];
+        let mean = row.iter().sum::<f32>() / 64.0;
+        let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / 64.0;
+        assert!(mean.abs() < 1e-4 && (var - 1.0).abs() < 1e-3, "{mean} {var}");
+        let again = BuiltinBackbone::new(BuiltinConfig::default()).unwrap().tokens(&[plain.clone()]).unwrap().to_vec3::<f32>().unwrap();
+        assert_eq!(again[0], t[0]);
+        let other = BuiltinBackbone::new(BuiltinConfig { seed: 1, ..Default::default() }).unwrap().tokens(&[plain]).unwrap().to_vec3::<f32>().unwrap();
+        assert_ne!(other[0], t[0]);
+        assert!(b.grid(30, 32).unwrap_err().to_string().contains("30x32"));
+    }
+}

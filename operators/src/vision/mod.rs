@@ -1,0 +1,88 @@
+//! The vision path: frozen backbones that turn camera frames into patch tokens, the tokenize
+//! stage that stores them once as a tensor column, and patch lookup from labeled points.
+//!
+//! A backbone maps an RGB frame to `[patches, dim]` tokens on a `rows x cols` grid, row-major
+//! (patch `r * cols + c` covers grid row `r`, column `c`), and says which part of the original
+//! frame the grid covers ([`TokenGrid::view`]): a model whose preprocessing crops sees less than
+//! the frame, and patch lookup must map a point through the same crop.
+
+pub mod builtin;
+pub mod patch;
+pub mod tokenize;
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+pub use builtin::{BuiltinBackbone, BuiltinConfig};
+pub use patch::{patch_of, TokenGrid};
+pub use tokenize::{TokenizeConfig, Tokenizer};
+
+/// An 8-bit RGB frame, row-major, `height * width * 3` bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    /// Pixels, `[height, width, 3]`.
+    pub pixels: Vec<u8>,
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+}
+
+impl RgbImage {
+    /// Decodes a PNG (8-bit RGB); `what` names the frame in errors.
+    pub fn from_png(bytes: &[u8], what: &str) -> Result<Self> {
+        let (pixels, width, height) = crate::sim::camera::decode_png(bytes, what)?;
+        Ok(Self { pixels, width, height })
+    }
+}
+
+/// A frozen image backbone.
+pub trait Backbone: Send {
+    /// A short name for provenance and errors (`builtin`, `dinov2`, `dinov3`).
+    fn name(&self) -> &str;
+    /// Token width.
+    fn dim(&self) -> usize;
+    /// The patch grid and covered view for frames of `height x width`, or an error saying why
+    /// such frames cannot be tokenized.
+    fn grid(&self, height: usize, width: usize) -> Result<TokenGrid>;
+    /// Patch tokens of a batch of frames of one size: `[batch, rows * cols, dim]`.
+    fn tokens(&self, images: &[RgbImage]) -> Result<Tensor>;
+}
+
+/// Which backbone to build.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum BackboneConfig {
+    /// The seeded convolutional patch encoder (no downloaded weights).
+    Builtin(BuiltinConfig),
+}
+
+impl Default for BackboneConfig {
+    fn default() -> Self {
+        Self::Builtin(BuiltinConfig::default())
+    }
+}
+
+impl BackboneConfig {
+    /// Parses the CLI form: `builtin`, `dinov2:PATH` or `dinov3:PATH`.
+    pub fn parse(text: &str) -> Result<Self> {
+        match text.split_once(':') {
+            None if text == "builtin" => Ok(Self::default()),
+            _ => Err(Error::Config(format!("unknown backbone '{text}': expected builtin"))),
+        }
+    }
+
+    /// Builds the backbone (loads weights where there are any).
+    pub fn build(&self) -> Result<Box<dyn Backbone>> {
+        match self {
+            Self::Builtin(c) => Ok(Box::new(BuiltinBackbone::new(c.clone())?)),
+        }
+    }
+}
+
+/// candle errors inside a backbone, as this crate's error.
+pub(crate) fn candle(context: &str) -> impl Fn(candle_core::Error) -> Error + '_ {
+    move |e| Error::Internal(format!("{context}: {e}"))
+}
