@@ -216,3 +216,41 @@ mod tests {
         assert!(matches!(episode_of(&batch(&[1, 2])), Err(Error::Internal(_))));
     }
 }
+
+/// A [`crate::schema::points_type`] column from per-row point lists (`None`: a null row).
+pub fn points_array(rows: &[Option<Vec<[f32; 2]>>]) -> arrow::array::ListArray {
+    use arrow::array::{FixedSizeListBuilder, Float32Builder, ListBuilder};
+    let mut builder = ListBuilder::new(FixedSizeListBuilder::new(Float32Builder::new(), 2));
+    for row in rows {
+        match row {
+            None => builder.append_null(),
+            Some(points) => {
+                for p in points {
+                    builder.values().values().append_slice(p);
+                    builder.values().append(true);
+                }
+                builder.append(true);
+            }
+        }
+    }
+    builder.finish()
+}
+
+/// The points of every row of a points column (`None` where null).
+pub fn points_rows(batch: &RecordBatch, name: &str) -> Result<Vec<Option<Vec<[f32; 2]>>>> {
+    let loc = Location::default().column(name);
+    let bad = || Error::schema(loc.clone(), "missing or not a list of [x, y] float32 points");
+    let list = batch.column_by_name(name).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(bad)?;
+    (0..list.len())
+        .map(|r| {
+            if list.is_null(r) {
+                return Ok(None);
+            }
+            let row = list.value(r);
+            let points = row.as_fixed_size_list_opt().filter(|p| p.value_length() == 2).ok_or_else(bad)?;
+            let values = points.values().as_primitive_opt::<arrow::datatypes::Float32Type>().ok_or_else(bad)?;
+            let start = points.offset() * 2;
+            Ok(Some(values.values()[start..start + points.len() * 2].chunks_exact(2).map(|c| [c[0], c[1]]).collect()))
+        })
+        .collect()
+}

@@ -221,7 +221,7 @@ pub fn run(config: timely::Config, source: Arc<dyn FrameSource>, stages: Vec<Sta
         let mut ops = Vec::new();
         let mut s = schema.clone();
         for stage in &stages {
-            let op = stage.build(&s)?;
+            let op = stage.build_on_worker(&s, index, peers)?;
             s = op.output_schema();
             ops.push(op);
         }

@@ -45,6 +45,12 @@ pub trait Stage: Send + Sync {
     /// Builds the core for `input`, failing with a schema error if a needed column is missing
     /// or has the wrong type.
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>>;
+    /// Builds the core for timely worker `worker` of `peers`: stages that spread external
+    /// resources over workers (a labeler's endpoints) override it; the rest build as usual.
+    fn build_on_worker(&self, input: &SchemaRef, worker: usize, peers: usize) -> Result<Box<dyn BatchOp>> {
+        let _ = (worker, peers);
+        self.build(input)
+    }
 }
 
 /// The core of a stage that needs all of an episode's frames at once (a segment's median, a

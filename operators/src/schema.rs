@@ -57,6 +57,15 @@ pub const OBSERVATION_IMAGES_PREFIX: &str = "observation.images.";
 pub const IMAGE_GLOBAL: &str = "observation.images.global";
 /// The optional wrist camera.
 pub const IMAGE_WRIST: &str = "observation.images.wrist";
+/// `label.point.event`: points of the event-point prompt on event frames.
+pub const LABEL_POINT_EVENT: &str = "label.point.event";
+/// `label.point.transient`: points of the transient-point prompt on tracked frames.
+pub const LABEL_POINT_TRANSIENT: &str = "label.point.transient";
+/// `privileged.point.event`: where the event-point prompt's object truly is.
+pub const PRIVILEGED_POINT_EVENT: &str = "privileged.point.event";
+/// `privileged.point.transient`: where the transient-point prompt's object truly is.
+pub const PRIVILEGED_POINT_TRANSIENT: &str = "privileged.point.transient";
+
 /// Field metadata key holding an image column's `[height, width, channels]` as JSON.
 pub const IMAGE_SHAPE_METADATA: &str = "wksp.image_shape";
 
@@ -93,6 +102,12 @@ pub fn image_shape(field: &Field) -> Option<[usize; 3]> {
     }
     let shape: Vec<usize> = serde_json::from_str(field.metadata().get(IMAGE_SHAPE_METADATA)?).ok()?;
     shape.try_into().ok()
+}
+
+/// Normalized 2D points per frame: `List<FixedSizeList<Float32, 2>>` (`[x, y]` in [0, 1], x
+/// right, y down; an empty list: nothing found).
+pub fn points_type() -> DataType {
+    DataType::List(Arc::new(Field::new_list_field(f32_vector(2), true)))
 }
 
 /// Variable-length `List<Int64>`.

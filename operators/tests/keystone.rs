@@ -27,7 +27,7 @@ fn pipelines(seed: u64) -> Vec<Vec<StageRef>> {
         vec![
             Arc::new(noisy),
             Arc::new(WkspEventsConfig { min_event_separation_steps: 2, max_events: 3 }),
-            Arc::new(SalientSetsConfig { max_size: 3, tracking_interval: 3 }),
+            Arc::new(SalientSetsConfig { max_size: 3, tracking_interval: 3, ..Default::default() }),
         ],
     ]
 }

@@ -19,7 +19,7 @@ fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<
     let stages: Vec<StageRef> = vec![
         Arc::new(OracleLabelerConfig::default()),
         Arc::new(WkspEventsConfig { min_event_separation_steps: 1, max_events: 1 }),
-        Arc::new(SalientSetsConfig { max_size: 2, tracking_interval: 0 }),
+        Arc::new(SalientSetsConfig { max_size: 2, tracking_interval: 0, ..Default::default() }),
     ];
     let mut chain = Chain::build(&stages, &task.schema()).unwrap();
     let mut out: Vec<RecordBatch> = Vec::new();

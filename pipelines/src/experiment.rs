@@ -89,7 +89,7 @@ impl PointGoalExperimentConfig {
             labeler: OracleLabelerConfig::default(),
             wksp_events: WkspEventsConfig { min_event_separation_steps: 4, max_events: 1 },
             keyframe: KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 },
-            salient: SalientSetsConfig { max_size: 2, tracking_interval: 1 },
+            salient: SalientSetsConfig { max_size: 2, tracking_interval: 1, ..Default::default() },
             // PointGoal needs a small encoder: width 32, 300 steps of 16 episodes at lr 3e-3 (at
             // L = 64 this reaches validation loss 0.017 in 73 s; at lr 1e-3, 0.185).
             encoder: EncoderTrainingConfig { model: WorkspaceModelConfig { hidden: 32, trunk_hidden: 32, slots: 2, ..encoder.model.clone() }, max_steps: 300, batch_size: 16, eval_every: 50, lr: 3e-3, ..encoder },

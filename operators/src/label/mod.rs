@@ -1,9 +1,13 @@
 //! Labelers: answers to a task's event question per sampled frame (and, for image tasks,
 //! points), from which post-processing derives events.
 
+pub mod openai;
 pub mod oracle;
+pub mod point;
 
+pub use openai::{OpenAiLabelerConfig, OpenAiPointerConfig};
 pub use oracle::{OracleLabeler, OracleLabelerConfig};
+pub use point::{OraclePointerConfig, PointConfig, PointerConfig};
 
 /// splitmix64 of three words: a counter-based random number, so that a frame's noise depends
 /// only on (seed, episode, frame) and not on batch boundaries or worker count.

@@ -97,3 +97,14 @@ pub trait Env: Send {
 pub fn episode_seed(seed: u64, episode: i64) -> u64 {
     crate::label::mix(seed, episode as u64, 0x5eed)
 }
+
+/// The prompts (paper appendix C) of a built-in Franka task by its CLI name.
+pub fn builtin_prompts(task: &str) -> Option<manipulation::Prompts> {
+    Some(match task {
+        "cube-drop" => cube_drop::PROMPTS,
+        "drawer-recall" => drawer_recall::PROMPTS,
+        "balance-bar" => balance_bar::PROMPTS,
+        "half-and-half" => half_and_half::PROMPTS,
+        _ => return None,
+    })
+}

@@ -1,0 +1,261 @@
+//! A client for OpenAI-compatible chat-completions servers (vLLM, SGLang, Ollama, mistral.rs):
+//! one text prompt and one PNG frame per request, a bounded number of requests in flight,
+//! timeouts, retries with exponential backoff on 429, 5xx and transport errors, and an
+//! on-disk response cache keyed by (model, prompt, image) so that a rerun or a resumed run
+//! sends nothing twice.
+//!
+//! The API key is read from the environment variable the config names and is never logged
+//! (the client's `Debug` hides it).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use base64::Engine;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::error::{Error, Result};
+use crate::label::openai::parse::preview;
+
+/// Connection, concurrency, retry and cache settings of one model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClientConfig {
+    /// Base URLs ending before `/chat/completions` (e.g. `http://localhost:8000/v1`); requests
+    /// go round-robin over them.
+    pub endpoints: Vec<String>,
+    /// Per timely worker endpoint lists: worker `w` uses `worker_endpoints[w % len]` (empty:
+    /// every worker uses `endpoints`).
+    pub worker_endpoints: Vec<Vec<String>>,
+    /// The served model name.
+    pub model: String,
+    /// Name of the environment variable holding the API key (empty: no key).
+    pub api_key_env: String,
+    /// Requests in flight at once, per worker.
+    pub max_in_flight: usize,
+    /// Timeout of one request, seconds.
+    pub timeout_s: f64,
+    /// Retries after a 429, a 5xx, a timeout or a broken reply.
+    pub max_retries: u32,
+    /// First backoff, milliseconds; doubled on each retry (a `Retry-After` header wins).
+    pub backoff_ms: u64,
+    /// `max_tokens` of each completion.
+    pub max_tokens: u32,
+    /// Directory of the response cache (empty: no cache).
+    pub cache_dir: PathBuf,
+}
+
+impl Default for ClientConfig {
+    fn default() -> Self {
+        Self {
+            endpoints: vec!["http://localhost:8000/v1".into()],
+            worker_endpoints: Vec::new(),
+            model: String::new(),
+            api_key_env: String::new(),
+            max_in_flight: 16,
+            timeout_s: 60.0,
+            max_retries: 5,
+            backoff_ms: 500,
+            max_tokens: 64,
+            cache_dir: PathBuf::from("vlm-cache"),
+        }
+    }
+}
+
+/// One request: a prompt and a PNG frame.
+#[derive(Debug, Clone, Copy)]
+pub struct ChatRequest<'a> {
+    /// The text prompt.
+    pub prompt: &'a str,
+    /// The frame, PNG bytes.
+    pub png: &'a [u8],
+}
+
+/// Counters of a client, for tests and benchmarks.
+#[derive(Debug, Default)]
+pub struct ClientStats {
+    /// Requests sent (each retry counts).
+    pub sent: AtomicU64,
+    /// Replies served from the cache.
+    pub cached: AtomicU64,
+    /// Retries after a retryable failure.
+    pub retries: AtomicU64,
+}
+
+/// The client; see the module docs.
+pub struct VlmClient {
+    config: ClientConfig,
+    endpoints: Vec<String>,
+    api_key: Option<String>,
+    agent: ureq::Agent,
+    next_endpoint: AtomicUsize,
+    /// Counters.
+    pub stats: ClientStats,
+}
+
+impl std::fmt::Debug for VlmClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VlmClient").field("model", &self.config.model).field("endpoints", &self.endpoints).field("api_key", &self.api_key.as_ref().map(|_| "<hidden>")).finish()
+    }
+}
+
+/// Why one attempt failed.
+enum Attempt {
+    /// Worth another try (429, 5xx, timeout, connection error, unreadable body).
+    Retry(String, Option<Duration>),
+    /// Will not get better (other 4xx, a reply without content).
+    Fatal(String),
+}
+
+impl VlmClient {
+    /// A client for timely worker `worker`; `what` names the labeler in errors.
+    pub fn new(config: &ClientConfig, worker: usize, what: &str) -> Result<Self> {
+        let endpoints = if config.worker_endpoints.is_empty() { config.endpoints.clone() } else { config.worker_endpoints[worker % config.worker_endpoints.len()].clone() };
+        if endpoints.is_empty() || endpoints.iter().any(|e| !(e.starts_with("http://") || e.starts_with("https://"))) {
+            return Err(Error::Config(format!("{what}: endpoints must be http(s) base URLs, got {endpoints:?}")));
+        }
+        if config.model.is_empty() {
+            return Err(Error::Config(format!("{what}: model must name the served model")));
+        }
+        if config.max_in_flight == 0 || !(config.timeout_s > 0.0) {
+            return Err(Error::Config(format!("{what}: max_in_flight >= 1 and timeout_s > 0 are required")));
+        }
+        let api_key = if config.api_key_env.is_empty() {
+            None
+        } else {
+            Some(std::env::var(&config.api_key_env).map_err(|_| Error::Config(format!("{what}: the API key variable {} is not set", config.api_key_env)))?)
+        };
+        let agent = ureq::Agent::config_builder()
+            .timeout_global(Some(Duration::from_secs_f64(config.timeout_s)))
+            .http_status_as_error(false)
+            .max_idle_connections_per_host(config.max_in_flight.max(2))
+            .build()
+            .new_agent();
+        Ok(Self { config: config.clone(), endpoints, api_key, agent, next_endpoint: AtomicUsize::new(worker), stats: ClientStats::default() })
+    }
+
+    /// Answers every request, at most `max_in_flight` at once; replies in request order.
+    pub fn complete_all(&self, requests: &[ChatRequest<'_>]) -> Vec<Result<String>> {
+        let results: Mutex<Vec<Option<Result<String>>>> = Mutex::new((0..requests.len()).map(|_| None).collect());
+        let next = AtomicUsize::new(0);
+        std::thread::scope(|scope| {
+            for _ in 0..self.config.max_in_flight.min(requests.len()) {
+                scope.spawn(|| {
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(request) = requests.get(i) else { break };
+                        let reply = self.complete(request);
+                        if let Ok(mut r) = results.lock() {
+                            r[i] = Some(reply);
+                        }
+                    }
+                });
+            }
+        });
+        results.into_inner().unwrap_or_default().into_iter().map(|r| r.unwrap_or_else(|| Err(Error::Internal("a request was never answered".into())))).collect()
+    }
+
+    /// Answers one request: from the cache, else from a server (with retries), then cached.
+    pub fn complete(&self, request: &ChatRequest<'_>) -> Result<String> {
+        let key = cache_key(&self.config.model, request.prompt, request.png);
+        if let Some(reply) = self.cached(&key) {
+            self.stats.cached.fetch_add(1, Ordering::Relaxed);
+            return Ok(reply);
+        }
+        let body = serde_json::json!({
+            "model": self.config.model,
+            "messages": [{"role": "user", "content": [
+                {"type": "text", "text": request.prompt},
+                {"type": "image_url", "image_url": {"url": format!("data:image/png;base64,{}", base64::engine::general_purpose::STANDARD.encode(request.png))}},
+            ]}],
+            "temperature": 0,
+            "max_tokens": self.config.max_tokens,
+        })
+        .to_string();
+        let mut backoff = Duration::from_millis(self.config.backoff_ms);
+        for attempt in 0..=self.config.max_retries {
+            let endpoint = &self.endpoints[self.next_endpoint.fetch_add(1, Ordering::Relaxed) % self.endpoints.len()];
+            self.stats.sent.fetch_add(1, Ordering::Relaxed);
+            match self.attempt(endpoint, &body) {
+                Ok(reply) => {
+                    self.store(&key, &reply)?;
+                    return Ok(reply);
+                }
+                Err(Attempt::Fatal(why)) => return Err(Error::Dataflow(format!("{endpoint} ({}): {why}", self.config.model))),
+                Err(Attempt::Retry(why, wait)) => {
+                    if attempt == self.config.max_retries {
+                        return Err(Error::Dataflow(format!("{endpoint} ({}): {why}; gave up after {} retries", self.config.model, self.config.max_retries)));
+                    }
+                    self.stats.retries.fetch_add(1, Ordering::Relaxed);
+                    std::thread::sleep(wait.unwrap_or(backoff).min(Duration::from_secs(60)));
+                    backoff = (backoff * 2).min(Duration::from_secs(30));
+                }
+            }
+        }
+        Err(Error::Internal("retry loop ended".into()))
+    }
+
+    fn attempt(&self, endpoint: &str, body: &str) -> std::result::Result<String, Attempt> {
+        let url = format!("{}/chat/completions", endpoint.trim_end_matches('/'));
+        let mut request = self.agent.post(&url).header("Content-Type", "application/json");
+        if let Some(key) = &self.api_key {
+            request = request.header("Authorization", format!("Bearer {key}"));
+        }
+        let mut response = request.send(body).map_err(|e| Attempt::Retry(format!("request failed: {e}"), None))?;
+        let status = response.status().as_u16();
+        let retry_after = response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<f64>().ok()).map(Duration::from_secs_f64);
+        let text = response.body_mut().read_to_string().map_err(|e| Attempt::Retry(format!("reading the reply: {e}"), None))?;
+        match status {
+            200..=299 => {}
+            429 | 500..=599 => return Err(Attempt::Retry(format!("HTTP {status}: {}", preview(&text)), retry_after)),
+            _ => return Err(Attempt::Fatal(format!("HTTP {status}: {}", preview(&text)))),
+        }
+        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Attempt::Retry(format!("reply is not JSON ({e}): {}", preview(&text)), None))?;
+        let content = &value["choices"][0]["message"]["content"];
+        match content {
+            serde_json::Value::String(s) => Ok(s.clone()),
+            // Content as a list of parts: join the text parts.
+            serde_json::Value::Array(parts) => Ok(parts.iter().filter_map(|p| p["text"].as_str()).collect::<Vec<_>>().join("")),
+            _ => Err(Attempt::Retry(format!("reply without choices[0].message.content: {}", preview(&text)), None)),
+        }
+    }
+
+    fn cache_path(&self, key: &str) -> Option<PathBuf> {
+        (!self.config.cache_dir.as_os_str().is_empty()).then(|| self.config.cache_dir.join(&key[..2]).join(format!("{key}.json")))
+    }
+
+    fn cached(&self, key: &str) -> Option<String> {
+        let text = std::fs::read_to_string(self.cache_path(key)?).ok()?;
+        let value: serde_json::Value = serde_json::from_str(&text).ok()?;
+        value["reply"].as_str().map(String::from)
+    }
+
+    fn store(&self, key: &str, reply: &str) -> Result<()> {
+        let Some(path) = self.cache_path(key) else { return Ok(()) };
+        let text = serde_json::json!({ "model": self.config.model, "reply": reply }).to_string();
+        write_atomic(&path, text.as_bytes())
+    }
+}
+
+/// The cache key of a request: SHA-256 over model, prompt and image.
+pub fn cache_key(model: &str, prompt: &str, png: &[u8]) -> String {
+    let mut hash = Sha256::new();
+    for part in [model.as_bytes(), prompt.as_bytes(), png] {
+        hash.update((part.len() as u64).to_le_bytes());
+        hash.update(part);
+    }
+    hash.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Writes `bytes` to `path` through a uniquely named temporary file and a rename, so that a
+/// killed run leaves either the whole entry or none.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().ok_or_else(|| Error::Internal("cache path without a parent".into()))?;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let tmp = dir.join(format!(".{}.{}.{}.tmp", path.file_name().and_then(|n| n.to_str()).unwrap_or("entry"), std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed)));
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
