@@ -32,6 +32,8 @@ enum Command {
     Tokenize(TokenizeArgs),
     /// Label a dataset's frames with answers to the task's event question.
     Label(LabelArgs),
+    /// Point at the task's objects on event frames and every tracking interval (after `events`): adds `label.point.event` / `.transient`.
+    Point(PointArgs),
     /// Post-process event labels into events (Wksp median rule or Keyframe rising edges).
     Events(EventsArgs),
     /// Build salient sets S_t (events persist, transients at their frame) from post-processed events.
@@ -203,6 +205,97 @@ struct RenderArgs {
 enum LabelerName {
     /// Answers from privileged simulator state, with seeded noise.
     Oracle,
+    /// A VLM behind an OpenAI-compatible chat-completions server (vLLM, SGLang, Ollama, mistral.rs).
+    #[value(name = "openai")]
+    OpenAi,
+}
+
+/// Flags of a VLM behind an OpenAI-compatible server (labelers and pointers named `openai`).
+#[derive(Args)]
+struct VlmArgs {
+    /// Base URL of a server, e.g. http://localhost:8000/v1 (repeat for several; requests go round-robin).
+    #[arg(long = "endpoint")]
+    endpoints: Vec<String>,
+    /// The served model name.
+    #[arg(long)]
+    model: Option<String>,
+    /// Use a built-in task's prompts (paper appendix C): cube-drop, drawer-recall, balance-bar, half-and-half.
+    #[arg(long)]
+    prompts: Option<String>,
+    /// Requests in flight at once per worker.
+    #[arg(long)]
+    max_in_flight: Option<usize>,
+    /// Response cache directory (a rerun pays for nothing twice).
+    #[arg(long)]
+    cache_dir: Option<PathBuf>,
+    /// Environment variable holding the API key.
+    #[arg(long)]
+    api_key_env: Option<String>,
+}
+
+impl VlmArgs {
+    /// Config overrides, keys under `prefix` (`""` for a labeler, `"pointer."` for a pointer).
+    fn overrides(&self, prefix: &str) -> Vec<(String, Option<toml::Value>)> {
+        let endpoints = (!self.endpoints.is_empty()).then(|| toml::Value::Array(self.endpoints.iter().map(|e| toml::Value::String(e.clone())).collect()));
+        [
+            ("client.endpoints", endpoints),
+            ("client.model", text(self.model.as_deref())),
+            ("client.max_in_flight", int(self.max_in_flight)),
+            ("client.cache_dir", self.cache_dir.as_ref().map(|p| toml::Value::String(p.display().to_string()))),
+            ("client.api_key_env", text(self.api_key_env.as_deref())),
+            ("prompts.task", text(self.prompts.as_deref())),
+        ]
+        .into_iter()
+        .map(|(k, v)| (format!("{prefix}{k}"), v))
+        .collect()
+    }
+    fn given(&self) -> bool {
+        !self.endpoints.is_empty() || self.model.is_some() || self.prompts.is_some() || self.max_in_flight.is_some() || self.cache_dir.is_some() || self.api_key_env.is_some()
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PointerName {
+    /// True points from privileged simulator state, with jitter and drops.
+    Oracle,
+    /// A pointing VLM behind an OpenAI-compatible server (Molmo, Molmo2, Qwen3-VL, a JSON wrapper).
+    #[value(name = "openai")]
+    OpenAi,
+}
+
+#[derive(Args)]
+#[command(disable_help_flag = true)]
+struct PointArgs {
+    /// Input dataset with `event.index` (from `wksp events`) and an image column.
+    input: PathBuf,
+    /// Pointer.
+    #[arg(long, value_enum)]
+    pointer: Option<PointerName>,
+    /// Ask the transient prompt every k frames (0: never).
+    #[arg(long)]
+    tracking_interval: Option<i64>,
+    /// Oracle: standard deviation of the point jitter, pixels.
+    #[arg(long)]
+    jitter_px: Option<f64>,
+    /// Oracle: probability that an answer is dropped.
+    #[arg(long)]
+    drop_rate: Option<f64>,
+    /// Oracle: seed of the noise.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// openai: how the model writes points (molmo, molmo2, qwen3-vl, json).
+    #[arg(long)]
+    format: Option<String>,
+    #[command(flatten)]
+    vlm: VlmArgs,
+    /// TOML file with the point stage's keys (tracking_interval, [pointer] kind = "oracle" | "openai", ...); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    dataflow: DataflowArgs,
 }
 
 #[derive(Args)]
@@ -225,6 +318,8 @@ struct LabelArgs {
     /// Seed of the oracle's noise.
     #[arg(long)]
     seed: Option<u64>,
+    #[command(flatten)]
+    vlm: VlmArgs,
     /// TOML file with the same keys as these flags (labeler, false_positive_rate, ...); flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -730,18 +825,47 @@ fn tokenize(args: &TokenizeArgs) -> Result<()> {
 }
 
 fn label(args: &LabelArgs) -> Result<()> {
-    let config: LabelConfig = merged(
-        args.config.as_deref(),
-        vec![
-            ("labeler", Some(toml::Value::String(args.labeler.map_or("oracle", |_| "oracle").into()))),
-            ("false_positive_rate", float(args.false_positive_rate)),
-            ("false_negative_rate", float(args.false_negative_rate)),
-            ("sample_rate", int(args.sample_rate)),
-            ("seed", int(args.seed)),
-        ],
-    )?;
+    let labeler = match args.labeler {
+        Some(LabelerName::OpenAi) => Some("openai"),
+        Some(LabelerName::Oracle) => Some("oracle"),
+        None if args.config.is_none() => Some("oracle"),
+        None => None,
+    };
+    let vlm = args.vlm.overrides("");
+    let mut overrides = vec![("labeler", text(labeler)), ("sample_rate", int(args.sample_rate))];
+    if labeler == Some("openai") {
+        if args.false_positive_rate.is_some() || args.false_negative_rate.is_some() || args.seed.is_some() {
+            bail!("--false-positive-rate, --false-negative-rate and --seed are oracle flags; --labeler openai asks a server");
+        }
+        overrides.extend(vlm.iter().map(|(k, v)| (k.as_str(), v.clone())));
+    } else {
+        if args.vlm.given() {
+            bail!("--endpoint, --model, --prompts, --max-in-flight, --cache-dir and --api-key-env need --labeler openai");
+        }
+        overrides.extend([("false_positive_rate", float(args.false_positive_rate)), ("false_negative_rate", float(args.false_negative_rate)), ("seed", int(args.seed))]);
+    }
+    let config: LabelConfig = merged(args.config.as_deref(), overrides)?;
     let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Label(config)], output: args.out.clone() };
     let summary = run_with_progress("label", &pipeline, &args.dataflow)?;
+    print_info(&Dataset::open(&summary.output)?, false)
+}
+
+fn point(args: &PointArgs) -> Result<()> {
+    let kind = args.pointer.map(|p| match p {
+        PointerName::Oracle => "oracle",
+        PointerName::OpenAi => "openai",
+    });
+    let vlm = args.vlm.overrides("pointer.");
+    let mut overrides = vec![("pointer.kind", text(kind.or_else(|| args.config.is_none().then_some("oracle")))), ("tracking_interval", int(args.tracking_interval))];
+    if kind == Some("openai") {
+        overrides.push(("pointer.format", text(args.format.as_deref())));
+        overrides.extend(vlm.iter().map(|(k, v)| (k.as_str(), v.clone())));
+    } else {
+        overrides.extend([("pointer.jitter_px", float(args.jitter_px)), ("pointer.drop_rate", float(args.drop_rate)), ("pointer.seed", int(args.seed))]);
+    }
+    let config: wksp::operators::label::PointConfig = merged(args.config.as_deref(), overrides)?;
+    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Point(config)], output: args.out.clone() };
+    let summary = run_with_progress("point", &pipeline, &args.dataflow)?;
     print_info(&Dataset::open(&summary.output)?, false)
 }
 
@@ -1004,6 +1128,7 @@ fn main() {
         Command::Collect(a) => collect(a),
         Command::Tokenize(a) => tokenize(a),
         Command::Label(a) => label(a),
+        Command::Point(a) => point(a),
         Command::Events(a) => events(a),
         Command::Salient(a) => salient(a),
         Command::TrainEncoder(a) => train_encoder(a),

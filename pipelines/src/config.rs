@@ -24,7 +24,7 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
-use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::label::{OpenAiLabelerConfig, OracleLabelerConfig, PointConfig};
 use wksp_operators::op::StageRef;
 use wksp_operators::encode::EncodeConfig;
 use wksp_operators::salient::SalientSetsConfig;
@@ -137,6 +137,8 @@ pub enum StageConfig {
     Tokenize(TokenizeConfig),
     /// Event labeling.
     Label(LabelConfig),
+    /// Points on event and tracked frames (after events).
+    Point(PointConfig),
     /// Event post-processing.
     Events(EventsConfig),
     /// Salient sets from remembered events.
@@ -151,6 +153,9 @@ pub enum StageConfig {
 pub enum LabelConfig {
     /// Answers from privileged state, with seeded noise.
     Oracle(OracleLabelerConfig),
+    /// A VLM behind an OpenAI-compatible chat-completions server.
+    #[serde(rename = "openai")]
+    OpenAi(OpenAiLabelerConfig),
 }
 
 /// Event rules.
@@ -169,6 +174,8 @@ impl StageConfig {
         match self {
             Self::Tokenize(c) => Arc::new(c.clone()),
             Self::Label(LabelConfig::Oracle(c)) => Arc::new(c.clone()),
+            Self::Label(LabelConfig::OpenAi(c)) => Arc::new(c.clone()),
+            Self::Point(c) => Arc::new(c.clone()),
             Self::Events(EventsConfig::Wksp(c)) => Arc::new(c.clone()),
             Self::Events(EventsConfig::Keyframe(c)) => Arc::new(c.clone()),
             Self::Salient(c) => Arc::new(c.clone()),

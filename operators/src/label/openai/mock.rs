@@ -27,6 +27,9 @@ pub struct MockVlmConfig {
     pub throttle_every: u64,
     /// Every n-th request gets a 200 whose body is not JSON (0: never).
     pub malformed_every: u64,
+    /// The first n attempts at each (prompt, image) fail in turn with a 500, a 429 and a
+    /// non-JSON 200 (deterministic flakiness, whatever the concurrency).
+    pub flaky_first: u64,
     /// Handler threads (requests served at once).
     pub threads: usize,
 }
@@ -38,6 +41,8 @@ pub struct MockStats {
     pub requests: AtomicU64,
     /// Answered requests per (prompt, image) key.
     pub answered: Mutex<HashMap<String, u64>>,
+    /// Attempts per (prompt, image) key.
+    pub attempts: Mutex<HashMap<String, u64>>,
     /// Requests being served right now.
     pub active: AtomicU64,
     /// The most requests ever served at once.
@@ -138,21 +143,28 @@ fn answer(mut request: tiny_http::Request, stats: &MockStats, config: &MockVlmCo
         return reply(request, 400, "unreadable body".into(), None);
     }
     std::thread::sleep(Duration::from_millis(config.delay_ms));
-    if every(config.fail_every) {
-        return reply(request, 500, "{\"error\": \"mock failure\"}".into(), None);
-    }
-    if every(config.throttle_every) {
-        return reply(request, 429, "{\"error\": \"slow down\"}".into(), Some(("Retry-After", "0")));
-    }
-    if every(config.malformed_every) {
-        return reply(request, 200, "<html>502 Bad Gateway</html>".into(), None);
-    }
     let Some((prompt, png)) = parse_request(&body) else {
         return reply(request, 400, "{\"error\": \"expected one text part and one PNG data URL\"}".into(), None);
     };
+    let key = crate::label::openai::client::cache_key("", &prompt, &png);
+    let attempt = stats.attempts.lock().map(|mut m| {
+        let a = m.entry(key.clone()).or_default();
+        *a += 1;
+        *a
+    });
+    let flaky = attempt.ok().filter(|&a| a <= config.flaky_first).map(|a| a % 3);
+    if every(config.fail_every) || flaky == Some(1) {
+        return reply(request, 500, "{\"error\": \"mock failure\"}".into(), None);
+    }
+    if every(config.throttle_every) || flaky == Some(2) {
+        return reply(request, 429, "{\"error\": \"slow down\"}".into(), Some(("Retry-After", "0")));
+    }
+    if every(config.malformed_every) || flaky == Some(0) {
+        return reply(request, 200, "<html>502 Bad Gateway</html>".into(), None);
+    }
     let answer = mock_answer(&prompt, &png);
     if let Ok(mut m) = stats.answered.lock() {
-        *m.entry(crate::label::openai::client::cache_key("", &prompt, &png)).or_default() += 1;
+        *m.entry(key).or_default() += 1;
     }
     let text = serde_json::json!({"object": "chat.completion", "choices": [{"index": 0, "message": {"role": "assistant", "content": answer}, "finish_reason": "stop"}]}).to_string();
     reply(request, 200, text, Some(("Content-Type", "application/json")));
