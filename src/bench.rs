@@ -213,3 +213,48 @@ pub fn bench(presets: &[String], repeats: usize, threads: usize, python: &str, r
     }
     Ok(())
 }
+
+/// `wksp bench --vision`: tokenization throughput with the built-in backbone on CubeDrop frames
+/// at 64x64 (PNG decoding included, as the tokenize stage runs), and labeling against a
+/// loopback server that answers in 50 ms, one request in flight versus 16.
+pub fn vision(repeats: usize) -> Result<()> {
+    use std::time::Instant;
+    use wksp::operators::label::openai::mock::{MockVlm, MockVlmConfig};
+    use wksp::operators::label::openai::{ClientConfig, OpenAiLabelerConfig, PromptsConfig};
+    use wksp::operators::op::{drive_episodes, Stage};
+    use wksp::operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
+    use wksp::operators::tasks::Task;
+    use wksp::operators::vision::TokenizeConfig;
+
+    let task = CubeDrop::new(CubeDropConfig { station: wksp::operators::tasks::manipulation::StationConfig { image_size: 64, ..Default::default() }, ..Default::default() })?;
+    let frames = task.demonstrate(0, 0)?.frames;
+    let n = frames.num_rows();
+    let time_stage = |stage: &dyn Stage, frames: &arrow::array::RecordBatch| -> Result<f64> {
+        let mut op = stage.build(&frames.schema())?;
+        let start = Instant::now();
+        drive_episodes(op.as_mut(), [Ok(frames.clone())], |_| Ok(()))?;
+        Ok(start.elapsed().as_secs_f64())
+    };
+    let tokenize = TokenizeConfig::default();
+    let mut seconds: Vec<f64> = (0..repeats.max(1)).map(|_| time_stage(&tokenize, &frames)).collect::<Result<_>>()?;
+    seconds.sort_by(f64::total_cmp);
+    let median = seconds[seconds.len() / 2];
+    println!("| case | figure |\n|---|---|");
+    println!("| tokenize, builtin backbone (patch 8, dim 64), 64x64 CubeDrop frames, RAYON_NUM_THREADS={} | {:.0} frames/s (median of {} runs over {n} frames) |", std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), n as f64 / median, seconds.len());
+
+    let server = MockVlm::start(MockVlmConfig { delay_ms: 50, ..Default::default() })?;
+    let asked = frames.slice(0, 160.min(n));
+    let mut label_seconds = Vec::new();
+    for in_flight in [1, 16] {
+        let config = OpenAiLabelerConfig {
+            client: ClientConfig { endpoints: vec![server.url().into()], model: "mock".into(), max_in_flight: in_flight, cache_dir: Default::default(), ..Default::default() },
+            prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() },
+            ..Default::default()
+        };
+        let s = time_stage(&config, &asked)?;
+        println!("| label {} frames, loopback server answering in 50 ms, {in_flight} in flight | {s:.2} s ({:.1} frames/s) |", asked.num_rows(), asked.num_rows() as f64 / s);
+        label_seconds.push(s);
+    }
+    println!("| labeling speedup, 16 in flight vs 1 | {:.1}x |", label_seconds[0] / label_seconds[1]);
+    Ok(())
+}

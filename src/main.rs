@@ -615,6 +615,9 @@ struct BenchArgs {
     /// Time candle only.
     #[arg(long)]
     rust_only: bool,
+    /// Time the vision path instead: tokenization frames/s and labeling against a 50 ms loopback server.
+    #[arg(long)]
+    vision: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -1136,6 +1139,7 @@ fn main() {
         Command::TrainPolicy(a) => train_policy(a),
         Command::Eval(a) => eval(a),
         Command::Experiment(a) => experiment(a),
+        Command::Bench(a) if a.vision => bench::vision(a.repeats),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
         Command::Render(a) => render(a),
         Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),

@@ -71,7 +71,7 @@ fn the_openai_labeler_asks_each_sampled_frame_once_and_survives_a_flaky_server()
     let (frames, _) = demo(1);
     let cache = tempfile::tempdir().unwrap();
     // Each frame's first three attempts get a 500, a 429 and a 200 that is not JSON.
-    let server = MockVlm::start(MockVlmConfig { delay_ms: 5, flaky_first: 3, threads: 8, ..Default::default() }).unwrap();
+    let server = MockVlm::start(MockVlmConfig { delay_ms: 5, flaky_first: 3, ..Default::default() }).unwrap();
     let config = OpenAiLabelerConfig { client: client(server.url(), cache.path()), prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() }, sample_rate: 5, ..Default::default() };
     let out = run(vec![Arc::new(config.clone())], std::slice::from_ref(&frames));
     let labels = out[0].column_by_name("label.event").unwrap().as_boolean().clone();
@@ -93,7 +93,7 @@ fn the_openai_labeler_asks_each_sampled_frame_once_and_survives_a_flaky_server()
 
 #[test]
 fn requests_in_flight_are_bounded_and_overlap() {
-    let server = MockVlm::start(MockVlmConfig { delay_ms: 30, threads: 32, ..Default::default() }).unwrap();
+    let server = MockVlm::start(MockVlmConfig { delay_ms: 30, ..Default::default() }).unwrap();
     let cache = tempfile::tempdir().unwrap();
     let c = VlmClient::new(&ClientConfig { max_in_flight: 6, ..client(server.url(), cache.path()) }, 0, "test").unwrap();
     let images: Vec<Vec<u8>> = (0..24u8).map(|i| vec![i; 10]).collect();
@@ -109,11 +109,11 @@ fn requests_in_flight_are_bounded_and_overlap() {
 #[test]
 fn timeouts_fatal_statuses_and_missing_keys_are_clear_errors() {
     let cache = tempfile::tempdir().unwrap();
-    let slow = MockVlm::start(MockVlmConfig { delay_ms: 400, threads: 2, ..Default::default() }).unwrap();
+    let slow = MockVlm::start(MockVlmConfig { delay_ms: 400, ..Default::default() }).unwrap();
     let c = VlmClient::new(&ClientConfig { timeout_s: 0.05, max_retries: 1, ..client(slow.url(), cache.path()) }, 0, "test").unwrap();
     let err = c.complete(&ChatRequest { prompt: "p", png: b"x" }).unwrap_err().to_string();
     assert!(err.contains("gave up after 1 retries"), "{err}");
-    let server = MockVlm::start(MockVlmConfig { threads: 1, ..Default::default() }).unwrap();
+    let server = MockVlm::start(MockVlmConfig::default()).unwrap();
     let wrong = format!("{}/nope", server.url());
     let c = VlmClient::new(&client(&wrong, cache.path()), 0, "test").unwrap();
     let err = c.complete(&ChatRequest { prompt: "p", png: b"x" }).unwrap_err().to_string();
@@ -124,7 +124,7 @@ fn timeouts_fatal_statuses_and_missing_keys_are_clear_errors() {
 
 #[test]
 fn workers_use_their_own_endpoints() {
-    let (a, b) = (MockVlm::start(MockVlmConfig { threads: 2, ..Default::default() }).unwrap(), MockVlm::start(MockVlmConfig { threads: 2, ..Default::default() }).unwrap());
+    let (a, b) = (MockVlm::start(MockVlmConfig::default()).unwrap(), MockVlm::start(MockVlmConfig::default()).unwrap());
     let cache = tempfile::tempdir().unwrap();
     let config = ClientConfig { worker_endpoints: vec![vec![a.url().into()], vec![b.url().into()]], cache_dir: Default::default(), ..client("http://unused", cache.path()) };
     for (worker, server) in [(0, &a), (1, &b), (2, &a)] {
@@ -175,7 +175,7 @@ fn points_become_salient_patches() {
         assert_eq!(got, want, "frame {t}");
     }
     // The openai pointer against the loopback server: its points, parsed, on the same frames.
-    let server = MockVlm::start(MockVlmConfig { threads: 4, ..Default::default() }).unwrap();
+    let server = MockVlm::start(MockVlmConfig::default()).unwrap();
     let cache = tempfile::tempdir().unwrap();
     let pointer = OpenAiPointerConfig { client: client(server.url(), cache.path()), prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() }, format: PointFormat::Molmo, ..Default::default() };
     let out = run(vec![label, events, point(PointerConfig::OpenAi(pointer.clone()))], std::slice::from_ref(&frames));

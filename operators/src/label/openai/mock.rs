@@ -5,6 +5,8 @@
 //! that a resumed run asks nothing twice.
 
 use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{TcpListener, TcpStream};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -30,8 +32,6 @@ pub struct MockVlmConfig {
     /// The first n attempts at each (prompt, image) fail in turn with a 500, a 429 and a
     /// non-JSON 200 (deterministic flakiness, whatever the concurrency).
     pub flaky_first: u64,
-    /// Handler threads (requests served at once).
-    pub threads: usize,
 }
 
 /// What the server has been asked.
@@ -53,8 +53,8 @@ pub struct MockStats {
 pub struct MockVlm {
     url: String,
     stats: Arc<MockStats>,
-    server: Arc<tiny_http::Server>,
-    threads: Vec<JoinHandle<()>>,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    accept: Option<JoinHandle<()>>,
 }
 
 /// The mock's answer to a prompt about a frame: "yes"/"no" for event prompts (those asking for
@@ -70,22 +70,26 @@ pub fn mock_answer(prompt: &str, png: &[u8]) -> String {
 }
 
 impl MockVlm {
-    /// Starts a server on a free loopback port.
+    /// Starts a server on a free loopback port: one thread per connection, HTTP/1.1 with
+    /// keep-alive (a small hand-written server: tiny_http stalled reading bodies when many
+    /// connections opened at once).
     pub fn start(config: MockVlmConfig) -> Result<Self> {
-        let server = Arc::new(tiny_http::Server::http("127.0.0.1:0").map_err(|e| Error::Dataflow(format!("mock VLM server: {e}")))?);
-        let port = server.server_addr().to_ip().map(|a| a.port()).ok_or_else(|| Error::Internal("mock server without an IP address".into()))?;
+        let listener = TcpListener::bind("127.0.0.1:0").map_err(|e| Error::Dataflow(format!("mock VLM server: {e}")))?;
+        let port = listener.local_addr().map_err(|e| Error::Dataflow(format!("mock VLM server: {e}")))?.port();
         let stats = Arc::new(MockStats::default());
-        let threads = (0..config.threads.max(1))
-            .map(|_| {
-                let (server, stats, config) = (server.clone(), stats.clone(), config.clone());
-                std::thread::spawn(move || {
-                    while let Ok(request) = server.recv() {
-                        serve(request, &stats, &config);
-                    }
-                })
-            })
-            .collect();
-        Ok(Self { url: format!("http://127.0.0.1:{port}/v1"), stats, server, threads })
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (s, st) = (stats.clone(), stop.clone());
+        let accept = std::thread::spawn(move || {
+            for stream in listener.incoming() {
+                if st.load(Ordering::SeqCst) {
+                    break;
+                }
+                let Ok(stream) = stream else { continue };
+                let (stats, config) = (s.clone(), config.clone());
+                std::thread::spawn(move || connection(stream, &stats, &config));
+            }
+        });
+        Ok(Self { url: format!("http://127.0.0.1:{port}/v1"), stats, stop, accept: Some(accept) })
     }
 
     /// The base URL (`http://127.0.0.1:PORT/v1`).
@@ -106,45 +110,76 @@ impl MockVlm {
 
 impl Drop for MockVlm {
     fn drop(&mut self) {
-        for _ in &self.threads {
-            self.server.unblock();
-        }
-        for t in self.threads.drain(..) {
+        self.stop.store(true, Ordering::SeqCst);
+        // Wake the accept loop so that it sees the flag.
+        let _ = TcpStream::connect(self.url.trim_start_matches("http://").trim_end_matches("/v1"));
+        if let Some(t) = self.accept.take() {
             let _ = t.join();
         }
     }
 }
 
-fn serve(request: tiny_http::Request, stats: &MockStats, config: &MockVlmConfig) {
-    let now = stats.active.fetch_add(1, Ordering::SeqCst) + 1;
-    stats.peak_active.fetch_max(now, Ordering::SeqCst);
-    answer(request, stats, config);
-    stats.active.fetch_sub(1, Ordering::SeqCst);
-}
-
-fn answer(mut request: tiny_http::Request, stats: &MockStats, config: &MockVlmConfig) {
-    let n = stats.requests.fetch_add(1, Ordering::SeqCst) + 1;
-    let every = |k: u64| k > 0 && n % k == 0;
-    let mut body = String::new();
-    let reply = |request: tiny_http::Request, status: u16, text: String, extra: Option<(&str, &str)>| {
-        let mut response = tiny_http::Response::from_string(text).with_status_code(status);
-        if let Some((k, v)) = extra {
-            if let Ok(h) = tiny_http::Header::from_bytes(k.as_bytes(), v.as_bytes()) {
-                response = response.with_header(h);
+/// Serves the requests of one connection until the client closes it.
+fn connection(stream: TcpStream, stats: &MockStats, config: &MockVlmConfig) {
+    let _ = stream.set_nodelay(true);
+    let Ok(write) = stream.try_clone() else { return };
+    let (mut reader, mut writer) = (BufReader::new(stream), write);
+    loop {
+        let mut line = String::new();
+        if reader.read_line(&mut line).map_or(true, |n| n == 0) {
+            return;
+        }
+        let mut parts = line.split_whitespace();
+        let (method, path) = (parts.next().unwrap_or("").to_string(), parts.next().unwrap_or("").to_string());
+        let mut length = 0usize;
+        loop {
+            let mut header = String::new();
+            if reader.read_line(&mut header).map_or(true, |n| n == 0) {
+                return;
+            }
+            let header = header.trim_end();
+            if header.is_empty() {
+                break;
+            }
+            if let Some((k, v)) = header.split_once(':') {
+                if k.trim().eq_ignore_ascii_case("content-length") {
+                    length = v.trim().parse().unwrap_or(0);
+                }
             }
         }
-        let _ = request.respond(response);
-    };
-    if request.url() != "/v1/chat/completions" || request.method() != &tiny_http::Method::Post {
-        let text = format!("{{\"error\": \"no route {} {}\"}}", request.method(), request.url());
-        return reply(request, 404, text, None);
+        let mut body = vec![0; length];
+        if reader.read_exact(&mut body).is_err() {
+            return;
+        }
+        let now = stats.active.fetch_add(1, Ordering::SeqCst) + 1;
+        stats.peak_active.fetch_max(now, Ordering::SeqCst);
+        let (status, text, extra) = answer(&method, &path, &String::from_utf8_lossy(&body), stats, config);
+        stats.active.fetch_sub(1, Ordering::SeqCst);
+        let reason = match status {
+            200 => "OK",
+            404 => "Not Found",
+            429 => "Too Many Requests",
+            500 => "Internal Server Error",
+            _ => "Bad Request",
+        };
+        let extra = extra.map_or(String::new(), |(k, v)| format!("{k}: {v}\r\n"));
+        let head = format!("HTTP/1.1 {status} {reason}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n{extra}\r\n", text.len());
+        if writer.write_all(head.as_bytes()).and_then(|_| writer.write_all(text.as_bytes())).and_then(|_| writer.flush()).is_err() {
+            return;
+        }
     }
-    if request.as_reader().read_to_string(&mut body).is_err() {
-        return reply(request, 400, "unreadable body".into(), None);
+}
+
+/// The reply to one request: status, body and an extra header.
+fn answer(method: &str, path: &str, body: &str, stats: &MockStats, config: &MockVlmConfig) -> (u16, String, Option<(&'static str, &'static str)>) {
+    let n = stats.requests.fetch_add(1, Ordering::SeqCst) + 1;
+    let every = |k: u64| k > 0 && n % k == 0;
+    if path != "/v1/chat/completions" || method != "POST" {
+        return (404, format!("{{\"error\": \"no route {method} {path}\"}}"), None);
     }
     std::thread::sleep(Duration::from_millis(config.delay_ms));
-    let Some((prompt, png)) = parse_request(&body) else {
-        return reply(request, 400, "{\"error\": \"expected one text part and one PNG data URL\"}".into(), None);
+    let Some((prompt, png)) = parse_request(body) else {
+        return (400, "{\"error\": \"expected one text part and one PNG data URL\"}".into(), None);
     };
     let key = crate::label::openai::client::cache_key("", &prompt, &png);
     let attempt = stats.attempts.lock().map(|mut m| {
@@ -154,20 +189,19 @@ fn answer(mut request: tiny_http::Request, stats: &MockStats, config: &MockVlmCo
     });
     let flaky = attempt.ok().filter(|&a| a <= config.flaky_first).map(|a| a % 3);
     if every(config.fail_every) || flaky == Some(1) {
-        return reply(request, 500, "{\"error\": \"mock failure\"}".into(), None);
+        return (500, "{\"error\": \"mock failure\"}".into(), None);
     }
     if every(config.throttle_every) || flaky == Some(2) {
-        return reply(request, 429, "{\"error\": \"slow down\"}".into(), Some(("Retry-After", "0")));
+        return (429, "{\"error\": \"slow down\"}".into(), Some(("Retry-After", "0")));
     }
     if every(config.malformed_every) || flaky == Some(0) {
-        return reply(request, 200, "<html>502 Bad Gateway</html>".into(), None);
+        return (200, "<html>502 Bad Gateway</html>".into(), None);
     }
-    let answer = mock_answer(&prompt, &png);
+    let reply = mock_answer(&prompt, &png);
     if let Ok(mut m) = stats.answered.lock() {
         *m.entry(key).or_default() += 1;
     }
-    let text = serde_json::json!({"object": "chat.completion", "choices": [{"index": 0, "message": {"role": "assistant", "content": answer}, "finish_reason": "stop"}]}).to_string();
-    reply(request, 200, text, Some(("Content-Type", "application/json")));
+    (200, serde_json::json!({"object": "chat.completion", "choices": [{"index": 0, "message": {"role": "assistant", "content": reply}, "finish_reason": "stop"}]}).to_string(), None)
 }
 
 fn parse_request(body: &str) -> Option<(String, Vec<u8>)> {
