@@ -624,8 +624,10 @@ struct BenchArgs {
 enum ExperimentName {
     /// Success vs. horizon L for all four methods (paper section 2).
     PointGoal,
-    /// Event-time error of the Wksp and Keyframe rules, clean and noisy labels.
+    /// Event-time error of the Wksp and Keyframe rules, clean and noisy labels (PointGoal).
     LabelNoise,
+    /// CubeDrop with oracle labels at noise 0, 0.05, 0.1, 0.2: event-time error of both rules and salient-set recall.
+    ImageLabelNoise,
 }
 
 #[derive(Args)]
@@ -645,6 +647,12 @@ struct ExperimentArgs {
     /// point-goal: threads running horizons side by side.
     #[arg(long)]
     jobs: Option<usize>,
+    /// image-label-noise: CubeDrop demonstrations to label.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// image-label-noise: timely workers.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
     /// Output directory; a rerun into it resumes.
     #[arg(long)]
     out: PathBuf,
@@ -986,14 +994,91 @@ fn print_info(dataset: &Dataset, full: bool) -> Result<()> {
 fn quickstart(args: &QuickstartArgs) -> Result<()> {
     println!("PointGoal (paper section 2): does each method remember a goal shown once, as the horizon L grows?");
     println!("Collect, label, events, salient sets, workspace encoder, four diffusion policies, closed-loop rollouts (preset quick).\n");
-    point_goal_experiment(&ExperimentArgs { experiment: ExperimentName::PointGoal, preset: "quick".into(), config: None, horizons: None, jobs: None, out: args.out.clone() })
+    point_goal_experiment(&ExperimentArgs { experiment: ExperimentName::PointGoal, preset: "quick".into(), config: None, horizons: None, jobs: None, episodes: 20, workers: 2, out: args.out.clone() })
 }
 
 fn experiment(args: &ExperimentArgs) -> Result<()> {
     match args.experiment {
         ExperimentName::PointGoal => point_goal_experiment(args),
         ExperimentName::LabelNoise => label_noise(&args.out, &DataflowArgs { workers: 1, processes: 1, process: 0, hostfile: None, data_file_mb: 100.0, help: None }),
+        ExperimentName::ImageLabelNoise => image_label_noise(args.episodes, &args.out, &DataflowArgs { workers: args.workers, processes: 1, process: 0, hostfile: None, data_file_mb: 100.0, help: None }),
     }
+}
+
+/// CubeDrop under noisy oracle labels (the paper's appendix C parameters for CubeDrop): the
+/// event-time error of the Wksp and Keyframe rules, and the recall of the salient sets each
+/// rule's events give against the sets of clean labels and exact points.
+fn image_label_noise(episodes: usize, out: &Path, dataflow: &DataflowArgs) -> Result<()> {
+    use wksp::operators::events::{KeyframeConfig, WkspEventsConfig};
+    use wksp::operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+    use wksp::operators::salient::SalientSetsConfig;
+    use wksp::operators::tasks::cube_drop::CubeDropConfig;
+    use wksp::operators::vision::TokenizeConfig;
+    println!("CubeDrop: {episodes} expert demos at 64x64, built-in backbone tokens, oracle labels (sample rate 5), points on the 8x8 patch grid.\n");
+    let mut task = CubeDropConfig::default();
+    task.station.image_size = 64;
+    let collect = PipelineConfig { source: SourceConfig::Collect(CollectConfig { task: wksp::pipelines::TaskConfig::CubeDrop(task), episodes, seed: 1 }), stages: vec![StageConfig::Tokenize(TokenizeConfig::default())], output: out.join("demos") };
+    run_with_progress("collect", &collect, dataflow)?;
+    let rules = [
+        ("wksp", EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 20, max_events: 5 })),
+        ("keyframe", EventsConfig::Keyframe(KeyframeConfig { ignore_before: 0, sample_rate: 5, cooldown: 30, max_events: 5 })),
+    ];
+    let run_cell = |name: &str, noise: f64, rule: &EventsConfig, jitter_px: f64| -> Result<PathBuf> {
+        let label = OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate: 5, seed: 7 };
+        let point = PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig { jitter_px, drop_rate: noise, seed: 7 }), tracking_interval: 2, ..Default::default() };
+        let stages = vec![StageConfig::Label(LabelConfig::Oracle(label)), StageConfig::Events(rule.clone()), StageConfig::Point(point), StageConfig::Salient(SalientSetsConfig { max_size: 8, ..Default::default() })];
+        let config = PipelineConfig { source: SourceConfig::Dataset { path: collect.output.clone() }, stages, output: out.join(name) };
+        Ok(run_with_progress("label", &config, dataflow)?.output)
+    };
+    let truth = run_cell("truth", 0.0, &rules[0].1, 0.0)?;
+    let mut table = Vec::new();
+    for noise in [0.0, 0.05, 0.1, 0.2] {
+        for (rule, events) in &rules {
+            let dir = run_cell(&format!("noise-{noise}-{rule}"), noise, events, 2.0 * noise / 0.1)?;
+            let report = EventReport::of_dataset(&Dataset::open(&dir)?)?;
+            let recall = salient_recall(&Dataset::open(&dir)?, &Dataset::open(&truth)?)?;
+            table.push((noise, *rule, report, recall));
+        }
+    }
+    println!("\n| FP = FN rate | point jitter (px), drop rate | rule | mean event-time error (frames) | missed | spurious | error, misses = episode length | salient-set recall |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for (noise, rule, r, recall) in &table {
+        println!("| {noise} | {:.0}, {noise} | {rule} | {:.2} | {} | {} | {:.2} | {:.3} |", 2.0 * noise / 0.1, r.mean_abs_error(), r.missed(), r.spurious(), r.mean_penalized_error(), recall);
+    }
+    println!("\nTruth events: the middle frames of the runs of privileged.event ({} in {} episodes). Recall: the share of the clean sets' members (kind, patch) that each frame's set holds, over all frames. Datasets under {}/.", table[0].2.truth_events, table[0].2.episodes, out.display());
+    Ok(())
+}
+
+/// Micro-averaged recall of `found`'s salient members against `truth`'s, matched per frame by
+/// (kind, patch) as multisets.
+fn salient_recall(found: &Dataset, truth: &Dataset) -> Result<f64> {
+    use arrow::array::AsArray;
+    use wksp::operators::salient::{SALIENT_KIND, SALIENT_PATCH};
+    let members = |b: &arrow::array::RecordBatch| -> Result<Vec<Vec<(i8, i32)>>> {
+        let kinds = b.column_by_name(SALIENT_KIND).context("salient.kind")?.as_list::<i32>().clone();
+        let patches = b.column_by_name(SALIENT_PATCH).context("salient.patch")?.as_list::<i32>().clone();
+        Ok((0..b.num_rows())
+            .map(|r| {
+                let k = kinds.value(r);
+                let p = patches.value(r);
+                k.as_primitive::<arrow::datatypes::Int8Type>().values().iter().copied().zip(p.as_primitive::<arrow::datatypes::Int32Type>().values().iter().copied()).collect()
+            })
+            .collect())
+    };
+    let (mut hit, mut total) = (0usize, 0usize);
+    for (f, t) in found.read_episodes().zip(truth.read_episodes()) {
+        let (f, t) = (members(&f?)?, members(&t?)?);
+        for (mut have, want) in f.into_iter().zip(t) {
+            total += want.len();
+            for m in want {
+                if let Some(i) = have.iter().position(|h| *h == m) {
+                    have.swap_remove(i);
+                    hit += 1;
+                }
+            }
+        }
+    }
+    Ok(if total == 0 { f64::NAN } else { hit as f64 / total as f64 })
 }
 
 fn point_goal_experiment(args: &ExperimentArgs) -> Result<()> {

@@ -132,6 +132,11 @@ pub fn feature_of(field: &Field, names: Option<Vec<String>>) -> Result<Feature> 
             (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![i64::from(*rows), i64::from(*cols)])
         }
         DataType::FixedSizeList(item, n) => (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![i64::from(*n)]),
+        // A variable number of fixed-size vectors (labeled points): shape [-1, n].
+        DataType::List(item) if matches!(item.data_type(), DataType::FixedSizeList(..)) => {
+            let DataType::FixedSizeList(inner, n) = item.data_type() else { unreachable!("matched above") };
+            (scalar_dtype(inner.data_type()).ok_or_else(unsupported)?, vec![-1, i64::from(*n)])
+        }
         DataType::List(item) => (scalar_dtype(item.data_type()).ok_or_else(unsupported)?, vec![-1]),
         other => (scalar_dtype(other).ok_or_else(unsupported)?, vec![1]),
     };
@@ -169,6 +174,10 @@ fn feature_type(f: &Feature) -> Option<DataType> {
         [1] => Some(scalar),
         [-1] => Some(DataType::List(Arc::new(Field::new_list_field(scalar, true)))),
         [n] if *n > 0 => Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *n as i32)),
+        [-1, n] if *n > 0 => {
+            let row = DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *n as i32);
+            Some(DataType::List(Arc::new(Field::new_list_field(row, true))))
+        }
         [rows, cols] if *rows > 0 && *cols > 0 => {
             let row = DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *cols as i32);
             Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(row, true)), *rows as i32))
