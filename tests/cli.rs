@@ -145,6 +145,60 @@ fn two_processes_write_the_same_dataset_as_one() {
 }
 
 #[test]
+fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
+    use wksp::operators::label::openai::mock::{MockVlm, MockVlmConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    ok(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--episodes", "4", "--seed", "3", "--out", s(&d("demos"))]);
+    ok(&["tokenize", s(&d("demos")), "--backbone", "builtin", "--out", s(&d("tokens"))]);
+    let info = ok(&["info", s(&d("tokens"))]);
+    assert!(info.contains("tokens.global") && info.contains("[16, 64]"), "{info}");
+    let err = fails(&["tokenize", s(&d("demos")), "--backbone", "resnet", "--out", s(&d("bad"))]);
+    assert!(err.contains("unknown backbone 'resnet'"), "{err}");
+    let server = MockVlm::start(MockVlmConfig { delay_ms: 10, ..Default::default() }).unwrap();
+    let args = |cache: &Path, out: &Path| -> Vec<String> {
+        ["label", s(&d("demos")), "--labeler", "openai", "--endpoint", server.url(), "--model", "mock", "--prompts", "cube-drop", "--max-in-flight", "8", "--cache-dir", s(cache), "--out", s(out)].iter().map(|a| a.to_string()).collect()
+    };
+    let reference = args(&d("cache-ref"), &d("reference"));
+    ok(&reference.iter().map(String::as_str).collect::<Vec<_>>());
+    let frames = Dataset::open(&d("reference")).unwrap().info().total_frames as usize;
+    let asked_for_reference = server.stats().answered.lock().unwrap().values().sum::<u64>() as usize;
+    assert_eq!(asked_for_reference, frames, "one request per frame");
+    server.stats().answered.lock().unwrap().clear();
+    let killed = args(&d("cache"), &d("killed"));
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wksp")).args(&killed).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let cached = || walk(&d("cache")).into_iter().filter(|p| p.extension().is_some_and(|e| e == "json")).count();
+    let start = std::time::Instant::now();
+    while cached() < frames / 3 && start.elapsed().as_secs() < 60 {
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before_resume = cached();
+    assert!(before_resume < frames && !d("killed/meta/info.json").exists(), "killed midway: {before_resume} of {frames}");
+    ok(&killed.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_same_dataset(&d("reference"), &d("killed"));
+    let answered = server.stats().answered.lock().unwrap().clone();
+    assert_eq!(answered.len(), frames, "every frame asked");
+    // Only requests in flight at the kill (at most 8) were never cached, and are asked again.
+    let twice = answered.values().filter(|&&n| n == 2).count();
+    assert!(twice <= 8 && answered.values().all(|&n| n <= 2), "{twice} asked twice");
+    assert_eq!(answered.values().sum::<u64>() as usize, frames + twice);
+}
+
+/// Every file under `root`.
+fn walk(root: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(root) {
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+        }
+    }
+    out
+}
+
+#[test]
 fn a_killed_collection_resumes_to_the_same_dataset() {
     let dir = tempfile::tempdir().unwrap();
     let args = |out: &Path| -> Vec<String> {

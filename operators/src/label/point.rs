@@ -182,7 +182,11 @@ impl Stage for PointConfig {
         "point"
     }
     fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(self).unwrap_or_default()
+        let pointer = match &self.pointer {
+            PointerConfig::Oracle(c) => serde_json::json!({ "kind": "oracle", "oracle": c }),
+            PointerConfig::OpenAi(c) => serde_json::json!({ "kind": "openai", "client": c.client.provenance(), "prompts": c.prompts, "format": c.format, "template": c.template }),
+        };
+        serde_json::json!({ "pointer": pointer, "tracking_interval": self.tracking_interval, "camera": self.camera })
     }
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
         self.build_on_worker(input, 0, 1)

@@ -64,6 +64,15 @@ impl Default for ClientConfig {
     }
 }
 
+impl ClientConfig {
+    /// What decides the replies (model and completion length), for provenance fingerprints:
+    /// where the servers are, how many requests fly at once, retries and the cache location
+    /// do not change a label, so a run resumes across changes to them.
+    pub fn provenance(&self) -> serde_json::Value {
+        serde_json::json!({ "model": self.model, "max_tokens": self.max_tokens })
+    }
+}
+
 /// One request: a prompt and a PNG frame.
 #[derive(Debug, Clone, Copy)]
 pub struct ChatRequest<'a> {

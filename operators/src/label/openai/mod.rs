@@ -95,7 +95,7 @@ impl Stage for OpenAiLabelerConfig {
         "label"
     }
     fn config_json(&self) -> serde_json::Value {
-        serde_json::json!({ "labeler": "openai", "openai": self })
+        serde_json::json!({ "labeler": "openai", "client": self.client.provenance(), "prompts": self.prompts, "sample_rate": self.sample_rate, "camera": self.camera })
     }
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
         self.build_on_worker(input, 0, 1)
