@@ -335,7 +335,7 @@ struct LabelArgs {
 struct TokenizeArgs {
     /// Input dataset with an image column.
     input: PathBuf,
-    /// Backbone: `builtin` (seeded convolutional patch encoder, no weights), `dinov2:PATH` or `dinov3:PATH` (a Hugging Face model directory).
+    /// Backbone: `builtin` (the seeded convolutional patch encoder, no weights; the only one so far, DINOv2/DINOv3 are planned).
     #[arg(long)]
     backbone: Option<String>,
     /// Image column to tokenize.

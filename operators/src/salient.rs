@@ -22,10 +22,11 @@
 //! first, then transient ones; at most `max_size`, the oldest kept.
 //!
 //! # State
-//! State tasks: none (`event.memory` carries the persistence). Image tasks: the current
-//! episode's event points, since a remembered event's patch was named on its own frame.
+//! State tasks: none (`event.memory` carries the persistence). Image tasks: each open
+//! episode's event points (dropped at its end), since a remembered event's patch was named on
+//! its own frame.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use arrow::array::{Array, AsArray, Int32Builder, Int64Builder, Int8Builder, ListBuilder, RecordBatch};
@@ -125,7 +126,7 @@ impl Stage for SalientSetsConfig {
             None
         };
         let output = schema::with_appended(input, fields, stage)?;
-        Ok(Box::new(SalientSets { config: self.clone(), output, grid, episode: None, event_patches: BTreeMap::new() }))
+        Ok(Box::new(SalientSets { config: self.clone(), output, grid, event_patches: HashMap::new() }))
     }
 }
 
@@ -135,10 +136,8 @@ pub struct SalientSets {
     output: SchemaRef,
     /// The patch grid, for image tasks.
     grid: Option<TokenGrid>,
-    /// The episode whose event patches are held.
-    episode: Option<i64>,
-    /// Patches (and points) named on each event frame of the current episode.
-    event_patches: BTreeMap<i64, Vec<(i32, [f32; 2])>>,
+    /// Per open episode: the patches (and points) named on each of its event frames.
+    event_patches: HashMap<i64, BTreeMap<i64, Vec<(i32, [f32; 2])>>>,
 }
 
 impl SalientSets {
@@ -148,25 +147,22 @@ impl SalientSets {
 
     fn process_image(&mut self, frames: &RecordBatch, grid: TokenGrid) -> Result<Vec<Arc<dyn Array>>> {
         let episode = batch::episode_of(frames)?;
-        if self.episode != Some(episode) {
-            self.episode = Some(episode);
-            self.event_patches.clear();
-        }
+        let mut event_patches = self.event_patches.remove(&episode).unwrap_or_default();
         let memory = frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::Internal("validated event.memory vanished".into()))?;
         let (event_points, transient_points) = (batch::points_rows(frames, LABEL_POINT_EVENT)?, batch::points_rows(frames, LABEL_POINT_TRANSIENT)?);
         let (mut steps, mut kinds, mut patches, mut points) = (ListBuilder::new(Int64Builder::new()), ListBuilder::new(Int8Builder::new()), ListBuilder::new(Int32Builder::new()), Vec::new());
         for (r, &t) in batch::frame_indices(frames)?.iter().enumerate() {
             if event_points[r].is_some() {
-                let named = self.patches(&event_points[r], &grid);
-                self.event_patches.insert(t, named);
+                event_patches.insert(t, self.patches(&event_points[r], &grid));
             }
             let remembered = if memory.is_valid(r) { memory.value(r).as_primitive::<Int64Type>().values().to_vec() } else { Vec::new() };
-            let members = self.config.patch_members(&remembered, &self.event_patches, t, &self.patches(&transient_points[r], &grid));
+            let members = self.config.patch_members(&remembered, &event_patches, t, &self.patches(&transient_points[r], &grid));
             steps.append_value(members.iter().map(|m| Some(m.0)));
             kinds.append_value(members.iter().map(|m| Some(m.1)));
             patches.append_value(members.iter().map(|m| Some(m.2)));
             points.push(Some(members.iter().map(|m| m.3).collect()));
         }
+        self.event_patches.insert(episode, event_patches);
         Ok(vec![Arc::new(steps.finish()), Arc::new(kinds.finish()), Arc::new(patches.finish()), Arc::new(batch::points_array(&points))])
     }
 }
@@ -198,6 +194,10 @@ impl BatchOp for SalientSets {
         columns.push(Arc::new(kinds.finish()));
         columns.push(Arc::new(patches.finish()));
         Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?])
+    }
+    fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
+        self.event_patches.remove(&episode);
+        Ok(Vec::new())
     }
 }
 

@@ -66,7 +66,8 @@ impl Default for BackboneConfig {
 }
 
 impl BackboneConfig {
-    /// Parses the CLI form: `builtin`, `dinov2:PATH` or `dinov3:PATH`.
+    /// Parses the CLI form: `builtin` (DINOv2 / DINOv3 as `dinov2:PATH` / `dinov3:PATH` are
+    /// planned, not built).
     pub fn parse(text: &str) -> Result<Self> {
         match text.split_once(':') {
             None if text == "builtin" => Ok(Self::default()),
