@@ -780,15 +780,7 @@ fn render(args: &RenderArgs) -> Result<()> {
         .read_episodes()
         .find(|b| b.as_ref().map_or(true, |b| b.column_by_name("episode_index").is_some_and(|c| c.as_primitive::<arrow::datatypes::Int64Type>().value(0) == args.episode)))
         .with_context(|| format!("{}: no episode {}", args.dir.display(), args.episode))??;
-    let images = batch
-        .column_by_name(&args.camera)
-        .with_context(|| format!("{}: no column '{}' (render needs an image column)", args.dir.display(), args.camera))?
-        .as_struct_opt()
-        .with_context(|| format!("{}: column '{}' is not an image column", args.dir.display(), args.camera))?
-        .column_by_name("bytes")
-        .context("image column without 'bytes'")?
-        .as_binary::<i32>()
-        .clone();
+    let images = wksp::operators::batch::png_rows(&batch, &args.camera).with_context(|| format!("{} (render needs an image column)", args.dir.display()))?;
     let n = batch.num_rows();
     let flags = |name: &str| batch.column_by_name(name).and_then(|c| c.as_boolean_opt().cloned());
     let event_index = batch.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<arrow::datatypes::Int32Type>().cloned());
@@ -815,7 +807,8 @@ fn render(args: &RenderArgs) -> Result<()> {
             continue;
         }
         let what = format!("{} episode {} frame {t} column {}", args.dir.display(), args.episode, args.camera);
-        let (rgb, width, height) = wksp::operators::sim::camera::decode_png(images.value(t), &what)?;
+        let png = images[t].with_context(|| format!("{what}: {}", wksp::operators::batch::NO_IMAGE_BYTES))?;
+        let (rgb, width, height) = wksp::operators::sim::camera::decode_png(png, &what)?;
         frames.push(FilmFrame { frame: t as i64, rgb, width, height, mark: text, highlight });
     }
     let title = format!("{}  episode {}  ({n} frames, every {every}th shown; red: events)", dataset.tasks().first().map_or("", String::as_str), args.episode);

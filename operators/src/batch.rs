@@ -254,3 +254,14 @@ pub fn points_rows(batch: &RecordBatch, name: &str) -> Result<Vec<Option<Vec<[f3
         })
         .collect()
 }
+
+/// Why a frame has no PNG: LeRobot images stored by path, or a null row.
+pub const NO_IMAGE_BYTES: &str = "no image bytes (images stored by path are not supported)";
+
+/// The encoded frames of image column `name` (LeRobot's struct<bytes, path>), one per row,
+/// `None` where the row or its bytes are null; a schema error naming the column otherwise.
+pub fn png_rows<'a>(batch: &'a RecordBatch, name: &str) -> Result<Vec<Option<&'a [u8]>>> {
+    let column = batch.column_by_name(name).and_then(|c| c.as_struct_opt()).ok_or_else(|| Error::schema(Location::default().column(name), "missing or not an image column (struct<bytes, path>)"))?;
+    let bytes = column.column_by_name("bytes").and_then(|c| c.as_binary_opt::<i32>()).ok_or_else(|| Error::schema(Location::default().column(name), "image struct without binary 'bytes'"))?;
+    Ok((0..batch.num_rows()).map(|r| (column.is_valid(r) && bytes.is_valid(r)).then(|| bytes.value(r))).collect())
+}

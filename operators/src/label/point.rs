@@ -225,7 +225,7 @@ impl BatchOp for Points {
         let events = frames.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<Int32Type>()).ok_or_else(|| Error::Internal("validated event.index vanished".into()))?;
         let truth = |name: &str| -> Option<Vec<f32>> { batch::f32_vector_rows(&frames, name).ok().map(|(v, _)| v) };
         let (truth_event, truth_transient) = (truth(PRIVILEGED_POINT_EVENT), truth(PRIVILEGED_POINT_TRANSIENT));
-        let images = frames.column_by_name(&self.config.camera).and_then(|c| c.as_struct_opt()).and_then(|s| s.column_by_name("bytes")).and_then(|b| b.as_binary_opt::<i32>());
+        let images = batch::png_rows(&frames, &self.config.camera)?;
         let mut requests = Vec::new();
         for r in 0..frames.num_rows() {
             let (episode, frame) = (episodes.value(r), indices.value(r));
@@ -233,7 +233,7 @@ impl BatchOp for Points {
             let asked = [(PointPrompt::Event, events.is_valid(r), &truth_event), (PointPrompt::Transient, interval > 0 && frame % interval == 0, &truth_transient)];
             for (prompt, ask, truth) in asked {
                 if ask {
-                    let image = images.filter(|b| b.is_valid(r)).map(|b| b.value(r));
+                    let image = images[r];
                     let truth = truth.as_ref().map(|t| [t[2 * r], t[2 * r + 1]]);
                     requests.push((r, PointRequest { episode, frame, prompt, truth, image }));
                 }

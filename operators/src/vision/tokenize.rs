@@ -89,14 +89,11 @@ impl Tokenizer {
     fn decode(&self, frames: &RecordBatch, rows: std::ops::Range<usize>) -> Result<Vec<RgbImage>> {
         let episodes = batch::i64_column(frames, EPISODE_INDEX)?;
         let indices = batch::i64_column(frames, FRAME_INDEX)?;
-        let column = frames.column_by_name(&self.config.camera).and_then(|c| c.as_struct_opt()).ok_or_else(|| Error::Internal("validated image column vanished".into()))?;
-        let bytes = column.column_by_name("bytes").and_then(|c| c.as_binary_opt::<i32>()).ok_or_else(|| Error::schema(Location::default().column(&self.config.camera), "image struct without binary 'bytes'"))?;
+        let pngs = batch::png_rows(frames, &self.config.camera)?;
         rows.map(|r| {
             let loc = Location::default().column(&self.config.camera).episode(episodes.value(r)).frame(indices.value(r));
-            if column.is_null(r) || bytes.is_null(r) {
-                return Err(Error::data(loc, "no image bytes (images stored by path are not supported)"));
-            }
-            let image = RgbImage::from_png(bytes.value(r), &loc.to_string())?;
+            let png = pngs[r].ok_or_else(|| Error::data(loc.clone(), batch::NO_IMAGE_BYTES))?;
+            let image = RgbImage::from_png(png, &loc.to_string())?;
             if [image.height, image.width] != self.size {
                 return Err(Error::data(loc, format!("a {}x{} frame in a column of {}x{} frames", image.height, image.width, self.size[0], self.size[1])));
             }

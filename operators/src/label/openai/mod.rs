@@ -17,7 +17,7 @@ pub mod parse;
 
 use std::sync::Arc;
 
-use arrow::array::{Array, AsArray, BooleanArray, RecordBatch};
+use arrow::array::{BooleanArray, RecordBatch};
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use serde::{Deserialize, Serialize};
 
@@ -133,16 +133,6 @@ impl OpenAiLabeler {
     }
 }
 
-/// The PNG bytes of row `r` of an image column, or an error naming the frame.
-fn png_of<'a>(frames: &'a RecordBatch, camera: &str, r: usize) -> Result<&'a [u8]> {
-    let loc = || Location::default().column(camera).episode(batch::episode_of(frames).unwrap_or(-1)).frame(batch::frame_indices(frames).map_or(-1, |f| f[r]));
-    let bytes = frames.column_by_name(camera).and_then(|c| c.as_struct_opt()).and_then(|s| s.column_by_name("bytes")).and_then(|b| b.as_binary_opt::<i32>());
-    match bytes {
-        Some(b) if b.is_valid(r) => Ok(b.value(r)),
-        _ => Err(Error::data(loc(), "no image bytes (images stored by path are not supported)")),
-    }
-}
-
 impl BatchOp for OpenAiLabeler {
     fn name(&self) -> &'static str {
         "OpenAiLabeler"
@@ -155,7 +145,15 @@ impl BatchOp for OpenAiLabeler {
         let indices = batch::frame_indices(&frames)?;
         let sampled: Vec<usize> = (0..frames.num_rows()).filter(|&r| indices[r].rem_euclid(self.config.sample_rate as i64) == 0).collect();
         let prompts: Vec<String> = sampled.iter().map(|&r| self.prompts.event_prompt(indices[r])).collect();
-        let requests = sampled.iter().zip(&prompts).map(|(&r, prompt)| Ok(ChatRequest { prompt, png: png_of(&frames, &self.config.camera, r)? })).collect::<Result<Vec<_>>>()?;
+        let pngs = batch::png_rows(&frames, &self.config.camera)?;
+        let requests = sampled
+            .iter()
+            .zip(&prompts)
+            .map(|(&r, prompt)| {
+                let png = pngs[r].ok_or_else(|| Error::data(Location::default().column(&self.config.camera).episode(episode).frame(indices[r]), batch::NO_IMAGE_BYTES))?;
+                Ok(ChatRequest { prompt, png })
+            })
+            .collect::<Result<Vec<_>>>()?;
         let replies = self.client.complete_all(&requests);
         let mut labels = vec![None; frames.num_rows()];
         for (&r, reply) in sampled.iter().zip(replies) {
