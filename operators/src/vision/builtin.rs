@@ -9,17 +9,17 @@
 //! `h + GELU(conv3x3(h))` on the `H/p x W/p` grid -> per-token layer norm (no affine):
 //! `[B, P, D]`, `P = (H/p) (W/p)`.
 //!
-//! Weights are drawn from (seed, layer name), so the same config gives the same tokens on
-//! every machine.
+//! Weights are drawn from (seed, layer name) by `models::seeded_init`, so the same config
+//! gives the same tokens on every machine.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use candle_nn::init::Init;
+use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
 use super::{candle, Backbone, RgbImage, TokenGrid};
 use crate::error::{Error, Result};
-use crate::models::seeded_init::normals;
+use crate::models::seeded_init::SeededVarMap;
 
 /// Built-in backbone parameters.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -52,14 +52,6 @@ pub struct BuiltinBackbone {
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-fn seeded(seed: u64, name: &str, shape: &[usize], fan_in: usize) -> Result<Tensor> {
-    let mut rng = ChaCha8Rng::seed_from_u64(crate::label::mix(seed, u64::from_str_radix(&crate::dataset::fingerprint(&[name]), 16).unwrap_or(0), 11));
-    let n = shape.iter().product();
-    let scale = (1.0 / fan_in as f32).sqrt();
-    let values: Vec<f32> = normals(&mut rng, n).into_iter().map(|v| v * scale).collect();
-    Tensor::from_vec(values, shape, &Device::Cpu).map_err(candle("builtin backbone weights"))
-}
-
 impl BuiltinBackbone {
     /// Draws the frozen weights.
     pub fn new(config: BuiltinConfig) -> Result<Self> {
@@ -67,8 +59,11 @@ impl BuiltinBackbone {
             return Err(Error::Config("builtin backbone: patch_size and dim must be at least 1".into()));
         }
         let (p, d) = (config.patch_size, config.dim);
-        let embed = seeded(config.seed, "embed", &[3 * p * p, d], 3 * p * p)?;
-        let mix_weight = seeded(config.seed, "mix", &[d, d, 3, 3], 9 * d)?;
+        let vb = SeededVarMap::builder(&VarMap::new(), config.seed, &Device::Cpu);
+        let normal = |fan_in: usize| Init::Randn { mean: 0.0, stdev: (1.0 / fan_in as f64).sqrt() };
+        let err = candle("builtin backbone weights");
+        let embed = vb.get_with_hints((3 * p * p, d), "embed", normal(3 * p * p)).map_err(&err)?;
+        let mix_weight = vb.get_with_hints((d, d, 3, 3), "mix", normal(9 * d)).map_err(&err)?;
         let mix = candle_nn::Conv2d::new(mix_weight, None, candle_nn::Conv2dConfig { padding: 1, ..Default::default() });
         Ok(Self { config, embed, mix })
     }
