@@ -25,9 +25,13 @@ use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::{DataType, Field, Int32Type, SchemaRef};
 use serde::{Deserialize, Serialize};
 
-use super::{mix, uniform};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::mix;
 use crate::batch;
 use crate::error::{Error, Location, Result};
+use crate::models::seeded_init::standard_normal;
 use crate::op::{BatchOp, Stage};
 use crate::schema::{self, EPISODE_INDEX, EVENT_INDEX, FRAME_INDEX, IMAGE_GLOBAL, LABEL_POINT_EVENT, LABEL_POINT_TRANSIENT, PRIVILEGED_POINT_EVENT, PRIVILEGED_POINT_TRANSIENT};
 
@@ -95,15 +99,13 @@ impl OraclePointer {
             PointPrompt::Event => 0x0e,
             PointPrompt::Transient => 0x7a,
         };
-        let key = mix(self.config.seed, salt, request.episode as u64);
-        let u = |i: u64| uniform(key, request.frame as u64, i);
-        if u(0) < self.config.drop_rate {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(mix(self.config.seed, salt, request.episode as u64), request.frame as u64, 0));
+        if rng.random::<f64>() < self.config.drop_rate {
             return Vec::new();
         }
-        // Box–Muller from two counter-based uniforms per axis.
-        let normal = |i: u64| (-2.0 * u(i).max(f64::MIN_POSITIVE).ln()).sqrt() * (std::f64::consts::TAU * u(i + 1)).cos();
-        let jitter = |axis: usize, i: u64| (f64::from(truth[axis]) + self.config.jitter_px * normal(i) / self.size[axis]).clamp(0.0, 1.0) as f32;
-        vec![[jitter(0, 1), jitter(1, 3)]]
+        let mut jitter = |axis: usize| (f64::from(truth[axis]) + self.config.jitter_px * standard_normal(&mut rng) / self.size[axis]).clamp(0.0, 1.0) as f32;
+        let x = jitter(0);
+        vec![[x, jitter(1)]]
     }
 }
 
