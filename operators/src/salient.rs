@@ -144,27 +144,6 @@ impl SalientSets {
     fn patches(&self, points: &Option<Vec<[f32; 2]>>, grid: &TokenGrid) -> Vec<(i32, [f32; 2])> {
         points.iter().flatten().filter_map(|&p| patch_of(p, grid).map(|i| (i as i32, p))).collect()
     }
-
-    fn process_image(&mut self, frames: &RecordBatch, grid: TokenGrid) -> Result<Vec<Arc<dyn Array>>> {
-        let episode = batch::episode_of(frames)?;
-        let mut event_patches = self.event_patches.remove(&episode).unwrap_or_default();
-        let memory = frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::Internal("validated event.memory vanished".into()))?;
-        let (event_points, transient_points) = (batch::points_rows(frames, LABEL_POINT_EVENT)?, batch::points_rows(frames, LABEL_POINT_TRANSIENT)?);
-        let (mut steps, mut kinds, mut patches, mut points) = (ListBuilder::new(Int64Builder::new()), ListBuilder::new(Int8Builder::new()), ListBuilder::new(Int32Builder::new()), Vec::new());
-        for (r, &t) in batch::frame_indices(frames)?.iter().enumerate() {
-            if event_points[r].is_some() {
-                event_patches.insert(t, self.patches(&event_points[r], &grid));
-            }
-            let remembered = if memory.is_valid(r) { memory.value(r).as_primitive::<Int64Type>().values().to_vec() } else { Vec::new() };
-            let members = self.config.patch_members(&remembered, &event_patches, t, &self.patches(&transient_points[r], &grid));
-            steps.append_value(members.iter().map(|m| Some(m.0)));
-            kinds.append_value(members.iter().map(|m| Some(m.1)));
-            patches.append_value(members.iter().map(|m| Some(m.2)));
-            points.push(Some(members.iter().map(|m| m.3).collect()));
-        }
-        self.event_patches.insert(episode, event_patches);
-        Ok(vec![Arc::new(steps.finish()), Arc::new(kinds.finish()), Arc::new(patches.finish()), Arc::new(batch::points_array(&points))])
-    }
 }
 
 impl BatchOp for SalientSets {
@@ -175,24 +154,45 @@ impl BatchOp for SalientSets {
         self.output.clone()
     }
     fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
-        if let Some(grid) = self.grid {
-            let mut columns = frames.columns().to_vec();
-            columns.extend(self.process_image(&frames, grid)?);
-            return Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?]);
-        }
         let memory = frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::Internal("validated event.memory vanished".into()))?;
-        let (mut steps, mut kinds, mut patches) = (ListBuilder::new(Int64Builder::new()), ListBuilder::new(Int8Builder::new()), ListBuilder::new(Int32Builder::new()));
+        // Image tasks: the grid, the frames' points, and the episode's event patches so far.
+        let image = match self.grid {
+            Some(grid) => {
+                let episode = batch::episode_of(&frames)?;
+                let points = (batch::points_rows(&frames, LABEL_POINT_EVENT)?, batch::points_rows(&frames, LABEL_POINT_TRANSIENT)?);
+                Some((grid, episode, points))
+            }
+            None => None,
+        };
+        let mut event_patches = image.as_ref().and_then(|(_, episode, _)| self.event_patches.remove(episode)).unwrap_or_default();
+        let (mut steps, mut kinds, mut patches, mut points) = (ListBuilder::new(Int64Builder::new()), ListBuilder::new(Int8Builder::new()), ListBuilder::new(Int32Builder::new()), Vec::new());
         for (r, &t) in batch::frame_indices(&frames)?.iter().enumerate() {
             let remembered = if memory.is_valid(r) { memory.value(r).as_primitive::<Int64Type>().values().to_vec() } else { Vec::new() };
-            let members = self.config.members(t, &remembered);
+            let members: Vec<(i64, i8, Option<i32>, [f32; 2])> = match &image {
+                Some((grid, _, (event_points, transient_points))) => {
+                    if event_points[r].is_some() {
+                        event_patches.insert(t, self.patches(&event_points[r], grid));
+                    }
+                    let transient = self.patches(&transient_points[r], grid);
+                    self.config.patch_members(&remembered, &event_patches, t, &transient).into_iter().map(|(s, k, p, q)| (s, k, Some(p), q)).collect()
+                }
+                None => self.config.members(t, &remembered).into_iter().map(|(s, k)| (s, k, None, [f32::NAN; 2])).collect(),
+            };
             steps.append_value(members.iter().map(|m| Some(m.0)));
             kinds.append_value(members.iter().map(|m| Some(m.1)));
-            patches.append_value(members.iter().map(|_| None::<i32>));
+            patches.append_value(members.iter().map(|m| m.2));
+            if image.is_some() {
+                points.push(Some(members.iter().map(|m| m.3).collect()));
+            }
         }
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(steps.finish()));
         columns.push(Arc::new(kinds.finish()));
         columns.push(Arc::new(patches.finish()));
+        if let Some((_, episode, _)) = image {
+            self.event_patches.insert(episode, event_patches);
+            columns.push(Arc::new(batch::points_array(&points)));
+        }
         Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?])
     }
     fn end_episode(&mut self, episode: i64) -> Result<Vec<RecordBatch>> {
