@@ -817,15 +817,21 @@ fn render(args: &RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// Runs one stage over a dataset into `out` and prints the output's summary: what every
+/// single-stage verb does.
+fn run_one_stage(label: &str, input: &Path, stage: StageConfig, out: &Path, dataflow: &DataflowArgs) -> Result<()> {
+    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: input.to_path_buf() }, stages: vec![stage], output: out.to_path_buf() };
+    let summary = run_with_progress(label, &pipeline, dataflow)?;
+    print_info(&Dataset::open(&summary.output)?, false)
+}
+
 fn tokenize(args: &TokenizeArgs) -> Result<()> {
     use wksp::operators::vision::{BackboneConfig, TokenizeConfig};
     let mut config: TokenizeConfig = merged(args.config.as_deref(), vec![("camera", text(args.camera.as_deref())), ("batch_size", int(args.batch_size))])?;
     if let Some(b) = &args.backbone {
         config.backbone = BackboneConfig::parse(b)?;
     }
-    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Tokenize(config)], output: args.out.clone() };
-    let summary = run_with_progress("tokenize", &pipeline, &args.dataflow)?;
-    print_info(&Dataset::open(&summary.output)?, false)
+    run_one_stage("tokenize", &args.input, StageConfig::Tokenize(config), &args.out, &args.dataflow)
 }
 
 fn label(args: &LabelArgs) -> Result<()> {
@@ -849,9 +855,7 @@ fn label(args: &LabelArgs) -> Result<()> {
         overrides.extend([("false_positive_rate", float(args.false_positive_rate)), ("false_negative_rate", float(args.false_negative_rate)), ("seed", int(args.seed))]);
     }
     let config: LabelConfig = merged(args.config.as_deref(), overrides)?;
-    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Label(config)], output: args.out.clone() };
-    let summary = run_with_progress("label", &pipeline, &args.dataflow)?;
-    print_info(&Dataset::open(&summary.output)?, false)
+    run_one_stage("label", &args.input, StageConfig::Label(config), &args.out, &args.dataflow)
 }
 
 fn point(args: &PointArgs) -> Result<()> {
@@ -868,9 +872,7 @@ fn point(args: &PointArgs) -> Result<()> {
         overrides.extend([("pointer.jitter_px", float(args.jitter_px)), ("pointer.drop_rate", float(args.drop_rate)), ("pointer.seed", int(args.seed))]);
     }
     let config: wksp::operators::label::PointConfig = merged(args.config.as_deref(), overrides)?;
-    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Point(config)], output: args.out.clone() };
-    let summary = run_with_progress("point", &pipeline, &args.dataflow)?;
-    print_info(&Dataset::open(&summary.output)?, false)
+    run_one_stage("point", &args.input, StageConfig::Point(config), &args.out, &args.dataflow)
 }
 
 fn events(args: &EventsArgs) -> Result<()> {
@@ -896,16 +898,12 @@ fn events(args: &EventsArgs) -> Result<()> {
             ("sample_rate", int(args.sample_rate)),
         ],
     )?;
-    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Events(config)], output: args.out.clone() };
-    let summary = run_with_progress("events", &pipeline, &args.dataflow)?;
-    print_info(&Dataset::open(&summary.output)?, false)
+    run_one_stage("events", &args.input, StageConfig::Events(config), &args.out, &args.dataflow)
 }
 
 fn salient(args: &SalientArgs) -> Result<()> {
     let config = merged(args.config.as_deref(), vec![("max_size", int(args.max_size)), ("tracking_interval", int(args.tracking_interval))])?;
-    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![StageConfig::Salient(config)], output: args.out.clone() };
-    let summary = run_with_progress("salient", &pipeline, &args.dataflow)?;
-    print_info(&Dataset::open(&summary.output)?, false)
+    run_one_stage("salient", &args.input, StageConfig::Salient(config), &args.out, &args.dataflow)
 }
 
 fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
@@ -927,9 +925,7 @@ fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
 
 fn encode(args: &EncodeArgs) -> Result<()> {
     let stage = StageConfig::Encode(wksp::operators::encode::EncodeConfig { run: args.run.clone(), seed: args.seed });
-    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: args.input.clone() }, stages: vec![stage], output: args.out.clone() };
-    let summary = run_with_progress("encode", &pipeline, &args.dataflow)?;
-    print_info(&Dataset::open(&summary.output)?, false)
+    run_one_stage("encode", &args.input, stage, &args.out, &args.dataflow)
 }
 
 fn run(args: &RunArgs) -> Result<()> {
