@@ -3,7 +3,7 @@
 //! failure classifier calls an early button press a memory error.
 
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
-use wksp_operators::tasks::manipulation::{record, Manipulation, Recordable, StationConfig};
+use wksp_operators::tasks::manipulation::{record, Recordable, StationConfig};
 use wksp_operators::tasks::{Env, Outcome, Task};
 use arrow::array::AsArray;
 use arrow::datatypes::Int64Type;

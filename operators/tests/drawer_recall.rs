@@ -2,7 +2,7 @@
 //! it, the expert then opens that drawer, and opening another one is a memory error.
 
 use wksp_operators::tasks::drawer_recall::{DrawerRecall, DrawerRecallConfig};
-use wksp_operators::tasks::manipulation::{Manipulation, Recordable, StationConfig};
+use wksp_operators::tasks::manipulation::{Recordable, StationConfig};
 use wksp_operators::tasks::{Env, Outcome};
 
 fn task() -> DrawerRecall {

@@ -21,7 +21,6 @@
 //! | `privileged.point.transient` | f32 x 2 | the same point, tracked ("brown balance bar") |
 
 use ::nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-use arrow::datatypes::SchemaRef;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::Vec3;
@@ -79,23 +78,7 @@ impl Default for BalanceBarConfig {
 }
 
 /// The BalanceBar task.
-#[derive(Debug, Clone)]
-pub struct BalanceBar {
-    config: BalanceBarConfig,
-    schema: SchemaRef,
-}
-
-impl BalanceBar {
-    /// Validates `config`.
-    pub fn new(config: BalanceBarConfig) -> Result<Self> {
-        config.station.validate()?;
-        if config.com_offsets.is_empty() || config.com_offsets.iter().any(|c| c.abs() > LENGTH / 2.0 - 0.03) {
-            return Err(Error::Config(format!("balance-bar: com_offsets must be non-empty and within the bar (|c| <= {}), got {:?}", LENGTH / 2.0 - 0.03, config.com_offsets)));
-        }
-        let schema = manipulation::frame_schema(&config.station, &PRIVILEGED);
-        Ok(Self { config, schema })
-    }
-}
+pub type BalanceBar = manipulation::ManipulationTask<BalanceBarConfig>;
 
 /// One grasp of the bar.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -259,23 +242,24 @@ impl Recordable for BalanceBarEnv {
     }
 }
 
-impl Manipulation for BalanceBar {
+impl Manipulation for BalanceBarConfig {
     type Episode = BalanceBarEnv;
     const NAME: &'static str = "balance-bar";
     const PROMPTS: manipulation::Prompts = PROMPTS;
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).unwrap_or_default()
-    }
-    fn station_config(&self) -> &StationConfig {
-        &self.config.station
+    const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
+    fn station(&self) -> &StationConfig {
+        &self.station
     }
     fn max_steps(&self) -> usize {
-        self.config.max_steps
+        self.max_steps
     }
-    fn frame_schema(&self) -> &SchemaRef {
-        &self.schema
+    fn validate(&self) -> Result<()> {
+        if self.com_offsets.is_empty() || self.com_offsets.iter().any(|c| c.abs() > LENGTH / 2.0 - 0.03) {
+            return Err(Error::Config(format!("balance-bar: com_offsets must be non-empty and within the bar (|c| <= {}), got {:?}", LENGTH / 2.0 - 0.03, self.com_offsets)));
+        }
+        Ok(())
     }
     fn reset(&self, seed: u64) -> BalanceBarEnv {
-        BalanceBarEnv::new(&self.config, seed)
+        BalanceBarEnv::new(self, seed)
     }
 }

@@ -21,7 +21,6 @@
 //! | `privileged.point.transient` | f32 x 2 | the table cube in the global image, [0, 1] |
 
 use ::nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use arrow::datatypes::SchemaRef;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::RigidBodyHandle;
@@ -72,23 +71,7 @@ impl Default for CubeDropConfig {
 }
 
 /// The CubeDrop task.
-#[derive(Debug, Clone)]
-pub struct CubeDrop {
-    config: CubeDropConfig,
-    schema: SchemaRef,
-}
-
-impl CubeDrop {
-    /// Validates `config`.
-    pub fn new(config: CubeDropConfig) -> Result<Self> {
-        config.station.validate()?;
-        if config.target == 0 || config.max_steps == 0 {
-            return Err(Error::Config("cube-drop: target and max_steps must be positive".into()));
-        }
-        let schema = manipulation::frame_schema(&config.station, &PRIVILEGED);
-        Ok(Self { config, schema })
-    }
-}
+pub type CubeDrop = manipulation::ManipulationTask<CubeDropConfig>;
 
 /// One CubeDrop episode.
 pub struct CubeDropEnv {
@@ -237,26 +220,27 @@ impl Recordable for CubeDropEnv {
     }
 }
 
-impl Manipulation for CubeDrop {
+impl Manipulation for CubeDropConfig {
     type Episode = CubeDropEnv;
     const NAME: &'static str = "cube-drop";
     const PROMPTS: manipulation::Prompts = PROMPTS;
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).unwrap_or_default()
-    }
-    fn station_config(&self) -> &StationConfig {
-        &self.config.station
+    const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
+    fn station(&self) -> &StationConfig {
+        &self.station
     }
     fn max_steps(&self) -> usize {
-        self.config.max_steps
+        self.max_steps
     }
-    fn frame_schema(&self) -> &SchemaRef {
-        &self.schema
+    fn validate(&self) -> Result<()> {
+        if self.target == 0 || self.max_steps == 0 {
+            return Err(Error::Config("cube-drop: target and max_steps must be positive".into()));
+        }
+        Ok(())
     }
     fn reset(&self, seed: u64) -> CubeDropEnv {
-        CubeDropEnv::new(&self.config, seed)
+        CubeDropEnv::new(self, seed)
     }
     fn description(&self) -> String {
-        PROMPTS.task.replace("5", &self.config.target.to_string())
+        PROMPTS.task.replace("5", &self.target.to_string())
     }
 }

@@ -21,7 +21,6 @@
 //! | `privileged.point.transient` | f32 x 2 | the cube in the global image, [0, 1] |
 
 use ::nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use arrow::datatypes::SchemaRef;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
@@ -82,23 +81,7 @@ impl Default for DrawerRecallConfig {
 }
 
 /// The DrawerRecall task.
-#[derive(Debug, Clone)]
-pub struct DrawerRecall {
-    config: DrawerRecallConfig,
-    schema: SchemaRef,
-}
-
-impl DrawerRecall {
-    /// Validates `config`.
-    pub fn new(config: DrawerRecallConfig) -> Result<Self> {
-        config.station.validate()?;
-        if config.max_steps == 0 {
-            return Err(Error::Config("drawer-recall: max_steps must be positive".into()));
-        }
-        let schema = manipulation::frame_schema(&config.station, &PRIVILEGED);
-        Ok(Self { config, schema })
-    }
-}
+pub type DrawerRecall = manipulation::ManipulationTask<DrawerRecallConfig>;
 
 /// One DrawerRecall episode.
 pub struct DrawerRecallEnv {
@@ -319,23 +302,24 @@ impl Recordable for DrawerRecallEnv {
     }
 }
 
-impl Manipulation for DrawerRecall {
+impl Manipulation for DrawerRecallConfig {
     type Episode = DrawerRecallEnv;
     const NAME: &'static str = "drawer-recall";
     const PROMPTS: manipulation::Prompts = PROMPTS;
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).unwrap_or_default()
-    }
-    fn station_config(&self) -> &StationConfig {
-        &self.config.station
+    const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
+    fn station(&self) -> &StationConfig {
+        &self.station
     }
     fn max_steps(&self) -> usize {
-        self.config.max_steps
+        self.max_steps
     }
-    fn frame_schema(&self) -> &SchemaRef {
-        &self.schema
+    fn validate(&self) -> Result<()> {
+        if self.max_steps == 0 {
+            return Err(Error::Config("drawer-recall: max_steps must be positive".into()));
+        }
+        Ok(())
     }
     fn reset(&self, seed: u64) -> DrawerRecallEnv {
-        DrawerRecallEnv::new(&self.config, seed)
+        DrawerRecallEnv::new(self, seed)
     }
 }

@@ -24,7 +24,6 @@
 //! | `privileged.point.transient` | f32 x 2 | the next cube's start position in the image (the paper uses constant start positions) |
 
 use ::nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use arrow::datatypes::SchemaRef;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::RigidBodyHandle;
@@ -74,23 +73,7 @@ impl Default for HalfAndHalfConfig {
 }
 
 /// The HalfAndHalf task.
-#[derive(Debug, Clone)]
-pub struct HalfAndHalf {
-    config: HalfAndHalfConfig,
-    schema: SchemaRef,
-}
-
-impl HalfAndHalf {
-    /// Validates `config`.
-    pub fn new(config: HalfAndHalfConfig) -> Result<Self> {
-        config.station.validate()?;
-        if config.starts.is_empty() || config.starts.iter().any(|n| ![2, 4].contains(n)) {
-            return Err(Error::Config(format!("half-and-half: starts must be a non-empty subset of [2, 4], got {:?}", config.starts)));
-        }
-        let schema = manipulation::frame_schema(&config.station, &PRIVILEGED);
-        Ok(Self { config, schema })
-    }
-}
+pub type HalfAndHalf = manipulation::ManipulationTask<HalfAndHalfConfig>;
 
 /// One cube of the pattern: its body, its start, and the box it belongs in (0 left, 1 right).
 #[derive(Debug, Clone, Copy)]
@@ -243,23 +226,24 @@ impl Recordable for HalfAndHalfEnv {
     }
 }
 
-impl Manipulation for HalfAndHalf {
+impl Manipulation for HalfAndHalfConfig {
     type Episode = HalfAndHalfEnv;
     const NAME: &'static str = "half-and-half";
     const PROMPTS: manipulation::Prompts = PROMPTS;
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.config).unwrap_or_default()
-    }
-    fn station_config(&self) -> &StationConfig {
-        &self.config.station
+    const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
+    fn station(&self) -> &StationConfig {
+        &self.station
     }
     fn max_steps(&self) -> usize {
-        self.config.max_steps
+        self.max_steps
     }
-    fn frame_schema(&self) -> &SchemaRef {
-        &self.schema
+    fn validate(&self) -> Result<()> {
+        if self.starts.is_empty() || self.starts.iter().any(|n| ![2, 4].contains(n)) {
+            return Err(Error::Config(format!("half-and-half: starts must be a non-empty subset of [2, 4], got {:?}", self.starts)));
+        }
+        Ok(())
     }
     fn reset(&self, seed: u64) -> HalfAndHalfEnv {
-        HalfAndHalfEnv::new(&self.config, seed)
+        HalfAndHalfEnv::new(self, seed)
     }
 }

@@ -372,22 +372,23 @@ impl<E: Recordable + Send> Env for E {
     }
 }
 
-/// What distinguishes one Franka task from another; [`Task`] follows from it.
-pub trait Manipulation: Send + Sync {
+/// What distinguishes one Franka task from another, as its configuration: the task itself is
+/// a [`ManipulationTask`] over it, and [`Task`] follows.
+pub trait Manipulation: Serialize + Clone + Send + Sync + 'static {
     /// One episode.
     type Episode: Recordable + Send + 'static;
     /// The CLI name (`cube-drop`).
     const NAME: &'static str;
     /// The task's prompts (paper appendix C).
     const PROMPTS: Prompts;
-    /// The resolved configuration, for provenance.
-    fn config_json(&self) -> serde_json::Value;
+    /// The privileged columns after `privileged.event`.
+    const PRIVILEGED: &'static [(&'static str, PrivilegedKind)];
     /// The simulation settings.
-    fn station_config(&self) -> &StationConfig;
+    fn station(&self) -> &StationConfig;
     /// The episode cap, policy steps.
     fn max_steps(&self) -> usize;
-    /// The frame schema ([`frame_schema`] with the task's privileged fields).
-    fn frame_schema(&self) -> &SchemaRef;
+    /// The task's own checks (the station is checked by [`ManipulationTask::new`]).
+    fn validate(&self) -> Result<()>;
     /// A fresh episode for episode seed `seed`.
     fn reset(&self, seed: u64) -> Self::Episode;
     /// The task description (row 0 of `meta/tasks.parquet`).
@@ -396,35 +397,62 @@ pub trait Manipulation: Send + Sync {
     }
 }
 
-impl<M: Manipulation> Task for M {
+/// A Franka task: a validated configuration and its frame schema.
+#[derive(Debug, Clone)]
+pub struct ManipulationTask<C> {
+    config: C,
+    schema: SchemaRef,
+}
+
+impl<C: Manipulation> ManipulationTask<C> {
+    /// Validates `config`.
+    pub fn new(config: C) -> Result<Self> {
+        config.station().validate()?;
+        config.validate()?;
+        let schema = frame_schema(config.station(), C::PRIVILEGED);
+        Ok(Self { config, schema })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &C {
+        &self.config
+    }
+
+    /// A fresh episode for episode seed `seed`.
+    pub fn reset(&self, seed: u64) -> C::Episode {
+        self.config.reset(seed)
+    }
+}
+
+impl<C: Manipulation> Task for ManipulationTask<C> {
     fn name(&self) -> &'static str {
-        M::NAME
+        C::NAME
     }
     fn config_json(&self) -> serde_json::Value {
-        Manipulation::config_json(self)
+        serde_json::to_value(&self.config).unwrap_or_default()
     }
     fn schema(&self) -> SchemaRef {
-        self.frame_schema().clone()
+        self.schema.clone()
     }
     fn fps(&self) -> u32 {
-        self.station_config().fps
+        self.config.station().fps
     }
     fn description(&self) -> String {
-        Manipulation::description(self)
+        self.config.description()
     }
     fn names(&self) -> HashMap<String, Vec<String>> {
         HashMap::from([(OBSERVATION_STATE.to_string(), pose_names()), (ACTION.to_string(), pose_names())])
     }
     fn demonstrate(&self, seed: u64, episode: i64) -> Result<Demonstration> {
         let mut env = self.reset(episode_seed(seed, episode));
-        let (frames, outcome) = record(&mut env, self.frame_schema(), episode, self.max_steps(), self.station_config().fps)?;
+        let (frames, outcome) = record(&mut env, &self.schema, episode, self.config.max_steps(), self.config.station().fps)?;
         Ok(Demonstration { frames, success: outcome == Outcome::Success })
     }
     fn env(&self, seed: u64) -> Box<dyn Env> {
         Box::new(self.reset(seed))
     }
     fn prompts(&self) -> Option<Prompts> {
-        Some(M::PROMPTS)
+        Some(C::PROMPTS)
     }
 }
 
