@@ -54,6 +54,8 @@ enum Command {
     Info(InfoArgs),
     /// Draw one episode's camera frames as a filmstrip PNG, with timesteps and event marks.
     Render(RenderArgs),
+    /// Figures of a dataset: `events` draws an episode's per-frame labels over time with its events marked.
+    Plot(PlotArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
     Run(RunArgs),
 }
@@ -199,6 +201,27 @@ struct RenderArgs {
     /// Output PNG.
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(Args)]
+struct PlotArgs {
+    #[command(subcommand)]
+    figure: PlotFigure,
+}
+
+#[derive(Subcommand)]
+enum PlotFigure {
+    /// One episode's labeler answers per frame (and the truth, where the dataset has it) over time, post-processed events as lines.
+    Events {
+        /// Dataset directory with `label.event` (and `event.index` after `wksp events`).
+        dir: PathBuf,
+        /// Episode index.
+        #[arg(long, default_value_t = 0)]
+        episode: i64,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -771,15 +794,38 @@ fn collect(args: &CollectArgs) -> Result<()> {
     Ok(())
 }
 
+/// The dataset at `dir` and its episode `episode` as one batch.
+fn read_episode(dir: &Path, episode: i64) -> Result<(Dataset, arrow::array::RecordBatch)> {
+    use arrow::array::AsArray;
+    let dataset = Dataset::open(dir)?;
+    let batch = dataset
+        .read_episodes()
+        .find(|b| b.as_ref().map_or(true, |b| b.column_by_name("episode_index").is_some_and(|c| c.as_primitive::<arrow::datatypes::Int64Type>().value(0) == episode)))
+        .with_context(|| format!("{}: no episode {episode}", dir.display()))??;
+    Ok((dataset, batch))
+}
+
+fn plot(args: &PlotArgs) -> Result<()> {
+    use arrow::array::{Array, AsArray};
+    use wksp::pipelines::plot::{event_timeline, EventTimeline};
+    let PlotFigure::Events { dir, episode, out } = &args.figure;
+    let (dataset, batch) = read_episode(dir, *episode)?;
+    let label = batch.column_by_name(LABEL_EVENT).and_then(|c| c.as_boolean_opt()).with_context(|| format!("{}: no boolean column '{LABEL_EVENT}' (run `wksp label` first)", dir.display()))?;
+    let frames = wksp::operators::batch::frame_indices(&batch)?;
+    let detections: Vec<(i64, bool)> = (0..batch.num_rows()).filter(|&r| label.is_valid(r)).map(|r| (frames[r], label.value(r))).collect();
+    let truth = batch.column_by_name(PRIVILEGED_EVENT).and_then(|c| c.as_boolean_opt()).map(|t| (0..batch.num_rows()).map(|r| t.is_valid(r) && t.value(r)).collect());
+    let events = batch.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<arrow::datatypes::Int32Type>()).map_or_else(Vec::new, |e| (0..batch.num_rows()).filter(|&r| e.is_valid(r)).map(|r| frames[r]).collect());
+    let title = format!("{} episode {episode}: labeler yes (red) / no (grey), truth (green), events (blue)", dataset.root().file_name().and_then(|n| n.to_str()).unwrap_or(""));
+    event_timeline(&title, &EventTimeline { frames: batch.num_rows(), detections: detections.clone(), truth, events: events.clone() }, out)?;
+    println!("{}: episode {episode}: {} labeled frames ({} yes), {} events -> {}", dir.display(), detections.len(), detections.iter().filter(|d| d.1).count(), events.len(), out.display());
+    Ok(())
+}
+
 fn render(args: &RenderArgs) -> Result<()> {
     use arrow::array::{Array, AsArray};
     use wksp::operators::schema::{EVENT_INDEX, LABEL_EVENT, PRIVILEGED_EVENT};
     use wksp::pipelines::plot::{filmstrip, FilmFrame};
-    let dataset = Dataset::open(&args.dir)?;
-    let batch = dataset
-        .read_episodes()
-        .find(|b| b.as_ref().map_or(true, |b| b.column_by_name("episode_index").is_some_and(|c| c.as_primitive::<arrow::datatypes::Int64Type>().value(0) == args.episode)))
-        .with_context(|| format!("{}: no episode {}", args.dir.display(), args.episode))??;
+    let (dataset, batch) = read_episode(&args.dir, args.episode)?;
     let images = wksp::operators::batch::png_rows(&batch, &args.camera).with_context(|| format!("{} (render needs an image column)", args.dir.display()))?;
     let n = batch.num_rows();
     let flags = |name: &str| batch.column_by_name(name).and_then(|c| c.as_boolean_opt().cloned());
@@ -1216,6 +1262,7 @@ fn main() {
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
         Command::Render(a) => render(a),
+        Command::Plot(a) => plot(a),
         Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),
         Command::Run(a) => run(a),
     };

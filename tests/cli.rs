@@ -94,6 +94,14 @@ fn cube_drop_collects_identically_on_any_worker_count_and_renders_a_filmstrip() 
     assert_eq!(&png[1..4], b"PNG");
     let err = fails(&["render", s(&d("cd1")), "--episode", "9", "--out", s(&d("x.png"))]);
     assert!(err.contains("no episode 9"), "{err}");
+    // Labels over time: one event per placed cube (target 1), drawn as a PNG.
+    ok(&["label", s(&d("cd1")), "--sample-rate", "5", "--out", s(&d("labels"))]);
+    ok(&["events", s(&d("labels")), "--rule", "wksp", "--min-event-separation-steps", "20", "--max-events", "5", "--out", s(&d("events"))]);
+    let out = ok(&["plot", "events", s(&d("events")), "--episode", "1", "--out", s(&d("events.png"))]);
+    assert!(out.contains(", 1 events ->"), "{out}");
+    assert_eq!(&std::fs::read(d("events.png")).unwrap()[1..4], b"PNG");
+    let err = fails(&["plot", "events", s(&d("cd1")), "--out", s(&d("y.png"))]);
+    assert!(err.contains("no boolean column 'label.event'"), "{err}");
     // The task is also the policies' evaluation environment: same observation and action.
     ok(&["train-policy", s(&d("cd1")), "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
     let evaluated = ok(&["eval", s(&d("policy")), "--task", "cube-drop", "--target", "1", "--max-steps", "30", "--episodes", "2", "--out", s(&d("eval"))]);

@@ -1,6 +1,7 @@
-//! The experiment's figure: success rate versus horizon L, one line per method (per demo
-//! count when there are several), with the 95% interval as error bars. PNG via plotters; text
-//! is drawn with DejaVu Sans, shipped in `data/fonts/` so that no system font is needed.
+//! Figures, PNG via plotters: the experiment's success rate versus horizon L (one line per
+//! method, per demo count when there are several, 95% intervals as error bars), a filmstrip
+//! of an episode's frames, and an episode's labels over time with its events. Text is drawn
+//! with DejaVu Sans, shipped in `data/fonts/` so that no system font is needed.
 
 use std::path::Path;
 
@@ -122,6 +123,69 @@ pub fn filmstrip(title: &str, frames: &[FilmFrame], columns: usize, cell: u32, p
             let text = if f.mark.is_empty() { format!("t {}", f.frame) } else { format!("t {}  {}", f.frame, f.mark) };
             let color = if f.highlight { RED } else { BLACK };
             root.draw(&Text::new(text, (x0, y0 + cell as i32 + 3), ("sans-serif", 14).into_font().color(&color))).map_err(plot_err)?;
+        }
+        root.present().map_err(plot_err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// One episode's labels over time, for [`event_timeline`].
+#[derive(Debug, Clone, Default)]
+pub struct EventTimeline {
+    /// Frames in the episode.
+    pub frames: usize,
+    /// The labeler's answers: (frame, yes) on the frames it was asked.
+    pub detections: Vec<(i64, bool)>,
+    /// The true answer per frame, where the dataset has it (`privileged.event`).
+    pub truth: Option<Vec<bool>>,
+    /// Post-processed events (frames with `event.index`).
+    pub events: Vec<i64>,
+}
+
+/// Draws the per-frame detections of an episode over time with the post-processed events
+/// marked (the paper's Fig. "generalization", left): a row for the true answer, a row of
+/// yes/no answers, and a vertical line per event; PNG at `path` (written next to it, then
+/// renamed into place).
+pub fn event_timeline(title: &str, timeline: &EventTimeline, path: &Path) -> Result<()> {
+    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
+    let tmp = path.with_extension("png.tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (1000, 320)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let n = timeline.frames.max(1) as f64;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(90)
+            .build_cartesian_2d(0.0..n, 0.0f64..3.0)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .disable_y_mesh()
+            .x_desc("frame")
+            .y_labels(4)
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| match v.round() as i64 {
+                0 => "".into(),
+                1 => "labeler".into(),
+                2 => "truth".into(),
+                _ => "".into(),
+            })
+            .label_style(("sans-serif", 15))
+            .draw()
+            .map_err(plot_err)?;
+        if let Some(truth) = &timeline.truth {
+            let green = RGBColor(44, 160, 44);
+            chart.draw_series(truth.iter().enumerate().filter(|(_, t)| **t).map(|(f, _)| Rectangle::new([(f as f64, 1.75), (f as f64 + 1.0, 2.25)], green.filled()))).map_err(plot_err)?;
+        }
+        let (yes, no) = (RGBColor(214, 39, 40), RGBColor(150, 150, 150));
+        chart.draw_series(timeline.detections.iter().map(|&(f, a)| if a { Circle::new((f as f64 + 0.5, 1.15), 4, yes.filled()) } else { Circle::new((f as f64 + 0.5, 0.85), 2, no.filled()) })).map_err(plot_err)?;
+        let blue = RGBColor(31, 119, 180);
+        for &e in &timeline.events {
+            let x = e as f64 + 0.5;
+            chart.draw_series(std::iter::once(PathElement::new(vec![(x, 0.3), (x, 2.7)], blue.stroke_width(2)))).map_err(plot_err)?;
+            chart.draw_series(std::iter::once(Text::new(format!("{e}"), (x, 2.9), ("sans-serif", 13).into_font().color(&blue)))).map_err(plot_err)?;
         }
         root.present().map_err(plot_err)?;
     }
