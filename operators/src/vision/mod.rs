@@ -7,7 +7,9 @@
 //! the frame, and patch lookup must map a point through the same crop.
 
 pub mod builtin;
+pub mod dinov2;
 pub mod patch;
+pub mod preprocess;
 pub mod tokenize;
 
 use candle_core::Tensor;
@@ -57,6 +59,11 @@ pub trait Backbone: Send {
 pub enum BackboneConfig {
     /// The seeded convolutional patch encoder (no downloaded weights).
     Builtin(BuiltinConfig),
+    /// DINOv2 from a Hugging Face model directory.
+    Dinov2 {
+        /// The directory with config.json, model.safetensors, preprocessor_config.json.
+        path: std::path::PathBuf,
+    },
 }
 
 impl Default for BackboneConfig {
@@ -66,12 +73,12 @@ impl Default for BackboneConfig {
 }
 
 impl BackboneConfig {
-    /// Parses the CLI form: `builtin` (DINOv2 / DINOv3 as `dinov2:PATH` / `dinov3:PATH` are
-    /// planned, not built).
+    /// Parses the CLI form: `builtin` or `dinov2:PATH`.
     pub fn parse(text: &str) -> Result<Self> {
         match text.split_once(':') {
             None if text == "builtin" => Ok(Self::default()),
-            _ => Err(Error::Config(format!("unknown backbone '{text}': expected builtin"))),
+            Some(("dinov2", path)) if !path.is_empty() => Ok(Self::Dinov2 { path: path.into() }),
+            _ => Err(Error::Config(format!("unknown backbone '{text}': expected builtin or dinov2:PATH"))),
         }
     }
 
@@ -79,6 +86,7 @@ impl BackboneConfig {
     pub fn build(&self) -> Result<Box<dyn Backbone>> {
         match self {
             Self::Builtin(c) => Ok(Box::new(BuiltinBackbone::new(c.clone())?)),
+            Self::Dinov2 { path } => Ok(Box::new(dinov2::Dinov2::load(path)?)),
         }
     }
 }
