@@ -1,15 +1,19 @@
-"""Golden files for the DINOv2 backbone (operators/src/vision/dinov2.rs): a tiny randomly
-initialised Hugging Face `transformers` Dinov2Model with its image processor, saved the way
-`save_pretrained` saves them, a test frame, and the processor's pixel values and the model's
-last hidden state for it.
+"""Golden files for the DINOv2 and DINOv3 backbones (operators/src/vision/dinov{2,3}.rs):
+tiny randomly initialised Hugging Face `transformers` models with their image processors,
+saved the way `save_pretrained` saves them, a test frame, and the processor's pixel values and
+the model's last hidden state for it; plus the processor's pixel values for a frame it must
+resize (`resized`), which our float resampling approximates.
 
-    pip install torch transformers==5.27.1 pillow
+    pip install torch transformers==5.27.1 pillow torchvision
     python3 data/golden/make_dino_golden.py
 
-Writes data/golden/dinov2-tiny/{config.json, model.safetensors, preprocessor_config.json,
-frame.png, golden.json}. The frame is 24 x 28 so that the processor's center crop (to 24 x 24)
-is exercised, and the model's position grid (4 x 4 at image_size 16) is interpolated to the
-6 x 6 patch grid of the crop.
+Writes data/golden/dinov2-tiny/ and data/golden/dinov3-tiny/: config.json, model.safetensors,
+preprocessor_config.json, frame.png, resized.png, golden.json.
+
+DINOv2: the frame is 24 x 28 so that the center crop (to 24 x 24) is exercised, and the
+position grid (4 x 4 at image_size 16) is interpolated to the 6 x 6 patch grid of the crop.
+DINOv3: 2 register tokens, RoPE on a 6 x 6 grid (image_size 16: the RoPE needs no grid), the
+frame already 24 x 24.
 """
 
 import json
@@ -18,7 +22,7 @@ import os
 import numpy as np
 import torch
 from PIL import Image
-from transformers import BitImageProcessor, Dinov2Config, Dinov2Model
+from transformers import AutoImageProcessor, BitImageProcessor, DINOv3ViTConfig, DINOv3ViTImageProcessor, DINOv3ViTModel, Dinov2Config, Dinov2Model
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -29,22 +33,22 @@ def frame(width, height):
     return Image.fromarray(pixels, "RGB")
 
 
-def save_dinov2():
-    out = os.path.join(HERE, "dinov2-tiny")
+def save(name, model, processor, size, resized_size):
+    out = os.path.join(HERE, name)
     os.makedirs(out, exist_ok=True)
-    torch.manual_seed(0)
-    config = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=4, mlp_ratio=2, patch_size=4, image_size=16, layerscale_value=0.5)
-    model = Dinov2Model(config).eval()
     with torch.no_grad():
         for p in model.parameters():
             p.normal_(0.0, 0.2)
     model.save_pretrained(out, safe_serialization=True)
-    processor = BitImageProcessor(size={"shortest_edge": 24}, crop_size={"height": 24, "width": 24}, do_center_crop=True, do_convert_rgb=True,
-                                  image_mean=[0.485, 0.456, 0.406], image_std=[0.229, 0.224, 0.225])
     processor.save_pretrained(out)
-    image = frame(28, 24)
+    # Read the processor back as a user would, so the golden is what the saved files produce.
+    processor = AutoImageProcessor.from_pretrained(out)
+    image = frame(*size)
     image.save(os.path.join(out, "frame.png"))
+    resized = frame(*resized_size)
+    resized.save(os.path.join(out, "resized.png"))
     pixels = processor(images=image, return_tensors="pt")["pixel_values"]
+    resized_pixels = processor(images=resized, return_tensors="pt")["pixel_values"]
     with torch.no_grad():
         hidden = model(pixel_values=pixels).last_hidden_state
     golden = {
@@ -54,10 +58,25 @@ def save_dinov2():
         "pixel_values": pixels.flatten().tolist(),
         "last_hidden_state_shape": list(hidden.shape),
         "last_hidden_state": hidden.flatten().tolist(),
+        "processor": type(processor).__name__,
+        "resized_pixel_values_shape": list(resized_pixels.shape),
+        "resized_pixel_values": resized_pixels.flatten().tolist(),
     }
     with open(os.path.join(out, "golden.json"), "w") as f:
         json.dump(golden, f)
 
 
+def main():
+    mean, std = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
+    torch.manual_seed(0)
+    v2 = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=4, mlp_ratio=2, patch_size=4, image_size=16, layerscale_value=0.5)
+    v2_processor = BitImageProcessor(size={"shortest_edge": 24}, crop_size={"height": 24, "width": 24}, do_center_crop=True, image_mean=mean, image_std=std)
+    save("dinov2-tiny", Dinov2Model(v2).eval(), v2_processor, (28, 24), (40, 30))
+    torch.manual_seed(1)
+    v3 = DINOv3ViTConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, patch_size=4, image_size=16, num_register_tokens=2, layerscale_value=0.5)
+    v3_processor = DINOv3ViTImageProcessor(size={"height": 24, "width": 24}, image_mean=mean, image_std=std)
+    save("dinov3-tiny", DINOv3ViTModel(v3).eval(), v3_processor, (24, 24), (40, 30))
+
+
 if __name__ == "__main__":
-    save_dinov2()
+    main()

@@ -1,11 +1,13 @@
-//! Parity with Hugging Face `transformers` (5.27.1) on a tiny random DINOv2: the processor's
-//! pixel values (center crop, rescale, normalize) and the model's last hidden state, to 1e-4.
-//! Golden files: `data/golden/make_dino_golden.py`.
+//! Parity with Hugging Face `transformers` (5.27.1) on tiny random DINOv2 and DINOv3 models:
+//! the processor's pixel values (center crop, rescale, normalize) and the model's last hidden
+//! state to 1e-4, and our resize within two 8-bit levels of the processor's. Golden files:
+//! `data/golden/make_dino_golden.py`.
 
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
 use wksp_operators::vision::dinov2::Dinov2;
+use wksp_operators::vision::dinov3::Dinov3;
 use wksp_operators::vision::preprocess::Preprocessor;
 use wksp_operators::vision::{Backbone, RgbImage, TokenGrid};
 
@@ -20,6 +22,20 @@ fn golden(name: &str) -> (serde_json::Value, RgbImage) {
     (json, frame)
 }
 
+/// Worst difference, in 8-bit levels, between our preprocessing of `resized.png` (a frame the
+/// processor must resize) and the processor's.
+fn resize_error(name: &str, json: &serde_json::Value) -> f64 {
+    let dir = golden_dir(name);
+    let p = Preprocessor::load(&dir).unwrap();
+    let frame = RgbImage::from_png(&std::fs::read(dir.join("resized.png")).unwrap(), "resized.png").unwrap();
+    let ours = p.pixels(&frame).unwrap();
+    let want = floats(&json["resized_pixel_values"]);
+    assert_eq!(ours.len(), want.len());
+    // Back to levels: (v * std + mean) * 255 per channel.
+    let plane = ours.len() / 3;
+    ours.iter().zip(&want).enumerate().map(|(i, (a, b))| f64::from((a - b).abs()) * p.image_std[i / plane] * 255.0).fold(0.0, f64::max)
+}
+
 fn floats(v: &serde_json::Value) -> Vec<f32> {
     v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
 }
@@ -29,21 +45,43 @@ fn worst(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
-#[test]
-fn dinov2_matches_transformers() {
-    let (json, frame) = golden("dinov2-tiny");
-    let pixels = Preprocessor::load(&golden_dir("dinov2-tiny")).unwrap().pixels(&frame).unwrap();
+/// Our preprocessing and forward pass against the golden of model `name`: asserts pixel values
+/// and the last hidden state within 1e-4 and resized pixels within two levels; returns the
+/// golden hidden state and the frame.
+fn parity(name: &str, forward: impl Fn(&Tensor) -> Vec<f32>) -> (Vec<f32>, RgbImage) {
+    let (json, frame) = golden(name);
+    let pixels = Preprocessor::load(&golden_dir(name)).unwrap().pixels(&frame).unwrap();
     let want_pixels = floats(&json["pixel_values"]);
     let pixel_error = worst(&pixels, &want_pixels);
-    let model = Dinov2::load(&golden_dir("dinov2-tiny")).unwrap();
-    let input = Tensor::from_vec(want_pixels, (1, 3, 24, 24), &Device::Cpu).unwrap();
-    let hidden: Vec<f32> = model.forward(&input).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let shape: Vec<usize> = json["pixel_values_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+    let hidden = forward(&Tensor::from_vec(want_pixels, shape, &Device::Cpu).unwrap());
     let want = floats(&json["last_hidden_state"]);
     let hidden_error = worst(&hidden, &want);
-    println!("dinov2 vs transformers {}: pixel values worst abs error {pixel_error:.2e}, last hidden state {hidden_error:.2e}", json["transformers"]);
+    let levels = resize_error(name, &json);
+    println!("{name} vs transformers {}: pixel values worst abs error {pixel_error:.2e}, last hidden state {hidden_error:.2e}; a resized frame's pixels within {levels:.2} levels", json["transformers"]);
     assert!(pixel_error < 1e-4 && hidden_error < 1e-4);
+    assert!(levels < 2.0, "resizing within two 8-bit levels of transformers: {levels}");
+    (want, frame)
+}
+
+fn flat(t: Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+#[test]
+fn dinov2_matches_transformers() {
+    let model = Dinov2::load(&golden_dir("dinov2-tiny")).unwrap();
+    let (want, frame) = parity("dinov2-tiny", |x| flat(model.forward(x).unwrap()));
     // As a backbone: the patch rows (CLS dropped) on a 6x6 grid over the center crop.
     assert_eq!(model.grid(24, 28).unwrap(), TokenGrid { grid: [6, 6], view: [2.0 / 28.0, 0.0, 26.0 / 28.0, 1.0] });
-    let tokens: Vec<f32> = model.tokens(&[frame]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    assert!(worst(&tokens, &want[32..]) < 1e-4);
+    assert!(worst(&flat(model.tokens(&[frame]).unwrap()), &want[32..]) < 1e-4);
+}
+
+#[test]
+fn dinov3_matches_transformers() {
+    let model = Dinov3::load(&golden_dir("dinov3-tiny")).unwrap();
+    let (want, frame) = parity("dinov3-tiny", |x| flat(model.forward(x).unwrap()));
+    // As a backbone: the 36 patch rows after CLS and 2 registers, over the whole frame.
+    assert_eq!(model.grid(24, 24).unwrap(), TokenGrid::full([6, 6]));
+    assert!(worst(&flat(model.tokens(&[frame]).unwrap()), &want[3 * 32..]) < 1e-4);
 }

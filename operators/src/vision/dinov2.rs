@@ -16,13 +16,14 @@
 //! value}, attention.output.dense, layer_scale1.lambda1, norm2, mlp.{fc1, fc2},
 //! layer_scale2.lambda1}`, `layernorm`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{LayerNorm, Linear, VarBuilder};
+use candle_nn::LayerNorm;
 use serde::Deserialize;
 
 use super::preprocess::Preprocessor;
+use super::vit::{load_dir, model_input, patch_grid, weights, Layer, LayerKeys};
 use super::{candle, Backbone, RgbImage, TokenGrid};
 use crate::error::{Error, Location, Result};
 
@@ -44,34 +45,6 @@ struct Dinov2Config {
 
 fn yes() -> bool {
     true
-}
-
-/// Reads a model directory's `config.json`, `model.safetensors` (as a `VarBuilder`) and
-/// `preprocessor_config.json`.
-pub(crate) fn load_dir<C: serde::de::DeserializeOwned>(dir: &Path) -> Result<(C, VarBuilder<'static>, Preprocessor)> {
-    let config_path = dir.join("config.json");
-    let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
-    let config: C = serde_json::from_str(&text).map_err(|e| Error::schema(Location::file(&config_path), format!("not a config this backbone reads: {e}")))?;
-    let weights: PathBuf = dir.join("model.safetensors");
-    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| Error::schema(Location::file(&weights), e.to_string()))?;
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
-    Ok((config, vb, Preprocessor::load(dir)?))
-}
-
-/// A weight-loading error naming the directory and the missing or misshapen key.
-pub(crate) fn weights(dir: &Path) -> impl Fn(candle_core::Error) -> Error + '_ {
-    move |e| Error::schema(Location::file(dir.join("model.safetensors")), e.to_string())
-}
-
-struct Layer {
-    norm1: LayerNorm,
-    qkv: [Linear; 3],
-    out: Linear,
-    scale1: Tensor,
-    norm2: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
-    scale2: Tensor,
 }
 
 /// The DINOv2 backbone; see the module docs.
@@ -111,38 +84,19 @@ impl Dinov2 {
         let n = all.dim(1).map_err(&err)? - 1;
         let cls_position = all.narrow(1, 0, 1).map_err(&err)?;
         let positions = all.narrow(1, 1, n).and_then(|t| t.reshape((n, d))).map_err(&err)?;
-        let ln = |vb: VarBuilder| candle_nn::layer_norm(d, config.layer_norm_eps, vb);
+        let eps = config.layer_norm_eps;
         let hidden = (d as f64 * config.mlp_ratio) as usize;
         let layers = (0..config.num_hidden_layers)
             .map(|i| {
                 let l = vb.pp(format!("encoder.layer.{i}"));
                 let a = l.pp("attention.attention");
-                let lin = |name: &str| if config.qkv_bias { candle_nn::linear(d, d, a.pp(name)) } else { candle_nn::linear_no_bias(d, d, a.pp(name)) };
-                Ok(Layer {
-                    norm1: ln(l.pp("norm1"))?,
-                    qkv: [lin("query")?, lin("key")?, lin("value")?],
-                    out: candle_nn::linear(d, d, l.pp("attention.output.dense"))?,
-                    scale1: l.get(d, "layer_scale1.lambda1")?,
-                    norm2: ln(l.pp("norm2"))?,
-                    fc1: candle_nn::linear(d, hidden, l.pp("mlp.fc1"))?,
-                    fc2: candle_nn::linear(hidden, d, l.pp("mlp.fc2"))?,
-                    scale2: l.get(d, "layer_scale2.lambda1")?,
-                })
+                let keys = LayerKeys { qkv: [a.pp("query"), a.pp("key"), a.pp("value")], qkv_bias: [config.qkv_bias; 3], out: l.pp("attention.output.dense"), out_bias: true, up: l.pp("mlp.fc1"), down: l.pp("mlp.fc2"), mlp_bias: true };
+                Layer::load(&l, keys, d, hidden, eps)
             })
             .collect::<candle_core::Result<Vec<_>>>()
             .map_err(&err)?;
-        let norm = ln(vb.pp("layernorm")).map_err(&err)?;
+        let norm = candle_nn::layer_norm(d, eps, vb.pp("layernorm")).map_err(&err)?;
         Ok(Self { config, preprocess, patch_embed, cls, positions, cls_position, layers, norm })
-    }
-
-    /// The model input of a batch: `[B, 3, H, W]`.
-    fn input(&self, images: &[RgbImage]) -> Result<Tensor> {
-        let ([h, w], _) = self.preprocess.geometry(images[0].height, images[0].width)?;
-        let mut values = Vec::with_capacity(images.len() * 3 * h * w);
-        for image in images {
-            values.extend(self.preprocess.pixels(image)?);
-        }
-        Tensor::from_vec(values, (images.len(), 3, h, w), &Device::Cpu).map_err(candle("dinov2 input"))
     }
 
     /// The model's last hidden state (after the final layer norm) for an input `[B, 3, H, W]`:
@@ -154,31 +108,11 @@ impl Dinov2 {
         let patches = self.patch_embed.forward(pixels)?.flatten_from(2)?.transpose(1, 2)?;
         let positions = Tensor::cat(&[self.cls_position.clone(), interpolate_grid(&self.positions, gh, gw)?.unsqueeze(0)?], 1)?;
         let mut x = Tensor::cat(&[self.cls.expand((b, 1, d))?, patches], 1)?.broadcast_add(&positions)?;
-        let heads = self.config.num_attention_heads;
         for layer in &self.layers {
-            let a = attention(&layer.norm1.forward(&x)?, &layer.qkv, &layer.out, heads, None)?;
-            x = (x + a.broadcast_mul(&layer.scale1)?)?;
-            let m = layer.fc2.forward(&layer.fc1.forward(&layer.norm2.forward(&x)?)?.gelu_erf()?)?;
-            x = (x + m.broadcast_mul(&layer.scale2)?)?;
+            x = layer.forward(&x, self.config.num_attention_heads, None)?;
         }
         self.norm.forward(&x)
     }
-}
-
-/// Multi-head self-attention of `x` `[B, T, D]` with `q, k, v` projections and an output
-/// projection; `rope` rotates queries and keys (DINOv3) when given.
-pub(crate) fn attention(x: &Tensor, qkv: &[Linear; 3], out: &Linear, heads: usize, rope: Option<&dyn Fn(&Tensor) -> candle_core::Result<Tensor>>) -> candle_core::Result<Tensor> {
-    let (b, t, d) = x.dims3()?;
-    let hd = d / heads;
-    let split = |l: &Linear| l.forward(x)?.reshape((b, t, heads, hd))?.transpose(1, 2)?.contiguous();
-    let (mut q, mut k, v) = (split(&qkv[0])?, split(&qkv[1])?, split(&qkv[2])?);
-    if let Some(rope) = rope {
-        q = rope(&q)?;
-        k = rope(&k)?;
-    }
-    let scores = (q.matmul(&k.t()?)? * (hd as f64).powf(-0.5))?;
-    let weights = candle_nn::ops::softmax_last_dim(&scores)?;
-    out.forward(&weights.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?)
 }
 
 /// PyTorch's `interpolate(mode="bicubic", align_corners=False)` (a = -0.75, borders clamped)
@@ -236,21 +170,13 @@ impl Backbone for Dinov2 {
     }
     fn grid(&self, height: usize, width: usize) -> Result<TokenGrid> {
         let ([h, w], view) = self.preprocess.geometry(height, width)?;
-        let p = self.config.patch_size;
-        if h < p || w < p {
-            return Err(Error::Config(format!("dinov2: a {h}x{w} model input is smaller than one {p}x{p} patch")));
-        }
-        // The stride-p convolution drops a remainder: the grid covers (h/p) p rows.
-        let (gh, gw) = (h / p, w / p);
-        let [x0, y0, x1, y1] = view;
-        let view = [x0, y0, x0 + (x1 - x0) * (gw * p) as f64 / w as f64, y0 + (y1 - y0) * (gh * p) as f64 / h as f64];
-        Ok(TokenGrid { grid: [gh, gw], view })
+        patch_grid(h, w, self.config.patch_size, view, "dinov2")
     }
     fn tokens(&self, images: &[RgbImage]) -> Result<Tensor> {
         if images.is_empty() {
             return Tensor::zeros((0, 0, self.dim()), DType::F32, &Device::Cpu).map_err(candle("dinov2"));
         }
-        let hidden = self.forward(&self.input(images)?).map_err(candle("dinov2 forward"))?;
+        let hidden = self.forward(&model_input(&self.preprocess, images, "dinov2")?).map_err(candle("dinov2 forward"))?;
         let t = hidden.dim(1).map_err(candle("dinov2"))?;
         hidden.narrow(D::Minus2, 1, t - 1).map_err(candle("dinov2"))
     }

@@ -8,9 +8,11 @@
 
 pub mod builtin;
 pub mod dinov2;
+pub mod dinov3;
 pub mod patch;
 pub mod preprocess;
 pub mod tokenize;
+mod vit;
 
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
@@ -64,6 +66,11 @@ pub enum BackboneConfig {
         /// The directory with config.json, model.safetensors, preprocessor_config.json.
         path: std::path::PathBuf,
     },
+    /// DINOv3 (ViT) from a Hugging Face model directory.
+    Dinov3 {
+        /// The directory with config.json, model.safetensors, preprocessor_config.json.
+        path: std::path::PathBuf,
+    },
 }
 
 impl Default for BackboneConfig {
@@ -73,12 +80,13 @@ impl Default for BackboneConfig {
 }
 
 impl BackboneConfig {
-    /// Parses the CLI form: `builtin` or `dinov2:PATH`.
+    /// Parses the CLI form: `builtin`, `dinov2:PATH` or `dinov3:PATH`.
     pub fn parse(text: &str) -> Result<Self> {
         match text.split_once(':') {
             None if text == "builtin" => Ok(Self::default()),
             Some(("dinov2", path)) if !path.is_empty() => Ok(Self::Dinov2 { path: path.into() }),
-            _ => Err(Error::Config(format!("unknown backbone '{text}': expected builtin or dinov2:PATH"))),
+            Some(("dinov3", path)) if !path.is_empty() => Ok(Self::Dinov3 { path: path.into() }),
+            _ => Err(Error::Config(format!("unknown backbone '{text}': expected builtin, dinov2:PATH or dinov3:PATH"))),
         }
     }
 
@@ -87,6 +95,7 @@ impl BackboneConfig {
         match self {
             Self::Builtin(c) => Ok(Box::new(BuiltinBackbone::new(c.clone())?)),
             Self::Dinov2 { path } => Ok(Box::new(dinov2::Dinov2::load(path)?)),
+            Self::Dinov3 { path } => Ok(Box::new(dinov3::Dinov3::load(path)?)),
         }
     }
 }

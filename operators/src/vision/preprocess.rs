@@ -2,10 +2,10 @@
 //! (shortest edge, or to a fixed height and width), center crop, rescale and normalize, into
 //! `[3, H, W]` f32. Also which part of the original frame the result covers, for patch lookup.
 //!
-//! Resizing is bicubic with antialiasing like PIL's, computed in floating point: PIL rounds to
-//! 8 bits between its two passes, so pixels of a resized frame can differ from PIL's by one
-//! level. Frames already at the target size (e.g. `--image-size 224` for DINO) are not resized
-//! and match exactly (`operators/tests/dino_golden.rs`).
+//! Resizing is antialiased bicubic or bilinear (the config's `resample`) with PIL's kernels,
+//! computed in floating point: it approximates `transformers`' torchvision resize (the golden
+//! test bounds the difference). Frames already at the target size (e.g. `--image-size 224`
+//! for DINO) are not resized and match exactly (`operators/tests/dino_golden.rs`).
 
 use std::path::Path;
 
@@ -40,6 +40,9 @@ pub struct Preprocessor {
     pub do_resize: bool,
     /// The resize target.
     pub size: Option<Size>,
+    /// PIL's resampling filter number: 2 bilinear, 3 bicubic.
+    #[serde(default = "bicubic")]
+    pub resample: u32,
     /// Center crop after resizing.
     #[serde(default)]
     pub do_center_crop: bool,
@@ -62,6 +65,10 @@ pub struct Preprocessor {
     pub image_std: Vec<f64>,
 }
 
+fn bicubic() -> u32 {
+    3
+}
+
 fn one_over_255() -> f64 {
     1.0 / 255.0
 }
@@ -75,6 +82,9 @@ impl Preprocessor {
         let path = dir.join("preprocessor_config.json");
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
         let p: Self = serde_json::from_str(&text).map_err(|e| Error::schema(Location::file(&path), format!("not a preprocessor config: {e}")))?;
+        if ![2, 3].contains(&p.resample) {
+            return Err(Error::schema(Location::file(&path), format!("resample {} is not supported (2 bilinear, 3 bicubic)", p.resample)));
+        }
         if p.do_normalize && (p.image_mean.len() != 3 || p.image_std.len() != 3) {
             return Err(Error::schema(Location::file(&path), "image_mean and image_std need 3 values"));
         }
@@ -114,7 +124,7 @@ impl Preprocessor {
     /// The model input `[3, H, W]` (channel-major) of one frame.
     pub fn pixels(&self, image: &RgbImage) -> Result<Vec<f32>> {
         let [rh, rw] = self.resized(image.height, image.width);
-        let resized = if [rh, rw] == [image.height, image.width] { image.pixels.iter().map(|&v| f64::from(v)).collect() } else { resize_bicubic(image, rh, rw) };
+        let resized = if [rh, rw] == [image.height, image.width] { image.pixels.iter().map(|&v| f64::from(v)).collect() } else { resize(image, rh, rw, self.filter()) };
         let ([ch, cw], _) = self.geometry(image.height, image.width)?;
         let (top, left) = ((rh - ch) / 2, (rw - cw) / 2);
         let mut out = vec![0f32; 3 * ch * cw];
@@ -136,6 +146,22 @@ impl Preprocessor {
     }
 }
 
+/// A resampling filter: its support radius and kernel.
+#[derive(Clone, Copy)]
+struct Filter {
+    support: f64,
+    kernel: fn(f64) -> f64,
+}
+
+impl Preprocessor {
+    fn filter(&self) -> Filter {
+        match self.resample {
+            2 => Filter { support: 1.0, kernel: |x| (1.0 - x.abs()).max(0.0) },
+            _ => Filter { support: 2.0, kernel: cubic },
+        }
+    }
+}
+
 /// PIL's bicubic kernel (a = -0.5).
 fn cubic(x: f64) -> f64 {
     let (a, x) = (-0.5, x.abs());
@@ -150,16 +176,16 @@ fn cubic(x: f64) -> f64 {
 
 /// Antialiased resampling weights from `input` to `output` samples: for each output sample, the
 /// first input index and the normalized weights (PIL's `precompute_coeffs`).
-fn coefficients(input: usize, output: usize) -> Vec<(usize, Vec<f64>)> {
+fn coefficients(input: usize, output: usize, filter: Filter) -> Vec<(usize, Vec<f64>)> {
     let scale = input as f64 / output as f64;
     let filter_scale = scale.max(1.0);
-    let support = 2.0 * filter_scale;
+    let support = filter.support * filter_scale;
     (0..output)
         .map(|i| {
             let centre = (i as f64 + 0.5) * scale;
             let lo = (centre - support + 0.5).floor().max(0.0) as usize;
             let hi = ((centre + support + 0.5).floor() as usize).min(input);
-            let mut w: Vec<f64> = (lo..hi).map(|j| cubic((j as f64 - centre + 0.5) / filter_scale)).collect();
+            let mut w: Vec<f64> = (lo..hi).map(|j| (filter.kernel)((j as f64 - centre + 0.5) / filter_scale)).collect();
             let total: f64 = w.iter().sum();
             if total != 0.0 {
                 w.iter_mut().for_each(|v| *v /= total);
@@ -169,10 +195,10 @@ fn coefficients(input: usize, output: usize) -> Vec<(usize, Vec<f64>)> {
         .collect()
 }
 
-/// Bicubic resize of an RGB frame, horizontal then vertical pass, each clamped to [0, 255].
-fn resize_bicubic(image: &RgbImage, height: usize, width: usize) -> Vec<f64> {
+/// Antialiased resize of an RGB frame, horizontal then vertical pass, each clamped to [0, 255].
+fn resize(image: &RgbImage, height: usize, width: usize, filter: Filter) -> Vec<f64> {
     let (iw, ih) = (image.width, image.height);
-    let horizontal = coefficients(iw, width);
+    let horizontal = coefficients(iw, width, filter);
     let mut mid = vec![0f64; ih * width * 3];
     for y in 0..ih {
         for (x, (lo, w)) in horizontal.iter().enumerate() {
@@ -182,7 +208,7 @@ fn resize_bicubic(image: &RgbImage, height: usize, width: usize) -> Vec<f64> {
             }
         }
     }
-    let vertical = coefficients(ih, height);
+    let vertical = coefficients(ih, height, filter);
     let mut out = vec![0f64; height * width * 3];
     for (y, (lo, w)) in vertical.iter().enumerate() {
         for x in 0..width {
@@ -200,7 +226,7 @@ mod tests {
     use super::*;
 
     fn processor(size: Size, crop: Option<Size>) -> Preprocessor {
-        Preprocessor { do_resize: true, size: Some(size), do_center_crop: crop.is_some(), crop_size: crop, do_rescale: true, rescale_factor: 1.0 / 255.0, do_normalize: false, image_mean: vec![], image_std: vec![] }
+        Preprocessor { do_resize: true, size: Some(size), resample: 3, do_center_crop: crop.is_some(), crop_size: crop, do_rescale: true, rescale_factor: 1.0 / 255.0, do_normalize: false, image_mean: vec![], image_std: vec![] }
     }
 
     #[test]
