@@ -215,8 +215,9 @@ pub fn bench(presets: &[String], repeats: usize, threads: usize, python: &str, r
 }
 
 /// `wksp bench --vision`: tokenization throughput with the built-in backbone on CubeDrop frames
-/// at 64x64 (PNG decoding included, as the tokenize stage runs), and labeling against a
-/// loopback server that answers in 50 ms, one request in flight versus 16.
+/// at 64x64 (PNG decoding included, as the tokenize stage runs), labeling against a loopback
+/// server that answers in 50 ms (one request in flight versus 16), and DINOv2 ViT-S/14 at
+/// 224x224 (random weights of the real architecture).
 pub fn vision(repeats: usize) -> Result<()> {
     use std::time::Instant;
     use wksp::operators::label::openai::mock::{MockVlm, MockVlmConfig};
@@ -256,5 +257,59 @@ pub fn vision(repeats: usize) -> Result<()> {
         label_seconds.push(s);
     }
     println!("| labeling speedup, 16 in flight vs 1 | {:.1}x |", label_seconds[0] / label_seconds[1]);
+
+    let dir = tempfile::tempdir()?;
+    vit_s14(dir.path())?;
+    let vit = wksp::operators::vision::BackboneConfig::Dinov2 { path: dir.path().to_path_buf() }.build()?;
+    let frames: Vec<wksp::operators::vision::RgbImage> = (0..8).map(|i| wksp::operators::vision::RgbImage { pixels: (0..224 * 224 * 3).map(|j| ((j * 7 + i * 13) % 256) as u8).collect(), width: 224, height: 224 }).collect();
+    vit.tokens(&frames[..1])?;
+    let mut times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let start = Instant::now();
+            vit.tokens(&frames).map(|_| start.elapsed().as_secs_f64())
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    times.sort_by(f64::total_cmp);
+    let t = times[times.len() / 2];
+    println!("| DINOv2 ViT-S/14 (random weights) at 224x224, batches of 8, patch tokens 256 x 384 | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |", 8.0 / t, 1000.0 * t / 8.0, times.len());
+    Ok(())
+}
+
+/// A DINOv2 ViT-S/14 model directory with random weights (the architecture of
+/// `facebook/dinov2-small`: 12 layers of width 384, 6 heads, MLP 1536, a 37 x 37 position grid)
+/// and a processor that crops 224 x 224 frames without resizing: timing needs no download.
+fn vit_s14(dir: &std::path::Path) -> Result<()> {
+    use candle_core::{Device, Tensor};
+    let (d, layers, grid) = (384usize, 12usize, 37usize);
+    let config = json!({"hidden_size": d, "num_hidden_layers": layers, "num_attention_heads": 6, "mlp_ratio": 4, "patch_size": 14, "image_size": 518,
+        "layer_norm_eps": 1e-6, "hidden_act": "gelu", "qkv_bias": true, "use_swiglu_ffn": false, "model_type": "dinov2"});
+    std::fs::write(dir.join("config.json"), config.to_string())?;
+    let processor = json!({"do_resize": true, "size": {"shortest_edge": 224}, "do_center_crop": true, "crop_size": {"height": 224, "width": 224},
+        "do_rescale": true, "rescale_factor": 1.0 / 255.0, "do_normalize": true, "image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]});
+    std::fs::write(dir.join("preprocessor_config.json"), processor.to_string())?;
+    let mut shapes: Vec<(String, Vec<usize>)> = vec![
+        ("embeddings.cls_token".into(), vec![1, 1, d]),
+        ("embeddings.position_embeddings".into(), vec![1, 1 + grid * grid, d]),
+        ("embeddings.patch_embeddings.projection.weight".into(), vec![d, 3, 14, 14]),
+        ("embeddings.patch_embeddings.projection.bias".into(), vec![d]),
+        ("layernorm.weight".into(), vec![d]),
+        ("layernorm.bias".into(), vec![d]),
+    ];
+    for i in 0..layers {
+        let l = format!("encoder.layer.{i}");
+        for (name, shape) in [
+            ("norm1.weight", vec![d]), ("norm1.bias", vec![d]), ("norm2.weight", vec![d]), ("norm2.bias", vec![d]),
+            ("attention.attention.query.weight", vec![d, d]), ("attention.attention.query.bias", vec![d]),
+            ("attention.attention.key.weight", vec![d, d]), ("attention.attention.key.bias", vec![d]),
+            ("attention.attention.value.weight", vec![d, d]), ("attention.attention.value.bias", vec![d]),
+            ("attention.output.dense.weight", vec![d, d]), ("attention.output.dense.bias", vec![d]),
+            ("layer_scale1.lambda1", vec![d]), ("layer_scale2.lambda1", vec![d]),
+            ("mlp.fc1.weight", vec![4 * d, d]), ("mlp.fc1.bias", vec![4 * d]), ("mlp.fc2.weight", vec![d, 4 * d]), ("mlp.fc2.bias", vec![d]),
+        ] {
+            shapes.push((format!("{l}.{name}"), shape));
+        }
+    }
+    let tensors = shapes.into_iter().map(|(name, shape)| Ok((name, Tensor::randn(0f32, 0.02, shape, &Device::Cpu)?))).collect::<Result<std::collections::HashMap<_, _>>>()?;
+    candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))?;
     Ok(())
 }

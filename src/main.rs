@@ -358,7 +358,7 @@ struct LabelArgs {
 struct TokenizeArgs {
     /// Input dataset with an image column.
     input: PathBuf,
-    /// Backbone: `builtin` (the seeded convolutional patch encoder, no weights; the only one so far, DINOv2/DINOv3 are planned).
+    /// Backbone: `builtin` (the seeded convolutional patch encoder, no weights), `dinov2:DIR` or `dinov3:DIR` (a Hugging Face model directory: config.json, model.safetensors, preprocessor_config.json).
     #[arg(long)]
     backbone: Option<String>,
     /// Image column to tokenize.

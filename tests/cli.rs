@@ -161,6 +161,12 @@ fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
     ok(&["tokenize", s(&d("demos")), "--backbone", "builtin", "--out", s(&d("tokens"))]);
     let info = ok(&["info", s(&d("tokens"))]);
     assert!(info.contains("tokens.global") && info.contains("[16, 64]"), "{info}");
+    // A Hugging Face DINOv2 directory (the tiny golden model): 32x32 frames resize to 24x24, 6x6 patches of 32.
+    let dino = concat!(env!("CARGO_MANIFEST_DIR"), "/data/golden/dinov2-tiny");
+    ok(&["tokenize", s(&d("demos")), "--backbone", &format!("dinov2:{dino}"), "--out", s(&d("dino"))]);
+    assert!(ok(&["info", s(&d("dino"))]).contains("[36, 32]"));
+    let err = fails(&["tokenize", s(&d("demos")), "--backbone", "dinov3:/no/such/dir", "--out", s(&d("bad"))]);
+    assert!(err.contains("/no/such/dir/config.json"), "{err}");
     let err = fails(&["tokenize", s(&d("demos")), "--backbone", "resnet", "--out", s(&d("bad"))]);
     assert!(err.contains("unknown backbone 'resnet'"), "{err}");
     let server = MockVlm::start(MockVlmConfig { delay_ms: 10, ..Default::default() }).unwrap();
