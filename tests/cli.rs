@@ -198,6 +198,15 @@ fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
     let twice = answered.values().filter(|&&n| n == 2).count();
     assert!(twice <= 8 && answered.values().all(|&n| n <= 2), "{twice} asked twice");
     assert_eq!(answered.values().sum::<u64>() as usize, frames + twice);
+    // Two timely workers, each with its own server: both are used, and the labels are the same.
+    let other = MockVlm::start(MockVlmConfig::default()).unwrap();
+    let config = d("workers.toml");
+    std::fs::write(&config, format!("labeler = \"openai\"\n[client]\nworker_endpoints = [[\"{}\"], [\"{}\"]]\nmodel = \"mock\"\ncache_dir = \"{}\"\n[prompts]\ntask = \"cube-drop\"\n", server.url(), other.url(), s(&d("cache-workers")))).unwrap();
+    let before = server.stats().requests.load(std::sync::atomic::Ordering::SeqCst);
+    ok(&["label", s(&d("demos")), "--config", s(&config), "--workers", "2", "--out", s(&d("two-workers"))]);
+    let (first, second) = (server.stats().requests.load(std::sync::atomic::Ordering::SeqCst) - before, other.stats().requests.load(std::sync::atomic::Ordering::SeqCst));
+    assert!(first > 0 && second > 0 && (first + second) as usize == frames, "{first} + {second} requests for {frames} frames");
+    assert_same_dataset(&d("reference"), &d("two-workers"));
 }
 
 /// Every file under `root`.
