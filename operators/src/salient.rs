@@ -84,7 +84,7 @@ impl SalientSetsConfig {
 
     /// Image tasks: the members of S_t as (step, kind, patch, point), from the remembered events'
     /// patches (`event_patches`, by event frame) and this frame's transient patches.
-    pub fn patch_members(&self, memory: &[i64], event_patches: &BTreeMap<i64, Vec<(i32, [f32; 2])>>, t: i64, transient: &[(i32, [f32; 2])]) -> Vec<(i64, i8, i32, [f32; 2])> {
+    pub fn patch_members(&self, memory: &[i64], event_patches: &EventPatches, t: i64, transient: &[(i32, [f32; 2])]) -> Vec<(i64, i8, i32, [f32; 2])> {
         let mut out: Vec<(i64, i8, i32, [f32; 2])> = Vec::new();
         let events = memory.iter().flat_map(|&e| event_patches.get(&e).into_iter().flatten().map(move |&(p, q)| (e, KIND_EVENT, p, q)));
         for member in events.chain(transient.iter().map(|&(p, q)| (t, KIND_TRANSIENT, p, q))) {
@@ -130,6 +130,9 @@ impl Stage for SalientSetsConfig {
     }
 }
 
+/// The (patch, point) pairs named on each event frame of an episode, by frame.
+pub type EventPatches = BTreeMap<i64, Vec<(i32, [f32; 2])>>;
+
 /// The salient-set stage's core; see the module docs.
 pub struct SalientSets {
     config: SalientSetsConfig,
@@ -137,7 +140,7 @@ pub struct SalientSets {
     /// The patch grid, for image tasks.
     grid: Option<TokenGrid>,
     /// Per open episode: the patches (and points) named on each of its event frames.
-    event_patches: HashMap<i64, BTreeMap<i64, Vec<(i32, [f32; 2])>>>,
+    event_patches: HashMap<i64, EventPatches>,
 }
 
 impl SalientSets {

@@ -102,7 +102,7 @@ impl Backbone for BuiltinBackbone {
     }
     fn grid(&self, height: usize, width: usize) -> Result<TokenGrid> {
         let p = self.config.patch_size;
-        if height == 0 || width == 0 || height % p != 0 || width % p != 0 {
+        if height == 0 || width == 0 || !height.is_multiple_of(p) || !width.is_multiple_of(p) {
             return Err(Error::Config(format!("builtin backbone: a {height}x{width} frame is not a whole number of {p}x{p} patches (set patch_size to a divisor of both)")));
         }
         Ok(TokenGrid::full([height / p, width / p]))

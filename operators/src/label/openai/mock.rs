@@ -141,10 +141,8 @@ fn connection(stream: TcpStream, stats: &MockStats, config: &MockVlmConfig) {
             if header.is_empty() {
                 break;
             }
-            if let Some((k, v)) = header.split_once(':') {
-                if k.trim().eq_ignore_ascii_case("content-length") {
-                    length = v.trim().parse().unwrap_or(0);
-                }
+            if let Some((_, v)) = header.split_once(':').filter(|(k, _)| k.trim().eq_ignore_ascii_case("content-length")) {
+                length = v.trim().parse().unwrap_or(0);
             }
         }
         let mut body = vec![0; length];
@@ -173,7 +171,7 @@ fn connection(stream: TcpStream, stats: &MockStats, config: &MockVlmConfig) {
 /// The reply to one request: status, body and an extra header.
 fn answer(method: &str, path: &str, body: &str, stats: &MockStats, config: &MockVlmConfig) -> (u16, String, Option<(&'static str, &'static str)>) {
     let n = stats.requests.fetch_add(1, Ordering::SeqCst) + 1;
-    let every = |k: u64| k > 0 && n % k == 0;
+    let every = |k: u64| k > 0 && n.is_multiple_of(k);
     if path != "/v1/chat/completions" || method != "POST" {
         return (404, format!("{{\"error\": \"no route {method} {path}\"}}"), None);
     }

@@ -171,7 +171,7 @@ impl BatchOp for OpenAiLabeler {
 }
 
 /// The `openai` pointer's parameters (a [`super::point::PointerConfig`] variant).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct OpenAiPointerConfig {
     /// Server, model, concurrency, retries, cache (a pointing model, e.g. Molmo).
@@ -183,12 +183,6 @@ pub struct OpenAiPointerConfig {
     /// The point prompt; `{object}` is replaced by the object to point at (empty: the paper's
     /// "Point to the {object}", or Qwen3-VL's JSON request for that format).
     pub template: String,
-}
-
-impl Default for OpenAiPointerConfig {
-    fn default() -> Self {
-        Self { client: ClientConfig::default(), prompts: PromptsConfig::default(), format: PointFormat::default(), template: String::new() }
-    }
 }
 
 impl OpenAiPointerConfig {

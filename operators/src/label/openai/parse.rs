@@ -102,7 +102,7 @@ fn molmo2(reply: &str) -> Result<Vec<[f64; 2]>, String> {
         // Groups `frame pt x y pt x y ...`, one per frame, separated by ';'.
         for group in coords.split(';').map(str::trim).filter(|g| !g.is_empty()) {
             let numbers: Vec<f64> = group.split_whitespace().map(|v| number(v, "Molmo2 coords")).collect::<Result<_, _>>()?;
-            if numbers.len() < 4 || (numbers.len() - 1) % 3 != 0 {
+            if numbers.len() < 4 || !(numbers.len() - 1).is_multiple_of(3) {
                 return Err(format!("Molmo2 coords '{group}': expected 'frame (index x y)+'"));
             }
             points.extend(numbers[1..].chunks_exact(3).map(|c| [c[1] / 1000.0, c[2] / 1000.0]));
