@@ -132,24 +132,54 @@ fn a_pipeline_file_runs_as_one_dataflow_on_any_worker_count() {
 #[test]
 fn two_processes_write_the_same_dataset_as_one() {
     let dir = tempfile::tempdir().unwrap();
-    let base = 20000 + (std::process::id() % 20000) as u16;
-    let hostfile = dir.path().join("hosts");
-    std::fs::write(&hostfile, format!("localhost:{base}\nlocalhost:{}\n", base + 1)).unwrap();
     let single = dir.path().join("single");
     ok(&["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "--out", s(&single)]);
     let multi = dir.path().join("multi");
+    let hostfile = dir.path().join("hosts");
     let spawn = |p: &str| {
         Command::new(env!("CARGO_BIN_EXE_wksp"))
             .args(["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "-n", "2", "-p", p, "-h", s(&hostfile), "--out", s(&multi)])
-            .output()
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
     };
-    let (a, b) = std::thread::scope(|scope| {
-        let a = scope.spawn(|| spawn("0"));
-        let b = scope.spawn(|| spawn("1"));
-        (a.join().unwrap().unwrap(), b.join().unwrap().unwrap())
-    });
-    assert!(a.status.success() && b.status.success(), "{}\n{}", String::from_utf8_lossy(&a.stderr), String::from_utf8_lossy(&b.stderr));
-    assert_same_dataset(&single, &multi);
+    // Ports below Linux's ephemeral range (32768..) so the client sockets of tests running
+    // beside this one cannot hold them. A port taken between the probe and timely's bind fails
+    // that process, and its peer waits for it forever, so a try has a deadline and is retried
+    // on another pair.
+    let bindable = |port: u16| std::net::TcpListener::bind(("127.0.0.1", port)).is_ok();
+    let mut last = String::new();
+    for attempt in 0..8u32 {
+        let base = 20000 + ((std::process::id() + attempt * 1543) % 12000) as u16;
+        if !bindable(base) || !bindable(base + 1) {
+            continue;
+        }
+        std::fs::write(&hostfile, format!("localhost:{base}\nlocalhost:{}\n", base + 1)).unwrap();
+        let mut children = [spawn("0"), spawn("1")];
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        let mut statuses = [None, None];
+        while statuses.iter().any(Option::is_none) && std::time::Instant::now() < deadline {
+            for (child, status) in children.iter_mut().zip(&mut statuses) {
+                if status.is_none() {
+                    *status = child.try_wait().unwrap();
+                }
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        if statuses.iter().all(|s| s.is_some_and(|s| s.success())) {
+            assert_same_dataset(&single, &multi);
+            return;
+        }
+        last.clear();
+        for mut child in children {
+            let _ = child.kill();
+            let output = child.wait_with_output().unwrap();
+            last.push_str(&String::from_utf8_lossy(&output.stderr));
+        }
+        let _ = std::fs::remove_dir_all(&multi);
+    }
+    panic!("no free port pair in 8 tries: {last}");
 }
 
 #[test]
