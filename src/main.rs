@@ -445,6 +445,15 @@ struct TrainEncoderArgs {
     input: PathBuf,
     #[command(flatten)]
     training: TrainingFlags,
+    /// Image tasks: the patch-token column the encoder observes (from `wksp tokenize`, e.g. tokens.global); state tasks observe observation.state.
+    #[arg(long)]
+    tokens: Option<String>,
+    /// Image tasks: what the decoder reconstructs of a salient member: patch (its patch token, the paper's method), point (its labeled point) or image (its frame's mean token).
+    #[arg(long)]
+    supervision: Option<String>,
+    /// The proprio input: the first this many components of observation.state.
+    #[arg(long)]
+    proprio_dims: Option<usize>,
 }
 
 /// The flags `train-encoder` and `train-policy` share.
@@ -475,9 +484,11 @@ struct TrainingFlags {
 
 impl TrainingFlags {
     /// `preset` with the config file and the flags laid over it.
-    fn resolve<T: serde::Serialize + DeserializeOwned>(&self, preset: &T) -> Result<T> {
+    fn resolve<T: serde::Serialize + DeserializeOwned>(&self, preset: &T, more: Vec<(&str, Option<toml::Value>)>) -> Result<T> {
         let base = toml::Table::try_from(preset).context("preset as TOML")?;
-        merged_over(base, self.config.as_deref(), vec![("max_steps", int(self.max_steps)), ("batch_size", int(self.batch_size)), ("lr", float(self.lr)), ("seed", int(self.seed))])
+        let mut overrides = vec![("max_steps", int(self.max_steps)), ("batch_size", int(self.batch_size)), ("lr", float(self.lr)), ("seed", int(self.seed))];
+        overrides.extend(more);
+        merged_over(base, self.config.as_deref(), overrides)
     }
 }
 
@@ -709,7 +720,8 @@ fn merged_over<T: DeserializeOwned>(mut table: toml::Table, file: Option<&Path>,
         }
     }
     let origin = file.map_or_else(|| "command-line flags".to_string(), |p| p.display().to_string());
-    T::deserialize(toml::Value::Table(table)).map_err(|e| anyhow::anyhow!("{origin}: {e}"))
+    // One line: toml puts the key path on a second line.
+    T::deserialize(toml::Value::Table(table)).map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim().replace('\n', " ")))
 }
 
 fn overlay(base: &mut toml::Table, top: toml::Table) {
@@ -955,9 +967,11 @@ fn salient(args: &SalientArgs) -> Result<()> {
 fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     use wksp::operators::train_encoder::{load_episodes, train_encoder, EncoderTrainingConfig};
     let flags = &args.training;
-    let config: EncoderTrainingConfig = flags.resolve(&EncoderTrainingConfig::preset(&flags.preset)?)?;
+    let more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref())), ("proprio_dims", int(args.proprio_dims))];
+    let config: EncoderTrainingConfig = flags.resolve(&EncoderTrainingConfig::preset(&flags.preset)?, more)?;
     let dataset = Dataset::open(&args.input)?;
-    let episodes = load_episodes(&dataset)?;
+    let mut config = config;
+    let episodes = load_episodes(&dataset, &mut config.input)?;
     let (state, seconds) = with_step_bar("train-encoder", config.max_steps, |progress| train_encoder(&episodes, &config, &flags.out, progress))?;
     let (best, at) = state.best_val.unwrap_or((f64::NAN, 0));
     println!(
@@ -1143,7 +1157,7 @@ fn method_of(args: &TrainPolicyArgs) -> wksp::operators::policy::Method {
 fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
     use wksp::operators::policy::train::{load_episodes, train_policy, PolicyTrainingConfig};
     let flags = &args.training;
-    let config: PolicyTrainingConfig = flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?)?;
+    let config: PolicyTrainingConfig = flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?, Vec::new())?;
     let dataset = Dataset::open(&args.input)?;
     let (episodes, normalizers) = load_episodes(&dataset, &config.method)?;
     let (state, seconds) = with_step_bar("train-policy", config.max_steps, |progress| train_policy(&episodes, &normalizers, &config, &flags.out, progress))?;

@@ -239,6 +239,40 @@ fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
     assert_same_dataset(&d("reference"), &d("two-workers"));
 }
 
+#[test]
+fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    ok(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--episodes", "6", "--seed", "5", "--out", s(&d("demos"))]);
+    ok(&["tokenize", s(&d("demos")), "--out", s(&d("tokens"))]);
+    ok(&["label", s(&d("tokens")), "--labeler", "oracle", "--out", s(&d("labels"))]);
+    ok(&["events", s(&d("labels")), "--out", s(&d("events"))]);
+    ok(&["point", s(&d("events")), "--pointer", "oracle", "--out", s(&d("points"))]);
+    ok(&["salient", s(&d("points")), "--max-size", "2", "--out", s(&d("salient"))]);
+    let enc = d("encoder");
+    let trained = ok(&["train-encoder", s(&d("salient")), "--tokens", "tokens.global", "--supervision", "patch", "--proprio-dims", "10", "--preset", "test", "--max-steps", "4", "--out", s(&enc)]);
+    assert!(trained.contains("4 steps on 6 episodes"), "{trained}");
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(enc.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["model"]["observation"], serde_json::json!({"kind": "patches", "patches": 16, "dim": 64}));
+    assert_eq!(config["input"]["tokenizer"]["camera"], "observation.images.global", "{config}");
+    let err = fails(&["train-encoder", s(&d("salient")), "--tokens", "tokens.wrist", "--preset", "test", "--out", s(&d("bad"))]);
+    assert!(err.contains("tokens.wrist") && err.contains("episode 0"), "{err}");
+    let err = fails(&["train-encoder", s(&d("salient")), "--tokens", "tokens.global", "--supervision", "pixels", "--preset", "test", "--out", s(&d("bad"))]);
+    assert!(err.contains("pixels"), "{err}");
+    ok(&["encode", s(&d("salient")), "--run", s(&enc), "--out", s(&d("encoded"))]);
+    ok(&["train-policy", s(&d("encoded")), "--method", "wksp", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
+    std::fs::write(d("task.toml"), "target = 1\n[station]\nimage_size = 32\n").unwrap();
+    let eval = |config: &str, out: &str| -> Vec<String> {
+        ["eval", s(&d("policy")), "--task", "cube-drop", "--task-config", config, "--encoder", s(&enc), "--max-steps", "12", "--episodes", "2", "--out", out].iter().map(|a| a.to_string()).collect()
+    };
+    let evaluated = ok(&eval(s(&d("task.toml")), s(&d("eval"))).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(evaluated.contains("/2"), "{evaluated}");
+    // Frames of another size give another patch grid than the encoder's.
+    std::fs::write(d("task64.toml"), "target = 1\n").unwrap();
+    let err = fails(&eval(s(&d("task64.toml")), s(&d("eval64"))).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(err.contains("[64, 64]") && err.contains("[16, 64]"), "{err}");
+}
+
 /// Every file under `root`.
 fn walk(root: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();

@@ -3,8 +3,9 @@
 //! with that model").
 //!
 //! # Schema
-//! In: `observation.state` (the encoder's observation; its first `proprio_dims` components are
-//! the proprio input), one episode at a time.
+//! In: `observation.state` (its first `proprio_dims` components are the proprio input) and the
+//! encoder's observation: `observation.state` itself for a state encoder, the patch-token
+//! column it was trained on (`tokens.global`) for an image one; one episode at a time.
 //! Out: the input plus `workspace.token` (FixedSizeList<Float32, D>): w_t, from the causal
 //! pass over the episode's frames 0..=t with slots z drawn from (seed, episode).
 //!
@@ -17,20 +18,15 @@ use std::sync::Arc;
 
 use arrow::array::RecordBatch;
 use arrow::datatypes::{DataType, Field, SchemaRef};
-use candle_core::{Device, Tensor};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::batch;
-use crate::error::{Error, Location, Result};
-use crate::models::seeded_init::normals;
+use crate::error::{Error, Result};
 use crate::models::workspace::ObservationInput;
 use crate::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
 use crate::run_dir::read_json;
 use crate::schema::{self, OBSERVATION_STATE};
 use crate::tasks::point_goal::f32_rows;
-use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
+use crate::train_encoder::{observations, EncoderInput, EncoderTrainingConfig, WorkspaceModel};
 
 /// `workspace.token`: the workspace token w_t of each frame.
 pub const WORKSPACE_TOKEN: &str = "workspace.token";
@@ -58,41 +54,31 @@ impl Stage for EncodeConfig {
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
         let config_path = self.run.join("config.json");
         let training: EncoderTrainingConfig = read_json(&config_path)?;
-        let ObservationInput::State { dim } = training.model.observation else {
-            return Err(Error::Config(format!("{}: only state-observation encoders can embed datasets so far", config_path.display())));
-        };
-        schema::require(input, OBSERVATION_STATE, "encode", &format!("FixedSizeList<Float32, {dim}> like the encoder was trained on"), |t| matches!(t, DataType::FixedSizeList(f, n) if f.data_type() == &DataType::Float32 && *n as usize == dim))?;
+        let vector = |n: usize| move |t: &DataType| matches!(t, DataType::FixedSizeList(f, m) if f.data_type() == &DataType::Float32 && *m as usize == n);
+        let trained_on = "like the encoder was trained on";
+        match (&training.input.tokens, training.model.observation) {
+            (None, ObservationInput::State { dim }) => {
+                schema::require(input, OBSERVATION_STATE, "encode", &format!("FixedSizeList<Float32, {dim}> {trained_on}"), vector(dim))?;
+            }
+            (Some(column), ObservationInput::Patches { patches, dim }) => {
+                schema::require(input, OBSERVATION_STATE, "encode", &format!("a FixedSizeList<Float32> with at least {} components", training.proprio_dims), |t| matches!(t, DataType::FixedSizeList(f, m) if f.data_type() == &DataType::Float32 && *m as usize >= training.proprio_dims))?;
+                schema::require(input, column, "encode", &format!("[{patches}, {dim}] float32 patch tokens {trained_on} (run `wksp tokenize` with its backbone)"), |t| schema::types_compatible(&schema::tensor_type(patches, dim), t))?;
+            }
+            _ => return Err(Error::Config(format!("{}: the observation input and the token column disagree", config_path.display()))),
+        }
         let model = WorkspaceModel::load(&self.run)?;
         let output = schema::with_appended(input, vec![Field::new(WORKSPACE_TOKEN, schema::f32_vector(training.model.hidden), false)], "encode")?;
-        Ok(Box::new(WholeEpisodes::new(Encode { model, proprio_dims: training.proprio_dims, seed: self.seed, output }, input)))
+        Ok(Box::new(WholeEpisodes::new(Encode { model, input: training.input, proprio_dims: training.proprio_dims, seed: self.seed, output }, input)))
     }
 }
 
 /// The encoding stage's core; see the module docs.
 pub struct Encode {
     model: WorkspaceModel,
+    input: EncoderInput,
     proprio_dims: usize,
     seed: u64,
     output: SchemaRef,
-}
-
-impl Encode {
-    fn tokens(&self, frames: &RecordBatch, episode: i64) -> Result<Vec<f32>> {
-        let (obs, dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE)?;
-        let t = frames.num_rows();
-        if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
-            return Err(Error::data(Location::default().column(OBSERVATION_STATE).episode(episode).frame((i / dim) as i64), "not finite"));
-        }
-        let hidden = self.model.config.hidden;
-        let mut rng = ChaCha8Rng::seed_from_u64(crate::label::mix(self.seed, episode as u64, 3));
-        let run = || -> candle_core::Result<Vec<f32>> {
-            let obs = Tensor::from_vec(obs, (1, t, dim), &Device::Cpu)?;
-            let proprio = obs.narrow(2, 0, self.proprio_dims)?.contiguous()?;
-            let z = Tensor::from_vec(normals(&mut rng, t * hidden), (1, t, hidden), &Device::Cpu)?;
-            self.model.encoder.forward(&obs, &proprio, &z, false)?.flatten_all()?.to_vec1::<f32>()
-        };
-        run().map_err(|e| Error::Internal(format!("encode: {e}")))
-    }
 }
 
 impl EpisodeKernel for Encode {
@@ -102,8 +88,9 @@ impl EpisodeKernel for Encode {
     fn output_schema(&self) -> SchemaRef {
         self.output.clone()
     }
-    fn episode(&mut self, frames: RecordBatch, episode: i64) -> Result<RecordBatch> {
-        let tokens = self.tokens(&frames, episode)?;
+    fn episode(&mut self, frames: RecordBatch, _episode: i64) -> Result<RecordBatch> {
+        let observed = observations(&frames, &self.input)?;
+        let tokens = self.model.workspace_tokens(&observed, self.proprio_dims, self.seed)?.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| Error::Internal(format!("encode: {e}")))?;
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(f32_rows(tokens, self.model.config.hidden)?));
         Ok(RecordBatch::try_new(self.output.clone(), columns)?)

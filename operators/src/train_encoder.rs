@@ -3,9 +3,18 @@
 //! best validation checkpoint kept, and a resumable run directory.
 //!
 //! # Input
-//! A dataset with `observation.state` and the salient-set columns (`salient.step`). For state
-//! tasks a salient element is the observation of its source step; the proprio token is the
-//! first `proprio_dims` components of `observation.state`.
+//! A dataset with `observation.state` and the salient-set columns (`salient.step`); the proprio
+//! token is the first `proprio_dims` components of `observation.state`. State tasks
+//! (`input.tokens` none): the encoder observes `observation.state` and a salient element is the
+//! observation of its source step. Image tasks (`input.tokens`, e.g. `tokens.global`, from
+//! `wksp tokenize`): the encoder observes that step's patch tokens `[patches, dim]` through its
+//! pooler, and a salient element (`salient.step`, `salient.patch`, `salient.point`) is
+//! reconstructed as `input.supervision` says: the token of its patch on its source frame (the
+//! paper's method), its labeled point, or its source frame's mean token (the ablation of the
+//! paper's table "Success vs. Supervision").
+//!
+//! Episodes may differ in length: a batch is padded to its longest episode at the end, where
+//! the causal encoder cannot see the padding, and padded steps take no part in the loss.
 //!
 //! # Run directory
 //! ```text
@@ -21,7 +30,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow::array::{Array, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow::datatypes::{DataType, Field, Int64Type, Schema};
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
@@ -39,8 +48,31 @@ use crate::models::seeded_init::{normals, SeededVarMap};
 use crate::models::optim::{clip_grad_norm, AdamW, AdamWConfig, WarmupCosine};
 use crate::models::workspace::{set_loss, ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig};
 use crate::run_dir::{read_json, save_optimizer, save_vars};
-use crate::salient::SALIENT_STEP;
+use crate::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
 use crate::schema::OBSERVATION_STATE;
+use crate::vision::tokenize::{tensor_rows, tokens_column, TokenizeConfig};
+use crate::vision::patch::SupervisionTarget;
+
+/// What the encoder observes and what its decoder reconstructs.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncoderInput {
+    /// Image tasks: the patch-token column the encoder observes (`tokens.global`); none for
+    /// state tasks, which observe `observation.state`.
+    pub tokens: Option<String>,
+    /// Image tasks: what the decoder reconstructs of a salient member.
+    pub supervision: SupervisionTarget,
+    /// Image tasks: the tokenize stage that made `tokens`, read from the dataset's provenance
+    /// by [`load_episodes`], so that a rollout makes the same tokens from its camera frames.
+    pub tokenizer: Option<TokenizeConfig>,
+}
+
+impl EncoderInput {
+    /// The tokenize stage that wrote `tokens` into `dataset`, the newest if several did.
+    pub fn tokenizer_of(dataset: &Dataset, tokens: &str) -> Option<TokenizeConfig> {
+        dataset.info().wksp_stages.iter().rev().filter(|s| s.stage == "tokenize").filter_map(|s| serde_json::from_value::<TokenizeConfig>(s.config.clone()).ok()).find(|c| tokens_column(&c.camera) == tokens)
+    }
+}
 
 /// Encoder training parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -70,6 +102,9 @@ pub struct EncoderTrainingConfig {
     pub proprio_dims: usize,
     /// Seed of the split, the batches and the slots.
     pub seed: u64,
+    /// The observation column and the supervision target (state tasks by default).
+    #[serde(default)]
+    pub input: EncoderInput,
 }
 
 impl EncoderTrainingConfig {
@@ -90,6 +125,7 @@ impl EncoderTrainingConfig {
             eval_every: 50,
             proprio_dims: 2,
             seed: 0,
+            input: EncoderInput::default(),
         };
         Ok(match name {
             "test" => Self { model: WorkspaceModelConfig { hidden: 32, trunk_hidden: 32, slots: 2, ..small }, max_steps: 250, warmup_steps: 10, eval_every: 50, ..base },
@@ -114,61 +150,121 @@ impl EncoderTrainingConfig {
 pub struct EncoderEpisode {
     /// Episode index.
     pub episode: i64,
-    /// `observation.state` rows, `[T, F]` row-major.
+    /// What the encoder observes: `observation.state` rows `[T, F]`, or patch tokens
+    /// `[T, patches, dim]`, row-major.
     pub obs: Vec<f32>,
-    /// Width F.
-    pub obs_dim: usize,
+    /// The shape of one step of `obs`.
+    pub observation: ObservationInput,
+    /// `observation.state` rows, `[T, S]` (the proprio input is its first components).
+    pub state: Vec<f32>,
+    /// Width S.
+    pub state_dim: usize,
     /// Salient set per step: its elements' features.
     pub targets: Vec<Vec<Vec<f32>>>,
+}
+
+/// Numbers per step of an observation.
+fn step_width(observation: ObservationInput) -> usize {
+    match observation {
+        ObservationInput::State { dim } => dim,
+        ObservationInput::Patches { patches, dim } => patches * dim,
+    }
 }
 
 impl EncoderEpisode {
     /// Steps T.
     pub fn len(&self) -> usize {
-        self.targets.len()
+        self.obs.len() / step_width(self.observation).max(1)
     }
     /// Whether the episode has no steps.
     pub fn is_empty(&self) -> bool {
-        self.targets.is_empty()
+        self.len() == 0
     }
 }
 
-/// The episodes of a dataset with salient sets, for a state task.
-pub fn load_episodes(dataset: &Dataset) -> Result<Vec<EncoderEpisode>> {
+/// The episodes of a dataset with salient sets, read as `input` says; for image tasks
+/// `input.tokenizer` is set from the dataset's provenance.
+pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<EncoderEpisode>> {
+    if let Some(tokens) = &input.tokens {
+        input.tokenizer = EncoderInput::tokenizer_of(dataset, tokens);
+    }
     let mut out = Vec::new();
     for frames in dataset.read_episodes() {
-        out.push(episode_from_batch(&frames?)?);
+        out.push(episode_from_batch(&frames?, input)?);
     }
     Ok(out)
 }
 
-/// One episode's batch (with `observation.state` and `salient.step`) as training data.
-pub fn episode_from_batch(frames: &RecordBatch) -> Result<EncoderEpisode> {
+/// What the encoder observes in one episode's frames (`observation.state` and, for image tasks,
+/// the token column), with no salient sets (`targets` empty).
+pub fn observations(frames: &RecordBatch, input: &EncoderInput) -> Result<EncoderEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
-    let (obs, dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| match e {
-        Error::Schema { message, .. } => Error::schema(loc.clone().column(OBSERVATION_STATE), format!("encoder training needs observation.state: {message}")),
+    let with_context = |column: &str, what: &str, e: Error| match e {
+        Error::Schema { message, .. } => Error::schema(loc.clone().column(column), format!("{what}: {message}")),
         other => other,
-    })?;
-    let steps = frames
-        .column_by_name(SALIENT_STEP)
-        .and_then(|c| c.as_list_opt::<i32>())
-        .ok_or_else(|| Error::schema(loc.clone().column(SALIENT_STEP), "missing: run `wksp salient` first"))?;
+    };
+    let (state, state_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| with_context(OBSERVATION_STATE, "the encoder needs observation.state", e))?;
+    let (obs, observation) = match &input.tokens {
+        None => (state.clone(), ObservationInput::State { dim: state_dim }),
+        Some(column) => {
+            let (tokens, patches, dim) = tensor_rows(frames, column).map_err(|e| with_context(column, "the encoder's observation", e))?;
+            (tokens, ObservationInput::Patches { patches, dim })
+        }
+    };
+    let column = input.tokens.as_deref().unwrap_or(OBSERVATION_STATE);
+    if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
+        return Err(Error::data(loc.column(column).frame((i / step_width(observation)) as i64), "not finite"));
+    }
+    Ok(EncoderEpisode { episode, obs, observation, state, state_dim, targets: Vec::new() })
+}
+
+/// One episode's batch (with `observation.state`, the salient-set columns and, for image tasks,
+/// the token column) as training data.
+pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<EncoderEpisode> {
+    let mut episode = observations(frames, input)?;
+    let EncoderEpisode { obs, observation, .. } = &episode;
+    let observation = *observation;
+    let loc = Location::default().episode(episode.episode);
+    let with_context = |column: &str, what: &str, e: Error| match e {
+        Error::Schema { message, .. } => Error::schema(loc.clone().column(column), format!("{what}: {message}")),
+        other => other,
+    };
+    let list = |column: &str| frames.column_by_name(column).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::schema(loc.clone().column(column), "missing: run `wksp salient` first"));
+    let steps = list(SALIENT_STEP)?;
+    // Image tasks: each member's patch and labeled point.
+    let image = match input.tokens {
+        Some(_) => Some((list(SALIENT_PATCH)?, batch::points_rows(frames, SALIENT_POINT).map_err(|e| with_context(SALIENT_POINT, "image salient sets (from `wksp salient` after `wksp point`)", e))?)),
+        None => None,
+    };
+    let width = step_width(observation);
     let mut targets = Vec::with_capacity(frames.num_rows());
     for r in 0..frames.num_rows() {
+        let at = loc.clone().column(SALIENT_STEP).frame(r as i64);
         let members = steps.value(r);
         let members = members.as_primitive::<Int64Type>();
-        let set = members
-            .values()
-            .iter()
-            .map(|&s| {
-                let s = usize::try_from(s).ok().filter(|&s| s < frames.num_rows()).ok_or_else(|| Error::data(loc.clone().column(SALIENT_STEP).frame(r as i64), format!("salient member at step {s} is outside the episode")))?;
-                Ok(obs[s * dim..(s + 1) * dim].to_vec())
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let mut set = Vec::with_capacity(members.len());
+        for (k, &s) in members.values().iter().enumerate() {
+            let s = usize::try_from(s).ok().filter(|&s| s < frames.num_rows()).ok_or_else(|| Error::data(at.clone(), format!("salient member at step {s} is outside the episode")))?;
+            let source = &obs[s * width..(s + 1) * width];
+            set.push(match (&image, observation) {
+                (None, _) => source.to_vec(),
+                (Some((patch_lists, points)), ObservationInput::Patches { dim, .. }) => {
+                    let patch_list = patch_lists.value(r);
+                    let patch_list = patch_list.as_primitive::<arrow::datatypes::Int32Type>();
+                    let point = points[r].as_ref().and_then(|p| p.get(k).copied());
+                    let (Some(patch), Some(point)) = (patch_list.is_valid(k).then(|| patch_list.value(k)).and_then(|p| usize::try_from(p).ok()), point) else {
+                        return Err(Error::data(loc.clone().column(SALIENT_PATCH).frame(r as i64), format!("member {k} has no patch and point: these are state salient sets (run `wksp point` before `wksp salient`)")));
+                    };
+                    input.supervision.target(source, dim, patch, point).map_err(|e| Error::data(loc.clone().column(SALIENT_PATCH).frame(r as i64), e.to_string()))?
+                }
+                (Some(_), ObservationInput::State { .. }) => return Err(Error::Internal("image input without patch tokens".into())),
+            });
+        }
         targets.push(set);
     }
-    Ok(EncoderEpisode { episode, obs, obs_dim: dim, targets })
+    episode.targets = targets;
+    Ok(episode)
 }
 
 /// What a run reports.
@@ -206,6 +302,17 @@ impl WorkspaceModel {
         Ok(Self { encoder, decoder, vars, config: config.clone() })
     }
 
+    /// The workspace tokens w_t `[T, D]` of one episode, in one causal pass, with slots z drawn
+    /// from (`seed`, episode).
+    pub fn workspace_tokens(&self, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<Tensor> {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
+        let mut run = || -> candle_core::Result<Tensor> {
+            let batch = EncoderBatch::new(&[episode], proprio_dims, self.config.hidden, &mut rng)?;
+            self.encoder.forward(&batch.obs, &batch.proprio, &batch.z, false)?.squeeze(0)
+        };
+        run().map_err(model_err)
+    }
+
     /// Loads `model.safetensors` and `config.json` from a run directory.
     pub fn load(run: &Path) -> Result<Self> {
         let config: EncoderTrainingConfig = read_json(&run.join("config.json"))?;
@@ -220,16 +327,52 @@ fn model_err(e: candle_core::Error) -> Error {
 }
 
 
-/// Inputs of a batch of episodes of equal length: obs `[B, T, F]`, proprio `[B, T, p]`, z, and
-/// the targets of every (b, t) in order.
-fn batch_tensors(episodes: &[&EncoderEpisode], proprio_dims: usize, hidden: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<(Tensor, Tensor, Tensor, Vec<Vec<Vec<f32>>>)> {
-    let (b, t, f) = (episodes.len(), episodes[0].len(), episodes[0].obs_dim);
-    let obs: Vec<f32> = episodes.iter().flat_map(|e| e.obs.iter().copied()).collect();
-    let obs = Tensor::from_vec(obs, (b, t, f), &Device::Cpu)?;
-    let proprio = obs.narrow(2, 0, proprio_dims)?.contiguous()?;
-    let z = Tensor::from_vec(normals(rng, b * t * hidden), (b, t, hidden), &Device::Cpu)?;
-    let targets = episodes.iter().flat_map(|e| e.targets.iter().cloned()).collect();
-    Ok((obs, proprio, z, targets))
+/// A batch of episodes padded at the end to the longest, T steps.
+struct EncoderBatch {
+    /// `[B, T, F]` (state) or `[B, T, patches, dim]` (patch tokens).
+    obs: Tensor,
+    /// `[B, T, proprio_dims]`.
+    proprio: Tensor,
+    /// Slots `[B, T, hidden]`.
+    z: Tensor,
+    /// Row `b * T + t` of every real (not padded) step, in order.
+    steps: Tensor,
+    /// The salient set of every real step, in the order of `steps`.
+    targets: Vec<Vec<Vec<f32>>>,
+}
+
+impl EncoderBatch {
+    fn new(episodes: &[&EncoderEpisode], proprio_dims: usize, hidden: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Self> {
+        let (b, t) = (episodes.len(), episodes.iter().map(|e| e.len()).max().unwrap_or(0));
+        let observation = episodes[0].observation;
+        let width = step_width(observation);
+        let (mut obs, mut proprio, mut steps) = (vec![0f32; b * t * width], vec![0f32; b * t * proprio_dims], Vec::new());
+        for (i, e) in episodes.iter().enumerate() {
+            obs[i * t * width..][..e.obs.len()].copy_from_slice(&e.obs);
+            for s in 0..e.len() {
+                proprio[(i * t + s) * proprio_dims..][..proprio_dims].copy_from_slice(&e.state[s * e.state_dim..][..proprio_dims]);
+                steps.push((i * t + s) as u32);
+            }
+        }
+        let obs = match observation {
+            ObservationInput::State { dim } => Tensor::from_vec(obs, (b, t, dim), &Device::Cpu)?,
+            ObservationInput::Patches { patches, dim } => Tensor::from_vec(obs, (b, t, patches, dim), &Device::Cpu)?,
+        };
+        Ok(Self {
+            obs,
+            proprio: Tensor::from_vec(proprio, (b, t, proprio_dims), &Device::Cpu)?,
+            z: Tensor::from_vec(normals(rng, b * t * hidden), (b, t, hidden), &Device::Cpu)?,
+            steps: Tensor::from_vec(steps, episodes.iter().map(|e| e.len()).sum::<usize>(), &Device::Cpu)?,
+            targets: episodes.iter().flat_map(|e| e.targets.iter().cloned()).collect(),
+        })
+    }
+
+    /// The decoder's output `(features [N, m, F], logits [N, m])` for the N real steps.
+    fn decode(&self, model: &WorkspaceModel, train: bool) -> candle_core::Result<(Tensor, Tensor)> {
+        let w = model.encoder.forward(&self.obs, &self.proprio, &self.z, train)?;
+        let (b, t, d) = w.dims3()?;
+        model.decoder.forward(&w.reshape((b * t, d))?.index_select(&self.steps, 0)?, train)
+    }
 }
 
 /// Trains on `episodes` into `run`, resuming it if it holds an interrupted run of the same
@@ -238,15 +381,21 @@ fn batch_tensors(episodes: &[&EncoderEpisode], proprio_dims: usize, hidden: usiz
 /// checkpoint).
 pub fn train_encoder(episodes: &[EncoderEpisode], config: &EncoderTrainingConfig, run: &Path, mut progress: impl FnMut(u64, u64, f64) -> bool) -> Result<EncoderRunState> {
     let first = episodes.first().ok_or_else(|| Error::Config("encoder training: the dataset has no episodes".into()))?;
-    if let Some(e) = episodes.iter().find(|e| e.len() != first.len() || e.obs_dim != first.obs_dim) {
-        return Err(Error::data(Location::default().episode(e.episode), format!("episodes must share length and observation width ({} x {} in episode {}, {} x {} here)", first.len(), first.obs_dim, first.episode, e.len(), e.obs_dim)));
+    if let Some(e) = episodes.iter().find(|e| e.observation != first.observation || e.state_dim != first.state_dim) {
+        return Err(Error::data(Location::default().episode(e.episode), format!("episodes must share their observation shape ({:?} and state width {} in episode {}, {:?} and {} here)", first.observation, first.state_dim, first.episode, e.observation, e.state_dim)));
+    }
+    if let Some(e) = episodes.iter().find(|e| e.is_empty()) {
+        return Err(Error::data(Location::default().episode(e.episode), "an episode with no frames"));
     }
     let mut config = config.clone();
-    config.model.observation = ObservationInput::State { dim: first.obs_dim };
-    config.model.feature_dim = first.obs_dim;
+    config.model.observation = first.observation;
+    config.model.feature_dim = match first.observation {
+        ObservationInput::State { dim } => dim,
+        ObservationInput::Patches { dim, .. } => config.input.supervision.width(dim),
+    };
     config.model.proprio_dim = config.proprio_dims;
-    if config.proprio_dims == 0 || config.proprio_dims > first.obs_dim {
-        return Err(Error::Config(format!("proprio_dims must be in 1..={}", first.obs_dim)));
+    if config.proprio_dims == 0 || config.proprio_dims > first.state_dim {
+        return Err(Error::Config(format!("proprio_dims must be in 1..={} (the width of observation.state)", first.state_dim)));
     }
     if let Some(big) = episodes.iter().flat_map(|e| e.targets.iter()).map(Vec::len).max().filter(|&n| n > config.model.slots) {
         return Err(Error::Config(format!("a salient set has {big} elements but the decoder has {} slots", config.model.slots)));
@@ -282,11 +431,9 @@ pub fn train_encoder(episodes: &[EncoderEpisode], config: &EncoderTrainingConfig
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
     let loss_of = |idx: &[usize], rng: &mut ChaCha8Rng, train: bool| -> candle_core::Result<(Tensor, f32, f32)> {
         let batch: Vec<&EncoderEpisode> = idx.iter().map(|&i| &episodes[i]).collect();
-        let (obs, proprio, z, targets) = batch_tensors(&batch, config.proprio_dims, config.model.hidden, rng)?;
-        let w = model.encoder.forward(&obs, &proprio, &z, train)?;
-        let (b, t, d) = w.dims3()?;
-        let (features, logits) = model.decoder.forward(&w.reshape((b * t, d))?, train)?;
-        let l = set_loss(&features, &logits, &targets, &config.loss)?;
+        let batch = EncoderBatch::new(&batch, config.proprio_dims, config.model.hidden, rng)?;
+        let (features, logits) = batch.decode(&model, train)?;
+        let l = set_loss(&features, &logits, &batch.targets, &config.loss)?;
         Ok((l.total, l.feature, l.active))
     };
     while state.step < config.max_steps {
@@ -360,13 +507,38 @@ fn metrics_batch(rows: &[(u64, String, f64, f64, f64, f64)]) -> Result<RecordBat
 pub fn decode_episode(model: &WorkspaceModel, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<Vec<Vec<(f32, Vec<f32>)>>> {
     let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
     let mut run = || -> candle_core::Result<Vec<Vec<(f32, Vec<f32>)>>> {
-        let (obs, proprio, z, _) = batch_tensors(&[episode], proprio_dims, model.config.hidden, &mut rng)?;
-        let w = model.encoder.forward(&obs, &proprio, &z, false)?;
-        let (_, t, d) = w.dims3()?;
-        let (features, logits) = model.decoder.forward(&w.reshape((t, d))?, false)?;
+        let (features, logits) = EncoderBatch::new(&[episode], proprio_dims, model.config.hidden, &mut rng)?.decode(model, false)?;
         let probs = candle_nn::ops::sigmoid(&logits)?.to_vec2::<f32>()?;
         let features = features.to_vec3::<f32>()?;
         Ok(probs.into_iter().zip(features).map(|(p, f)| p.into_iter().zip(f).collect()).collect())
     };
     run().map_err(model_err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(episode: i64, steps: usize, rng: &mut ChaCha8Rng) -> EncoderEpisode {
+        let observation = ObservationInput::Patches { patches: 3, dim: 4 };
+        EncoderEpisode { episode, obs: normals(rng, steps * 12), observation, state: normals(rng, steps * 2), state_dim: 2, targets: vec![Vec::new(); steps] }
+    }
+
+    #[test]
+    fn padding_does_not_reach_the_real_steps() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let (short, long) = (episode(0, 3, &mut rng), episode(1, 5, &mut rng));
+        let config = WorkspaceModelConfig { observation: short.observation, hidden: 8, heads: 2, pooler_heads: 2, decoder_heads: 2, trunk_hidden: 8, slots: 2, feature_dim: 4, ..WorkspaceModelConfig::state(2, 2) };
+        let model = WorkspaceModel::new(&config, 3).unwrap();
+        let batch = EncoderBatch::new(&[&short, &long], 2, 8, &mut rng).unwrap();
+        assert_eq!(batch.steps.to_vec1::<u32>().unwrap(), vec![0, 1, 2, 5, 6, 7, 8, 9]);
+        let (features, logits) = batch.decode(&model, false).unwrap();
+        assert_eq!(features.dims(), &[8, 2, 4]);
+        // The short episode alone, with the same slots z: its 3 steps match the batch's first 3.
+        let alone = |x: &Tensor| x.narrow(0, 0, 1).unwrap().narrow(1, 0, 3).unwrap().contiguous().unwrap();
+        let w = model.encoder.forward(&alone(&batch.obs), &alone(&batch.proprio), &alone(&batch.z), false).unwrap();
+        let (f, l) = model.decoder.forward(&w.squeeze(0).unwrap(), false).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff(&f, &features.narrow(0, 0, 3).unwrap()) < 1e-5 && diff(&l, &logits.narrow(0, 0, 3).unwrap()) < 1e-5);
+    }
 }

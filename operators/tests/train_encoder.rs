@@ -34,7 +34,7 @@ fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<
         Ok(())
     })
     .unwrap();
-    (out.iter().map(|b| episode_from_batch(b).unwrap()).collect(), truth)
+    (out.iter().map(|b| episode_from_batch(b, &Default::default()).unwrap()).collect(), truth)
 }
 
 #[test]

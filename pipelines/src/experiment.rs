@@ -242,9 +242,10 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
             Method::Wksp => {
                 let t0 = Instant::now();
                 let salient = salient()?;
-                let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?)?;
+                let mut encoder = config.encoder.clone();
+                let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
                 let encoder_dir = dir.join("encoder");
-                let state = train_encoder::train_encoder(&episodes, &config.encoder, &encoder_dir, |_, _, _| true)?;
+                let state = train_encoder::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
                 let encoded = pipeline(SourceConfig::Dataset { path: salient }, vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })], dir.join("demos-encoded"))?;
                 log(&format!("{tag} encoder: {} steps, best val loss {:.4} ({:.0} s)", state.step, state.best_val.map_or(f64::NAN, |b| b.0), t0.elapsed().as_secs_f64()));
                 (encoded, Some(encoder_dir), t0.elapsed().as_secs_f64(), state.step)

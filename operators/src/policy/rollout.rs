@@ -5,7 +5,9 @@
 //! At deployment each method builds its own [`History`] from what a robot would have:
 //! VanillaDP and HistoryDP the observations; Keyframe also runs its labeler in the loop (the
 //! oracle, with its noise) and the causal Keyframe rule, the cost workspace models remove;
-//! Wksp runs the frozen encoder one step at a time with its KV cache and no labeler.
+//! Wksp runs the frozen encoder one step at a time with its KV cache and no labeler; an image
+//! encoder first runs the frozen backbone of the tokenize stage it was trained after on the
+//! camera's frame.
 //!
 //! # Output
 //! Per episode ([`EpisodeResult`], `episodes.parquet`): `episode`, `env_seed`, `outcome`
@@ -33,9 +35,12 @@ use crate::events::KeyframeConfig;
 use crate::label::{mix, OracleLabelerConfig};
 use crate::events::keyframe::KeyframeState;
 use crate::models::seeded_init::normals;
+use crate::models::workspace::ObservationInput;
 use crate::models::transformer::KvCache;
 use crate::tasks::{episode_seed, Env, Outcome, Task};
-use crate::train_encoder::WorkspaceModel;
+use crate::run_dir::read_json;
+use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
+use crate::vision::Backbone;
 
 /// Evaluation parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -116,6 +121,8 @@ pub enum Deployment {
     Wksp {
         /// The encoder.
         model: Box<WorkspaceModel>,
+        /// Image encoders: the backbone and the image column it tokenizes.
+        backbone: Option<(Box<dyn Backbone>, String)>,
     },
 }
 
@@ -127,7 +134,13 @@ impl Deployment {
             Method::Keyframe { .. } => Self::Keyframe,
             Method::Wksp => {
                 let run = encoder.ok_or_else(|| Error::Config("a wksp policy needs its encoder run (--encoder DIR)".into()))?;
-                Self::Wksp { model: Box::new(WorkspaceModel::load(run)?) }
+                let training: EncoderTrainingConfig = read_json(&run.join("config.json"))?;
+                let backbone = match (&training.input.tokens, &training.input.tokenizer) {
+                    (None, _) => None,
+                    (Some(tokens), None) => return Err(Error::Config(format!("{}: the encoder observes {tokens} but its dataset does not say which tokenize stage made them", run.display()))),
+                    (Some(_), Some(tokenizer)) => Some((tokenizer.backbone.build()?, tokenizer.camera.clone())),
+                };
+                Self::Wksp { model: Box::new(WorkspaceModel::load(run)?), backbone }
             }
         })
     }
@@ -205,11 +218,24 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
                     r.keyframes.push(&config.keyframe, t as i64, label);
                     r.history.memory.push(r.keyframes.memory());
                 }
-                Deployment::Wksp { model } => {
+                Deployment::Wksp { model, backbone } => {
                     let (hidden, proprio_dims) = (model.config.hidden, model.config.proprio_dim);
+                    let state = Tensor::from_slice(&raw, (1, 1, raw.len()), &Device::Cpu).map_err(model_err)?;
+                    let obs = match backbone {
+                        None => state.clone(),
+                        Some((backbone, camera)) => {
+                            let frame = r.env.frame(camera).ok_or_else(|| Error::Config(format!("the encoder observes {camera} but the task renders no such camera")))?;
+                            let tokens = backbone.tokens(&[frame])?;
+                            if let ObservationInput::Patches { patches, dim } = model.config.observation
+                                && tokens.dims() != [1, patches, dim]
+                            {
+                                return Err(Error::Config(format!("{camera} frames give {:?} tokens but the encoder was trained on [{patches}, {dim}]: roll out at the demonstrations' image size", &tokens.dims()[1..])));
+                            }
+                            tokens.unsqueeze(0).map_err(model_err)?
+                        }
+                    };
                     let mut step = || -> candle_core::Result<Vec<f32>> {
-                        let obs = Tensor::from_slice(&raw, (1, 1, raw.len()), &Device::Cpu)?;
-                        let proprio = obs.narrow(2, 0, proprio_dims)?.contiguous()?;
+                        let proprio = state.narrow(2, 0, proprio_dims)?.contiguous()?;
                         let z = Tensor::from_vec(normals(&mut r.z_rng, hidden), (1, 1, hidden), &Device::Cpu)?;
                         model.encoder.step(&obs, &proprio, &z, &mut r.cache)?.flatten_all()?.to_vec1::<f32>()
                     };

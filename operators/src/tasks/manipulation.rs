@@ -370,6 +370,15 @@ impl<E: Recordable + Send> Env for E {
     fn outcome(&self) -> Outcome {
         Recordable::outcome(self)
     }
+    fn frame(&self, column: &str) -> Option<crate::vision::RgbImage> {
+        let station = self.station();
+        let image = match column {
+            IMAGE_GLOBAL => station.render(),
+            IMAGE_WRIST => station.wrist_camera().render(&station.scene),
+            _ => return None,
+        };
+        Some(crate::vision::RgbImage { pixels: image.rgb, width: image.width, height: image.height })
+    }
 }
 
 /// What distinguishes one Franka task from another, as its configuration: the task itself is

@@ -90,6 +90,12 @@ pub trait Env: Send {
     fn done(&self) -> bool;
     /// The outcome, meaningful once [`Env::done`].
     fn outcome(&self) -> Outcome;
+    /// The frame of the camera whose image column is `column` (`observation.images.global`),
+    /// for tasks that have it.
+    fn frame(&self, column: &str) -> Option<crate::vision::RgbImage> {
+        let _ = column;
+        None
+    }
 }
 
 /// The seed of episode `episode` of a dataset seeded with `seed` (splitmix64 of both), so

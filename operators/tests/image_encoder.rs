@@ -1,0 +1,142 @@
+//! The workspace encoder on an image task (CubeDrop frames, built-in backbone tokens): the
+//! decoder's targets are the source frames' patch tokens as the backbone makes them (or the
+//! labeled points, or the mean token, for the supervision ablation); episodes of different
+//! lengths batch without the padding leaking into real steps; training lowers the validation
+//! loss; the encode stage writes the same w_t as the model; a rollout sees the frames the
+//! demonstrations recorded.
+
+use std::sync::Arc;
+
+use arrow::array::{AsArray, RecordBatch};
+use wksp_operators::batch;
+use wksp_operators::encode::{EncodeConfig, WORKSPACE_TOKEN};
+use wksp_operators::events::WkspEventsConfig;
+use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+use wksp_operators::models::workspace::ObservationInput;
+use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::salient::{SalientSetsConfig, SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
+use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
+use wksp_operators::tasks::manipulation::StationConfig;
+use wksp_operators::tasks::{episode_seed, Task};
+use wksp_operators::train_encoder::{episode_from_batch, train_encoder, EncoderInput, EncoderTrainingConfig, WorkspaceModel};
+use wksp_operators::vision::patch::SupervisionTarget;
+use wksp_operators::vision::{BackboneConfig, RgbImage, TokenizeConfig};
+
+const SEED: u64 = 7;
+
+fn task() -> CubeDrop {
+    CubeDrop::new(CubeDropConfig { target: 1, max_steps: 400, station: StationConfig { image_size: 32, ..Default::default() } }).unwrap()
+}
+
+/// `episodes` CubeDrop demonstrations through tokenize, oracle events, oracle points and
+/// image salient sets.
+fn salient_demos(episodes: i64) -> Vec<RecordBatch> {
+    let task = task();
+    let stages: Vec<StageRef> = vec![
+        Arc::new(TokenizeConfig::default()),
+        Arc::new(OracleLabelerConfig::default()),
+        Arc::new(WkspEventsConfig { min_event_separation_steps: 20, max_events: 5 }),
+        Arc::new(PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig::default()), tracking_interval: 2, ..Default::default() }),
+        Arc::new(SalientSetsConfig { max_size: 4, ..Default::default() }),
+    ];
+    let mut chain = Chain::build(&stages, &task.schema()).unwrap();
+    let mut out = Vec::new();
+    let demos = (0..episodes).map(|e| Ok(task.demonstrate(SEED, e).unwrap().frames));
+    drive_episodes(&mut chain, demos, |b| {
+        out.push(b);
+        Ok(())
+    })
+    .unwrap();
+    out
+}
+
+fn image_input(target: SupervisionTarget) -> EncoderInput {
+    EncoderInput { tokens: Some("tokens.global".into()), supervision: target, tokenizer: None }
+}
+
+fn frame(frames: &RecordBatch, t: usize) -> RgbImage {
+    let pngs = frames.column_by_name("observation.images.global").unwrap().as_struct().column_by_name("bytes").unwrap().as_binary::<i32>().clone();
+    RgbImage::from_png(pngs.value(t), "frame").unwrap()
+}
+
+#[test]
+fn targets_are_the_source_frames_patch_tokens_points_or_mean_tokens() {
+    let frames = &salient_demos(1)[0];
+    let backbone = BackboneConfig::default().build().unwrap();
+    let [patch, point, image] = [SupervisionTarget::Patch, SupervisionTarget::Point, SupervisionTarget::Image].map(|t| episode_from_batch(frames, &image_input(t)).unwrap());
+    assert_eq!(patch.observation, ObservationInput::Patches { patches: 16, dim: 64 });
+    let steps = frames.column_by_name(SALIENT_STEP).unwrap().as_list::<i32>().clone();
+    let patches = frames.column_by_name(SALIENT_PATCH).unwrap().as_list::<i32>().clone();
+    let points = batch::points_rows(frames, SALIENT_POINT).unwrap();
+    let mut members = 0;
+    for t in 0..frames.num_rows() {
+        let steps = steps.value(t);
+        let patches = patches.value(t);
+        let (steps, patches) = (steps.as_primitive::<arrow::datatypes::Int64Type>().values(), patches.as_primitive::<arrow::datatypes::Int32Type>().values());
+        assert_eq!(patch.targets[t].len(), steps.len(), "frame {t}");
+        for (k, (&s, &p)) in steps.iter().zip(patches).enumerate() {
+            // The backbone, run on the decoded frame of the member's source step.
+            let tokens: Vec<Vec<f32>> = backbone.tokens(&[frame(frames, s as usize)]).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+            let mean: Vec<f32> = (0..64).map(|c| tokens.iter().map(|row| row[c]).sum::<f32>() / 16.0).collect();
+            assert_eq!(patch.targets[t][k], tokens[p as usize], "frame {t} member {k}");
+            assert_eq!(point.targets[t][k], points[t].as_ref().unwrap()[k].to_vec());
+            assert!(image.targets[t][k].iter().zip(&mean).all(|(a, b)| (a - b).abs() < 1e-5));
+            members += 1;
+        }
+    }
+    assert!(members > frames.num_rows() / 2, "{members} members");
+    // State salient sets (no points) cannot supervise an image encoder.
+    let task = task();
+    let state_sets: Vec<StageRef> = vec![Arc::new(TokenizeConfig::default()), Arc::new(OracleLabelerConfig::default()), Arc::new(WkspEventsConfig::default()), Arc::new(SalientSetsConfig::default())];
+    let mut chain = Chain::build(&state_sets, &task.schema()).unwrap();
+    let mut out = Vec::new();
+    drive_episodes(&mut chain, std::iter::once(Ok(task.demonstrate(SEED, 0).unwrap().frames)), |b| {
+        out.push(b);
+        Ok(())
+    })
+    .unwrap();
+    let err = episode_from_batch(&out[0], &image_input(SupervisionTarget::Patch)).unwrap_err().to_string();
+    assert!(err.contains("salient.point") && err.contains("episode 0"), "{err}");
+}
+
+#[test]
+fn an_image_encoder_trains_embeds_and_sees_the_recorded_frames() {
+    let demos = salient_demos(10);
+    let lengths: Vec<usize> = demos.iter().map(RecordBatch::num_rows).collect();
+    assert!(lengths.iter().any(|&n| n != lengths[0]), "episodes of different lengths: {lengths:?}");
+    let input = image_input(SupervisionTarget::Patch);
+    let episodes: Vec<_> = demos.iter().map(|b| episode_from_batch(b, &input).unwrap()).collect();
+    let mut config = EncoderTrainingConfig::preset("test").unwrap();
+    config.input = input.clone();
+    config.model.slots = 4;
+    config.max_steps = 60;
+    config.eval_every = 20;
+    config.batch_size = 4;
+    config.proprio_dims = 10;
+    let dir = tempfile::tempdir().unwrap();
+    let state = train_encoder(&episodes, &config, dir.path(), |_, _, _| true).unwrap();
+    let vals: Vec<f64> = state.metrics.iter().filter(|m| m.1 == "val").map(|m| m.2).collect();
+    assert!(vals.iter().all(|v| v.is_finite()) && state.best_val.unwrap().0 < vals[0], "validation loss fell: {vals:?}");
+
+    // The encode stage writes w_t of the causal pass over each episode.
+    let model = WorkspaceModel::load(dir.path()).unwrap();
+    let stage: StageRef = Arc::new(EncodeConfig { run: dir.path().to_path_buf(), seed: 5 });
+    let mut chain = Chain::build(&[stage], &demos[0].schema()).unwrap();
+    let mut encoded = Vec::new();
+    drive_episodes(&mut chain, demos[..2].iter().cloned().map(Ok), |b| {
+        encoded.push(b);
+        Ok(())
+    })
+    .unwrap();
+    for (b, e) in encoded.iter().zip(&episodes) {
+        let (written, dim) = batch::f32_vector_rows(b, WORKSPACE_TOKEN).unwrap();
+        let direct = model.workspace_tokens(e, 10, 5).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!((dim, written), (config.model.hidden, direct));
+    }
+
+    // At deployment the environment renders what the demonstration recorded.
+    let env = task().env(episode_seed(SEED, 3));
+    let recorded = frame(&demos[3], 0);
+    assert_eq!(env.frame("observation.images.global").map(|f| f.pixels), Some(recorded.pixels));
+    assert!(env.frame("observation.images.side").is_none());
+}
