@@ -291,6 +291,9 @@ enum PointerName {
 struct PointArgs {
     /// Input dataset with `event.index` (from `wksp events`) and an image column.
     input: PathBuf,
+    /// The paper's labeling parameters for a Franka task (appendix C, table "Parameters for VLM Prompting"): cube-drop, drawer-recall, balance-bar or half-and-half; --config and the flags override them.
+    #[arg(long)]
+    preset: Option<String>,
     /// Pointer.
     #[arg(long, value_enum)]
     pointer: Option<PointerName>,
@@ -326,6 +329,9 @@ struct PointArgs {
 struct LabelArgs {
     /// Input dataset.
     input: PathBuf,
+    /// The paper's labeling parameters for a Franka task (appendix C, table "Parameters for VLM Prompting"): cube-drop, drawer-recall, balance-bar or half-and-half; --config and the flags override them.
+    #[arg(long)]
+    preset: Option<String>,
     /// Labeler.
     #[arg(long, value_enum)]
     labeler: Option<LabelerName>,
@@ -390,6 +396,9 @@ enum RuleName {
 struct EventsArgs {
     /// Input dataset with `label.event`.
     input: PathBuf,
+    /// The paper's labeling parameters for a Franka task (appendix C, table "Parameters for VLM Prompting"): cube-drop, drawer-recall, balance-bar or half-and-half; --config and the flags override them.
+    #[arg(long)]
+    preset: Option<String>,
     /// Post-processing rule.
     #[arg(long, value_enum)]
     rule: Option<RuleName>,
@@ -697,6 +706,14 @@ fn merged<T: DeserializeOwned>(file: Option<&Path>, overrides: Vec<(&str, Option
     merged_over(toml::Table::new(), file, overrides)
 }
 
+/// The keys `keys` takes from the labeling parameters of the Franka task `preset`, as a base
+/// table for [`merged_over`]; empty without a preset.
+fn labeling_preset(preset: Option<&str>, keys: impl Fn(&wksp::operators::tasks::manipulation::Labeling) -> toml::Table) -> Result<toml::Table> {
+    let Some(task) = preset else { return Ok(toml::Table::new()) };
+    let labeling = wksp::operators::tasks::builtin_labeling(task).with_context(|| format!("--preset {task}: no labeling parameters for it (cube-drop, drawer-recall, balance-bar, half-and-half)"))?;
+    Ok(keys(&labeling))
+}
+
 /// As [`merged`], over a base table (a preset): the file's keys replace the base's, table by
 /// table.
 fn merged_over<T: DeserializeOwned>(mut table: toml::Table, file: Option<&Path>, overrides: Vec<(&str, Option<toml::Value>)>) -> Result<T> {
@@ -912,7 +929,8 @@ fn label(args: &LabelArgs) -> Result<()> {
         }
         overrides.extend([("false_positive_rate", float(args.false_positive_rate)), ("false_negative_rate", float(args.false_negative_rate)), ("seed", int(args.seed))]);
     }
-    let config: LabelConfig = merged(args.config.as_deref(), overrides)?;
+    let base = labeling_preset(args.preset.as_deref(), |l| toml::toml! { sample_rate = (l.sample_rate as i64) })?;
+    let config: LabelConfig = merged_over(base, args.config.as_deref(), overrides)?;
     run_one_stage("label", &args.input, StageConfig::Label(config), &args.out, &args.dataflow)
 }
 
@@ -929,7 +947,8 @@ fn point(args: &PointArgs) -> Result<()> {
     } else {
         overrides.extend([("pointer.jitter_px", float(args.jitter_px)), ("pointer.drop_rate", float(args.drop_rate)), ("pointer.seed", int(args.seed))]);
     }
-    let config: wksp::operators::label::PointConfig = merged(args.config.as_deref(), overrides)?;
+    let base = labeling_preset(args.preset.as_deref(), |l| toml::toml! { tracking_interval = (l.tracking_interval) })?;
+    let config: wksp::operators::label::PointConfig = merged_over(base, args.config.as_deref(), overrides)?;
     run_one_stage("point", &args.input, StageConfig::Point(config), &args.out, &args.dataflow)
 }
 
@@ -945,7 +964,12 @@ fn events(args: &EventsArgs) -> Result<()> {
     if let Some((flag, _)) = misplaced.iter().find(|(_, given)| *given) {
         bail!("--{} does not apply to --rule {rule_name}", flag.replace('_', "-"));
     }
-    let config: EventsConfig = merged(
+    let base = labeling_preset(args.preset.as_deref(), |l| {
+        let rule = if rule_name == "wksp" { EventsConfig::Wksp(l.wksp) } else { EventsConfig::Keyframe(l.keyframe) };
+        toml::Table::try_from(rule).unwrap_or_default()
+    })?;
+    let config: EventsConfig = merged_over(
+        base,
         args.config.as_deref(),
         vec![
             ("rule", text(rule).or_else(|| args.config.is_none().then(|| toml::Value::String("wksp".into())))),
@@ -1058,23 +1082,22 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
 /// event-time error of the Wksp and Keyframe rules, and the recall of the salient sets each
 /// rule's events give against the sets of clean labels and exact points.
 fn image_label_noise(episodes: usize, out: &Path, dataflow: &DataflowArgs) -> Result<()> {
-    use wksp::operators::events::{KeyframeConfig, WkspEventsConfig};
     use wksp::operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
     use wksp::operators::salient::SalientSetsConfig;
-    use wksp::operators::tasks::cube_drop::CubeDropConfig;
+    use wksp::operators::tasks::cube_drop::{CubeDropConfig, LABELING};
     use wksp::operators::vision::TokenizeConfig;
-    println!("CubeDrop: {episodes} expert demos at 64x64, built-in backbone tokens, oracle labels (sample rate 5), points on the 8x8 patch grid.\n");
+    println!("CubeDrop: {episodes} expert demos at 64x64, built-in backbone tokens, oracle labels (sample rate {}), points on the 8x8 patch grid; the paper's CubeDrop parameters.\n", LABELING.sample_rate);
     let mut task = CubeDropConfig::default();
     task.station.image_size = 64;
     let collect = PipelineConfig { source: SourceConfig::Collect(CollectConfig { task: wksp::pipelines::TaskConfig::CubeDrop(task), episodes, seed: 1 }), stages: vec![StageConfig::Tokenize(TokenizeConfig::default())], output: out.join("demos") };
     run_with_progress("collect", &collect, dataflow)?;
     let rules = [
-        ("wksp", EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 20, max_events: 5 })),
-        ("keyframe", EventsConfig::Keyframe(KeyframeConfig { ignore_before: 0, sample_rate: 5, cooldown: 30, max_events: 5 })),
+        ("wksp", EventsConfig::Wksp(LABELING.wksp)),
+        ("keyframe", EventsConfig::Keyframe(LABELING.keyframe)),
     ];
     let run_cell = |name: &str, noise: f64, rule: &EventsConfig, jitter_px: f64| -> Result<PathBuf> {
-        let label = OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate: 5, seed: 7 };
-        let point = PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig { jitter_px, drop_rate: noise, seed: 7 }), tracking_interval: 2, ..Default::default() };
+        let label = OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate: LABELING.sample_rate, seed: 7 };
+        let point = PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig { jitter_px, drop_rate: noise, seed: 7 }), tracking_interval: LABELING.tracking_interval, ..Default::default() };
         let stages = vec![StageConfig::Label(LabelConfig::Oracle(label)), StageConfig::Events(rule.clone()), StageConfig::Point(point), StageConfig::Salient(SalientSetsConfig { max_size: 8, ..Default::default() })];
         let config = PipelineConfig { source: SourceConfig::Dataset { path: collect.output.clone() }, stages, output: out.join(name) };
         Ok(run_with_progress("label", &config, dataflow)?.output)

@@ -176,8 +176,8 @@ impl StageConfig {
             Self::Label(LabelConfig::Oracle(c)) => Arc::new(c.clone()),
             Self::Label(LabelConfig::OpenAi(c)) => Arc::new(c.clone()),
             Self::Point(c) => Arc::new(c.clone()),
-            Self::Events(EventsConfig::Wksp(c)) => Arc::new(c.clone()),
-            Self::Events(EventsConfig::Keyframe(c)) => Arc::new(c.clone()),
+            Self::Events(EventsConfig::Wksp(c)) => Arc::new(*c),
+            Self::Events(EventsConfig::Keyframe(c)) => Arc::new(*c),
             Self::Salient(c) => Arc::new(c.clone()),
             Self::Encode(c) => Arc::new(c.clone()),
         }

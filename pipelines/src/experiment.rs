@@ -223,7 +223,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         serde_json::from_str::<Cell>(&text).ok().filter(|c| c.fingerprint == fingerprint_of(method))
     };
     // Datasets are made only when a method that needs them runs (a finished one is up to date).
-    let wksp_events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events.clone()));
+    let wksp_events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events));
     let salient = || pipeline(collect.clone(), vec![label.clone(), wksp_events.clone(), StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"));
     for name in &config.methods {
         if let Some(cell) = reuse(name) {
@@ -235,7 +235,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         let method = config.method(name, horizon)?;
         let (data, encoder, extra_seconds, extra_steps) = match method {
             Method::Keyframe { .. } => {
-                let events = StageConfig::Events(EventsConfig::Keyframe(config.keyframe.clone()));
+                let events = StageConfig::Events(EventsConfig::Keyframe(config.keyframe));
                 (pipeline(collect.clone(), vec![label.clone(), events], dir.join("demos-keyframe"))?, None, 0.0, 0)
             }
             Method::VanillaDp | Method::HistoryDp { .. } => (salient()?, None, 0.0, 0),
@@ -258,7 +258,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
         let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
         let deployment = Deployment::for_method(&method, encoder.as_deref())?;
-        let eval = EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe.clone(), ..config.eval.clone() };
+        let eval = EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe, ..config.eval.clone() };
         let (results, summary) = evaluate(&task, &policy, &deployment, &eval, |_, _| {})?;
         write_results(&method_dir.join("eval"), &results, &summary)?;
         let cell = Cell {

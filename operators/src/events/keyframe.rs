@@ -28,7 +28,7 @@ use crate::error::{Error, Result};
 use crate::op::{BatchOp, Stage};
 
 /// Keyframe rule parameters (defaults: the paper's CubeDrop row, sampling every labeled frame).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct KeyframeConfig {
     /// Frames before this one are never classified.
@@ -99,7 +99,7 @@ impl Stage for KeyframeConfig {
             return Err(Error::Config("keyframe rule: sample_rate >= 1, cooldown >= 0 and max_events >= 1 are required".into()));
         }
         let output = super::output_schema(input, "events (keyframe)")?;
-        Ok(Box::new(Keyframes { config: self.clone(), output, open: HashMap::new() }))
+        Ok(Box::new(Keyframes { config: *self, output, open: HashMap::new() }))
     }
 }
 

@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
 
 /// Wksp rule parameters (defaults: the paper's CubeDrop row).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct WkspEventsConfig {
     /// A gap larger than this between consecutive positive frames starts a new event.
@@ -80,7 +80,7 @@ impl Stage for WkspEventsConfig {
             return Err(Error::Config("wksp rule: min_event_separation_steps must be >= 0".into()));
         }
         let output = super::output_schema(input, "events (wksp)")?;
-        Ok(Box::new(WholeEpisodes::new(WkspEvents { config: self.clone(), output }, input)))
+        Ok(Box::new(WholeEpisodes::new(WkspEvents { config: *self, output }, input)))
     }
 }
 

@@ -33,6 +33,14 @@ use crate::error::{Error, Result};
 use crate::sim::franka::{GraspKind, MAX_OPENING};
 use crate::sim::scene::{colors, cuboid, to_pose, Look};
 
+/// The paper's labeling parameters for BalanceBar (appendix C, table "Parameters for VLM Prompting").
+pub const LABELING: manipulation::Labeling = manipulation::Labeling {
+    tracking_interval: 2,
+    sample_rate: 4,
+    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 16, max_events: 1 },
+    keyframe: crate::events::KeyframeConfig { ignore_before: 22, sample_rate: 2, cooldown: 96, max_events: 1 },
+};
+
 /// The paper's prompts for BalanceBar (appendix C).
 pub const PROMPTS: manipulation::Prompts = manipulation::Prompts {
     task: "lift the brown bar so that it stays level",

@@ -31,6 +31,14 @@ use super::Outcome;
 use crate::error::{Error, Result};
 use crate::sim::scene::colors;
 
+/// The paper's labeling parameters for CubeDrop (appendix C, table "Parameters for VLM Prompting").
+pub const LABELING: manipulation::Labeling = manipulation::Labeling {
+    tracking_interval: 2,
+    sample_rate: 5,
+    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 20, max_events: 5 },
+    keyframe: crate::events::KeyframeConfig { ignore_before: 0, sample_rate: 5, cooldown: 30, max_events: 5 },
+};
+
 /// The paper's prompts for CubeDrop (appendix C).
 pub const PROMPTS: manipulation::Prompts = manipulation::Prompts {
     task: "put exactly 5 yellow blocks into the gray bowl, then press the green button",

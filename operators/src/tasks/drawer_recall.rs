@@ -33,6 +33,14 @@ use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::robot::RobotModel;
 use crate::sim::scene::{colors, cuboid, to_pose, Look};
 
+/// The paper's labeling parameters for DrawerRecall (appendix C, table "Parameters for VLM Prompting").
+pub const LABELING: manipulation::Labeling = manipulation::Labeling {
+    tracking_interval: 2,
+    sample_rate: 5,
+    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 15, max_events: 1 },
+    keyframe: crate::events::KeyframeConfig { ignore_before: 100, sample_rate: 15, cooldown: 1300, max_events: 1 },
+};
+
 /// The paper's prompts for DrawerRecall (appendix C).
 pub const PROMPTS: manipulation::Prompts = manipulation::Prompts {
     task: "open the drawer in which the other robot put the yellow block",

@@ -34,6 +34,14 @@ use super::Outcome;
 use crate::error::{Error, Result};
 use crate::sim::scene::colors;
 
+/// The paper's labeling parameters for HalfAndHalf (appendix C, table "Parameters for VLM Prompting").
+pub const LABELING: manipulation::Labeling = manipulation::Labeling {
+    tracking_interval: 0,
+    sample_rate: 5,
+    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 75, max_events: 4 },
+    keyframe: crate::events::KeyframeConfig { ignore_before: 50, sample_rate: 5, cooldown: 300, max_events: 4 },
+};
+
 /// The paper's prompts for HalfAndHalf (appendix C).
 pub const PROMPTS: manipulation::Prompts = manipulation::Prompts {
     task: "split the black cubes equally between the two brown boxes, following the pattern",

@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{episode_seed, Demonstration, Env, Outcome, Task};
 use crate::error::{Error, Result};
+use crate::events::{KeyframeConfig, WkspEventsConfig};
 use crate::schema::{self, ACTION, IMAGE_GLOBAL, IMAGE_WRIST, OBSERVATION_STATE, PRIVILEGED_EVENT};
 use crate::sim::camera::{Camera, Image, Intrinsics};
 use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
@@ -236,6 +237,20 @@ pub struct Prompts {
     pub event_point: &'static str,
     /// What to point at every tracking interval.
     pub transient_point: &'static str,
+}
+
+/// A task's labeling parameters (paper appendix C, table "Parameters for VLM Prompting"):
+/// what `wksp label`, `wksp events` and `wksp point` take for it with `--preset TASK`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Labeling {
+    /// Transient points every this many frames (0: none; HalfAndHalf has no transient prompt).
+    pub tracking_interval: i64,
+    /// The Wksp pipeline's labeler asks every this many frames.
+    pub sample_rate: usize,
+    /// The Wksp post-processing.
+    pub wksp: WkspEventsConfig,
+    /// The Keyframe rule (its FIFO holds the Wksp rule's `max_events`).
+    pub keyframe: KeyframeConfig,
 }
 
 /// One waypoint of the linear planner.

@@ -104,6 +104,17 @@ pub fn episode_seed(seed: u64, episode: i64) -> u64 {
     crate::label::mix(seed, episode as u64, 0x5eed)
 }
 
+/// The labeling parameters (paper appendix C) of a built-in Franka task by its CLI name.
+pub fn builtin_labeling(task: &str) -> Option<manipulation::Labeling> {
+    Some(match task {
+        "cube-drop" => cube_drop::LABELING,
+        "drawer-recall" => drawer_recall::LABELING,
+        "balance-bar" => balance_bar::LABELING,
+        "half-and-half" => half_and_half::LABELING,
+        _ => return None,
+    })
+}
+
 /// The prompts (paper appendix C) of a built-in Franka task by its CLI name.
 pub fn builtin_prompts(task: &str) -> Option<manipulation::Prompts> {
     Some(match task {
