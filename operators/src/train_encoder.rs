@@ -200,15 +200,11 @@ pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<
 pub fn observations(frames: &RecordBatch, input: &EncoderInput) -> Result<EncoderEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
-    let with_context = |column: &str, what: &str, e: Error| match e {
-        Error::Schema { message, .. } => Error::schema(loc.clone().column(column), format!("{what}: {message}")),
-        other => other,
-    };
-    let (state, state_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| with_context(OBSERVATION_STATE, "the encoder needs observation.state", e))?;
+    let (state, state_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(in_column(&loc, OBSERVATION_STATE, "the encoder needs observation.state"))?;
     let (obs, observation) = match &input.tokens {
         None => (state.clone(), ObservationInput::State { dim: state_dim }),
         Some(column) => {
-            let (tokens, patches, dim) = tensor_rows(frames, column).map_err(|e| with_context(column, "the encoder's observation", e))?;
+            let (tokens, patches, dim) = tensor_rows(frames, column).map_err(in_column(&loc, column, "the encoder's observation"))?;
             (tokens, ObservationInput::Patches { patches, dim })
         }
     };
@@ -223,18 +219,13 @@ pub fn observations(frames: &RecordBatch, input: &EncoderInput) -> Result<Encode
 /// the token column) as training data.
 pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<EncoderEpisode> {
     let mut episode = observations(frames, input)?;
-    let EncoderEpisode { obs, observation, .. } = &episode;
-    let observation = *observation;
+    let observation = episode.observation;
     let loc = Location::default().episode(episode.episode);
-    let with_context = |column: &str, what: &str, e: Error| match e {
-        Error::Schema { message, .. } => Error::schema(loc.clone().column(column), format!("{what}: {message}")),
-        other => other,
-    };
     let list = |column: &str| frames.column_by_name(column).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::schema(loc.clone().column(column), "missing: run `wksp salient` first"));
     let steps = list(SALIENT_STEP)?;
     // Image tasks: each member's patch and labeled point.
     let image = match input.tokens {
-        Some(_) => Some((list(SALIENT_PATCH)?, batch::points_rows(frames, SALIENT_POINT).map_err(|e| with_context(SALIENT_POINT, "image salient sets (from `wksp salient` after `wksp point`)", e))?)),
+        Some(_) => Some((list(SALIENT_PATCH)?, batch::points_rows(frames, SALIENT_POINT).map_err(in_column(&loc, SALIENT_POINT, "image salient sets (from `wksp salient` after `wksp point`)"))?)),
         None => None,
     };
     let width = step_width(observation);
@@ -246,7 +237,7 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
         let mut set = Vec::with_capacity(members.len());
         for (k, &s) in members.values().iter().enumerate() {
             let s = usize::try_from(s).ok().filter(|&s| s < frames.num_rows()).ok_or_else(|| Error::data(at.clone(), format!("salient member at step {s} is outside the episode")))?;
-            let source = &obs[s * width..(s + 1) * width];
+            let source = &episode.obs[s * width..(s + 1) * width];
             set.push(match (&image, observation) {
                 (None, _) => source.to_vec(),
                 (Some((patch_lists, points)), ObservationInput::Patches { dim, .. }) => {
@@ -265,6 +256,15 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
     }
     episode.targets = targets;
     Ok(episode)
+}
+
+/// Places a batch helper's schema error at `column` of the episode at `loc`, prefixed by
+/// `what` needed the column.
+fn in_column<'a>(loc: &'a Location, column: &'a str, what: &'a str) -> impl Fn(Error) -> Error + 'a {
+    move |e| match e {
+        Error::Schema { message, .. } => Error::schema(loc.clone().column(column), format!("{what}: {message}")),
+        other => other,
+    }
 }
 
 /// What a run reports.
