@@ -8,7 +8,7 @@ use wksp::operators::policy::train::{load_episodes, window, TrainedPolicy};
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<PathBuf> = std::env::args().skip(1).map(PathBuf::from).collect();
     let policy = TrainedPolicy::load(&args[0])?;
-    let (episodes, _) = load_episodes(&Dataset::open(&args[1])?, &policy.run.conditioning.method)?;
+    let (episodes, _) = load_episodes(&Dataset::open(&args[1])?, &policy.run.conditioning.method, policy.run.training.image.clone().as_mut())?;
     let pc = &policy.run.training.policy;
     for e in episodes.iter().take(3) {
         for t in (0..e.actions.len()).step_by(pc.action_horizon) {

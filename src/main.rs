@@ -586,6 +586,9 @@ struct TrainPolicyArgs {
     /// keyframe: keyframe slots in context.
     #[arg(long, default_value_t = 1)]
     keyframes: usize,
+    /// Image tasks, the baselines: append each frame's mean patch token from this token column (from `wksp tokenize`, e.g. tokens.global) to its observation; rollouts run the same backbone on the camera.
+    #[arg(long)]
+    image_features: Option<String>,
     #[command(flatten)]
     training: TrainingFlags,
 }
@@ -1180,9 +1183,9 @@ fn method_of(args: &TrainPolicyArgs) -> wksp::operators::policy::Method {
 fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
     use wksp::operators::policy::train::{load_episodes, train_policy, PolicyTrainingConfig};
     let flags = &args.training;
-    let config: PolicyTrainingConfig = flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?, Vec::new())?;
+    let mut config: PolicyTrainingConfig = flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?, vec![("image.tokens", text(args.image_features.as_deref()))])?;
     let dataset = Dataset::open(&args.input)?;
-    let (episodes, normalizers) = load_episodes(&dataset, &config.method)?;
+    let (episodes, normalizers) = load_episodes(&dataset, &config.method, config.image.as_mut())?;
     let (state, seconds) = with_step_bar("train-policy", config.max_steps, |progress| train_policy(&episodes, &normalizers, &config, &flags.out, progress))?;
     let last = state.metrics.last().map_or(f64::NAN, |m| m.1);
     println!("{}: {} {} steps on {} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors", flags.out.display(), config.method.name(), state.step, episodes.len());

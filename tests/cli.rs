@@ -282,6 +282,15 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     std::fs::write(d("task64.toml"), "target = 1\n").unwrap();
     let err = fails(&eval(s(&d("task64.toml")), s(&d("eval64"))).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(err.contains("[64, 64]") && err.contains("[16, 64]"), "{err}");
+    // A baseline sees each frame's mean patch token beside the state, in training and in closed loop.
+    ok(&["train-policy", s(&d("tokens")), "--method", "vanilla-dp", "--image-features", "tokens.global", "--preset", "test", "--max-steps", "2", "--out", s(&d("vanilla"))]);
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("vanilla/config.json")).unwrap()).unwrap();
+    assert_eq!((run["conditioning"]["obs_dim"].clone(), run["normalizers"]["image"]["min"].as_array().map(Vec::len)), (74.into(), Some(64)), "{run}");
+    assert_eq!(run["training"]["image"]["tokenizer"]["camera"], "observation.images.global");
+    let evaluated = ok(&["eval", s(&d("vanilla")), "--task", "cube-drop", "--task-config", s(&d("task.toml")), "--max-steps", "12", "--episodes", "2", "--out", s(&d("eval-vanilla"))]);
+    assert!(evaluated.contains("/2"), "{evaluated}");
+    let err = fails(&["train-policy", s(&d("encoded")), "--method", "wksp", "--image-features", "tokens.global", "--preset", "test", "--out", s(&d("bad"))]);
+    assert!(err.contains("image features are for the baselines"), "{err}");
 }
 
 /// Every file under `root`.

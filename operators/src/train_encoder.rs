@@ -50,7 +50,7 @@ use crate::models::workspace::{set_loss, ObservationInput, SetDecoder, SetLossCo
 use crate::run_dir::{read_json, save_optimizer, save_vars};
 use crate::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
 use crate::schema::OBSERVATION_STATE;
-use crate::vision::tokenize::{tensor_rows, tokens_column, TokenizeConfig};
+use crate::vision::tokenize::{tensor_rows, tokenizer_of, TokenizeConfig};
 use crate::vision::patch::SupervisionTarget;
 
 /// What the encoder observes and what its decoder reconstructs.
@@ -65,13 +65,6 @@ pub struct EncoderInput {
     /// Image tasks: the tokenize stage that made `tokens`, read from the dataset's provenance
     /// by [`load_episodes`], so that a rollout makes the same tokens from its camera frames.
     pub tokenizer: Option<TokenizeConfig>,
-}
-
-impl EncoderInput {
-    /// The tokenize stage that wrote `tokens` into `dataset`, the newest if several did.
-    pub fn tokenizer_of(dataset: &Dataset, tokens: &str) -> Option<TokenizeConfig> {
-        dataset.info().wksp_stages.iter().rev().filter(|s| s.stage == "tokenize").filter_map(|s| serde_json::from_value::<TokenizeConfig>(s.config.clone()).ok()).find(|c| tokens_column(&c.camera) == tokens)
-    }
 }
 
 /// Encoder training parameters.
@@ -186,7 +179,7 @@ impl EncoderEpisode {
 /// `input.tokenizer` is set from the dataset's provenance.
 pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<EncoderEpisode>> {
     if let Some(tokens) = &input.tokens {
-        input.tokenizer = EncoderInput::tokenizer_of(dataset, tokens);
+        input.tokenizer = tokenizer_of(dataset, tokens);
     }
     let mut out = Vec::new();
     for frames in dataset.read_episodes() {

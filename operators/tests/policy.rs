@@ -41,7 +41,7 @@ fn demos(task: &PointGoal, episodes: i64) -> (Vec<RecordBatch>, Normalizers) {
 }
 
 fn episodes(batches: &[RecordBatch], method: &Method, norm: &Normalizers) -> Vec<PolicyEpisode> {
-    batches.iter().map(|b| episode_from_batch(b, method, norm).unwrap()).collect()
+    batches.iter().map(|b| episode_from_batch(b, method, norm, None).unwrap()).collect()
 }
 
 #[test]
@@ -94,8 +94,8 @@ fn a_missing_conditioning_column_is_named_with_its_episode() {
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
     let demo = task.demonstrate(5, 3).unwrap().frames;
     let (_, norm) = demos(&task, 2);
-    let err = episode_from_batch(&demo, &Method::Keyframe { keyframes: 1 }, &norm).unwrap_err().to_string();
+    let err = episode_from_batch(&demo, &Method::Keyframe { keyframes: 1 }, &norm, None).unwrap_err().to_string();
     assert!(err.contains("event.memory") && err.contains("episode 3") && err.contains("wksp events"), "{err}");
-    let err = episode_from_batch(&demo, &Method::Wksp, &Normalizers { token: Some(norm.obs.clone()), ..norm }).unwrap_err().to_string();
+    let err = episode_from_batch(&demo, &Method::Wksp, &Normalizers { token: Some(norm.obs.clone()), ..norm }, None).unwrap_err().to_string();
     assert!(err.contains("workspace.token") && err.contains("wksp encode"), "{err}");
 }

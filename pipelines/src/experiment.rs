@@ -253,8 +253,8 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         };
         let method_dir = dir.join(name);
         let dataset = Dataset::open(&data)?;
-        let (episodes, normalizers) = load_episodes(&dataset, &method)?;
-        let training = PolicyTrainingConfig { method: method.clone(), ..config.policy.clone() };
+        let mut training = PolicyTrainingConfig { method: method.clone(), ..config.policy.clone() };
+        let (episodes, normalizers) = load_episodes(&dataset, &method, training.image.as_mut())?;
         let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
         let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
         let deployment = Deployment::for_method(&method, encoder.as_deref())?;

@@ -170,6 +170,9 @@ pub struct Normalizers {
     pub action: MinMax,
     /// `workspace.token` (Wksp only).
     pub token: Option<MinMax>,
+    /// The mean patch token of image features (policies trained with them).
+    #[serde(default)]
+    pub image: Option<MinMax>,
 }
 
 #[cfg(test)]

@@ -40,6 +40,7 @@ use crate::models::transformer::KvCache;
 use crate::tasks::{episode_seed, Env, Outcome, Task};
 use crate::run_dir::read_json;
 use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
+use crate::vision::patch::mean_token;
 use crate::vision::Backbone;
 
 /// Evaluation parameters.
@@ -172,6 +173,16 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
         return Err(Error::Config(format!("the encoder's tokens are {} wide but the policy was trained on {}-wide tokens", model.config.hidden, conditioning.token_dim)));
     }
     let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
+    // Baselines trained with image features: the backbone of their tokenize stage.
+    let image = match &policy.run.training.image {
+        None => None,
+        Some(features) => {
+            let tokenizer = features.tokenizer.as_ref().ok_or_else(|| Error::Config(format!("the policy's image features ({}) name no tokenize stage in its dataset", features.tokens)))?;
+            let image_norm = norm.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
+            Some((tokenizer.backbone.build()?, tokenizer.camera.clone(), [features.patches, image_norm.min.len()], image_norm))
+        }
+    };
+    let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
     let mut rollouts: Vec<Rollout> = (0..config.episodes as i64)
         .map(|episode| {
             let env_seed = episode_seed(config.seed, episode);
@@ -206,10 +217,15 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
             let r = &mut rollouts[i];
             let t = r.env.t();
             let raw = r.env.observation();
-            if raw.len() != conditioning.obs_dim {
-                return Err(Error::Config(format!("the environment's observations are {} wide, the policy's {}", raw.len(), conditioning.obs_dim)));
+            if raw.len() != state_dim {
+                return Err(Error::Config(format!("the environment's observations are {} wide, the policy's {state_dim}", raw.len())));
             }
-            r.history.obs.push(norm.obs.normalize(&raw));
+            let mut obs = norm.obs.normalize(&raw);
+            if let Some((backbone, camera, shape, image_norm)) = &image {
+                let tokens = camera_tokens(r.env.as_ref(), backbone.as_ref(), camera, *shape)?;
+                obs.extend(image_norm.normalize(&mean_token(&tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(model_err)?, shape[1])));
+            }
+            r.history.obs.push(obs);
             match deployment {
                 Deployment::Observations => {}
                 Deployment::Keyframe => {
@@ -221,18 +237,9 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
                 Deployment::Wksp { model, backbone } => {
                     let (hidden, proprio_dims) = (model.config.hidden, model.config.proprio_dim);
                     let state = Tensor::from_slice(&raw, (1, 1, raw.len()), &Device::Cpu).map_err(model_err)?;
-                    let obs = match backbone {
-                        None => state.clone(),
-                        Some((backbone, camera)) => {
-                            let frame = r.env.frame(camera).ok_or_else(|| Error::Config(format!("the encoder observes {camera} but the task renders no such camera")))?;
-                            let tokens = backbone.tokens(&[frame])?;
-                            if let ObservationInput::Patches { patches, dim } = model.config.observation
-                                && tokens.dims() != [1, patches, dim]
-                            {
-                                return Err(Error::Config(format!("{camera} frames give {:?} tokens but the encoder was trained on [{patches}, {dim}]: roll out at the demonstrations' image size", &tokens.dims()[1..])));
-                            }
-                            tokens.unsqueeze(0).map_err(model_err)?
-                        }
+                    let obs = match (backbone, model.config.observation) {
+                        (Some((backbone, camera)), ObservationInput::Patches { patches, dim }) => camera_tokens(r.env.as_ref(), backbone.as_ref(), camera, [patches, dim])?.unsqueeze(0).map_err(model_err)?,
+                        _ => state.clone(),
                     };
                     let mut step = || -> candle_core::Result<Vec<f32>> {
                         let proprio = state.narrow(2, 0, proprio_dims)?.contiguous()?;
@@ -282,6 +289,17 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
         .collect();
     let summary = summarize(conditioning.method.name(), &results);
     Ok((results, summary))
+}
+
+/// The patch tokens `[1, patches, dim]` of `env`'s current frame of `camera`, which must have
+/// the training data's `shape`.
+fn camera_tokens(env: &dyn Env, backbone: &dyn Backbone, camera: &str, shape: [usize; 2]) -> Result<Tensor> {
+    let frame = env.frame(camera).ok_or_else(|| Error::Config(format!("the policy observes {camera} but the task renders no such camera")))?;
+    let tokens = backbone.tokens(&[frame])?;
+    if tokens.dims() != [1, shape[0], shape[1]] {
+        return Err(Error::Config(format!("{camera} frames give {:?} tokens but the training data had {shape:?}: roll out at the demonstrations' image size", &tokens.dims()[1..])));
+    }
+    Ok(tokens)
 }
 
 /// The summary of a set of rollouts.

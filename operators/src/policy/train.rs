@@ -6,6 +6,9 @@
 //! # Input
 //! A dataset with `observation.state` and `action`; Keyframe also needs `event.memory` from the
 //! Keyframe rule (`wksp events --rule keyframe`), Wksp needs `workspace.token` (`wksp encode`).
+//! With `image` (image tasks, the baselines), each step's observation is `observation.state`
+//! followed by the mean of that frame's patch tokens (a frozen backbone's features, from `wksp
+//! tokenize`), each part min-max normalized on its own.
 //!
 //! # Window at frame t (To = 2, T = 16)
 //! Condition: [`Conditioning::condition`] at t. Actions: `a_{t-To+1} .. a_{t-To+T}`, indices
@@ -48,6 +51,24 @@ use crate::models::seeded_init::SeededVarMap;
 use crate::models::unet::{ConditionalUnet1d, UnetConfig};
 use crate::run_dir::{read_json, save_optimizer, save_tensors, save_vars};
 use crate::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
+use crate::vision::patch::mean_token;
+use crate::vision::tokenize::{tensor_rows, tokenizer_of, TokenizeConfig};
+
+/// Image tasks: the frozen backbone features every observation carries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageFeatures {
+    /// The patch-token column (`tokens.global`) whose per-frame mean joins each observation.
+    pub tokens: String,
+    /// The tokenize stage that made them, from the dataset's provenance (set by
+    /// [`load_episodes`]), so that a rollout makes the same features from its camera.
+    #[serde(default)]
+    pub tokenizer: Option<TokenizeConfig>,
+    /// Patches per frame in the training data (set by [`load_episodes`]): a rollout's frames
+    /// must give as many.
+    #[serde(default)]
+    pub patches: usize,
+}
 
 /// Policy training parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,6 +98,10 @@ pub struct PolicyTrainingConfig {
     pub checkpoint_every: u64,
     /// Seed of initialization, batches and noise.
     pub seed: u64,
+    /// Image tasks: frozen backbone features appended to each observation (not for Wksp, which
+    /// sees frames through its workspace tokens).
+    #[serde(default)]
+    pub image: Option<ImageFeatures>,
 }
 
 impl PolicyTrainingConfig {
@@ -110,6 +135,7 @@ impl PolicyTrainingConfig {
             ema: EmaConfig::default(),
             checkpoint_every: 100,
             seed: 0,
+            image: None,
         };
         Ok(match name {
             "test" => Self { max_steps: 500, ..base },
@@ -163,18 +189,47 @@ fn rows(values: Vec<f32>, dim: usize, norm: &MinMax) -> Vec<Vec<f32>> {
     norm.normalize(&values).chunks(dim.max(1)).map(<[f32]>::to_vec).collect()
 }
 
-/// The normalizers of `dataset` for `method` (from `meta/stats.json`).
-pub fn normalizers(dataset: &Dataset, method: &Method) -> Result<Normalizers> {
+/// The normalizers of `dataset` for `method` (from `meta/stats.json`; image features, which it
+/// does not hold, from a pass over the token column `image`).
+pub fn normalizers(dataset: &Dataset, method: &Method, image: Option<&str>) -> Result<Normalizers> {
     let mut features = vec![OBSERVATION_STATE, ACTION];
     if *method == Method::Wksp {
         features.push(WORKSPACE_TOKEN);
     }
     let stats = dataset.feature_stats(&features)?;
-    Ok(Normalizers { obs: minmax(&stats[0]), action: minmax(&stats[1]), token: stats.get(2).map(minmax) })
+    let image = match image {
+        None => None,
+        Some(column) => {
+            let (mut min, mut max) = (Vec::new(), Vec::new());
+            for frames in dataset.read_episodes() {
+                let frames = frames?;
+                for row in mean_tokens(&frames, column)? {
+                    if min.is_empty() {
+                        (min, max) = (row.clone(), row.clone());
+                    }
+                    for (k, v) in row.into_iter().enumerate() {
+                        (min[k], max[k]) = (min[k].min(v), max[k].max(v));
+                    }
+                }
+            }
+            Some(MinMax::new(min, max))
+        }
+    };
+    Ok(Normalizers { obs: minmax(&stats[0]), action: minmax(&stats[1]), token: stats.get(2).map(minmax), image })
 }
 
-/// One episode's batch as training data for `method`.
-pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normalizers) -> Result<PolicyEpisode> {
+/// The mean patch token of every frame of `frames` in the token column `column`.
+fn mean_tokens(frames: &RecordBatch, column: &str) -> Result<Vec<Vec<f32>>> {
+    let (tokens, patches, dim) = tensor_rows(frames, column).map_err(|e| match e {
+        Error::Schema { message, .. } => Error::schema(Location::default().episode(batch::episode_of(frames).unwrap_or(-1)).column(column), format!("image features: {message}")),
+        other => other,
+    })?;
+    Ok(tokens.chunks(patches * dim).map(|frame| mean_token(frame, dim)).collect())
+}
+
+/// One episode's batch as training data for `method`; `image` names the token column whose
+/// mean joins each observation (normalized by `norm.image`).
+pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normalizers, image: Option<&str>) -> Result<PolicyEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
     let named = |column: &str, why: &str, e: Error| match e {
@@ -189,6 +244,16 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
         }
     }
     let mut history = History { obs: rows(obs, obs_dim, &norm.obs), ..Default::default() };
+    if let Some(column) = image {
+        let image_norm = norm.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
+        let features = mean_tokens(frames, column)?;
+        if let Some(t) = features.iter().position(|f| f.iter().any(|v| !v.is_finite())) {
+            return Err(Error::data(loc.clone().column(column).frame(t as i64), "not finite"));
+        }
+        for (row, feature) in history.obs.iter_mut().zip(features) {
+            row.extend(image_norm.normalize(&feature));
+        }
+    }
     match method {
         Method::Keyframe { .. } => {
             let memory = frames
@@ -213,12 +278,18 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
     Ok(PolicyEpisode { episode, history, actions: rows(actions, action_dim, &norm.action) })
 }
 
-/// The episodes of `dataset` as training data for `method`, and the normalizers used.
-pub fn load_episodes(dataset: &Dataset, method: &Method) -> Result<(Vec<PolicyEpisode>, Normalizers)> {
-    let norm = normalizers(dataset, method)?;
+/// The episodes of `dataset` as training data for `method`, and the normalizers used; `image`
+/// (image features) gets its `tokenizer` from the dataset's provenance.
+pub fn load_episodes(dataset: &Dataset, method: &Method, image: Option<&mut ImageFeatures>) -> Result<(Vec<PolicyEpisode>, Normalizers)> {
+    let column = image.as_ref().map(|i| i.tokens.clone());
+    if let Some(image) = image {
+        image.tokenizer = tokenizer_of(dataset, &image.tokens);
+        image.patches = dataset.info().features.get(&image.tokens).and_then(|f| f.shape.first()).map_or(0, |&p| p as usize);
+    }
+    let norm = normalizers(dataset, method, column.as_deref())?;
     let mut out = Vec::new();
     for frames in dataset.read_episodes() {
-        out.push(episode_from_batch(&frames?, method, &norm)?);
+        out.push(episode_from_batch(&frames?, method, &norm, column.as_deref())?);
     }
     Ok((out, norm))
 }
@@ -305,6 +376,9 @@ pub fn train_policy(episodes: &[PolicyEpisode], normalizers: &Normalizers, confi
     let token_dim = first.history.tokens.first().map_or(0, Vec::len);
     if let Some(e) = episodes.iter().find(|e| e.history.is_empty() || e.history.obs[0].len() != obs_dim || e.actions[0].len() != action_dim) {
         return Err(Error::data(Location::default().episode(e.episode), "episodes must be non-empty and share observation and action widths"));
+    }
+    if config.image.is_some() && config.method == Method::Wksp {
+        return Err(Error::Config("wksp policies see frames through their workspace tokens; image features are for the baselines".into()));
     }
     let conditioning = Conditioning { method: config.method.clone(), obs_horizon: config.policy.obs_horizon, obs_dim, proprio_dims: config.proprio_dims, token_dim };
     conditioning.validate().map_err(|m| Error::Config(format!("{}: {m}", config.method.name())))?;

@@ -60,6 +60,16 @@ pub fn patch_of(point: [f32; 2], grid: &TokenGrid) -> Option<usize> {
     Some(row * cols + col)
 }
 
+/// The mean over patches of one frame's tokens (`[patches * dim]`, row-major): `[dim]`.
+pub fn mean_token(tokens: &[f32], dim: usize) -> Vec<f32> {
+    let patches = tokens.len() / dim.max(1);
+    let mut mean = vec![0.0f32; dim];
+    for token in tokens.chunks_exact(dim.max(1)) {
+        mean.iter_mut().zip(token).for_each(|(m, t)| *m += t / patches as f32);
+    }
+    mean
+}
+
 /// What the set decoder reconstructs for a salient member.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -94,13 +104,7 @@ impl SupervisionTarget {
                 Ok(tokens[patch * dim..(patch + 1) * dim].to_vec())
             }
             Self::Point => Ok(point.to_vec()),
-            Self::Image => {
-                let mut mean = vec![0.0f32; dim];
-                for token in tokens.chunks_exact(dim) {
-                    mean.iter_mut().zip(token).for_each(|(m, t)| *m += t / patches as f32);
-                }
-                Ok(mean)
-            }
+            Self::Image => Ok(mean_token(tokens, dim)),
         }
     }
 }

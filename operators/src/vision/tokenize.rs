@@ -31,6 +31,12 @@ pub fn tokens_column(image_column: &str) -> String {
     format!("{TOKENS_PREFIX}{}", image_column.strip_prefix(OBSERVATION_IMAGES_PREFIX).unwrap_or(image_column))
 }
 
+/// The tokenize stage that wrote the token column `tokens` into `dataset` (from its
+/// provenance), the newest if several did: what a rollout needs to make the same tokens.
+pub fn tokenizer_of(dataset: &crate::dataset::Dataset, tokens: &str) -> Option<TokenizeConfig> {
+    dataset.info().wksp_stages.iter().rev().filter(|s| s.stage == "tokenize").filter_map(|s| serde_json::from_value::<TokenizeConfig>(s.config.clone()).ok()).find(|c| tokens_column(&c.camera) == tokens)
+}
+
 /// Tokenize-stage parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -1,9 +1,9 @@
-//! The workspace encoder on an image task (CubeDrop frames, built-in backbone tokens): the
-//! decoder's targets are the source frames' patch tokens as the backbone makes them (or the
+//! Learning on an image task (CubeDrop frames, built-in backbone tokens). The workspace encoder:
+//! the decoder's targets are the source frames' patch tokens as the backbone makes them (or the
 //! labeled points, or the mean token, for the supervision ablation); episodes of different
-//! lengths batch without the padding leaking into real steps; training lowers the validation
-//! loss; the encode stage writes the same w_t as the model; a rollout sees the frames the
-//! demonstrations recorded.
+//! lengths train together; training lowers the validation loss; the encode stage writes the
+//! same w_t as the model; a rollout sees the frames the demonstrations recorded. The
+//! baselines: each observation carries its frame's normalized mean patch token.
 
 use std::sync::Arc;
 
@@ -12,7 +12,10 @@ use wksp_operators::batch;
 use wksp_operators::encode::{EncodeConfig, WORKSPACE_TOKEN};
 use wksp_operators::events::WkspEventsConfig;
 use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+use wksp_operators::models::diffusion_policy::MinMax;
 use wksp_operators::models::workspace::ObservationInput;
+use wksp_operators::policy::train::episode_from_batch as policy_episode;
+use wksp_operators::policy::{Method, Normalizers};
 use wksp_operators::op::{drive_episodes, Chain, StageRef};
 use wksp_operators::salient::{SalientSetsConfig, SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
@@ -139,4 +142,36 @@ fn an_image_encoder_trains_embeds_and_sees_the_recorded_frames() {
     let recorded = frame(&demos[3], 0);
     assert_eq!(env.frame("observation.images.global").map(|f| f.pixels), Some(recorded.pixels));
     assert!(env.frame("observation.images.side").is_none());
+}
+
+#[test]
+fn baseline_observations_carry_their_frames_mean_patch_token() {
+    let demos = salient_demos(2);
+    let backbone = BackboneConfig::default().build().unwrap();
+    // Brute force: the mean token of every decoded frame, and min-max over both episodes.
+    let means: Vec<Vec<Vec<f32>>> = demos
+        .iter()
+        .map(|b| (0..b.num_rows()).map(|t| {
+            let tokens: Vec<Vec<f32>> = backbone.tokens(&[frame(b, t)]).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+            (0..64).map(|c| tokens.iter().map(|row| row[c]).sum::<f32>() / tokens.len() as f32).collect()
+        }).collect())
+        .collect();
+    let all = means.iter().flatten();
+    let (lo, hi): (Vec<f32>, Vec<f32>) = (0..64).map(|c| (all.clone().map(|m| m[c]).fold(f32::MAX, f32::min), all.clone().map(|m| m[c]).fold(f32::MIN, f32::max))).unzip();
+    let image = MinMax::new(lo, hi);
+    let identity = MinMax::new(vec![-1.0; 10], vec![1.0; 10]);
+    let norm = Normalizers { obs: identity.clone(), action: identity, token: None, image: Some(image.clone()) };
+    for (b, means) in demos.iter().zip(&means) {
+        let episode = policy_episode(b, &Method::VanillaDp, &norm, Some("tokens.global")).unwrap();
+        let (state, _) = batch::f32_vector_rows(b, "observation.state").unwrap();
+        for (t, row) in episode.history.obs.iter().enumerate() {
+            assert_eq!(row.len(), 74);
+            assert!(row[..10].iter().zip(&state[t * 10..]).all(|(a, b)| (a - b).abs() < 1e-6), "frame {t}: the state first");
+            let want = image.normalize(&means[t]);
+            assert!(row[10..].iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-4), "frame {t}: then the mean token");
+            assert!(row[10..].iter().all(|v| (-1.0001..=1.0001).contains(v)));
+        }
+    }
+    let err = policy_episode(&demos[0], &Method::VanillaDp, &norm, Some("tokens.wrist")).unwrap_err().to_string();
+    assert!(err.contains("tokens.wrist") && err.contains("image features"), "{err}");
 }
