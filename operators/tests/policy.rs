@@ -36,7 +36,7 @@ fn demos(task: &PointGoal, episodes: i64) -> (Vec<RecordBatch>, Normalizers) {
         let s = FeatureStats::merge(&parts.iter().collect::<Vec<_>>()).unwrap();
         MinMax::new(s.min.iter().map(|&v| v as f32).collect(), s.max.iter().map(|&v| v as f32).collect())
     };
-    let norm = Normalizers { obs: stats(OBSERVATION_STATE), action: stats(ACTION), token: None };
+    let norm = Normalizers { obs: stats(OBSERVATION_STATE), action: stats(ACTION), token: None, image: None };
     (out, norm)
 }
 
