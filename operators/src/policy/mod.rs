@@ -9,6 +9,9 @@
 //! | `keyframe` | the Keyframe rule's FIFO of keyframe observations, each with a presence flag, then `o_{t-To+1} .. o_t` |
 //! | `wksp` | `[w_k, proprio_k]` for `k = t-To+1 .. t`: frozen workspace tokens and the proprio part of the observation |
 //!
+//! On image tasks a baseline's o_t is `observation.state` followed by the frame's mean patch
+//! token (`train::ImageFeatures`); Wksp sees frames only through w_t.
+//!
 //! Steps before 0 repeat step 0 (Diffusion Policy's padding). [`History`] holds one episode's
 //! past as a method needs it; it is filled from a dataset for training ([`train`]) and step by
 //! step in closed loop ([`rollout`]), and [`Conditioning::condition`] reads it the same way in both.
