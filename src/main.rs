@@ -460,9 +460,6 @@ struct TrainEncoderArgs {
     /// Image tasks: what the decoder reconstructs of a salient member: patch (its patch token, the paper's method), point (its labeled point) or image (its frame's mean token).
     #[arg(long)]
     supervision: Option<String>,
-    /// The proprio input: the first this many components of observation.state.
-    #[arg(long)]
-    proprio_dims: Option<usize>,
 }
 
 /// The flags `train-encoder` and `train-policy` share.
@@ -483,6 +480,9 @@ struct TrainingFlags {
     /// Seed of initialization, batches and noise (and of the encoder's split and slots).
     #[arg(long)]
     seed: Option<u64>,
+    /// The proprio input (encoder; wksp policies): the first this many components of observation.state (2 for PointGoal, 10 for the Franka pose).
+    #[arg(long)]
+    proprio_dims: Option<usize>,
     /// TOML file with the training config's keys laid over the preset; flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -495,7 +495,7 @@ impl TrainingFlags {
     /// `preset` with the config file and the flags laid over it.
     fn resolve<T: serde::Serialize + DeserializeOwned>(&self, preset: &T, more: Vec<(&str, Option<toml::Value>)>) -> Result<T> {
         let base = toml::Table::try_from(preset).context("preset as TOML")?;
-        let mut overrides = vec![("max_steps", int(self.max_steps)), ("batch_size", int(self.batch_size)), ("lr", float(self.lr)), ("seed", int(self.seed))];
+        let mut overrides = vec![("max_steps", int(self.max_steps)), ("batch_size", int(self.batch_size)), ("lr", float(self.lr)), ("seed", int(self.seed)), ("proprio_dims", int(self.proprio_dims))];
         overrides.extend(more);
         merged_over(base, self.config.as_deref(), overrides)
     }
@@ -994,7 +994,7 @@ fn salient(args: &SalientArgs) -> Result<()> {
 fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     use wksp::operators::train_encoder::{load_episodes, train_encoder, EncoderTrainingConfig};
     let flags = &args.training;
-    let more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref())), ("proprio_dims", int(args.proprio_dims))];
+    let more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref()))];
     let config: EncoderTrainingConfig = flags.resolve(&EncoderTrainingConfig::preset(&flags.preset)?, more)?;
     let dataset = Dataset::open(&args.input)?;
     let mut config = config;

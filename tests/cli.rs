@@ -271,7 +271,9 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     let err = fails(&["train-encoder", s(&d("salient")), "--tokens", "tokens.global", "--supervision", "pixels", "--preset", "test", "--out", s(&d("bad"))]);
     assert!(err.contains("pixels"), "{err}");
     ok(&["encode", s(&d("salient")), "--run", s(&enc), "--out", s(&d("encoded"))]);
-    ok(&["train-policy", s(&d("encoded")), "--method", "wksp", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
+    ok(&["train-policy", s(&d("encoded")), "--method", "wksp", "--proprio-dims", "10", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("policy/config.json")).unwrap()).unwrap();
+    assert_eq!(run["conditioning"]["proprio_dims"], 10, "the whole pose beside w_t");
     std::fs::write(d("task.toml"), "target = 1\n[station]\nimage_size = 32\n").unwrap();
     let eval = |config: &str, out: &str| -> Vec<String> {
         ["eval", s(&d("policy")), "--task", "cube-drop", "--task-config", config, "--encoder", s(&enc), "--max-steps", "12", "--episodes", "2", "--out", out].iter().map(|a| a.to_string()).collect()
