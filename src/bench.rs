@@ -28,15 +28,20 @@ use wksp::operators::train_encoder::WorkspaceModel;
 pub fn cases(presets: &[String], repeats: usize) -> Vec<Value> {
     let mut out = Vec::new();
     for preset in presets {
-        let paper = preset == "paper";
-        let (warmup, reps) = if paper { (1, repeats.clamp(1, 3)) } else { (3, repeats) };
+        let (paper, image) = (preset == "paper", preset == "image");
+        let (warmup, reps) = if paper || image { (1, repeats.clamp(1, 3)) } else { (3, repeats) };
         let encoder = if paper {
             json!({"patches": 49, "obs_dim": 768, "proprio_dim": 10, "hidden": 768, "layers": 2, "heads": 4, "pooler_heads": 4, "mlp_ratio": 2.0, "slots": 8, "decoder_layers": 2, "decoder_heads": 4, "trunk_hidden": 768, "trunk_layers": 2, "feature_dim": 768, "batch": 32, "steps_per_episode": 16, "set_size": 4})
+        } else if image {
+            // `train-encoder --preset quick --tokens tokens.global` on CubeDrop (one cube): 117-step episodes of 8x8 patches.
+            json!({"patches": 64, "obs_dim": 64, "proprio_dim": 10, "hidden": 64, "layers": 2, "heads": 4, "pooler_heads": 4, "mlp_ratio": 2.0, "slots": 4, "decoder_layers": 2, "decoder_heads": 4, "trunk_hidden": 64, "trunk_layers": 2, "feature_dim": 64, "batch": 32, "steps_per_episode": 117, "set_size": 2})
         } else {
             json!({"obs_dim": 3, "proprio_dim": 2, "hidden": 32, "layers": 2, "heads": 4, "pooler_heads": 4, "mlp_ratio": 2.0, "slots": 2, "decoder_layers": 2, "decoder_heads": 4, "trunk_hidden": 32, "trunk_layers": 2, "feature_dim": 3, "batch": 16, "steps_per_episode": 32, "set_size": 2})
         };
         let unet = if paper {
             json!({"down_dims": [64, 128, 256], "step_embed_dim": 64, "kernel_size": 5, "n_groups": 8, "action_dim": 10, "horizon": 16, "cond_dim": 2 * (768 + 10)})
+        } else if image {
+            json!({"down_dims": [16, 32, 64], "step_embed_dim": 16, "kernel_size": 3, "n_groups": 8, "action_dim": 10, "horizon": 8, "cond_dim": 2 * (64 + 10)})
         } else {
             json!({"down_dims": [16, 32, 64], "step_embed_dim": 16, "kernel_size": 3, "n_groups": 8, "action_dim": 1, "horizon": 8, "cond_dim": 2 * (32 + 2)})
         };

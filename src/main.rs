@@ -646,7 +646,7 @@ struct EvalArgs {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// Sizes: quick (the PointGoal experiment's), paper (the paper's tables; slow on a CPU).
+    /// Sizes: quick (the PointGoal experiment's), image (the quick encoder on whole CubeDrop episodes of 64x64 built-in tokens), paper (the paper's tables; slow on a CPU).
     #[arg(long, value_delimiter = ',', default_value = "quick,paper")]
     presets: Vec<String>,
     /// Timed steps per case (the median is reported).
@@ -1283,7 +1283,26 @@ fn candle_threads_for(command: &Command) {
     }
 }
 
+/// Keeps freed memory in the heap instead of returning it to the kernel, unless
+/// `WKSP_KEEP_FREED_MEMORY=0`. candle allocates a fresh buffer per op, and whole-episode batches
+/// make many of them tens of megabytes: glibc would map and unmap each, and the kernel zero
+/// every page again (`wksp bench --presets image` with and without it measures the cost).
+fn keep_freed_memory() {
+    if std::env::var_os("WKSP_KEEP_FREED_MEMORY").is_some_and(|v| v == "0") {
+        return;
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called at the start of `main`, before
+    // any thread exists.
+    #[allow(unsafe_code)]
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() {
+    keep_freed_memory();
     let cli = Cli::parse();
     candle_threads_for(&cli.command);
     let result = match &cli.command {

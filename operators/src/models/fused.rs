@@ -8,6 +8,7 @@
 //! take the composed definitions.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use rayon::prelude::*;
 
 /// `mish(x) = x · tanh(softplus(x))` (f32), with gradient
 /// `tanh(sp) + x · (1 − tanh²(sp)) · sigmoid(x)`.
@@ -103,26 +104,34 @@ pub fn normalize_last_dim(x: &Tensor, eps: f32) -> Result<Tensor> {
 }
 
 /// Runs `kernel(row, out)` over each last-dimension row of a contiguous f32 tensor.
-fn per_row(storage: &CpuStorage, layout: &Layout, op: &str, kernel: impl Fn(&[f32], &mut [f32])) -> Result<(CpuStorage, Shape)> {
+fn per_row(storage: &CpuStorage, layout: &Layout, op: &str, kernel: impl Fn(&[f32], &mut [f32]) + Sync) -> Result<(CpuStorage, Shape)> {
     let x = f32_slice(storage, layout, op)?;
     let n = row_len(layout, op)?;
     let mut y = vec![0f32; x.len()];
-    for (row, out) in x.chunks(n).zip(y.chunks_mut(n)) {
-        kernel(row, out);
+    if x.len() < PARALLEL_FROM {
+        x.chunks(n).zip(y.chunks_mut(n)).for_each(|(row, out)| kernel(row, out));
+    } else {
+        x.par_chunks(n).zip(y.par_chunks_mut(n)).for_each(|(row, out)| kernel(row, out));
     }
     Ok((CpuStorage::F32(y), layout.shape().clone()))
 }
 
+/// Tensors with at least this many elements are split over rayon's threads by rows (attention
+/// scores of whole episodes are tens of millions); smaller ones are not worth the fork.
+const PARALLEL_FROM: usize = 1 << 16;
+
 /// Runs `kernel(a_row, b_row, out)` over the rows of two contiguous f32 tensors of one shape.
-fn per_row_pair(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, op: &str, kernel: impl Fn(&[f32], &[f32], &mut [f32])) -> Result<(CpuStorage, Shape)> {
+fn per_row_pair(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, op: &str, kernel: impl Fn(&[f32], &[f32], &mut [f32]) + Sync) -> Result<(CpuStorage, Shape)> {
     if l1.shape() != l2.shape() {
         candle_core::bail!("{op}: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
     }
     let (a, b) = (f32_slice(s1, l1, op)?, f32_slice(s2, l2, op)?);
     let n = row_len(l1, op)?;
     let mut y = vec![0f32; a.len()];
-    for ((a, b), out) in a.chunks(n).zip(b.chunks(n)).zip(y.chunks_mut(n)) {
-        kernel(a, b, out);
+    if a.len() < PARALLEL_FROM {
+        a.chunks(n).zip(b.chunks(n)).zip(y.chunks_mut(n)).for_each(|((a, b), out)| kernel(a, b, out));
+    } else {
+        a.par_chunks(n).zip(b.par_chunks(n)).zip(y.par_chunks_mut(n)).for_each(|((a, b), out)| kernel(a, b, out));
     }
     Ok((CpuStorage::F32(y), l1.shape().clone()))
 }
@@ -277,6 +286,18 @@ mod tests {
         let mask = Tensor::from_vec(mask, (6, 9), &Device::Cpu).unwrap();
         let (v, g) = compare(|t| softmax_last_dim(&t.broadcast_add(&mask)?), |t| candle_nn::ops::softmax(&t.broadcast_add(&mask)?, candle_core::D::Minus1), &x, &w);
         assert!(v < 1e-6 && g < 1e-5, "value gap {v}, gradient gap {g}");
+    }
+
+    #[test]
+    fn large_inputs_split_over_threads_give_the_same_rows() {
+        // Above PARALLEL_FROM elements the rows run on rayon's threads.
+        let (x, w) = inputs(300, 257);
+        assert!(300 * 257 >= PARALLEL_FROM);
+        let (v, g) = compare(softmax_last_dim, |t| candle_nn::ops::softmax(t, candle_core::D::Minus1), &x, &w);
+        assert!(v < 1e-6 && g < 1e-5, "softmax: value gap {v}, gradient gap {g}");
+        let (weight, bias) = (Tensor::ones(257, DType::F32, &Device::Cpu).unwrap(), Tensor::zeros(257, DType::F32, &Device::Cpu).unwrap());
+        let (v, g) = compare(|t| layer_norm(t, &weight, &bias, 1e-5), |t| candle_nn::ops::layer_norm_slow(t, &weight, &bias, 1e-5), &x, &w);
+        assert!(v < 1e-5 && g < 1e-4, "layer norm: value gap {v}, gradient gap {g}");
     }
 
     #[test]
