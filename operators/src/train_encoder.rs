@@ -63,7 +63,8 @@ pub struct EncoderInput {
     /// Image tasks: what the decoder reconstructs of a salient member.
     pub supervision: SupervisionTarget,
     /// Image tasks: the tokenize stage that made `tokens`, read from the dataset's provenance
-    /// by [`load_episodes`], so that a rollout makes the same tokens from its camera frames.
+    /// by [`load_episodes`] where it names one, so that a rollout makes the same tokens from its
+    /// camera frames.
     pub tokenizer: Option<TokenizeConfig>,
 }
 
@@ -176,10 +177,10 @@ impl EncoderEpisode {
 }
 
 /// The episodes of a dataset with salient sets, read as `input` says; for image tasks
-/// `input.tokenizer` is set from the dataset's provenance.
+/// `input.tokenizer` is set from the dataset's provenance where it names the tokenize stage.
 pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<EncoderEpisode>> {
-    if let Some(tokens) = &input.tokens {
-        input.tokenizer = tokenizer_of(dataset, tokens);
+    if let Some(tokenizer) = input.tokens.as_deref().and_then(|tokens| tokenizer_of(dataset, tokens)) {
+        input.tokenizer = Some(tokenizer);
     }
     let mut out = Vec::new();
     for frames in dataset.read_episodes() {

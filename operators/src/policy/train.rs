@@ -60,8 +60,8 @@ use crate::vision::tokenize::{tensor_rows, tokenizer_of, TokenizeConfig};
 pub struct ImageFeatures {
     /// The patch-token column (`tokens.global`) whose per-frame mean joins each observation.
     pub tokens: String,
-    /// The tokenize stage that made them, from the dataset's provenance (set by
-    /// [`load_episodes`]), so that a rollout makes the same features from its camera.
+    /// The tokenize stage that made them, from the dataset's provenance where it names one (set
+    /// by [`load_episodes`]), so that a rollout makes the same features from its camera.
     #[serde(default)]
     pub tokenizer: Option<TokenizeConfig>,
     /// Patches per frame in the training data (set by [`load_episodes`]): a rollout's frames
@@ -283,7 +283,9 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
 pub fn load_episodes(dataset: &Dataset, method: &Method, image: Option<&mut ImageFeatures>) -> Result<(Vec<PolicyEpisode>, Normalizers)> {
     let column = image.as_ref().map(|i| i.tokens.clone());
     if let Some(image) = image {
-        image.tokenizer = tokenizer_of(dataset, &image.tokens);
+        if let Some(tokenizer) = tokenizer_of(dataset, &image.tokens) {
+            image.tokenizer = Some(tokenizer);
+        }
         image.patches = dataset.info().features.get(&image.tokens).and_then(|f| f.shape.first()).map_or(0, |&p| p as usize);
     }
     let norm = normalizers(dataset, method, column.as_deref())?;
