@@ -995,9 +995,8 @@ fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     use wksp::operators::train_encoder::{load_episodes, train_encoder, EncoderTrainingConfig};
     let flags = &args.training;
     let more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref()))];
-    let config: EncoderTrainingConfig = flags.resolve(&EncoderTrainingConfig::preset(&flags.preset)?, more)?;
+    let mut config: EncoderTrainingConfig = flags.resolve(&EncoderTrainingConfig::preset(&flags.preset)?, more)?;
     let dataset = Dataset::open(&args.input)?;
-    let mut config = config;
     let episodes = load_episodes(&dataset, &mut config.input)?;
     let (state, seconds) = with_step_bar("train-encoder", config.max_steps, |progress| train_encoder(&episodes, &config, &flags.out, progress))?;
     let (best, at) = state.best_val.unwrap_or((f64::NAN, 0));
