@@ -1029,41 +1029,52 @@ fn run(args: &RunArgs) -> Result<()> {
 
 /// Prints a dataset summary; with `full`, also its features and provenance.
 fn print_info(dataset: &Dataset, full: bool) -> Result<()> {
+    let mut lines = Vec::new();
     let info = dataset.info();
     let root = dataset.root();
-    println!("{}: {} episodes, {} frames at {} fps, {} task(s)", root.display(), info.total_episodes, info.total_frames, info.fps, info.total_tasks);
+    lines.push(format!("{}: {} episodes, {} frames at {} fps, {} task(s)", root.display(), info.total_episodes, info.total_frames, info.fps, info.total_tasks));
     if full {
         for (i, t) in dataset.tasks().iter().enumerate() {
-            println!("  task {i}: {t}");
+            lines.push(format!("  task {i}: {t}"));
         }
-        println!("features:");
+        lines.push("features:".to_string());
         for (name, f) in &info.features {
             let names = f.names.as_ref().map(|n| format!(" {n:?}")).unwrap_or_default();
-            println!("  {name:<28} {:<8} {:?}{names}", f.dtype, f.shape);
+            lines.push(format!("  {name:<28} {:<8} {:?}{names}", f.dtype, f.shape));
         }
-        println!("produced by:");
+        lines.push("produced by:".to_string());
         for s in &info.wksp_stages {
-            println!("  {:<8} {}  {}", s.stage, s.fingerprint, s.config);
+            lines.push(format!("  {:<8} {}  {}", s.stage, s.fingerprint, s.config));
         }
     }
     let stats_path = root.join(STATS_PATH);
     let stats: IndexMap<String, FeatureStats> = serde_json::from_str(&std::fs::read_to_string(&stats_path).with_context(|| format!("reading {}", stats_path.display()))?).with_context(|| format!("parsing {}", stats_path.display()))?;
     if let Some(s) = stats.get(LABEL_EVENT) {
         let labeled = s.rows();
-        println!(
+        lines.push(format!(
             "labels: {labeled} of {} frames labeled ({:.1}% coverage), {:.1}% of them positive",
             info.total_frames,
             100.0 * labeled as f64 / info.total_frames.max(1) as f64,
             100.0 * s.mean.first().copied().unwrap_or(0.0)
-        );
+        ));
     }
     if let Some(s) = stats.get(EVENT_INDEX) {
-        println!("events: {} over {} episodes ({:.2} per episode)", s.rows(), info.total_episodes, s.rows() as f64 / info.total_episodes.max(1) as f64);
+        lines.push(format!("events: {} over {} episodes ({:.2} per episode)", s.rows(), info.total_episodes, s.rows() as f64 / info.total_episodes.max(1) as f64));
     }
     if info.features.contains_key(EVENT_MEMORY) && info.features.contains_key(PRIVILEGED_EVENT) {
-        println!("{}", EventReport::of_dataset(dataset)?.render());
+        lines.push(EventReport::of_dataset(dataset)?.render());
     }
-    Ok(())
+    write_stdout(&(lines.join("\n") + "\n"))
+}
+
+/// Writes `text` to stdout; a reader that closed the pipe early (`wksp info D | head`) is not
+/// an error.
+fn write_stdout(text: &str) -> Result<()> {
+    use std::io::Write;
+    match std::io::stdout().lock().write_all(text.as_bytes()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        other => Ok(other?),
+    }
 }
 
 fn quickstart(args: &QuickstartArgs) -> Result<()> {

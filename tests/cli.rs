@@ -130,6 +130,18 @@ fn a_pipeline_file_runs_as_one_dataflow_on_any_worker_count() {
 }
 
 #[test]
+fn info_into_a_closed_pipe_is_not_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    ok(&["collect", "--task", "point-goal", "--horizon", "8", "--episodes", "3", "--out", s(&data)]);
+    // As `wksp info D | head -0`: the reader is gone before anything is written.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wksp")).args(["info", s(&data)]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
 fn two_processes_write_the_same_dataset_as_one() {
     let dir = tempfile::tempdir().unwrap();
     let single = dir.path().join("single");
