@@ -18,13 +18,13 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device, Module, Tensor, D};
+use candle_core::{Module, Tensor};
 use candle_nn::LayerNorm;
 use serde::Deserialize;
 
 use super::preprocess::Preprocessor;
-use super::vit::{load_dir, model_input, patch_grid, weights, Layer, LayerKeys};
-use super::{candle, Backbone, RgbImage, TokenGrid};
+use super::vit::{load_dir, patch_grid, patch_tokens, weights, Layer, LayerKeys};
+use super::{Backbone, RgbImage, TokenGrid};
 use crate::error::{Error, Location, Result};
 
 /// The keys of a `Dinov2Model` `config.json` the forward pass needs.
@@ -173,11 +173,6 @@ impl Backbone for Dinov2 {
         patch_grid(h, w, self.config.patch_size, view, "dinov2")
     }
     fn tokens(&self, images: &[RgbImage]) -> Result<Tensor> {
-        if images.is_empty() {
-            return Tensor::zeros((0, 0, self.dim()), DType::F32, &Device::Cpu).map_err(candle("dinov2"));
-        }
-        let hidden = self.forward(&model_input(&self.preprocess, images, "dinov2")?).map_err(candle("dinov2 forward"))?;
-        let t = hidden.dim(1).map_err(candle("dinov2"))?;
-        hidden.narrow(D::Minus2, 1, t - 1).map_err(candle("dinov2"))
+        patch_tokens(&self.preprocess, images, self.dim(), 1, "dinov2", |pixels| self.forward(pixels))
     }
 }

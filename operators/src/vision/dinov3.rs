@@ -16,13 +16,13 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device, Module, Tensor, D};
+use candle_core::{Device, Module, Tensor, D};
 use candle_nn::LayerNorm;
 use serde::Deserialize;
 
 use super::preprocess::Preprocessor;
-use super::vit::{load_dir, model_input, patch_grid, weights, Layer, LayerKeys};
-use super::{candle, Backbone, RgbImage, TokenGrid};
+use super::vit::{load_dir, patch_grid, patch_tokens, weights, Layer, LayerKeys};
+use super::{Backbone, RgbImage, TokenGrid};
 use crate::error::{Error, Location, Result};
 
 /// The keys of a `DINOv3ViTModel` `config.json` the forward pass needs.
@@ -163,12 +163,6 @@ impl Backbone for Dinov3 {
         patch_grid(h, w, self.config.patch_size, view, "dinov3")
     }
     fn tokens(&self, images: &[RgbImage]) -> Result<Tensor> {
-        if images.is_empty() {
-            return Tensor::zeros((0, 0, self.dim()), DType::F32, &Device::Cpu).map_err(candle("dinov3"));
-        }
-        let hidden = self.forward(&model_input(&self.preprocess, images, "dinov3")?).map_err(candle("dinov3 forward"))?;
-        let prefix = 1 + self.config.num_register_tokens;
-        let t = hidden.dim(1).map_err(candle("dinov3"))?;
-        hidden.narrow(D::Minus2, prefix, t - prefix).map_err(candle("dinov3"))
+        patch_tokens(&self.preprocess, images, self.dim(), 1 + self.config.num_register_tokens, "dinov3", |pixels| self.forward(pixels))
     }
 }

@@ -1,6 +1,7 @@
 //! What the DINOv2 and DINOv3 backbones share: reading a Hugging Face model directory, and the
 //! pre-norm ViT layer `x + ls1 * attn(ln1(x))`, `x + ls2 * mlp(ln2(x))` (exact-erf GELU MLP)
-//! with an optional rotation of queries and keys (DINOv3's RoPE).
+//! with an optional rotation of queries and keys (DINOv3's RoPE), and the patch tokens of the
+//! last hidden state (without its class and register tokens).
 //!
 //! # Shapes
 //! A layer maps `[B, T, D]` to `[B, T, D]`; attention splits D into `heads` heads of `D /
@@ -12,7 +13,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
 
 use super::preprocess::Preprocessor;
-use super::{RgbImage, TokenGrid};
+use super::{candle, RgbImage, TokenGrid};
 use crate::error::{Error, Location, Result};
 
 /// Reads a model directory's `config.json`, `model.safetensors` (as a `VarBuilder`) and
@@ -40,6 +41,18 @@ pub(crate) fn model_input(preprocess: &Preprocessor, images: &[RgbImage], name: 
         values.extend(preprocess.pixels(image)?);
     }
     Tensor::from_vec(values, (images.len(), 3, h, w), &Device::Cpu).map_err(|e| Error::Internal(format!("{name} input: {e}")))
+}
+
+/// The patch tokens `[B, patches, dim]` of a batch of frames: `forward` (the model, input
+/// `[B, 3, H, W]` to last hidden state `[B, prefix + patches, dim]`) less the `prefix` class and
+/// register tokens; `[0, 0, dim]` for no frames.
+pub(crate) fn patch_tokens(preprocess: &Preprocessor, images: &[RgbImage], dim: usize, prefix: usize, name: &str, forward: impl Fn(&Tensor) -> candle_core::Result<Tensor>) -> Result<Tensor> {
+    if images.is_empty() {
+        return Tensor::zeros((0, 0, dim), DType::F32, &Device::Cpu).map_err(candle(name));
+    }
+    let hidden = forward(&model_input(preprocess, images, name)?).map_err(candle(&format!("{name} forward")))?;
+    let t = hidden.dim(1).map_err(candle(name))?;
+    hidden.narrow(1, prefix, t - prefix).map_err(candle(name))
 }
 
 /// The patch grid of an `h x w` model input with patch `p`, over the frame region `view` the
