@@ -155,6 +155,17 @@ impl BatchOp for Chain {
     }
 }
 
+/// [`drive_episodes`] over `stages` built on `input`, collecting each episode's output batch.
+pub fn run_episodes(stages: &[StageRef], input: &SchemaRef, episodes: impl IntoIterator<Item = Result<RecordBatch>>) -> Result<Vec<RecordBatch>> {
+    let mut chain = Chain::build(stages, input)?;
+    let mut out = Vec::new();
+    drive_episodes(&mut chain, episodes, |b| {
+        out.push(b);
+        Ok(())
+    })?;
+    Ok(out)
+}
+
 /// Runs `op` over whole episodes, in-process, calling `sink` with each episode's output
 /// (concatenated into one batch). This is the reference every other adapter must match.
 pub fn drive_episodes(op: &mut dyn BatchOp, episodes: impl IntoIterator<Item = Result<RecordBatch>>, mut sink: impl FnMut(RecordBatch) -> Result<()>) -> Result<()> {

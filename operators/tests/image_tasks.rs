@@ -16,7 +16,7 @@ use wksp_operators::models::diffusion_policy::MinMax;
 use wksp_operators::models::workspace::ObservationInput;
 use wksp_operators::policy::train::episode_from_batch as policy_episode;
 use wksp_operators::policy::{Method, Normalizers};
-use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::op::{run_episodes, StageRef};
 use wksp_operators::salient::{SalientSetsConfig, SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::manipulation::StationConfig;
@@ -42,15 +42,7 @@ fn salient_demos(episodes: i64) -> Vec<RecordBatch> {
         Arc::new(PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig::default()), tracking_interval: 2, ..Default::default() }),
         Arc::new(SalientSetsConfig { max_size: 4, ..Default::default() }),
     ];
-    let mut chain = Chain::build(&stages, &task.schema()).unwrap();
-    let mut out = Vec::new();
-    let demos = (0..episodes).map(|e| Ok(task.demonstrate(SEED, e).unwrap().frames));
-    drive_episodes(&mut chain, demos, |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
-    out
+    run_episodes(&stages, &task.schema(), (0..episodes).map(|e| Ok(task.demonstrate(SEED, e).unwrap().frames))).unwrap()
 }
 
 fn image_input(target: SupervisionTarget) -> EncoderInput {
@@ -91,13 +83,7 @@ fn targets_are_the_source_frames_patch_tokens_points_or_mean_tokens() {
     // State salient sets (no points) cannot supervise an image encoder.
     let task = task();
     let state_sets: Vec<StageRef> = vec![Arc::new(TokenizeConfig::default()), Arc::new(OracleLabelerConfig::default()), Arc::new(WkspEventsConfig::default()), Arc::new(SalientSetsConfig::default())];
-    let mut chain = Chain::build(&state_sets, &task.schema()).unwrap();
-    let mut out = Vec::new();
-    drive_episodes(&mut chain, std::iter::once(Ok(task.demonstrate(SEED, 0).unwrap().frames)), |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
+    let out = run_episodes(&state_sets, &task.schema(), [Ok(task.demonstrate(SEED, 0).unwrap().frames)]).unwrap();
     let err = episode_from_batch(&out[0], &image_input(SupervisionTarget::Patch)).unwrap_err().to_string();
     assert!(err.contains("salient.point") && err.contains("episode 0"), "{err}");
 }
@@ -124,13 +110,7 @@ fn an_image_encoder_trains_embeds_and_sees_the_recorded_frames() {
     // The encode stage writes w_t of the causal pass over each episode.
     let model = WorkspaceModel::load(dir.path()).unwrap();
     let stage: StageRef = Arc::new(EncodeConfig { run: dir.path().to_path_buf(), seed: 5 });
-    let mut chain = Chain::build(&[stage], &demos[0].schema()).unwrap();
-    let mut encoded = Vec::new();
-    drive_episodes(&mut chain, demos[..2].iter().cloned().map(Ok), |b| {
-        encoded.push(b);
-        Ok(())
-    })
-    .unwrap();
+    let encoded = run_episodes(&[stage], &demos[0].schema(), demos[..2].iter().cloned().map(Ok)).unwrap();
     for (b, e) in encoded.iter().zip(&episodes) {
         let (written, dim) = batch::f32_vector_rows(b, WORKSPACE_TOKEN).unwrap();
         let direct = model.workspace_tokens(e, 10, 5).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();

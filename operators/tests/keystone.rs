@@ -1,6 +1,6 @@
 //! The keystone: the same episodes fed whole, or in random batch splits, or frame by frame,
 //! through the online channel source, on 1 and on 2 workers, give identical output episodes
-//! to the in-process reference ([`drive_episodes`]), for several seeds.
+//! to the in-process reference (`drive_episodes`, via `run_episodes`), for several seeds.
 
 use std::sync::Arc;
 
@@ -8,7 +8,7 @@ use arrow::array::RecordBatch;
 use wksp_operators::dataflow::{self, CollectSink, EpisodesSource, RunOptions, Split};
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
-use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::op::{run_episodes, StageRef};
 use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
@@ -33,14 +33,7 @@ fn pipelines(seed: u64) -> Vec<Vec<StageRef>> {
 }
 
 fn reference(schema: &arrow::datatypes::SchemaRef, stages: &[StageRef], episodes: &[RecordBatch]) -> Vec<RecordBatch> {
-    let mut chain = Chain::build(stages, schema).unwrap();
-    let mut out = Vec::new();
-    drive_episodes(&mut chain, episodes.iter().cloned().map(Ok), |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
-    out
+    run_episodes(stages, schema, episodes.iter().cloned().map(Ok)).unwrap()
 }
 
 fn run_dataflow(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[StageRef], episodes: &[RecordBatch], split: Split) -> Vec<RecordBatch> {

@@ -11,7 +11,7 @@ use wksp_operators::dataset::FeatureStats;
 use wksp_operators::events::KeyframeConfig;
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::models::diffusion_policy::MinMax;
-use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::op::{run_episodes, StageRef};
 use wksp_operators::policy::rollout::{evaluate, Deployment, EvalConfig};
 use wksp_operators::policy::train::{episode_from_batch, train_policy, PolicyEpisode, PolicyTrainingConfig, TrainedPolicy};
 use wksp_operators::policy::{Method, Normalizers};
@@ -24,13 +24,7 @@ const KEYFRAME: KeyframeConfig = KeyframeConfig { ignore_before: 0, sample_rate:
 /// Labeled demos with the Keyframe rule's `event.memory`, and their normalizers.
 fn demos(task: &PointGoal, episodes: i64) -> (Vec<RecordBatch>, Normalizers) {
     let stages: Vec<StageRef> = vec![Arc::new(OracleLabelerConfig::default()), Arc::new(KEYFRAME)];
-    let mut chain = Chain::build(&stages, &task.schema()).unwrap();
-    let mut out = Vec::new();
-    drive_episodes(&mut chain, (0..episodes).map(|e| Ok(task.demonstrate(5, e).unwrap().frames)), |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
+    let out = run_episodes(&stages, &task.schema(), (0..episodes).map(|e| Ok(task.demonstrate(5, e).unwrap().frames))).unwrap();
     let stats = |column: &str| {
         let parts: Vec<FeatureStats> = out.iter().map(|b| FeatureStats::of_column(b.column_by_name(column).unwrap()).unwrap()).collect();
         let s = FeatureStats::merge(&parts.iter().collect::<Vec<_>>()).unwrap();

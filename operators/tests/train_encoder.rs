@@ -8,7 +8,7 @@ use std::sync::Arc;
 use arrow::array::RecordBatch;
 use wksp_operators::events::WkspEventsConfig;
 use wksp_operators::label::OracleLabelerConfig;
-use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::op::{run_episodes, StageRef};
 use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
@@ -21,19 +21,13 @@ fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<
         Arc::new(WkspEventsConfig { min_event_separation_steps: 1, max_events: 1 }),
         Arc::new(SalientSetsConfig { max_size: 2, tracking_interval: 0, ..Default::default() }),
     ];
-    let mut chain = Chain::build(&stages, &task.schema()).unwrap();
-    let mut out: Vec<RecordBatch> = Vec::new();
     let mut truth = Vec::new();
     let demos: Vec<_> = (0..episodes).map(|e| task.demonstrate(3, e).unwrap()).collect();
     for d in &demos {
         let env = task.reset(wksp_operators::tasks::episode_seed(3, wksp_operators::batch::episode_of(&d.frames).unwrap()));
         truth.push((env.goal(), env.salient_step()));
     }
-    drive_episodes(&mut chain, demos.into_iter().map(|d| Ok(d.frames)), |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
+    let out = run_episodes(&stages, &task.schema(), demos.into_iter().map(|d| Ok(d.frames))).unwrap();
     (out.iter().map(|b| episode_from_batch(b, &Default::default()).unwrap()).collect(), truth)
 }
 

@@ -13,7 +13,7 @@ use wksp_operators::events::WkspEventsConfig;
 use wksp_operators::label::openai::mock::{mock_answer, MockVlm, MockVlmConfig};
 use wksp_operators::label::openai::{parse_points, parse_yes_no, ChatRequest, ClientConfig, OpenAiLabelerConfig, OpenAiPointerConfig, PointFormat, PromptsConfig, VlmClient};
 use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-use wksp_operators::op::{drive_episodes, Chain, StageRef};
+use wksp_operators::op::{run_episodes, StageRef};
 use wksp_operators::salient::{SalientSetsConfig, SALIENT_KIND, SALIENT_PATCH, SALIENT_STEP};
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::manipulation::StationConfig;
@@ -26,14 +26,7 @@ fn demo(episode: i64) -> (RecordBatch, arrow::datatypes::SchemaRef) {
 }
 
 fn run(stages: Vec<StageRef>, frames: &[RecordBatch]) -> Vec<RecordBatch> {
-    let mut chain = Chain::build(&stages, &frames[0].schema()).unwrap();
-    let mut out = Vec::new();
-    drive_episodes(&mut chain, frames.iter().cloned().map(Ok), |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
-    out
+    run_episodes(&stages, &frames[0].schema(), frames.iter().cloned().map(Ok)).unwrap()
 }
 
 fn client(url: &str, cache: &std::path::Path) -> ClientConfig {
