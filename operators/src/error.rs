@@ -124,6 +124,14 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
+    /// A batch helper's schema error placed at `column` of the episode at `at`, its message
+    /// prefixed by `what` needed the column; other errors as they are.
+    pub fn in_column(self, at: &Location, column: &str, what: &str) -> Self {
+        match self {
+            Error::Schema { message, .. } => Error::schema(at.clone().column(column), format!("{what}: {message}")),
+            other => other,
+        }
+    }
     /// A schema error at `location`.
     pub fn schema(location: Location, message: impl Into<String>) -> Self {
         Self::Schema { location, message: message.into() }

@@ -194,11 +194,11 @@ pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<
 pub fn observations(frames: &RecordBatch, input: &EncoderInput) -> Result<EncoderEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
-    let (state, state_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(in_column(&loc, OBSERVATION_STATE, "the encoder needs observation.state"))?;
+    let (state, state_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| e.in_column(&loc, OBSERVATION_STATE, "the encoder needs observation.state"))?;
     let (obs, observation) = match &input.tokens {
         None => (state.clone(), ObservationInput::State { dim: state_dim }),
         Some(column) => {
-            let (tokens, patches, dim) = tensor_rows(frames, column).map_err(in_column(&loc, column, "the encoder's observation"))?;
+            let (tokens, patches, dim) = tensor_rows(frames, column).map_err(|e| e.in_column(&loc, column, "the encoder's observation"))?;
             (tokens, ObservationInput::Patches { patches, dim })
         }
     };
@@ -219,7 +219,7 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
     let steps = list(SALIENT_STEP)?;
     // Image tasks: each member's patch and labeled point.
     let image = match input.tokens {
-        Some(_) => Some((list(SALIENT_PATCH)?, batch::points_rows(frames, SALIENT_POINT).map_err(in_column(&loc, SALIENT_POINT, "image salient sets (from `wksp salient` after `wksp point`)"))?)),
+        Some(_) => Some((list(SALIENT_PATCH)?, batch::points_rows(frames, SALIENT_POINT).map_err(|e| e.in_column(&loc, SALIENT_POINT, "image salient sets (from `wksp salient` after `wksp point`)"))?)),
         None => None,
     };
     let width = step_width(observation);
@@ -250,15 +250,6 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
     }
     episode.targets = targets;
     Ok(episode)
-}
-
-/// Places a batch helper's schema error at `column` of the episode at `loc`, prefixed by
-/// `what` needed the column.
-fn in_column<'a>(loc: &'a Location, column: &'a str, what: &'a str) -> impl Fn(Error) -> Error + 'a {
-    move |e| match e {
-        Error::Schema { message, .. } => Error::schema(loc.clone().column(column), format!("{what}: {message}")),
-        other => other,
-    }
 }
 
 /// What a run reports.
