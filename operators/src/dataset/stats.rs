@@ -97,8 +97,8 @@ fn numeric_values(column: &ArrayRef) -> Option<(Vec<f64>, usize)> {
     }
 }
 
-/// Welford accumulation per component.
-struct Accumulator {
+/// Welford accumulation per component: `push` rows, then `finish`.
+pub struct Accumulator {
     n: u64,
     min: Vec<f64>,
     max: Vec<f64>,
@@ -107,10 +107,12 @@ struct Accumulator {
 }
 
 impl Accumulator {
-    fn new(dims: usize) -> Self {
+    /// An empty accumulator for rows of `dims` components.
+    pub fn new(dims: usize) -> Self {
         Self { n: 0, min: vec![f64::INFINITY; dims], max: vec![f64::NEG_INFINITY; dims], mean: vec![0.0; dims], m2: vec![0.0; dims] }
     }
-    fn push(&mut self, row: &[f64]) {
+    /// Adds one row of `dims` components.
+    pub fn push(&mut self, row: &[f64]) {
         self.n += 1;
         for (d, &v) in row.iter().enumerate() {
             self.min[d] = self.min[d].min(v);
@@ -120,7 +122,8 @@ impl Accumulator {
             self.m2[d] += delta * (v - self.mean[d]);
         }
     }
-    fn finish(mut self) -> FeatureStats {
+    /// The statistics of the rows pushed (min and max 0 for none).
+    pub fn finish(mut self) -> FeatureStats {
         if self.n == 0 {
             self.min.fill(0.0);
             self.max.fill(0.0);

@@ -39,6 +39,7 @@ use serde::{Deserialize, Serialize};
 use super::{Conditioning, History, Method, Normalizers};
 use crate::batch;
 use crate::dataset::writer::{write_json, write_parquet};
+use crate::dataset::stats::Accumulator;
 use crate::dataset::Dataset;
 use crate::encode::WORKSPACE_TOKEN;
 use crate::error::{Error, Location, Result};
@@ -200,19 +201,14 @@ pub fn normalizers(dataset: &Dataset, method: &Method, image: Option<&str>) -> R
     let image = match image {
         None => None,
         Some(column) => {
-            let (mut min, mut max) = (Vec::new(), Vec::new());
+            let mut acc: Option<Accumulator> = None;
             for frames in dataset.read_episodes() {
-                let frames = frames?;
-                for row in mean_tokens(&frames, column)? {
-                    if min.is_empty() {
-                        (min, max) = (row.clone(), row.clone());
-                    }
-                    for (k, v) in row.into_iter().enumerate() {
-                        (min[k], max[k]) = (min[k].min(v), max[k].max(v));
-                    }
+                for row in mean_tokens(&frames?, column)? {
+                    let row: Vec<f64> = row.into_iter().map(f64::from).collect();
+                    acc.get_or_insert_with(|| Accumulator::new(row.len())).push(&row);
                 }
             }
-            Some(MinMax::new(min, max))
+            Some(acc.map_or_else(|| MinMax::new(Vec::new(), Vec::new()), |a| minmax(&a.finish())))
         }
     };
     Ok(Normalizers { obs: minmax(&stats[0]), action: minmax(&stats[1]), token: stats.get(2).map(minmax), image })
@@ -220,10 +216,8 @@ pub fn normalizers(dataset: &Dataset, method: &Method, image: Option<&str>) -> R
 
 /// The mean patch token of every frame of `frames` in the token column `column`.
 fn mean_tokens(frames: &RecordBatch, column: &str) -> Result<Vec<Vec<f32>>> {
-    let (tokens, patches, dim) = tensor_rows(frames, column).map_err(|e| match e {
-        Error::Schema { message, .. } => Error::schema(Location::default().episode(batch::episode_of(frames).unwrap_or(-1)).column(column), format!("image features: {message}")),
-        other => other,
-    })?;
+    let at = Location::default().episode(batch::episode_of(frames)?);
+    let (tokens, patches, dim) = tensor_rows(frames, column).map_err(|e| e.in_column(&at, column, "image features"))?;
     Ok(tokens.chunks(patches * dim).map(|frame| mean_token(frame, dim)).collect())
 }
 
@@ -232,12 +226,8 @@ fn mean_tokens(frames: &RecordBatch, column: &str) -> Result<Vec<Vec<f32>>> {
 pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normalizers, image: Option<&str>) -> Result<PolicyEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
-    let named = |column: &str, why: &str, e: Error| match e {
-        Error::Schema { message, .. } => Error::schema(loc.clone().column(column), format!("{why}: {message}")),
-        other => other,
-    };
-    let (obs, obs_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| named(OBSERVATION_STATE, "policy training needs observation.state", e))?;
-    let (actions, action_dim) = batch::f32_vector_rows(frames, ACTION).map_err(|e| named(ACTION, "policy training needs action", e))?;
+    let (obs, obs_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| e.in_column(&loc, OBSERVATION_STATE, "policy training needs observation.state"))?;
+    let (actions, action_dim) = batch::f32_vector_rows(frames, ACTION).map_err(|e| e.in_column(&loc, ACTION, "policy training needs action"))?;
     for (column, values, dim) in [(OBSERVATION_STATE, &obs, obs_dim), (ACTION, &actions, action_dim)] {
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             return Err(Error::data(loc.clone().column(column).frame((i / dim) as i64), "not finite"));
@@ -269,7 +259,7 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
             }
         }
         Method::Wksp => {
-            let (tokens, dim) = batch::f32_vector_rows(frames, WORKSPACE_TOKEN).map_err(|e| named(WORKSPACE_TOKEN, "wksp policies need workspace tokens (run `wksp encode` first)", e))?;
+            let (tokens, dim) = batch::f32_vector_rows(frames, WORKSPACE_TOKEN).map_err(|e| e.in_column(&loc, WORKSPACE_TOKEN, "wksp policies need workspace tokens (run `wksp encode` first)"))?;
             let token_norm = norm.token.as_ref().ok_or_else(|| Error::Internal("wksp normalizers without a token normalizer".into()))?;
             history.tokens = rows(tokens, dim, token_norm);
         }
