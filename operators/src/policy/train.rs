@@ -190,28 +190,36 @@ fn rows(values: Vec<f32>, dim: usize, norm: &MinMax) -> Vec<Vec<f32>> {
     norm.normalize(&values).chunks(dim.max(1)).map(<[f32]>::to_vec).collect()
 }
 
-/// The normalizers of `dataset` for `method` (from `meta/stats.json`; image features, which it
-/// does not hold, from a pass over the token column `image`).
-pub fn normalizers(dataset: &Dataset, method: &Method, image: Option<&str>) -> Result<Normalizers> {
+/// The normalizers of `dataset` for `method` (from `meta/stats.json`, which holds no statistics
+/// of tensor columns: [`load_episodes`] sets `image` from the features it reads).
+pub fn normalizers(dataset: &Dataset, method: &Method) -> Result<Normalizers> {
     let mut features = vec![OBSERVATION_STATE, ACTION];
     if *method == Method::Wksp {
         features.push(WORKSPACE_TOKEN);
     }
     let stats = dataset.feature_stats(&features)?;
-    let image = match image {
-        None => None,
-        Some(column) => {
-            let mut acc: Option<Accumulator> = None;
-            for frames in dataset.read_episodes() {
-                for row in mean_tokens(&frames?, column)? {
-                    let row: Vec<f64> = row.into_iter().map(f64::from).collect();
-                    acc.get_or_insert_with(|| Accumulator::new(row.len())).push(&row);
-                }
-            }
-            Some(acc.map_or_else(|| MinMax::new(Vec::new(), Vec::new()), |a| minmax(&a.finish())))
-        }
-    };
-    Ok(Normalizers { obs: minmax(&stats[0]), action: minmax(&stats[1]), token: stats.get(2).map(minmax), image })
+    Ok(Normalizers { obs: minmax(&stats[0]), action: minmax(&stats[1]), token: stats.get(2).map(minmax), image: None })
+}
+
+/// The min-max normalizer of image features (rows of mean tokens).
+fn image_minmax<'a>(features: impl IntoIterator<Item = &'a Vec<f32>>) -> MinMax {
+    let mut acc: Option<Accumulator> = None;
+    for row in features {
+        let row: Vec<f64> = row.iter().map(|&v| f64::from(v)).collect();
+        acc.get_or_insert_with(|| Accumulator::new(row.len())).push(&row);
+    }
+    acc.map_or_else(|| MinMax::new(Vec::new(), Vec::new()), |a| minmax(&a.finish()))
+}
+
+/// Appends each step's image `features`, normalized by `norm`, to its observation in `history`.
+fn append_image_features(history: &mut History, features: Vec<Vec<f32>>, norm: &MinMax, at: &Location, column: &str) -> Result<()> {
+    if let Some(t) = features.iter().position(|f| f.iter().any(|v| !v.is_finite())) {
+        return Err(Error::data(at.clone().column(column).frame(t as i64), "not finite"));
+    }
+    for (row, feature) in history.obs.iter_mut().zip(features) {
+        row.extend(norm.normalize(&feature));
+    }
+    Ok(())
 }
 
 /// The mean patch token of every frame of `frames` in the token column `column`.
@@ -236,13 +244,7 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
     let mut history = History { obs: rows(obs, obs_dim, &norm.obs), ..Default::default() };
     if let Some(column) = image {
         let image_norm = norm.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
-        let features = mean_tokens(frames, column)?;
-        if let Some(t) = features.iter().position(|f| f.iter().any(|v| !v.is_finite())) {
-            return Err(Error::data(loc.clone().column(column).frame(t as i64), "not finite"));
-        }
-        for (row, feature) in history.obs.iter_mut().zip(features) {
-            row.extend(image_norm.normalize(&feature));
-        }
+        append_image_features(&mut history, mean_tokens(frames, column)?, image_norm, &loc, column)?;
     }
     match method {
         Method::Keyframe { .. } => {
@@ -278,10 +280,22 @@ pub fn load_episodes(dataset: &Dataset, method: &Method, image: Option<&mut Imag
         }
         image.patches = dataset.info().features.get(&image.tokens).and_then(|f| f.shape.first()).map_or(0, |&p| p as usize);
     }
-    let norm = normalizers(dataset, method, column.as_deref())?;
-    let mut out = Vec::new();
+    let mut norm = normalizers(dataset, method)?;
+    // One pass: image features are kept raw until their normalizer is known.
+    let (mut out, mut features) = (Vec::new(), Vec::new());
     for frames in dataset.read_episodes() {
-        out.push(episode_from_batch(&frames?, method, &norm, column.as_deref())?);
+        let frames = frames?;
+        if let Some(column) = &column {
+            features.push(mean_tokens(&frames, column)?);
+        }
+        out.push(episode_from_batch(&frames, method, &norm, None)?);
+    }
+    if let Some(column) = &column {
+        let image_norm = image_minmax(features.iter().flatten());
+        for (episode, features) in out.iter_mut().zip(features) {
+            append_image_features(&mut episode.history, features, &image_norm, &Location::default().episode(episode.episode), column)?;
+        }
+        norm.image = Some(image_norm);
     }
     Ok((out, norm))
 }
