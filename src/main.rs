@@ -460,6 +460,9 @@ struct TrainEncoderArgs {
     /// Image tasks: what the decoder reconstructs of a salient member: patch (its patch token, the paper's method), point (its labeled point) or image (its frame's mean token).
     #[arg(long)]
     supervision: Option<String>,
+    /// Decoder slots m (default: the dataset's salient --max-size, from its provenance).
+    #[arg(long)]
+    slots: Option<usize>,
 }
 
 /// The flags `train-encoder` and `train-policy` share.
@@ -684,7 +687,7 @@ struct ExperimentArgs {
     /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos).
     #[arg(long, default_value = "quick")]
     preset: String,
-    /// point-goal: TOML file with PointGoalExperimentConfig keys laid over the preset.
+    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig).
     #[arg(long)]
     config: Option<PathBuf>,
     /// point-goal: horizons to run (comma-separated), instead of the preset's.
@@ -995,8 +998,16 @@ fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     use wksp::operators::train_encoder::{load_episodes, train_encoder, EncoderTrainingConfig};
     let flags = &args.training;
     let more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref()))];
-    let mut config: EncoderTrainingConfig = flags.resolve(&EncoderTrainingConfig::preset(&flags.preset)?, more)?;
     let dataset = Dataset::open(&args.input)?;
+    // The decoder has a slot per member of the largest salient set the dataset was built for,
+    // unless the config file or --slots says otherwise.
+    let mut preset = EncoderTrainingConfig::preset(&flags.preset)?;
+    if let Some(salient) = wksp::operators::salient::SalientSetsConfig::of_dataset(&dataset) {
+        preset.model.slots = salient.max_size;
+    }
+    let mut more = more;
+    more.push(("model.slots", int(args.slots)));
+    let mut config: EncoderTrainingConfig = flags.resolve(&preset, more)?;
     let episodes = load_episodes(&dataset, &mut config.input)?;
     let (state, seconds) = with_step_bar("train-encoder", config.max_steps, |progress| train_encoder(&episodes, &config, &flags.out, progress))?;
     let (best, at) = state.best_val.unwrap_or((f64::NAN, 0));
@@ -1084,90 +1095,30 @@ fn quickstart(args: &QuickstartArgs) -> Result<()> {
 }
 
 fn experiment(args: &ExperimentArgs) -> Result<()> {
-    match args.experiment {
-        ExperimentName::PointGoal => point_goal_experiment(args),
-        ExperimentName::LabelNoise => label_noise(&args.out, &DataflowArgs { workers: 1, processes: 1, process: 0, hostfile: None, data_file_mb: 100.0, help: None }),
-        ExperimentName::ImageLabelNoise => image_label_noise(args.episodes, &args.out, &DataflowArgs { workers: args.workers, processes: 1, process: 0, hostfile: None, data_file_mb: 100.0, help: None }),
-    }
-}
-
-/// CubeDrop under noisy oracle labels (the paper's appendix C parameters for CubeDrop): the
-/// event-time error of the Wksp and Keyframe rules, and the recall of the salient sets each
-/// rule's events give against the sets of clean labels and exact points.
-fn image_label_noise(episodes: usize, out: &Path, dataflow: &DataflowArgs) -> Result<()> {
-    use wksp::operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-    use wksp::operators::salient::SalientSetsConfig;
-    use wksp::operators::tasks::cube_drop::{CubeDropConfig, LABELING};
-    use wksp::operators::vision::TokenizeConfig;
-    println!("CubeDrop: {episodes} expert demos at 64x64, built-in backbone tokens, oracle labels (sample rate {}), points on the 8x8 patch grid; the paper's CubeDrop parameters.\n", LABELING.sample_rate);
-    let mut task = CubeDropConfig::default();
-    task.station.image_size = 64;
-    let collect = PipelineConfig { source: SourceConfig::Collect(CollectConfig { task: wksp::pipelines::TaskConfig::CubeDrop(task), episodes, seed: 1 }), stages: vec![StageConfig::Tokenize(TokenizeConfig::default())], output: out.join("demos") };
-    run_with_progress("collect", &collect, dataflow)?;
-    let rules = [
-        ("wksp", EventsConfig::Wksp(LABELING.wksp)),
-        ("keyframe", EventsConfig::Keyframe(LABELING.keyframe)),
-    ];
-    let run_cell = |name: &str, noise: f64, rule: &EventsConfig, jitter_px: f64| -> Result<PathBuf> {
-        let label = OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate: LABELING.sample_rate, seed: 7 };
-        let point = PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig { jitter_px, drop_rate: noise, seed: 7 }), tracking_interval: LABELING.tracking_interval, ..Default::default() };
-        let stages = vec![StageConfig::Label(LabelConfig::Oracle(label)), StageConfig::Events(rule.clone()), StageConfig::Point(point), StageConfig::Salient(SalientSetsConfig { max_size: 8, ..Default::default() })];
-        let config = PipelineConfig { source: SourceConfig::Dataset { path: collect.output.clone() }, stages, output: out.join(name) };
-        Ok(run_with_progress("label", &config, dataflow)?.output)
-    };
-    let truth = run_cell("truth", 0.0, &rules[0].1, 0.0)?;
-    let mut table = Vec::new();
-    for noise in [0.0, 0.05, 0.1, 0.2] {
-        for (rule, events) in &rules {
-            let dir = run_cell(&format!("noise-{noise}-{rule}"), noise, events, 2.0 * noise / 0.1)?;
-            let report = EventReport::of_dataset(&Dataset::open(&dir)?)?;
-            let recall = salient_recall(&Dataset::open(&dir)?, &Dataset::open(&truth)?)?;
-            table.push((noise, *rule, report, recall));
+    use wksp::pipelines::experiments::image_label_noise::{run_image_label_noise, ImageLabelNoiseConfig};
+    use wksp::pipelines::experiments::label_noise::{run_label_noise, LabelNoiseConfig};
+    let started = std::time::Instant::now();
+    let log = |line: &str| println!("[{:>5.0} s] {line}", started.elapsed().as_secs_f64());
+    let markdown = match args.experiment {
+        ExperimentName::PointGoal => return point_goal_experiment(args),
+        ExperimentName::LabelNoise => {
+            println!("PointGoal (paper section 2): collect expert demos, label them with a noisy oracle, post-process events with both rules.\n");
+            let config: LabelNoiseConfig = merged_over(toml::Table::try_from(LabelNoiseConfig::default()).context("defaults as TOML")?, args.config.as_deref(), vec![])?;
+            run_label_noise(&config, &args.out, &log)?.to_markdown()
         }
-    }
-    println!("\n| FP = FN rate | point jitter (px), drop rate | rule | mean event-time error (frames) | missed | spurious | error, misses = episode length | salient-set recall |");
-    println!("|---|---|---|---|---|---|---|---|");
-    for (noise, rule, r, recall) in &table {
-        println!("| {noise} | {:.0}, {noise} | {rule} | {:.2} | {} | {} | {:.2} | {:.3} |", 2.0 * noise / 0.1, r.mean_abs_error(), r.missed(), r.spurious(), r.mean_penalized_error(), recall);
-    }
-    println!("\nTruth events: the middle frames of the runs of privileged.event ({} in {} episodes). Recall: the share of the clean sets' members (kind, patch) that each frame's set holds, over all frames. Datasets under {}/.", table[0].2.truth_events, table[0].2.episodes, out.display());
+        ExperimentName::ImageLabelNoise => {
+            let defaults = toml::Table::try_from(ImageLabelNoiseConfig::default()).context("defaults as TOML")?;
+            let config: ImageLabelNoiseConfig = merged_over(defaults, args.config.as_deref(), vec![("episodes", int(Some(args.episodes))), ("workers", int(Some(args.workers)))])?;
+            run_image_label_noise(&config, &args.out, &log)?.to_markdown()
+        }
+    };
+    println!("\n{markdown}");
+    println!("Report: {0}/report.md, {0}/report.json; datasets under {0}/ (read them with DuckDB, Polars or pandas; `wksp info DIR` summarizes one).", args.out.display());
     Ok(())
 }
 
-/// Micro-averaged recall of `found`'s salient members against `truth`'s, matched per frame by
-/// (kind, patch) as multisets.
-fn salient_recall(found: &Dataset, truth: &Dataset) -> Result<f64> {
-    use arrow::array::AsArray;
-    use wksp::operators::salient::{SALIENT_KIND, SALIENT_PATCH};
-    let members = |b: &arrow::array::RecordBatch| -> Result<Vec<Vec<(i8, i32)>>> {
-        let kinds = b.column_by_name(SALIENT_KIND).context("salient.kind")?.as_list::<i32>().clone();
-        let patches = b.column_by_name(SALIENT_PATCH).context("salient.patch")?.as_list::<i32>().clone();
-        Ok((0..b.num_rows())
-            .map(|r| {
-                let k = kinds.value(r);
-                let p = patches.value(r);
-                k.as_primitive::<arrow::datatypes::Int8Type>().values().iter().copied().zip(p.as_primitive::<arrow::datatypes::Int32Type>().values().iter().copied()).collect()
-            })
-            .collect())
-    };
-    let (mut hit, mut total) = (0usize, 0usize);
-    for (f, t) in found.read_episodes().zip(truth.read_episodes()) {
-        let (f, t) = (members(&f?)?, members(&t?)?);
-        for (mut have, want) in f.into_iter().zip(t) {
-            total += want.len();
-            for m in want {
-                if let Some(i) = have.iter().position(|h| *h == m) {
-                    have.swap_remove(i);
-                    hit += 1;
-                }
-            }
-        }
-    }
-    Ok(if total == 0 { f64::NAN } else { hit as f64 / total as f64 })
-}
-
 fn point_goal_experiment(args: &ExperimentArgs) -> Result<()> {
-    use wksp::pipelines::experiment::{render_markdown, run_point_goal_experiment, PointGoalExperimentConfig};
+    use wksp::pipelines::experiments::point_goal::{render_markdown, run_point_goal_experiment, PointGoalExperimentConfig};
     let preset = PointGoalExperimentConfig::preset(&args.preset)?;
     let base = toml::Table::try_from(&preset).context("preset as TOML")?;
     let horizons = args.horizons.as_ref().map(|h| toml::Value::Array(h.iter().map(|&l| toml::Value::Integer(l as i64)).collect()));
@@ -1238,41 +1189,6 @@ fn eval(args: &EvalArgs) -> Result<()> {
         args.out.join("episodes.parquet").display()
     );
     Ok(())
-}
-
-fn label_noise(out: &Path, dataflow: &DataflowArgs) -> Result<()> {
-    println!("PointGoal (paper section 2): collect expert demos, label them with a noisy oracle, post-process events with both rules.\n");
-    let collect = PipelineConfig { source: SourceConfig::Collect(quick_collect()), stages: vec![], output: out.join("demos") };
-    run_with_progress("collect", &collect, dataflow)?;
-    let mut table = Vec::new();
-    for (noise, name) in [(0.0, "clean"), (0.1, "noisy")] {
-        let label = wksp::operators::label::OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate: 1, seed: 7 };
-        let labeled = out.join(format!("labels-{name}"));
-        let config = PipelineConfig { source: SourceConfig::Dataset { path: collect.output.clone() }, stages: vec![StageConfig::Label(LabelConfig::Oracle(label))], output: labeled.clone() };
-        run_with_progress("label", &config, dataflow)?;
-        for (rule, events) in wksp::pipelines::config::point_goal_rules() {
-            let output = out.join(format!("events-{name}-{rule}"));
-            let config = PipelineConfig { source: SourceConfig::Dataset { path: labeled.clone() }, stages: vec![StageConfig::Events(events)], output: output.clone() };
-            run_with_progress("events", &config, dataflow)?;
-            let report = EventReport::of_dataset(&Dataset::open(&output)?)?;
-            table.push((name, noise, rule, report));
-        }
-    }
-    println!("\n| labels | FP = FN rate | rule | mean event-time error (frames) | exact | missed | spurious | error, misses = L |");
-    println!("|---|---|---|---|---|---|---|---|");
-    for (name, noise, rule, r) in &table {
-        println!("| {name} | {noise} | {rule} | {:.3} | {}/{} | {} | {} | {:.3} |", r.mean_abs_error(), r.exact, r.truth_events, r.missed(), r.spurious(), r.mean_penalized_error());
-    }
-    println!("\nDatasets are under {}/ (read them with DuckDB, Polars or pandas; `wksp info DIR` summarizes one).", out.display());
-    Ok(())
-}
-
-fn quick_collect() -> CollectConfig {
-    CollectConfig {
-        task: wksp::pipelines::TaskConfig::PointGoal(wksp::operators::tasks::point_goal::PointGoalConfig { horizon: 32, ..Default::default() }),
-        episodes: 200,
-        seed: 1,
-    }
 }
 
 /// Experiments run their cells on parallel threads (`jobs`), so each candle op runs on one

@@ -1,5 +1,6 @@
-//! Python's analytics tools read what wksp writes: `tests/interop/read_dataset.py` checks a
-//! labeled, post-processed dataset with pyarrow, DuckDB and pandas (installed by `.ci/run`).
+//! Python's analytics tools read what wksp writes: `tests/interop/read_dataset.py` checks
+//! datasets of a state and an image task, after each stage, with pyarrow, DuckDB and pandas
+//! (installed by `.ci/run`), in the stored forms LeRobot's loader accepts.
 
 use std::process::Command;
 
@@ -14,7 +15,16 @@ fn pyarrow_duckdb_and_pandas_read_the_dataset_as_info_json_describes_it() {
     wksp(&["collect", "--task", "point-goal", "--horizon", "32", "--episodes", "200", "--seed", "1", "--data-file-mb", "0.05", "--out", &d("demos")]);
     wksp(&["label", &d("demos"), "--false-positive-rate", "0.1", "--sample-rate", "2", "--out", &d("labels")]);
     wksp(&["events", &d("labels"), "--rule", "keyframe", "--out", &d("events")]);
-    for dataset in ["demos", "events"] {
+    wksp(&["salient", &d("events"), "--max-size", "2", "--out", &d("salient")]);
+    // An image task: one-number privileged columns, points, patch tokens.
+    wksp(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--episodes", "2", "--seed", "5", "--out", &d("cd")]);
+    wksp(&["tokenize", &d("cd"), "--out", &d("cd-tokens")]);
+    wksp(&["label", &d("cd-tokens"), "--preset", "cube-drop", "--out", &d("cd-labels")]);
+    wksp(&["events", &d("cd-labels"), "--preset", "cube-drop", "--out", &d("cd-events")]);
+    wksp(&["point", &d("cd-events"), "--pointer", "oracle", "--preset", "cube-drop", "--out", &d("cd-points")]);
+    wksp(&["salient", &d("cd-points"), "--max-size", "4", "--out", &d("cd-salient")]);
+    wksp(&["collect", "--task", "balance-bar", "--image-size", "32", "--max-steps", "10", "--episodes", "1", "--out", &d("bb")]);
+    for dataset in ["demos", "events", "salient", "cd-salient", "bb"] {
         let out = Command::new("python3")
             .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/interop/read_dataset.py"))
             .arg(d(dataset))

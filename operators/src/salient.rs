@@ -16,10 +16,12 @@
 //! remembered at t); image tasks also `label.point.event`, `label.point.transient` and the
 //! token column with its grid (`wksp.token_grid`).
 //! Out: the input plus, as parallel lists, `salient.step` (List<Int64>: source timestep of
-//! each member), `salient.kind` (List<Int8>: 0 event, 1 transient) and `salient.patch`
-//! (List<Int32>, null for whole-observation tokens); image tasks also `salient.point`
-//! (List<FixedSizeList<Float32, 2>>: the labeled point of each member). Members: events oldest
-//! first, then transient ones; at most `max_size`, the oldest kept.
+//! each member) and `salient.kind` (List<Int8>: 0 event, 1 transient); image tasks also
+//! `salient.patch` (List<Int32>: each member's patch on the grid) and `salient.point`
+//! (List<FixedSizeList<Float32, 2>>: its labeled point). State tasks have no patch column
+//! (a member is the whole observation), rather than lists of nulls, which LeRobot's loader
+//! cannot turn into tensors. Members: events oldest first, then transient ones; at most
+//! `max_size`, the oldest kept.
 //!
 //! # State
 //! State tasks: none (`event.memory` carries the persistence). Image tasks: each open
@@ -43,7 +45,7 @@ use crate::vision::{patch_of, TokenGrid};
 pub const SALIENT_STEP: &str = "salient.step";
 /// `salient.kind`: 0 for an event token, 1 for a transient one.
 pub const SALIENT_KIND: &str = "salient.kind";
-/// `salient.patch`: the member's patch on the backbone grid, null for a whole observation.
+/// `salient.patch`: the member's patch on the backbone grid (image tasks).
 pub const SALIENT_PATCH: &str = "salient.patch";
 /// `salient.point`: the labeled point of each member (image tasks).
 pub const SALIENT_POINT: &str = "salient.point";
@@ -63,6 +65,14 @@ pub struct SalientSetsConfig {
     pub tracking_interval: i64,
     /// Image tasks: the token column whose patch grid points are looked up on.
     pub tokens: String,
+}
+
+impl SalientSetsConfig {
+    /// The salient stage recorded in a dataset's provenance (the last one), if any.
+    pub fn of_dataset(dataset: &crate::dataset::Dataset) -> Option<Self> {
+        let record = dataset.info().wksp_stages.iter().rev().find(|s| s.stage == "salient")?;
+        serde_json::from_value(record.config.clone()).ok()
+    }
 }
 
 impl Default for SalientSetsConfig {
@@ -112,7 +122,7 @@ impl Stage for SalientSetsConfig {
         schema::require(input, FRAME_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, EVENT_MEMORY, stage, "List<Int64> of remembered events (run `wksp events` first)", |t| matches!(t, DataType::List(f) if f.data_type() == &DataType::Int64))?;
         let list = |t: DataType| DataType::List(Arc::new(Field::new_list_field(t, true)));
-        let mut fields = vec![Field::new(SALIENT_STEP, list(DataType::Int64), false), Field::new(SALIENT_KIND, list(DataType::Int8), false), Field::new(SALIENT_PATCH, list(DataType::Int32), false)];
+        let mut fields = vec![Field::new(SALIENT_STEP, list(DataType::Int64), false), Field::new(SALIENT_KIND, list(DataType::Int8), false)];
         let grid = if input.column_with_name(LABEL_POINT_EVENT).is_some() {
             schema::require(input, EPISODE_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
             for column in [LABEL_POINT_EVENT, LABEL_POINT_TRANSIENT] {
@@ -120,6 +130,7 @@ impl Stage for SalientSetsConfig {
             }
             let field = input.field_with_name(&self.tokens).map_err(|_| Error::schema(crate::Location::default().column(&self.tokens), "missing: image salient sets look points up on a token column's patch grid (run `wksp tokenize` first, or set tokens)"))?;
             let grid = TokenGrid::of_field(field).ok_or_else(|| Error::schema(crate::Location::default().column(&self.tokens), "no patch grid in the field metadata (wksp.token_grid)"))?;
+            fields.push(Field::new(SALIENT_PATCH, list(DataType::Int32), false));
             fields.push(Field::new(SALIENT_POINT, schema::points_type(), false));
             Some(grid)
         } else {
@@ -191,9 +202,9 @@ impl BatchOp for SalientSets {
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(steps.finish()));
         columns.push(Arc::new(kinds.finish()));
-        columns.push(Arc::new(patches.finish()));
         if let Some((_, episode, _)) = image {
             self.event_patches.insert(episode, event_patches);
+            columns.push(Arc::new(patches.finish()));
             columns.push(Arc::new(batch::points_array(&points)));
         }
         Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?])

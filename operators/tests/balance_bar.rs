@@ -19,7 +19,7 @@ fn an_off_centre_mass_tilts_the_first_lift_and_the_second_is_level() {
         let mut env = task.reset(3);
         let (frames, outcome) = record(&mut env, &task.schema(), 0, 400, task.fps()).unwrap();
         assert_eq!(outcome, Outcome::Success, "com {com}");
-        let tilt = frames.column_by_name("privileged.tilt").unwrap().as_fixed_size_list().values().as_primitive::<Float32Type>().clone();
+        let tilt = frames.column_by_name("privileged.tilt").unwrap().as_primitive::<Float32Type>().clone();
         let attempt = frames.column_by_name("privileged.attempt").unwrap().as_primitive::<Int64Type>().clone();
         let first_lift_tilt = (0..frames.num_rows()).filter(|&t| attempt.value(t) == 1).map(|t| tilt.value(t)).fold(0.0f32, f32::max);
         if com == 0.0 {

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, AsArray, Float32Array, RecordBatch};
+use arrow::array::{Array, ArrayRef, AsArray, Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
@@ -256,15 +256,56 @@ fn nan_in_action_or_state_names_episode_and_frame() {
         let dir = tempfile::tempdir().unwrap();
         let root = good_dataset(dir.path());
         let batch = read_file(&data_file(&root));
-        let values = batch.column_by_name(column).unwrap().as_fixed_size_list().values().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec();
-        let mut values = values;
+        // PointGoal's one-number action is stored as a scalar (LeRobot's shape [1]).
+        let stored = batch.column_by_name(column).unwrap();
+        let stored = stored.as_fixed_size_list_opt().map_or_else(|| stored.clone(), |l| l.values().clone());
+        let mut values = stored.as_primitive::<arrow::datatypes::Float32Type>().values().to_vec();
         let row = 2 * 16 + 5; // episode 2, frame 5
         values[row * dims + dims - 1] = f32::NAN;
         let field = batch.schema().field_with_name(column).unwrap().clone();
-        edit_column(&root, column, Some((field, Arc::new(f32_rows(values, dims).unwrap()))));
+        let edited: ArrayRef = if dims == 1 { Arc::new(Float32Array::from(values)) } else { Arc::new(f32_rows(values, dims).unwrap()) };
+        edit_column(&root, column, Some((field, edited)));
         let msg = open_and_read(&root);
         assert!(msg.contains(&format!("'{column}'")) && msg.contains("episode 2") && msg.contains("frame 5") && msg.contains("NaN"), "{msg}");
     }
+}
+
+#[test]
+fn a_one_number_action_is_stored_as_lerobot_scalar_and_read_back_as_a_vector() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = good_dataset(dir.path());
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join(INFO_PATH)).unwrap()).unwrap();
+    assert_eq!(info["features"]["action"]["shape"], serde_json::json!([1]));
+    let stored = read_file(&data_file(&root));
+    assert_eq!(stored.schema().field_with_name("action").unwrap().data_type(), &DataType::Float32, "LeRobot casts shape [1] to a scalar Value");
+    let want = task().demonstrate(5, 0).unwrap().frames;
+    let ds = Dataset::open(&root).unwrap();
+    assert_eq!(ds.schema().field_with_name("action").unwrap().data_type(), &DataType::FixedSizeList(Arc::new(Field::new_list_field(DataType::Float32, true)), 1));
+    let first = ds.read_episodes().next().unwrap().unwrap();
+    assert_eq!(first.column_by_name("action").unwrap().as_ref(), want.column_by_name("action").unwrap().as_ref());
+    // Datasets of earlier versions stored it as a one-element list: they read the same.
+    let list = Arc::new(arrow::array::FixedSizeListArray::try_new(Arc::new(Field::new_list_field(DataType::Float32, true)), 1, stored.column_by_name("action").unwrap().clone(), None).unwrap());
+    edit_column(&root, "action", Some((Field::new("action", list.data_type().clone(), false), list)));
+    let again = Dataset::open(&root).unwrap().read_episodes().next().unwrap().unwrap();
+    assert_eq!(again, first);
+}
+
+#[test]
+fn a_tasks_table_written_by_lerobot_through_pandas_is_read() {
+    // LeRobot writes the task texts as the pandas index: an unnamed large_string column.
+    let dir = tempfile::tempdir().unwrap();
+    let root = good_dataset(dir.path());
+    let pandas = serde_json::json!({"index_columns": ["__index_level_0__"], "columns": []}).to_string();
+    let schema = Schema::new(vec![Field::new("task_index", DataType::Int64, false), Field::new("__index_level_0__", DataType::LargeUtf8, false)])
+        .with_metadata(std::collections::HashMap::from([("pandas".to_string(), pandas)]));
+    let tasks = RecordBatch::try_new(Arc::new(schema), vec![Arc::new(arrow::array::Int64Array::from(vec![0])), Arc::new(arrow::array::LargeStringArray::from(vec!["reach the goal"]))]).unwrap();
+    rewrite(&root.join("meta/tasks.parquet"), &tasks);
+    assert_eq!(Dataset::open(&root).unwrap().tasks(), ["reach the goal"]);
+    // Neither a task column nor a string index: the file and the column are named.
+    let bare = RecordBatch::try_new(Arc::new(Schema::new(vec![Field::new("task_index", DataType::Int64, false)])), vec![Arc::new(arrow::array::Int64Array::from(vec![0]))]).unwrap();
+    rewrite(&root.join("meta/tasks.parquet"), &bare);
+    let msg = open_and_read(&root);
+    assert!(msg.contains("tasks.parquet") && msg.contains("'task'"), "{msg}");
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! configs that describe them (TOML files for `wksp run`, flags for the other verbs).
 
 pub mod config;
-pub mod experiment;
+pub mod experiments;
 pub mod plot;
 pub mod run;
 pub mod source;

@@ -9,7 +9,7 @@ use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 use wksp_operators::{Error, Result};
 
-use crate::experiment::Report;
+use crate::experiments::point_goal::Report;
 
 static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSans.ttf");
 const COLORS: [RGBColor; 4] = [RGBColor(128, 128, 128), RGBColor(31, 119, 180), RGBColor(200, 0, 200), RGBColor(214, 39, 40)];

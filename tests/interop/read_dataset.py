@@ -1,5 +1,7 @@
 """Reads a wksp dataset with the analytics tools users have (pyarrow, DuckDB, pandas) and
-checks that it is what meta/info.json says it is. Exits non-zero with a message otherwise.
+checks that it is what meta/info.json says it is, in the stored forms LeRobot's loader accepts
+(`tests/interop/lerobot_roundtrip.py` checks the same with LeRobot itself). Exits non-zero with
+a message otherwise.
 
 Usage: python3 tests/interop/read_dataset.py DATASET_DIR
 """
@@ -9,6 +11,8 @@ import sys
 
 import duckdb
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 
@@ -29,11 +33,33 @@ if table.num_rows != info["total_frames"]:
     fail(f"pyarrow reads {table.num_rows} rows, info.json says {info['total_frames']}")
 if list(table.column_names) != list(info["features"]):
     fail(f"columns {table.column_names} != features {list(info['features'])}")
+# LeRobot's loader maps a feature to a Hugging Face type by its shape alone (shape [1]: a scalar
+# Value; [n]: a sequence of n; [-1]: a variable sequence; [a, b]: Array2D; image: Image), so
+# the stored column must have exactly that form, and no list may hold a null element (LeRobot
+# turns each value into a tensor).
 for name, feature in info["features"].items():
     t = table.schema.field(name).type
     shape = feature["shape"]
-    if shape[0] > 1 and getattr(t, "list_size", None) != shape[0]:
-        fail(f"{name}: {t} does not have shape {shape}")
+    column = table.column(name)
+    if feature["dtype"] == "image":
+        if not pa.types.is_struct(t) or [f.name for f in t] != ["bytes", "path"]:
+            fail(f"{name}: image feature stored as {t}, LeRobot needs struct<bytes, path>")
+    elif shape == [1]:
+        if pa.types.is_list(t) or pa.types.is_fixed_size_list(t) or pa.types.is_large_list(t):
+            fail(f"{name}: shape [1] is a scalar for LeRobot, the file holds {t}")
+    elif len(shape) == 1 and shape[0] > 0:
+        if getattr(t, "list_size", None) != shape[0]:
+            fail(f"{name}: {t} does not have shape {shape}")
+    elif shape == [-1]:
+        if not (pa.types.is_list(t) or pa.types.is_large_list(t)) or pa.types.is_nested(t.value_type):
+            fail(f"{name}: shape [-1] is a flat variable list for LeRobot, the file holds {t}")
+        if pc.list_flatten(column).null_count:
+            fail(f"{name}: a list holds a null element, which LeRobot cannot turn into a tensor")
+    elif len(shape) == 2:
+        if getattr(t, "list_size", None) != shape[0] or getattr(t.value_type, "list_size", None) != shape[1]:
+            fail(f"{name}: {t} does not have shape {shape}")
+    else:
+        fail(f"{name}: shape {shape} has no stored form that LeRobot reads")
 
 # DuckDB over the glob, as in LeRobot's docs: totals and the global index agree.
 con = duckdb.connect()

@@ -100,12 +100,14 @@ impl DatasetInfo {
                 let ty = feature_type(f).ok_or_else(|| {
                     Error::schema(Location::file(path).column(name), format!("unsupported feature dtype '{}' with shape {:?}", f.dtype, f.shape))
                 })?;
+                // The in-memory forms of the stored ones (`stored`): one-element vectors, lists of vectors.
+                let ty = if f.shape == [1] && super::stored::is_vector_feature(name) { super::stored::unit_list(&ty) } else { ty };
                 let key = schema::FRAME_KEY_COLUMNS.contains(&name.as_str());
                 if f.dtype == "image" {
                     return Ok(schema::image_field(name, f.shape[0] as usize, f.shape[1] as usize).with_nullable(true));
                 }
                 let metadata: HashMap<String, String> = f.info.iter().flatten().map(|(k, v)| (k.clone(), v.as_str().map_or_else(|| v.to_string(), String::from))).collect();
-                Ok(Field::new(name, ty, !key).with_metadata(metadata))
+                Ok(super::stored::memory_field(Field::new(name, ty, !key).with_metadata(metadata)))
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Arc::new(Schema::new(fields)))

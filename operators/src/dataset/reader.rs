@@ -12,13 +12,13 @@
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-use arrow::array::{Array, AsArray, RecordBatch, RecordBatchReader};
-use arrow::datatypes::{DataType, Field, Float32Type, Schema, SchemaRef};
+use arrow::array::{Array, AsArray, RecordBatch};
+use arrow::datatypes::{DataType, Float32Type, SchemaRef};
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 
 use super::info::{DatasetInfo, EpisodeRecord};
+use super::stored;
 use super::writer::{partial_dir, read_episode_rows};
 use super::{data_file_path, FeatureStats, EPISODES_PATH, INFO_PATH, STATS_PATH, TASKS_PATH};
 use crate::batch;
@@ -64,12 +64,6 @@ impl Dataset {
                 files.push(f);
             }
         }
-        // LeRobot writes shape [1] for scalars; wksp also for one-component vectors. The first
-        // file says which one this dataset holds.
-        let schema = match files.first() {
-            Some(first) => resolve_unit_shapes(&schema, first)?,
-            None => schema,
-        };
         let mut rows = 0;
         for f in &files {
             rows += check_file_schema(f, &schema)?;
@@ -232,19 +226,31 @@ impl Iterator for EpisodeReader<'_> {
 /// Reads a whole small Parquet file into one batch.
 fn read_whole(path: &Path) -> Result<RecordBatch> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file).and_then(|b| b.build()).map_err(|e| Error::parquet(path, e))?;
-    let schema = reader.schema();
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
+    // The builder's schema keeps the file's metadata (pandas' index columns); the reader's does not.
+    let schema = builder.schema().clone();
+    let reader = builder.build().map_err(|e| Error::parquet(path, e))?;
     let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| Error::Parquet { path: path.to_path_buf(), source: e.into() })?;
     batch::concat(&schema, &batches)
 }
 
+/// The task texts by `task_index`. wksp writes them as a `task` column; LeRobot (through pandas)
+/// as the frame's index, an unnamed `__index_level_0__` column named in the `pandas` schema
+/// metadata, as large strings.
 fn read_tasks(path: &Path) -> Result<Vec<String>> {
     let tasks = read_whole(path)?;
     let index = batch::i64_column(&tasks, "task_index").map_err(|_| Error::schema(Location::file(path).column("task_index"), "missing or not int64"))?;
-    let text = tasks
-        .column_by_name("task")
-        .and_then(|c| c.as_string_opt::<i32>())
-        .ok_or_else(|| Error::schema(Location::file(path).column("task"), "missing or not a string column"))?;
+    let pandas_index = || -> Option<String> {
+        let meta: serde_json::Value = serde_json::from_str(tasks.schema().metadata().get("pandas")?).ok()?;
+        meta.get("index_columns")?.get(0)?.as_str().map(String::from)
+    };
+    let name = if tasks.column_by_name("task").is_some() { Some("task".to_string()) } else { pandas_index() };
+    let text = name
+        .as_deref()
+        .and_then(|n| tasks.column_by_name(n))
+        .and_then(|c| arrow::compute::cast(c, &DataType::Utf8).ok())
+        .ok_or_else(|| Error::schema(Location::file(path).column("task"), "missing or not a string column (nor a string pandas index)"))?;
+    let text = text.as_string::<i32>();
     let mut out = vec![String::new(); tasks.num_rows()];
     for r in 0..tasks.num_rows() {
         let i = index.value(r) as usize;
@@ -265,24 +271,6 @@ fn check_totals(info: &DatasetInfo, info_path: &Path, episodes: &[EpisodeRecord]
     Ok(())
 }
 
-/// `schema` with each scalar column that `path` stores as a one-element fixed-size list of the
-/// same type turned into that list type.
-fn resolve_unit_shapes(schema: &SchemaRef, path: &Path) -> Result<SchemaRef> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let found = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?.schema().clone();
-    let fields = schema
-        .fields()
-        .iter()
-        .map(|f| match found.field_with_name(f.name()).map(|g| g.data_type().clone()) {
-            Ok(DataType::FixedSizeList(item, 1)) if item.data_type() == f.data_type() => {
-                f.as_ref().clone().with_data_type(DataType::FixedSizeList(Arc::new(Field::new_list_field(item.data_type().clone(), true)), 1))
-            }
-            _ => f.as_ref().clone(),
-        })
-        .collect::<Vec<_>>();
-    Ok(Arc::new(Schema::new(fields)))
-}
-
 /// Checks a data file's footer schema against the features; returns its row count.
 fn check_file_schema(path: &Path, expected: &SchemaRef) -> Result<usize> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
@@ -293,7 +281,7 @@ fn check_file_schema(path: &Path, expected: &SchemaRef) -> Result<usize> {
         let Ok(f) = found.field_with_name(field.name()) else {
             return Err(Error::schema(loc, "declared in meta/info.json but missing from the data file"));
         };
-        if !schema::types_compatible(field.data_type(), f.data_type()) {
+        if !schema::types_compatible(field.data_type(), f.data_type()) && !stored::is_stored_form(field.data_type(), f.data_type()) {
             return Err(Error::schema(loc, format!("meta/info.json declares {}, the file holds {}", field.data_type(), f.data_type())));
         }
     }
@@ -310,10 +298,11 @@ fn conform(raw: RecordBatch, schema: &SchemaRef, path: &Path) -> Result<RecordBa
     for field in schema.fields() {
         let loc = Location::file(path).column(field.name());
         let col = raw.column_by_name(field.name()).ok_or_else(|| Error::schema(loc.clone(), "missing from the data file"))?;
+        let col = stored::to_memory(col, field.data_type(), field.name()).map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?;
         let col = if col.data_type() == field.data_type() {
             col.clone()
         } else {
-            arrow::compute::cast(col, field.data_type()).map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?
+            arrow::compute::cast(&col, field.data_type()).map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?
         };
         if !field.is_nullable() && col.null_count() > 0 {
             let row = (0..col.len()).find(|&r| col.is_null(r)).unwrap_or(0);

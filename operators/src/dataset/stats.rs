@@ -9,19 +9,44 @@ use arrow::array::{Array, ArrayRef, AsArray};
 use arrow::datatypes::{DataType, Float32Type, Float64Type, Int32Type, Int64Type};
 use serde::{Deserialize, Serialize};
 
-/// Statistics of one feature.
+/// Statistics of one feature. Read from LeRobot's files too, whose image statistics are nested
+/// per channel (`[[[v]], [[v]], [[v]]]`), whose booleans are `true`/`false` and which add
+/// quantiles (`q01` .. `q99`, not kept).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeatureStats {
     /// Minimum per component.
+    #[serde(deserialize_with = "flat_numbers")]
     pub min: Vec<f64>,
     /// Maximum per component.
+    #[serde(deserialize_with = "flat_numbers")]
     pub max: Vec<f64>,
     /// Mean per component.
+    #[serde(deserialize_with = "flat_numbers")]
     pub mean: Vec<f64>,
     /// Population standard deviation per component.
+    #[serde(deserialize_with = "flat_numbers")]
     pub std: Vec<f64>,
     /// Number of non-null rows, as a one-element list (LeRobot's layout).
     pub count: Vec<u64>,
+}
+
+/// Numbers of a statistic, flattened from any nesting of lists; booleans as 0 and 1.
+fn flat_numbers<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Vec<f64>, D::Error> {
+    fn flatten(v: &serde_json::Value, out: &mut Vec<f64>) -> Result<(), String> {
+        match v {
+            serde_json::Value::Array(items) => items.iter().try_for_each(|i| flatten(i, out)),
+            serde_json::Value::Number(n) => n.as_f64().map(|x| out.push(x)).ok_or_else(|| format!("{n} is not a finite number")),
+            serde_json::Value::Bool(b) => {
+                out.push(f64::from(u8::from(*b)));
+                Ok(())
+            }
+            other => Err(format!("expected numbers, found {other}")),
+        }
+    }
+    let value = serde_json::Value::deserialize(deserializer)?;
+    let mut out = Vec::new();
+    flatten(&value, &mut out).map_err(serde::de::Error::custom)?;
+    Ok(out)
 }
 
 impl FeatureStats {
@@ -144,6 +169,17 @@ mod tests {
     use super::*;
     use arrow::array::{BooleanArray, Float32Array};
     use std::sync::Arc;
+
+    #[test]
+    fn lerobot_stats_with_nested_image_channels_booleans_and_quantiles_are_read() {
+        // As LeRobot 0.4.4 wrote them (tests/interop/lerobot_roundtrip.py).
+        let image: FeatureStats = serde_json::from_str(r#"{"min": [[[0.0]], [[0.1]], [[0.2]]], "max": [[[1.0]], [[1.0]], [[0.9]]], "mean": [[[0.5]], [[0.4]], [[0.3]]], "std": [[[0.1]], [[0.1]], [[0.1]]], "count": [36], "q01": [[[0.0]], [[0.0]], [[0.0]]]}"#).unwrap();
+        assert_eq!((image.min, image.rows()), (vec![0.0, 0.1, 0.2], 36));
+        let flag: FeatureStats = serde_json::from_str(r#"{"min": [false], "max": [true], "mean": [0.25], "std": [0.4], "count": [4]}"#).unwrap();
+        assert_eq!((flag.min, flag.max), (vec![0.0], vec![1.0]));
+        let err = serde_json::from_str::<FeatureStats>(r#"{"min": [null], "max": [1], "mean": [0], "std": [0], "count": [1]}"#).unwrap_err().to_string();
+        assert!(err.contains("expected numbers, found null"), "{err}");
+    }
 
     fn brute(values: &[f64]) -> (f64, f64) {
         let n = values.len() as f64;

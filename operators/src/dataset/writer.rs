@@ -93,6 +93,8 @@ pub struct DatasetWriter {
     root: PathBuf,
     staging: PathBuf,
     schema: SchemaRef,
+    /// `schema` as the data files store it (`stored`: the forms LeRobot's loader accepts).
+    stored: SchemaRef,
     meta: DatasetMeta,
     options: WriterOptions,
     progress: Progress,
@@ -113,6 +115,7 @@ impl DatasetWriter {
         // Every column must have a LeRobot feature: fail now, not after the data is written.
         for f in schema.fields() {
             feature_of(f, None)?;
+            super::stored::check_columns(f)?;
         }
         let staging = partial_dir(root);
         let fingerprint = meta.fingerprint();
@@ -131,7 +134,8 @@ impl DatasetWriter {
                 p
             }
         };
-        Ok(Self { root: root.to_path_buf(), staging, schema, meta, options, progress, open: None })
+        let stored = super::stored::stored_schema(&schema);
+        Ok(Self { root: root.to_path_buf(), staging, schema, stored, meta, options, progress, open: None })
     }
 
     /// Episodes a writer of `root` with `fingerprint` would resume from, read without touching
@@ -181,7 +185,7 @@ impl DatasetWriter {
             self.open = Some(self.open_file()?);
         }
         let open = self.open.as_mut().ok_or_else(|| Error::Internal("no open data file".into()))?;
-        open.writer.write(&frames).map_err(|e| Error::parquet(&open.tmp, e))?;
+        open.writer.write(&super::stored::to_stored(&frames, &self.stored)?).map_err(|e| Error::parquet(&open.tmp, e))?;
         open.episodes.push(EpisodeRecord {
             episode_index: episode,
             tasks,
@@ -219,7 +223,7 @@ impl DatasetWriter {
         let tmp = path.with_extension("parquet.tmp");
         let f = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
-        let writer = ArrowWriter::try_new(f, self.schema.clone(), Some(props)).map_err(|e| Error::parquet(&tmp, e))?;
+        let writer = ArrowWriter::try_new(f, self.stored.clone(), Some(props)).map_err(|e| Error::parquet(&tmp, e))?;
         Ok(OpenFile { chunk, file, tmp, writer, episodes: Vec::new() })
     }
 
@@ -239,8 +243,9 @@ impl DatasetWriter {
         self.close_file()?;
         let episodes = &self.progress.episodes;
         let total_frames = episodes.last().map_or(0, |e| e.dataset_to_index) as usize;
+        // Features describe the stored columns, the form LeRobot's loader reads.
         let features = self
-            .schema
+            .stored
             .fields()
             .iter()
             .map(|f| Ok((f.name().clone(), feature_of(f, self.meta.names.get(f.name()).cloned())?)))

@@ -18,7 +18,7 @@ use crate::schema::{EVENT_MEMORY, PRIVILEGED_EVENT};
 use super::wksp::wksp_events;
 
 /// Totals over episodes.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EventReport {
     /// Episodes seen.
     pub episodes: usize,

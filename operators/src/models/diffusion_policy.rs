@@ -137,7 +137,8 @@ impl DiffusionPolicy {
             if k.sigma > 0.0 {
                 next = (next + (Tensor::from_vec(normals(&mut rng, b * t * a), (b, t, a), device)? * k.sigma)?)?;
             }
-            x = next;
+            // Detached: only the last sample is needed, not the graph of every denoising pass.
+            x = next.detach();
         }
         Ok(x)
     }

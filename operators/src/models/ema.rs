@@ -44,7 +44,7 @@ pub struct Ema {
 impl Ema {
     /// Starts averaging `vars` (the shadow starts as a copy).
     pub fn new(vars: &[Var], config: EmaConfig) -> Result<Self> {
-        Ok(Self { config, shadow: vars.iter().map(|v| Ok((v.clone(), v.as_tensor().copy()?))).collect::<Result<_>>()?, step: 0 })
+        Ok(Self { config, shadow: vars.iter().map(|v| Ok((v.clone(), v.as_detached_tensor().copy()?))).collect::<Result<_>>()?, step: 0 })
     }
 
     /// Folds the current weights in (call after each optimizer step).
@@ -52,7 +52,9 @@ impl Ema {
         self.step += 1;
         let d = self.config.decay(self.step);
         for (var, avg) in &mut self.shadow {
-            *avg = ((&*avg * d)? + (var.as_tensor().detach() * (1.0 - d))?)?;
+            // Detached: a tracked average would record the previous one as its input, and every
+            // step's average would stay alive through that chain.
+            *avg = ((&*avg * d)? + (var.as_detached_tensor() * (1.0 - d))?)?.detach();
         }
         Ok(())
     }
@@ -84,7 +86,7 @@ impl Ema {
     /// that evaluation uses the average; call again to swap back.
     pub fn swap(&mut self) -> Result<()> {
         for (var, avg) in &mut self.shadow {
-            let live = var.as_tensor().copy()?;
+            let live = var.as_detached_tensor().copy()?;
             var.set(avg)?;
             *avg = live;
         }
@@ -120,5 +122,20 @@ mod tests {
         assert!((v.as_tensor().to_vec1::<f32>().unwrap()[0] - want).abs() < 1e-6);
         ema.swap().unwrap();
         assert_eq!(v.as_tensor().to_vec1::<f32>().unwrap()[0], 3.0);
+    }
+
+    #[test]
+    fn the_average_keeps_no_graph_across_steps() {
+        // A tracked average records the previous one as its input: every step would stay alive.
+        let v = Var::new(&[0.0f32, 1.0], &Device::Cpu).unwrap();
+        let mut ema = Ema::new(&[v.clone()], EmaConfig::default()).unwrap();
+        assert!(!ema.averaged()[0].track_op());
+        for step in 0..3 {
+            v.set(&Tensor::new(&[step as f32, 2.0], &Device::Cpu).unwrap()).unwrap();
+            ema.update().unwrap();
+            assert!(!ema.averaged()[0].track_op(), "step {step}");
+        }
+        ema.swap().unwrap();
+        assert!(!ema.averaged()[0].track_op());
     }
 }

@@ -58,8 +58,9 @@ impl AdamW {
         for (name, var) in &self.vars {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             let (m, v) = self.moments.get_mut(name).ok_or_else(|| candle_core::Error::Msg(format!("no moments for {name}")))?;
-            *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
-            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            // Detached, like the EMA: moments outlive the step and must not chain them.
+            *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?.detach();
+            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?.detach();
             let update = ((&*m / bc1)? / ((&*v / bc2)?.sqrt()? + c.eps)?)?;
             let decayed = (var.as_tensor() * (1.0 - lr * c.weight_decay))?;
             var.set(&(decayed - (update * lr)?)?)?;

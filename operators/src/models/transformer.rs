@@ -123,7 +123,9 @@ impl Attention {
         let past = k.dim(2)? - n;
         let mask = causal_mask(n, past, x.device())?;
         let out = self.attend(&q, &k, &v, Some(&mask))?;
-        cache.kv = Some((k, v));
+        // Detached: the cache outlives the step, and a tracked one would keep every earlier
+        // step's forward graph alive through `cat`.
+        cache.kv = Some((k.detach(), v.detach()));
         Ok(out)
     }
 }
@@ -228,4 +230,26 @@ pub fn sinusoidal(n: usize, dim: usize, device: &Device) -> Result<Tensor> {
         }
     }
     Tensor::from_vec(values, (n, dim), device)?.to_dtype(DType::F32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    #[test]
+    fn the_kv_cache_keeps_no_graph_across_steps() {
+        // Weights from a VarMap are variables, so every output is tracked; a tracked cache would
+        // keep each earlier step's graph alive until the episode ends.
+        let map = VarMap::new();
+        let attn = Attention::new(8, 2, VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu)).unwrap();
+        let mut cache = KvCache::default();
+        for t in 0..3 {
+            let x = Tensor::ones((1, 1, 8), DType::F32, &Device::Cpu).unwrap();
+            assert!(attn.step(&x, &mut cache).unwrap().track_op());
+            let (k, v) = cache.kv.as_ref().unwrap();
+            assert!(!k.track_op() && !v.track_op(), "step {t}");
+        }
+        assert_eq!(cache.len(), 3);
+    }
 }

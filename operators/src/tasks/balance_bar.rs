@@ -55,8 +55,8 @@ const MASS: f64 = 0.5;
 /// Grasps within this distance of a point count as "at" it, m.
 const AT: f64 = 0.03;
 const PRIVILEGED: [(&str, PrivilegedKind); 6] = [
-    ("privileged.com_offset", PrivilegedKind::Floats(1)),
-    ("privileged.tilt", PrivilegedKind::Floats(1)),
+    ("privileged.com_offset", PrivilegedKind::Float),
+    ("privileged.tilt", PrivilegedKind::Float),
     ("privileged.attempt", PrivilegedKind::Int),
     ("privileged.bar_position", PrivilegedKind::Floats(3)),
     ("privileged.point.event", PrivilegedKind::Floats(2)),
@@ -230,8 +230,8 @@ impl Recordable for BalanceBarEnv {
         let middle = self.bar_pose().translation.vector;
         let point = self.station.point(&middle);
         vec![
-            PrivilegedValue::Floats(vec![self.com as f32]),
-            PrivilegedValue::Floats(vec![self.tilt() as f32]),
+            PrivilegedValue::Float(self.com as f32),
+            PrivilegedValue::Float(self.tilt() as f32),
             PrivilegedValue::Int(self.attempts.len() as i64),
             PrivilegedValue::Floats(vec![middle.x as f32, middle.y as f32, middle.z as f32]),
             point.clone(),

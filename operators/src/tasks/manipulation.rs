@@ -326,7 +326,9 @@ pub enum PrivilegedKind {
     Bool,
     /// Int64.
     Int,
-    /// f32 x n.
+    /// One f32 (a scalar column: LeRobot stores shape [1] as a scalar).
+    Float,
+    /// f32 x n, n > 1.
     Floats(usize),
     /// Utf8 text.
     Text,
@@ -339,6 +341,8 @@ pub enum PrivilegedValue {
     Bool(bool),
     /// Int64.
     Int(i64),
+    /// One f32.
+    Float(f32),
     /// f32 x n (NaN where not visible / not defined).
     Floats(Vec<f32>),
     /// Text.
@@ -494,6 +498,7 @@ pub fn frame_schema(config: &StationConfig, privileged: &[(&str, PrivilegedKind)
         let ty = match kind {
             PrivilegedKind::Bool => DataType::Boolean,
             PrivilegedKind::Int => DataType::Int64,
+            PrivilegedKind::Float => DataType::Float32,
             PrivilegedKind::Floats(n) => schema::f32_vector(*n),
             PrivilegedKind::Text => DataType::Utf8,
         };
@@ -563,6 +568,7 @@ pub fn record(env: &mut dyn Recordable, schema: &SchemaRef, episode: i64, max_st
             DataType::Boolean => Arc::new(BooleanArray::from(values.map(|v| matches!(v, Some(PrivilegedValue::Bool(true)))).collect::<Vec<_>>())),
             DataType::Int64 => Arc::new(Int64Array::from(values.map(|v| if let Some(PrivilegedValue::Int(i)) = v { i } else { 0 }).collect::<Vec<_>>())),
             DataType::Utf8 => Arc::new(StringArray::from(values.map(|v| if let Some(PrivilegedValue::Text(s)) = v { s } else { String::new() }).collect::<Vec<_>>())),
+            DataType::Float32 => Arc::new(Float32Array::from(values.map(|v| if let Some(PrivilegedValue::Float(f)) = v { f } else { f32::NAN }).collect::<Vec<_>>())),
             DataType::FixedSizeList(_, w) => {
                 let w = *w as usize;
                 let mut flat = Vec::with_capacity(n * w);

@@ -62,8 +62,9 @@ impl BuiltinBackbone {
         let vb = SeededVarMap::builder(&VarMap::new(), config.seed, &Device::Cpu);
         let normal = |fan_in: usize| Init::Randn { mean: 0.0, stdev: (1.0 / fan_in as f64).sqrt() };
         let err = candle("builtin backbone weights");
-        let embed = vb.get_with_hints((3 * p * p, d), "embed", normal(3 * p * p)).map_err(&err)?;
-        let mix_weight = vb.get_with_hints((d, d, 3, 3), "mix", normal(9 * d)).map_err(&err)?;
+        // Frozen: detached, so tokens carry no graph back to the weights.
+        let embed = vb.get_with_hints((3 * p * p, d), "embed", normal(3 * p * p)).map_err(&err)?.detach();
+        let mix_weight = vb.get_with_hints((d, d, 3, 3), "mix", normal(9 * d)).map_err(&err)?.detach();
         let mix = candle_nn::Conv2d::new(mix_weight, None, candle_nn::Conv2dConfig { padding: 1, ..Default::default() });
         Ok(Self { config, embed, mix })
     }

@@ -20,12 +20,12 @@
 //! Every step resumes: datasets by their fingerprints, training runs from `last/`, and a cell
 //! whose `cell.json` matches the configuration is not run again.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 use wksp_operators::dataset::writer::write_json;
-use wksp_operators::dataset::{Dataset, WriterOptions};
+use wksp_operators::dataset::Dataset;
 use wksp_operators::encode::EncodeConfig;
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
@@ -38,8 +38,8 @@ use wksp_operators::models::workspace::WorkspaceModelConfig;
 use wksp_operators::train_encoder::{self, EncoderTrainingConfig};
 use wksp_operators::{Error, Result};
 
-use crate::config::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, SourceConfig, StageConfig, TaskConfig};
-use crate::run::run_pipeline;
+use super::{pipeline, write_report, Log};
+use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 
 /// The methods, in report order.
 pub const METHODS: [&str; 4] = ["vanilla-dp", "history-dp", "keyframe", "wksp"];
@@ -148,9 +148,6 @@ pub struct Report {
     pub wall_seconds: f64,
 }
 
-/// Progress of the experiment, one line per finished step.
-pub type Log<'a> = &'a (dyn Fn(&str) + Sync);
-
 /// Runs the experiment into `out`, resuming whatever an earlier run finished.
 pub fn run_point_goal_experiment(config: &PointGoalExperimentConfig, out: &Path, log: Log) -> Result<Report> {
     let started = Instant::now();
@@ -191,20 +188,9 @@ pub fn run_point_goal_experiment(config: &PointGoalExperimentConfig, out: &Path,
         return Err(Error::Internal("a horizon's worker stopped without a result".into()));
     }
     let report = Report { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64() };
-    write_json(&out.join("report.json"), &report)?;
-    wksp_operators::dataset::writer::write_atomic(&out.join("report.md"), render_markdown(&report).as_bytes())?;
+    write_report(out, &report, &render_markdown(&report))?;
     crate::plot::success_vs_horizon(&report, &out.join("success_vs_horizon.png"))?;
     Ok(report)
-}
-
-fn dataflow_config() -> timely::Config {
-    timely::Config::thread()
-}
-
-fn pipeline(source: SourceConfig, stages: Vec<StageConfig>, output: PathBuf) -> Result<PathBuf> {
-    let config = PipelineConfig { source, stages, output: output.clone() };
-    run_pipeline(&config, dataflow_config(), WriterOptions::default(), None)?;
-    Ok(output)
 }
 
 /// All methods at one (L, N).
@@ -224,7 +210,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
     };
     // Datasets are made only when a method that needs them runs (a finished one is up to date).
     let wksp_events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events));
-    let salient = || pipeline(collect.clone(), vec![label.clone(), wksp_events.clone(), StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"));
+    let salient = || pipeline(1, collect.clone(), vec![label.clone(), wksp_events.clone(), StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"));
     for name in &config.methods {
         if let Some(cell) = reuse(name) {
             log(&format!("{tag} {name}: reused ({:.0}% success)", 100.0 * cell.eval.success_rate));
@@ -236,7 +222,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         let (data, encoder, extra_seconds, extra_steps) = match method {
             Method::Keyframe { .. } => {
                 let events = StageConfig::Events(EventsConfig::Keyframe(config.keyframe));
-                (pipeline(collect.clone(), vec![label.clone(), events], dir.join("demos-keyframe"))?, None, 0.0, 0)
+                (pipeline(1, collect.clone(), vec![label.clone(), events], dir.join("demos-keyframe"))?, None, 0.0, 0)
             }
             Method::VanillaDp | Method::HistoryDp { .. } => (salient()?, None, 0.0, 0),
             Method::Wksp => {
@@ -246,7 +232,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
                 let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
                 let encoder_dir = dir.join("encoder");
                 let state = train_encoder::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
-                let encoded = pipeline(SourceConfig::Dataset { path: salient }, vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })], dir.join("demos-encoded"))?;
+                let encoded = pipeline(1, SourceConfig::Dataset { path: salient }, vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })], dir.join("demos-encoded"))?;
                 log(&format!("{tag} encoder: {} steps, best val loss {:.4} ({:.0} s)", state.step, state.best_val.map_or(f64::NAN, |b| b.0), t0.elapsed().as_secs_f64()));
                 (encoded, Some(encoder_dir), t0.elapsed().as_secs_f64(), state.step)
             }

@@ -1,0 +1,42 @@
+//! The label-noise experiments run in-process at tiny sizes: clean labels give exact events and
+//! complete salient sets, noise degrades them, the report renders and round-trips as JSON, and
+//! a rerun reuses every dataset.
+
+use wksp_pipelines::experiments::image_label_noise::{run_image_label_noise, ImageLabelNoiseConfig, ImageLabelNoiseReport};
+use wksp_pipelines::experiments::label_noise::{run_label_noise, LabelNoiseConfig, LabelNoiseReport};
+
+#[test]
+fn label_noise_scores_both_rules_and_a_rerun_gives_the_same_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = LabelNoiseConfig { horizon: 8, episodes: 12, noise_rates: vec![0.0, 0.3], ..Default::default() };
+    let report = run_label_noise(&config, dir.path(), &|_| {}).unwrap();
+    assert_eq!(report.rows.iter().map(|r| (r.noise_rate, r.rule.as_str())).collect::<Vec<_>>(), [(0.0, "wksp"), (0.0, "keyframe"), (0.3, "wksp"), (0.3, "keyframe")]);
+    for clean in &report.rows[..2] {
+        assert_eq!((clean.events.truth_events, clean.events.exact, clean.events.missed()), (12, 12, 0), "{}", clean.rule);
+    }
+    assert!(report.rows[2..].iter().all(|r| r.events.exact < 12), "30% noise moves some events: {:?}", report.rows);
+    let markdown = report.to_markdown();
+    assert!(markdown.contains("| clean | 0 | wksp | 0.000 | 12/12 |"), "{markdown}");
+    let saved: LabelNoiseReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
+    assert_eq!(saved, report);
+    assert_eq!(std::fs::read_to_string(dir.path().join("report.md")).unwrap(), markdown);
+    assert_eq!(run_label_noise(&config, dir.path(), &|_| {}).unwrap(), report);
+    let err = run_label_noise(&LabelNoiseConfig { noise_rates: vec![1.5], ..config }, dir.path(), &|_| {}).unwrap_err().to_string();
+    assert!(err.contains("[1.5]"), "{err}");
+}
+
+#[test]
+fn image_label_noise_gives_complete_salient_sets_for_clean_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = ImageLabelNoiseConfig { episodes: 2, target: 1, image_size: 32, noise_rates: vec![0.0, 0.3], salient_max_size: 4, workers: 2 };
+    let report = run_image_label_noise(&config, dir.path(), &|_| {}).unwrap();
+    assert_eq!(report.rows.len(), 4);
+    let clean_wksp = &report.rows[0];
+    assert_eq!((clean_wksp.rule.as_str(), clean_wksp.salient_recall), ("wksp", Some(1.0)), "the truth is the clean wksp pipeline");
+    assert_eq!(clean_wksp.events.missed(), 0);
+    let noisy_wksp = &report.rows[2];
+    assert!(noisy_wksp.salient_recall.unwrap() < 1.0, "30% label noise and point drops lose members: {noisy_wksp:?}");
+    let saved: ImageLabelNoiseReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
+    assert_eq!(saved, report);
+    assert!(report.to_markdown().contains("| 0 | 0, 0 | wksp |"), "{}", report.to_markdown());
+}

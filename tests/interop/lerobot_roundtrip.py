@@ -1,0 +1,154 @@
+"""LeRobot and wksp read each other's datasets, checked with LeRobot's own code.
+
+1. wksp writes: every task (with and without images), then labels, events, points, salient
+   sets, patch tokens and workspace tokens are added; `LeRobotDataset(repo_id, root=D)` loads
+   each dataset and every feature of a first and a last frame has the shape info.json declares.
+2. LeRobot writes (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`): image,
+   scalar and vector features, several tasks; wksp's verbs (info, tokenize, label, events,
+   render, train-policy) read it.
+
+Usage (LeRobot from the pinned requirements, in a virtual environment):
+    python3 -m venv V && V/bin/pip install -r bench/requirements.txt
+    cargo build && V/bin/python tests/interop/lerobot_roundtrip.py --wksp target/debug/wksp
+Prints one line per dataset and exits non-zero at the first failure.
+"""
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+
+def fail(msg):
+    print(f"FAILED: {msg}", file=sys.stderr)
+    sys.exit(1)
+
+
+def wksp(binary, *args):
+    out = subprocess.run([binary, *map(str, args)], capture_output=True, text=True)
+    if out.returncode != 0:
+        fail(f"wksp {' '.join(map(str, args))}:\n{out.stderr}")
+    return out.stdout
+
+
+def expected_shape(feature):
+    """The shape LeRobot gives one frame's value of a feature."""
+    shape = tuple(feature["shape"])
+    if feature["dtype"] in ("image", "video"):
+        h, w, c = shape
+        return (c, h, w)
+    return () if shape == (1,) else shape
+
+
+def lerobot_reads(root, name):
+    info = json.loads((root / "meta/info.json").read_text())
+    ds = LeRobotDataset(f"wksp/{name}", root=root)
+    if len(ds) != info["total_frames"] or ds.num_episodes != info["total_episodes"]:
+        fail(f"{name}: LeRobot sees {len(ds)} frames, {ds.num_episodes} episodes; info.json {info['total_frames']}, {info['total_episodes']}")
+    for i in (0, len(ds) - 1):
+        item = ds[i]
+        for key, feature in info["features"].items():
+            if key not in item:
+                fail(f"{name}: frame {i} has no {key}")
+            value = item[key]
+            if value is None:  # a null (a frame not labeled, not an event): only derived columns
+                if key == "action" or key.startswith("observation.") or key in ("index", "episode_index", "frame_index", "timestamp", "task_index"):
+                    fail(f"{name}: frame {i} {key} is null")
+                continue
+            shape = tuple(getattr(value, "shape", ()))
+            want = expected_shape(feature)
+            if -1 in want:  # variable length: only the fixed dimensions are known
+                if len(shape) != len(want) or any(w not in (-1, s) for s, w in zip(shape, want)):
+                    fail(f"{name}: frame {i} {key} has shape {shape}, info.json {feature['shape']}")
+            elif feature["dtype"] != "string" and shape != want:
+                fail(f"{name}: frame {i} {key} has shape {shape}, info.json {feature['shape']} (LeRobot: {want})")
+        if "task" not in item:
+            fail(f"{name}: frame {i} has no task text")
+    print(f"ok: LeRobotDataset reads wksp's {name}: {len(ds)} frames, {ds.num_episodes} episodes, {len(info['features'])} features")
+
+
+def wksp_datasets(binary, work):
+    """Datasets of every task and of every stage, at tiny sizes."""
+    d = lambda n: work / n
+    made = []
+    wksp(binary, "collect", "--task", "point-goal", "--horizon", "8", "--episodes", "6", "--seed", "1", "--out", d("pg"))
+    wksp(binary, "label", d("pg"), "--false-positive-rate", "0.1", "--out", d("pg-labels"))
+    wksp(binary, "events", d("pg-labels"), "--rule", "wksp", "--max-events", "1", "--out", d("pg-events"))
+    wksp(binary, "salient", d("pg-events"), "--max-size", "4", "--out", d("pg-salient"))
+    wksp(binary, "train-encoder", d("pg-salient"), "--preset", "test", "--max-steps", "2", "--out", d("pg-encoder"))
+    wksp(binary, "encode", d("pg-salient"), "--run", d("pg-encoder"), "--out", d("pg-encoded"))
+    made += ["pg", "pg-labels", "pg-events", "pg-salient", "pg-encoded"]
+    for task in ["balance-bar", "drawer-recall", "half-and-half"]:
+        wksp(binary, "collect", "--task", task, "--image-size", "32", "--max-steps", "20", "--episodes", "2", "--seed", "1", "--out", d(task))
+        made.append(task)
+    wksp(binary, "collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--wrist-camera", "--episodes", "3", "--seed", "5", "--out", d("cd"))
+    wksp(binary, "tokenize", d("cd"), "--out", d("cd-tokens"))
+    wksp(binary, "label", d("cd-tokens"), "--labeler", "oracle", "--preset", "cube-drop", "--out", d("cd-labels"))
+    wksp(binary, "events", d("cd-labels"), "--preset", "cube-drop", "--max-events", "1", "--out", d("cd-events"))
+    wksp(binary, "point", d("cd-events"), "--pointer", "oracle", "--preset", "cube-drop", "--out", d("cd-points"))
+    wksp(binary, "salient", d("cd-points"), "--max-size", "2", "--out", d("cd-salient"))
+    wksp(binary, "train-encoder", d("cd-salient"), "--tokens", "tokens.global", "--supervision", "patch", "--proprio-dims", "10", "--preset", "test", "--max-steps", "2", "--out", d("cd-encoder"))
+    wksp(binary, "encode", d("cd-salient"), "--run", d("cd-encoder"), "--out", d("cd-encoded"))
+    made += ["cd", "cd-tokens", "cd-labels", "cd-events", "cd-points", "cd-salient", "cd-encoded"]
+    return made
+
+
+def lerobot_writes(root):
+    """A dataset as LeRobot's recorder writes one: images, scalar and vector features, two tasks."""
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        "observation.images.global": {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
+        "action": {"dtype": "float32", "shape": (1,), "names": ["u"]},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "privileged.event": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    ds = LeRobotDataset.create("user/recorded", fps=20, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for episode, task in enumerate(["pick the cube", "open the drawer", "pick the cube"]):
+        for t in range(12):
+            ds.add_frame({
+                "observation.state": rng.normal(size=3).astype(np.float32),
+                "observation.images.global": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+                "action": np.array([t / 12], dtype=np.float32),
+                "next.reward": np.array([float(t == 11)], dtype=np.float32),
+                "privileged.event": np.array([t == 4 + episode], dtype=bool),
+                "task": task,
+            })
+        ds.save_episode()
+    ds.finalize()
+    return ds
+
+
+def wksp_reads(binary, root, work):
+    info = wksp(binary, "info", root)
+    if "36" not in info or "3 episodes" not in info:
+        fail(f"wksp info on LeRobot's dataset:\n{info}")
+    wksp(binary, "tokenize", root, "--out", work / "lr-tokens")
+    wksp(binary, "label", root, "--labeler", "oracle", "--out", work / "lr-labels")
+    wksp(binary, "events", work / "lr-labels", "--rule", "wksp", "--max-events", "1", "--out", work / "lr-events")
+    wksp(binary, "render", root, "--episode", "1", "--out", work / "lr-film.png")
+    wksp(binary, "train-policy", root, "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", work / "lr-policy")
+    print(f"ok: wksp reads LeRobot's dataset: info, tokenize, label, events, render, train-policy")
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--wksp", required=True, help="the wksp binary")
+    parser.add_argument("--work", help="working directory (default: a temporary one)")
+    args = parser.parse_args()
+    work = Path(args.work or tempfile.mkdtemp(prefix="wksp-lerobot-"))
+    work.mkdir(parents=True, exist_ok=True)
+    for name in wksp_datasets(args.wksp, work):
+        lerobot_reads(work / name, name)
+    lerobot_writes(work / "lerobot-recorded")
+    lerobot_reads(work / "lerobot-recorded", "lerobot-recorded")
+    wksp_reads(args.wksp, work / "lerobot-recorded", work)
+    print(f"all ok ({work})")
+
+
+if __name__ == "__main__":
+    main()
