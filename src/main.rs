@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use clap::{ArgAction, Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use indexmap::IndexMap;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::de::DeserializeOwned;
@@ -72,15 +72,12 @@ struct DataflowArgs {
     /// Index of this process, 0..processes.
     #[arg(short = 'p', long, default_value_t = 0)]
     process: usize,
-    /// File with one host:port per line, one line per process (default: localhost:2101+i).
-    #[arg(short = 'h', long)]
+    /// File with one host:port per line, one line per process (default: localhost:2101+i); timely's -h, spelled out so that -h is help.
+    #[arg(long)]
     hostfile: Option<PathBuf>,
     /// Bound on a data file's size, MB (a new file is started once one holds this much).
     #[arg(long, default_value_t = 100.0)]
     data_file_mb: f64,
-    /// Print help.
-    #[arg(long, action = ArgAction::Help)]
-    help: Option<bool>,
 }
 
 impl DataflowArgs {
@@ -143,7 +140,6 @@ impl TaskName {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct CollectArgs {
     /// Task to collect.
     #[arg(long, value_enum)]
@@ -287,7 +283,6 @@ enum PointerName {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct PointArgs {
     /// Input dataset with `event.index` (from `wksp events`) and an image column.
     input: PathBuf,
@@ -325,7 +320,6 @@ struct PointArgs {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct LabelArgs {
     /// Input dataset.
     input: PathBuf,
@@ -360,7 +354,6 @@ struct LabelArgs {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct TokenizeArgs {
     /// Input dataset with an image column.
     input: PathBuf,
@@ -392,7 +385,6 @@ enum RuleName {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct EventsArgs {
     /// Input dataset with `label.event`.
     input: PathBuf,
@@ -428,7 +420,6 @@ struct EventsArgs {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct SalientArgs {
     /// Input dataset with `event.memory`.
     input: PathBuf,
@@ -519,7 +510,6 @@ fn with_step_bar<S>(label: &str, steps: u64, train: impl FnOnce(&mut dyn FnMut(u
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct EncodeArgs {
     /// Input dataset with `observation.state`.
     input: PathBuf,
@@ -543,7 +533,6 @@ struct InfoArgs {
 }
 
 #[derive(Args)]
-#[command(disable_help_flag = true)]
 struct RunArgs {
     /// Pipeline file (TOML: source, stages, output).
     pipeline: PathBuf,

@@ -150,7 +150,7 @@ fn two_processes_write_the_same_dataset_as_one() {
     let hostfile = dir.path().join("hosts");
     let spawn = |p: &str| {
         Command::new(env!("CARGO_BIN_EXE_wksp"))
-            .args(["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "-n", "2", "-p", p, "-h", s(&hostfile), "--out", s(&multi)])
+            .args(["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "-n", "2", "-p", p, "--hostfile", s(&hostfile), "--out", s(&multi)])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::piped())
             .spawn()
@@ -442,4 +442,13 @@ fn bench_times_every_quick_case_in_candle() {
         let ms: f64 = row.split('|').nth(2).unwrap().trim().parse().unwrap();
         assert!(ms > 0.0, "{row}");
     }
+}
+
+#[test]
+fn dash_h_is_help_on_every_verb_and_the_hostfile_is_spelled_out() {
+    for verb in ["collect", "label", "events", "point", "salient", "tokenize", "encode", "run", "train-encoder", "eval"] {
+        let out = ok(&[verb, "-h"]);
+        assert!(out.contains("Usage:") && out.contains("--help"), "{verb} -h: {out}");
+    }
+    assert!(ok(&["collect", "--help"]).contains("--hostfile"));
 }

@@ -219,7 +219,14 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
     let steps = list(SALIENT_STEP)?;
     // Image tasks: each member's patch and labeled point.
     let image = match input.tokens {
-        Some(_) => Some((list(SALIENT_PATCH)?, batch::points_rows(frames, SALIENT_POINT).map_err(|e| e.in_column(&loc, SALIENT_POINT, "image salient sets (from `wksp salient` after `wksp point`)"))?)),
+        Some(_) => {
+            let hint = "image salient sets (from `wksp salient` after `wksp point`)";
+            let patches = frames
+                .column_by_name(SALIENT_PATCH)
+                .and_then(|c| c.as_list_opt::<i32>())
+                .ok_or_else(|| Error::schema(loc.clone().column(SALIENT_PATCH), format!("missing: an encoder on patch tokens needs {hint}")))?;
+            Some((patches, batch::points_rows(frames, SALIENT_POINT).map_err(|e| e.in_column(&loc, SALIENT_POINT, hint))?))
+        }
         None => None,
     };
     let width = step_width(observation);

@@ -85,7 +85,7 @@ fn targets_are_the_source_frames_patch_tokens_points_or_mean_tokens() {
     let state_sets: Vec<StageRef> = vec![Arc::new(TokenizeConfig::default()), Arc::new(OracleLabelerConfig::default()), Arc::new(WkspEventsConfig::default()), Arc::new(SalientSetsConfig::default())];
     let out = run_episodes(&state_sets, &task.schema(), [Ok(task.demonstrate(SEED, 0).unwrap().frames)]).unwrap();
     let err = episode_from_batch(&out[0], &image_input(SupervisionTarget::Patch)).unwrap_err().to_string();
-    assert!(err.contains("salient.point") && err.contains("episode 0"), "{err}");
+    assert!(err.contains("salient.patch") && err.contains("wksp point") && err.contains("episode 0"), "{err}");
 }
 
 #[test]

@@ -174,7 +174,7 @@ mod tests {
     fn lerobot_stats_with_nested_image_channels_booleans_and_quantiles_are_read() {
         // As LeRobot 0.4.4 wrote them (tests/interop/lerobot_roundtrip.py).
         let image: FeatureStats = serde_json::from_str(r#"{"min": [[[0.0]], [[0.1]], [[0.2]]], "max": [[[1.0]], [[1.0]], [[0.9]]], "mean": [[[0.5]], [[0.4]], [[0.3]]], "std": [[[0.1]], [[0.1]], [[0.1]]], "count": [36], "q01": [[[0.0]], [[0.0]], [[0.0]]]}"#).unwrap();
-        assert_eq!((image.min, image.rows()), (vec![0.0, 0.1, 0.2], 36));
+        assert_eq!((&image.min, image.rows()), (&vec![0.0, 0.1, 0.2], 36));
         let flag: FeatureStats = serde_json::from_str(r#"{"min": [false], "max": [true], "mean": [0.25], "std": [0.4], "count": [4]}"#).unwrap();
         assert_eq!((flag.min, flag.max), (vec![0.0], vec![1.0]));
         let err = serde_json::from_str::<FeatureStats>(r#"{"min": [null], "max": [1], "mean": [0], "std": [0], "count": [1]}"#).unwrap_err().to_string();
