@@ -6,9 +6,9 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
-use wksp::operators::models::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use wksp::operators::models::optim::{AdamW, AdamWConfig, clip_grad_norm};
 use wksp::operators::models::seeded_init::SeededVarMap;
-use wksp::operators::models::workspace::{set_loss, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig};
+use wksp::operators::models::workspace::{SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
 
 fn main() -> candle_core::Result<()> {
     let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use wksp::operators::dataset::Dataset;
-use wksp::operators::policy::train::{load_episodes, window, TrainedPolicy};
+use wksp::operators::policy::train::{TrainedPolicy, load_episodes, window};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<PathBuf> = std::env::args().skip(1).map(PathBuf::from).collect();
@@ -17,7 +17,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let chunk = policy.act(&cond, t as u64)?;
             let got: Vec<String> = chunk[0].iter().map(|a| format!("{:+.2}", a[0])).collect();
             let want: Vec<String> = policy.run.normalizers.action.denormalize(&actions).iter().map(|a| format!("{a:+.2}")).collect();
-            println!("episode {} t {t}: cond {:?}\n  policy {}\n  expert {}", e.episode, cond.iter().map(|c| format!("{c:+.2}")).collect::<Vec<_>>().join(" "), got.join(" "), want.join(" "));
+            println!(
+                "episode {} t {t}: cond {:?}\n  policy {}\n  expert {}",
+                e.episode,
+                cond.iter().map(|c| format!("{c:+.2}")).collect::<Vec<_>>().join(" "),
+                got.join(" "),
+                want.join(" ")
+            );
         }
     }
     Ok(())

@@ -19,9 +19,21 @@ fn main() -> candle_core::Result<()> {
     let t: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(8);
     let g = 6;
     let unet = UnetConfig { action_dim: 1, global_cond_dim: g, step_embed_dim: 32, down_dims: dims.clone(), kernel_size: 3, n_groups: 8, film_scale: true };
-    let config = DiffusionPolicyConfig { unet, scheduler: NoiseSchedulerConfig::default(), obs_horizon: 2, action_horizon: 4, pred_horizon: t, sampler: Sampler::Ddim, inference_steps: 10 };
+    let config = DiffusionPolicyConfig {
+        unet,
+        scheduler: NoiseSchedulerConfig::default(),
+        obs_horizon: 2,
+        action_horizon: 4,
+        pred_horizon: t,
+        sampler: Sampler::Ddim,
+        inference_steps: 10,
+    };
     let map = VarMap::new();
-    let policy = DiffusionPolicy { unet: ConditionalUnet1d::new(&config.unet, SeededVarMap::builder(&map, 0, &Device::Cpu))?, scheduler: NoiseScheduler::new(config.scheduler.clone()).map_err(candle_core::Error::wrap)?, config };
+    let policy = DiffusionPolicy {
+        unet: ConditionalUnet1d::new(&config.unet, SeededVarMap::builder(&map, 0, &Device::Cpu))?,
+        scheduler: NoiseScheduler::new(config.scheduler.clone()).map_err(candle_core::Error::wrap)?,
+        config,
+    };
     let named: HashMap<String, Var> = map.data().lock().unwrap().clone();
     let mut opt = AdamW::new(named, AdamWConfig::default())?;
     let actions = Tensor::zeros((b, t, 1), candle_core::DType::F32, &Device::Cpu)?;
@@ -43,7 +55,13 @@ fn main() -> candle_core::Result<()> {
         }
     }
     let ms = |s: f64| 1e3 * s / n as f64;
-    println!("B {b} T {t} dims {dims:?}: train step {:.1} ms = forward+loss {:.1} + backward {:.1} + AdamW {:.1}", ms(fwd + bwd + upd), ms(fwd), ms(bwd), ms(upd));
+    println!(
+        "B {b} T {t} dims {dims:?}: train step {:.1} ms = forward+loss {:.1} + backward {:.1} + AdamW {:.1}",
+        ms(fwd + bwd + upd),
+        ms(fwd),
+        ms(bwd),
+        ms(upd)
+    );
     let t0 = Instant::now();
     for i in 0..5 {
         policy.sample(&cond, i)?;

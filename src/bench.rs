@@ -15,13 +15,13 @@ use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde_json::{json, Value};
+use serde_json::{Value, json};
 use wksp::operators::models::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
 use wksp::operators::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
-use wksp::operators::models::optim::{clip_grad_norm, AdamW, AdamWConfig};
-use wksp::operators::models::seeded_init::{normals, SeededVarMap};
+use wksp::operators::models::optim::{AdamW, AdamWConfig, clip_grad_norm};
+use wksp::operators::models::seeded_init::{SeededVarMap, normals};
 use wksp::operators::models::unet::{ConditionalUnet1d, UnetConfig};
-use wksp::operators::models::workspace::{set_loss, ObservationInput, SetLossConfig, WorkspaceModelConfig};
+use wksp::operators::models::workspace::{ObservationInput, SetLossConfig, WorkspaceModelConfig, set_loss};
 use wksp::operators::train_encoder::WorkspaceModel;
 
 /// All cases, as the JSON both sides read.
@@ -90,7 +90,15 @@ fn unet_config(c: &Value) -> UnetConfig {
 }
 
 fn policy(c: &Value) -> candle_core::Result<(DiffusionPolicy, VarMap)> {
-    let config = DiffusionPolicyConfig { unet: unet_config(c), scheduler: NoiseSchedulerConfig::default(), obs_horizon: 2, action_horizon: 8.min(u(c, "horizon") - 1), pred_horizon: u(c, "horizon"), sampler: Sampler::Ddim, inference_steps: u(c, "inference_steps").max(1) };
+    let config = DiffusionPolicyConfig {
+        unet: unet_config(c),
+        scheduler: NoiseSchedulerConfig::default(),
+        obs_horizon: 2,
+        action_horizon: 8.min(u(c, "horizon") - 1),
+        pred_horizon: u(c, "horizon"),
+        sampler: Sampler::Ddim,
+        inference_steps: u(c, "inference_steps").max(1),
+    };
     let map = VarMap::new();
     let unet = ConditionalUnet1d::new(&config.unet, SeededVarMap::builder(&map, 0, &Device::Cpu))?;
     let scheduler = NoiseScheduler::new(config.scheduler.clone()).map_err(candle_core::Error::wrap)?;
@@ -214,7 +222,11 @@ pub fn bench(presets: &[String], repeats: usize, threads: usize, python: &str, r
         }
     }
     if let Some(t) = &torch {
-        println!("\nPyTorch {} on {} threads; candle on {threads} (RAYON_NUM_THREADS); medians of {repeats} steps (paper: up to 3).", t["torch"].as_str().unwrap_or("?"), t["threads"]);
+        println!(
+            "\nPyTorch {} on {} threads; candle on {threads} (RAYON_NUM_THREADS); medians of {repeats} steps (paper: up to 3).",
+            t["torch"].as_str().unwrap_or("?"),
+            t["threads"]
+        );
     }
     Ok(())
 }
@@ -227,12 +239,15 @@ pub fn vision(repeats: usize) -> Result<()> {
     use std::time::Instant;
     use wksp::operators::label::openai::mock::{MockVlm, MockVlmConfig};
     use wksp::operators::label::openai::{ClientConfig, OpenAiLabelerConfig, PromptsConfig};
-    use wksp::operators::op::{drive_episodes, Stage};
-    use wksp::operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
+    use wksp::operators::op::{Stage, drive_episodes};
     use wksp::operators::tasks::Task;
+    use wksp::operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
     use wksp::operators::vision::TokenizeConfig;
 
-    let task = CubeDrop::new(CubeDropConfig { station: wksp::operators::tasks::manipulation::StationConfig { image_size: 64, ..Default::default() }, ..Default::default() })?;
+    let task = CubeDrop::new(CubeDropConfig {
+        station: wksp::operators::tasks::manipulation::StationConfig { image_size: 64, ..Default::default() },
+        ..Default::default()
+    })?;
     let frames = task.demonstrate(0, 0)?.frames;
     let n = frames.num_rows();
     let time_stage = |stage: &dyn Stage, frames: &arrow::array::RecordBatch| -> Result<f64> {
@@ -246,19 +261,34 @@ pub fn vision(repeats: usize) -> Result<()> {
     seconds.sort_by(f64::total_cmp);
     let median = seconds[seconds.len() / 2];
     println!("| case | figure |\n|---|---|");
-    println!("| tokenize, builtin backbone (patch 8, dim 64), 64x64 CubeDrop frames, RAYON_NUM_THREADS={} | {:.0} frames/s (median of {} runs over {n} frames) |", std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), n as f64 / median, seconds.len());
+    println!(
+        "| tokenize, builtin backbone (patch 8, dim 64), 64x64 CubeDrop frames, RAYON_NUM_THREADS={} | {:.0} frames/s (median of {} runs over {n} frames) |",
+        std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
+        n as f64 / median,
+        seconds.len()
+    );
 
     let server = MockVlm::start(MockVlmConfig { delay_ms: 50, ..Default::default() })?;
     let asked = frames.slice(0, 160.min(n));
     let mut label_seconds = Vec::new();
     for in_flight in [1, 16] {
         let config = OpenAiLabelerConfig {
-            client: ClientConfig { endpoints: vec![server.url().into()], model: "mock".into(), max_in_flight: in_flight, cache_dir: Default::default(), ..Default::default() },
+            client: ClientConfig {
+                endpoints: vec![server.url().into()],
+                model: "mock".into(),
+                max_in_flight: in_flight,
+                cache_dir: Default::default(),
+                ..Default::default()
+            },
             prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() },
             ..Default::default()
         };
         let s = time_stage(&config, &asked)?;
-        println!("| label {} frames, loopback server answering in 50 ms, {in_flight} in flight | {s:.2} s ({:.1} frames/s) |", asked.num_rows(), asked.num_rows() as f64 / s);
+        println!(
+            "| label {} frames, loopback server answering in 50 ms, {in_flight} in flight | {s:.2} s ({:.1} frames/s) |",
+            asked.num_rows(),
+            asked.num_rows() as f64 / s
+        );
         label_seconds.push(s);
     }
     println!("| labeling speedup, 16 in flight vs 1 | {:.1}x |", label_seconds[0] / label_seconds[1]);
@@ -266,7 +296,9 @@ pub fn vision(repeats: usize) -> Result<()> {
     let dir = tempfile::tempdir()?;
     vit_s14(dir.path())?;
     let vit = wksp::operators::vision::BackboneConfig::Dinov2 { path: dir.path().to_path_buf() }.build()?;
-    let frames: Vec<wksp::operators::vision::RgbImage> = (0..8).map(|i| wksp::operators::vision::RgbImage { pixels: (0..224 * 224 * 3).map(|j| ((j * 7 + i * 13) % 256) as u8).collect(), width: 224, height: 224 }).collect();
+    let frames: Vec<wksp::operators::vision::RgbImage> = (0..8)
+        .map(|i| wksp::operators::vision::RgbImage { pixels: (0..224 * 224 * 3).map(|j| ((j * 7 + i * 13) % 256) as u8).collect(), width: 224, height: 224 })
+        .collect();
     vit.tokens(&frames[..1])?;
     let mut times: Vec<f64> = (0..repeats.max(1))
         .map(|_| {
@@ -276,7 +308,12 @@ pub fn vision(repeats: usize) -> Result<()> {
         .collect::<std::result::Result<_, _>>()?;
     times.sort_by(f64::total_cmp);
     let t = times[times.len() / 2];
-    println!("| DINOv2 ViT-S/14 (random weights) at 224x224, batches of 8, patch tokens 256 x 384 | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |", 8.0 / t, 1000.0 * t / 8.0, times.len());
+    println!(
+        "| DINOv2 ViT-S/14 (random weights) at 224x224, batches of 8, patch tokens 256 x 384 | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |",
+        8.0 / t,
+        1000.0 * t / 8.0,
+        times.len()
+    );
     Ok(())
 }
 
@@ -303,18 +340,32 @@ fn vit_s14(dir: &std::path::Path) -> Result<()> {
     for i in 0..layers {
         let l = format!("encoder.layer.{i}");
         for (name, shape) in [
-            ("norm1.weight", vec![d]), ("norm1.bias", vec![d]), ("norm2.weight", vec![d]), ("norm2.bias", vec![d]),
-            ("attention.attention.query.weight", vec![d, d]), ("attention.attention.query.bias", vec![d]),
-            ("attention.attention.key.weight", vec![d, d]), ("attention.attention.key.bias", vec![d]),
-            ("attention.attention.value.weight", vec![d, d]), ("attention.attention.value.bias", vec![d]),
-            ("attention.output.dense.weight", vec![d, d]), ("attention.output.dense.bias", vec![d]),
-            ("layer_scale1.lambda1", vec![d]), ("layer_scale2.lambda1", vec![d]),
-            ("mlp.fc1.weight", vec![4 * d, d]), ("mlp.fc1.bias", vec![4 * d]), ("mlp.fc2.weight", vec![d, 4 * d]), ("mlp.fc2.bias", vec![d]),
+            ("norm1.weight", vec![d]),
+            ("norm1.bias", vec![d]),
+            ("norm2.weight", vec![d]),
+            ("norm2.bias", vec![d]),
+            ("attention.attention.query.weight", vec![d, d]),
+            ("attention.attention.query.bias", vec![d]),
+            ("attention.attention.key.weight", vec![d, d]),
+            ("attention.attention.key.bias", vec![d]),
+            ("attention.attention.value.weight", vec![d, d]),
+            ("attention.attention.value.bias", vec![d]),
+            ("attention.output.dense.weight", vec![d, d]),
+            ("attention.output.dense.bias", vec![d]),
+            ("layer_scale1.lambda1", vec![d]),
+            ("layer_scale2.lambda1", vec![d]),
+            ("mlp.fc1.weight", vec![4 * d, d]),
+            ("mlp.fc1.bias", vec![4 * d]),
+            ("mlp.fc2.weight", vec![d, 4 * d]),
+            ("mlp.fc2.bias", vec![d]),
         ] {
             shapes.push((format!("{l}.{name}"), shape));
         }
     }
-    let tensors = shapes.into_iter().map(|(name, shape)| Ok((name, Tensor::randn(0f32, 0.02, shape, &Device::Cpu)?))).collect::<Result<std::collections::HashMap<_, _>>>()?;
+    let tensors = shapes
+        .into_iter()
+        .map(|(name, shape)| Ok((name, Tensor::randn(0f32, 0.02, shape, &Device::Cpu)?)))
+        .collect::<Result<std::collections::HashMap<_, _>>>()?;
     candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))?;
     Ok(())
 }

@@ -5,15 +5,15 @@ mod bench;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indexmap::IndexMap;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::de::DeserializeOwned;
-use wksp::operators::dataset::{Dataset, FeatureStats, WriterOptions, STATS_PATH};
+use wksp::operators::dataset::{Dataset, FeatureStats, STATS_PATH, WriterOptions};
 use wksp::operators::events::report::EventReport;
 use wksp::operators::schema::{EVENT_INDEX, EVENT_MEMORY, LABEL_EVENT, PRIVILEGED_EVENT};
-use wksp::pipelines::{run_pipeline, CollectConfig, EventsConfig, LabelConfig, PipelineConfig, Progress, RunSummary, SourceConfig, StageConfig};
+use wksp::pipelines::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, Progress, RunSummary, SourceConfig, StageConfig, run_pipeline};
 
 #[derive(Parser)]
 #[command(name = "wksp", version, about = "Workspace models: VLM-distilled memory for robot policies, as Arrow dataflows", propagate_version = true)]
@@ -269,7 +269,12 @@ impl VlmArgs {
         .collect()
     }
     fn given(&self) -> bool {
-        !self.endpoints.is_empty() || self.model.is_some() || self.prompts.is_some() || self.max_in_flight.is_some() || self.cache_dir.is_some() || self.api_key_env.is_some()
+        !self.endpoints.is_empty()
+            || self.model.is_some()
+            || self.prompts.is_some()
+            || self.max_in_flight.is_some()
+            || self.cache_dir.is_some()
+            || self.api_key_env.is_some()
     }
 }
 
@@ -489,7 +494,13 @@ impl TrainingFlags {
     /// `preset` with the config file and the flags laid over it.
     fn resolve<T: serde::Serialize + DeserializeOwned>(&self, preset: &T, more: Vec<(&str, Option<toml::Value>)>) -> Result<T> {
         let base = toml::Table::try_from(preset).context("preset as TOML")?;
-        let mut overrides = vec![("max_steps", int(self.max_steps)), ("batch_size", int(self.batch_size)), ("lr", float(self.lr)), ("seed", int(self.seed)), ("proprio_dims", int(self.proprio_dims))];
+        let mut overrides = vec![
+            ("max_steps", int(self.max_steps)),
+            ("batch_size", int(self.batch_size)),
+            ("lr", float(self.lr)),
+            ("seed", int(self.seed)),
+            ("proprio_dims", int(self.proprio_dims)),
+        ];
         overrides.extend(more);
         merged_over(base, self.config.as_deref(), overrides)
     }
@@ -498,7 +509,11 @@ impl TrainingFlags {
 /// Runs `train` with a progress bar over `steps` showing the loss; returns its result and the seconds it took.
 fn with_step_bar<S>(label: &str, steps: u64, train: impl FnOnce(&mut dyn FnMut(u64, u64, f64) -> bool) -> wksp::operators::Result<S>) -> Result<(S, f64)> {
     let bar = ProgressBar::new(steps);
-    bar.set_style(ProgressStyle::with_template(&format!("{label} [{{bar:30}}] {{pos}}/{{len}} steps {{msg}} {{elapsed}}")).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template(&format!("{label} [{{bar:30}}] {{pos}}/{{len}} steps {{msg}} {{elapsed}}"))
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
     let started = std::time::Instant::now();
     let result = train(&mut |step, _, loss| {
         bar.set_position(step);
@@ -705,7 +720,8 @@ fn merged<T: DeserializeOwned>(file: Option<&Path>, overrides: Vec<(&str, Option
 /// table for [`merged_over`]; empty without a preset.
 fn labeling_preset(preset: Option<&str>, keys: impl Fn(&wksp::operators::tasks::manipulation::Labeling) -> toml::Table) -> Result<toml::Table> {
     let Some(task) = preset else { return Ok(toml::Table::new()) };
-    let labeling = wksp::operators::tasks::builtin_labeling(task).with_context(|| format!("--preset {task}: no labeling parameters for it (cube-drop, drawer-recall, balance-bar, half-and-half)"))?;
+    let labeling = wksp::operators::tasks::builtin_labeling(task)
+        .with_context(|| format!("--preset {task}: no labeling parameters for it (cube-drop, drawer-recall, balance-bar, half-and-half)"))?;
     Ok(keys(&labeling))
 }
 
@@ -759,13 +775,20 @@ fn text(v: Option<&str>) -> Option<toml::Value> {
 
 fn progress_bar(label: &str) -> (ProgressBar, Progress) {
     let bar = ProgressBar::new(0);
-    bar.set_style(ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} episodes {elapsed}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
     bar.set_prefix(label.to_string());
     let b = bar.clone();
-    (bar, Arc::new(move |done, total| {
-        b.set_length(total as u64);
-        b.set_position(done as u64);
-    }))
+    (
+        bar,
+        Arc::new(move |done, total| {
+            b.set_length(total as u64);
+            b.set_position(done as u64);
+        }),
+    )
 }
 
 fn run_with_progress(label: &str, config: &PipelineConfig, dataflow: &DataflowArgs) -> Result<RunSummary> {
@@ -824,31 +847,50 @@ fn read_episode(dir: &Path, episode: i64) -> Result<(Dataset, arrow::array::Reco
     let dataset = Dataset::open(dir)?;
     let batch = dataset
         .read_episodes()
-        .find(|b| b.as_ref().map_or(true, |b| b.column_by_name("episode_index").is_some_and(|c| c.as_primitive::<arrow::datatypes::Int64Type>().value(0) == episode)))
+        .find(|b| {
+            b.as_ref().map_or(true, |b| b.column_by_name("episode_index").is_some_and(|c| c.as_primitive::<arrow::datatypes::Int64Type>().value(0) == episode))
+        })
         .with_context(|| format!("{}: no episode {episode}", dir.display()))??;
     Ok((dataset, batch))
 }
 
 fn plot(args: &PlotArgs) -> Result<()> {
     use arrow::array::{Array, AsArray};
-    use wksp::pipelines::plot::{event_timeline, EventTimeline};
+    use wksp::pipelines::plot::{EventTimeline, event_timeline};
     let PlotFigure::Events { dir, episode, out } = &args.figure;
     let (dataset, batch) = read_episode(dir, *episode)?;
-    let label = batch.column_by_name(LABEL_EVENT).and_then(|c| c.as_boolean_opt()).with_context(|| format!("{}: no boolean column '{LABEL_EVENT}' (run `wksp label` first)", dir.display()))?;
+    let label = batch
+        .column_by_name(LABEL_EVENT)
+        .and_then(|c| c.as_boolean_opt())
+        .with_context(|| format!("{}: no boolean column '{LABEL_EVENT}' (run `wksp label` first)", dir.display()))?;
     let frames = wksp::operators::batch::frame_indices(&batch)?;
     let detections: Vec<(i64, bool)> = (0..batch.num_rows()).filter(|&r| label.is_valid(r)).map(|r| (frames[r], label.value(r))).collect();
-    let truth = batch.column_by_name(PRIVILEGED_EVENT).and_then(|c| c.as_boolean_opt()).map(|t| (0..batch.num_rows()).map(|r| t.is_valid(r) && t.value(r)).collect());
-    let events = batch.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<arrow::datatypes::Int32Type>()).map_or_else(Vec::new, |e| (0..batch.num_rows()).filter(|&r| e.is_valid(r)).map(|r| frames[r]).collect());
-    let title = format!("{} episode {episode}: labeler yes (red) / no (grey), truth (green), events (blue)", dataset.root().file_name().and_then(|n| n.to_str()).unwrap_or(""));
+    let truth =
+        batch.column_by_name(PRIVILEGED_EVENT).and_then(|c| c.as_boolean_opt()).map(|t| (0..batch.num_rows()).map(|r| t.is_valid(r) && t.value(r)).collect());
+    let events = batch
+        .column_by_name(EVENT_INDEX)
+        .and_then(|c| c.as_primitive_opt::<arrow::datatypes::Int32Type>())
+        .map_or_else(Vec::new, |e| (0..batch.num_rows()).filter(|&r| e.is_valid(r)).map(|r| frames[r]).collect());
+    let title = format!(
+        "{} episode {episode}: labeler yes (red) / no (grey), truth (green), events (blue)",
+        dataset.root().file_name().and_then(|n| n.to_str()).unwrap_or("")
+    );
     event_timeline(&title, &EventTimeline { frames: batch.num_rows(), detections: detections.clone(), truth, events: events.clone() }, out)?;
-    println!("{}: episode {episode}: {} labeled frames ({} yes), {} events -> {}", dir.display(), detections.len(), detections.iter().filter(|d| d.1).count(), events.len(), out.display());
+    println!(
+        "{}: episode {episode}: {} labeled frames ({} yes), {} events -> {}",
+        dir.display(),
+        detections.len(),
+        detections.iter().filter(|d| d.1).count(),
+        events.len(),
+        out.display()
+    );
     Ok(())
 }
 
 fn render(args: &RenderArgs) -> Result<()> {
     use arrow::array::{Array, AsArray};
     use wksp::operators::schema::{EVENT_INDEX, LABEL_EVENT, PRIVILEGED_EVENT};
-    use wksp::pipelines::plot::{filmstrip, FilmFrame};
+    use wksp::pipelines::plot::{FilmFrame, filmstrip};
     let (dataset, batch) = read_episode(&args.dir, args.episode)?;
     let images = wksp::operators::batch::png_rows(&batch, &args.camera).with_context(|| format!("{} (render needs an image column)", args.dir.display()))?;
     let n = batch.num_rows();
@@ -871,13 +913,13 @@ fn render(args: &RenderArgs) -> Result<()> {
     };
     let every = args.every.unwrap_or_else(|| n.div_ceil(32)).max(1);
     let mut frames = Vec::new();
-    for t in 0..n {
+    for (t, png) in images.iter().enumerate().take(n) {
         let (text, highlight) = mark(t);
         if t % every != 0 && !highlight {
             continue;
         }
         let what = format!("{} episode {} frame {t} column {}", args.dir.display(), args.episode, args.camera);
-        let png = images[t].with_context(|| format!("{what}: {}", wksp::operators::batch::NO_IMAGE_BYTES))?;
+        let png = (*png).with_context(|| format!("{what}: {}", wksp::operators::batch::NO_IMAGE_BYTES))?;
         let (rgb, width, height) = wksp::operators::sim::camera::decode_png(png, &what)?;
         frames.push(FilmFrame { frame: t as i64, rgb, width, height, mark: text, highlight });
     }
@@ -922,7 +964,11 @@ fn label(args: &LabelArgs) -> Result<()> {
         if args.vlm.given() {
             bail!("--endpoint, --model, --prompts, --max-in-flight, --cache-dir and --api-key-env need --labeler openai");
         }
-        overrides.extend([("false_positive_rate", float(args.false_positive_rate)), ("false_negative_rate", float(args.false_negative_rate)), ("seed", int(args.seed))]);
+        overrides.extend([
+            ("false_positive_rate", float(args.false_positive_rate)),
+            ("false_negative_rate", float(args.false_negative_rate)),
+            ("seed", int(args.seed)),
+        ]);
     }
     let base = labeling_preset(args.preset.as_deref(), |l| toml::toml! { sample_rate = (l.sample_rate as i64) })?;
     let config: LabelConfig = merged_over(base, args.config.as_deref(), overrides)?;
@@ -935,7 +981,8 @@ fn point(args: &PointArgs) -> Result<()> {
         PointerName::OpenAi => "openai",
     });
     let vlm = args.vlm.overrides("pointer.");
-    let mut overrides = vec![("pointer.kind", text(kind.or_else(|| args.config.is_none().then_some("oracle")))), ("tracking_interval", int(args.tracking_interval))];
+    let mut overrides =
+        vec![("pointer.kind", text(kind.or_else(|| args.config.is_none().then_some("oracle")))), ("tracking_interval", int(args.tracking_interval))];
     if kind == Some("openai") {
         overrides.push(("pointer.format", text(args.format.as_deref())));
         overrides.extend(vlm.iter().map(|(k, v)| (k.as_str(), v.clone())));
@@ -984,7 +1031,7 @@ fn salient(args: &SalientArgs) -> Result<()> {
 }
 
 fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
-    use wksp::operators::train_encoder::{load_episodes, train_encoder, EncoderTrainingConfig};
+    use wksp::operators::train_encoder::{EncoderTrainingConfig, load_episodes, train_encoder};
     let flags = &args.training;
     let more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref()))];
     let dataset = Dataset::open(&args.input)?;
@@ -1048,7 +1095,9 @@ fn print_info(dataset: &Dataset, full: bool) -> Result<()> {
         }
     }
     let stats_path = root.join(STATS_PATH);
-    let stats: IndexMap<String, FeatureStats> = serde_json::from_str(&std::fs::read_to_string(&stats_path).with_context(|| format!("reading {}", stats_path.display()))?).with_context(|| format!("parsing {}", stats_path.display()))?;
+    let stats: IndexMap<String, FeatureStats> =
+        serde_json::from_str(&std::fs::read_to_string(&stats_path).with_context(|| format!("reading {}", stats_path.display()))?)
+            .with_context(|| format!("parsing {}", stats_path.display()))?;
     if let Some(s) = stats.get(LABEL_EVENT) {
         let labeled = s.rows();
         lines.push(format!(
@@ -1059,7 +1108,12 @@ fn print_info(dataset: &Dataset, full: bool) -> Result<()> {
         ));
     }
     if let Some(s) = stats.get(EVENT_INDEX) {
-        lines.push(format!("events: {} over {} episodes ({:.2} per episode)", s.rows(), info.total_episodes, s.rows() as f64 / info.total_episodes.max(1) as f64));
+        lines.push(format!(
+            "events: {} over {} episodes ({:.2} per episode)",
+            s.rows(),
+            info.total_episodes,
+            s.rows() as f64 / info.total_episodes.max(1) as f64
+        ));
     }
     if info.features.contains_key(EVENT_MEMORY) && info.features.contains_key(PRIVILEGED_EVENT) {
         lines.push(EventReport::of_dataset(dataset)?.render());
@@ -1080,34 +1134,48 @@ fn write_stdout(text: &str) -> Result<()> {
 fn quickstart(args: &QuickstartArgs) -> Result<()> {
     println!("PointGoal (paper section 2): does each method remember a goal shown once, as the horizon L grows?");
     println!("Collect, label, events, salient sets, workspace encoder, four diffusion policies, closed-loop rollouts (preset quick).\n");
-    point_goal_experiment(&ExperimentArgs { experiment: ExperimentName::PointGoal, preset: "quick".into(), config: None, horizons: None, jobs: None, episodes: 20, workers: 2, out: args.out.clone() })
+    point_goal_experiment(&ExperimentArgs {
+        experiment: ExperimentName::PointGoal,
+        preset: "quick".into(),
+        config: None,
+        horizons: None,
+        jobs: None,
+        episodes: 20,
+        workers: 2,
+        out: args.out.clone(),
+    })
 }
 
 fn experiment(args: &ExperimentArgs) -> Result<()> {
-    use wksp::pipelines::experiments::image_label_noise::{run_image_label_noise, ImageLabelNoiseConfig};
-    use wksp::pipelines::experiments::label_noise::{run_label_noise, LabelNoiseConfig};
+    use wksp::pipelines::experiments::image_label_noise::{ImageLabelNoiseConfig, run_image_label_noise};
+    use wksp::pipelines::experiments::label_noise::{LabelNoiseConfig, run_label_noise};
     let started = std::time::Instant::now();
     let log = |line: &str| println!("[{:>5.0} s] {line}", started.elapsed().as_secs_f64());
     let markdown = match args.experiment {
         ExperimentName::PointGoal => return point_goal_experiment(args),
         ExperimentName::LabelNoise => {
             println!("PointGoal (paper section 2): collect expert demos, label them with a noisy oracle, post-process events with both rules.\n");
-            let config: LabelNoiseConfig = merged_over(toml::Table::try_from(LabelNoiseConfig::default()).context("defaults as TOML")?, args.config.as_deref(), vec![])?;
+            let config: LabelNoiseConfig =
+                merged_over(toml::Table::try_from(LabelNoiseConfig::default()).context("defaults as TOML")?, args.config.as_deref(), vec![])?;
             run_label_noise(&config, &args.out, &log)?.to_markdown()
         }
         ExperimentName::ImageLabelNoise => {
             let defaults = toml::Table::try_from(ImageLabelNoiseConfig::default()).context("defaults as TOML")?;
-            let config: ImageLabelNoiseConfig = merged_over(defaults, args.config.as_deref(), vec![("episodes", int(Some(args.episodes))), ("workers", int(Some(args.workers)))])?;
+            let config: ImageLabelNoiseConfig =
+                merged_over(defaults, args.config.as_deref(), vec![("episodes", int(Some(args.episodes))), ("workers", int(Some(args.workers)))])?;
             run_image_label_noise(&config, &args.out, &log)?.to_markdown()
         }
     };
     println!("\n{markdown}");
-    println!("Report: {0}/report.md, {0}/report.json; datasets under {0}/ (read them with DuckDB, Polars or pandas; `wksp info DIR` summarizes one).", args.out.display());
+    println!(
+        "Report: {0}/report.md, {0}/report.json; datasets under {0}/ (read them with DuckDB, Polars or pandas; `wksp info DIR` summarizes one).",
+        args.out.display()
+    );
     Ok(())
 }
 
 fn point_goal_experiment(args: &ExperimentArgs) -> Result<()> {
-    use wksp::pipelines::experiments::point_goal::{render_markdown, run_point_goal_experiment, PointGoalExperimentConfig};
+    use wksp::pipelines::experiments::point_goal::{PointGoalExperimentConfig, render_markdown, run_point_goal_experiment};
     let preset = PointGoalExperimentConfig::preset(&args.preset)?;
     let base = toml::Table::try_from(&preset).context("preset as TOML")?;
     let horizons = args.horizons.as_ref().map(|h| toml::Value::Array(h.iter().map(|&l| toml::Value::Integer(l as i64)).collect()));
@@ -1131,19 +1199,26 @@ fn method_of(args: &TrainPolicyArgs) -> wksp::operators::policy::Method {
 }
 
 fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
-    use wksp::operators::policy::train::{load_episodes, train_policy, PolicyTrainingConfig};
+    use wksp::operators::policy::train::{PolicyTrainingConfig, load_episodes, train_policy};
     let flags = &args.training;
-    let mut config: PolicyTrainingConfig = flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?, vec![("image.tokens", text(args.image_features.as_deref()))])?;
+    let mut config: PolicyTrainingConfig =
+        flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?, vec![("image.tokens", text(args.image_features.as_deref()))])?;
     let dataset = Dataset::open(&args.input)?;
     let (episodes, normalizers) = load_episodes(&dataset, &config.method, config.image.as_mut())?;
     let (state, seconds) = with_step_bar("train-policy", config.max_steps, |progress| train_policy(&episodes, &normalizers, &config, &flags.out, progress))?;
     let last = state.metrics.last().map_or(f64::NAN, |m| m.1);
-    println!("{}: {} {} steps on {} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors", flags.out.display(), config.method.name(), state.step, episodes.len());
+    println!(
+        "{}: {} {} steps on {} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors",
+        flags.out.display(),
+        config.method.name(),
+        state.step,
+        episodes.len()
+    );
     Ok(())
 }
 
 fn eval(args: &EvalArgs) -> Result<()> {
-    use wksp::operators::policy::rollout::{evaluate, write_results, Deployment, EvalConfig};
+    use wksp::operators::policy::rollout::{Deployment, EvalConfig, evaluate, write_results};
     use wksp::operators::policy::train::TrainedPolicy;
     let policy = TrainedPolicy::load(&args.policy)?;
     let horizon = matches!(args.task, TaskName::PointGoal).then_some(args.horizon);
@@ -1156,11 +1231,23 @@ fn eval(args: &EvalArgs) -> Result<()> {
     let config = EvalConfig {
         episodes: args.episodes,
         seed: args.seed,
-        labeler: wksp::operators::label::OracleLabelerConfig { false_positive_rate: args.false_positive_rate, false_negative_rate: args.false_negative_rate, sample_rate: 1, seed: args.seed },
-        keyframe: wksp::operators::events::KeyframeConfig { ignore_before: args.ignore_before, sample_rate: args.sample_rate, cooldown: args.cooldown, max_events: args.max_events },
+        labeler: wksp::operators::label::OracleLabelerConfig {
+            false_positive_rate: args.false_positive_rate,
+            false_negative_rate: args.false_negative_rate,
+            sample_rate: 1,
+            seed: args.seed,
+        },
+        keyframe: wksp::operators::events::KeyframeConfig {
+            ignore_before: args.ignore_before,
+            sample_rate: args.sample_rate,
+            cooldown: args.cooldown,
+            max_events: args.max_events,
+        },
     };
     let bar = ProgressBar::new(args.episodes as u64);
-    bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "),
+    );
     let (results, summary) = evaluate(task.as_ref(), &policy, &deployment, &config, |done, _| bar.set_position(done as u64))?;
     bar.finish_and_clear();
     write_results(&args.out, &results, &summary)?;

@@ -61,9 +61,36 @@ fn collect_label_events_on_one_and_two_workers_write_identical_datasets() {
     let dir = tempfile::tempdir().unwrap();
     let d = |n: &str| dir.path().join(n);
     for w in ["1", "2"] {
-        let out = ok(&["collect", "--task", "point-goal", "--horizon", "16", "--episodes", "40", "--seed", "1", "--workers", w, "--out", s(&d(&format!("demos{w}")))]);
+        let out = ok(&[
+            "collect",
+            "--task",
+            "point-goal",
+            "--horizon",
+            "16",
+            "--episodes",
+            "40",
+            "--seed",
+            "1",
+            "--workers",
+            w,
+            "--out",
+            s(&d(&format!("demos{w}"))),
+        ]);
         assert!(out.contains("expert success: 40/40"), "{out}");
-        ok(&["label", s(&d(&format!("demos{w}"))), "--labeler", "oracle", "--false-positive-rate", "0.1", "--false-negative-rate", "0.1", "--workers", w, "--out", s(&d(&format!("labels{w}")))]);
+        ok(&[
+            "label",
+            s(&d(&format!("demos{w}"))),
+            "--labeler",
+            "oracle",
+            "--false-positive-rate",
+            "0.1",
+            "--false-negative-rate",
+            "0.1",
+            "--workers",
+            w,
+            "--out",
+            s(&d(&format!("labels{w}"))),
+        ]);
         ok(&["events", s(&d(&format!("labels{w}"))), "--rule", "wksp", "--max-events", "1", "--workers", w, "--out", s(&d(&format!("events{w}")))]);
     }
     for stage in ["demos", "labels", "events"] {
@@ -82,7 +109,24 @@ fn cube_drop_collects_identically_on_any_worker_count_and_renders_a_filmstrip() 
     let dir = tempfile::tempdir().unwrap();
     let d = |n: &str| dir.path().join(n);
     for w in ["1", "2"] {
-        let out = ok(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--wrist-camera", "--episodes", "3", "--seed", "2", "--workers", w, "--out", s(&d(&format!("cd{w}")))]);
+        let out = ok(&[
+            "collect",
+            "--task",
+            "cube-drop",
+            "--target",
+            "1",
+            "--image-size",
+            "32",
+            "--wrist-camera",
+            "--episodes",
+            "3",
+            "--seed",
+            "2",
+            "--workers",
+            w,
+            "--out",
+            s(&d(&format!("cd{w}"))),
+        ]);
         assert!(out.contains("expert success: 3/3"), "{out}");
     }
     assert_same_dataset(&d("cd1"), &d("cd2"));
@@ -135,7 +179,12 @@ fn info_into_a_closed_pipe_is_not_an_error() {
     let data = dir.path().join("d");
     ok(&["collect", "--task", "point-goal", "--horizon", "8", "--episodes", "3", "--out", s(&data)]);
     // As `wksp info D | head -0`: the reader is gone before anything is written.
-    let mut child = Command::new(env!("CARGO_BIN_EXE_wksp")).args(["info", s(&data)]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wksp"))
+        .args(["info", s(&data)])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
     drop(child.stdout.take());
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -150,7 +199,25 @@ fn two_processes_write_the_same_dataset_as_one() {
     let hostfile = dir.path().join("hosts");
     let spawn = |p: &str| {
         Command::new(env!("CARGO_BIN_EXE_wksp"))
-            .args(["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "-n", "2", "-p", p, "--hostfile", s(&hostfile), "--out", s(&multi)])
+            .args([
+                "collect",
+                "--task",
+                "point-goal",
+                "--horizon",
+                "10",
+                "--episodes",
+                "25",
+                "--seed",
+                "9",
+                "-n",
+                "2",
+                "-p",
+                p,
+                "--hostfile",
+                s(&hostfile),
+                "--out",
+                s(&multi),
+            ])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::piped())
             .spawn()
@@ -213,16 +280,37 @@ fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
     assert!(err.contains("unknown backbone 'resnet'"), "{err}");
     let server = MockVlm::start(MockVlmConfig { delay_ms: 10, ..Default::default() }).unwrap();
     let args = |cache: &Path, out: &Path| -> Vec<String> {
-        ["label", s(&d("demos")), "--labeler", "openai", "--endpoint", server.url(), "--model", "mock", "--prompts", "cube-drop", "--max-in-flight", "8", "--cache-dir", s(cache), "--out", s(out)].iter().map(|a| a.to_string()).collect()
+        [
+            "label",
+            s(&d("demos")),
+            "--labeler",
+            "openai",
+            "--endpoint",
+            server.url(),
+            "--model",
+            "mock",
+            "--prompts",
+            "cube-drop",
+            "--max-in-flight",
+            "8",
+            "--cache-dir",
+            s(cache),
+            "--out",
+            s(out),
+        ]
+        .iter()
+        .map(|a| a.to_string())
+        .collect()
     };
     let reference = args(&d("cache-ref"), &d("reference"));
     ok(&reference.iter().map(String::as_str).collect::<Vec<_>>());
-    let frames = Dataset::open(&d("reference")).unwrap().info().total_frames as usize;
+    let frames = Dataset::open(&d("reference")).unwrap().info().total_frames;
     let asked_for_reference = server.stats().answered.lock().unwrap().values().sum::<u64>() as usize;
     assert_eq!(asked_for_reference, frames, "one request per frame");
     server.stats().answered.lock().unwrap().clear();
     let killed = args(&d("cache"), &d("killed"));
-    let mut child = Command::new(env!("CARGO_BIN_EXE_wksp")).args(&killed).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let mut child =
+        Command::new(env!("CARGO_BIN_EXE_wksp")).args(&killed).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
     let cached = || walk(&d("cache")).into_iter().filter(|p| p.extension().is_some_and(|e| e == "json")).count();
     let start = std::time::Instant::now();
     while cached() < frames / 3 && start.elapsed().as_secs() < 60 {
@@ -243,10 +331,20 @@ fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
     // Two timely workers, each with its own server: both are used, and the labels are the same.
     let other = MockVlm::start(MockVlmConfig::default()).unwrap();
     let config = d("workers.toml");
-    std::fs::write(&config, format!("labeler = \"openai\"\n[client]\nworker_endpoints = [[\"{}\"], [\"{}\"]]\nmodel = \"mock\"\ncache_dir = \"{}\"\n[prompts]\ntask = \"cube-drop\"\n", server.url(), other.url(), s(&d("cache-workers")))).unwrap();
+    std::fs::write(
+        &config,
+        format!(
+            "labeler = \"openai\"\n[client]\nworker_endpoints = [[\"{}\"], [\"{}\"]]\nmodel = \"mock\"\ncache_dir = \"{}\"\n[prompts]\ntask = \"cube-drop\"\n",
+            server.url(),
+            other.url(),
+            s(&d("cache-workers"))
+        ),
+    )
+    .unwrap();
     let before = server.stats().requests.load(std::sync::atomic::Ordering::SeqCst);
     ok(&["label", s(&d("demos")), "--config", s(&config), "--workers", "2", "--out", s(&d("two-workers"))]);
-    let (first, second) = (server.stats().requests.load(std::sync::atomic::Ordering::SeqCst) - before, other.stats().requests.load(std::sync::atomic::Ordering::SeqCst));
+    let (first, second) =
+        (server.stats().requests.load(std::sync::atomic::Ordering::SeqCst) - before, other.stats().requests.load(std::sync::atomic::Ordering::SeqCst));
     assert!(first > 0 && second > 0 && (first + second) as usize == frames, "{first} + {second} requests for {frames} frames");
     assert_same_dataset(&d("reference"), &d("two-workers"));
 }
@@ -273,7 +371,22 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert!(err.contains("--preset point-goal"), "{err}");
     ok(&["salient", s(&d("points")), "--max-size", "2", "--out", s(&d("salient"))]);
     let enc = d("encoder");
-    let trained = ok(&["train-encoder", s(&d("salient")), "--tokens", "tokens.global", "--supervision", "patch", "--proprio-dims", "10", "--preset", "test", "--max-steps", "4", "--out", s(&enc)]);
+    let trained = ok(&[
+        "train-encoder",
+        s(&d("salient")),
+        "--tokens",
+        "tokens.global",
+        "--supervision",
+        "patch",
+        "--proprio-dims",
+        "10",
+        "--preset",
+        "test",
+        "--max-steps",
+        "4",
+        "--out",
+        s(&enc),
+    ]);
     assert!(trained.contains("4 steps on 6 episodes"), "{trained}");
     let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(enc.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["model"]["observation"], serde_json::json!({"kind": "patches", "patches": 16, "dim": 64}));
@@ -288,7 +401,10 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert_eq!(run["conditioning"]["proprio_dims"], 10, "the whole pose beside w_t");
     std::fs::write(d("task.toml"), "target = 1\n[station]\nimage_size = 32\n").unwrap();
     let eval = |config: &str, out: &str| -> Vec<String> {
-        ["eval", s(&d("policy")), "--task", "cube-drop", "--task-config", config, "--encoder", s(&enc), "--max-steps", "12", "--episodes", "2", "--out", out].iter().map(|a| a.to_string()).collect()
+        ["eval", s(&d("policy")), "--task", "cube-drop", "--task-config", config, "--encoder", s(&enc), "--max-steps", "12", "--episodes", "2", "--out", out]
+            .iter()
+            .map(|a| a.to_string())
+            .collect()
     };
     let evaluated = ok(&eval(s(&d("task.toml")), s(&d("eval"))).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(evaluated.contains("/2"), "{evaluated}");
@@ -297,11 +413,37 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     let err = fails(&eval(s(&d("task64.toml")), s(&d("eval64"))).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(err.contains("[64, 64]") && err.contains("[16, 64]"), "{err}");
     // A baseline sees each frame's mean patch token beside the state, in training and in closed loop.
-    ok(&["train-policy", s(&d("tokens")), "--method", "vanilla-dp", "--image-features", "tokens.global", "--preset", "test", "--max-steps", "2", "--out", s(&d("vanilla"))]);
+    ok(&[
+        "train-policy",
+        s(&d("tokens")),
+        "--method",
+        "vanilla-dp",
+        "--image-features",
+        "tokens.global",
+        "--preset",
+        "test",
+        "--max-steps",
+        "2",
+        "--out",
+        s(&d("vanilla")),
+    ]);
     let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("vanilla/config.json")).unwrap()).unwrap();
     assert_eq!((run["conditioning"]["obs_dim"].clone(), run["normalizers"]["image"]["min"].as_array().map(Vec::len)), (74.into(), Some(64)), "{run}");
     assert_eq!(run["training"]["image"]["tokenizer"]["camera"], "observation.images.global");
-    let evaluated = ok(&["eval", s(&d("vanilla")), "--task", "cube-drop", "--task-config", s(&d("task.toml")), "--max-steps", "12", "--episodes", "2", "--out", s(&d("eval-vanilla"))]);
+    let evaluated = ok(&[
+        "eval",
+        s(&d("vanilla")),
+        "--task",
+        "cube-drop",
+        "--task-config",
+        s(&d("task.toml")),
+        "--max-steps",
+        "12",
+        "--episodes",
+        "2",
+        "--out",
+        s(&d("eval-vanilla")),
+    ]);
     assert!(evaluated.contains("/2"), "{evaluated}");
     let err = fails(&["train-policy", s(&d("encoded")), "--method", "wksp", "--image-features", "tokens.global", "--preset", "test", "--out", s(&d("bad"))]);
     assert!(err.contains("image features are for the baselines"), "{err}");
@@ -323,17 +465,24 @@ fn walk(root: &Path) -> Vec<PathBuf> {
 fn a_killed_collection_resumes_to_the_same_dataset() {
     let dir = tempfile::tempdir().unwrap();
     let args = |out: &Path| -> Vec<String> {
-        ["collect", "--task", "point-goal", "--horizon", "64", "--episodes", "6000", "--seed", "2", "--data-file-mb", "0.05", "--out", s(out)].iter().map(|a| a.to_string()).collect()
+        ["collect", "--task", "point-goal", "--horizon", "64", "--episodes", "6000", "--seed", "2", "--data-file-mb", "0.05", "--out", s(out)]
+            .iter()
+            .map(|a| a.to_string())
+            .collect()
     };
     let reference = dir.path().join("reference");
     ok(&args(&reference).iter().map(String::as_str).collect::<Vec<_>>());
     let out = dir.path().join("killed");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_wksp")).args(args(&out)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let mut child =
+        Command::new(env!("CARGO_BIN_EXE_wksp")).args(args(&out)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
     let progress = dir.path().join("killed.partial/progress.json");
     let start = std::time::Instant::now();
     // Kill once the writer has closed at least two files.
     while start.elapsed().as_secs() < 60 {
-        let closed = std::fs::read_to_string(&progress).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()).map_or(0, |p| p["files"].as_array().map_or(0, Vec::len));
+        let closed = std::fs::read_to_string(&progress)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .map_or(0, |p| p["files"].as_array().map_or(0, Vec::len));
         if closed >= 2 {
             break;
         }
@@ -357,7 +506,20 @@ fn oracle_events_recover_t_s_exactly_and_the_median_rule_beats_rising_edges_unde
     let clean = EventReport::of_dataset(&Dataset::open(&d("clean-wksp")).unwrap()).unwrap();
     assert_eq!((clean.exact, clean.truth_events, clean.spurious()), (200, 200, 0));
 
-    ok(&["label", s(&d("demos")), "--false-positive-rate", "0.1", "--false-negative-rate", "0.1", "--sample-rate", "1", "--seed", "7", "--out", s(&d("noisy"))]);
+    ok(&[
+        "label",
+        s(&d("demos")),
+        "--false-positive-rate",
+        "0.1",
+        "--false-negative-rate",
+        "0.1",
+        "--sample-rate",
+        "1",
+        "--seed",
+        "7",
+        "--out",
+        s(&d("noisy")),
+    ]);
     ok(&["events", s(&d("noisy")), "--rule", "wksp", "--min-event-separation-steps", "8", "--max-events", "1", "--out", s(&d("noisy-wksp"))]);
     ok(&["events", s(&d("noisy")), "--rule", "keyframe", "--cooldown", "1", "--max-events", "1", "--out", s(&d("noisy-keyframe"))]);
     let wksp = EventReport::of_dataset(&Dataset::open(&d("noisy-wksp")).unwrap()).unwrap();
@@ -407,11 +569,22 @@ fn the_point_goal_experiment_writes_its_report_and_a_rerun_reuses_every_cell() {
     let config = dir.path().join("tiny.toml");
     // Tiny on purpose: this checks the plumbing (datasets, encoder, policies, rollouts, report,
     // plot, resume), not the success rates (operators/tests/policy.rs and the quick preset do).
-    std::fs::write(&config, "demos = [12]\nmethods = [\"keyframe\", \"wksp\"]\n[encoder]\nmax_steps = 4\neval_every = 2\n[policy]\nmax_steps = 3\n[eval]\nepisodes = 5\n").unwrap();
+    std::fs::write(
+        &config,
+        "demos = [12]\nmethods = [\"keyframe\", \"wksp\"]\n[encoder]\nmax_steps = 4\neval_every = 2\n[policy]\nmax_steps = 3\n[eval]\nepisodes = 5\n",
+    )
+    .unwrap();
     let out = dir.path().join("exp");
     let first = ok(&["experiment", "point-goal", "--preset", "test", "--config", s(&config), "--out", s(&out)]);
     assert!(first.contains("| 8 | 12 |"), "{first}");
-    for file in ["report.json", "report.md", "success_vs_horizon.png", "L8-N12/wksp/eval/episodes.parquet", "L8-N12/keyframe/policy/model.safetensors", "L8-N12/encoder/model.safetensors"] {
+    for file in [
+        "report.json",
+        "report.md",
+        "success_vs_horizon.png",
+        "L8-N12/wksp/eval/episodes.parquet",
+        "L8-N12/keyframe/policy/model.safetensors",
+        "L8-N12/encoder/model.safetensors",
+    ] {
         assert!(out.join(file).exists(), "{file} missing");
     }
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
@@ -426,7 +599,8 @@ fn the_point_goal_experiment_writes_its_report_and_a_rerun_reuses_every_cell() {
     assert_eq!(again.matches("reused").count(), 2, "{again}");
     // The parts run alone: train-policy and eval on the experiment's keyframe demos.
     let run = dir.path().join("policy");
-    let trained = ok(&["train-policy", s(&out.join("L8-N12/demos-keyframe")), "--method", "keyframe", "--preset", "test", "--max-steps", "3", "--out", s(&run)]);
+    let trained =
+        ok(&["train-policy", s(&out.join("L8-N12/demos-keyframe")), "--method", "keyframe", "--preset", "test", "--max-steps", "3", "--out", s(&run)]);
     assert!(trained.contains("keyframe 3 steps"), "{trained}");
     let evaluated = ok(&["eval", s(&run), "--horizon", "8", "--episodes", "4", "--out", s(&dir.path().join("eval"))]);
     assert!(evaluated.contains("success") && evaluated.contains("/4"), "{evaluated}");

@@ -26,9 +26,7 @@ pub fn i64_column<'a>(batch: &'a RecordBatch, name: &str) -> Result<&'a Int64Arr
 /// The episode of a one-episode batch; an error if the batch is empty or mixes episodes.
 pub fn episode_of(batch: &RecordBatch) -> Result<i64> {
     let episodes = i64_column(batch, EPISODE_INDEX)?;
-    let first = (!episodes.is_empty())
-        .then(|| episodes.value(0))
-        .ok_or_else(|| Error::Internal("empty batch in a frame stream".into()))?;
+    let first = (!episodes.is_empty()).then(|| episodes.value(0)).ok_or_else(|| Error::Internal("empty batch in a frame stream".into()))?;
     if episodes.values().iter().any(|&e| e != first) {
         return Err(Error::Internal(format!("batch mixes episode {first} with others")));
     }
@@ -53,7 +51,10 @@ pub fn split_by_episode(batch: &RecordBatch) -> Result<Vec<(i64, RecordBatch)>> 
 /// the column otherwise.
 pub fn f32_vector_rows(batch: &RecordBatch, name: &str) -> Result<(Vec<f32>, usize)> {
     let loc = Location::default().column(name);
-    let list = batch.column_by_name(name).and_then(|c| c.as_fixed_size_list_opt()).ok_or_else(|| Error::schema(loc.clone(), "missing or not a fixed-size float vector"))?;
+    let list = batch
+        .column_by_name(name)
+        .and_then(|c| c.as_fixed_size_list_opt())
+        .ok_or_else(|| Error::schema(loc.clone(), "missing or not a fixed-size float vector"))?;
     let dim = list.value_length() as usize;
     let values = list.values().as_primitive_opt::<arrow::datatypes::Float32Type>().ok_or_else(|| Error::schema(loc, "must hold float32"))?;
     let start = list.offset() * dim;
@@ -142,10 +143,7 @@ impl<'de> Deserialize<'de> for Frames {
     fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
         let bytes: Vec<u8> = serde_bytes_vec(deserializer)?;
         let mut reader = StreamReader::try_new(std::io::Cursor::new(&bytes), None).map_err(serde::de::Error::custom)?;
-        let batch = reader
-            .next()
-            .ok_or_else(|| serde::de::Error::custom("empty Arrow IPC stream"))?
-            .map_err(serde::de::Error::custom)?;
+        let batch = reader.next().ok_or_else(|| serde::de::Error::custom("empty Arrow IPC stream"))?.map_err(serde::de::Error::custom)?;
         Ok(Self { batch, encoded: Arc::new(OnceLock::from(bytes)) })
     }
 }
@@ -173,48 +171,6 @@ fn serde_bytes_vec<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<u8>
         }
     }
     deserializer.deserialize_byte_buf(Visitor)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use arrow::array::Float32Array;
-    use arrow::datatypes::{DataType, Field, Schema};
-
-    fn batch(episodes: &[i64]) -> RecordBatch {
-        let schema = Arc::new(Schema::new(vec![
-            Field::new(EPISODE_INDEX, DataType::Int64, false),
-            Field::new("x", DataType::Float32, false),
-        ]));
-        let xs: Vec<f32> = (0..episodes.len()).map(|i| i as f32).collect();
-        RecordBatch::try_new(schema, vec![Arc::new(Int64Array::from(episodes.to_vec())), Arc::new(Float32Array::from(xs))]).unwrap()
-    }
-
-    #[test]
-    fn split_by_episode_keeps_runs_in_order() {
-        let runs = split_by_episode(&batch(&[3, 3, 4, 7, 7, 7])).unwrap();
-        let shape: Vec<(i64, usize)> = runs.iter().map(|(e, b)| (*e, b.num_rows())).collect();
-        assert_eq!(shape, vec![(3, 2), (4, 1), (7, 3)]);
-    }
-
-    #[test]
-    fn frames_round_trip_through_bincode() {
-        let frames = Frames::new(batch(&[5, 5, 5]));
-        let bytes = bincode_like_roundtrip(&frames);
-        assert_eq!(bytes.batch(), frames.batch());
-        assert_eq!(bytes.episode(), 5);
-    }
-
-    fn bincode_like_roundtrip(frames: &Frames) -> Frames {
-        // serde_json stores bytes as a sequence, which exercises `visit_seq`.
-        let json = serde_json::to_vec(frames).unwrap();
-        serde_json::from_slice(&json).unwrap()
-    }
-
-    #[test]
-    fn mixed_episodes_are_a_bug() {
-        assert!(matches!(episode_of(&batch(&[1, 2])), Err(Error::Internal(_))));
-    }
 }
 
 /// A [`crate::schema::points_type`] column from per-row point lists (`None`: a null row).
@@ -261,7 +217,52 @@ pub const NO_IMAGE_BYTES: &str = "no image bytes (images stored by path are not 
 /// The encoded frames of image column `name` (LeRobot's struct<bytes, path>), one per row,
 /// `None` where the row or its bytes are null; a schema error naming the column otherwise.
 pub fn png_rows<'a>(batch: &'a RecordBatch, name: &str) -> Result<Vec<Option<&'a [u8]>>> {
-    let column = batch.column_by_name(name).and_then(|c| c.as_struct_opt()).ok_or_else(|| Error::schema(Location::default().column(name), "missing or not an image column (struct<bytes, path>)"))?;
-    let bytes = column.column_by_name("bytes").and_then(|c| c.as_binary_opt::<i32>()).ok_or_else(|| Error::schema(Location::default().column(name), "image struct without binary 'bytes'"))?;
+    let column = batch
+        .column_by_name(name)
+        .and_then(|c| c.as_struct_opt())
+        .ok_or_else(|| Error::schema(Location::default().column(name), "missing or not an image column (struct<bytes, path>)"))?;
+    let bytes = column
+        .column_by_name("bytes")
+        .and_then(|c| c.as_binary_opt::<i32>())
+        .ok_or_else(|| Error::schema(Location::default().column(name), "image struct without binary 'bytes'"))?;
     Ok((0..batch.num_rows()).map(|r| (column.is_valid(r) && bytes.is_valid(r)).then(|| bytes.value(r))).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::Float32Array;
+    use arrow::datatypes::{DataType, Field, Schema};
+
+    fn batch(episodes: &[i64]) -> RecordBatch {
+        let schema = Arc::new(Schema::new(vec![Field::new(EPISODE_INDEX, DataType::Int64, false), Field::new("x", DataType::Float32, false)]));
+        let xs: Vec<f32> = (0..episodes.len()).map(|i| i as f32).collect();
+        RecordBatch::try_new(schema, vec![Arc::new(Int64Array::from(episodes.to_vec())), Arc::new(Float32Array::from(xs))]).unwrap()
+    }
+
+    #[test]
+    fn split_by_episode_keeps_runs_in_order() {
+        let runs = split_by_episode(&batch(&[3, 3, 4, 7, 7, 7])).unwrap();
+        let shape: Vec<(i64, usize)> = runs.iter().map(|(e, b)| (*e, b.num_rows())).collect();
+        assert_eq!(shape, vec![(3, 2), (4, 1), (7, 3)]);
+    }
+
+    #[test]
+    fn frames_round_trip_through_bincode() {
+        let frames = Frames::new(batch(&[5, 5, 5]));
+        let bytes = bincode_like_roundtrip(&frames);
+        assert_eq!(bytes.batch(), frames.batch());
+        assert_eq!(bytes.episode(), 5);
+    }
+
+    fn bincode_like_roundtrip(frames: &Frames) -> Frames {
+        // serde_json stores bytes as a sequence, which exercises `visit_seq`.
+        let json = serde_json::to_vec(frames).unwrap();
+        serde_json::from_slice(&json).unwrap()
+    }
+
+    #[test]
+    fn mixed_episodes_are_a_bug() {
+        assert!(matches!(episode_of(&batch(&[1, 2])), Err(Error::Internal(_))));
+    }
 }

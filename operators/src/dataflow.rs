@@ -32,8 +32,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use timely::container::CapacityContainerBuilder;
 use timely::dataflow::channels::pact::Exchange;
-use timely::dataflow::operators::generic::Operator;
 use timely::dataflow::operators::Probe;
+use timely::dataflow::operators::generic::Operator;
 use timely::dataflow::{InputHandle, ProbeHandle, Stream};
 
 use crate::batch::{self, Frames};
@@ -205,7 +205,13 @@ pub fn validate(source: &SchemaRef, stages: &[StageRef]) -> Result<SchemaRef> {
 
 /// Runs `source -> stages -> sink` on the workers and processes of `config`. `make_sink` is
 /// called only in process 0, whose worker 0 owns the sink.
-pub fn run(config: timely::Config, source: Arc<dyn FrameSource>, stages: Vec<StageRef>, make_sink: impl FnOnce() -> Result<Box<dyn EpisodeSink>>, options: RunOptions) -> Result<()> {
+pub fn run(
+    config: timely::Config,
+    source: Arc<dyn FrameSource>,
+    stages: Vec<StageRef>,
+    make_sink: impl FnOnce() -> Result<Box<dyn EpisodeSink>>,
+    options: RunOptions,
+) -> Result<()> {
     let output_schema = validate(&source.schema(), &stages)?;
     let process = match &config.communication {
         timely::CommunicationConfig::Cluster { process, .. } => *process,
@@ -242,9 +248,13 @@ pub fn run(config: timely::Config, source: Arc<dyn FrameSource>, stages: Vec<Sta
                 match item? {
                     SourceItem::Frames(frames) => {
                         for (episode, run) in batch::split_by_episode(&frames)? {
-                            let time = u64::try_from(episode).map_err(|_| Error::data(Location::default().column(EPISODE_INDEX).episode(episode), "negative episode index"))?;
+                            let time = u64::try_from(episode)
+                                .map_err(|_| Error::data(Location::default().column(EPISODE_INDEX).episode(episode), "negative episode index"))?;
                             if time < *input.time() {
-                                return Err(Error::data(Location::default().column(EPISODE_INDEX).episode(episode), format!("episodes must arrive in increasing order; episode {} was already ended", time)));
+                                return Err(Error::data(
+                                    Location::default().column(EPISODE_INDEX).episode(episode),
+                                    format!("episodes must arrive in increasing order; episode {} was already ended", time),
+                                ));
                             }
                             input.advance_to(time);
                             for piece in split(&run, options.split, episode) {

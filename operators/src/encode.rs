@@ -26,7 +26,7 @@ use crate::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
 use crate::run_dir::read_json;
 use crate::schema::{self, OBSERVATION_STATE};
 use crate::tasks::point_goal::f32_rows;
-use crate::train_encoder::{observations, EncoderInput, EncoderTrainingConfig, WorkspaceModel};
+use crate::train_encoder::{EncoderInput, EncoderTrainingConfig, WorkspaceModel, observations};
 
 /// `workspace.token`: the workspace token w_t of each frame.
 pub const WORKSPACE_TOKEN: &str = "workspace.token";
@@ -61,8 +61,20 @@ impl Stage for EncodeConfig {
                 schema::require(input, OBSERVATION_STATE, "encode", &format!("FixedSizeList<Float32, {dim}> {trained_on}"), vector(dim))?;
             }
             (Some(column), ObservationInput::Patches { patches, dim }) => {
-                schema::require(input, OBSERVATION_STATE, "encode", &format!("a FixedSizeList<Float32> with at least {} components", training.proprio_dims), |t| matches!(t, DataType::FixedSizeList(f, m) if f.data_type() == &DataType::Float32 && *m as usize >= training.proprio_dims))?;
-                schema::require(input, column, "encode", &format!("[{patches}, {dim}] float32 patch tokens {trained_on} (run `wksp tokenize` with its backbone)"), |t| schema::types_compatible(&schema::tensor_type(patches, dim), t))?;
+                schema::require(
+                    input,
+                    OBSERVATION_STATE,
+                    "encode",
+                    &format!("a FixedSizeList<Float32> with at least {} components", training.proprio_dims),
+                    |t| matches!(t, DataType::FixedSizeList(f, m) if f.data_type() == &DataType::Float32 && *m as usize >= training.proprio_dims),
+                )?;
+                schema::require(
+                    input,
+                    column,
+                    "encode",
+                    &format!("[{patches}, {dim}] float32 patch tokens {trained_on} (run `wksp tokenize` with its backbone)"),
+                    |t| schema::types_compatible(&schema::tensor_type(patches, dim), t),
+                )?;
             }
             _ => return Err(Error::Config(format!("{}: the observation input and the token column disagree", config_path.display()))),
         }
@@ -90,7 +102,12 @@ impl EpisodeKernel for Encode {
     }
     fn episode(&mut self, frames: RecordBatch, _episode: i64) -> Result<RecordBatch> {
         let observed = observations(&frames, &self.input)?;
-        let tokens = self.model.workspace_tokens(&observed, self.proprio_dims, self.seed)?.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| Error::Internal(format!("encode: {e}")))?;
+        let tokens = self
+            .model
+            .workspace_tokens(&observed, self.proprio_dims, self.seed)?
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(|e| Error::Internal(format!("encode: {e}")))?;
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(f32_rows(tokens, self.model.config.hidden)?));
         Ok(RecordBatch::try_new(self.output.clone(), columns)?)

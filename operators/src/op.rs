@@ -168,7 +168,11 @@ pub fn run_episodes(stages: &[StageRef], input: &SchemaRef, episodes: impl IntoI
 
 /// Runs `op` over whole episodes, in-process, calling `sink` with each episode's output
 /// (concatenated into one batch). This is the reference every other adapter must match.
-pub fn drive_episodes(op: &mut dyn BatchOp, episodes: impl IntoIterator<Item = Result<RecordBatch>>, mut sink: impl FnMut(RecordBatch) -> Result<()>) -> Result<()> {
+pub fn drive_episodes(
+    op: &mut dyn BatchOp,
+    episodes: impl IntoIterator<Item = Result<RecordBatch>>,
+    mut sink: impl FnMut(RecordBatch) -> Result<()>,
+) -> Result<()> {
     let schema = op.output_schema();
     for frames in episodes {
         let frames = frames?;

@@ -31,7 +31,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use arrow::array::{Array, AsArray, Int32Builder, Int64Builder, Int8Builder, ListBuilder, RecordBatch};
+use arrow::array::{Array, AsArray, Int8Builder, Int32Builder, Int64Builder, ListBuilder, RecordBatch};
 use arrow::datatypes::{DataType, Field, Int64Type, SchemaRef};
 use serde::{Deserialize, Serialize};
 
@@ -39,7 +39,7 @@ use crate::batch;
 use crate::error::{Error, Result};
 use crate::op::{BatchOp, Stage};
 use crate::schema::{self, EPISODE_INDEX, EVENT_MEMORY, FRAME_INDEX, LABEL_POINT_EVENT, LABEL_POINT_TRANSIENT};
-use crate::vision::{patch_of, TokenGrid};
+use crate::vision::{TokenGrid, patch_of};
 
 /// `salient.step`: source timestep of each member of S_t.
 pub const SALIENT_STEP: &str = "salient.step";
@@ -120,16 +120,30 @@ impl Stage for SalientSetsConfig {
         }
         let stage = "salient";
         schema::require(input, FRAME_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
-        schema::require(input, EVENT_MEMORY, stage, "List<Int64> of remembered events (run `wksp events` first)", |t| matches!(t, DataType::List(f) if f.data_type() == &DataType::Int64))?;
+        schema::require(
+            input,
+            EVENT_MEMORY,
+            stage,
+            "List<Int64> of remembered events (run `wksp events` first)",
+            |t| matches!(t, DataType::List(f) if f.data_type() == &DataType::Int64),
+        )?;
         let list = |t: DataType| DataType::List(Arc::new(Field::new_list_field(t, true)));
         let mut fields = vec![Field::new(SALIENT_STEP, list(DataType::Int64), false), Field::new(SALIENT_KIND, list(DataType::Int8), false)];
         let grid = if input.column_with_name(LABEL_POINT_EVENT).is_some() {
             schema::require(input, EPISODE_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
             for column in [LABEL_POINT_EVENT, LABEL_POINT_TRANSIENT] {
-                schema::require(input, column, stage, "List<FixedSizeList<Float32, 2>> points (from the point stage)", |t| schema::types_compatible(&schema::points_type(), t))?;
+                schema::require(input, column, stage, "List<FixedSizeList<Float32, 2>> points (from the point stage)", |t| {
+                    schema::types_compatible(&schema::points_type(), t)
+                })?;
             }
-            let field = input.field_with_name(&self.tokens).map_err(|_| Error::schema(crate::Location::default().column(&self.tokens), "missing: image salient sets look points up on a token column's patch grid (run `wksp tokenize` first, or set tokens)"))?;
-            let grid = TokenGrid::of_field(field).ok_or_else(|| Error::schema(crate::Location::default().column(&self.tokens), "no patch grid in the field metadata (wksp.token_grid)"))?;
+            let field = input.field_with_name(&self.tokens).map_err(|_| {
+                Error::schema(
+                    crate::Location::default().column(&self.tokens),
+                    "missing: image salient sets look points up on a token column's patch grid (run `wksp tokenize` first, or set tokens)",
+                )
+            })?;
+            let grid = TokenGrid::of_field(field)
+                .ok_or_else(|| Error::schema(crate::Location::default().column(&self.tokens), "no patch grid in the field metadata (wksp.token_grid)"))?;
             fields.push(Field::new(SALIENT_PATCH, list(DataType::Int32), false));
             fields.push(Field::new(SALIENT_POINT, schema::points_type(), false));
             Some(grid)
@@ -168,7 +182,10 @@ impl BatchOp for SalientSets {
         self.output.clone()
     }
     fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
-        let memory = frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::Internal("validated event.memory vanished".into()))?;
+        let memory = frames
+            .column_by_name(EVENT_MEMORY)
+            .and_then(|c| c.as_list_opt::<i32>())
+            .ok_or_else(|| Error::Internal("validated event.memory vanished".into()))?;
         // Image tasks: the grid, the frames' points, and the episode's event patches so far.
         let image = match self.grid {
             Some(grid) => {
@@ -179,7 +196,8 @@ impl BatchOp for SalientSets {
             None => None,
         };
         let mut event_patches = image.as_ref().and_then(|(_, episode, _)| self.event_patches.remove(episode)).unwrap_or_default();
-        let (mut steps, mut kinds, mut patches, mut points) = (ListBuilder::new(Int64Builder::new()), ListBuilder::new(Int8Builder::new()), ListBuilder::new(Int32Builder::new()), Vec::new());
+        let (mut steps, mut kinds, mut patches, mut points) =
+            (ListBuilder::new(Int64Builder::new()), ListBuilder::new(Int8Builder::new()), ListBuilder::new(Int32Builder::new()), Vec::new());
         for (r, &t) in batch::frame_indices(&frames)?.iter().enumerate() {
             let remembered = if memory.is_valid(r) { memory.value(r).as_primitive::<Int64Type>().values().to_vec() } else { Vec::new() };
             let members: Vec<(i64, i8, Option<i32>, [f32; 2])> = match &image {

@@ -146,9 +146,7 @@ pub fn with_appended(schema: &Schema, fields: Vec<Field>, stage: &str) -> Result
 /// needs it in the error.
 pub fn require(schema: &Schema, column: &str, stage: &str, expected: &str, accept: impl Fn(&DataType) -> bool) -> Result<usize> {
     let loc = Location::default().column(column);
-    let (i, field) = schema
-        .column_with_name(column)
-        .ok_or_else(|| Error::schema(loc.clone(), format!("missing; stage '{stage}' needs it ({expected})")))?;
+    let (i, field) = schema.column_with_name(column).ok_or_else(|| Error::schema(loc.clone(), format!("missing; stage '{stage}' needs it ({expected})")))?;
     if !accept(field.data_type()) {
         return Err(Error::schema(loc, format!("stage '{stage}' needs {expected}, found {}", field.data_type())));
     }

@@ -40,18 +40,18 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::batch;
-use crate::dataset::writer::{write_json, write_parquet};
 use crate::dataset::Dataset;
+use crate::dataset::writer::{write_json, write_parquet};
 use crate::error::{Error, Location, Result};
 use crate::label::mix;
-use crate::models::seeded_init::{normals, SeededVarMap};
-use crate::models::optim::{clip_grad_norm, AdamW, AdamWConfig, WarmupCosine};
-use crate::models::workspace::{set_loss, ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig};
+use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
+use crate::models::seeded_init::{SeededVarMap, normals};
+use crate::models::workspace::{ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
 use crate::run_dir::{read_json, save_optimizer, save_vars};
 use crate::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
 use crate::schema::OBSERVATION_STATE;
-use crate::vision::tokenize::{tensor_rows, tokenizer_of, TokenizeConfig};
 use crate::vision::patch::SupervisionTarget;
+use crate::vision::tokenize::{TokenizeConfig, tensor_rows, tokenizer_of};
 
 /// What the encoder observes and what its decoder reconstructs.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -122,10 +122,28 @@ impl EncoderTrainingConfig {
             input: EncoderInput::default(),
         };
         Ok(match name {
-            "test" => Self { model: WorkspaceModelConfig { hidden: 32, trunk_hidden: 32, slots: 2, ..small }, max_steps: 250, warmup_steps: 10, eval_every: 50, ..base },
+            "test" => Self {
+                model: WorkspaceModelConfig { hidden: 32, trunk_hidden: 32, slots: 2, ..small },
+                max_steps: 250,
+                warmup_steps: 10,
+                eval_every: 50,
+                ..base
+            },
             "quick" => Self { max_steps: 600, eval_every: 100, batch_size: 32, ..base },
             "paper" => Self {
-                model: WorkspaceModelConfig { hidden: 768, layers: 2, heads: 4, mlp_ratio: 2.0, dropout: 0.0, slots: 8, decoder_layers: 2, decoder_heads: 4, trunk_hidden: 768, trunk_layers: 2, ..small },
+                model: WorkspaceModelConfig {
+                    hidden: 768,
+                    layers: 2,
+                    heads: 4,
+                    mlp_ratio: 2.0,
+                    dropout: 0.0,
+                    slots: 8,
+                    decoder_layers: 2,
+                    decoder_heads: 4,
+                    trunk_hidden: 768,
+                    trunk_layers: 2,
+                    ..small
+                },
                 loss: SetLossConfig { feature_weight: 1.0, existence_weight: 1.0, feature_cost: 0.5, existence_cost: 1.0 },
                 lr: 1e-4,
                 warmup_steps: 250,
@@ -194,7 +212,8 @@ pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<
 pub fn observations(frames: &RecordBatch, input: &EncoderInput) -> Result<EncoderEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
-    let (state, state_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| e.in_column(&loc, OBSERVATION_STATE, "the encoder needs observation.state"))?;
+    let (state, state_dim) =
+        batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| e.in_column(&loc, OBSERVATION_STATE, "the encoder needs observation.state"))?;
     let (obs, observation) = match &input.tokens {
         None => (state.clone(), ObservationInput::State { dim: state_dim }),
         Some(column) => {
@@ -215,7 +234,12 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
     let mut episode = observations(frames, input)?;
     let observation = episode.observation;
     let loc = Location::default().episode(episode.episode);
-    let list = |column: &str| frames.column_by_name(column).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::schema(loc.clone().column(column), "missing: run `wksp salient` first"));
+    let list = |column: &str| {
+        frames
+            .column_by_name(column)
+            .and_then(|c| c.as_list_opt::<i32>())
+            .ok_or_else(|| Error::schema(loc.clone().column(column), "missing: run `wksp salient` first"))
+    };
     let steps = list(SALIENT_STEP)?;
     // Image tasks: each member's patch and labeled point.
     let image = match input.tokens {
@@ -237,7 +261,10 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
         let members = members.as_primitive::<Int64Type>();
         let mut set = Vec::with_capacity(members.len());
         for (k, &s) in members.values().iter().enumerate() {
-            let s = usize::try_from(s).ok().filter(|&s| s < frames.num_rows()).ok_or_else(|| Error::data(at.clone(), format!("salient member at step {s} is outside the episode")))?;
+            let s = usize::try_from(s)
+                .ok()
+                .filter(|&s| s < frames.num_rows())
+                .ok_or_else(|| Error::data(at.clone(), format!("salient member at step {s} is outside the episode")))?;
             let source = &episode.obs[s * width..(s + 1) * width];
             set.push(match (&image, observation) {
                 (None, _) => source.to_vec(),
@@ -246,9 +273,15 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
                     let patch_list = patch_list.as_primitive::<arrow::datatypes::Int32Type>();
                     let point = points[r].as_ref().and_then(|p| p.get(k).copied());
                     let (Some(patch), Some(point)) = (patch_list.is_valid(k).then(|| patch_list.value(k)).and_then(|p| usize::try_from(p).ok()), point) else {
-                        return Err(Error::data(loc.clone().column(SALIENT_PATCH).frame(r as i64), format!("member {k} has no patch and point: these are state salient sets (run `wksp point` before `wksp salient`)")));
+                        return Err(Error::data(
+                            loc.clone().column(SALIENT_PATCH).frame(r as i64),
+                            format!("member {k} has no patch and point: these are state salient sets (run `wksp point` before `wksp salient`)"),
+                        ));
                     };
-                    input.supervision.target(source, dim, patch, point).map_err(|e| Error::data(loc.clone().column(SALIENT_PATCH).frame(r as i64), e.to_string()))?
+                    input
+                        .supervision
+                        .target(source, dim, patch, point)
+                        .map_err(|e| Error::data(loc.clone().column(SALIENT_PATCH).frame(r as i64), e.to_string()))?
                 }
                 (Some(_), ObservationInput::State { .. }) => return Err(Error::Internal("image input without patch tokens".into())),
             });
@@ -318,7 +351,6 @@ fn model_err(e: candle_core::Error) -> Error {
     Error::Internal(format!("model: {e}"))
 }
 
-
 /// A batch of episodes padded at the end to the longest, T steps.
 struct EncoderBatch {
     /// `[B, T, F]` (state) or `[B, T, patches, dim]` (patch tokens).
@@ -371,10 +403,21 @@ impl EncoderBatch {
 /// config and data. `progress(step, max_steps, train_loss)` is called after every step; when it
 /// returns false the run stops there (as if interrupted: a later call resumes from the last
 /// checkpoint).
-pub fn train_encoder(episodes: &[EncoderEpisode], config: &EncoderTrainingConfig, run: &Path, mut progress: impl FnMut(u64, u64, f64) -> bool) -> Result<EncoderRunState> {
+pub fn train_encoder(
+    episodes: &[EncoderEpisode],
+    config: &EncoderTrainingConfig,
+    run: &Path,
+    mut progress: impl FnMut(u64, u64, f64) -> bool,
+) -> Result<EncoderRunState> {
     let first = episodes.first().ok_or_else(|| Error::Config("encoder training: the dataset has no episodes".into()))?;
     if let Some(e) = episodes.iter().find(|e| e.observation != first.observation || e.state_dim != first.state_dim) {
-        return Err(Error::data(Location::default().episode(e.episode), format!("episodes must share their observation shape ({:?} and state width {} in episode {}, {:?} and {} here)", first.observation, first.state_dim, first.episode, e.observation, e.state_dim)));
+        return Err(Error::data(
+            Location::default().episode(e.episode),
+            format!(
+                "episodes must share their observation shape ({:?} and state width {} in episode {}, {:?} and {} here)",
+                first.observation, first.state_dim, first.episode, e.observation, e.state_dim
+            ),
+        ));
     }
     if let Some(e) = episodes.iter().find(|e| e.is_empty()) {
         return Err(Error::data(Location::default().episode(e.episode), "an episode with no frames"));
@@ -470,8 +513,6 @@ pub fn train_encoder(episodes: &[EncoderEpisode], config: &EncoderTrainingConfig
     Ok(state)
 }
 
-
-
 fn metrics_batch(rows: &[(u64, String, f64, f64, f64, f64)]) -> Result<RecordBatch> {
     let schema = Schema::new(vec![
         Field::new("step", DataType::Int64, false),
@@ -494,11 +535,14 @@ fn metrics_batch(rows: &[(u64, String, f64, f64, f64, f64)]) -> Result<RecordBat
     )?)
 }
 
-/// The decoder's reading of a trained model at every step of an episode: per step, the slots'
-/// (existence probability, feature), for inspection and tests.
-pub fn decode_episode(model: &WorkspaceModel, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<Vec<Vec<(f32, Vec<f32>)>>> {
+/// Per step, each slot's (existence probability, feature).
+pub type SlotReadings = Vec<Vec<(f32, Vec<f32>)>>;
+
+/// The decoder's reading of a trained model at every step of an episode, for inspection and
+/// tests.
+pub fn decode_episode(model: &WorkspaceModel, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<SlotReadings> {
     let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
-    let mut run = || -> candle_core::Result<Vec<Vec<(f32, Vec<f32>)>>> {
+    let mut run = || -> candle_core::Result<SlotReadings> {
         let (features, logits) = EncoderBatch::new(&[episode], proprio_dims, model.config.hidden, &mut rng)?.decode(model, false)?;
         let probs = candle_nn::ops::sigmoid(&logits)?.to_vec2::<f32>()?;
         let features = features.to_vec3::<f32>()?;
@@ -520,7 +564,17 @@ mod tests {
     fn padding_does_not_reach_the_real_steps() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let (short, long) = (episode(0, 3, &mut rng), episode(1, 5, &mut rng));
-        let config = WorkspaceModelConfig { observation: short.observation, hidden: 8, heads: 2, pooler_heads: 2, decoder_heads: 2, trunk_hidden: 8, slots: 2, feature_dim: 4, ..WorkspaceModelConfig::state(2, 2) };
+        let config = WorkspaceModelConfig {
+            observation: short.observation,
+            hidden: 8,
+            heads: 2,
+            pooler_heads: 2,
+            decoder_heads: 2,
+            trunk_hidden: 8,
+            slots: 2,
+            feature_dim: 4,
+            ..WorkspaceModelConfig::state(2, 2)
+        };
         let model = WorkspaceModel::new(&config, 3).unwrap();
         let batch = EncoderBatch::new(&[&short, &long], 2, 8, &mut rng).unwrap();
         assert_eq!(batch.steps.to_vec1::<u32>().unwrap(), vec![0, 1, 2, 5, 6, 7, 8, 9]);

@@ -5,7 +5,7 @@
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Int64Type};
 use wksp_operators::tasks::balance_bar::{BalanceBar, BalanceBarConfig};
-use wksp_operators::tasks::manipulation::{record, Recordable, StationConfig};
+use wksp_operators::tasks::manipulation::{Recordable, StationConfig, record};
 use wksp_operators::tasks::{Env, Outcome, Task};
 
 fn task(com: f64) -> BalanceBar {

@@ -2,11 +2,11 @@
 //! question fires once per placement, episodes are pure functions of their seed, and the
 //! failure classifier calls an early button press a memory error.
 
-use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
-use wksp_operators::tasks::manipulation::{record, Recordable, StationConfig};
-use wksp_operators::tasks::{Env, Outcome, Task};
 use arrow::array::AsArray;
 use arrow::datatypes::Int64Type;
+use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
+use wksp_operators::tasks::manipulation::{Recordable, StationConfig, record};
+use wksp_operators::tasks::{Env, Outcome, Task};
 
 fn task(target: usize) -> CubeDrop {
     CubeDrop::new(CubeDropConfig { target, max_steps: 400, station: StationConfig { image_size: 24, ..Default::default() } }).unwrap()
@@ -37,7 +37,8 @@ fn placed_cubes_are_hidden_from_the_camera() {
         let a = env.expert_action().unwrap();
         Env::step(&mut env, &a);
     }
-    let yellow = |env: &wksp_operators::tasks::cube_drop::CubeDropEnv| env.station().render().rgb.chunks(3).filter(|p| p[0] > 150 && p[1] > 120 && p[2] < 60).count();
+    let yellow =
+        |env: &wksp_operators::tasks::cube_drop::CubeDropEnv| env.station().render().rgb.chunks(3).filter(|p| p[0] > 150 && p[1] > 120 && p[2] < 60).count();
     let hidden = yellow(&env);
     let placed = env.placed()[0];
     env.station_mut().scene.set_hidden(placed, false);

@@ -6,12 +6,12 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field, Schema};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use wksp_operators::dataset::writer::DatasetMeta;
-use wksp_operators::dataset::{Dataset, DatasetWriter, StageRecord, WriterOptions, INFO_PATH};
-use wksp_operators::tasks::point_goal::{f32_rows, PointGoal, PointGoalConfig};
+use wksp_operators::dataset::{Dataset, DatasetWriter, INFO_PATH, StageRecord, WriterOptions};
 use wksp_operators::tasks::Task;
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig, f32_rows};
 
 fn task() -> PointGoal {
     PointGoal::new(PointGoalConfig { horizon: 16, ..Default::default() }).unwrap()
@@ -280,11 +280,22 @@ fn a_one_number_action_is_stored_as_lerobot_scalar_and_read_back_as_a_vector() {
     assert_eq!(stored.schema().field_with_name("action").unwrap().data_type(), &DataType::Float32, "LeRobot casts shape [1] to a scalar Value");
     let want = task().demonstrate(5, 0).unwrap().frames;
     let ds = Dataset::open(&root).unwrap();
-    assert_eq!(ds.schema().field_with_name("action").unwrap().data_type(), &DataType::FixedSizeList(Arc::new(Field::new_list_field(DataType::Float32, true)), 1));
+    assert_eq!(
+        ds.schema().field_with_name("action").unwrap().data_type(),
+        &DataType::FixedSizeList(Arc::new(Field::new_list_field(DataType::Float32, true)), 1)
+    );
     let first = ds.read_episodes().next().unwrap().unwrap();
     assert_eq!(first.column_by_name("action").unwrap().as_ref(), want.column_by_name("action").unwrap().as_ref());
     // Datasets of earlier versions stored it as a one-element list: they read the same.
-    let list = Arc::new(arrow::array::FixedSizeListArray::try_new(Arc::new(Field::new_list_field(DataType::Float32, true)), 1, stored.column_by_name("action").unwrap().clone(), None).unwrap());
+    let list = Arc::new(
+        arrow::array::FixedSizeListArray::try_new(
+            Arc::new(Field::new_list_field(DataType::Float32, true)),
+            1,
+            stored.column_by_name("action").unwrap().clone(),
+            None,
+        )
+        .unwrap(),
+    );
     edit_column(&root, "action", Some((Field::new("action", list.data_type().clone(), false), list)));
     let again = Dataset::open(&root).unwrap().read_episodes().next().unwrap().unwrap();
     assert_eq!(again, first);
@@ -298,11 +309,19 @@ fn a_tasks_table_written_by_lerobot_through_pandas_is_read() {
     let pandas = serde_json::json!({"index_columns": ["__index_level_0__"], "columns": []}).to_string();
     let schema = Schema::new(vec![Field::new("task_index", DataType::Int64, false), Field::new("__index_level_0__", DataType::LargeUtf8, false)])
         .with_metadata(std::collections::HashMap::from([("pandas".to_string(), pandas)]));
-    let tasks = RecordBatch::try_new(Arc::new(schema), vec![Arc::new(arrow::array::Int64Array::from(vec![0])), Arc::new(arrow::array::LargeStringArray::from(vec!["reach the goal"]))]).unwrap();
+    let tasks = RecordBatch::try_new(
+        Arc::new(schema),
+        vec![Arc::new(arrow::array::Int64Array::from(vec![0])), Arc::new(arrow::array::LargeStringArray::from(vec!["reach the goal"]))],
+    )
+    .unwrap();
     rewrite(&root.join("meta/tasks.parquet"), &tasks);
     assert_eq!(Dataset::open(&root).unwrap().tasks(), ["reach the goal"]);
     // Neither a task column nor a string index: the file and the column are named.
-    let bare = RecordBatch::try_new(Arc::new(Schema::new(vec![Field::new("task_index", DataType::Int64, false)])), vec![Arc::new(arrow::array::Int64Array::from(vec![0]))]).unwrap();
+    let bare = RecordBatch::try_new(
+        Arc::new(Schema::new(vec![Field::new("task_index", DataType::Int64, false)])),
+        vec![Arc::new(arrow::array::Int64Array::from(vec![0]))],
+    )
+    .unwrap();
     rewrite(&root.join("meta/tasks.parquet"), &bare);
     let msg = open_and_read(&root);
     assert!(msg.contains("tasks.parquet") && msg.contains("'task'"), "{msg}");

@@ -24,7 +24,13 @@ fn batch(step: u64, b: usize, t: usize) -> (Tensor, Tensor) {
         let sign = match which {
             0 => 1.0,
             1 => -1.0,
-            _ => if (i / 3 + step as usize) % 2 == 0 { 1.0 } else { -1.0 },
+            _ => {
+                if (i / 3 + step as usize).is_multiple_of(2) {
+                    1.0
+                } else {
+                    -1.0
+                }
+            }
         };
         act.extend(std::iter::repeat_n(0.8f32 * sign, t));
     }
@@ -34,11 +40,23 @@ fn batch(step: u64, b: usize, t: usize) -> (Tensor, Tensor) {
 #[test]
 fn samples_follow_the_condition_and_keep_both_modes() {
     let unet = UnetConfig { action_dim: 1, global_cond_dim: 2, step_embed_dim: 16, down_dims: vec![16, 32], kernel_size: 3, n_groups: 8, film_scale: true };
-    let config = DiffusionPolicyConfig { unet, scheduler: NoiseSchedulerConfig::default(), obs_horizon: 1, action_horizon: 4, pred_horizon: 8, sampler: Sampler::Ddim, inference_steps: 10 };
+    let config = DiffusionPolicyConfig {
+        unet,
+        scheduler: NoiseSchedulerConfig::default(),
+        obs_horizon: 1,
+        action_horizon: 4,
+        pred_horizon: 8,
+        sampler: Sampler::Ddim,
+        inference_steps: 10,
+    };
     config.validate().unwrap();
     let map = VarMap::new();
     let vb: VarBuilder = SeededVarMap::builder(&map, 1, &Device::Cpu);
-    let policy = DiffusionPolicy { unet: ConditionalUnet1d::new(&config.unet, vb).unwrap(), scheduler: NoiseScheduler::new(config.scheduler.clone()).unwrap(), config: config.clone() };
+    let policy = DiffusionPolicy {
+        unet: ConditionalUnet1d::new(&config.unet, vb).unwrap(),
+        scheduler: NoiseScheduler::new(config.scheduler.clone()).unwrap(),
+        config: config.clone(),
+    };
     let named: HashMap<String, Var> = map.data().lock().unwrap().clone();
     let vars: Vec<Var> = named.values().cloned().collect();
     let mut opt = AdamW::new(named, AdamWConfig { weight_decay: 1e-6, beta1: 0.95, ..Default::default() }).unwrap();

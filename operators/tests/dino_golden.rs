@@ -58,7 +58,10 @@ fn parity(name: &str, forward: impl Fn(&Tensor) -> Vec<f32>) -> (Vec<f32>, RgbIm
     let want = floats(&json["last_hidden_state"]);
     let hidden_error = worst(&hidden, &want);
     let levels = resize_error(name, &json);
-    println!("{name} vs transformers {}: pixel values worst abs error {pixel_error:.2e}, last hidden state {hidden_error:.2e}; a resized frame's pixels within {levels:.2} levels", json["transformers"]);
+    println!(
+        "{name} vs transformers {}: pixel values worst abs error {pixel_error:.2e}, last hidden state {hidden_error:.2e}; a resized frame's pixels within {levels:.2} levels",
+        json["transformers"]
+    );
     assert!(pixel_error < 1e-4 && hidden_error < 1e-4);
     assert!(levels < 2.0, "resizing within two 8-bit levels of transformers: {levels}");
     (want, frame)

@@ -79,11 +79,6 @@ fn circle_is_tracked() {
     let (w, big_w) = (arm.osc.kp_position.sqrt(), 2.0 * std::f64::consts::PI * hz);
     let c = 2.0 * arm.osc.damping_ratio * w;
     let expected = radius * big_w * (big_w * big_w + c * c).sqrt() / ((w * w - big_w * big_w).powi(2) + (c * big_w).powi(2)).sqrt();
-    eprintln!(
-        "circle r {radius} m at {hz} Hz: mean error {:.2} mm, largest {:.2} mm, linear PD lag {:.2} mm",
-        mean * 1e3,
-        worst * 1e3,
-        expected * 1e3
-    );
+    eprintln!("circle r {radius} m at {hz} Hz: mean error {:.2} mm, largest {:.2} mm, linear PD lag {:.2} mm", mean * 1e3, worst * 1e3, expected * 1e3);
     assert!((mean - expected).abs() < 0.1 * expected && worst < 1.1 * expected, "mean {mean}, worst {worst}, expected {expected}");
 }

@@ -4,7 +4,7 @@
 use arrow::array::AsArray;
 use arrow::datatypes::Int64Type;
 use wksp_operators::tasks::half_and_half::{HalfAndHalf, HalfAndHalfConfig};
-use wksp_operators::tasks::manipulation::{record, StationConfig};
+use wksp_operators::tasks::manipulation::{StationConfig, record};
 use wksp_operators::tasks::{Outcome, Task};
 
 fn task(starts: Vec<usize>) -> HalfAndHalf {

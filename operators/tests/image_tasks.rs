@@ -14,14 +14,14 @@ use wksp_operators::events::WkspEventsConfig;
 use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
 use wksp_operators::models::diffusion_policy::MinMax;
 use wksp_operators::models::workspace::ObservationInput;
+use wksp_operators::op::{StageRef, run_episodes};
 use wksp_operators::policy::train::episode_from_batch as policy_episode;
 use wksp_operators::policy::{Method, Normalizers};
-use wksp_operators::op::{run_episodes, StageRef};
-use wksp_operators::salient::{SalientSetsConfig, SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
+use wksp_operators::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP, SalientSetsConfig};
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::manipulation::StationConfig;
-use wksp_operators::tasks::{episode_seed, Task};
-use wksp_operators::train_encoder::{episode_from_batch, train_encoder, EncoderInput, EncoderTrainingConfig, WorkspaceModel};
+use wksp_operators::tasks::{Task, episode_seed};
+use wksp_operators::train_encoder::{EncoderInput, EncoderTrainingConfig, WorkspaceModel, episode_from_batch, train_encoder};
 use wksp_operators::vision::patch::SupervisionTarget;
 use wksp_operators::vision::{BackboneConfig, RgbImage, TokenizeConfig};
 
@@ -58,12 +58,14 @@ fn frame(frames: &RecordBatch, t: usize) -> RgbImage {
 fn targets_are_the_source_frames_patch_tokens_points_or_mean_tokens() {
     let frames = &salient_demos(1)[0];
     let backbone = BackboneConfig::default().build().unwrap();
-    let [patch, point, image] = [SupervisionTarget::Patch, SupervisionTarget::Point, SupervisionTarget::Image].map(|t| episode_from_batch(frames, &image_input(t)).unwrap());
+    let [patch, point, image] =
+        [SupervisionTarget::Patch, SupervisionTarget::Point, SupervisionTarget::Image].map(|t| episode_from_batch(frames, &image_input(t)).unwrap());
     assert_eq!(patch.observation, ObservationInput::Patches { patches: 16, dim: 64 });
     let steps = frames.column_by_name(SALIENT_STEP).unwrap().as_list::<i32>().clone();
     let patches = frames.column_by_name(SALIENT_PATCH).unwrap().as_list::<i32>().clone();
     let points = batch::points_rows(frames, SALIENT_POINT).unwrap();
     let mut members = 0;
+    #[allow(clippy::needless_range_loop)] // t indexes five parallel per-frame sequences
     for t in 0..frames.num_rows() {
         let steps = steps.value(t);
         let patches = patches.value(t);
@@ -82,7 +84,12 @@ fn targets_are_the_source_frames_patch_tokens_points_or_mean_tokens() {
     assert!(members > frames.num_rows() / 2, "{members} members");
     // State salient sets (no points) cannot supervise an image encoder.
     let task = task();
-    let state_sets: Vec<StageRef> = vec![Arc::new(TokenizeConfig::default()), Arc::new(OracleLabelerConfig::default()), Arc::new(WkspEventsConfig::default()), Arc::new(SalientSetsConfig::default())];
+    let state_sets: Vec<StageRef> = vec![
+        Arc::new(TokenizeConfig::default()),
+        Arc::new(OracleLabelerConfig::default()),
+        Arc::new(WkspEventsConfig::default()),
+        Arc::new(SalientSetsConfig::default()),
+    ];
     let out = run_episodes(&state_sets, &task.schema(), [Ok(task.demonstrate(SEED, 0).unwrap().frames)]).unwrap();
     let err = episode_from_batch(&out[0], &image_input(SupervisionTarget::Patch)).unwrap_err().to_string();
     assert!(err.contains("salient.patch") && err.contains("wksp point") && err.contains("episode 0"), "{err}");
@@ -131,13 +138,18 @@ fn baseline_observations_carry_their_frames_mean_patch_token() {
     // Brute force: the mean token of every decoded frame, and min-max over both episodes.
     let means: Vec<Vec<Vec<f32>>> = demos
         .iter()
-        .map(|b| (0..b.num_rows()).map(|t| {
-            let tokens: Vec<Vec<f32>> = backbone.tokens(&[frame(b, t)]).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
-            (0..64).map(|c| tokens.iter().map(|row| row[c]).sum::<f32>() / tokens.len() as f32).collect()
-        }).collect())
+        .map(|b| {
+            (0..b.num_rows())
+                .map(|t| {
+                    let tokens: Vec<Vec<f32>> = backbone.tokens(&[frame(b, t)]).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+                    (0..64).map(|c| tokens.iter().map(|row| row[c]).sum::<f32>() / tokens.len() as f32).collect()
+                })
+                .collect()
+        })
         .collect();
     let all = means.iter().flatten();
-    let (lo, hi): (Vec<f32>, Vec<f32>) = (0..64).map(|c| (all.clone().map(|m| m[c]).fold(f32::MAX, f32::min), all.clone().map(|m| m[c]).fold(f32::MIN, f32::max))).unzip();
+    let (lo, hi): (Vec<f32>, Vec<f32>) =
+        (0..64).map(|c| (all.clone().map(|m| m[c]).fold(f32::MAX, f32::min), all.clone().map(|m| m[c]).fold(f32::MIN, f32::max))).unzip();
     let image = MinMax::new(lo, hi);
     let identity = MinMax::new(vec![-1.0; 10], vec![1.0; 10]);
     let norm = Normalizers { obs: identity.clone(), action: identity, token: None, image: Some(image.clone()) };

@@ -11,9 +11,9 @@ use differential_dataflow::input::Input;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use timely::dataflow::operators::capture::{Capture, Extract};
+use wksp_operators::events::WkspEventsConfig;
 use wksp_operators::events::incremental::wksp_events_incremental;
 use wksp_operators::events::wksp::wksp_events;
-use wksp_operators::events::WkspEventsConfig;
 
 type Update = ((i64, i64), u64, isize);
 
@@ -64,7 +64,7 @@ fn differential_rule(updates: Vec<Update>, rounds: u64, config: WkspEventsConfig
         let send = send.lock().unwrap().clone();
         let mut input = worker.dataflow::<u64, _, _>(|scope| {
             let (input, positives) = scope.new_collection();
-            wksp_events_incremental(positives, config.clone(), |_| {}).inner.capture_into(send);
+            wksp_events_incremental(positives, config, |_| {}).inner.capture_into(send);
             input
         });
         if worker.index() == 0 {
@@ -84,10 +84,13 @@ fn differential_rule(updates: Vec<Update>, rounds: u64, config: WkspEventsConfig
             for (kv, _, d) in changes.iter().filter(|c| c.1 <= round) {
                 *acc.entry(kv.clone()).or_default() += d;
             }
-            acc.into_iter().filter(|(_, c)| *c != 0).map(|((e, ev), c)| {
-                assert_eq!(c, 1, "episode {e} has events with multiplicity {c}");
-                (e, ev)
-            }).collect()
+            acc.into_iter()
+                .filter(|(_, c)| *c != 0)
+                .map(|((e, ev), c)| {
+                    assert_eq!(c, 1, "episode {e} has events with multiplicity {c}");
+                    (e, ev)
+                })
+                .collect()
         })
         .collect()
 }
@@ -100,7 +103,7 @@ fn incremental_equals_batch_on_random_relabelings() {
         let updates = random_updates(seed, rounds);
         let expected = batch_rule(&updates, rounds, &config);
         for workers in [1, 2] {
-            let got = differential_rule(updates.clone(), rounds, config.clone(), workers);
+            let got = differential_rule(updates.clone(), rounds, config, workers);
             assert_eq!(got, expected, "seed {seed}, {workers} workers");
         }
     }

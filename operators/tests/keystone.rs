@@ -8,10 +8,10 @@ use arrow::array::RecordBatch;
 use wksp_operators::dataflow::{self, CollectSink, EpisodesSource, RunOptions, Split};
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
-use wksp_operators::op::{run_episodes, StageRef};
+use wksp_operators::op::{StageRef, run_episodes};
 use wksp_operators::salient::SalientSetsConfig;
-use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 
 fn demos(seed: u64, episodes: i64) -> (arrow::datatypes::SchemaRef, Vec<RecordBatch>) {
     let task = PointGoal::new(PointGoalConfig { horizon: 24, ..Default::default() }).unwrap();
@@ -40,8 +40,8 @@ fn run_dataflow(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[
     let (sink, out) = CollectSink::new();
     let source = Arc::new(EpisodesSource::new(schema.clone(), episodes.to_vec()));
     dataflow::run(timely::Config::process(workers), source, stages.to_vec(), || Ok(Box::new(sink)), RunOptions { split, max_in_flight: 3 }).unwrap();
-    let out = out.lock().unwrap().clone();
-    out
+
+    out.lock().unwrap().clone()
 }
 
 fn run_online(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[StageRef], episodes: &[RecordBatch], seed: u64) -> Vec<RecordBatch> {
@@ -64,8 +64,8 @@ fn run_online(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[St
     let (sink, out) = CollectSink::new();
     dataflow::run(timely::Config::process(workers), Arc::new(source), stages.to_vec(), || Ok(Box::new(sink)), RunOptions::default()).unwrap();
     feeder.join().unwrap();
-    let out = out.lock().unwrap().clone();
-    out
+
+    out.lock().unwrap().clone()
 }
 
 #[test]
@@ -93,7 +93,8 @@ fn a_schema_error_stops_the_run_before_any_worker_starts() {
     let (schema, episodes) = demos(3, 2);
     let stages: Vec<StageRef> = vec![Arc::new(WkspEventsConfig::default())];
     let (sink, _) = CollectSink::new();
-    let err = dataflow::run(timely::Config::process(2), Arc::new(EpisodesSource::new(schema, episodes)), stages, || Ok(Box::new(sink)), RunOptions::default()).unwrap_err();
+    let err = dataflow::run(timely::Config::process(2), Arc::new(EpisodesSource::new(schema, episodes)), stages, || Ok(Box::new(sink)), RunOptions::default())
+        .unwrap_err();
     let msg = err.to_string();
     assert!(msg.contains("label.event") && msg.contains("wksp label"), "{msg}");
 }

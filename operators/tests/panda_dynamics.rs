@@ -4,7 +4,7 @@
 
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3};
 use serde_json::Value;
-use wksp_operators::sim::dynamics::{Kinematics, GRAVITY};
+use wksp_operators::sim::dynamics::{GRAVITY, Kinematics};
 use wksp_operators::sim::robot::RobotModel;
 
 fn vector(v: &Value) -> Vec<f64> {

@@ -11,13 +11,13 @@ use wksp_operators::dataset::FeatureStats;
 use wksp_operators::events::KeyframeConfig;
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::models::diffusion_policy::MinMax;
-use wksp_operators::op::{run_episodes, StageRef};
-use wksp_operators::policy::rollout::{evaluate, Deployment, EvalConfig};
-use wksp_operators::policy::train::{episode_from_batch, train_policy, PolicyEpisode, PolicyTrainingConfig, TrainedPolicy};
+use wksp_operators::op::{StageRef, run_episodes};
+use wksp_operators::policy::rollout::{Deployment, EvalConfig, evaluate};
+use wksp_operators::policy::train::{PolicyEpisode, PolicyTrainingConfig, TrainedPolicy, episode_from_batch, train_policy};
 use wksp_operators::policy::{Method, Normalizers};
 use wksp_operators::schema::{ACTION, OBSERVATION_STATE};
-use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 
 const KEYFRAME: KeyframeConfig = KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 };
 

@@ -8,11 +8,11 @@ use std::sync::Arc;
 use arrow::array::RecordBatch;
 use wksp_operators::events::WkspEventsConfig;
 use wksp_operators::label::OracleLabelerConfig;
-use wksp_operators::op::{run_episodes, StageRef};
+use wksp_operators::op::{StageRef, run_episodes};
 use wksp_operators::salient::SalientSetsConfig;
-use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::tasks::Task;
-use wksp_operators::train_encoder::{decode_episode, episode_from_batch, train_encoder, EncoderEpisode, EncoderTrainingConfig, WorkspaceModel};
+use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+use wksp_operators::train_encoder::{EncoderEpisode, EncoderTrainingConfig, WorkspaceModel, decode_episode, episode_from_batch, train_encoder};
 
 fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<(f32, usize)>) {
     let task = PointGoal::new(PointGoalConfig { horizon, ..Default::default() }).unwrap();

@@ -37,6 +37,10 @@ fn every_parameter_receives_a_gradient_and_bad_horizons_are_named() {
         let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm {norm}");
     }
-    let err = net.forward(&Tensor::zeros((1, 6, 2), DType::F32, &Device::Cpu).unwrap(), &steps.narrow(0, 0, 1).unwrap(), &cond.narrow(0, 0, 1).unwrap()).err().unwrap().to_string();
+    let err = net
+        .forward(&Tensor::zeros((1, 6, 2), DType::F32, &Device::Cpu).unwrap(), &steps.narrow(0, 0, 1).unwrap(), &cond.narrow(0, 0, 1).unwrap())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("horizon 6") && err.contains("multiple of 4"), "{err}");
 }

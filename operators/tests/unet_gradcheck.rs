@@ -15,7 +15,8 @@ fn autograd_matches_central_differences() {
     let steps = Tensor::new(&[3f64, 40.], &Device::Cpu).unwrap();
     let cond = Tensor::randn(0f64, 1., (2, 2), &Device::Cpu).unwrap();
     let target = Tensor::randn(0f64, 1., (2, 8, 1), &Device::Cpu).unwrap();
-    let loss = |net: &ConditionalUnet1d| (net.forward(&x, &steps, &cond).unwrap() - &target).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+    let loss =
+        |net: &ConditionalUnet1d| (net.forward(&x, &steps, &cond).unwrap() - &target).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
     let out = (net.forward(&x, &steps, &cond).unwrap() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
     let grads = out.backward().unwrap();
     let vars: Vec<(String, Var)> = map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();

@@ -3,22 +3,24 @@
 //! in-flight bound, timeouts, fatal errors), the oracle pointer, and salient sets by patch
 //! lookup.
 
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::Int32Type;
 use wksp_operators::batch;
 use wksp_operators::events::WkspEventsConfig;
-use wksp_operators::label::openai::mock::{mock_answer, MockVlm, MockVlmConfig};
-use wksp_operators::label::openai::{parse_points, parse_yes_no, ChatRequest, ClientConfig, OpenAiLabelerConfig, OpenAiPointerConfig, PointFormat, PromptsConfig, VlmClient};
+use wksp_operators::label::openai::mock::{MockVlm, MockVlmConfig, mock_answer};
+use wksp_operators::label::openai::{
+    ChatRequest, ClientConfig, OpenAiLabelerConfig, OpenAiPointerConfig, PointFormat, PromptsConfig, VlmClient, parse_points, parse_yes_no,
+};
 use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-use wksp_operators::op::{run_episodes, StageRef};
-use wksp_operators::salient::{SalientSetsConfig, SALIENT_KIND, SALIENT_PATCH, SALIENT_STEP};
+use wksp_operators::op::{StageRef, run_episodes};
+use wksp_operators::salient::{SALIENT_KIND, SALIENT_PATCH, SALIENT_STEP, SalientSetsConfig};
+use wksp_operators::tasks::Task;
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::manipulation::StationConfig;
-use wksp_operators::tasks::Task;
-use wksp_operators::vision::{patch_of, BackboneConfig, RgbImage, TokenGrid, TokenizeConfig};
+use wksp_operators::vision::{BackboneConfig, RgbImage, TokenGrid, TokenizeConfig, patch_of};
 
 fn demo(episode: i64) -> (RecordBatch, arrow::datatypes::SchemaRef) {
     let task = CubeDrop::new(CubeDropConfig { target: 1, max_steps: 400, station: StationConfig { image_size: 32, ..Default::default() } }).unwrap();
@@ -30,7 +32,15 @@ fn run(stages: Vec<StageRef>, frames: &[RecordBatch]) -> Vec<RecordBatch> {
 }
 
 fn client(url: &str, cache: &std::path::Path) -> ClientConfig {
-    ClientConfig { endpoints: vec![url.to_string()], model: "mock".into(), max_in_flight: 8, backoff_ms: 1, timeout_s: 5.0, cache_dir: cache.to_path_buf(), ..Default::default() }
+    ClientConfig {
+        endpoints: vec![url.to_string()],
+        model: "mock".into(),
+        max_in_flight: 8,
+        backoff_ms: 1,
+        timeout_s: 5.0,
+        cache_dir: cache.to_path_buf(),
+        ..Default::default()
+    }
 }
 
 fn pngs(frames: &RecordBatch) -> Vec<Vec<u8>> {
@@ -65,7 +75,12 @@ fn the_openai_labeler_asks_each_sampled_frame_once_and_survives_a_flaky_server()
     let cache = tempfile::tempdir().unwrap();
     // Each frame's first three attempts get a 500, a 429 and a 200 that is not JSON.
     let server = MockVlm::start(MockVlmConfig { delay_ms: 5, flaky_first: 3, ..Default::default() }).unwrap();
-    let config = OpenAiLabelerConfig { client: client(server.url(), cache.path()), prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() }, sample_rate: 5, ..Default::default() };
+    let config = OpenAiLabelerConfig {
+        client: client(server.url(), cache.path()),
+        prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() },
+        sample_rate: 5,
+        ..Default::default()
+    };
     let out = run(vec![Arc::new(config.clone())], std::slice::from_ref(&frames));
     let labels = out[0].column_by_name("label.event").unwrap().as_boolean().clone();
     let prompts = config.prompts.resolve("test").unwrap();
@@ -96,7 +111,7 @@ fn requests_in_flight_are_bounded_and_overlap() {
         assert_eq!(reply.unwrap(), mock_answer("yes or no?", png));
     }
     let peak = server.stats().peak_active.load(Ordering::SeqCst);
-    assert!(peak <= 6 && peak >= 2, "peak in flight {peak}");
+    assert!((2..=6).contains(&peak), "peak in flight {peak}");
 }
 
 #[test]
@@ -111,7 +126,9 @@ fn timeouts_fatal_statuses_and_missing_keys_are_clear_errors() {
     let c = VlmClient::new(&client(&wrong, cache.path()), 0, "test").unwrap();
     let err = c.complete(&ChatRequest { prompt: "p", png: b"x" }).unwrap_err().to_string();
     assert!(err.contains("HTTP 404") && c.stats.sent.load(Ordering::SeqCst) == 1, "a 404 is not retried: {err}");
-    let err = VlmClient::new(&ClientConfig { api_key_env: "WKSP_TEST_SURELY_UNSET_KEY".into(), ..client(server.url(), cache.path()) }, 0, "label (openai)").unwrap_err().to_string();
+    let err = VlmClient::new(&ClientConfig { api_key_env: "WKSP_TEST_SURELY_UNSET_KEY".into(), ..client(server.url(), cache.path()) }, 0, "label (openai)")
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("WKSP_TEST_SURELY_UNSET_KEY is not set"), "{err}");
 }
 
@@ -119,7 +136,11 @@ fn timeouts_fatal_statuses_and_missing_keys_are_clear_errors() {
 fn workers_use_their_own_endpoints() {
     let (a, b) = (MockVlm::start(MockVlmConfig::default()).unwrap(), MockVlm::start(MockVlmConfig::default()).unwrap());
     let cache = tempfile::tempdir().unwrap();
-    let config = ClientConfig { worker_endpoints: vec![vec![a.url().into()], vec![b.url().into()]], cache_dir: Default::default(), ..client("http://unused", cache.path()) };
+    let config = ClientConfig {
+        worker_endpoints: vec![vec![a.url().into()], vec![b.url().into()]],
+        cache_dir: Default::default(),
+        ..client("http://unused", cache.path())
+    };
     for (worker, server) in [(0, &a), (1, &b), (2, &a)] {
         let before = server.stats().requests.load(Ordering::SeqCst);
         VlmClient::new(&config, worker, "test").unwrap().complete(&ChatRequest { prompt: "p", png: b"x" }).unwrap();
@@ -136,7 +157,10 @@ fn points_become_salient_patches() {
     let tokenize: StageRef = Arc::new(TokenizeConfig::default());
     let point = |pointer: PointerConfig| -> StageRef { Arc::new(PointConfig { pointer, tracking_interval: 2, ..Default::default() }) };
     let salient: StageRef = Arc::new(SalientSetsConfig { max_size: 8, ..Default::default() });
-    let out = run(vec![tokenize.clone(), label.clone(), events.clone(), point(PointerConfig::Oracle(OraclePointerConfig::default())), salient.clone()], std::slice::from_ref(&frames));
+    let out = run(
+        vec![tokenize.clone(), label.clone(), events.clone(), point(PointerConfig::Oracle(OraclePointerConfig::default())), salient.clone()],
+        std::slice::from_ref(&frames),
+    );
     let b = &out[0];
     let event_index = b.column_by_name("event.index").unwrap().as_primitive::<Int32Type>().clone();
     let event_frames: Vec<usize> = (0..n).filter(|&r| event_index.is_valid(r)).collect();
@@ -157,12 +181,11 @@ fn points_become_salient_patches() {
             want.push((event_frames[0] as i64, 0i8, bowl));
         }
         let cube = [truth_t[2 * t], truth_t[2 * t + 1]];
-        if t % 2 == 0 {
-            if let Some(p) = patch_of(cube, &grid).filter(|_| cube[0].is_finite()) {
-                if !want.iter().any(|w| w.0 == t as i64 && w.2 == p as i32) {
-                    want.push((t as i64, 1, p as i32));
-                }
-            }
+        if t % 2 == 0
+            && let Some(p) = patch_of(cube, &grid).filter(|_| cube[0].is_finite())
+            && !want.iter().any(|w| w.0 == t as i64 && w.2 == p as i32)
+        {
+            want.push((t as i64, 1, p as i32));
         }
         let got: Vec<(i64, i8, i32)> = steps.into_iter().zip(kinds).zip(patches).map(|((s, k), p)| (s, k, p)).collect();
         assert_eq!(got, want, "frame {t}");
@@ -170,7 +193,12 @@ fn points_become_salient_patches() {
     // The openai pointer against the loopback server: its points, parsed, on the same frames.
     let server = MockVlm::start(MockVlmConfig::default()).unwrap();
     let cache = tempfile::tempdir().unwrap();
-    let pointer = OpenAiPointerConfig { client: client(server.url(), cache.path()), prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() }, format: PointFormat::Molmo, ..Default::default() };
+    let pointer = OpenAiPointerConfig {
+        client: client(server.url(), cache.path()),
+        prompts: PromptsConfig { task: "cube-drop".into(), ..Default::default() },
+        format: PointFormat::Molmo,
+        ..Default::default()
+    };
     let out = run(vec![label, events, point(PointerConfig::OpenAi(pointer.clone()))], std::slice::from_ref(&frames));
     let got = batch::points_rows(&out[0], "label.point.event").unwrap();
     let png = &pngs(&frames)[event_frames[0]];

@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use wksp_operators::models::workspace::{set_loss, ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig};
+use wksp_operators::models::workspace::{ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
 
 fn configs() -> Vec<WorkspaceModelConfig> {
     let state = WorkspaceModelConfig { hidden: 32, slots: 3, trunk_hidden: 24, ..WorkspaceModelConfig::state(3, 1) };

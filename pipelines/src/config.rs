@@ -23,18 +23,18 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
+use wksp_operators::encode::EncodeConfig;
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::{OpenAiLabelerConfig, OracleLabelerConfig, PointConfig};
 use wksp_operators::op::StageRef;
-use wksp_operators::encode::EncodeConfig;
 use wksp_operators::salient::SalientSetsConfig;
-use wksp_operators::vision::TokenizeConfig;
+use wksp_operators::tasks::Task;
 use wksp_operators::tasks::balance_bar::{BalanceBar, BalanceBarConfig};
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::drawer_recall::{DrawerRecall, DrawerRecallConfig};
 use wksp_operators::tasks::half_and_half::{HalfAndHalf, HalfAndHalfConfig};
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
-use wksp_operators::tasks::Task;
+use wksp_operators::vision::TokenizeConfig;
 use wksp_operators::{Error, Result};
 
 /// A whole pipeline, as `wksp run` reads it.
@@ -150,6 +150,7 @@ pub enum StageConfig {
 /// Labelers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "labeler", rename_all = "kebab-case")]
+#[allow(clippy::large_enum_variant)] // a config, built once per run: boxing would only cost readability
 pub enum LabelConfig {
     /// Answers from privileged state, with seeded noise.
     Oracle(OracleLabelerConfig),
@@ -182,6 +183,16 @@ impl StageConfig {
             Self::Encode(c) => Arc::new(c.clone()),
         }
     }
+}
+
+/// The event rules for PointGoal's one-frame event, as the quickstart compares them: one event
+/// per episode for both; Wksp merges positives closer than a quarter of the default horizon,
+/// Keyframe samples every labeled frame with no cooldown beyond the next frame.
+pub fn point_goal_rules() -> Vec<(&'static str, EventsConfig)> {
+    vec![
+        ("wksp", EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 8, max_events: 1 })),
+        ("keyframe", EventsConfig::Keyframe(KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 })),
+    ]
 }
 
 #[cfg(test)]
@@ -221,14 +232,4 @@ max_events = 1
         let err = PipelineConfig::from_toml(text, "p.toml").unwrap_err().to_string();
         assert!(err.contains("p.toml") && err.contains("false_positiv_rate"), "{err}");
     }
-}
-
-/// The event rules for PointGoal's one-frame event, as the quickstart compares them: one event
-/// per episode for both; Wksp merges positives closer than a quarter of the default horizon,
-/// Keyframe samples every labeled frame with no cooldown beyond the next frame.
-pub fn point_goal_rules() -> Vec<(&'static str, EventsConfig)> {
-    vec![
-        ("wksp", EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 8, max_events: 1 })),
-        ("keyframe", EventsConfig::Keyframe(KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 })),
-    ]
 }

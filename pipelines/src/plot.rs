@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use plotters::prelude::*;
-use plotters::style::{register_font, FontStyle};
+use plotters::style::{FontStyle, register_font};
 use wksp_operators::{Error, Result};
 
 use crate::experiments::point_goal::Report;
@@ -66,7 +66,14 @@ pub fn success_vs_horizon(report: &Report, path: &Path) -> Result<()> {
                 chart.draw_series(points.iter().map(|p| PathElement::new(vec![(p.0, p.2[0]), (p.0, p.2[1])], color.stroke_width(1)))).map_err(plot_err)?;
             }
         }
-        chart.configure_series_labels().label_font(("sans-serif", 16)).background_style(WHITE.mix(0.9)).border_style(BLACK).position(SeriesLabelPosition::LowerLeft).draw().map_err(plot_err)?;
+        chart
+            .configure_series_labels()
+            .label_font(("sans-serif", 16))
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::LowerLeft)
+            .draw()
+            .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
     }
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
@@ -177,10 +184,21 @@ pub fn event_timeline(title: &str, timeline: &EventTimeline, path: &Path) -> Res
             .map_err(plot_err)?;
         if let Some(truth) = &timeline.truth {
             let green = RGBColor(44, 160, 44);
-            chart.draw_series(truth.iter().enumerate().filter(|(_, t)| **t).map(|(f, _)| Rectangle::new([(f as f64, 1.75), (f as f64 + 1.0, 2.25)], green.filled()))).map_err(plot_err)?;
+            chart
+                .draw_series(
+                    truth.iter().enumerate().filter(|(_, t)| **t).map(|(f, _)| Rectangle::new([(f as f64, 1.75), (f as f64 + 1.0, 2.25)], green.filled())),
+                )
+                .map_err(plot_err)?;
         }
         let (yes, no) = (RGBColor(214, 39, 40), RGBColor(150, 150, 150));
-        chart.draw_series(timeline.detections.iter().map(|&(f, a)| if a { Circle::new((f as f64 + 0.5, 1.15), 4, yes.filled()) } else { Circle::new((f as f64 + 0.5, 0.85), 2, no.filled()) })).map_err(plot_err)?;
+        chart
+            .draw_series(
+                timeline
+                    .detections
+                    .iter()
+                    .map(|&(f, a)| if a { Circle::new((f as f64 + 0.5, 1.15), 4, yes.filled()) } else { Circle::new((f as f64 + 0.5, 0.85), 2, no.filled()) }),
+            )
+            .map_err(plot_err)?;
         let blue = RGBColor(31, 119, 180);
         for &e in &timeline.events {
             let x = e as f64 + 0.5;

@@ -12,9 +12,9 @@ use arrow::array::RecordBatch;
 use wksp_operators::collect::CollectSource;
 use wksp_operators::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
 use wksp_operators::dataset::writer::DatasetMeta;
-use wksp_operators::dataset::{fingerprint, Dataset, DatasetInfo, DatasetWriter, StageRecord, WriterOptions, INFO_PATH};
-use wksp_operators::tasks::Task;
+use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, INFO_PATH, StageRecord, WriterOptions, fingerprint};
 use wksp_operators::op::StageRef;
+use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
 
 use crate::config::{PipelineConfig, SourceConfig};
@@ -39,6 +39,7 @@ pub struct RunSummary {
 }
 
 /// The planned source: what it reads, before resuming decides which episodes to skip.
+#[allow(clippy::large_enum_variant)] // one per run
 enum Planned {
     Collect(Arc<dyn Task>, usize, u64),
     Read(Dataset),
@@ -71,7 +72,8 @@ fn plan(config: &PipelineConfig, stages: &[StageRef]) -> Result<(Planned, Datase
             let dataset = Dataset::open(path)?;
             let info = dataset.info();
             let names = info.features.iter().filter_map(|(k, f)| f.names.clone().map(|n| (k.clone(), n))).collect();
-            let meta = DatasetMeta { fps: info.fps, robot_type: info.robot_type.clone(), tasks: dataset.tasks().to_vec(), names, stages: info.wksp_stages.clone() };
+            let meta =
+                DatasetMeta { fps: info.fps, robot_type: info.robot_type.clone(), tasks: dataset.tasks().to_vec(), names, stages: info.wksp_stages.clone() };
             let expected = dataset.episodes().len();
             (Planned::Read(dataset), meta, expected)
         }

@@ -3,9 +3,9 @@
 use std::collections::BTreeSet;
 
 use arrow::datatypes::SchemaRef;
+use wksp_operators::Result;
 use wksp_operators::dataflow::{FrameSource, SourceItem};
 use wksp_operators::dataset::Dataset;
-use wksp_operators::Result;
 
 /// Reads a dataset's episodes, leaving out those already written (when resuming).
 pub struct DatasetSource {

@@ -2,15 +2,18 @@
 //! complete salient sets, noise degrades them, the report renders and round-trips as JSON, and
 //! a rerun reuses every dataset.
 
-use wksp_pipelines::experiments::image_label_noise::{run_image_label_noise, ImageLabelNoiseConfig, ImageLabelNoiseReport};
-use wksp_pipelines::experiments::label_noise::{run_label_noise, LabelNoiseConfig, LabelNoiseReport};
+use wksp_pipelines::experiments::image_label_noise::{ImageLabelNoiseConfig, ImageLabelNoiseReport, run_image_label_noise};
+use wksp_pipelines::experiments::label_noise::{LabelNoiseConfig, LabelNoiseReport, run_label_noise};
 
 #[test]
 fn label_noise_scores_both_rules_and_a_rerun_gives_the_same_report() {
     let dir = tempfile::tempdir().unwrap();
     let config = LabelNoiseConfig { horizon: 8, episodes: 12, noise_rates: vec![0.0, 0.3], ..Default::default() };
     let report = run_label_noise(&config, dir.path(), &|_| {}).unwrap();
-    assert_eq!(report.rows.iter().map(|r| (r.noise_rate, r.rule.as_str())).collect::<Vec<_>>(), [(0.0, "wksp"), (0.0, "keyframe"), (0.3, "wksp"), (0.3, "keyframe")]);
+    assert_eq!(
+        report.rows.iter().map(|r| (r.noise_rate, r.rule.as_str())).collect::<Vec<_>>(),
+        [(0.0, "wksp"), (0.0, "keyframe"), (0.3, "wksp"), (0.3, "keyframe")]
+    );
     for clean in &report.rows[..2] {
         assert_eq!((clean.events.truth_events, clean.events.exact, clean.events.missed()), (12, 12, 0), "{}", clean.rule);
     }

@@ -106,7 +106,8 @@ impl DatasetInfo {
                 if f.dtype == "image" {
                     return Ok(schema::image_field(name, f.shape[0] as usize, f.shape[1] as usize).with_nullable(true));
                 }
-                let metadata: HashMap<String, String> = f.info.iter().flatten().map(|(k, v)| (k.clone(), v.as_str().map_or_else(|| v.to_string(), String::from))).collect();
+                let metadata: HashMap<String, String> =
+                    f.info.iter().flatten().map(|(k, v)| (k.clone(), v.as_str().map_or_else(|| v.to_string(), String::from))).collect();
                 Ok(super::stored::memory_field(Field::new(name, ty, !key).with_metadata(metadata)))
             })
             .collect::<Result<Vec<_>>>()?;

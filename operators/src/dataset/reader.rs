@@ -20,7 +20,7 @@ use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchR
 use super::info::{DatasetInfo, EpisodeRecord};
 use super::stored;
 use super::writer::{partial_dir, read_episode_rows};
-use super::{data_file_path, FeatureStats, EPISODES_PATH, INFO_PATH, STATS_PATH, TASKS_PATH};
+use super::{EPISODES_PATH, FeatureStats, INFO_PATH, STATS_PATH, TASKS_PATH, data_file_path};
 use crate::batch;
 use crate::error::{Error, Location, Result};
 use crate::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE};
@@ -42,7 +42,10 @@ impl Dataset {
         let info_path = root.join(INFO_PATH);
         if !info_path.exists() {
             let why = if partial_dir(root).exists() {
-                format!("incomplete: it is being written, or its writer was interrupted ({} exists); rerun the command that writes it to resume", partial_dir(root).display())
+                format!(
+                    "incomplete: it is being written, or its writer was interrupted ({} exists); rerun the command that writes it to resume",
+                    partial_dir(root).display()
+                )
             } else {
                 "not a dataset: meta/info.json is missing".to_string()
             };
@@ -114,7 +117,16 @@ impl Dataset {
 
     /// Reads the episodes one batch each, in order, validating as it goes.
     pub fn read_episodes(&self) -> EpisodeReader<'_> {
-        EpisodeReader { dataset: self, file: 0, reader: None, pending: Vec::new(), pending_episode: None, ready: Default::default(), next_episode: 0, failed: false }
+        EpisodeReader {
+            dataset: self,
+            file: 0,
+            reader: None,
+            pending: Vec::new(),
+            pending_episode: None,
+            ready: Default::default(),
+            next_episode: 0,
+            failed: false,
+        }
     }
 }
 
@@ -151,7 +163,12 @@ impl EpisodeReader<'_> {
         if expected.episode_index != episode || expected.length != frames.num_rows() {
             return Err(Error::data(
                 loc,
-                format!("expected episode {} with {} frames (meta/episodes), found episode {episode} with {} frames", expected.episode_index, expected.length, frames.num_rows()),
+                format!(
+                    "expected episode {} with {} frames (meta/episodes), found episode {episode} with {} frames",
+                    expected.episode_index,
+                    expected.length,
+                    frames.num_rows()
+                ),
             ));
         }
         for (f, &frame) in batch::frame_indices(&frames)?.iter().enumerate() {
@@ -262,11 +279,17 @@ fn read_tasks(path: &Path) -> Result<Vec<String>> {
 
 fn check_totals(info: &DatasetInfo, info_path: &Path, episodes: &[EpisodeRecord], episodes_path: &Path) -> Result<()> {
     if episodes.len() != info.total_episodes {
-        return Err(Error::data(Location::file(info_path), format!("total_episodes is {} but {} lists {} episodes", info.total_episodes, episodes_path.display(), episodes.len())));
+        return Err(Error::data(
+            Location::file(info_path),
+            format!("total_episodes is {} but {} lists {} episodes", info.total_episodes, episodes_path.display(), episodes.len()),
+        ));
     }
     let frames: usize = episodes.iter().map(|e| e.length).sum();
     if frames != info.total_frames {
-        return Err(Error::data(Location::file(info_path), format!("total_frames is {} but the episode lengths in {} add up to {frames}", info.total_frames, episodes_path.display())));
+        return Err(Error::data(
+            Location::file(info_path),
+            format!("total_frames is {} but the episode lengths in {} add up to {frames}", info.total_frames, episodes_path.display()),
+        ));
     }
     Ok(())
 }
@@ -298,11 +321,13 @@ fn conform(raw: RecordBatch, schema: &SchemaRef, path: &Path) -> Result<RecordBa
     for field in schema.fields() {
         let loc = Location::file(path).column(field.name());
         let col = raw.column_by_name(field.name()).ok_or_else(|| Error::schema(loc.clone(), "missing from the data file"))?;
-        let col = stored::to_memory(col, field.data_type(), field.name()).map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?;
+        let col = stored::to_memory(col, field.data_type(), field.name())
+            .map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?;
         let col = if col.data_type() == field.data_type() {
             col.clone()
         } else {
-            arrow::compute::cast(&col, field.data_type()).map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?
+            arrow::compute::cast(&col, field.data_type())
+                .map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?
         };
         if !field.is_nullable() && col.null_count() > 0 {
             let row = (0..col.len()).find(|&r| col.is_null(r)).unwrap_or(0);

@@ -53,7 +53,7 @@ impl FeatureStats {
     /// Statistics of a column, or `None` for types without statistics (strings, lists).
     pub fn of_column(column: &ArrayRef) -> Option<Self> {
         let (values, dims) = numeric_values(column)?;
-        let rows = if dims == 0 { 0 } else { values.len() / dims };
+        let rows = values.len().checked_div(dims).unwrap_or(0);
         let mut acc = Accumulator::new(dims);
         for r in 0..rows {
             if column.is_valid(r) {
@@ -154,13 +154,7 @@ impl Accumulator {
             self.max.fill(0.0);
         }
         let n = self.n.max(1) as f64;
-        FeatureStats {
-            std: self.m2.iter().map(|m| (m / n).sqrt()).collect(),
-            min: self.min,
-            max: self.max,
-            mean: self.mean,
-            count: vec![self.n],
-        }
+        FeatureStats { std: self.m2.iter().map(|m| (m / n).sqrt()).collect(), min: self.min, max: self.max, mean: self.mean, count: vec![self.n] }
     }
 }
 

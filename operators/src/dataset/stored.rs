@@ -104,7 +104,8 @@ pub fn memory_field(field: Field) -> Field {
     match (width, field.data_type()) {
         (Some(n), DataType::List(item)) if item.data_type().is_primitive() => {
             let ty = vector_list(item.data_type(), n);
-            let metadata: HashMap<String, String> = field.metadata().iter().filter(|(k, _)| k.as_str() != ROW_WIDTH).map(|(k, v)| (k.clone(), v.clone())).collect();
+            let metadata: HashMap<String, String> =
+                field.metadata().iter().filter(|(k, _)| k.as_str() != ROW_WIDTH).map(|(k, v)| (k.clone(), v.clone())).collect();
             field.with_data_type(ty).with_metadata(metadata)
         }
         _ => field,
@@ -162,14 +163,22 @@ pub fn to_memory(array: &ArrayRef, expected: &DataType, column: &str) -> Result<
         let flat = flat.as_list::<i32>();
         let n = n as usize;
         let offsets = flat.value_offsets();
-        if let Some(r) = (0..flat.len()).find(|&r| (offsets[r + 1] - offsets[r]) as usize % n != 0) {
-            return Err(Error::data(Location::default().column(column), format!("row {r} holds {} numbers, not whole {n}-vectors", offsets[r + 1] - offsets[r])));
+        if let Some(r) = (0..flat.len()).find(|&r| !((offsets[r + 1] - offsets[r]) as usize).is_multiple_of(n)) {
+            return Err(Error::data(
+                Location::default().column(column),
+                format!("row {r} holds {} numbers, not whole {n}-vectors", offsets[r + 1] - offsets[r]),
+            ));
         }
         let first = offsets[0] as usize;
         let values = flat.values().slice(first, offsets[flat.len()] as usize - first);
         let rows = FixedSizeListArray::try_new(Arc::new(Field::new_list_field(item.clone(), true)), n as i32, values, None)?;
         let offsets = OffsetBuffer::new(offsets.iter().map(|&o| (o - offsets[0]) / n as i32).collect::<Vec<_>>().into());
-        return Ok(Arc::new(ListArray::try_new(Arc::new(Field::new_list_field(rows.data_type().clone(), true)), offsets, Arc::new(rows), flat.nulls().cloned())?));
+        return Ok(Arc::new(ListArray::try_new(
+            Arc::new(Field::new_list_field(rows.data_type().clone(), true)),
+            offsets,
+            Arc::new(rows),
+            flat.nulls().cloned(),
+        )?));
     }
     Ok(array.clone())
 }
@@ -244,7 +253,8 @@ mod tests {
         assert_eq!(memory_field(stored.field(0).clone()), field);
         let back = to_memory(on_disk.column(0), field.data_type(), "label.point.event").unwrap();
         assert_eq!(back.as_ref(), batch.column(0).as_ref());
-        let odd = Arc::new(ListArray::from_iter_primitive::<arrow::datatypes::Float32Type, _, _>(vec![Some(vec![Some(0.1), Some(0.2), Some(0.3)])])) as ArrayRef;
+        let odd =
+            Arc::new(ListArray::from_iter_primitive::<arrow::datatypes::Float32Type, _, _>(vec![Some(vec![Some(0.1), Some(0.2), Some(0.3)])])) as ArrayRef;
         let err = to_memory(&odd, field.data_type(), "label.point.event").unwrap_err().to_string();
         assert!(err.contains("label.point.event") && err.contains("3 numbers"), "{err}");
     }

@@ -26,9 +26,9 @@ use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
 
-use super::info::{feature_of, DatasetInfo, EpisodeRecord, StageRecord};
+use super::info::{DatasetInfo, EpisodeRecord, StageRecord, feature_of};
 use super::stats::FeatureStats;
-use super::{data_file_path, CODEBASE_VERSION, DATA_PATH_TEMPLATE, EPISODES_PATH, INFO_PATH, PARTIAL_SUFFIX, STATS_PATH, TASKS_PATH};
+use super::{CODEBASE_VERSION, DATA_PATH_TEMPLATE, EPISODES_PATH, INFO_PATH, PARTIAL_SUFFIX, STATS_PATH, TASKS_PATH, data_file_path};
 use crate::batch;
 use crate::error::{Error, Location, Result};
 use crate::schema::{EPISODE_INDEX, INDEX};
@@ -169,7 +169,10 @@ impl DatasetWriter {
             None => (0, None),
         };
         if last.is_some_and(|l| episode <= l) {
-            return Err(Error::data(Location::default().column(EPISODE_INDEX).episode(episode), format!("episodes must be written in increasing order; {} came before", last.unwrap_or(0))));
+            return Err(Error::data(
+                Location::default().column(EPISODE_INDEX).episode(episode),
+                format!("episodes must be written in increasing order; {} came before", last.unwrap_or(0)),
+            ));
         }
         let n = frames.num_rows();
         let frames = with_index(frames, from)?;
@@ -208,7 +211,10 @@ impl DatasetWriter {
             .into_iter()
             .map(|i| {
                 self.meta.tasks.get(i as usize).cloned().ok_or_else(|| {
-                    Error::data(Location::default().column(crate::schema::TASK_INDEX).episode(episode), format!("task_index {i} but only {} tasks are known", self.meta.tasks.len()))
+                    Error::data(
+                        Location::default().column(crate::schema::TASK_INDEX).episode(episode),
+                        format!("task_index {i} but only {} tasks are known", self.meta.tasks.len()),
+                    )
                 })
             })
             .collect()
@@ -427,10 +433,10 @@ fn episodes_batch(episodes: &[EpisodeRecord]) -> Result<RecordBatch> {
 
 /// Episode rows of an episodes table written by [`DatasetWriter`] (stats are not read back).
 pub fn read_episode_rows(batch: &RecordBatch, path: &Path) -> Result<Vec<EpisodeRecord>> {
-    let col = |name: &str| {
-        batch::i64_column(batch, name).map_err(|_| Error::schema(Location::file(path).column(name), "missing or not int64 in the episodes table"))
-    };
-    let (ep, len, chunk, file, from, to) = (col("episode_index")?, col("length")?, col("data/chunk_index")?, col("data/file_index")?, col("dataset_from_index")?, col("dataset_to_index")?);
+    let col =
+        |name: &str| batch::i64_column(batch, name).map_err(|_| Error::schema(Location::file(path).column(name), "missing or not int64 in the episodes table"));
+    let (ep, len, chunk, file, from, to) =
+        (col("episode_index")?, col("length")?, col("data/chunk_index")?, col("data/file_index")?, col("dataset_from_index")?, col("dataset_to_index")?);
     Ok((0..batch.num_rows())
         .map(|r| EpisodeRecord {
             episode_index: ep.value(r),

@@ -8,11 +8,11 @@
 //! positives.
 
 use differential_dataflow::VecCollection;
-use timely::progress::Timestamp;
-use timely::order::TotalOrder;
 use differential_dataflow::lattice::Lattice;
+use timely::order::TotalOrder;
+use timely::progress::Timestamp;
 
-use super::wksp::{wksp_events, WkspEventsConfig};
+use super::wksp::{WkspEventsConfig, wksp_events};
 
 /// Maintains the events of every episode; `on_recompute` is called with each episode whose
 /// events are recomputed (for instrumentation; pass `|_| {}`).

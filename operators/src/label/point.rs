@@ -33,7 +33,9 @@ use crate::batch;
 use crate::error::{Error, Location, Result};
 use crate::models::seeded_init::standard_normal;
 use crate::op::{BatchOp, Stage};
-use crate::schema::{self, EPISODE_INDEX, EVENT_INDEX, FRAME_INDEX, IMAGE_GLOBAL, LABEL_POINT_EVENT, LABEL_POINT_TRANSIENT, PRIVILEGED_POINT_EVENT, PRIVILEGED_POINT_TRANSIENT};
+use crate::schema::{
+    self, EPISODE_INDEX, EVENT_INDEX, FRAME_INDEX, IMAGE_GLOBAL, LABEL_POINT_EVENT, LABEL_POINT_TRANSIENT, PRIVILEGED_POINT_EVENT, PRIVILEGED_POINT_TRANSIENT,
+};
 
 /// Which of the task's two point prompts a request asks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -118,6 +120,7 @@ impl Pointer for OraclePointer {
 /// Pointers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "kebab-case")]
+#[allow(clippy::large_enum_variant)] // a config, built once per run: boxing would only cost readability
 pub enum PointerConfig {
     /// True points from privileged state, with jitter and drops.
     Oracle(OraclePointerConfig),
@@ -156,11 +159,16 @@ impl PointConfig {
         let stage = "point";
         match &self.pointer {
             PointerConfig::Oracle(c) => {
-                if !(0.0..=1.0).contains(&c.drop_rate) || !(c.jitter_px >= 0.0) {
-                    return Err(Error::Config(format!("oracle pointer: drop_rate must be in [0, 1] and jitter_px >= 0, got {} and {}", c.drop_rate, c.jitter_px)));
+                if !((0.0..=1.0).contains(&c.drop_rate) && c.jitter_px.is_finite() && c.jitter_px >= 0.0) {
+                    return Err(Error::Config(format!(
+                        "oracle pointer: drop_rate must be in [0, 1] and jitter_px >= 0, got {} and {}",
+                        c.drop_rate, c.jitter_px
+                    )));
                 }
                 for column in [PRIVILEGED_POINT_EVENT, PRIVILEGED_POINT_TRANSIENT] {
-                    schema::require(input, column, stage, "normalized [x, y] (FixedSizeList<Float32, 2>) for the oracle pointer", |t| schema::types_compatible(&schema::f32_vector(2), t))?;
+                    schema::require(input, column, stage, "normalized [x, y] (FixedSizeList<Float32, 2>) for the oracle pointer", |t| {
+                        schema::types_compatible(&schema::f32_vector(2), t)
+                    })?;
                 }
                 let size = self.image_size(input)?;
                 Ok(Box::new(OraclePointer { config: c.clone(), size: [size[1] as f64, size[0] as f64] }))
@@ -175,7 +183,8 @@ impl PointConfig {
     fn image_size(&self, input: &SchemaRef) -> Result<[usize; 3]> {
         schema::require(input, &self.camera, "point", "an image column (struct<bytes, path>)", |t| schema::types_compatible(&schema::image_type(), t))?;
         let field = input.field_with_name(&self.camera).map_err(|_| Error::Internal("required column vanished".into()))?;
-        schema::image_shape(field).ok_or_else(|| Error::schema(Location::default().column(&self.camera), "no image shape in the field metadata (wksp.image_shape)"))
+        schema::image_shape(field)
+            .ok_or_else(|| Error::schema(Location::default().column(&self.camera), "no image shape in the field metadata (wksp.image_shape)"))
     }
 }
 
@@ -186,7 +195,9 @@ impl Stage for PointConfig {
     fn config_json(&self) -> serde_json::Value {
         let pointer = match &self.pointer {
             PointerConfig::Oracle(c) => serde_json::json!({ "kind": "oracle", "oracle": c }),
-            PointerConfig::OpenAi(c) => serde_json::json!({ "kind": "openai", "client": c.client.provenance(), "prompts": c.prompts, "format": c.format, "template": c.template }),
+            PointerConfig::OpenAi(c) => {
+                serde_json::json!({ "kind": "openai", "client": c.client.provenance(), "prompts": c.prompts, "format": c.format, "template": c.template })
+            }
         };
         serde_json::json!({ "pointer": pointer, "tracking_interval": self.tracking_interval, "camera": self.camera })
     }
@@ -202,7 +213,11 @@ impl Stage for PointConfig {
         schema::require(input, FRAME_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, EVENT_INDEX, stage, "Int32 event ordinals (run `wksp events` first)", |t| t == &DataType::Int32)?;
         let pointer = self.make_pointer(input, worker)?;
-        let output = schema::with_appended(input, vec![Field::new(LABEL_POINT_EVENT, schema::points_type(), true), Field::new(LABEL_POINT_TRANSIENT, schema::points_type(), true)], stage)?;
+        let output = schema::with_appended(
+            input,
+            vec![Field::new(LABEL_POINT_EVENT, schema::points_type(), true), Field::new(LABEL_POINT_TRANSIENT, schema::points_type(), true)],
+            stage,
+        )?;
         Ok(Box::new(Points { config: self.clone(), pointer, output }))
     }
 }
@@ -224,7 +239,10 @@ impl BatchOp for Points {
     fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
         let episodes = batch::i64_column(&frames, EPISODE_INDEX)?;
         let indices = batch::i64_column(&frames, FRAME_INDEX)?;
-        let events = frames.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<Int32Type>()).ok_or_else(|| Error::Internal("validated event.index vanished".into()))?;
+        let events = frames
+            .column_by_name(EVENT_INDEX)
+            .and_then(|c| c.as_primitive_opt::<Int32Type>())
+            .ok_or_else(|| Error::Internal("validated event.index vanished".into()))?;
         let truth = |name: &str| -> Option<Vec<f32>> { batch::f32_vector_rows(&frames, name).ok().map(|(v, _)| v) };
         let (truth_event, truth_transient) = (truth(PRIVILEGED_POINT_EVENT), truth(PRIVILEGED_POINT_TRANSIENT));
         let images = batch::png_rows(&frames, &self.config.camera)?;
@@ -232,7 +250,8 @@ impl BatchOp for Points {
         for r in 0..frames.num_rows() {
             let (episode, frame) = (episodes.value(r), indices.value(r));
             let interval = self.config.tracking_interval;
-            let asked = [(PointPrompt::Event, events.is_valid(r), &truth_event), (PointPrompt::Transient, interval > 0 && frame % interval == 0, &truth_transient)];
+            let asked =
+                [(PointPrompt::Event, events.is_valid(r), &truth_event), (PointPrompt::Transient, interval > 0 && frame % interval == 0, &truth_transient)];
             for (prompt, ask, truth) in asked {
                 if ask {
                     let image = images[r];

@@ -15,8 +15,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::seeded_init::normals;
 use super::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
+use super::seeded_init::normals;
 use super::unet::{ConditionalUnet1d, UnetConfig};
 
 /// Policy sizes and sampling (the paper's table: To 2, Ta 8, T 16).
@@ -82,7 +82,11 @@ impl MinMax {
     /// The inverse of [`MinMax::normalize`].
     pub fn denormalize(&self, values: &[f32]) -> Vec<f32> {
         let d = self.min.len();
-        values.iter().enumerate().map(|(k, &v)| if self.scale(k % d) == 0.0 { self.min[k % d] } else { (v + 1.0) / self.scale(k % d) + self.min[k % d] }).collect()
+        values
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| if self.scale(k % d) == 0.0 { self.min[k % d] } else { (v + 1.0) / self.scale(k % d) + self.min[k % d] })
+            .collect()
     }
 }
 
@@ -159,8 +163,17 @@ mod tests {
 
     #[test]
     fn bad_horizons_are_named() {
-        let unet = UnetConfig { action_dim: 1, global_cond_dim: 2, step_embed_dim: 16, down_dims: vec![16, 32, 64], kernel_size: 5, n_groups: 8, film_scale: true };
-        let c = DiffusionPolicyConfig { unet, scheduler: Default::default(), obs_horizon: 2, action_horizon: 8, pred_horizon: 18, sampler: Sampler::Ddim, inference_steps: 10 };
+        let unet =
+            UnetConfig { action_dim: 1, global_cond_dim: 2, step_embed_dim: 16, down_dims: vec![16, 32, 64], kernel_size: 5, n_groups: 8, film_scale: true };
+        let c = DiffusionPolicyConfig {
+            unet,
+            scheduler: Default::default(),
+            obs_horizon: 2,
+            action_horizon: 8,
+            pred_horizon: 18,
+            sampler: Sampler::Ddim,
+            inference_steps: 10,
+        };
         assert!(c.validate().unwrap_err().contains("multiple of 4"));
         let c = DiffusionPolicyConfig { pred_horizon: 8, ..c };
         assert!(c.validate().unwrap_err().contains("obs_horizon + action_horizon"));

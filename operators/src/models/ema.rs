@@ -110,7 +110,7 @@ mod tests {
     #[test]
     fn the_average_tracks_and_swaps() {
         let v = Var::new(&[0.0f32], &Device::Cpu).unwrap();
-        let mut ema = Ema::new(&[v.clone()], EmaConfig::default()).unwrap();
+        let mut ema = Ema::new(std::slice::from_ref(&v), EmaConfig::default()).unwrap();
         v.set(&Tensor::new(&[1.0f32], &Device::Cpu).unwrap()).unwrap();
         ema.update().unwrap(); // decay 0: copy
         v.set(&Tensor::new(&[3.0f32], &Device::Cpu).unwrap()).unwrap();
@@ -128,7 +128,7 @@ mod tests {
     fn the_average_keeps_no_graph_across_steps() {
         // A tracked average records the previous one as its input: every step would stay alive.
         let v = Var::new(&[0.0f32, 1.0], &Device::Cpu).unwrap();
-        let mut ema = Ema::new(&[v.clone()], EmaConfig::default()).unwrap();
+        let mut ema = Ema::new(std::slice::from_ref(&v), EmaConfig::default()).unwrap();
         assert!(!ema.averaged()[0].track_op());
         for step in 0..3 {
             v.set(&Tensor::new(&[step as f32, 2.0], &Device::Cpu).unwrap()).unwrap();

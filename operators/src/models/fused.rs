@@ -7,7 +7,7 @@
 //! gradients, in the tests below. The kernels are f32; other dtypes (the f64 gradient checks)
 //! take the composed definitions.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// `mish(x) = x · tanh(softplus(x))` (f32), with gradient
@@ -121,7 +121,14 @@ fn per_row(storage: &CpuStorage, layout: &Layout, op: &str, kernel: impl Fn(&[f3
 const PARALLEL_FROM: usize = 1 << 16;
 
 /// Runs `kernel(a_row, b_row, out)` over the rows of two contiguous f32 tensors of one shape.
-fn per_row_pair(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, op: &str, kernel: impl Fn(&[f32], &[f32], &mut [f32]) + Sync) -> Result<(CpuStorage, Shape)> {
+fn per_row_pair(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+    op: &str,
+    kernel: impl Fn(&[f32], &[f32], &mut [f32]) + Sync,
+) -> Result<(CpuStorage, Shape)> {
     if l1.shape() != l2.shape() {
         candle_core::bail!("{op}: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
     }
@@ -284,7 +291,8 @@ mod tests {
         // A causal-style mask: −inf entries must get probability 0 and gradient 0.
         let mask: Vec<f32> = (0..54).map(|i| if i % 9 > i / 9 + 2 { f32::NEG_INFINITY } else { 0.0 }).collect();
         let mask = Tensor::from_vec(mask, (6, 9), &Device::Cpu).unwrap();
-        let (v, g) = compare(|t| softmax_last_dim(&t.broadcast_add(&mask)?), |t| candle_nn::ops::softmax(&t.broadcast_add(&mask)?, candle_core::D::Minus1), &x, &w);
+        let (v, g) =
+            compare(|t| softmax_last_dim(&t.broadcast_add(&mask)?), |t| candle_nn::ops::softmax(&t.broadcast_add(&mask)?, candle_core::D::Minus1), &x, &w);
         assert!(v < 1e-6 && g < 1e-5, "value gap {v}, gradient gap {g}");
     }
 
@@ -292,7 +300,7 @@ mod tests {
     fn large_inputs_split_over_threads_give_the_same_rows() {
         // Above PARALLEL_FROM elements the rows run on rayon's threads.
         let (x, w) = inputs(300, 257);
-        assert!(300 * 257 >= PARALLEL_FROM);
+        const { assert!(300 * 257 >= PARALLEL_FROM) };
         let (v, g) = compare(softmax_last_dim, |t| candle_nn::ops::softmax(t, candle_core::D::Minus1), &x, &w);
         assert!(v < 1e-6 && g < 1e-5, "softmax: value gap {v}, gradient gap {g}");
         let (weight, bias) = (Tensor::ones(257, DType::F32, &Device::Cpu).unwrap(), Tensor::zeros(257, DType::F32, &Device::Cpu).unwrap());

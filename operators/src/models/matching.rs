@@ -20,7 +20,10 @@ pub fn linear_sum_assignment(cost: &[f64], rows: usize, cols: usize) -> Result<V
         return Err(Error::Internal(format!("cost matrix has {} entries, not {rows} x {cols}", cost.len())));
     }
     if let Some(i) = cost.iter().position(|c| !c.is_finite()) {
-        return Err(Error::Data { location: Default::default(), message: format!("assignment cost [{}, {}] is {}", i / cols.max(1), i % cols.max(1), cost[i]) });
+        return Err(Error::Data {
+            location: Default::default(),
+            message: format!("assignment cost [{}, {}] is {}", i / cols.max(1), i % cols.max(1), cost[i]),
+        });
     }
     if rows == 0 || cols == 0 {
         return Ok(Vec::new());

@@ -121,7 +121,8 @@ impl NoiseScheduler {
                 let prev = t.checked_sub(ratio).map(|p| self.alphas_cumprod[p]);
                 let alpha_prod_prev = prev.unwrap_or(1.0);
                 let (beta_prod, beta_prod_prev) = (1.0 - alpha_prod, 1.0 - alpha_prod_prev);
-                let base = StepCoefficients { t, sqrt_alpha_prod: alpha_prod.sqrt(), sqrt_one_minus_alpha_prod: beta_prod.sqrt(), a: 0.0, b: 0.0, c: 0.0, sigma: 0.0 };
+                let base =
+                    StepCoefficients { t, sqrt_alpha_prod: alpha_prod.sqrt(), sqrt_one_minus_alpha_prod: beta_prod.sqrt(), a: 0.0, b: 0.0, c: 0.0, sigma: 0.0 };
                 Ok(match sampler {
                     Sampler::Ddpm => {
                         let current_alpha = alpha_prod / alpha_prod_prev;
@@ -181,7 +182,8 @@ mod tests {
         let (wx, we) = s.add_noise_coefficients(plan[0].t);
         let mut x: Vec<f32> = x0.iter().zip(&eps).map(|(a, e)| (wx * f64::from(*a) + we * f64::from(*e)) as f32).collect();
         for k in &plan {
-            let e: Vec<f32> = x.iter().zip(&x0).map(|(xt, a)| ((f64::from(*xt) - k.sqrt_alpha_prod * f64::from(*a)) / k.sqrt_one_minus_alpha_prod) as f32).collect();
+            let e: Vec<f32> =
+                x.iter().zip(&x0).map(|(xt, a)| ((f64::from(*xt) - k.sqrt_alpha_prod * f64::from(*a)) / k.sqrt_one_minus_alpha_prod) as f32).collect();
             x = s.step(k, &x, &e, &[]);
         }
         for (a, b) in x.iter().zip(&x0) {

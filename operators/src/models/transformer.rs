@@ -5,7 +5,7 @@
 //! Shapes: `B` batch, `T` tokens, `D` model width, `H` heads, `D/H` head width.
 
 use candle_core::{DType, Device, Result, Tensor};
-use candle_nn::{linear, Init, Linear, Module, VarBuilder};
+use candle_nn::{Init, Linear, Module, VarBuilder, linear};
 
 /// Layer norm over the last dimension, `y = (x − mean) / √(var + eps) · weight + bias`.
 #[derive(Debug, Clone)]
@@ -77,10 +77,16 @@ impl KvCache {
 impl Attention {
     /// `dim` wide with `heads` heads at `vb` (`q`, `k`, `v`, `o`).
     pub fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
-        if heads == 0 || dim % heads != 0 {
+        if heads == 0 || !dim.is_multiple_of(heads) {
             candle_core::bail!("attention width {dim} is not divisible by {heads} heads");
         }
-        Ok(Self { q: linear(dim, dim, vb.pp("q"))?, k: linear(dim, dim, vb.pp("k"))?, v: linear(dim, dim, vb.pp("v"))?, o: linear(dim, dim, vb.pp("o"))?, heads })
+        Ok(Self {
+            q: linear(dim, dim, vb.pp("q"))?,
+            k: linear(dim, dim, vb.pp("k"))?,
+            v: linear(dim, dim, vb.pp("v"))?,
+            o: linear(dim, dim, vb.pp("o"))?,
+            heads,
+        })
     }
 
     /// `[B, T, D] -> [B, H, T, D/H]`.
@@ -152,7 +158,13 @@ impl SelfAttentionBlock {
     /// A block of width `dim`, MLP width `dim · mlp_ratio`.
     pub fn new(dim: usize, heads: usize, mlp_ratio: f64, dropout: f32, vb: VarBuilder) -> Result<Self> {
         let hidden = (dim as f64 * mlp_ratio).round() as usize;
-        Ok(Self { ln1: LayerNorm::new(dim, vb.pp("ln1"))?, attn: Attention::new(dim, heads, vb.pp("attn"))?, ln2: LayerNorm::new(dim, vb.pp("ln2"))?, mlp: Mlp::new(dim, hidden, dim, vb.pp("mlp"))?, dropout })
+        Ok(Self {
+            ln1: LayerNorm::new(dim, vb.pp("ln1"))?,
+            attn: Attention::new(dim, heads, vb.pp("attn"))?,
+            ln2: LayerNorm::new(dim, vb.pp("ln2"))?,
+            mlp: Mlp::new(dim, hidden, dim, vb.pp("mlp"))?,
+            dropout,
+        })
     }
 
     /// `[B, T, D] -> [B, T, D]` under an additive `[T, T]` mask.

@@ -15,10 +15,10 @@
 //! flipped, transposed kernel; convolutions use [`super::conv`], whose kernel gradients are
 //! right (candle's are not).
 
-use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, Init, Linear, VarBuilder};
+use candle_core::{D, Module, Result, Tensor};
+use candle_nn::{Init, Linear, VarBuilder, linear};
 
-use super::conv::{conv1d, Conv1d};
+use super::conv::{Conv1d, conv1d};
 use serde::{Deserialize, Serialize};
 
 /// U-Net sizes (the paper's table: step embedding 64, dims [64, 128, 256], 8 groups).
@@ -50,7 +50,7 @@ impl UnetConfig {
     /// Checks a prediction horizon against the down-sampling.
     pub fn check_horizon(&self, horizon: usize) -> std::result::Result<(), String> {
         let m = self.horizon_multiple();
-        if horizon == 0 || horizon % m != 0 {
+        if horizon == 0 || !horizon.is_multiple_of(m) {
             return Err(format!("prediction horizon {horizon} must be a positive multiple of {m} for a U-Net with {} levels", self.down_dims.len()));
         }
         Ok(())
@@ -199,7 +199,7 @@ impl ConditionalUnet1d {
     /// The network at `vb` with LeRobot's parameter names.
     pub fn new(config: &UnetConfig, vb: VarBuilder) -> Result<Self> {
         let c = config;
-        if c.down_dims.is_empty() || c.kernel_size % 2 == 0 || c.down_dims.iter().any(|d| d % c.n_groups != 0) {
+        if c.down_dims.is_empty() || c.kernel_size.is_multiple_of(2) || c.down_dims.iter().any(|d| d % c.n_groups != 0) {
             candle_core::bail!("U-Net: need at least one level, an odd kernel and channels divisible by {} groups", c.n_groups);
         }
         let e = c.step_embed_dim;
@@ -218,7 +218,11 @@ impl ConditionalUnet1d {
         let mut up = Vec::new();
         for (i, &(cout, cin)) in levels[1..].iter().rev().enumerate() {
             let v = vb.pp(format!("up_modules.{i}"));
-            up.push((ResBlock::new(cin * 2, cout, c, cond_dim, v.pp("0"))?, ResBlock::new(cout, cout, c, cond_dim, v.pp("1"))?, Resample::Up(Upsample::new(cout, v.pp("2"))?)));
+            up.push((
+                ResBlock::new(cin * 2, cout, c, cond_dim, v.pp("0"))?,
+                ResBlock::new(cout, cout, c, cond_dim, v.pp("1"))?,
+                Resample::Up(Upsample::new(cout, v.pp("2"))?),
+            ));
         }
         Ok(Self {
             config: c.clone(),

@@ -14,12 +14,12 @@
 //! `decoder.queries`, `decoder.layers.{i}.*`, `decoder.ln`, `decoder.trunk.{i}`,
 //! `decoder.feature`, `decoder.existence`.
 
-use candle_core::{IndexOp, Result, Tensor, D};
-use candle_nn::{linear, Init, Linear, Module, VarBuilder};
+use candle_core::{D, IndexOp, Result, Tensor};
+use candle_nn::{Init, Linear, Module, VarBuilder, linear};
 use serde::{Deserialize, Serialize};
 
 use super::matching::match_slots;
-use super::transformer::{causal_mask, sinusoidal, Attention, CrossAttentionBlock, KvCache, LayerNorm, Mlp, SelfAttentionBlock};
+use super::transformer::{Attention, CrossAttentionBlock, KvCache, LayerNorm, Mlp, SelfAttentionBlock, causal_mask, sinusoidal};
 
 /// How observations enter the encoder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -122,7 +122,9 @@ impl WorkspaceEncoder {
                 attn: Attention::new(d, config.pooler_heads, vb.pp("pooler.attn"))?,
             },
         };
-        let blocks = (0..config.layers).map(|i| SelfAttentionBlock::new(d, config.heads, config.mlp_ratio, config.dropout, vb.pp(format!("blocks.{i}")))).collect::<Result<_>>()?;
+        let blocks = (0..config.layers)
+            .map(|i| SelfAttentionBlock::new(d, config.heads, config.mlp_ratio, config.dropout, vb.pp(format!("blocks.{i}"))))
+            .collect::<Result<_>>()?;
         Ok(Self {
             config: config.clone(),
             tokenizer,
@@ -206,7 +208,9 @@ impl SetDecoder {
     /// The decoder at `vb` (conventionally `vb.pp("decoder")`).
     pub fn new(config: &WorkspaceModelConfig, vb: VarBuilder) -> Result<Self> {
         let d = config.hidden;
-        let layers = (0..config.decoder_layers).map(|i| CrossAttentionBlock::new(d, config.decoder_heads, config.mlp_ratio, config.dropout, vb.pp(format!("layers.{i}")))).collect::<Result<_>>()?;
+        let layers = (0..config.decoder_layers)
+            .map(|i| CrossAttentionBlock::new(d, config.decoder_heads, config.mlp_ratio, config.dropout, vb.pp(format!("layers.{i}"))))
+            .collect::<Result<_>>()?;
         let mut trunk = Vec::new();
         let mut width = d;
         for i in 0..config.trunk_layers {

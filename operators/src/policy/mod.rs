@@ -106,7 +106,9 @@ impl Conditioning {
         match &self.method {
             Method::HistoryDp { frames, stride } if *frames == 0 || *stride == 0 => Err("history-dp: frames and stride must be positive".into()),
             Method::Keyframe { keyframes: 0 } => Err("keyframe: keyframes must be positive".into()),
-            Method::Wksp if self.token_dim == 0 || self.proprio_dims > self.obs_dim => Err(format!("wksp: needs workspace tokens and proprio_dims <= {}", self.obs_dim)),
+            Method::Wksp if self.token_dim == 0 || self.proprio_dims > self.obs_dim => {
+                Err(format!("wksp: needs workspace tokens and proprio_dims <= {}", self.obs_dim))
+            }
             _ => Ok(()),
         }
     }

@@ -32,16 +32,16 @@ use super::{History, Method};
 use crate::dataset::writer::{write_json, write_parquet};
 use crate::error::{Error, Result};
 use crate::events::KeyframeConfig;
-use crate::label::{mix, OracleLabelerConfig};
 use crate::events::keyframe::KeyframeState;
+use crate::label::{OracleLabelerConfig, mix};
 use crate::models::seeded_init::normals;
-use crate::models::workspace::ObservationInput;
 use crate::models::transformer::KvCache;
-use crate::tasks::{episode_seed, Env, Outcome, Task};
+use crate::models::workspace::ObservationInput;
 use crate::run_dir::read_json;
+use crate::tasks::{Env, Outcome, Task, episode_seed};
 use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
-use crate::vision::patch::mean_token;
 use crate::vision::Backbone;
+use crate::vision::patch::mean_token;
 
 /// Evaluation parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -138,7 +138,12 @@ impl Deployment {
                 let training: EncoderTrainingConfig = read_json(&run.join("config.json"))?;
                 let backbone = match (&training.input.tokens, &training.input.tokenizer) {
                     (None, _) => None,
-                    (Some(tokens), None) => return Err(Error::Config(format!("{}: the encoder observes {tokens} but its dataset does not say which tokenize stage made them", run.display()))),
+                    (Some(tokens), None) => {
+                        return Err(Error::Config(format!(
+                            "{}: the encoder observes {tokens} but its dataset does not say which tokenize stage made them",
+                            run.display()
+                        )));
+                    }
                     (Some(_), Some(tokenizer)) => Some((tokenizer.backbone.build()?, tokenizer.camera.clone())),
                 };
                 Self::Wksp { model: Box::new(WorkspaceModel::load(run)?), backbone }
@@ -163,21 +168,33 @@ struct Rollout {
 
 /// Runs `config.episodes` rollouts of `policy` on `task`; `progress(done, total)` after each
 /// replan.
-pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment, config: &EvalConfig, mut progress: impl FnMut(usize, usize)) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
+pub fn evaluate(
+    task: &dyn Task,
+    policy: &TrainedPolicy,
+    deployment: &Deployment,
+    config: &EvalConfig,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
     let conditioning = &policy.run.conditioning;
     let norm = &policy.run.normalizers;
     let pc = &policy.run.training.policy;
     if let Deployment::Wksp { model, .. } = deployment
         && model.config.hidden != conditioning.token_dim
     {
-        return Err(Error::Config(format!("the encoder's tokens are {} wide but the policy was trained on {}-wide tokens", model.config.hidden, conditioning.token_dim)));
+        return Err(Error::Config(format!(
+            "the encoder's tokens are {} wide but the policy was trained on {}-wide tokens",
+            model.config.hidden, conditioning.token_dim
+        )));
     }
     let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
     // Baselines trained with image features: the backbone of their tokenize stage.
     let image = match &policy.run.training.image {
         None => None,
         Some(features) => {
-            let tokenizer = features.tokenizer.as_ref().ok_or_else(|| Error::Config(format!("the policy's image features ({}) name no tokenize stage in its dataset", features.tokens)))?;
+            let tokenizer = features
+                .tokenizer
+                .as_ref()
+                .ok_or_else(|| Error::Config(format!("the policy's image features ({}) name no tokenize stage in its dataset", features.tokens)))?;
             let image_norm = norm.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
             Some((tokenizer.backbone.build()?, tokenizer.camera.clone(), [features.patches, image_norm.min.len()], image_norm))
         }
@@ -238,7 +255,9 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
                     let (hidden, proprio_dims) = (model.config.hidden, model.config.proprio_dim);
                     let state = Tensor::from_slice(&raw, (1, 1, raw.len()), &Device::Cpu).map_err(model_err)?;
                     let obs = match (backbone, model.config.observation) {
-                        (Some((backbone, camera)), ObservationInput::Patches { patches, dim }) => camera_tokens(r.env.as_ref(), backbone.as_ref(), camera, [patches, dim])?.unsqueeze(0).map_err(model_err)?,
+                        (Some((backbone, camera)), ObservationInput::Patches { patches, dim }) => {
+                            camera_tokens(r.env.as_ref(), backbone.as_ref(), camera, [patches, dim])?.unsqueeze(0).map_err(model_err)?
+                        }
                         _ => state.clone(),
                     };
                     let mut step = || -> candle_core::Result<Vec<f32>> {
@@ -285,7 +304,14 @@ pub fn evaluate(task: &dyn Task, policy: &TrainedPolicy, deployment: &Deployment
     }
     let results: Vec<EpisodeResult> = rollouts
         .iter()
-        .map(|r| EpisodeResult { episode: r.episode, env_seed: r.env_seed, outcome: r.env.outcome(), steps: r.env.t(), replans: r.replans, replan_ms: r.replan_ms / r.replans.max(1) as f64 })
+        .map(|r| EpisodeResult {
+            episode: r.episode,
+            env_seed: r.env_seed,
+            outcome: r.env.outcome(),
+            steps: r.env.t(),
+            replans: r.replans,
+            replan_ms: r.replan_ms / r.replans.max(1) as f64,
+        })
         .collect();
     let summary = summarize(conditioning.method.name(), &results);
     Ok((results, summary))
@@ -297,7 +323,10 @@ fn camera_tokens(env: &dyn Env, backbone: &dyn Backbone, camera: &str, shape: [u
     let frame = env.frame(camera).ok_or_else(|| Error::Config(format!("the policy observes {camera} but the task renders no such camera")))?;
     let tokens = backbone.tokens(&[frame])?;
     if tokens.dims() != [1, shape[0], shape[1]] {
-        return Err(Error::Config(format!("{camera} frames give {:?} tokens but the training data had {shape:?}: roll out at the demonstrations' image size", &tokens.dims()[1..])));
+        return Err(Error::Config(format!(
+            "{camera} frames give {:?} tokens but the training data had {shape:?}: roll out at the demonstrations' image size",
+            &tokens.dims()[1..]
+        )));
     }
     Ok(tokens)
 }

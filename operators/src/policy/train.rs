@@ -38,22 +38,22 @@ use serde::{Deserialize, Serialize};
 
 use super::{Conditioning, History, Method, Normalizers};
 use crate::batch;
-use crate::dataset::writer::{write_json, write_parquet};
-use crate::dataset::stats::Accumulator;
 use crate::dataset::Dataset;
+use crate::dataset::stats::Accumulator;
+use crate::dataset::writer::{write_json, write_parquet};
 use crate::encode::WORKSPACE_TOKEN;
 use crate::error::{Error, Location, Result};
 use crate::label::mix;
 use crate::models::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig, MinMax};
 use crate::models::ema::{Ema, EmaConfig};
 use crate::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
-use crate::models::optim::{clip_grad_norm, AdamW, AdamWConfig, WarmupCosine};
+use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::SeededVarMap;
 use crate::models::unet::{ConditionalUnet1d, UnetConfig};
 use crate::run_dir::{read_json, save_optimizer, save_tensors, save_vars};
 use crate::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
 use crate::vision::patch::mean_token;
-use crate::vision::tokenize::{tensor_rows, tokenizer_of, TokenizeConfig};
+use crate::vision::tokenize::{TokenizeConfig, tensor_rows, tokenizer_of};
 
 /// Image tasks: the frozen backbone features every observation carries.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -113,7 +113,15 @@ impl PolicyTrainingConfig {
     /// and with Ta = 4 a replan lands exactly where the move starts for every L in the
     /// experiment (L − 4 is a multiple of 4), so the decision can use the latest observation.
     pub fn preset(name: &str, method: Method) -> Result<Self> {
-        let unet = |dims: Vec<usize>, embed: usize, kernel: usize| UnetConfig { action_dim: 1, global_cond_dim: 1, step_embed_dim: embed, down_dims: dims, kernel_size: kernel, n_groups: 8, film_scale: true };
+        let unet = |dims: Vec<usize>, embed: usize, kernel: usize| UnetConfig {
+            action_dim: 1,
+            global_cond_dim: 1,
+            step_embed_dim: embed,
+            down_dims: dims,
+            kernel_size: kernel,
+            n_groups: 8,
+            film_scale: true,
+        };
         let small = DiffusionPolicyConfig {
             unet: unet(vec![16, 32, 64], 16, 3),
             scheduler: NoiseSchedulerConfig::default(),
@@ -146,7 +154,14 @@ impl PolicyTrainingConfig {
             // starts. 2000 steps keep the whole quick experiment near 12 minutes.
             "quick" => Self { max_steps: 2000, batch_size: 64, checkpoint_every: 500, ..base },
             "paper" => Self {
-                policy: DiffusionPolicyConfig { unet: unet(vec![64, 128, 256], 64, 5), action_horizon: 8, pred_horizon: 16, sampler: Sampler::Ddpm, inference_steps: 100, ..small },
+                policy: DiffusionPolicyConfig {
+                    unet: unet(vec![64, 128, 256], 64, 5),
+                    action_horizon: 8,
+                    pred_horizon: 16,
+                    sampler: Sampler::Ddpm,
+                    inference_steps: 100,
+                    ..small
+                },
                 lr: 1e-4,
                 warmup_steps: 500,
                 max_steps: 500_000,
@@ -234,7 +249,8 @@ fn mean_tokens(frames: &RecordBatch, column: &str) -> Result<Vec<Vec<f32>>> {
 pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normalizers, image: Option<&str>) -> Result<PolicyEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
-    let (obs, obs_dim) = batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| e.in_column(&loc, OBSERVATION_STATE, "policy training needs observation.state"))?;
+    let (obs, obs_dim) =
+        batch::f32_vector_rows(frames, OBSERVATION_STATE).map_err(|e| e.in_column(&loc, OBSERVATION_STATE, "policy training needs observation.state"))?;
     let (actions, action_dim) = batch::f32_vector_rows(frames, ACTION).map_err(|e| e.in_column(&loc, ACTION, "policy training needs action"))?;
     for (column, values, dim) in [(OBSERVATION_STATE, &obs, obs_dim), (ACTION, &actions, action_dim)] {
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
@@ -248,10 +264,12 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
     }
     match method {
         Method::Keyframe { .. } => {
-            let memory = frames
-                .column_by_name(EVENT_MEMORY)
-                .and_then(|c| c.as_list_opt::<i32>())
-                .ok_or_else(|| Error::schema(loc.clone().column(EVENT_MEMORY), "missing: keyframe policies need the Keyframe rule's event.memory (run `wksp events --rule keyframe` first)"))?;
+            let memory = frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| {
+                Error::schema(
+                    loc.clone().column(EVENT_MEMORY),
+                    "missing: keyframe policies need the Keyframe rule's event.memory (run `wksp events --rule keyframe` first)",
+                )
+            })?;
             for r in 0..frames.num_rows() {
                 let kept: Vec<i64> = if memory.is_valid(r) { memory.value(r).as_primitive::<Int64Type>().values().to_vec() } else { Vec::new() };
                 if let Some(&bad) = kept.iter().find(|&&f| f < 0 || f as usize > r) {
@@ -261,7 +279,8 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
             }
         }
         Method::Wksp => {
-            let (tokens, dim) = batch::f32_vector_rows(frames, WORKSPACE_TOKEN).map_err(|e| e.in_column(&loc, WORKSPACE_TOKEN, "wksp policies need workspace tokens (run `wksp encode` first)"))?;
+            let (tokens, dim) = batch::f32_vector_rows(frames, WORKSPACE_TOKEN)
+                .map_err(|e| e.in_column(&loc, WORKSPACE_TOKEN, "wksp policies need workspace tokens (run `wksp encode` first)"))?;
             let token_norm = norm.token.as_ref().ok_or_else(|| Error::Internal("wksp normalizers without a token normalizer".into()))?;
             history.tokens = rows(tokens, dim, token_norm);
         }
@@ -362,7 +381,6 @@ fn model_err(e: candle_core::Error) -> Error {
     Error::Internal(format!("policy model: {e}"))
 }
 
-
 /// The condition and action window of frame `t` of `episode`, appended to `cond` and `actions`.
 pub fn window(conditioning: &Conditioning, config: &DiffusionPolicyConfig, episode: &PolicyEpisode, t: usize, cond: &mut Vec<f32>, actions: &mut Vec<f32>) {
     conditioning.condition(&episode.history, t, cond);
@@ -376,7 +394,13 @@ pub fn window(conditioning: &Conditioning, config: &DiffusionPolicyConfig, episo
 /// Trains on `episodes` (normalized with `normalizers`) into `dir`, resuming an interrupted run
 /// of the same config and data. `progress(step, max_steps, loss)` is called after every step;
 /// when it returns false the run stops there, as if interrupted.
-pub fn train_policy(episodes: &[PolicyEpisode], normalizers: &Normalizers, config: &PolicyTrainingConfig, dir: &Path, mut progress: impl FnMut(u64, u64, f64) -> bool) -> Result<PolicyRunState> {
+pub fn train_policy(
+    episodes: &[PolicyEpisode],
+    normalizers: &Normalizers,
+    config: &PolicyTrainingConfig,
+    dir: &Path,
+    mut progress: impl FnMut(u64, u64, f64) -> bool,
+) -> Result<PolicyRunState> {
     let first = episodes.first().ok_or_else(|| Error::Config("policy training: the dataset has no episodes".into()))?;
     let (obs_dim, action_dim) = (first.history.obs[0].len(), first.actions[0].len());
     let token_dim = first.history.tokens.first().map_or(0, Vec::len);
@@ -386,7 +410,8 @@ pub fn train_policy(episodes: &[PolicyEpisode], normalizers: &Normalizers, confi
     if config.image.is_some() && config.method == Method::Wksp {
         return Err(Error::Config("wksp policies see frames through their workspace tokens; image features are for the baselines".into()));
     }
-    let conditioning = Conditioning { method: config.method.clone(), obs_horizon: config.policy.obs_horizon, obs_dim, proprio_dims: config.proprio_dims, token_dim };
+    let conditioning =
+        Conditioning { method: config.method.clone(), obs_horizon: config.policy.obs_horizon, obs_dim, proprio_dims: config.proprio_dims, token_dim };
     conditioning.validate().map_err(|m| Error::Config(format!("{}: {m}", config.method.name())))?;
     let mut config = config.clone();
     config.policy.unet.action_dim = action_dim;
@@ -410,7 +435,10 @@ pub fn train_policy(episodes: &[PolicyEpisode], normalizers: &Normalizers, confi
             model.vars.clone().load(dir.join("last/model.safetensors")).map_err(model_err)?;
             optimizer.load(&dir.join("last/optimizer.safetensors"), s.step).map_err(model_err)?;
             let saved = candle_core::safetensors::load(dir.join("last/ema.safetensors"), &Device::Cpu).map_err(model_err)?;
-            let averaged = sorted.iter().map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(dir.join("last/ema.safetensors")), format!("lacks {n}")))).collect::<Result<Vec<_>>>()?;
+            let averaged = sorted
+                .iter()
+                .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(dir.join("last/ema.safetensors")), format!("lacks {n}"))))
+                .collect::<Result<Vec<_>>>()?;
             ema.restore(averaged, s.step).map_err(model_err)?;
             s
         }
@@ -462,11 +490,9 @@ pub fn train_policy(episodes: &[PolicyEpisode], normalizers: &Normalizers, confi
     Ok(state)
 }
 
-
-
-
 fn metrics_batch(rows: &[(u64, f64, f64)]) -> Result<RecordBatch> {
-    let schema = Schema::new(vec![Field::new("step", DataType::Int64, false), Field::new("loss", DataType::Float32, false), Field::new("lr", DataType::Float64, false)]);
+    let schema =
+        Schema::new(vec![Field::new("step", DataType::Int64, false), Field::new("loss", DataType::Float32, false), Field::new("lr", DataType::Float64, false)]);
     let columns: Vec<Arc<dyn Array>> = vec![
         Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.0 as i64))),
         Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.1 as f32))),

@@ -9,7 +9,7 @@
 use ::nalgebra::{Isometry3, Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
 use rapier3d::prelude::*;
 
-use super::scene::{from_vec, to_vec, Scene};
+use super::scene::{Scene, from_vec, to_vec};
 
 /// Pinhole intrinsics, pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]

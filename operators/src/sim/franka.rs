@@ -21,10 +21,10 @@ use ::nalgebra::{DVector, Isometry3, Matrix6xX, UnitQuaternion, Vector3};
 use rapier3d::glamx::Mat3;
 use rapier3d::prelude::*;
 
-use super::dynamics::{Kinematics, GRAVITY};
+use super::dynamics::{GRAVITY, Kinematics};
 use super::osc::{ArmState, Osc};
 use super::robot::{Frame, Geometry, JointKind, RobotModel};
-use super::scene::{colors, from_pose, to_pose, to_vec, Look, Scene};
+use super::scene::{Look, Scene, colors, from_pose, to_pose, to_vec};
 
 /// Arm joints (the last two of the model's nine are the fingers).
 pub const ARM_DOF: usize = 7;
@@ -111,11 +111,11 @@ impl Franka {
         for (i, j) in model.joints.iter().enumerate() {
             let inertia = &j.inertia;
             let r = inertia.rotational;
-            let mat = Mat3::from_cols_array(&[r[(0, 0)], r[(1, 0)], r[(2, 0)], r[(0, 1)], r[(1, 1)], r[(2, 1)], r[(0, 2)], r[(1, 2)], r[(2, 2)]].map(|v| v as f32));
+            let mat =
+                Mat3::from_cols_array(&[r[(0, 0)], r[(1, 0)], r[(2, 0)], r[(0, 1)], r[(1, 1)], r[(2, 1)], r[(0, 2)], r[(1, 2)], r[(2, 2)]].map(|v| v as f32));
             let mprops = MassProperties::with_inertia_matrix(to_vec(&inertia.com), inertia.mass as f32, mat);
-            let body = scene.physics.bodies.insert(
-                RigidBodyBuilder::dynamic().pose(to_pose(&kin.body_pose(i))).additional_mass_properties(mprops).can_sleep(false),
-            );
+            let body =
+                scene.physics.bodies.insert(RigidBodyBuilder::dynamic().pose(to_pose(&kin.body_pose(i))).additional_mass_properties(mprops).can_sleep(false));
             let is_hand = i >= ARM_DOF - 1;
             for s in &j.shapes {
                 let c = scene.attach(collider(&s.geometry, &s.pose).density(0.0).friction(1.2), body, if is_hand { hand_look } else { arm_look });
@@ -125,7 +125,8 @@ impl Franka {
             }
             let parent = j.parent.map_or(base_body, |p| links[p]);
             // rapier moves a joint along/about its frame's x axis: turn x onto the URDF axis.
-            let align = UnitQuaternion::rotation_between(&Vector3::x(), &j.axis).unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI));
+            let align = UnitQuaternion::rotation_between(&Vector3::x(), &j.axis)
+                .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI));
             let align = Isometry3::from_parts(Default::default(), align);
             let free = if j.kind == JointKind::Revolute { JointAxesMask::ANG_X } else { JointAxesMask::LIN_X };
             let mut joint = GenericJointBuilder::new(JointAxesMask::all() ^ free)
@@ -135,7 +136,9 @@ impl Franka {
                 .build();
             if j.kind == JointKind::Prismatic {
                 let g = Gripper::default();
-                joint.set_motor_position(JointAxis::LinX, (MAX_OPENING / 2.0) as f32, g.stiffness as f32, g.damping as f32).set_motor_max_force(JointAxis::LinX, g.max_force as f32);
+                joint
+                    .set_motor_position(JointAxis::LinX, (MAX_OPENING / 2.0) as f32, g.stiffness as f32, g.damping as f32)
+                    .set_motor_max_force(JointAxis::LinX, g.max_force as f32);
                 joint.set_limits(JointAxis::LinX, [j.lower as f32, j.upper as f32]);
             }
             scene.physics.multibody_joints.insert(parent, body, joint, true).expect("a tree joint");
@@ -309,12 +312,15 @@ impl Franka {
                     let hand_pose = from_pose(scene.physics.bodies[hand].position());
                     let object_pose = from_pose(scene.physics.bodies[object].position());
                     let joint = match self.grasp_kind {
-                        GraspKind::Weld => FixedJointBuilder::new().local_frame1(to_pose(&(hand_pose.inverse() * object_pose))).contacts_enabled(false).build().into(),
+                        GraspKind::Weld => {
+                            FixedJointBuilder::new().local_frame1(to_pose(&(hand_pose.inverse() * object_pose))).contacts_enabled(false).build().into()
+                        }
                         GraspKind::Pivot { damping } => {
                             // A joint frame at the TCP with x along the finger axis (the TCP's y).
                             let (q, _) = self.joint_state(scene);
                             let tcp = Kinematics::new(&self.model, self.base, &q).frame_pose(&self.tcp);
-                            let align = Isometry3::from_parts(Default::default(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2));
+                            let align =
+                                Isometry3::from_parts(Default::default(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2));
                             let frame = tcp * align;
                             let mut j = GenericJointBuilder::new(JointAxesMask::all() ^ JointAxesMask::ANG_X)
                                 .local_frame1(to_pose(&(hand_pose.inverse() * frame)))
@@ -346,4 +352,3 @@ fn collider(g: &Geometry, pose: &Isometry3<f64>) -> ColliderBuilder {
         Geometry::Sphere { radius } => ColliderBuilder::ball(radius as f32).position(to_pose(pose)),
     }
 }
-

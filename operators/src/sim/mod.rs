@@ -8,8 +8,8 @@
 //! - [`franka`]: the arm as a rapier multibody under torque control, with the gripper.
 //! - [`camera`]: the pinhole camera: ray-cast RGB and depth, projection to pixels, PNG.
 
-pub mod dynamics;
 pub mod camera;
+pub mod dynamics;
 pub mod franka;
 pub mod osc;
 pub mod robot;

@@ -182,13 +182,8 @@ impl RobotModel {
             return Err(bad(format!("expected one root link, found {roots:?}")));
         };
 
-        let mut model = RobotModel {
-            name: urdf.name.clone(),
-            joints: Vec::new(),
-            base_inertia: Inertia::zero(),
-            base_shapes: Vec::new(),
-            frames: HashMap::new(),
-        };
+        let mut model =
+            RobotModel { name: urdf.name.clone(), joints: Vec::new(), base_inertia: Inertia::zero(), base_shapes: Vec::new(), frames: HashMap::new() };
         // Depth-first, carrying (link, body, link pose in the body frame).
         let mut stack = vec![(root, None::<usize>, Isometry3::identity())];
         while let Some((name, body, in_body)) = stack.pop() {
@@ -319,7 +314,11 @@ mod tests {
 
     #[test]
     fn bad_urdf_names_the_problem() {
-        let e = RobotModel::from_urdf_str("<robot name='r'><link name='a'/><joint name='j' type='revolute'><parent link='a'/><child link='b'/></joint></robot>", "x.urdf").unwrap_err();
+        let e = RobotModel::from_urdf_str(
+            "<robot name='r'><link name='a'/><joint name='j' type='revolute'><parent link='a'/><child link='b'/></joint></robot>",
+            "x.urdf",
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("x.urdf") && e.to_string().contains("'b'"), "{e}");
     }
 }

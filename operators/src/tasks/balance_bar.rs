@@ -27,11 +27,11 @@ use rapier3d::glamx::Vec3;
 use rapier3d::prelude::{MassProperties, RigidBodyBuilder, RigidBodyHandle};
 use serde::{Deserialize, Serialize};
 
-use super::manipulation::{self, Manipulation, top_down, LinearPlanner, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, POSE_WIDTH};
 use super::Outcome;
+use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, top_down};
 use crate::error::{Error, Result};
 use crate::sim::franka::{GraspKind, MAX_OPENING};
-use crate::sim::scene::{colors, cuboid, to_pose, Look};
+use crate::sim::scene::{Look, colors, cuboid, to_pose};
 
 /// The paper's labeling parameters for BalanceBar (appendix C, table "Parameters for VLM Prompting").
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
@@ -190,10 +190,11 @@ impl BalanceBarEnv {
                     .then(at(0.0, 0.12), MAX_OPENING, 0);
             }
             1 => {
-                p.then(at(self.com, 0.12), MAX_OPENING, 0)
-                    .then(at(self.com, grip_z), MAX_OPENING, 5)
-                    .then(at(self.com, grip_z), 0.0, 6)
-                    .then(at(self.com, 0.16), 0.0, 10);
+                p.then(at(self.com, 0.12), MAX_OPENING, 0).then(at(self.com, grip_z), MAX_OPENING, 5).then(at(self.com, grip_z), 0.0, 6).then(
+                    at(self.com, 0.16),
+                    0.0,
+                    10,
+                );
             }
             _ => return None,
         }
@@ -263,7 +264,11 @@ impl Manipulation for BalanceBarConfig {
     }
     fn validate(&self) -> Result<()> {
         if self.com_offsets.is_empty() || self.com_offsets.iter().any(|c| c.abs() > LENGTH / 2.0 - 0.03) {
-            return Err(Error::Config(format!("balance-bar: com_offsets must be non-empty and within the bar (|c| <= {}), got {:?}", LENGTH / 2.0 - 0.03, self.com_offsets)));
+            return Err(Error::Config(format!(
+                "balance-bar: com_offsets must be non-empty and within the bar (|c| <= {}), got {:?}",
+                LENGTH / 2.0 - 0.03,
+                self.com_offsets
+            )));
         }
         Ok(())
     }

@@ -26,8 +26,8 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::RigidBodyHandle;
 use serde::{Deserialize, Serialize};
 
-use super::manipulation::{self, Manipulation, top_down, LinearPlanner, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, POSE_WIDTH};
 use super::Outcome;
+use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, top_down};
 use crate::error::{Error, Result};
 use crate::sim::scene::colors;
 

@@ -26,12 +26,12 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::manipulation::{self, Manipulation, top_down, LinearPlanner, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, POSE_WIDTH};
 use super::Outcome;
+use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, top_down};
 use crate::error::{Error, Result};
 use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::robot::RobotModel;
-use crate::sim::scene::{colors, cuboid, to_pose, Look};
+use crate::sim::scene::{Look, colors, cuboid, to_pose};
 
 /// The paper's labeling parameters for DrawerRecall (appendix C, table "Parameters for VLM Prompting").
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
@@ -136,7 +136,19 @@ impl DrawerRecallEnv {
         let helper_plan = LinearPlanner::new(start, MAX_OPENING, cfg.expert_speed, cfg.fps);
         station.helper = Some((helper, Command { target: start, opening: MAX_OPENING }));
         station.settle(10);
-        let mut env = Self { station, config: config.clone(), drawers, cube, target, helper_plan, helper_home: start, helper_phase: 0, helper_done: false, t: 0, planner: None };
+        let mut env = Self {
+            station,
+            config: config.clone(),
+            drawers,
+            cube,
+            target,
+            helper_plan,
+            helper_home: start,
+            helper_phase: 0,
+            helper_done: false,
+            t: 0,
+            planner: None,
+        };
         env.plan_helper();
         env
     }

@@ -29,8 +29,8 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::RigidBodyHandle;
 use serde::{Deserialize, Serialize};
 
-use super::manipulation::{self, Manipulation, LinearPlanner, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, POSE_WIDTH};
 use super::Outcome;
+use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig};
 use crate::error::{Error, Result};
 use crate::sim::scene::colors;
 
@@ -117,11 +117,8 @@ impl HalfAndHalfEnv {
         // Middle column (x 0.42 and 0.56 at y 0) and, with 4 cubes, the side column (y 0.09; the hand is 20 cm wide along its fingers, so the boxes stand clear of it).
         let middle = [Vector3::new(0.42, 0.0, CUBE / 2.0), Vector3::new(0.56, 0.0, CUBE / 2.0)];
         let side = [Vector3::new(0.42, 0.09, CUBE / 2.0), Vector3::new(0.56, 0.09, CUBE / 2.0)];
-        let plan: Vec<(Vector3<f64>, usize)> = if n == 4 {
-            vec![(side[0], 0), (side[1], 1), (middle[0], 1), (middle[1], 0)]
-        } else {
-            vec![(middle[0], 0), (middle[1], 1)]
-        };
+        let plan: Vec<(Vector3<f64>, usize)> =
+            if n == 4 { vec![(side[0], 0), (side[1], 1), (middle[0], 1), (middle[1], 0)] } else { vec![(middle[0], 0), (middle[1], 1)] };
         let slots: Vec<Slot> = plan
             .into_iter()
             .map(|(at, goal_box)| {

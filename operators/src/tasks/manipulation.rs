@@ -21,7 +21,7 @@ use arrow::array::{ArrayRef, BinaryBuilder, BooleanArray, FixedSizeListArray, Fl
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use serde::{Deserialize, Serialize};
 
-use super::{episode_seed, Demonstration, Env, Outcome, Task};
+use super::{Demonstration, Env, Outcome, Task, episode_seed};
 use crate::error::{Error, Result};
 use crate::events::{KeyframeConfig, WkspEventsConfig};
 use crate::schema::{self, ACTION, IMAGE_GLOBAL, IMAGE_WRIST, OBSERVATION_STATE, PRIVILEGED_EVENT};
@@ -29,7 +29,7 @@ use crate::sim::camera::{Camera, Image, Intrinsics};
 use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::osc::{rotation_from_6d, rotation_to_6d};
 use crate::sim::robot::RobotModel;
-use crate::sim::scene::{colors, Scene};
+use crate::sim::scene::{Scene, colors};
 
 /// Width of `observation.state` and `action`.
 pub const POSE_WIDTH: usize = 10;
@@ -567,8 +567,12 @@ pub fn record(env: &mut dyn Recordable, schema: &SchemaRef, episode: i64, max_st
         let column: ArrayRef = match field.data_type() {
             DataType::Boolean => Arc::new(BooleanArray::from(values.map(|v| matches!(v, Some(PrivilegedValue::Bool(true)))).collect::<Vec<_>>())),
             DataType::Int64 => Arc::new(Int64Array::from(values.map(|v| if let Some(PrivilegedValue::Int(i)) = v { i } else { 0 }).collect::<Vec<_>>())),
-            DataType::Utf8 => Arc::new(StringArray::from(values.map(|v| if let Some(PrivilegedValue::Text(s)) = v { s } else { String::new() }).collect::<Vec<_>>())),
-            DataType::Float32 => Arc::new(Float32Array::from(values.map(|v| if let Some(PrivilegedValue::Float(f)) = v { f } else { f32::NAN }).collect::<Vec<_>>())),
+            DataType::Utf8 => {
+                Arc::new(StringArray::from(values.map(|v| if let Some(PrivilegedValue::Text(s)) = v { s } else { String::new() }).collect::<Vec<_>>()))
+            }
+            DataType::Float32 => {
+                Arc::new(Float32Array::from(values.map(|v| if let Some(PrivilegedValue::Float(f)) = v { f } else { f32::NAN }).collect::<Vec<_>>()))
+            }
             DataType::FixedSizeList(_, w) => {
                 let w = *w as usize;
                 let mut flat = Vec::with_capacity(n * w);

@@ -33,7 +33,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{episode_seed, Demonstration, Outcome, Task};
+use super::{Demonstration, Outcome, Task, episode_seed};
 use crate::error::{Error, Result};
 use crate::schema::{self, ACTION, OBSERVATION_STATE, PRIVILEGED_EVENT};
 
@@ -80,7 +80,7 @@ impl PointGoal {
         if config.max_step * config.move_steps as f32 + 1e-6 < 1.0 {
             return Err(Error::Config(format!("point-goal: max_step {} x move_steps {} cannot reach the goal", config.max_step, config.move_steps)));
         }
-        if !(config.tolerance > 0.0) || config.fps == 0 {
+        if !(config.tolerance.is_finite() && config.tolerance > 0.0) || config.fps == 0 {
             return Err(Error::Config("point-goal: tolerance and fps must be positive".into()));
         }
         let mut fields = schema::frame_key_fields();
@@ -126,11 +126,7 @@ impl PointGoalEnv {
     /// to g.
     pub fn expert_action(&self) -> [f32; 1] {
         let start = self.config.horizon - self.config.move_steps;
-        if self.t < start {
-            [0.0]
-        } else {
-            [self.goal * (self.t - start + 1) as f32 / self.config.move_steps as f32]
-        }
+        if self.t < start { [0.0] } else { [self.goal * (self.t - start + 1) as f32 / self.config.move_steps as f32] }
     }
     /// Moves toward the target by at most `max_step`.
     pub fn step(&mut self, action: &[f32]) {
@@ -178,10 +174,7 @@ impl Task for PointGoal {
         format!("Reach the goal shown once, at step {}.", self.config.horizon)
     }
     fn names(&self) -> HashMap<String, Vec<String>> {
-        HashMap::from([
-            (OBSERVATION_STATE.to_string(), vec!["x".into(), "phase".into(), "goal_signal".into()]),
-            (ACTION.to_string(), vec!["target_x".into()]),
-        ])
+        HashMap::from([(OBSERVATION_STATE.to_string(), vec!["x".into(), "phase".into(), "goal_signal".into()]), (ACTION.to_string(), vec!["target_x".into()])])
     }
     fn demonstrate(&self, seed: u64, episode: i64) -> Result<Demonstration> {
         let mut env = self.reset(episode_seed(seed, episode));
@@ -264,7 +257,7 @@ mod tests {
                 }
                 // Holding still until the move: the current observation never reveals g then.
                 if env.t() >= 8 - 4 {
-                    assert_eq!(obs[2] == 0.0 || env.t() == env.salient_step(), true);
+                    assert!(obs[2] == 0.0 || env.t() == env.salient_step());
                 }
                 let a = env.expert_action();
                 env.step(&a);

@@ -12,12 +12,12 @@
 //! Weights are drawn from (seed, layer name) by `models::seeded_init`, so the same config
 //! gives the same tokens on every machine.
 
-use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::init::Init;
+use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::VarMap;
+use candle_nn::init::Init;
 use serde::{Deserialize, Serialize};
 
-use super::{candle, Backbone, RgbImage, TokenGrid};
+use super::{Backbone, RgbImage, TokenGrid, candle};
 use crate::error::{Error, Result};
 use crate::models::seeded_init::SeededVarMap;
 
@@ -104,7 +104,9 @@ impl Backbone for BuiltinBackbone {
     fn grid(&self, height: usize, width: usize) -> Result<TokenGrid> {
         let p = self.config.patch_size;
         if height == 0 || width == 0 || !height.is_multiple_of(p) || !width.is_multiple_of(p) {
-            return Err(Error::Config(format!("builtin backbone: a {height}x{width} frame is not a whole number of {p}x{p} patches (set patch_size to a divisor of both)")));
+            return Err(Error::Config(format!(
+                "builtin backbone: a {height}x{width} frame is not a whole number of {p}x{p} patches (set patch_size to a divisor of both)"
+            )));
         }
         Ok(TokenGrid::full([height / p, width / p]))
     }
@@ -167,7 +169,7 @@ mod tests {
         let mean = row.iter().sum::<f32>() / 64.0;
         let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / 64.0;
         assert!(mean.abs() < 1e-4 && (var - 1.0).abs() < 1e-3, "{mean} {var}");
-        let again = BuiltinBackbone::new(BuiltinConfig::default()).unwrap().tokens(&[plain.clone()]).unwrap().to_vec3::<f32>().unwrap();
+        let again = BuiltinBackbone::new(BuiltinConfig::default()).unwrap().tokens(std::slice::from_ref(&plain)).unwrap().to_vec3::<f32>().unwrap();
         assert_eq!(again[0], t[0]);
         let other = BuiltinBackbone::new(BuiltinConfig { seed: 1, ..Default::default() }).unwrap().tokens(&[plain]).unwrap().to_vec3::<f32>().unwrap();
         assert_ne!(other[0], t[0]);

@@ -23,7 +23,7 @@ use candle_nn::LayerNorm;
 use serde::Deserialize;
 
 use super::preprocess::Preprocessor;
-use super::vit::{load_dir, patch_grid, patch_tokens, weights, Layer, LayerKeys};
+use super::vit::{Layer, LayerKeys, load_dir, patch_grid, patch_tokens, weights};
 use super::{Backbone, RgbImage, TokenGrid};
 use crate::error::{Error, Location, Result};
 
@@ -90,7 +90,15 @@ impl Dinov2 {
             .map(|i| {
                 let l = vb.pp(format!("encoder.layer.{i}"));
                 let a = l.pp("attention.attention");
-                let keys = LayerKeys { qkv: [a.pp("query"), a.pp("key"), a.pp("value")], qkv_bias: [config.qkv_bias; 3], out: l.pp("attention.output.dense"), out_bias: true, up: l.pp("mlp.fc1"), down: l.pp("mlp.fc2"), mlp_bias: true };
+                let keys = LayerKeys {
+                    qkv: [a.pp("query"), a.pp("key"), a.pp("value")],
+                    qkv_bias: [config.qkv_bias; 3],
+                    out: l.pp("attention.output.dense"),
+                    out_bias: true,
+                    up: l.pp("mlp.fc1"),
+                    down: l.pp("mlp.fc2"),
+                    mlp_bias: true,
+                };
                 Layer::load(&l, keys, d, hidden, eps)
             })
             .collect::<candle_core::Result<Vec<_>>>()

@@ -16,12 +16,12 @@
 
 use std::path::Path;
 
-use candle_core::{Device, Module, Tensor, D};
+use candle_core::{D, Device, Module, Tensor};
 use candle_nn::LayerNorm;
 use serde::Deserialize;
 
 use super::preprocess::Preprocessor;
-use super::vit::{load_dir, patch_grid, patch_tokens, weights, Layer, LayerKeys};
+use super::vit::{Layer, LayerKeys, load_dir, patch_grid, patch_tokens, weights};
 use super::{Backbone, RgbImage, TokenGrid};
 use crate::error::{Error, Location, Result};
 
@@ -115,7 +115,8 @@ impl Dinov3 {
         for r in 0..rows {
             for c in 0..cols {
                 // (y frequencies, x frequencies), tiled twice: the rotate-half layout.
-                let angles: Vec<f64> = [centre(r, rows), centre(c, cols)].iter().flat_map(|&u| inv_freq.iter().map(move |f| 2.0 * std::f64::consts::PI * u * f)).collect();
+                let angles: Vec<f64> =
+                    [centre(r, rows), centre(c, cols)].iter().flat_map(|&u| inv_freq.iter().map(move |f| 2.0 * std::f64::consts::PI * u * f)).collect();
                 for _ in 0..2 {
                     cos.extend(angles.iter().map(|a| a.cos() as f32));
                     sin.extend(angles.iter().map(|a| a.sin() as f32));

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 
 pub use builtin::{BuiltinBackbone, BuiltinConfig};
-pub use patch::{patch_of, TokenGrid};
+pub use patch::{TokenGrid, patch_of};
 pub use tokenize::{TokenizeConfig, Tokenizer};
 
 /// An 8-bit RGB frame, row-major, `height * width * 3` bytes.

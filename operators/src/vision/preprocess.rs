@@ -124,7 +124,8 @@ impl Preprocessor {
     /// The model input `[3, H, W]` (channel-major) of one frame.
     pub fn pixels(&self, image: &RgbImage) -> Result<Vec<f32>> {
         let [rh, rw] = self.resized(image.height, image.width);
-        let resized = if [rh, rw] == [image.height, image.width] { image.pixels.iter().map(|&v| f64::from(v)).collect() } else { resize(image, rh, rw, self.filter()) };
+        let resized =
+            if [rh, rw] == [image.height, image.width] { image.pixels.iter().map(|&v| f64::from(v)).collect() } else { resize(image, rh, rw, self.filter()) };
         let ([ch, cw], _) = self.geometry(image.height, image.width)?;
         let (top, left) = ((rh - ch) / 2, (rw - cw) / 2);
         let mut out = vec![0f32; 3 * ch * cw];
@@ -226,7 +227,18 @@ mod tests {
     use super::*;
 
     fn processor(size: Size, crop: Option<Size>) -> Preprocessor {
-        Preprocessor { do_resize: true, size: Some(size), resample: 3, do_center_crop: crop.is_some(), crop_size: crop, do_rescale: true, rescale_factor: 1.0 / 255.0, do_normalize: false, image_mean: vec![], image_std: vec![] }
+        Preprocessor {
+            do_resize: true,
+            size: Some(size),
+            resample: 3,
+            do_center_crop: crop.is_some(),
+            crop_size: crop,
+            do_rescale: true,
+            rescale_factor: 1.0 / 255.0,
+            do_normalize: false,
+            image_mean: vec![],
+            image_std: vec![],
+        }
     }
 
     #[test]
@@ -247,7 +259,9 @@ mod tests {
         let out = p.pixels(&grey).unwrap();
         assert_eq!(out.len(), 3 * 7 * 11);
         assert!(out.iter().all(|v| (v - 77.0 / 255.0).abs() < 1e-6));
-        let same = processor(Size::Exact { height: 20, width: 30 }, None).pixels(&RgbImage { pixels: (0..1800).map(|i| (i % 251) as u8).collect(), width: 30, height: 20 }).unwrap();
+        let same = processor(Size::Exact { height: 20, width: 30 }, None)
+            .pixels(&RgbImage { pixels: (0..1800).map(|i| (i % 251) as u8).collect(), width: 30, height: 20 })
+            .unwrap();
         assert!((same[1] - 3.0 / 255.0).abs() < 1e-7, "channel 0, pixel 1 is byte 3: {}", same[1]);
     }
 }

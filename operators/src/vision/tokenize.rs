@@ -17,7 +17,7 @@ use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, RecordBatch
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use serde::{Deserialize, Serialize};
 
-use super::{candle, Backbone, BackboneConfig, RgbImage, TokenGrid};
+use super::{Backbone, BackboneConfig, RgbImage, TokenGrid, candle};
 use crate::batch;
 use crate::error::{Error, Location, Result};
 use crate::op::{BatchOp, Stage};
@@ -34,7 +34,14 @@ pub fn tokens_column(image_column: &str) -> String {
 /// The tokenize stage that wrote the token column `tokens` into `dataset` (from its
 /// provenance), the newest if several did: what a rollout needs to make the same tokens.
 pub fn tokenizer_of(dataset: &crate::dataset::Dataset, tokens: &str) -> Option<TokenizeConfig> {
-    dataset.info().wksp_stages.iter().rev().filter(|s| s.stage == "tokenize").filter_map(|s| serde_json::from_value::<TokenizeConfig>(s.config.clone()).ok()).find(|c| tokens_column(&c.camera) == tokens)
+    dataset
+        .info()
+        .wksp_stages
+        .iter()
+        .rev()
+        .filter(|s| s.stage == "tokenize")
+        .filter_map(|s| serde_json::from_value::<TokenizeConfig>(s.config.clone()).ok())
+        .find(|c| tokens_column(&c.camera) == tokens)
 }
 
 /// Tokenize-stage parameters.
@@ -71,11 +78,13 @@ impl Stage for TokenizeConfig {
         schema::require(input, FRAME_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, &self.camera, stage, "an image column (struct<bytes, path>)", |t| schema::types_compatible(&schema::image_type(), t))?;
         let field = input.field_with_name(&self.camera).map_err(|_| Error::Internal("required column vanished".into()))?;
-        let [height, width, _] = schema::image_shape(field).ok_or_else(|| Error::schema(Location::default().column(&self.camera), "no image shape in the field metadata (wksp.image_shape)"))?;
+        let [height, width, _] = schema::image_shape(field)
+            .ok_or_else(|| Error::schema(Location::default().column(&self.camera), "no image shape in the field metadata (wksp.image_shape)"))?;
         let backbone = self.backbone.build()?;
         let grid = backbone.grid(height, width).map_err(|e| Error::schema(Location::default().column(&self.camera), e.to_string()))?;
         let column = tokens_column(&self.camera);
-        let field = Field::new(&column, schema::tensor_type(grid.patches(), backbone.dim()), false).with_metadata(std::collections::HashMap::from([grid.metadata()]));
+        let field =
+            Field::new(&column, schema::tensor_type(grid.patches(), backbone.dim()), false).with_metadata(std::collections::HashMap::from([grid.metadata()]));
         let output = schema::with_appended(input, vec![field], stage)?;
         Ok(Box::new(Tokenizer { config: self.clone(), backbone, size: [height, width], grid, output }))
     }
@@ -123,7 +132,12 @@ impl BatchOp for Tokenizer {
             let images = self.decode(&frames, start..(start + self.config.batch_size).min(n))?;
             let tokens = self.backbone.tokens(&images)?;
             if tokens.dims() != [images.len(), patches, dim] {
-                return Err(Error::Internal(format!("{} backbone returned {:?}, expected [{}, {patches}, {dim}]", self.backbone.name(), tokens.dims(), images.len())));
+                return Err(Error::Internal(format!(
+                    "{} backbone returned {:?}, expected [{}, {patches}, {dim}]",
+                    self.backbone.name(),
+                    tokens.dims(),
+                    images.len()
+                )));
             }
             values.extend(tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(candle("tokenize"))?);
         }

@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
 
 use super::preprocess::Preprocessor;
-use super::{candle, RgbImage, TokenGrid};
+use super::{RgbImage, TokenGrid, candle};
 use crate::error::{Error, Location, Result};
 
 /// Reads a model directory's `config.json`, `model.safetensors` (as a `VarBuilder`) and
@@ -46,7 +46,14 @@ pub(crate) fn model_input(preprocess: &Preprocessor, images: &[RgbImage], name: 
 /// The patch tokens `[B, patches, dim]` of a batch of frames: `forward` (the model, input
 /// `[B, 3, H, W]` to last hidden state `[B, prefix + patches, dim]`) less the `prefix` class and
 /// register tokens; `[0, 0, dim]` for no frames.
-pub(crate) fn patch_tokens(preprocess: &Preprocessor, images: &[RgbImage], dim: usize, prefix: usize, name: &str, forward: impl Fn(&Tensor) -> candle_core::Result<Tensor>) -> Result<Tensor> {
+pub(crate) fn patch_tokens(
+    preprocess: &Preprocessor,
+    images: &[RgbImage],
+    dim: usize,
+    prefix: usize,
+    name: &str,
+    forward: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
+) -> Result<Tensor> {
     if images.is_empty() {
         return Tensor::zeros((0, 0, dim), DType::F32, &Device::Cpu).map_err(candle(name));
     }
@@ -116,7 +123,7 @@ impl Layer {
     }
 
     /// `[B, T, D] -> [B, T, D]`; `rope` rotates queries and keys `[B, heads, T, D / heads]`.
-    pub fn forward(&self, x: &Tensor, heads: usize, rope: Option<&dyn Fn(&Tensor) -> candle_core::Result<Tensor>>) -> candle_core::Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, heads: usize, rope: Option<Rope>) -> candle_core::Result<Tensor> {
         let a = attention(&self.norm1.forward(x)?, &self.qkv, &self.out, heads, rope)?;
         let x = (x + a.broadcast_mul(&self.scale1)?)?;
         let m = self.down.forward(&self.up.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
@@ -124,9 +131,12 @@ impl Layer {
     }
 }
 
+/// A rotation of queries and keys `[B, heads, T, D / heads]` (DINOv3's 2D RoPE).
+pub type Rope<'a> = &'a dyn Fn(&Tensor) -> candle_core::Result<Tensor>;
+
 /// Multi-head self-attention of `x` `[B, T, D]` with `q, k, v` projections and an output
 /// projection; `rope` rotates queries and keys (DINOv3) when given.
-fn attention(x: &Tensor, qkv: &[Linear; 3], out: &Linear, heads: usize, rope: Option<&dyn Fn(&Tensor) -> candle_core::Result<Tensor>>) -> candle_core::Result<Tensor> {
+fn attention(x: &Tensor, qkv: &[Linear; 3], out: &Linear, heads: usize, rope: Option<Rope>) -> candle_core::Result<Tensor> {
     let (b, t, d) = x.dims3()?;
     let hd = d / heads;
     let split = |l: &Linear| l.forward(x)?.reshape((b, t, heads, hd))?.transpose(1, 2)?.contiguous();

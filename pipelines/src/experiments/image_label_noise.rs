@@ -16,17 +16,17 @@
 use std::path::{Path, PathBuf};
 
 use arrow::array::{AsArray, RecordBatch};
-use arrow::datatypes::{Int32Type, Int8Type};
+use arrow::datatypes::{Int8Type, Int32Type};
 use serde::{Deserialize, Serialize};
 use wksp_operators::dataset::Dataset;
 use wksp_operators::events::report::EventReport;
 use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-use wksp_operators::salient::{SalientSetsConfig, SALIENT_KIND, SALIENT_PATCH};
+use wksp_operators::salient::{SALIENT_KIND, SALIENT_PATCH, SalientSetsConfig};
 use wksp_operators::tasks::cube_drop::{CubeDropConfig, LABELING};
 use wksp_operators::vision::TokenizeConfig;
 use wksp_operators::{Error, Location, Result};
 
-use super::{pipeline, write_report, Log};
+use super::{Log, pipeline, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 
 /// The experiment's parameters.
@@ -91,9 +91,14 @@ pub fn run_image_label_noise(config: &ImageLabelNoiseConfig, out: &Path, log: Lo
     let rules = [("wksp", EventsConfig::Wksp(LABELING.wksp)), ("keyframe", EventsConfig::Keyframe(LABELING.keyframe))];
     let run_cell = |name: &str, rate: f64, rule: &EventsConfig, jitter_px: f64| -> Result<PathBuf> {
         let label = OracleLabelerConfig { false_positive_rate: rate, false_negative_rate: rate, sample_rate: LABELING.sample_rate, seed: 7 };
-        let point = PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig { jitter_px, drop_rate: rate, seed: 7 }), tracking_interval: LABELING.tracking_interval, ..Default::default() };
+        let point = PointConfig {
+            pointer: PointerConfig::Oracle(OraclePointerConfig { jitter_px, drop_rate: rate, seed: 7 }),
+            tracking_interval: LABELING.tracking_interval,
+            ..Default::default()
+        };
         let salient = SalientSetsConfig { max_size: config.salient_max_size, ..Default::default() };
-        let stages = vec![StageConfig::Label(LabelConfig::Oracle(label)), StageConfig::Events(rule.clone()), StageConfig::Point(point), StageConfig::Salient(salient)];
+        let stages =
+            vec![StageConfig::Label(LabelConfig::Oracle(label)), StageConfig::Events(rule.clone()), StageConfig::Point(point), StageConfig::Salient(salient)];
         pipeline(config.workers, SourceConfig::Dataset { path: demos.clone() }, stages, out.join(name))
     };
     let truth = Dataset::open(&run_cell("truth", 0.0, &rules[0].1, 0.0)?)?;
@@ -102,8 +107,18 @@ pub fn run_image_label_noise(config: &ImageLabelNoiseConfig, out: &Path, log: Lo
         for (rule, events) in &rules {
             let jitter_px = 2.0 * rate / 0.1;
             let found = Dataset::open(&run_cell(&format!("noise-{rate}-{rule}"), rate, events, jitter_px)?)?;
-            let row = ImageLabelNoiseRow { noise_rate: rate, jitter_px, rule: rule.to_string(), events: EventReport::of_dataset(&found)?, salient_recall: salient_recall(&found, &truth)? };
-            log(&format!("noise {rate}, {rule}: {:.2} frames mean event-time error, salient recall {}", row.events.mean_abs_error(), recall_text(row.salient_recall)));
+            let row = ImageLabelNoiseRow {
+                noise_rate: rate,
+                jitter_px,
+                rule: rule.to_string(),
+                events: EventReport::of_dataset(&found)?,
+                salient_recall: salient_recall(&found, &truth)?,
+            };
+            log(&format!(
+                "noise {rate}, {rule}: {:.2} frames mean event-time error, salient recall {}",
+                row.events.mean_abs_error(),
+                recall_text(row.salient_recall)
+            ));
             rows.push(row);
         }
     }
@@ -117,7 +132,10 @@ pub fn run_image_label_noise(config: &ImageLabelNoiseConfig, out: &Path, log: Lo
 /// multisets, over all frames of all episodes (None when the truth has no members).
 pub fn salient_recall(found: &Dataset, truth: &Dataset) -> Result<Option<f64>> {
     if found.episodes().len() != truth.episodes().len() {
-        return Err(Error::data(Location::file(found.root()), format!("{} episodes, the truth {}: compare datasets of the same demos", found.episodes().len(), truth.episodes().len())));
+        return Err(Error::data(
+            Location::file(found.root()),
+            format!("{} episodes, the truth {}: compare datasets of the same demos", found.episodes().len(), truth.episodes().len()),
+        ));
     }
     let (mut hit, mut total) = (0usize, 0usize);
     for (f, t) in found.read_episodes().zip(truth.read_episodes()) {
@@ -138,7 +156,10 @@ pub fn salient_recall(found: &Dataset, truth: &Dataset) -> Result<Option<f64>> {
 /// Each frame's salient members as (kind, patch).
 fn salient_members(frames: &RecordBatch, root: &Path) -> Result<Vec<Vec<(i8, i32)>>> {
     let list = |name: &str| {
-        frames.column_by_name(name).and_then(|c| c.as_list_opt::<i32>()).ok_or_else(|| Error::schema(Location::file(root).column(name), "missing: run `wksp salient` first"))
+        frames
+            .column_by_name(name)
+            .and_then(|c| c.as_list_opt::<i32>())
+            .ok_or_else(|| Error::schema(Location::file(root).column(name), "missing: run `wksp salient` first"))
     };
     let (kinds, patches) = (list(SALIENT_KIND)?, list(SALIENT_PATCH)?);
     (0..frames.num_rows())

@@ -23,8 +23,8 @@ use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::tasks::point_goal::PointGoalConfig;
 use wksp_operators::{Error, Result};
 
-use super::{pipeline, write_report, Log};
-use crate::config::{point_goal_rules, CollectConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
+use super::{Log, pipeline, write_report};
+use crate::config::{CollectConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig, point_goal_rules};
 
 /// The experiment's parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -83,9 +83,19 @@ pub fn run_label_noise(config: &LabelNoiseConfig, out: &Path, log: Log) -> Resul
     let mut rows = Vec::new();
     for &rate in &config.noise_rates {
         let label = OracleLabelerConfig { false_positive_rate: rate, false_negative_rate: rate, sample_rate: 1, seed: config.noise_seed };
-        let labels = pipeline(config.workers, SourceConfig::Dataset { path: demos.clone() }, vec![StageConfig::Label(LabelConfig::Oracle(label))], out.join(format!("labels-{rate}")))?;
+        let labels = pipeline(
+            config.workers,
+            SourceConfig::Dataset { path: demos.clone() },
+            vec![StageConfig::Label(LabelConfig::Oracle(label))],
+            out.join(format!("labels-{rate}")),
+        )?;
         for (rule, events) in point_goal_rules() {
-            let dir = pipeline(config.workers, SourceConfig::Dataset { path: labels.clone() }, vec![StageConfig::Events(events)], out.join(format!("events-{rate}-{rule}")))?;
+            let dir = pipeline(
+                config.workers,
+                SourceConfig::Dataset { path: labels.clone() },
+                vec![StageConfig::Events(events)],
+                out.join(format!("events-{rate}-{rule}")),
+            )?;
             let events = EventReport::of_dataset(&Dataset::open(&dir)?)?;
             log(&format!("noise {rate}, {rule}: {:.3} frames mean event-time error", events.mean_abs_error()));
             rows.push(LabelNoiseRow { noise_rate: rate, rule: rule.to_string(), events });

@@ -13,9 +13,9 @@ pub mod point_goal;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
-use wksp_operators::dataset::writer::{write_atomic, write_json};
-use wksp_operators::dataset::WriterOptions;
 use wksp_operators::Result;
+use wksp_operators::dataset::WriterOptions;
+use wksp_operators::dataset::writer::{write_atomic, write_json};
 
 use crate::config::{PipelineConfig, SourceConfig, StageConfig};
 use crate::run::run_pipeline;

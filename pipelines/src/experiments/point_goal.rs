@@ -24,21 +24,21 @@ use std::path::Path;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use wksp_operators::dataset::writer::write_json;
 use wksp_operators::dataset::Dataset;
+use wksp_operators::dataset::writer::write_json;
 use wksp_operators::encode::EncodeConfig;
 use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
-use wksp_operators::policy::rollout::{evaluate, write_results, Deployment, EvalConfig, EvalSummary};
-use wksp_operators::policy::train::{load_episodes, train_policy, PolicyTrainingConfig, TrainedPolicy};
+use wksp_operators::models::workspace::WorkspaceModelConfig;
 use wksp_operators::policy::Method;
+use wksp_operators::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
+use wksp_operators::policy::train::{PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
 use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
-use wksp_operators::models::workspace::WorkspaceModelConfig;
 use wksp_operators::train_encoder::{self, EncoderTrainingConfig};
 use wksp_operators::{Error, Result};
 
-use super::{pipeline, write_report, Log};
+use super::{Log, pipeline, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 
 /// The methods, in report order.
@@ -92,7 +92,14 @@ impl PointGoalExperimentConfig {
             salient: SalientSetsConfig { max_size: 2, tracking_interval: 1, ..Default::default() },
             // PointGoal needs a small encoder: width 32, 300 steps of 16 episodes at lr 3e-3 (at
             // L = 64 this reaches validation loss 0.017 in 73 s; at lr 1e-3, 0.185).
-            encoder: EncoderTrainingConfig { model: WorkspaceModelConfig { hidden: 32, trunk_hidden: 32, slots: 2, ..encoder.model.clone() }, max_steps: 300, batch_size: 16, eval_every: 50, lr: 3e-3, ..encoder },
+            encoder: EncoderTrainingConfig {
+                model: WorkspaceModelConfig { hidden: 32, trunk_hidden: 32, slots: 2, ..encoder.model.clone() },
+                max_steps: 300,
+                batch_size: 16,
+                eval_every: 50,
+                lr: 3e-3,
+                ..encoder
+            },
             policy,
             eval: EvalConfig { episodes: 100, ..Default::default() },
             jobs: 2,
@@ -100,7 +107,9 @@ impl PointGoalExperimentConfig {
         Ok(match name {
             "test" => Self { horizons: vec![8], demos: vec![64], eval: EvalConfig { episodes: 40, ..base.eval.clone() }, jobs: 1, ..base },
             "quick" => base,
-            "paper" => Self { horizons: vec![8, 16, 32, 64, 128], demos: vec![50, 100, 200, 400], eval: EvalConfig { episodes: 200, ..base.eval.clone() }, ..base },
+            "paper" => {
+                Self { horizons: vec![8, 16, 32, 64, 128], demos: vec![50, 100, 200, 400], eval: EvalConfig { episodes: 200, ..base.eval.clone() }, ..base }
+            }
             other => return Err(Error::Config(format!("unknown experiment preset '{other}' (test, quick, paper)"))),
         })
     }
@@ -165,15 +174,17 @@ pub fn run_point_goal_experiment(config: &PointGoalExperimentConfig, out: &Path,
     let results: std::sync::Mutex<Vec<(usize, Result<Vec<Cell>>)>> = std::sync::Mutex::new(Vec::new());
     std::thread::scope(|scope| {
         for _ in 0..jobs {
-            scope.spawn(|| loop {
-                let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                let Some(&i) = order.get(k) else { break };
-                let (l, n) = work[i];
-                let r = run_horizon(config, l, n, &out.join(format!("L{l}-N{n}")), log);
-                let failed = r.is_err();
-                results.lock().expect("results lock").push((i, r));
-                if failed {
-                    break;
+            scope.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    let Some(&i) = order.get(k) else { break };
+                    let (l, n) = work[i];
+                    let r = run_horizon(config, l, n, &out.join(format!("L{l}-N{n}")), log);
+                    let failed = r.is_err();
+                    results.lock().expect("results lock").push((i, r));
+                    if failed {
+                        break;
+                    }
                 }
             });
         }
@@ -210,7 +221,8 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
     };
     // Datasets are made only when a method that needs them runs (a finished one is up to date).
     let wksp_events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events));
-    let salient = || pipeline(1, collect.clone(), vec![label.clone(), wksp_events.clone(), StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"));
+    let salient =
+        || pipeline(1, collect.clone(), vec![label.clone(), wksp_events.clone(), StageConfig::Salient(config.salient.clone())], dir.join("demos-wksp"));
     for name in &config.methods {
         if let Some(cell) = reuse(name) {
             log(&format!("{tag} {name}: reused ({:.0}% success)", 100.0 * cell.eval.success_rate));
@@ -232,8 +244,18 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
                 let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
                 let encoder_dir = dir.join("encoder");
                 let state = train_encoder::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
-                let encoded = pipeline(1, SourceConfig::Dataset { path: salient }, vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })], dir.join("demos-encoded"))?;
-                log(&format!("{tag} encoder: {} steps, best val loss {:.4} ({:.0} s)", state.step, state.best_val.map_or(f64::NAN, |b| b.0), t0.elapsed().as_secs_f64()));
+                let encoded = pipeline(
+                    1,
+                    SourceConfig::Dataset { path: salient },
+                    vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })],
+                    dir.join("demos-encoded"),
+                )?;
+                log(&format!(
+                    "{tag} encoder: {} steps, best val loss {:.4} ({:.0} s)",
+                    state.step,
+                    state.best_val.map_or(f64::NAN, |b| b.0),
+                    t0.elapsed().as_secs_f64()
+                ));
                 (encoded, Some(encoder_dir), t0.elapsed().as_secs_f64(), state.step)
             }
         };
@@ -244,7 +266,8 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
         let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
         let deployment = Deployment::for_method(&method, encoder.as_deref())?;
-        let eval = EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe, ..config.eval.clone() };
+        let eval =
+            EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe, ..config.eval.clone() };
         let (results, summary) = evaluate(&task, &policy, &deployment, &eval, |_, _| {})?;
         write_results(&method_dir.join("eval"), &results, &summary)?;
         let cell = Cell {
@@ -257,7 +280,13 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
             fingerprint: fingerprint_of(name),
         };
         write_json(&method_dir.join("cell.json"), &cell)?;
-        log(&format!("{tag} {name}: {:.0}% success [{:.0}%, {:.0}%] ({:.0} s)", 100.0 * cell.eval.success_rate, 100.0 * cell.eval.interval[0], 100.0 * cell.eval.interval[1], cell.wall_seconds));
+        log(&format!(
+            "{tag} {name}: {:.0}% success [{:.0}%, {:.0}%] ({:.0} s)",
+            100.0 * cell.eval.success_rate,
+            100.0 * cell.eval.interval[0],
+            100.0 * cell.eval.interval[1],
+            cell.wall_seconds
+        ));
         cells.push(cell);
     }
     Ok(cells)
@@ -283,7 +312,9 @@ pub fn render_markdown(report: &Report) -> String {
             s.push_str(&format!("| {l} | {n} |"));
             for m in &c.methods {
                 match report.cells.iter().find(|x| x.horizon == l && x.demos == n && &x.method == m) {
-                    Some(x) => s.push_str(&format!(" {:.0}% [{:.0}, {:.0}] |", 100.0 * x.eval.success_rate, 100.0 * x.eval.interval[0], 100.0 * x.eval.interval[1])),
+                    Some(x) => {
+                        s.push_str(&format!(" {:.0}% [{:.0}, {:.0}] |", 100.0 * x.eval.success_rate, 100.0 * x.eval.interval[0], 100.0 * x.eval.interval[1]))
+                    }
                     None => s.push_str(" - |"),
                 }
             }
@@ -293,7 +324,17 @@ pub fn render_markdown(report: &Report) -> String {
     s.push_str("\n| L | demos | method | memory errors | control errors | training steps | wall s | replan ms |\n|---|---|---|---|---|---|---|---|\n");
     for x in &report.cells {
         let get = |k: &str| x.eval.outcomes.get(k).copied().unwrap_or(0);
-        s.push_str(&format!("| {} | {} | {} | {} | {} | {} | {:.0} | {:.2} |\n", x.horizon, x.demos, x.method, get("memory-error"), get("control-error"), x.training_steps, x.wall_seconds, x.eval.mean_replan_ms));
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {:.0} | {:.2} |\n",
+            x.horizon,
+            x.demos,
+            x.method,
+            get("memory-error"),
+            get("control-error"),
+            x.training_steps,
+            x.wall_seconds,
+            x.eval.mean_replan_ms
+        ));
     }
     s
 }

@@ -8,8 +8,8 @@
 //! (the client's `Debug` hides it).
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
 use base64::Engine;
@@ -106,7 +106,11 @@ pub struct VlmClient {
 
 impl std::fmt::Debug for VlmClient {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("VlmClient").field("model", &self.config.model).field("endpoints", &self.endpoints).field("api_key", &self.api_key.as_ref().map(|_| "<hidden>")).finish()
+        f.debug_struct("VlmClient")
+            .field("model", &self.config.model)
+            .field("endpoints", &self.endpoints)
+            .field("api_key", &self.api_key.as_ref().map(|_| "<hidden>"))
+            .finish()
     }
 }
 
@@ -121,15 +125,20 @@ enum Attempt {
 impl VlmClient {
     /// A client for timely worker `worker`; `what` names the labeler in errors.
     pub fn new(config: &ClientConfig, worker: usize, what: &str) -> Result<Self> {
-        let endpoints = if config.worker_endpoints.is_empty() { config.endpoints.clone() } else { config.worker_endpoints[worker % config.worker_endpoints.len()].clone() };
+        let endpoints =
+            if config.worker_endpoints.is_empty() { config.endpoints.clone() } else { config.worker_endpoints[worker % config.worker_endpoints.len()].clone() };
         if endpoints.is_empty() || endpoints.iter().any(|e| !(e.starts_with("http://") || e.starts_with("https://"))) {
             return Err(Error::Config(format!("{what}: endpoints must be http(s) base URLs, got {endpoints:?}")));
         }
         if config.model.is_empty() {
             return Err(Error::Config(format!("{what}: model must name the served model")));
         }
-        if config.max_in_flight == 0 || !(config.timeout_s > 0.0) {
-            return Err(Error::Config(format!("{what}: max_in_flight >= 1 and timeout_s > 0 are required")));
+        // Written so that NaN fails too; infinity would overflow a Duration.
+        if config.max_in_flight == 0 || !(config.timeout_s.is_finite() && config.timeout_s > 0.0) {
+            return Err(Error::Config(format!(
+                "{what}: max_in_flight >= 1 and a finite timeout_s > 0 are required, got {} and {}",
+                config.max_in_flight, config.timeout_s
+            )));
         }
         let api_key = if config.api_key_env.is_empty() {
             None
@@ -214,7 +223,8 @@ impl VlmClient {
         }
         let mut response = request.send(body).map_err(|e| Attempt::Retry(format!("request failed: {e}"), None))?;
         let status = response.status().as_u16();
-        let retry_after = response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<f64>().ok()).map(Duration::from_secs_f64);
+        let retry_after =
+            response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<f64>().ok()).map(Duration::from_secs_f64);
         let text = response.body_mut().read_to_string().map_err(|e| Attempt::Retry(format!("reading the reply: {e}"), None))?;
         match status {
             200..=299 => {}
@@ -264,7 +274,12 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().ok_or_else(|| Error::Internal("cache path without a parent".into()))?;
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let tmp = dir.join(format!(".{}.{}.{}.tmp", path.file_name().and_then(|n| n.to_str()).unwrap_or("entry"), std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed)));
+    let tmp = dir.join(format!(
+        ".{}.{}.{}.tmp",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("entry"),
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
     std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }

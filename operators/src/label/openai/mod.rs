@@ -27,7 +27,7 @@ use crate::error::{Error, Location, Result};
 use crate::op::{BatchOp, Stage};
 use crate::schema::{self, EPISODE_INDEX, FRAME_INDEX, IMAGE_GLOBAL, LABEL_EVENT};
 pub use client::{ChatRequest, ClientConfig, VlmClient};
-pub use parse::{parse_points, parse_yes_no, PointFormat};
+pub use parse::{PointFormat, parse_points, parse_yes_no};
 
 /// The task's prompts (paper appendix C): either a built-in task's (`task`) or written out.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -51,8 +51,15 @@ impl PromptsConfig {
     pub fn resolve(&self, what: &str) -> Result<Self> {
         let mut out = self.clone();
         if !self.task.is_empty() {
-            let p = crate::tasks::builtin_prompts(&self.task).ok_or_else(|| Error::Config(format!("{what}: no built-in prompts for task '{}' (cube-drop, drawer-recall, balance-bar, half-and-half)", self.task)))?;
-            for (field, text) in [(&mut out.task_description, p.task), (&mut out.event, p.event), (&mut out.event_point, p.event_point), (&mut out.transient_point, p.transient_point)] {
+            let p = crate::tasks::builtin_prompts(&self.task).ok_or_else(|| {
+                Error::Config(format!("{what}: no built-in prompts for task '{}' (cube-drop, drawer-recall, balance-bar, half-and-half)", self.task))
+            })?;
+            for (field, text) in [
+                (&mut out.task_description, p.task),
+                (&mut out.event, p.event),
+                (&mut out.event_point, p.event_point),
+                (&mut out.transient_point, p.transient_point),
+            ] {
                 if field.is_empty() {
                     *field = text.to_string();
                 }
@@ -66,7 +73,10 @@ impl PromptsConfig {
     pub fn event_prompt(&self, frame: i64) -> String {
         let question = self.event.trim();
         let stop = if question.ends_with(['?', '.', '!']) { "" } else { "." };
-        format!("This is frame {frame} from a robot demonstration of the task {}. {question}{stop} Look ONLY at this single frame. Answer with a single word: yes or no.", self.task_description.trim())
+        format!(
+            "This is frame {frame} from a robot demonstration of the task {}. {question}{stop} Look ONLY at this single frame. Answer with a single word: yes or no.",
+            self.task_description.trim()
+        )
     }
 }
 
@@ -150,7 +160,8 @@ impl BatchOp for OpenAiLabeler {
             .iter()
             .zip(&prompts)
             .map(|(&r, prompt)| {
-                let png = pngs[r].ok_or_else(|| Error::data(Location::default().column(&self.config.camera).episode(episode).frame(indices[r]), batch::NO_IMAGE_BYTES))?;
+                let png = pngs[r]
+                    .ok_or_else(|| Error::data(Location::default().column(&self.config.camera).episode(episode).frame(indices[r]), batch::NO_IMAGE_BYTES))?;
                 Ok(ChatRequest { prompt, png })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -190,7 +201,9 @@ impl OpenAiPointerConfig {
     pub fn prompt(&self, object: &str) -> String {
         let template = match (self.template.is_empty(), self.format) {
             (false, _) => self.template.as_str(),
-            (true, PointFormat::Qwen3Vl) => "Locate the {object} with a point and report its point coordinates in JSON format like this: {\"point_2d\": [x, y], \"label\": \"{object}\"}",
+            (true, PointFormat::Qwen3Vl) => {
+                "Locate the {object} with a point and report its point coordinates in JSON format like this: {\"point_2d\": [x, y], \"label\": \"{object}\"}"
+            }
             (true, _) => "Point to the {object}",
         };
         template.replace("{object}", object)

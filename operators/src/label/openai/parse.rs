@@ -130,7 +130,9 @@ fn json_in(reply: &str) -> Result<serde_json::Value, String> {
 
 fn pair(v: &serde_json::Value, what: &str) -> Result<[f64; 2], String> {
     match v.as_array().map(Vec::as_slice) {
-        Some([x, y, ..]) => Ok([x.as_f64().ok_or_else(|| format!("{what}: x is not a number"))?, y.as_f64().ok_or_else(|| format!("{what}: y is not a number"))?]),
+        Some([x, y, ..]) => {
+            Ok([x.as_f64().ok_or_else(|| format!("{what}: x is not a number"))?, y.as_f64().ok_or_else(|| format!("{what}: y is not a number"))?])
+        }
         _ => Err(format!("{what}: expected [x, y], found {v}")),
     }
 }
@@ -178,7 +180,16 @@ mod tests {
 
     #[test]
     fn yes_no_is_tolerant() {
-        for (reply, want) in [("yes", Some(true)), ("No.", Some(false)), ("**Yes**", Some(true)), ("Answer: no", Some(false)), (" YES, the gripper is above", Some(true)), ("I cannot tell", None), ("", None), ("yesterday", None)] {
+        for (reply, want) in [
+            ("yes", Some(true)),
+            ("No.", Some(false)),
+            ("**Yes**", Some(true)),
+            ("Answer: no", Some(false)),
+            (" YES, the gripper is above", Some(true)),
+            ("I cannot tell", None),
+            ("", None),
+            ("yesterday", None),
+        ] {
             assert_eq!(parse_yes_no(reply), want, "{reply:?}");
         }
     }
