@@ -28,8 +28,7 @@ use crate::schema::{self, OBSERVATION_STATE};
 use crate::tasks::point_goal::f32_rows;
 use crate::train_encoder::{EncoderInput, EncoderTrainingConfig, WorkspaceModel, observations};
 
-/// `workspace.token`: the workspace token w_t of each frame.
-pub const WORKSPACE_TOKEN: &str = "workspace.token";
+pub use crate::schema::WORKSPACE_TOKEN;
 
 /// Which trained encoder to embed with.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

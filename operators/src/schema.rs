@@ -50,6 +50,8 @@ pub const LABEL_EVENT: &str = "label.event";
 pub const EVENT_INDEX: &str = "event.index";
 /// Frame indices of the events remembered at this frame (those at or before it).
 pub const EVENT_MEMORY: &str = "event.memory";
+/// `workspace.token`: the workspace token w_t of each frame (the encode stage).
+pub const WORKSPACE_TOKEN: &str = "workspace.token";
 
 /// Prefix of camera image columns (`observation.images.global`, `observation.images.wrist`).
 pub const OBSERVATION_IMAGES_PREFIX: &str = "observation.images.";

@@ -271,6 +271,44 @@ fn nan_in_action_or_state_names_episode_and_frame() {
 }
 
 #[test]
+fn a_short_null_or_infinite_state_row_is_refused_with_its_frame() {
+    let row = 2 * 16 + 5; // episode 2, frame 5
+    let state = |root: &Path| {
+        read_file(&data_file(root))
+            .column_by_name("observation.state")
+            .unwrap()
+            .as_fixed_size_list()
+            .values()
+            .as_primitive::<arrow::datatypes::Float32Type>()
+            .values()
+            .to_vec()
+    };
+    // A row one number short, as pyarrow writes a list column: a strict cast, not a null.
+    let dir = tempfile::tempdir().unwrap();
+    let root = good_dataset(dir.path());
+    let values = state(&root);
+    let rows: Vec<Option<Vec<Option<f32>>>> =
+        values.chunks(3).enumerate().map(|(r, c)| Some(c[..if r == row { 2 } else { 3 }].iter().copied().map(Some).collect())).collect();
+    let short = Arc::new(arrow::array::ListArray::from_iter_primitive::<arrow::datatypes::Float32Type, _, _>(rows));
+    edit_column(&root, "observation.state", Some((Field::new("observation.state", short.data_type().clone(), false), short)));
+    let msg = open_and_read(&root);
+    assert!(msg.contains("'observation.state'") && msg.contains("episode 2") && msg.contains("frame 5"), "{msg}");
+    // +inf, and a null row.
+    for bad in ["inf", "null"] {
+        let dir = tempfile::tempdir().unwrap();
+        let root = good_dataset(dir.path());
+        let mut values = state(&root);
+        values[row * 3 + 1] = f32::INFINITY;
+        let nulls = (bad == "null").then(|| arrow::buffer::NullBuffer::from((0..values.len() / 3).map(|r| r != row).collect::<Vec<bool>>()));
+        let item = Arc::new(Field::new_list_field(DataType::Float32, true));
+        let column = Arc::new(arrow::array::FixedSizeListArray::try_new(item, 3, Arc::new(Float32Array::from(values)), nulls).unwrap());
+        edit_column(&root, "observation.state", Some((Field::new("observation.state", column.data_type().clone(), true), column)));
+        let msg = open_and_read(&root);
+        assert!(msg.contains("'observation.state'") && msg.contains("episode 2") && msg.contains("frame 5") && msg.contains(bad), "{bad}: {msg}");
+    }
+}
+
+#[test]
 fn a_one_number_action_is_stored_as_lerobot_scalar_and_read_back_as_a_vector() {
     let dir = tempfile::tempdir().unwrap();
     let root = good_dataset(dir.path());

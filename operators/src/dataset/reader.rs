@@ -7,8 +7,10 @@
 //! # Validation
 //! [`Dataset::open`] reads only metadata and Parquet footers: every data file must hold every
 //! feature of `info.json` with a compatible type and no column `info.json` does not declare,
-//! and the totals of `info.json`, the episodes table and the files must agree. Reading then
-//! rejects NaN in `action` and `observation.state`, naming the episode and frame.
+//! and the totals of `info.json`, the episodes table and the files must agree. Reading casts
+//! strictly (a vector of another length is an error, not a null), then rejects nulls and
+//! non-finite values in `action`, `observation.state` and `workspace.token`, naming the episode
+//! and frame.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -23,7 +25,7 @@ use super::writer::{partial_dir, read_episode_rows};
 use super::{EPISODES_PATH, FeatureStats, INFO_PATH, STATS_PATH, TASKS_PATH, data_file_path};
 use crate::batch;
 use crate::error::{Error, Location, Result};
-use crate::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE};
+use crate::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE, WORKSPACE_TOKEN};
 
 /// An opened, validated dataset.
 #[derive(Debug, Clone)]
@@ -326,8 +328,12 @@ fn conform(raw: RecordBatch, schema: &SchemaRef, path: &Path) -> Result<RecordBa
         let col = if col.data_type() == field.data_type() {
             col.clone()
         } else {
-            arrow::compute::cast(&col, field.data_type())
-                .map_err(|e| Error::schema(loc.clone(), format!("cannot read {} as {}: {e}", col.data_type(), field.data_type())))?
+            // Not safe: a value that does not fit (a vector of another length) is an error, never a null.
+            let strict = arrow::compute::CastOptions { safe: false, ..Default::default() };
+            arrow::compute::cast_with_options(&col, field.data_type(), &strict).map_err(|e| {
+                let at = wrong_length_row(&col, field.data_type()).map_or_else(|| loc.clone(), |r| at_row(&raw, r, loc.clone()));
+                Error::schema(at, format!("cannot read {} as {}: {e}", col.data_type(), field.data_type()))
+            })?
         };
         if !field.is_nullable() && col.null_count() > 0 {
             let row = (0..col.len()).find(|&r| col.is_null(r)).unwrap_or(0);
@@ -336,19 +342,36 @@ fn conform(raw: RecordBatch, schema: &SchemaRef, path: &Path) -> Result<RecordBa
         columns.push(col);
     }
     let out = RecordBatch::try_new(schema.clone(), columns)?;
-    for name in [ACTION, OBSERVATION_STATE] {
+    // The vectors models read: every row present and every component finite.
+    for name in [ACTION, OBSERVATION_STATE, WORKSPACE_TOKEN] {
         let Some(col) = out.column_by_name(name) else { continue };
         let DataType::FixedSizeList(_, n) = col.data_type() else { continue };
         let list = col.as_fixed_size_list();
-        let values = list.values().as_primitive_opt::<Float32Type>();
-        let Some(values) = values else { continue };
+        let Some(values) = list.values().as_primitive_opt::<Float32Type>() else { continue };
         let n = *n as usize;
-        if let Some(i) = values.values().iter().position(|v| v.is_nan()) {
+        let start = list.offset() * n;
+        let values = values.slice(start, list.len() * n);
+        if let Some(r) = (0..list.len()).find(|&r| list.is_null(r)) {
+            return Err(Error::data(at_row(&out, r, Location::file(path).column(name)), "null: every frame needs this vector"));
+        }
+        if let Some(i) = (0..values.len()).find(|&i| values.is_null(i) || !values.value(i).is_finite()) {
+            let what = if values.is_null(i) { "null".to_string() } else { values.value(i).to_string() };
             let loc = at_row(&out, i / n, Location::file(path).column(name));
-            return Err(Error::data(loc, format!("NaN in component {}", i % n)));
+            return Err(Error::data(loc, format!("{what} in component {}", i % n)));
         }
     }
     Ok(out)
+}
+
+/// The first row of a variable list whose length is not the fixed length of `expected`.
+fn wrong_length_row(column: &arrow::array::ArrayRef, expected: &DataType) -> Option<usize> {
+    let DataType::FixedSizeList(_, n) = expected else { return None };
+    let lengths: Vec<usize> = match column.data_type() {
+        DataType::List(_) => column.as_list::<i32>().value_offsets().windows(2).map(|w| (w[1] - w[0]) as usize).collect(),
+        DataType::LargeList(_) => column.as_list::<i64>().value_offsets().windows(2).map(|w| (w[1] - w[0]) as usize).collect(),
+        _ => return None,
+    };
+    (0..column.len()).find(|&r| column.is_valid(r) && lengths[r] != *n as usize)
 }
 
 fn at_row(batch: &RecordBatch, row: usize, loc: Location) -> Location {
