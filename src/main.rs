@@ -619,7 +619,7 @@ struct EvalArgs {
     /// TOML file with the task's keys, as `wksp collect --config` takes them (flags override it).
     #[arg(long)]
     task_config: Option<PathBuf>,
-    /// wksp: the encoder run whose tokens the policy was trained on.
+    /// wksp: the encoder run whose tokens the policy was trained on (default: the one RUN/deployment.json records).
     #[arg(long)]
     encoder: Option<PathBuf>,
     /// Rollouts.
@@ -628,24 +628,24 @@ struct EvalArgs {
     /// Seed of the environments and of sampling.
     #[arg(long, default_value_t = 1_000_003)]
     seed: u64,
-    /// keyframe: false-positive rate of the labeler in the loop.
-    #[arg(long, default_value_t = 0.0)]
-    false_positive_rate: f64,
-    /// keyframe: false-negative rate of the labeler in the loop.
-    #[arg(long, default_value_t = 0.0)]
-    false_negative_rate: f64,
-    /// keyframe: the Keyframe rule's settings (as in training): frames never classified.
-    #[arg(long, default_value_t = 0)]
-    ignore_before: i64,
+    /// keyframe: false-positive rate of the labeler in the loop (default: the training labels' rate, from RUN/deployment.json).
+    #[arg(long)]
+    false_positive_rate: Option<f64>,
+    /// keyframe: false-negative rate of the labeler in the loop (default: the training labels' rate).
+    #[arg(long)]
+    false_negative_rate: Option<f64>,
+    /// keyframe: the Keyframe rule's settings, recorded from the training data in RUN/deployment.json (a flag must agree with it): frames never classified.
+    #[arg(long)]
+    ignore_before: Option<i64>,
     /// keyframe: classify every this many frames.
-    #[arg(long, default_value_t = 1)]
-    sample_rate: i64,
+    #[arg(long)]
+    sample_rate: Option<i64>,
     /// keyframe: frames skipped after a keyframe.
-    #[arg(long, default_value_t = 1)]
-    cooldown: i64,
+    #[arg(long)]
+    cooldown: Option<i64>,
     /// keyframe: FIFO capacity.
-    #[arg(long, default_value_t = 1)]
-    max_events: usize,
+    #[arg(long)]
+    max_events: Option<usize>,
     /// Output directory (episodes.parquet, summary.json).
     #[arg(long)]
     out: PathBuf,
@@ -1206,6 +1206,7 @@ fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
     let dataset = Dataset::open(&args.input)?;
     let (episodes, normalizers) = load_episodes(&dataset, &config.method, config.image.as_mut())?;
     let (state, seconds) = with_step_bar("train-policy", config.max_steps, |progress| train_policy(&episodes, &normalizers, &config, &flags.out, progress))?;
+    wksp::operators::policy::deployment::DeploymentRecord::of_dataset(&dataset, &config.method).save(&flags.out)?;
     let last = state.metrics.last().map_or(f64::NAN, |m| m.1);
     println!(
         "{}: {} {} steps on {} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors",
@@ -1218,6 +1219,7 @@ fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
 }
 
 fn eval(args: &EvalArgs) -> Result<()> {
+    use wksp::operators::policy::deployment::{DeploymentRecord, KeyframeFlags};
     use wksp::operators::policy::rollout::{Deployment, EvalConfig, evaluate, write_results};
     use wksp::operators::policy::train::TrainedPolicy;
     let policy = TrainedPolicy::load(&args.policy)?;
@@ -1227,22 +1229,21 @@ fn eval(args: &EvalArgs) -> Result<()> {
         vec![("task", text(Some(args.task.as_str()))), ("horizon", int(horizon)), ("target", int(args.target)), ("max_steps", int(args.max_steps))],
     )?;
     let task = task_config.build()?;
-    let deployment = Deployment::for_method(&policy.run.conditioning.method, args.encoder.as_deref())?;
+    let record = DeploymentRecord::load(&args.policy)?;
+    let encoder = record.encoder(args.encoder.as_deref(), &args.policy)?;
+    let deployment = Deployment::for_method(&policy.run.conditioning.method, encoder.as_deref())?;
+    let flags = KeyframeFlags { ignore_before: args.ignore_before, sample_rate: args.sample_rate, cooldown: args.cooldown, max_events: args.max_events };
+    let trained = record.labeler.clone().unwrap_or_default();
     let config = EvalConfig {
         episodes: args.episodes,
         seed: args.seed,
         labeler: wksp::operators::label::OracleLabelerConfig {
-            false_positive_rate: args.false_positive_rate,
-            false_negative_rate: args.false_negative_rate,
-            sample_rate: 1,
+            false_positive_rate: args.false_positive_rate.unwrap_or(trained.false_positive_rate),
+            false_negative_rate: args.false_negative_rate.unwrap_or(trained.false_negative_rate),
+            sample_rate: trained.sample_rate,
             seed: args.seed,
         },
-        keyframe: wksp::operators::events::KeyframeConfig {
-            ignore_before: args.ignore_before,
-            sample_rate: args.sample_rate,
-            cooldown: args.cooldown,
-            max_events: args.max_events,
-        },
+        keyframe: record.keyframe(flags, &args.policy)?,
     };
     let bar = ProgressBar::new(args.episodes as u64);
     bar.set_style(

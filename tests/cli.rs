@@ -401,7 +401,7 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert_eq!(run["conditioning"]["proprio_dims"], 10, "the whole pose beside w_t");
     std::fs::write(d("task.toml"), "target = 1\n[station]\nimage_size = 32\n").unwrap();
     let eval = |config: &str, out: &str| -> Vec<String> {
-        ["eval", s(&d("policy")), "--task", "cube-drop", "--task-config", config, "--encoder", s(&enc), "--max-steps", "12", "--episodes", "2", "--out", out]
+        ["eval", s(&d("policy")), "--task", "cube-drop", "--task-config", config, "--max-steps", "12", "--episodes", "2", "--out", out]
             .iter()
             .map(|a| a.to_string())
             .collect()
@@ -604,6 +604,16 @@ fn the_point_goal_experiment_writes_its_report_and_a_rerun_reuses_every_cell() {
     assert!(trained.contains("keyframe 3 steps"), "{trained}");
     let evaluated = ok(&["eval", s(&run), "--horizon", "8", "--episodes", "4", "--out", s(&dir.path().join("eval"))]);
     assert!(evaluated.contains("success") && evaluated.contains("/4"), "{evaluated}");
+    // The Keyframe rule came from the demos' provenance (RUN/deployment.json): a flag that
+    // contradicts it is refused, one that repeats it is fine.
+    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("deployment.json")).unwrap()).unwrap();
+    let cooldown = record["keyframe"]["cooldown"].as_i64().unwrap();
+    let eval = |flag: i64| {
+        ["eval", s(&run), "--horizon", "8", "--episodes", "2", "--cooldown", &flag.to_string(), "--out", s(&dir.path().join("eval2"))].map(String::from)
+    };
+    ok(&eval(cooldown).iter().map(String::as_str).collect::<Vec<_>>());
+    let err = fails(&eval(cooldown + 7).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(err.contains(&format!("--cooldown {}", cooldown + 7)) && err.contains("deployment.json"), "{err}");
     let err = fails(&["train-policy", s(&out.join("L8-N12/demos-keyframe")), "--method", "wksp", "--preset", "test", "--out", s(&dir.path().join("p2"))]);
     assert!(err.contains("workspace.token"), "{err}");
 }

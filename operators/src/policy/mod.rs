@@ -16,6 +16,7 @@
 //! past as a method needs it; it is filled from a dataset for training ([`train`]) and step by
 //! step in closed loop ([`rollout`]), and [`Conditioning::condition`] reads it the same way in both.
 
+pub mod deployment;
 pub mod rollout;
 pub mod train;
 

@@ -31,6 +31,7 @@ use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::models::workspace::WorkspaceModelConfig;
 use wksp_operators::policy::Method;
+use wksp_operators::policy::deployment::DeploymentRecord;
 use wksp_operators::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
 use wksp_operators::policy::train::{PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
 use wksp_operators::salient::SalientSetsConfig;
@@ -264,6 +265,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         let mut training = PolicyTrainingConfig { method: method.clone(), ..config.policy.clone() };
         let (episodes, normalizers) = load_episodes(&dataset, &method, training.image.as_mut())?;
         let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
+        DeploymentRecord::of_dataset(&dataset, &method).save(&method_dir.join("policy"))?;
         let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
         let deployment = Deployment::for_method(&method, encoder.as_deref())?;
         let eval =
