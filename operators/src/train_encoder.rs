@@ -422,6 +422,8 @@ pub fn train_encoder(
     if let Some(e) = episodes.iter().find(|e| e.is_empty()) {
         return Err(Error::data(Location::default().episode(e.episode), "an episode with no frames"));
     }
+    crate::models::optim::check_training("encoder training", config.lr, config.grad_clip, config.batch_size, ("eval_every", config.eval_every))
+        .map_err(Error::Config)?;
     let mut config = config.clone();
     config.model.observation = first.observation;
     config.model.feature_dim = match first.observation {
@@ -478,9 +480,10 @@ pub fn train_encoder(
         let (loss, feature, active) = loss_of(&idx, &mut rng, true).map_err(model_err)?;
         let mut grads = loss.backward().map_err(model_err)?;
         clip_grad_norm(&mut grads, &vars, config.grad_clip).map_err(model_err)?;
+        let loss = f64::from(loss.to_scalar::<f32>().map_err(model_err)?);
+        let loss = crate::models::optim::finite_loss("encoder training", step, loss).map_err(|m| Error::data(Location::file(run), m))?;
         let lr = schedule.lr(step);
         optimizer.step(&grads, lr).map_err(model_err)?;
-        let loss = f64::from(loss.to_scalar::<f32>().map_err(model_err)?);
         state.step += 1;
         state.metrics.push((state.step, "train".into(), loss, f64::from(feature), f64::from(active), lr));
         let go_on = progress(state.step, config.max_steps, loss);

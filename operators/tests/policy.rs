@@ -93,3 +93,43 @@ fn a_missing_conditioning_column_is_named_with_its_episode() {
     let err = episode_from_batch(&demo, &Method::Wksp, &Normalizers { token: Some(norm.obs.clone()), ..norm }, None).unwrap_err().to_string();
     assert!(err.contains("workspace.token") && err.contains("wksp encode"), "{err}");
 }
+
+#[test]
+fn bad_training_settings_and_a_diverging_loss_stop_with_one_line() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 4);
+    let method = Method::VanillaDp;
+    let data = episodes(&batches, &method, &norm);
+    let base = PolicyTrainingConfig::preset("test", method.clone()).unwrap();
+    for (config, want) in [
+        (PolicyTrainingConfig { batch_size: 0, ..base.clone() }, "batch_size"),
+        (PolicyTrainingConfig { checkpoint_every: 0, ..base.clone() }, "checkpoint_every"),
+        (PolicyTrainingConfig { lr: f64::NAN, ..base.clone() }, "lr"),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let err = train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap_err().to_string();
+        assert!(err.contains(want) && !err.contains('\n'), "{want}: {err}");
+    }
+    // A learning rate that blows the weights up: the first non-finite loss stops training.
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { lr: 1e30, warmup_steps: 0, max_steps: 50, checkpoint_every: 1000, ..base };
+    let err = train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap_err().to_string();
+    assert!(err.contains("the loss of step") && err.contains("stopped"), "{err}");
+    assert!(!dir.path().join("model.safetensors").exists(), "no final model from a diverged run");
+}
+
+#[test]
+fn an_edited_policy_config_is_refused_when_loaded() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 4);
+    let method = Method::VanillaDp;
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
+    train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let path = dir.path().join("config.json");
+    let mut run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    run["conditioning"]["obs_horizon"] = serde_json::json!(0);
+    std::fs::write(&path, run.to_string()).unwrap();
+    let err = TrainedPolicy::load(dir.path()).err().expect("refused").to_string();
+    assert!(err.contains("config.json") && err.contains("obs_horizon"), "{err}");
+}

@@ -115,6 +115,34 @@ impl WarmupCosine {
     }
 }
 
+/// The settings every trainer shares, checked before a step runs: one line naming the first
+/// that is out of range (NaN fails every check).
+pub fn check_training(what: &str, lr: f64, grad_clip: f64, batch_size: usize, every: (&str, u64)) -> std::result::Result<(), String> {
+    if !(lr.is_finite() && lr > 0.0) {
+        return Err(format!("{what}: lr must be a positive number, got {lr}"));
+    }
+    if !(grad_clip.is_finite() && grad_clip > 0.0) {
+        return Err(format!("{what}: grad_clip must be a positive number, got {grad_clip}"));
+    }
+    if batch_size == 0 {
+        return Err(format!("{what}: batch_size must be at least 1"));
+    }
+    if every.1 == 0 {
+        return Err(format!("{what}: {} must be at least 1", every.0));
+    }
+    Ok(())
+}
+
+/// A loss that must be finite to take the step: training stops at the first that is not, before
+/// its update reaches the weights.
+pub fn finite_loss(what: &str, step: u64, loss: f64) -> std::result::Result<f64, String> {
+    if loss.is_finite() {
+        Ok(loss)
+    } else {
+        Err(format!("{what}: the loss of step {} is {loss}; stopped before applying it (the last checkpoint is intact)", step + 1))
+    }
+}
+
 /// Scales the gradients of `vars` so that their global L2 norm is at most `max_norm`; returns
 /// the norm before clipping (as `torch.nn.utils.clip_grad_norm_`).
 pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Result<f64> {

@@ -199,7 +199,7 @@ impl ConditionalUnet1d {
     /// The network at `vb` with LeRobot's parameter names.
     pub fn new(config: &UnetConfig, vb: VarBuilder) -> Result<Self> {
         let c = config;
-        if c.down_dims.is_empty() || c.kernel_size.is_multiple_of(2) || c.down_dims.iter().any(|d| d % c.n_groups != 0) {
+        if c.n_groups == 0 || c.down_dims.is_empty() || c.kernel_size.is_multiple_of(2) || c.down_dims.iter().any(|d| d % c.n_groups != 0) {
             candle_core::bail!("U-Net: need at least one level, an odd kernel and channels divisible by {} groups", c.n_groups);
         }
         let e = c.step_embed_dim;

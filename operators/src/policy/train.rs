@@ -353,7 +353,12 @@ impl TrainedPolicy {
 
     /// Loads `config.json` and the EMA weights `model.safetensors` of a run directory.
     pub fn load(dir: &Path) -> Result<Self> {
-        let run: PolicyRunConfig = read_json(&dir.join("config.json"))?;
+        let path = dir.join("config.json");
+        let run: PolicyRunConfig = read_json(&path)?;
+        // An edited or damaged config is refused here, not by an underflow mid-rollout.
+        let invalid = |m: String| Error::data(Location::file(&path), m);
+        run.training.policy.validate().map_err(invalid)?;
+        run.conditioning.validate().map_err(invalid)?;
         let mut policy = Self::new(run)?;
         let weights = dir.join("model.safetensors");
         if !weights.exists() {
@@ -407,6 +412,8 @@ pub fn train_policy(
     if let Some(e) = episodes.iter().find(|e| e.history.is_empty() || e.history.obs[0].len() != obs_dim || e.actions[0].len() != action_dim) {
         return Err(Error::data(Location::default().episode(e.episode), "episodes must be non-empty and share observation and action widths"));
     }
+    crate::models::optim::check_training("policy training", config.lr, config.grad_clip, config.batch_size, ("checkpoint_every", config.checkpoint_every))
+        .map_err(Error::Config)?;
     if config.image.is_some() && config.method == Method::Wksp {
         return Err(Error::Config("wksp policies see frames through their workspace tokens; image features are for the baselines".into()));
     }
@@ -466,6 +473,7 @@ pub fn train_policy(
             Ok((f64::from(loss.to_scalar::<f32>()?), grads))
         })();
         let (loss, grads) = loss.map_err(model_err)?;
+        let loss = crate::models::optim::finite_loss("policy training", step, loss).map_err(|m| Error::data(Location::file(dir), m))?;
         let lr = schedule.lr(step);
         optimizer.step(&grads, lr).map_err(model_err)?;
         ema.update().map_err(model_err)?;

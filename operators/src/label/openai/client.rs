@@ -223,8 +223,7 @@ impl VlmClient {
         }
         let mut response = request.send(body).map_err(|e| Attempt::Retry(format!("request failed: {e}"), None))?;
         let status = response.status().as_u16();
-        let retry_after =
-            response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<f64>().ok()).map(Duration::from_secs_f64);
+        let retry_after = response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(retry_after_seconds);
         let text = response.body_mut().read_to_string().map_err(|e| Attempt::Retry(format!("reading the reply: {e}"), None))?;
         match status {
             200..=299 => {}
@@ -282,4 +281,26 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     ));
     std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// A `Retry-After` header in seconds, as a wait: absent for values that are not a finite,
+/// non-negative number (an HTTP date included), and at most a minute, so that a server cannot
+/// stall or crash the labeler with `-1`, `NaN` or `1e30`.
+fn retry_after_seconds(value: &str) -> Option<Duration> {
+    let seconds = value.trim().parse::<f64>().ok().filter(|s| s.is_finite() && *s >= 0.0)?;
+    Some(Duration::from_secs_f64(seconds.min(60.0)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn retry_after_is_a_bounded_wait_or_nothing() {
+        assert_eq!(retry_after_seconds(" 2.5 "), Some(Duration::from_millis(2500)));
+        assert_eq!(retry_after_seconds("1e30"), Some(Duration::from_secs(60)));
+        for bad in ["-1", "NaN", "inf", "Wed, 21 Oct 2015 07:28:00 GMT", ""] {
+            assert_eq!(retry_after_seconds(bad), None, "{bad}");
+        }
+    }
 }
