@@ -42,7 +42,11 @@ impl DeploymentRecord {
                 labeler: last("label").filter(|c| c["labeler"] == "oracle").and_then(|c| serde_json::from_value(c["oracle"].clone()).ok()),
                 encoder: None,
             },
-            Method::Wksp => Self { encoder: last("encode").and_then(|c| c["run"].as_str()).map(PathBuf::from), ..Self::default() },
+            // Absolute where it can be: the record is read from wherever eval runs.
+            Method::Wksp => {
+                let run = last("encode").and_then(|c| c["run"].as_str()).map(PathBuf::from);
+                Self { encoder: run.map(|r| r.canonicalize().unwrap_or(r)), ..Self::default() }
+            }
             Method::VanillaDp | Method::HistoryDp { .. } => Self::default(),
         }
     }
