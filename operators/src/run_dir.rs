@@ -38,3 +38,73 @@ pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()
 pub fn save_optimizer(optimizer: &AdamW, path: &Path) -> Result<()> {
     via_temp(path, |tmp| optimizer.save(tmp))
 }
+
+/// Removes a file left by an earlier run, if there is one.
+pub fn remove_stale(path: &Path) -> Result<()> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(path, e)),
+        _ => Ok(()),
+    }
+}
+
+/// The run's last checkpoint directory, `RUN/last/`.
+pub const LAST: &str = "last";
+
+/// The checkpoint to resume from: `RUN/last/`, or `RUN/last.old/` when a run was killed between
+/// the two renames of [`commit_checkpoint`]; None for a fresh run.
+pub fn last_checkpoint(run: &Path) -> Option<std::path::PathBuf> {
+    [LAST, "last.old"].iter().map(|d| run.join(d)).find(|d| d.join("state.json").exists())
+}
+
+/// Writes a whole checkpoint and swaps it in as `RUN/last/` with renames, so that a resume sees
+/// either the previous checkpoint or this one, never weights of one step beside the state of
+/// another: `write` fills `RUN/last.next/` (weights first, `state.json` last), then `last/`
+/// becomes `last.old/`, `last.next/` becomes `last/`, and `last.old/` is removed.
+pub fn commit_checkpoint(run: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let (next, last, old) = (run.join("last.next"), run.join(LAST), run.join("last.old"));
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |e| Error::io(&p, e)
+    };
+    if next.exists() {
+        std::fs::remove_dir_all(&next).map_err(io(&next))?;
+    }
+    std::fs::create_dir_all(&next).map_err(io(&next))?;
+    write(&next)?;
+    if last.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        std::fs::rename(&last, &old).map_err(io(&last))?;
+    }
+    std::fs::rename(&next, &last).map_err(io(&next))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_checkpoint_is_swapped_in_whole_and_a_kill_between_renames_resumes_the_old_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path();
+        assert_eq!(last_checkpoint(run), None);
+        let write = |step: u64| move |d: &Path| std::fs::write(d.join("state.json"), step.to_string()).map_err(|e| Error::io(d, e));
+        commit_checkpoint(run, write(1)).unwrap();
+        commit_checkpoint(run, write(2)).unwrap();
+        let at = last_checkpoint(run).unwrap();
+        assert_eq!((at.file_name().unwrap().to_str().unwrap(), std::fs::read_to_string(at.join("state.json")).unwrap().as_str()), ("last", "2"));
+        assert!(!run.join("last.old").exists() && !run.join("last.next").exists());
+        // Killed after `last/` became `last.old/`: the old checkpoint is found.
+        std::fs::rename(run.join("last"), run.join("last.old")).unwrap();
+        assert_eq!(last_checkpoint(run), Some(run.join("last.old")));
+        // A failed write leaves the previous checkpoint in place.
+        let failing = |d: &Path| Err(Error::io(d, std::io::Error::other("disk full")));
+        assert!(commit_checkpoint(run, failing).is_err());
+        assert_eq!(last_checkpoint(run), Some(run.join("last.old")));
+    }
+}

@@ -68,6 +68,10 @@ pub const PRIVILEGED_POINT_EVENT: &str = "privileged.point.event";
 /// `privileged.point.transient`: where the transient-point prompt's object truly is.
 pub const PRIVILEGED_POINT_TRANSIENT: &str = "privileged.point.transient";
 
+/// The largest image side accepted from a file (a PNG header, an info.json shape): far above any
+/// camera here (224 px), far below a size whose buffers would not fit in memory.
+pub const MAX_IMAGE_SIDE: usize = 8192;
+
 /// Field metadata key holding an image column's `[height, width, channels]` as JSON.
 pub const IMAGE_SHAPE_METADATA: &str = "wksp.image_shape";
 

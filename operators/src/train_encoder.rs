@@ -47,7 +47,7 @@ use crate::label::mix;
 use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::{SeededVarMap, normals};
 use crate::models::workspace::{ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
-use crate::run_dir::{read_json, save_optimizer, save_vars};
+use crate::run_dir::{commit_checkpoint, last_checkpoint, read_json, remove_stale, save_optimizer, save_vars};
 use crate::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
 use crate::schema::OBSERVATION_STATE;
 use crate::vision::patch::SupervisionTarget;
@@ -455,16 +455,22 @@ pub fn train_encoder(
     };
     let named = model.vars.data().lock().map_err(|_| Error::Internal("var map poisoned".into()))?.clone();
     let mut optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
-    std::fs::create_dir_all(run.join("last")).map_err(|e| Error::io(run, e))?;
-    write_json(&run.join("config.json"), &config)?;
-    let mut state = match read_json::<EncoderRunState>(&run.join("last/state.json")) {
-        Ok(s) if s.fingerprint == fingerprint => {
-            model.vars.clone().load(run.join("last/model.safetensors")).map_err(model_err)?;
-            optimizer.load(&run.join("last/optimizer.safetensors"), s.step).map_err(model_err)?;
+    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    let last = last_checkpoint(run);
+    let resumed = last.as_ref().and_then(|l| read_json::<EncoderRunState>(&l.join("state.json")).ok()).filter(|s| s.fingerprint == fingerprint);
+    let mut state = match (resumed, last) {
+        (Some(s), Some(last)) => {
+            model.vars.clone().load(last.join("model.safetensors")).map_err(model_err)?;
+            optimizer.load(&last.join("optimizer.safetensors"), s.step).map_err(model_err)?;
             s
         }
-        _ => EncoderRunState { step: 0, best_val: None, metrics: Vec::new(), fingerprint },
+        _ => {
+            // Starting over: the best model of another configuration must not outlive it.
+            remove_stale(&run.join("model.safetensors"))?;
+            EncoderRunState { step: 0, best_val: None, metrics: Vec::new(), fingerprint }
+        }
     };
+    write_json(&run.join("config.json"), &config)?;
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
     let loss_of = |idx: &[usize], rng: &mut ChaCha8Rng, train: bool| -> candle_core::Result<(Tensor, f32, f32)> {
         let batch: Vec<&EncoderEpisode> = idx.iter().map(|&i| &episodes[i]).collect();
@@ -504,9 +510,11 @@ pub fn train_encoder(
                 state.best_val = Some((val_loss, state.step));
                 save_vars(&model.vars, &run.join("model.safetensors"))?;
             }
-            save_vars(&model.vars, &run.join("last/model.safetensors"))?;
-            save_optimizer(&optimizer, &run.join("last/optimizer.safetensors"))?;
-            write_json(&run.join("last/state.json"), &state)?;
+            commit_checkpoint(run, |last| {
+                save_vars(&model.vars, &last.join("model.safetensors"))?;
+                save_optimizer(&optimizer, &last.join("optimizer.safetensors"))?;
+                write_json(&last.join("state.json"), &state)
+            })?;
             write_parquet(&run.join("metrics.parquet"), &metrics_batch(&state.metrics)?)?;
         }
         if !go_on {

@@ -237,6 +237,33 @@ fn a_truncated_parquet_file_is_named() {
 }
 
 #[test]
+fn a_negative_or_inconsistent_episode_length_is_named() {
+    for (column, value, want) in [("length", -5i64, "-5 is negative"), ("dataset_to_index", 3, "do not hold")] {
+        let dir = tempfile::tempdir().unwrap();
+        let root = good_dataset(dir.path());
+        let path = root.join("meta/episodes/chunk-000/file-000.parquet");
+        let table = read_file(&path);
+        let columns: Vec<ArrayRef> = table
+            .schema()
+            .fields()
+            .iter()
+            .zip(table.columns())
+            .map(|(f, c)| {
+                if f.name() != column {
+                    return c.clone();
+                }
+                let mut v = c.as_primitive::<arrow::datatypes::Int64Type>().values().to_vec();
+                v[0] = value;
+                Arc::new(arrow::array::Int64Array::from(v)) as ArrayRef
+            })
+            .collect();
+        rewrite(&path, &RecordBatch::try_new(table.schema(), columns).unwrap());
+        let msg = open_and_read(&root);
+        assert!(msg.contains("episodes") && msg.contains("episode 0") && msg.contains(want), "{column}: {msg}");
+    }
+}
+
+#[test]
 fn info_json_totals_that_disagree_with_the_data_are_named() {
     for (key, delta) in [("total_frames", 1i64), ("total_episodes", -1)] {
         let dir = tempfile::tempdir().unwrap();

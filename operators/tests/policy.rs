@@ -133,3 +133,21 @@ fn an_edited_policy_config_is_refused_when_loaded() {
     let err = TrainedPolicy::load(dir.path()).err().expect("refused").to_string();
     assert!(err.contains("config.json") && err.contains("obs_horizon"), "{err}");
 }
+
+#[test]
+fn a_run_that_starts_over_removes_the_model_of_the_old_configuration() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 4);
+    let method = Method::VanillaDp;
+    let data = episodes(&batches, &method, &norm);
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
+    train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    assert!(dir.path().join("model.safetensors").exists());
+    // Another configuration into the same directory, stopped after its first step.
+    let other = PolicyTrainingConfig { lr: config.lr / 2.0, ..config };
+    let state = train_policy(&data, &norm, &other, dir.path(), |step, _, _| step < 1).unwrap();
+    assert_eq!(state.step, 1);
+    assert!(!dir.path().join("model.safetensors").exists(), "the old run's final model would pass for this one's");
+    assert!(dir.path().join("last/state.json").exists() && !dir.path().join("last.next").exists());
+}

@@ -161,7 +161,8 @@ fn scalar_dtype(ty: &DataType) -> Option<&'static str> {
 
 fn feature_type(f: &Feature) -> Option<DataType> {
     if f.dtype == "image" {
-        return matches!(f.shape.as_slice(), [h, w, 3] if *h > 0 && *w > 0).then(schema::image_type);
+        let side = 1..=schema::MAX_IMAGE_SIDE as i64;
+        return matches!(f.shape.as_slice(), [h, w, 3] if side.contains(h) && side.contains(w)).then(schema::image_type);
     }
     let scalar = match f.dtype.as_str() {
         "float32" => DataType::Float32,

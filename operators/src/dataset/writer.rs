@@ -437,16 +437,31 @@ pub fn read_episode_rows(batch: &RecordBatch, path: &Path) -> Result<Vec<Episode
         |name: &str| batch::i64_column(batch, name).map_err(|_| Error::schema(Location::file(path).column(name), "missing or not int64 in the episodes table"));
     let (ep, len, chunk, file, from, to) =
         (col("episode_index")?, col("length")?, col("data/chunk_index")?, col("data/file_index")?, col("dataset_from_index")?, col("dataset_to_index")?);
-    Ok((0..batch.num_rows())
-        .map(|r| EpisodeRecord {
-            episode_index: ep.value(r),
-            tasks: Vec::new(),
-            length: len.value(r) as usize,
-            data_chunk_index: chunk.value(r) as usize,
-            data_file_index: file.value(r) as usize,
-            dataset_from_index: from.value(r),
-            dataset_to_index: to.value(r),
-            stats: IndexMap::new(),
+    (0..batch.num_rows())
+        .map(|r| {
+            let episode = ep.value(r);
+            // Counts and positions are never negative; `as usize` would wrap them.
+            let count = |name: &str, v: i64| {
+                usize::try_from(v).map_err(|_| Error::data(Location::file(path).column(name).episode(episode), format!("{v} is negative")))
+            };
+            let (from, to) = (from.value(r), to.value(r));
+            let length = count("length", len.value(r))?;
+            if from < 0 || to - from != length as i64 {
+                return Err(Error::data(
+                    Location::file(path).column("dataset_from_index").episode(episode),
+                    format!("frames {from}..{to} do not hold the episode's {length} frames"),
+                ));
+            }
+            Ok(EpisodeRecord {
+                episode_index: episode,
+                tasks: Vec::new(),
+                length,
+                data_chunk_index: count("data/chunk_index", chunk.value(r))?,
+                data_file_index: count("data/file_index", file.value(r))?,
+                dataset_from_index: from,
+                dataset_to_index: to,
+                stats: IndexMap::new(),
+            })
         })
-        .collect())
+        .collect()
 }

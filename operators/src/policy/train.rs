@@ -50,7 +50,7 @@ use crate::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampl
 use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::SeededVarMap;
 use crate::models::unet::{ConditionalUnet1d, UnetConfig};
-use crate::run_dir::{read_json, save_optimizer, save_tensors, save_vars};
+use crate::run_dir::{commit_checkpoint, last_checkpoint, read_json, remove_stale, save_optimizer, save_tensors, save_vars};
 use crate::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
 use crate::vision::patch::mean_token;
 use crate::vision::tokenize::{TokenizeConfig, tensor_rows, tokenizer_of};
@@ -435,22 +435,28 @@ pub fn train_policy(
     let vars: Vec<Var> = sorted.iter().map(|(_, v)| v.clone()).collect();
     let mut optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
     let mut ema = Ema::new(&vars, config.ema).map_err(model_err)?;
-    std::fs::create_dir_all(dir.join("last")).map_err(|e| Error::io(dir, e))?;
-    write_json(&dir.join("config.json"), &run)?;
-    let mut state = match read_json::<PolicyRunState>(&dir.join("last/state.json")) {
-        Ok(s) if s.fingerprint == fingerprint => {
-            model.vars.clone().load(dir.join("last/model.safetensors")).map_err(model_err)?;
-            optimizer.load(&dir.join("last/optimizer.safetensors"), s.step).map_err(model_err)?;
-            let saved = candle_core::safetensors::load(dir.join("last/ema.safetensors"), &Device::Cpu).map_err(model_err)?;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let last = last_checkpoint(dir);
+    let resumed = last.as_ref().and_then(|l| read_json::<PolicyRunState>(&l.join("state.json")).ok()).filter(|s| s.fingerprint == fingerprint);
+    let mut state = match (resumed, last) {
+        (Some(s), Some(last)) => {
+            model.vars.clone().load(last.join("model.safetensors")).map_err(model_err)?;
+            optimizer.load(&last.join("optimizer.safetensors"), s.step).map_err(model_err)?;
+            let saved = candle_core::safetensors::load(last.join("ema.safetensors"), &Device::Cpu).map_err(model_err)?;
             let averaged = sorted
                 .iter()
-                .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(dir.join("last/ema.safetensors")), format!("lacks {n}"))))
+                .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(last.join("ema.safetensors")), format!("lacks {n}"))))
                 .collect::<Result<Vec<_>>>()?;
             ema.restore(averaged, s.step).map_err(model_err)?;
             s
         }
-        _ => PolicyRunState { step: 0, metrics: Vec::new(), fingerprint },
+        _ => {
+            // Starting over: a final model of another configuration must not outlive it.
+            remove_stale(&dir.join("model.safetensors"))?;
+            PolicyRunState { step: 0, metrics: Vec::new(), fingerprint }
+        }
     };
+    write_json(&dir.join("config.json"), &run)?;
     // Every frame of every episode is a window start, drawn uniformly.
     let starts: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.actions.len()).map(move |t| (e, t))).collect();
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
@@ -481,11 +487,13 @@ pub fn train_policy(
         state.metrics.push((state.step, loss, lr));
         let go_on = progress(state.step, config.max_steps, loss);
         if state.step % config.checkpoint_every == 0 || state.step == config.max_steps || !go_on {
-            save_vars(&model.vars, &dir.join("last/model.safetensors"))?;
             let averaged: HashMap<String, Tensor> = sorted.iter().map(|(n, _)| n.clone()).zip(ema.averaged()).collect();
-            save_tensors(&averaged, &dir.join("last/ema.safetensors"))?;
-            save_optimizer(&optimizer, &dir.join("last/optimizer.safetensors"))?;
-            write_json(&dir.join("last/state.json"), &state)?;
+            commit_checkpoint(dir, |last| {
+                save_vars(&model.vars, &last.join("model.safetensors"))?;
+                save_tensors(&averaged, &last.join("ema.safetensors"))?;
+                save_optimizer(&optimizer, &last.join("optimizer.safetensors"))?;
+                write_json(&last.join("state.json"), &state)
+            })?;
             write_parquet(&dir.join("metrics.parquet"), &metrics_batch(&state.metrics)?)?;
             if state.step == config.max_steps {
                 save_tensors(&averaged, &dir.join("model.safetensors"))?;

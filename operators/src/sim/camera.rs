@@ -155,6 +155,11 @@ pub fn decode_png(bytes: &[u8], what: &str) -> crate::Result<(Vec<u8>, usize, us
     let bad = |e: String| crate::Error::Data { location: crate::Location::default(), message: format!("{what}: not a readable PNG: {e}") };
     let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
     let mut reader = decoder.read_info().map_err(|e| bad(e.to_string()))?;
+    // The header is untrusted: refuse a size we would not render before allocating for it.
+    let (w, h) = reader.info().size();
+    if w as usize > crate::schema::MAX_IMAGE_SIDE || h as usize > crate::schema::MAX_IMAGE_SIDE {
+        return Err(bad(format!("the header declares {w}x{h} pixels, more than {} a side", crate::schema::MAX_IMAGE_SIDE)));
+    }
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).map_err(|e| bad(e.to_string()))?;
     if info.color_type != png::ColorType::Rgb || info.bit_depth != png::BitDepth::Eight {
@@ -168,6 +173,35 @@ pub fn decode_png(bytes: &[u8], what: &str) -> crate::Result<(Vec<u8>, usize, us
 mod tests {
     use super::*;
     use crate::sim::scene::colors;
+
+    #[test]
+    fn a_png_header_declaring_a_huge_image_is_refused_before_allocating() {
+        fn crc32(bytes: &[u8]) -> u32 {
+            let mut c = !0u32;
+            for &b in bytes {
+                c ^= u32::from(b);
+                for _ in 0..8 {
+                    c = if c & 1 == 1 { (c >> 1) ^ 0xEDB8_8320 } else { c >> 1 };
+                }
+            }
+            !c
+        }
+        let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend(100_000u32.to_be_bytes());
+        ihdr.extend(100_000u32.to_be_bytes());
+        ihdr.extend([8, 2, 0, 0, 0]); // 8-bit RGB
+        png.extend(13u32.to_be_bytes());
+        png.extend(&ihdr);
+        png.extend(crc32(&ihdr).to_be_bytes());
+        for chunk in [&b"IDAT"[..], &b"IEND"[..]] {
+            png.extend(0u32.to_be_bytes());
+            png.extend(chunk);
+            png.extend(crc32(chunk).to_be_bytes());
+        }
+        let err = decode_png(&png, "frame 3").unwrap_err().to_string();
+        assert!(err.contains("frame 3") && err.contains("100000x100000"), "{err}");
+    }
 
     #[test]
     fn projection_inverts_the_pixel_ray() {

@@ -1,7 +1,7 @@
 //! A client for OpenAI-compatible chat-completions servers (vLLM, SGLang, Ollama, mistral.rs):
 //! one text prompt and one PNG frame per request, a bounded number of requests in flight,
 //! timeouts, retries with exponential backoff on 429, 5xx and transport errors, and an
-//! on-disk response cache keyed by (model, prompt, image) so that a rerun or a resumed run
+//! on-disk response cache keyed by (model, max_tokens, prompt, image) so that a rerun or a resumed run
 //! sends nothing twice.
 //!
 //! The API key is read from the environment variable the config names and is never logged
@@ -177,7 +177,7 @@ impl VlmClient {
 
     /// Answers one request: from the cache, else from a server (with retries), then cached.
     pub fn complete(&self, request: &ChatRequest<'_>) -> Result<String> {
-        let key = cache_key(&self.config.model, request.prompt, request.png);
+        let key = request_key(&self.config.model, self.config.max_tokens, request.prompt, request.png);
         if let Some(reply) = self.cached(&key) {
             self.stats.cached.fetch_add(1, Ordering::Relaxed);
             return Ok(reply);
@@ -257,10 +257,20 @@ impl VlmClient {
     }
 }
 
-/// The cache key of a request: SHA-256 over model, prompt and image.
+/// SHA-256 over model, prompt and image (the mock server's seed of its answers).
 pub fn cache_key(model: &str, prompt: &str, png: &[u8]) -> String {
+    sha256_hex(&[model.as_bytes(), prompt.as_bytes(), png])
+}
+
+/// The cache key of a request: SHA-256 over everything that shapes the reply (model,
+/// `max_tokens`, prompt, image), so that raising `max_tokens` never reuses a truncated reply.
+pub fn request_key(model: &str, max_tokens: u32, prompt: &str, png: &[u8]) -> String {
+    sha256_hex(&[model.as_bytes(), &max_tokens.to_le_bytes(), prompt.as_bytes(), png])
+}
+
+fn sha256_hex(parts: &[&[u8]]) -> String {
     let mut hash = Sha256::new();
-    for part in [model.as_bytes(), prompt.as_bytes(), png] {
+    for part in parts {
         hash.update((part.len() as u64).to_le_bytes());
         hash.update(part);
     }
@@ -302,5 +312,12 @@ mod tests {
         for bad in ["-1", "NaN", "inf", "Wed, 21 Oct 2015 07:28:00 GMT", ""] {
             assert_eq!(retry_after_seconds(bad), None, "{bad}");
         }
+    }
+
+    #[test]
+    fn a_longer_reply_budget_is_another_request() {
+        let (a, b) = (request_key("m", 64, "p", b"png"), request_key("m", 256, "p", b"png"));
+        assert_ne!(a, b);
+        assert_eq!(a, request_key("m", 64, "p", b"png"));
     }
 }
