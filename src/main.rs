@@ -681,6 +681,8 @@ enum ExperimentName {
     LabelNoise,
     /// CubeDrop with oracle labels at noise 0, 0.05, 0.1, 0.2: event-time error of both rules and salient-set recall.
     ImageLabelNoise,
+    /// The four methods on the Franka tasks (the paper's main result): success, failure classes.
+    Manipulation,
 }
 
 #[derive(Args)]
@@ -688,7 +690,7 @@ struct ExperimentArgs {
     /// Which experiment.
     #[arg(value_enum)]
     experiment: ExperimentName,
-    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos).
+    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos); manipulation: test, quick.
     #[arg(long, default_value = "quick")]
     preset: String,
     /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig).
@@ -700,6 +702,9 @@ struct ExperimentArgs {
     /// point-goal: threads running horizons side by side.
     #[arg(long)]
     jobs: Option<usize>,
+    /// manipulation: tasks to run (comma-separated), instead of the preset's.
+    #[arg(long, value_delimiter = ',')]
+    tasks: Option<Vec<String>>,
     /// image-label-noise: CubeDrop demonstrations to label.
     #[arg(long, default_value_t = 20)]
     episodes: usize,
@@ -1140,6 +1145,7 @@ fn quickstart(args: &QuickstartArgs) -> Result<()> {
         config: None,
         horizons: None,
         jobs: None,
+        tasks: None,
         episodes: 20,
         workers: 2,
         out: args.out.clone(),
@@ -1158,6 +1164,13 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
             let config: LabelNoiseConfig =
                 merged_over(toml::Table::try_from(LabelNoiseConfig::default()).context("defaults as TOML")?, args.config.as_deref(), vec![])?;
             run_label_noise(&config, &args.out, &log)?.to_markdown()
+        }
+        ExperimentName::Manipulation => {
+            use wksp::pipelines::experiments::manipulation::{ManipulationExperimentConfig, run_manipulation_experiment};
+            let base = toml::Table::try_from(ManipulationExperimentConfig::preset(&args.preset)?).context("preset as TOML")?;
+            let tasks = args.tasks.as_ref().map(|t| toml::Value::Array(t.iter().map(|n| toml::Value::String(n.clone())).collect()));
+            let config: ManipulationExperimentConfig = merged_over(base, args.config.as_deref(), vec![("tasks", tasks)])?;
+            run_manipulation_experiment(&config, &args.out, &log)?.to_markdown()
         }
         ExperimentName::ImageLabelNoise => {
             let defaults = toml::Table::try_from(ImageLabelNoiseConfig::default()).context("defaults as TOML")?;

@@ -43,3 +43,35 @@ fn image_label_noise_gives_complete_salient_sets_for_clean_labels() {
     assert_eq!(saved, report);
     assert!(report.to_markdown().contains("| 0 | 0, 0 | wksp |"), "{}", report.to_markdown());
 }
+
+#[test]
+fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its_cells() {
+    use wksp_pipelines::experiments::manipulation::{ManipulationExperimentConfig, ManipulationReport, run_manipulation_experiment};
+    let dir = tempfile::tempdir().unwrap();
+    let config = ManipulationExperimentConfig::preset("test").unwrap();
+    let report = run_manipulation_experiment(&config, dir.path(), &|_| {}).unwrap();
+    let cells: Vec<(&str, &str)> = report.cells.iter().map(|c| (c.task.as_str(), c.method.as_str())).collect();
+    assert_eq!(cells, [("cube-drop", "vanilla-dp"), ("cube-drop", "history-dp"), ("cube-drop", "keyframe"), ("cube-drop", "wksp")]);
+    for c in &report.cells {
+        assert_eq!(c.eval.episodes, 2, "{c:?}");
+        assert_eq!(c.eval.outcomes.values().sum::<usize>(), 2);
+        assert!(c.final_loss.is_finite() && c.training_steps >= 2, "{c:?}");
+    }
+    for file in [
+        "report.md",
+        "cube-drop/encoder/model.safetensors",
+        "cube-drop/wksp/eval/episodes.parquet",
+        "cube-drop/keyframe/policy/deployment.json",
+        "cube-drop/demos-keyframe/meta/info.json",
+    ] {
+        assert!(dir.path().join(file).exists(), "{file} missing");
+    }
+    let markdown = report.to_markdown();
+    assert!(markdown.contains("| cube-drop |") && markdown.contains("average (± s.e.)"), "{markdown}");
+    let saved: ManipulationReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
+    assert_eq!(saved.cells, report.cells);
+    let logged = std::sync::Mutex::new(Vec::new());
+    let again = run_manipulation_experiment(&config, dir.path(), &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(again.cells, report.cells);
+    assert_eq!(logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count(), 4);
+}

@@ -5,9 +5,11 @@
 //! - [`point_goal`]: the paper's section 2 (success versus horizon for the four methods).
 //! - [`label_noise`]: the event rules' event-time error on PointGoal under label noise.
 //! - [`image_label_noise`]: the same on CubeDrop with points, and the salient sets' recall.
+//! - [`manipulation`]: the paper's main result, the four methods on the Franka tasks.
 
 pub mod image_label_noise;
 pub mod label_noise;
+pub mod manipulation;
 pub mod point_goal;
 
 use std::path::{Path, PathBuf};

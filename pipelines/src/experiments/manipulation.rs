@@ -1,0 +1,376 @@
+//! The paper's main experiment on the Franka tasks (section 4, figure "real-results"): per task,
+//! expert demos are tokenized by a frozen backbone, labeled by the oracle with the task's
+//! parameters (appendix C), post-processed by both event rules, pointed at, turned into salient
+//! sets, and used to train the workspace encoder; then the four methods are trained on the same
+//! demos and rolled out in closed loop.
+//!
+//! ```text
+//! collect -> tokenize -> label -> events (wksp) -> point -> salient -> train-encoder -> encode -> wksp
+//!                      \-> label (keyframe rate) -> events (keyframe) ---------------------------> keyframe
+//!                      \---------------------------------------------------------------------> vanilla-dp, history-dp
+//! every policy -> eval (closed loop, 95% Wilson interval, failure class)
+//! ```
+//!
+//! Every method sees the same frozen patch tokens: Wksp through its encoder; the baselines as
+//! each frame's mean patch token beside the state (`--image-features`; not the CNN trained
+//! with the policy of the paper's baselines). HistoryDP sees a strided history covering the
+//! whole episode cap.
+//!
+//! # Output
+//! ```text
+//! DIR/{task}/{demos, demos-wksp, demos-keyframe, demos-encoded}   datasets (LeRobot v3)
+//! DIR/{task}/encoder/                                              the encoder run
+//! DIR/{task}/{method}/policy/, {method}/eval/, {method}/cell.json  policy run, rollouts, the finished cell
+//! DIR/report.json, DIR/report.md
+//! ```
+//! A rerun reuses every dataset that is up to date, resumes training runs, and skips a cell
+//! whose `cell.json` matches the configuration.
+
+use std::path::Path;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use wksp_operators::dataset::Dataset;
+use wksp_operators::dataset::writer::write_json;
+use wksp_operators::encode::EncodeConfig;
+use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+use wksp_operators::policy::Method;
+use wksp_operators::policy::deployment::DeploymentRecord;
+use wksp_operators::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
+use wksp_operators::policy::train::{ImageFeatures, PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
+use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::tasks::builtin_labeling;
+use wksp_operators::train_encoder::{self, EncoderInput, EncoderTrainingConfig};
+use wksp_operators::vision::TokenizeConfig;
+use wksp_operators::vision::patch::SupervisionTarget;
+use wksp_operators::{Error, Result};
+
+use super::{Log, pipeline, write_report};
+use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
+
+/// The Franka tasks, in report order.
+pub const TASKS: [&str; 4] = ["cube-drop", "drawer-recall", "balance-bar", "half-and-half"];
+/// The methods, in report order.
+pub const METHODS: [&str; 4] = ["vanilla-dp", "history-dp", "keyframe", "wksp"];
+
+/// Experiment parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ManipulationExperimentConfig {
+    /// Tasks to run (of [`TASKS`]).
+    pub tasks: Vec<String>,
+    /// Methods to run (of [`METHODS`]).
+    pub methods: Vec<String>,
+    /// Expert demos per task (the paper: 272; 300 for HalfAndHalf).
+    pub demos: usize,
+    /// Seed of the demos.
+    pub seed: u64,
+    /// Camera image side in pixels (the paper: 224).
+    pub image_size: usize,
+    /// CubeDrop's cube count (the paper: 5).
+    pub cube_drop_target: usize,
+    /// Episode cap in policy steps for demos and rollouts (None: each task's own).
+    pub max_steps: Option<usize>,
+    /// False positive = false negative rate of the oracle's labels (0: clean).
+    pub label_noise: f64,
+    /// HistoryDP: one frame every this many steps.
+    pub history_stride: usize,
+    /// Most members of a salient set (the decoder's slots).
+    pub salient_max_size: usize,
+    /// Encoder training (its input is set here: the global camera's tokens, patch targets).
+    pub encoder: EncoderTrainingConfig,
+    /// Policy training (the method and image features are set per run).
+    pub policy: PolicyTrainingConfig,
+    /// Rollouts (the Keyframe labeler and rule are each task's).
+    pub eval: EvalConfig,
+}
+
+impl ManipulationExperimentConfig {
+    /// `test` (one task, seconds, for the test suite: plumbing, not success) or `quick` (every
+    /// task at the quick model sizes on this CPU; its reductions against the paper are the
+    /// fields that differ from the paper's values above).
+    pub fn preset(name: &str) -> Result<Self> {
+        // The quick U-Net ([16, 32, 64], sized for PointGoal's one-number action) plateaus on
+        // the 10-number pose; the paper's widths learn control. VanillaDP on 60 BalanceBar state
+        // demos, 1500 steps, 20 rollouts: loss 0.52 and 19 control errors with the quick U-Net,
+        // loss 0.12 and 4 control errors (16 memory errors) with [64, 128, 256].
+        let mut policy = PolicyTrainingConfig { max_steps: 1500, ..PolicyTrainingConfig::preset("quick", Method::VanillaDp)? };
+        policy.policy.unet.down_dims = vec![64, 128, 256];
+        policy.policy.unet.step_embed_dim = 64;
+        policy.policy.unet.kernel_size = 5;
+        let base = Self {
+            tasks: TASKS.map(String::from).to_vec(),
+            methods: METHODS.map(String::from).to_vec(),
+            demos: 40,
+            seed: 1,
+            image_size: 64,
+            cube_drop_target: 5,
+            max_steps: None,
+            label_noise: 0.0,
+            history_stride: 20,
+            salient_max_size: 8,
+            encoder: EncoderTrainingConfig::preset("quick")?,
+            policy,
+            eval: EvalConfig { episodes: 20, ..EvalConfig::default() },
+        };
+        Ok(match name {
+            "test" => Self {
+                tasks: vec!["cube-drop".into()],
+                demos: 3,
+                image_size: 32,
+                cube_drop_target: 1,
+                max_steps: Some(40),
+                salient_max_size: 4,
+                encoder: EncoderTrainingConfig { max_steps: 2, eval_every: 1, ..EncoderTrainingConfig::preset("test")? },
+                policy: PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", Method::VanillaDp)? },
+                eval: EvalConfig { episodes: 2, ..EvalConfig::default() },
+                ..base
+            },
+            "quick" => base,
+            other => return Err(Error::Config(format!("unknown manipulation preset '{other}' (test, quick)"))),
+        })
+    }
+
+    fn task_config(&self, task: &str) -> Result<TaskConfig> {
+        let mut json = serde_json::json!({ "task": task, "station": { "image_size": self.image_size } });
+        if task == "cube-drop" {
+            json["target"] = self.cube_drop_target.into();
+        }
+        if let Some(cap) = self.max_steps {
+            json["max_steps"] = cap.into();
+        }
+        serde_json::from_value(json).map_err(|e| Error::Config(format!("manipulation: task {task}: {e}")))
+    }
+
+    /// `cap`: the episode cap (HistoryDP's span); `keyframes`: the Keyframe rule's FIFO size.
+    fn method(&self, name: &str, cap: usize, keyframes: usize) -> Result<Method> {
+        Ok(match name {
+            "vanilla-dp" => Method::VanillaDp,
+            "history-dp" => Method::HistoryDp { frames: cap.div_ceil(self.history_stride.max(1)), stride: self.history_stride.max(1) },
+            "keyframe" => Method::Keyframe { keyframes: keyframes.max(1) },
+            "wksp" => Method::Wksp,
+            other => return Err(Error::Config(format!("unknown method '{other}' (one of {METHODS:?})"))),
+        })
+    }
+}
+
+/// One (task, method) result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ManipulationCell {
+    /// The task.
+    pub task: String,
+    /// The method.
+    pub method: String,
+    /// Rollout results.
+    pub eval: EvalSummary,
+    /// Policy training steps (plus the encoder's, for Wksp).
+    pub training_steps: u64,
+    /// The last training loss of the policy (mean of its last 100 steps).
+    pub final_loss: f64,
+    /// Seconds of training and evaluation.
+    pub wall_seconds: f64,
+    /// Fingerprint of the configuration that produced it.
+    pub fingerprint: String,
+}
+
+/// The experiment's report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ManipulationReport {
+    /// The configuration.
+    pub config: ManipulationExperimentConfig,
+    /// Every cell, by task, then method.
+    pub cells: Vec<ManipulationCell>,
+    /// Seconds the whole run took (a rerun that reuses cells takes less).
+    pub wall_seconds: f64,
+}
+
+/// Runs the experiment into `out`, resuming whatever an earlier run finished.
+pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &Path, log: Log) -> Result<ManipulationReport> {
+    let started = Instant::now();
+    for t in &config.tasks {
+        if !TASKS.contains(&t.as_str()) {
+            return Err(Error::Config(format!("unknown manipulation task '{t}' (one of {TASKS:?})")));
+        }
+    }
+    for m in &config.methods {
+        config.method(m, 1, 1)?;
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    write_json(&out.join("config.json"), config)?;
+    let mut cells = Vec::new();
+    for task in &config.tasks {
+        cells.extend(run_task(config, task, &out.join(task), log)?);
+    }
+    let report = ManipulationReport { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64() };
+    write_report(out, &report, &report.to_markdown())?;
+    Ok(report)
+}
+
+/// Every method on one task.
+fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: Log) -> Result<Vec<ManipulationCell>> {
+    let task_config = config.task_config(task)?;
+    let env = task_config.build()?;
+    let labeling = builtin_labeling(task).ok_or_else(|| Error::Internal(format!("{task} has no labeling parameters")))?;
+    // The episode cap in policy steps, for HistoryDP's span.
+    let cap = serde_json::to_value(&task_config).ok().and_then(|v| v["max_steps"].as_u64()).unwrap_or(1) as usize;
+    let noise = config.label_noise;
+    let oracle = |sample_rate: usize| OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate, seed: config.seed };
+    let workers = 2;
+    let demos = pipeline(
+        workers,
+        SourceConfig::Collect(CollectConfig { task: task_config.clone(), episodes: config.demos, seed: config.seed }),
+        vec![StageConfig::Tokenize(TokenizeConfig::default())],
+        dir.join("demos"),
+    )?;
+    let identity = serde_json::to_string(config).unwrap_or_default();
+    let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, task, method]);
+    let reuse = |method: &str| -> Option<ManipulationCell> {
+        let text = std::fs::read_to_string(dir.join(method).join("cell.json")).ok()?;
+        serde_json::from_str::<ManipulationCell>(&text).ok().filter(|c| c.fingerprint == fingerprint_of(method))
+    };
+    let image = || Some(ImageFeatures { tokens: "tokens.global".into(), tokenizer: None, patches: 0 });
+    let mut cells = Vec::new();
+    for name in &config.methods {
+        if let Some(cell) = reuse(name) {
+            log(&format!("{task} {name}: reused ({:.0}% success)", 100.0 * cell.eval.success_rate));
+            cells.push(cell);
+            continue;
+        }
+        let started = Instant::now();
+        let method = config.method(name, cap, labeling.keyframe.max_events)?;
+        let (data, encoder, extra_steps, features) = match method {
+            Method::VanillaDp | Method::HistoryDp { .. } => (demos.clone(), None, 0, image()),
+            Method::Keyframe { .. } => {
+                let stages = vec![
+                    StageConfig::Label(LabelConfig::Oracle(oracle(labeling.keyframe.sample_rate.max(1) as usize))),
+                    StageConfig::Events(EventsConfig::Keyframe(labeling.keyframe)),
+                ];
+                (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join("demos-keyframe"))?, None, 0, image())
+            }
+            Method::Wksp => {
+                let point = PointConfig {
+                    pointer: PointerConfig::Oracle(OraclePointerConfig { seed: config.seed, ..Default::default() }),
+                    tracking_interval: labeling.tracking_interval,
+                    ..Default::default()
+                };
+                let stages = vec![
+                    StageConfig::Label(LabelConfig::Oracle(oracle(labeling.sample_rate))),
+                    StageConfig::Events(EventsConfig::Wksp(labeling.wksp)),
+                    StageConfig::Point(point),
+                    StageConfig::Salient(SalientSetsConfig { max_size: config.salient_max_size, ..Default::default() }),
+                ];
+                let salient = pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join("demos-wksp"))?;
+                let mut encoder = config.encoder.clone();
+                encoder.input = EncoderInput { tokens: Some("tokens.global".into()), supervision: SupervisionTarget::Patch, tokenizer: None };
+                encoder.model.slots = config.salient_max_size;
+                encoder.proprio_dims = 10;
+                let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
+                let encoder_dir = dir.join("encoder");
+                let state = train_encoder::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
+                log(&format!("{task} encoder: {} steps, best val loss {:.4}", state.step, state.best_val.map_or(f64::NAN, |b| b.0)));
+                let encode = vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })];
+                (pipeline(workers, SourceConfig::Dataset { path: salient }, encode, dir.join("demos-encoded"))?, Some(encoder_dir), state.step, None)
+            }
+        };
+        let method_dir = dir.join(name);
+        let dataset = Dataset::open(&data)?;
+        let mut training = PolicyTrainingConfig { method: method.clone(), image: features, proprio_dims: 10, ..config.policy.clone() };
+        let (episodes, normalizers) = load_episodes(&dataset, &method, training.image.as_mut())?;
+        let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
+        DeploymentRecord::of_dataset(&dataset, &method).save(&method_dir.join("policy"))?;
+        let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
+        let deployment = Deployment::for_method(&method, encoder.as_deref())?;
+        let eval = EvalConfig { labeler: oracle(labeling.keyframe.sample_rate.max(1) as usize), keyframe: labeling.keyframe, ..config.eval.clone() };
+        let (results, summary) = evaluate(env.as_ref(), &policy, &deployment, &eval, |_, _| {})?;
+        write_results(&method_dir.join("eval"), &results, &summary)?;
+        let tail = &state.metrics[state.metrics.len().saturating_sub(100)..];
+        let cell = ManipulationCell {
+            task: task.to_string(),
+            method: name.clone(),
+            eval: summary,
+            training_steps: state.step + extra_steps,
+            final_loss: tail.iter().map(|m| m.1).sum::<f64>() / tail.len().max(1) as f64,
+            wall_seconds: started.elapsed().as_secs_f64(),
+            fingerprint: fingerprint_of(name),
+        };
+        write_json(&method_dir.join("cell.json"), &cell)?;
+        log(&format!(
+            "{task} {name}: {:.0}% success [{:.0}%, {:.0}%], outcomes {:?} ({:.0} s)",
+            100.0 * cell.eval.success_rate,
+            100.0 * cell.eval.interval[0],
+            100.0 * cell.eval.interval[1],
+            cell.eval.outcomes,
+            cell.wall_seconds
+        ));
+        cells.push(cell);
+    }
+    Ok(cells)
+}
+
+impl ManipulationReport {
+    /// Success per task and method with its interval, the cross-task average with its standard
+    /// error, and failure classes, as Markdown.
+    pub fn to_markdown(&self) -> String {
+        let c = &self.config;
+        let mut s = String::from("# Manipulation: success per task and method\n\n");
+        s.push_str(&format!(
+            "{} expert demos per task (the paper: 272, HalfAndHalf 300), {}x{} camera (the paper: 224), CubeDrop with {} cubes (the paper: 5), episode cap {}, oracle labels with {} noise, {} closed-loop rollouts per cell (the paper: 100); policies {} steps (the paper: 500k), encoder {} steps. Wall time {:.0} s.\n\n",
+            c.demos,
+            c.image_size,
+            c.image_size,
+            c.cube_drop_target,
+            c.max_steps.map_or_else(|| "per task".to_string(), |m| m.to_string()),
+            c.label_noise,
+            c.eval.episodes,
+            c.policy.max_steps,
+            c.encoder.max_steps,
+            self.wall_seconds
+        ));
+        s.push_str("| task |");
+        for m in &c.methods {
+            s.push_str(&format!(" {m} |"));
+        }
+        s.push_str("\n|---|");
+        s.push_str(&"---|".repeat(c.methods.len()));
+        s.push('\n');
+        for t in &c.tasks {
+            s.push_str(&format!("| {t} |"));
+            for m in &c.methods {
+                match self.cells.iter().find(|x| &x.task == t && &x.method == m) {
+                    Some(x) => {
+                        s.push_str(&format!(" {:.0}% [{:.0}, {:.0}] |", 100.0 * x.eval.success_rate, 100.0 * x.eval.interval[0], 100.0 * x.eval.interval[1]))
+                    }
+                    None => s.push_str(" - |"),
+                }
+            }
+            s.push('\n');
+        }
+        s.push_str("| average (± s.e.) |");
+        for m in &c.methods {
+            let rates: Vec<f64> = self.cells.iter().filter(|x| &x.method == m).map(|x| x.eval.success_rate).collect();
+            let n = rates.len() as f64;
+            let mean = rates.iter().sum::<f64>() / n.max(1.0);
+            let se = if rates.len() > 1 { (rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() / n.sqrt() } else { 0.0 };
+            s.push_str(&format!(" {:.0}% ± {:.0} |", 100.0 * mean, 100.0 * se));
+        }
+        s.push_str("\n\nThe paper (figure real-results): Wksp 91.5% ± 2.2 on average, Keyframe 66.8% ± 3.2.\n\n");
+        s.push_str(
+            "| task | method | memory errors | control errors | training steps | final loss | wall s | replan ms |\n|---|---|---|---|---|---|---|---|\n",
+        );
+        for x in &self.cells {
+            let get = |k: &str| x.eval.outcomes.get(k).copied().unwrap_or(0);
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {:.4} | {:.0} | {:.2} |\n",
+                x.task,
+                x.method,
+                get("memory-error"),
+                get("control-error"),
+                x.training_steps,
+                x.final_loss,
+                x.wall_seconds,
+                x.eval.mean_replan_ms
+            ));
+        }
+        s
+    }
+}
