@@ -8,4 +8,4 @@ pub mod run;
 pub mod source;
 
 pub use config::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, SourceConfig, StageConfig, TaskConfig};
-pub use run::{Progress, RunSummary, run_pipeline};
+pub use run::{Pipeline, Progress, RunSummary, run_pipeline};

@@ -13,11 +13,11 @@ use wksp_operators::collect::CollectSource;
 use wksp_operators::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
 use wksp_operators::dataset::writer::DatasetMeta;
 use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, INFO_PATH, StageRecord, WriterOptions, fingerprint};
-use wksp_operators::op::StageRef;
+use wksp_operators::op::{Stage, StageRef};
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
 
-use crate::config::{PipelineConfig, SourceConfig};
+use crate::config::{CollectConfig, PipelineConfig, SourceConfig, StageConfig};
 use crate::source::DatasetSource;
 
 /// Called with (episodes written, episodes expected) as the writer progresses.
@@ -59,8 +59,8 @@ impl Planned {
 
 /// The source, the output's metadata (provenance chained through `stages`) and the number of
 /// episodes expected.
-fn plan(config: &PipelineConfig, stages: &[StageRef]) -> Result<(Planned, DatasetMeta, usize)> {
-    let (planned, mut meta, expected) = match &config.source {
+fn plan(source: &SourceConfig, stages: &[StageRef]) -> Result<(Planned, DatasetMeta, usize)> {
+    let (planned, mut meta, expected) = match source {
         SourceConfig::Collect(c) => {
             let task = c.task.build()?;
             let config_json = serde_json::json!({ "task": task.name(), "config": task.config_json(), "episodes": c.episodes, "seed": c.seed });
@@ -119,8 +119,72 @@ impl EpisodeSink for WriterSink {
 /// processes return `info: None`.
 pub fn run_pipeline(config: &PipelineConfig, timely: timely::Config, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
     let stages: Vec<StageRef> = config.stages.iter().map(|s| s.to_stage()).collect();
-    let (planned, meta, expected) = plan(config, &stages)?;
-    let output = config.output.clone();
+    run_stages(&config.source, stages, config.output.clone(), timely, writer_options, progress)
+}
+
+/// A pipeline composed in Rust: a source, stages (the built-in configs, or any [`Stage`] of
+/// the user's, whose `name` and `config_json` enter the output's provenance), and an output.
+/// It runs through the same runner as a TOML pipeline: provenance, the up-to-date check,
+/// resume of an interrupted run, and the dataset writer.
+///
+/// ```no_run
+/// # use wksp_pipelines::run::Pipeline;
+/// # use wksp_operators::label::OracleLabelerConfig;
+/// let summary = Pipeline::from_dataset("demos").stage(OracleLabelerConfig::default()).write("labels").run(2)?;
+/// # Ok::<(), wksp_operators::Error>(())
+/// ```
+#[derive(Clone)]
+pub struct Pipeline {
+    source: SourceConfig,
+    stages: Vec<StageRef>,
+    output: Option<PathBuf>,
+}
+
+impl Pipeline {
+    /// Reads the dataset at `path`.
+    pub fn from_dataset(path: impl Into<PathBuf>) -> Self {
+        Self { source: SourceConfig::Dataset { path: path.into() }, stages: Vec::new(), output: None }
+    }
+    /// Records expert demonstrations.
+    pub fn collect(config: CollectConfig) -> Self {
+        Self { source: SourceConfig::Collect(config), stages: Vec::new(), output: None }
+    }
+    /// Appends a stage.
+    pub fn stage(mut self, stage: impl Stage + 'static) -> Self {
+        self.stages.push(Arc::new(stage));
+        self
+    }
+    /// Appends a built-in stage given by its config (as in a TOML pipeline).
+    pub fn stage_config(mut self, stage: &StageConfig) -> Self {
+        self.stages.push(stage.to_stage());
+        self
+    }
+    /// Sets the output dataset directory.
+    pub fn write(mut self, output: impl Into<PathBuf>) -> Self {
+        self.output = Some(output.into());
+        self
+    }
+    /// Runs on `workers` threads of this process.
+    pub fn run(&self, workers: usize) -> Result<RunSummary> {
+        let timely = if workers > 1 { timely::Config::process(workers) } else { timely::Config::thread() };
+        self.run_with(timely, WriterOptions::default(), None)
+    }
+    /// Runs on the workers and processes of `timely`, with the writer's options and progress.
+    pub fn run_with(&self, timely: timely::Config, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
+        let output = self.output.clone().ok_or_else(|| Error::Config("a pipeline needs an output: call .write(DIR) before .run".into()))?;
+        run_stages(&self.source, self.stages.clone(), output, timely, writer_options, progress)
+    }
+}
+
+fn run_stages(
+    source: &SourceConfig,
+    stages: Vec<StageRef>,
+    output: PathBuf,
+    timely: timely::Config,
+    writer_options: WriterOptions,
+    progress: Option<Progress>,
+) -> Result<RunSummary> {
+    let (planned, meta, expected) = plan(source, &stages)?;
     let wanted = meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default();
     let info_path = output.join(INFO_PATH);
     if info_path.exists() {
