@@ -109,6 +109,22 @@ pub enum Error {
         /// The cause.
         source: serde_json::Error,
     },
+    /// A model or checkpoint file could not be read or written (missing, damaged, a full disk).
+    #[error("{}: {message}", path.display())]
+    Model {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// A remote service (a VLM server) failed or refused; the endpoint, never its credentials.
+    #[error("{endpoint}: {message}")]
+    Remote {
+        /// The endpoint URL.
+        endpoint: String,
+        /// What failed.
+        message: String,
+    },
     /// An Arrow kernel failed.
     #[error("arrow: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
@@ -143,6 +159,10 @@ impl Error {
     /// An I/O error on `path`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io { path: path.into(), source }
+    }
+    /// A model or checkpoint file error on `path`.
+    pub fn model(path: impl Into<PathBuf>, message: impl ToString) -> Self {
+        Self::Model { path: path.into(), message: message.to_string() }
     }
     /// A Parquet error on `path`.
     pub fn parquet(path: impl Into<PathBuf>, source: parquet::errors::ParquetError) -> Self {

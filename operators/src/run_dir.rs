@@ -20,7 +20,7 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 /// Writes `path` through `write` on a temp file beside it, then renames it into place.
 fn via_temp(path: &Path, write: impl FnOnce(&Path) -> candle_core::Result<()>) -> Result<()> {
     let tmp = path.with_extension("safetensors.tmp");
-    write(&tmp).map_err(|e| Error::Internal(format!("writing {}: {e}", tmp.display())))?;
+    write(&tmp).map_err(|e| Error::model(&tmp, format!("writing: {e}")))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 

@@ -342,7 +342,7 @@ impl WorkspaceModel {
     pub fn load(run: &Path) -> Result<Self> {
         let config: EncoderTrainingConfig = read_json(&run.join("config.json"))?;
         let mut model = Self::new(&config.model, config.seed)?;
-        model.vars.load(run.join("model.safetensors")).map_err(model_err)?;
+        model.vars.load(run.join("model.safetensors")).map_err(|e| Error::model(run.join("model.safetensors"), e))?;
         Ok(model)
     }
 }
@@ -460,8 +460,9 @@ pub fn train_encoder(
     let resumed = last.as_ref().and_then(|l| read_json::<EncoderRunState>(&l.join("state.json")).ok()).filter(|s| s.fingerprint == fingerprint);
     let mut state = match (resumed, last) {
         (Some(s), Some(last)) => {
-            model.vars.clone().load(last.join("model.safetensors")).map_err(model_err)?;
-            optimizer.load(&last.join("optimizer.safetensors"), s.step).map_err(model_err)?;
+            let file = |name: &str| last.join(name);
+            model.vars.clone().load(file("model.safetensors")).map_err(|e| Error::model(file("model.safetensors"), e))?;
+            optimizer.load(&file("optimizer.safetensors"), s.step).map_err(|e| Error::model(file("optimizer.safetensors"), e))?;
             s
         }
         _ => {

@@ -151,3 +151,16 @@ fn a_run_that_starts_over_removes_the_model_of_the_old_configuration() {
     assert!(!dir.path().join("model.safetensors").exists(), "the old run's final model would pass for this one's");
     assert!(dir.path().join("last/state.json").exists() && !dir.path().join("last.next").exists());
 }
+
+#[test]
+fn a_damaged_model_file_is_named_not_reported_as_a_bug() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 4);
+    let method = Method::VanillaDp;
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
+    train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    std::fs::write(dir.path().join("model.safetensors"), b"not safetensors").unwrap();
+    let err = TrainedPolicy::load(dir.path()).err().expect("refused").to_string();
+    assert!(err.contains("model.safetensors") && !err.contains("bug"), "{err}");
+}

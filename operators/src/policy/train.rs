@@ -364,7 +364,7 @@ impl TrainedPolicy {
         if !weights.exists() {
             return Err(Error::data(Location::file(&weights), "missing: the policy run has not finished (rerun `wksp train-policy` to resume it)"));
         }
-        policy.vars.load(&weights).map_err(model_err)?;
+        policy.vars.load(&weights).map_err(|e| Error::model(&weights, e))?;
         Ok(policy)
     }
 
@@ -440,9 +440,10 @@ pub fn train_policy(
     let resumed = last.as_ref().and_then(|l| read_json::<PolicyRunState>(&l.join("state.json")).ok()).filter(|s| s.fingerprint == fingerprint);
     let mut state = match (resumed, last) {
         (Some(s), Some(last)) => {
-            model.vars.clone().load(last.join("model.safetensors")).map_err(model_err)?;
-            optimizer.load(&last.join("optimizer.safetensors"), s.step).map_err(model_err)?;
-            let saved = candle_core::safetensors::load(last.join("ema.safetensors"), &Device::Cpu).map_err(model_err)?;
+            let file = |name: &str| last.join(name);
+            model.vars.clone().load(file("model.safetensors")).map_err(|e| Error::model(file("model.safetensors"), e))?;
+            optimizer.load(&file("optimizer.safetensors"), s.step).map_err(|e| Error::model(file("optimizer.safetensors"), e))?;
+            let saved = candle_core::safetensors::load(file("ema.safetensors"), &Device::Cpu).map_err(|e| Error::model(file("ema.safetensors"), e))?;
             let averaged = sorted
                 .iter()
                 .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(last.join("ema.safetensors")), format!("lacks {n}"))))

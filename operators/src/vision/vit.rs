@@ -23,7 +23,7 @@ pub(crate) fn load_dir<C: serde::de::DeserializeOwned>(dir: &Path) -> Result<(C,
     let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
     let config: C = serde_json::from_str(&text).map_err(|e| Error::schema(Location::file(&config_path), format!("not a config this backbone reads: {e}")))?;
     let weights: PathBuf = dir.join("model.safetensors");
-    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| Error::schema(Location::file(&weights), e.to_string()))?;
+    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| Error::model(&weights, e))?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
     Ok((config, vb, Preprocessor::load(dir)?))
 }

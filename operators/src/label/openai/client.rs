@@ -201,10 +201,15 @@ impl VlmClient {
                     self.store(&key, &reply)?;
                     return Ok(reply);
                 }
-                Err(Attempt::Fatal(why)) => return Err(Error::Dataflow(format!("{endpoint} ({}): {why}", self.config.model))),
+                Err(Attempt::Fatal(why)) => {
+                    return Err(Error::Remote { endpoint: without_credentials(endpoint), message: format!("model {}: {why}", self.config.model) });
+                }
                 Err(Attempt::Retry(why, wait)) => {
                     if attempt == self.config.max_retries {
-                        return Err(Error::Dataflow(format!("{endpoint} ({}): {why}; gave up after {} retries", self.config.model, self.config.max_retries)));
+                        return Err(Error::Remote {
+                            endpoint: without_credentials(endpoint),
+                            message: format!("model {}: {why}; gave up after {} retries", self.config.model, self.config.max_retries),
+                        });
                     }
                     self.stats.retries.fetch_add(1, Ordering::Relaxed);
                     std::thread::sleep(wait.unwrap_or(backoff).min(Duration::from_secs(60)));
@@ -293,6 +298,17 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
+/// An endpoint URL as errors show it: any `user:password@` part dropped.
+fn without_credentials(endpoint: &str) -> String {
+    match endpoint.split_once("://") {
+        Some((scheme, rest)) => match rest.split_once('/').map_or(rest, |(host, _)| host).rsplit_once('@') {
+            Some((_, host)) => format!("{scheme}://{host}{}", rest.find('/').map_or("", |i| &rest[i..])),
+            None => endpoint.to_string(),
+        },
+        None => endpoint.to_string(),
+    }
+}
+
 /// A `Retry-After` header in seconds, as a wait: absent for values that are not a finite,
 /// non-negative number (an HTTP date included), and at most a minute, so that a server cannot
 /// stall or crash the labeler with `-1`, `NaN` or `1e30`.
@@ -312,6 +328,12 @@ mod tests {
         for bad in ["-1", "NaN", "inf", "Wed, 21 Oct 2015 07:28:00 GMT", ""] {
             assert_eq!(retry_after_seconds(bad), None, "{bad}");
         }
+    }
+
+    #[test]
+    fn errors_name_the_endpoint_without_its_credentials() {
+        assert_eq!(without_credentials("https://user:secret@vlm.example:8000/v1"), "https://vlm.example:8000/v1");
+        assert_eq!(without_credentials("http://localhost:8000/v1"), "http://localhost:8000/v1");
     }
 
     #[test]
