@@ -185,14 +185,11 @@ impl StageConfig {
     }
 }
 
-/// The event rules for PointGoal's one-frame event, as the quickstart compares them: one event
-/// per episode for both; Wksp merges positives closer than a quarter of the default horizon,
-/// Keyframe samples every labeled frame with no cooldown beyond the next frame.
+/// The event rules for PointGoal's one-frame event, as the quickstart compares them
+/// ([`point_goal::WKSP_EVENTS`], [`point_goal::KEYFRAME`]).
 pub fn point_goal_rules() -> Vec<(&'static str, EventsConfig)> {
-    vec![
-        ("wksp", EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 8, max_events: 1 })),
-        ("keyframe", EventsConfig::Keyframe(KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 })),
-    ]
+    use wksp_operators::tasks::point_goal;
+    vec![("wksp", EventsConfig::Wksp(point_goal::WKSP_EVENTS)), ("keyframe", EventsConfig::Keyframe(point_goal::KEYFRAME))]
 }
 
 #[cfg(test)]

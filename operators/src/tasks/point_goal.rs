@@ -37,6 +37,12 @@ use super::{Demonstration, Outcome, Task, episode_seed};
 use crate::error::{Error, Result};
 use crate::schema::{self, ACTION, OBSERVATION_STATE, PRIVILEGED_EVENT};
 
+/// PointGoal's Wksp event rule, defined once: one event per episode; positives closer than 4
+/// frames are one run (the experiment, `wksp experiment label-noise` and the README's tour).
+pub const WKSP_EVENTS: crate::events::WkspEventsConfig = crate::events::WkspEventsConfig { min_event_separation_steps: 4, max_events: 1 };
+/// PointGoal's Keyframe rule: every labeled frame classified, a FIFO of one keyframe.
+pub const KEYFRAME: crate::events::KeyframeConfig = crate::events::KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 };
+
 /// `privileged.goal`: the goal g.
 pub const PRIVILEGED_GOAL: &str = "privileged.goal";
 /// `privileged.salient_step`: the step t_s at which the goal is shown.

@@ -88,8 +88,8 @@ impl PointGoalExperimentConfig {
             methods: METHODS.iter().map(|m| m.to_string()).collect(),
             seed: 1,
             labeler: OracleLabelerConfig::default(),
-            wksp_events: WkspEventsConfig { min_event_separation_steps: 4, max_events: 1 },
-            keyframe: KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 },
+            wksp_events: wksp_operators::tasks::point_goal::WKSP_EVENTS,
+            keyframe: wksp_operators::tasks::point_goal::KEYFRAME,
             salient: SalientSetsConfig { max_size: 2, tracking_interval: 1, ..Default::default() },
             // PointGoal needs a small encoder: width 32, 300 steps of 16 episodes at lr 3e-3 (at
             // L = 64 this reaches validation loss 0.017 in 73 s; at lr 1e-3, 0.185).
