@@ -21,6 +21,8 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 fn via_temp(path: &Path, write: impl FnOnce(&Path) -> candle_core::Result<()>) -> Result<()> {
     let tmp = path.with_extension("safetensors.tmp");
     write(&tmp).map_err(|e| Error::model(&tmp, format!("writing: {e}")))?;
+    // On disk before the rename makes it visible, so a crash never exposes an empty file.
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
@@ -78,6 +80,8 @@ pub fn commit_checkpoint(run: &Path, write: impl FnOnce(&Path) -> Result<()>) ->
         std::fs::rename(&last, &old).map_err(io(&last))?;
     }
     std::fs::rename(&next, &last).map_err(io(&next))?;
+    // The renames on disk before the previous checkpoint goes.
+    std::fs::File::open(run).and_then(|d| d.sync_all()).map_err(io(run))?;
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(io(&old))?;
     }

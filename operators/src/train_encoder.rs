@@ -444,7 +444,16 @@ pub fn train_encoder(
     let (val, train): (Vec<usize>, Vec<usize>) = (order[..n_val].to_vec(), order[n_val..].to_vec());
     let train = if train.is_empty() { val.clone() } else { train };
 
-    let data_id: String = episodes.iter().map(|e| format!("{}:{}", e.episode, e.len())).collect::<Vec<_>>().join(",");
+    // The data by content: rebuilt salient sets or tokens of the same lengths are a new run.
+    let mut content = crate::dataset::ContentHash::default();
+    for e in episodes {
+        content.update(&e.episode.to_le_bytes());
+        content.floats(&e.obs);
+        content.floats(&e.state);
+        e.targets.iter().flatten().for_each(|member| content.floats(member));
+        e.targets.iter().for_each(|set| content.update(&set.len().to_le_bytes()));
+    }
+    let data_id = content.hex();
     let fingerprint = crate::dataset::fingerprint(&[&serde_json::to_string(&config).unwrap_or_default(), &data_id]);
     let model = WorkspaceModel::new(&config.model, config.seed)?;
     let vars: Vec<Var> = {
@@ -457,7 +466,8 @@ pub fn train_encoder(
     let mut optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
     std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
     let last = last_checkpoint(run);
-    let resumed = last.as_ref().and_then(|l| read_json::<EncoderRunState>(&l.join("state.json")).ok()).filter(|s| s.fingerprint == fingerprint);
+    // A state.json that exists but cannot be read is an error, not a reason to start over.
+    let resumed = last.as_ref().map(|l| read_json::<EncoderRunState>(&l.join("state.json"))).transpose()?.filter(|s| s.fingerprint == fingerprint);
     let mut state = match (resumed, last) {
         (Some(s), Some(last)) => {
             let file = |name: &str| last.join(name);

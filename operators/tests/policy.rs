@@ -164,3 +164,23 @@ fn a_damaged_model_file_is_named_not_reported_as_a_bug() {
     let err = TrainedPolicy::load(dir.path()).err().expect("refused").to_string();
     assert!(err.contains("model.safetensors") && !err.contains("bug"), "{err}");
 }
+
+#[test]
+fn relabeled_data_of_the_same_lengths_is_a_new_run_and_a_lost_final_model_is_rewritten() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 4);
+    let method = Method::VanillaDp;
+    let data = episodes(&batches, &method, &norm);
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
+    train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    // Killed after the last checkpoint, before the final model: the rerun writes it.
+    std::fs::remove_file(dir.path().join("model.safetensors")).unwrap();
+    assert_eq!(train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap().step, 2);
+    assert!(TrainedPolicy::load(dir.path()).is_ok());
+    // The same lengths, other numbers: not a resume of the finished run.
+    let mut moved = data.clone();
+    moved[0].actions[3][0] += 0.25;
+    let state = train_policy(&moved, &norm, &config, dir.path(), |step, _, _| step < 1).unwrap();
+    assert_eq!(state.step, 1, "trained from the start on the new data");
+}

@@ -59,12 +59,39 @@ pub fn fingerprint(parts: &[&str]) -> String {
 
 /// [`fingerprint`] of byte strings (file contents).
 pub fn fingerprint_bytes(parts: &[&[u8]]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut h = ContentHash::default();
     for part in parts {
+        h.update(part);
+    }
+    h.hex()
+}
+
+/// [`fingerprint_bytes`] fed part by part: what a trainer hashes of its episodes' numbers, so
+/// that relabeled data of the same lengths is a new run, not a resume.
+#[derive(Debug, Clone, Copy)]
+pub struct ContentHash(u64);
+
+impl Default for ContentHash {
+    fn default() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl ContentHash {
+    /// Folds in one part (parts are separated, so `ab` then `c` differs from `a` then `bc`).
+    pub fn update(&mut self, part: &[u8]) {
         for &b in part.iter().chain(&[0xff]) {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0100_0000_01b3);
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
         }
     }
-    format!("{h:016x}")
+    /// Folds in numbers, by their bytes.
+    pub fn floats(&mut self, values: &[f32]) {
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.update(&bytes);
+    }
+    /// The hash as 16 hex digits.
+    pub fn hex(&self) -> String {
+        format!("{:016x}", self.0)
+    }
 }

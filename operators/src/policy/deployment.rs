@@ -84,7 +84,8 @@ impl DeploymentRecord {
     /// which must agree with the record (the policy was trained on those keyframes).
     pub fn keyframe(&self, given: KeyframeFlags, run: &Path) -> Result<KeyframeConfig> {
         let Some(recorded) = self.keyframe else {
-            let d = KeyframeConfig::default();
+            // Runs from before the record: the rule `wksp eval` assumed then (PointGoal's).
+            let d = crate::tasks::point_goal::KEYFRAME;
             return Ok(KeyframeConfig {
                 ignore_before: given.ignore_before.unwrap_or(d.ignore_before),
                 sample_rate: given.sample_rate.unwrap_or(d.sample_rate),
@@ -137,9 +138,9 @@ mod tests {
         assert_eq!(record.keyframe(KeyframeFlags { cooldown: Some(1), ..Default::default() }, run).unwrap(), recorded);
         let err = record.keyframe(KeyframeFlags { cooldown: Some(30), ..Default::default() }, run).unwrap_err().to_string();
         assert!(err.contains("--cooldown 30") && err.contains("cooldown 1") && err.contains("deployment.json"), "{err}");
-        // Without a record: flags over the one default.
+        // Without a record (runs from before it): flags over the rule eval assumed then.
         let none = DeploymentRecord::default().keyframe(KeyframeFlags { max_events: Some(2), ..Default::default() }, run).unwrap();
-        assert_eq!(none, KeyframeConfig { max_events: 2, ..KeyframeConfig::default() });
+        assert_eq!(none, KeyframeConfig { max_events: 2, ..crate::tasks::point_goal::KEYFRAME });
         let enc = DeploymentRecord { encoder: Some("/runs/enc".into()), ..Default::default() };
         assert_eq!(enc.encoder(None, run).unwrap(), Some(PathBuf::from("/runs/enc")));
         assert!(enc.encoder(Some(Path::new("/runs/other")), run).unwrap_err().to_string().contains("/runs/enc"));

@@ -427,7 +427,14 @@ pub fn train_policy(
     let run = PolicyRunConfig { training: config.clone(), conditioning: conditioning.clone(), normalizers: normalizers.clone() };
     let model = TrainedPolicy::new(run.clone())?;
 
-    let data_id: String = episodes.iter().map(|e| format!("{}:{}", e.episode, e.actions.len())).collect::<Vec<_>>().join(",");
+    // The data by content: relabeled events or rebuilt tokens of the same lengths are a new run.
+    let mut content = crate::dataset::ContentHash::default();
+    for e in episodes {
+        content.update(&e.episode.to_le_bytes());
+        e.actions.iter().chain(&e.history.obs).chain(&e.history.tokens).for_each(|row| content.floats(row));
+        e.history.memory.iter().for_each(|m| content.update(&m.iter().flat_map(|f| f.to_le_bytes()).collect::<Vec<u8>>()));
+    }
+    let data_id = content.hex();
     let fingerprint = crate::dataset::fingerprint(&[&serde_json::to_string(&run).unwrap_or_default(), &data_id]);
     let named: HashMap<String, Var> = model.vars.data().lock().map_err(|_| Error::Internal("var map poisoned".into()))?.clone();
     let mut sorted: Vec<(String, Var)> = named.clone().into_iter().collect();
@@ -437,7 +444,8 @@ pub fn train_policy(
     let mut ema = Ema::new(&vars, config.ema).map_err(model_err)?;
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let last = last_checkpoint(dir);
-    let resumed = last.as_ref().and_then(|l| read_json::<PolicyRunState>(&l.join("state.json")).ok()).filter(|s| s.fingerprint == fingerprint);
+    // A state.json that exists but cannot be read is an error, not a reason to start over.
+    let resumed = last.as_ref().map(|l| read_json::<PolicyRunState>(&l.join("state.json"))).transpose()?.filter(|s| s.fingerprint == fingerprint);
     let mut state = match (resumed, last) {
         (Some(s), Some(last)) => {
             let file = |name: &str| last.join(name);
@@ -503,6 +511,11 @@ pub fn train_policy(
         if !go_on {
             break;
         }
+    }
+    // A run killed between its last checkpoint and the final model resumes here at max_steps.
+    if state.step == config.max_steps && !dir.join("model.safetensors").exists() {
+        let averaged: HashMap<String, Tensor> = sorted.iter().map(|(n, _)| n.clone()).zip(ema.averaged()).collect();
+        save_tensors(&averaged, &dir.join("model.safetensors"))?;
     }
     Ok(state)
 }
