@@ -26,7 +26,7 @@ use wksp_operators::tasks::cube_drop::{CubeDropConfig, LABELING};
 use wksp_operators::vision::TokenizeConfig;
 use wksp_operators::{Error, Location, Result};
 
-use super::{Log, pipeline, write_report};
+use super::{Log, check_rates, pipeline, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 
 /// The experiment's parameters.
@@ -80,9 +80,7 @@ pub struct ImageLabelNoiseReport {
 
 /// Runs the experiment into `out` and writes its report there.
 pub fn run_image_label_noise(config: &ImageLabelNoiseConfig, out: &Path, log: Log) -> Result<ImageLabelNoiseReport> {
-    if config.noise_rates.iter().any(|r| !(0.0..=1.0).contains(r)) {
-        return Err(Error::Config(format!("image-label-noise: noise rates must lie in [0, 1], got {:?}", config.noise_rates)));
-    }
+    check_rates("image-label-noise", &config.noise_rates)?;
     let mut task = CubeDropConfig { target: config.target, ..Default::default() };
     task.station.image_size = config.image_size;
     let collect = SourceConfig::Collect(CollectConfig { task: TaskConfig::CubeDrop(task), episodes: config.episodes, seed: 1 });

@@ -17,13 +17,13 @@
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
+use wksp_operators::Result;
 use wksp_operators::dataset::Dataset;
 use wksp_operators::events::report::EventReport;
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::tasks::point_goal::PointGoalConfig;
-use wksp_operators::{Error, Result};
 
-use super::{Log, pipeline, write_report};
+use super::{Log, check_rates, pipeline, write_report};
 use crate::config::{CollectConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig, point_goal_rules};
 
 /// The experiment's parameters.
@@ -73,9 +73,7 @@ pub struct LabelNoiseReport {
 
 /// Runs the experiment into `out` and writes its report there.
 pub fn run_label_noise(config: &LabelNoiseConfig, out: &Path, log: Log) -> Result<LabelNoiseReport> {
-    if config.noise_rates.iter().any(|r| !(0.0..=1.0).contains(r)) {
-        return Err(Error::Config(format!("label-noise: noise rates must lie in [0, 1], got {:?}", config.noise_rates)));
-    }
+    check_rates("label-noise", &config.noise_rates)?;
     let task = TaskConfig::PointGoal(PointGoalConfig { horizon: config.horizon, ..Default::default() });
     let collect = SourceConfig::Collect(CollectConfig { task, episodes: config.episodes, seed: config.seed });
     let demos = pipeline(config.workers, collect, vec![], out.join("demos"))?;

@@ -35,9 +35,8 @@ use wksp_operators::dataset::writer::write_json;
 use wksp_operators::encode::EncodeConfig;
 use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
 use wksp_operators::policy::Method;
-use wksp_operators::policy::deployment::DeploymentRecord;
-use wksp_operators::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
-use wksp_operators::policy::train::{ImageFeatures, PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
+use wksp_operators::policy::rollout::{EvalConfig, EvalSummary};
+use wksp_operators::policy::train::{ImageFeatures, PolicyTrainingConfig};
 use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::builtin_labeling;
 use wksp_operators::train_encoder::{self, EncoderInput, EncoderTrainingConfig};
@@ -45,7 +44,7 @@ use wksp_operators::vision::TokenizeConfig;
 use wksp_operators::vision::patch::SupervisionTarget;
 use wksp_operators::{Error, Result};
 
-use super::{Log, pipeline, write_report};
+use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 
 /// The Franka tasks, in report order.
@@ -224,10 +223,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
     )?;
     let identity = serde_json::to_string(config).unwrap_or_default();
     let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, task, method]);
-    let reuse = |method: &str| -> Option<ManipulationCell> {
-        let text = std::fs::read_to_string(dir.join(method).join("cell.json")).ok()?;
-        serde_json::from_str::<ManipulationCell>(&text).ok().filter(|c| c.fingerprint == fingerprint_of(method))
-    };
+    let reuse = |method: &str| finished_cell(&dir.join(method), |c: &ManipulationCell| c.fingerprint == fingerprint_of(method));
     let image = || Some(ImageFeatures { tokens: "tokens.global".into(), tokenizer: None, patches: 0 });
     let mut cells = Vec::new();
     for name in &config.methods {
@@ -273,16 +269,9 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
             }
         };
         let method_dir = dir.join(name);
-        let dataset = Dataset::open(&data)?;
-        let mut training = PolicyTrainingConfig { method: method.clone(), image: features, proprio_dims: 10, ..config.policy.clone() };
-        let (episodes, normalizers) = load_episodes(&dataset, &method, training.image.as_mut())?;
-        let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
-        DeploymentRecord::of_dataset(&dataset, &method).save(&method_dir.join("policy"))?;
-        let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
-        let deployment = Deployment::for_method(&method, encoder.as_deref())?;
+        let training = PolicyTrainingConfig { method, image: features, proprio_dims: 10, ..config.policy.clone() };
         let eval = EvalConfig { labeler: oracle(labeling.keyframe.sample_rate.max(1) as usize), keyframe: labeling.keyframe, ..config.eval.clone() };
-        let (results, summary) = evaluate(env.as_ref(), &policy, &deployment, &eval, |_, _| {})?;
-        write_results(&method_dir.join("eval"), &results, &summary)?;
+        let (state, summary) = train_and_evaluate(env.as_ref(), &data, training, encoder.as_deref(), &eval, &method_dir)?;
         let tail = &state.metrics[state.metrics.len().saturating_sub(100)..];
         let cell = ManipulationCell {
             task: task.to_string(),

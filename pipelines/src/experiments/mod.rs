@@ -15,9 +15,14 @@ pub mod point_goal;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
-use wksp_operators::Result;
-use wksp_operators::dataset::WriterOptions;
+use serde::de::DeserializeOwned;
 use wksp_operators::dataset::writer::{write_atomic, write_json};
+use wksp_operators::dataset::{Dataset, WriterOptions};
+use wksp_operators::policy::deployment::DeploymentRecord;
+use wksp_operators::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
+use wksp_operators::policy::train::{PolicyRunState, PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
+use wksp_operators::tasks::Task;
+use wksp_operators::{Error, Result};
 
 use crate::config::{PipelineConfig, SourceConfig, StageConfig};
 use crate::run::run_pipeline;
@@ -41,4 +46,42 @@ pub fn pipeline(workers: usize, source: SourceConfig, stages: Vec<StageConfig>, 
 pub fn write_report<R: Serialize>(dir: &Path, report: &R, markdown: &str) -> Result<()> {
     write_json(&dir.join("report.json"), report)?;
     write_atomic(&dir.join("report.md"), markdown.as_bytes())
+}
+
+/// A cell's `dir/cell.json` from an earlier run, when `current` says it was made by this
+/// configuration (a missing or unreadable file is a cell still to run).
+pub fn finished_cell<C: DeserializeOwned>(dir: &Path, current: impl Fn(&C) -> bool) -> Option<C> {
+    let text = std::fs::read_to_string(dir.join("cell.json")).ok()?;
+    serde_json::from_str::<C>(&text).ok().filter(current)
+}
+
+/// One method's cell: trains `training` on the dataset `data` into `dir/policy` (with its
+/// `deployment.json`), then rolls it out on `task` into `dir/eval`; a Wksp policy deploys the
+/// `encoder` run.
+pub fn train_and_evaluate(
+    task: &dyn Task,
+    data: &Path,
+    mut training: PolicyTrainingConfig,
+    encoder: Option<&Path>,
+    eval: &EvalConfig,
+    dir: &Path,
+) -> Result<(PolicyRunState, EvalSummary)> {
+    let dataset = Dataset::open(data)?;
+    let (episodes, normalizers) = load_episodes(&dataset, &training.method, training.image.as_mut())?;
+    let run = dir.join("policy");
+    let state = train_policy(&episodes, &normalizers, &training, &run, |_, _, _| true)?;
+    DeploymentRecord::of_dataset(&dataset, &training.method).save(&run)?;
+    let policy = TrainedPolicy::load(&run)?;
+    let deployment = Deployment::for_method(&training.method, encoder)?;
+    let (results, summary) = evaluate(task, &policy, &deployment, eval, |_, _| {})?;
+    write_results(&dir.join("eval"), &results, &summary)?;
+    Ok((state, summary))
+}
+
+/// Checks that every noise rate is a probability.
+pub fn check_rates(experiment: &str, rates: &[f64]) -> Result<()> {
+    if rates.iter().any(|r| !(0.0..=1.0).contains(r)) {
+        return Err(Error::Config(format!("{experiment}: noise rates must lie in [0, 1], got {rates:?}")));
+    }
+    Ok(())
 }

@@ -31,15 +31,14 @@ use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::models::workspace::WorkspaceModelConfig;
 use wksp_operators::policy::Method;
-use wksp_operators::policy::deployment::DeploymentRecord;
-use wksp_operators::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
-use wksp_operators::policy::train::{PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
+use wksp_operators::policy::rollout::{EvalConfig, EvalSummary};
+use wksp_operators::policy::train::PolicyTrainingConfig;
 use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::train_encoder::{self, EncoderTrainingConfig};
 use wksp_operators::{Error, Result};
 
-use super::{Log, pipeline, write_report};
+use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 
 /// The methods, in report order.
@@ -216,10 +215,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
     // `jobs` changes how cells are scheduled, not what they compute.
     let identity = serde_json::to_string(&PointGoalExperimentConfig { jobs: 0, ..config.clone() }).unwrap_or_default();
     let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, method, &horizon.to_string(), &demos.to_string()]);
-    let reuse = |method: &str| -> Option<Cell> {
-        let text = std::fs::read_to_string(dir.join(method).join("cell.json")).ok()?;
-        serde_json::from_str::<Cell>(&text).ok().filter(|c| c.fingerprint == fingerprint_of(method))
-    };
+    let reuse = |method: &str| finished_cell(&dir.join(method), |c: &Cell| c.fingerprint == fingerprint_of(method));
     // Datasets are made only when a method that needs them runs (a finished one is up to date).
     let wksp_events = StageConfig::Events(EventsConfig::Wksp(config.wksp_events));
     let salient =
@@ -261,17 +257,10 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
             }
         };
         let method_dir = dir.join(name);
-        let dataset = Dataset::open(&data)?;
-        let mut training = PolicyTrainingConfig { method: method.clone(), ..config.policy.clone() };
-        let (episodes, normalizers) = load_episodes(&dataset, &method, training.image.as_mut())?;
-        let state = train_policy(&episodes, &normalizers, &training, &method_dir.join("policy"), |_, _, _| true)?;
-        DeploymentRecord::of_dataset(&dataset, &method).save(&method_dir.join("policy"))?;
-        let policy = TrainedPolicy::load(&method_dir.join("policy"))?;
-        let deployment = Deployment::for_method(&method, encoder.as_deref())?;
+        let training = PolicyTrainingConfig { method, ..config.policy.clone() };
         let eval =
             EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe, ..config.eval.clone() };
-        let (results, summary) = evaluate(&task, &policy, &deployment, &eval, |_, _| {})?;
-        write_results(&method_dir.join("eval"), &results, &summary)?;
+        let (state, summary) = train_and_evaluate(&task, &data, training, encoder.as_deref(), &eval, &method_dir)?;
         let cell = Cell {
             method: name.clone(),
             horizon,
