@@ -41,6 +41,36 @@ pub fn save_optimizer(optimizer: &AdamW, path: &Path) -> Result<()> {
     via_temp(path, |tmp| optimizer.save(tmp))
 }
 
+/// Resumes the run in `run` (created if missing) from its last checkpoint when `current`
+/// accepts the checkpoint's state (the same configuration and data): the weights go into
+/// `vars`, the moments into `optimizer`, and the state and checkpoint directory come back for
+/// what else the trainer keeps there. Otherwise None, and an earlier run's final
+/// `model.safetensors` is removed so that it cannot pass for this run's. A `state.json` that
+/// exists but cannot be read is an error, not a reason to start over.
+pub fn resume<S: serde::de::DeserializeOwned>(
+    run: &Path,
+    vars: &VarMap,
+    optimizer: &mut AdamW,
+    step_of: impl Fn(&S) -> u64,
+    current: impl Fn(&S) -> bool,
+) -> Result<Option<(S, std::path::PathBuf)>> {
+    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    let last = last_checkpoint(run);
+    let state = last.as_ref().map(|l| read_json::<S>(&l.join("state.json"))).transpose()?.filter(current);
+    match (state, last) {
+        (Some(state), Some(last)) => {
+            let file = |name: &str| last.join(name);
+            vars.clone().load(file("model.safetensors")).map_err(|e| Error::model(file("model.safetensors"), e))?;
+            optimizer.load(&file("optimizer.safetensors"), step_of(&state)).map_err(|e| Error::model(file("optimizer.safetensors"), e))?;
+            Ok(Some((state, last)))
+        }
+        _ => {
+            remove_stale(&run.join("model.safetensors"))?;
+            Ok(None)
+        }
+    }
+}
+
 /// Removes a file left by an earlier run, if there is one.
 pub fn remove_stale(path: &Path) -> Result<()> {
     match std::fs::remove_file(path) {

@@ -47,7 +47,7 @@ use crate::label::mix;
 use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::{SeededVarMap, normals};
 use crate::models::workspace::{ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
-use crate::run_dir::{commit_checkpoint, last_checkpoint, read_json, remove_stale, save_optimizer, save_vars};
+use crate::run_dir::{commit_checkpoint, read_json, resume, save_optimizer, save_vars};
 use crate::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
 use crate::schema::OBSERVATION_STATE;
 use crate::vision::patch::SupervisionTarget;
@@ -464,22 +464,10 @@ pub fn train_encoder(
     };
     let named = model.vars.data().lock().map_err(|_| Error::Internal("var map poisoned".into()))?.clone();
     let mut optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
-    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
-    let last = last_checkpoint(run);
-    // A state.json that exists but cannot be read is an error, not a reason to start over.
-    let resumed = last.as_ref().map(|l| read_json::<EncoderRunState>(&l.join("state.json"))).transpose()?.filter(|s| s.fingerprint == fingerprint);
-    let mut state = match (resumed, last) {
-        (Some(s), Some(last)) => {
-            let file = |name: &str| last.join(name);
-            model.vars.clone().load(file("model.safetensors")).map_err(|e| Error::model(file("model.safetensors"), e))?;
-            optimizer.load(&file("optimizer.safetensors"), s.step).map_err(|e| Error::model(file("optimizer.safetensors"), e))?;
-            s
-        }
-        _ => {
-            // Starting over: the best model of another configuration must not outlive it.
-            remove_stale(&run.join("model.safetensors"))?;
-            EncoderRunState { step: 0, best_val: None, metrics: Vec::new(), fingerprint }
-        }
+    let resumed = resume(run, &model.vars, &mut optimizer, |s: &EncoderRunState| s.step, |s| s.fingerprint == fingerprint)?;
+    let mut state = match resumed {
+        Some((s, _)) => s,
+        None => EncoderRunState { step: 0, best_val: None, metrics: Vec::new(), fingerprint },
     };
     write_json(&run.join("config.json"), &config)?;
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };

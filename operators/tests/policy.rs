@@ -94,6 +94,19 @@ fn a_missing_conditioning_column_is_named_with_its_episode() {
     assert!(err.contains("workspace.token") && err.contains("wksp encode"), "{err}");
 }
 
+/// A finished two-step VanillaDP run on 4 PointGoal demos: its episodes, normalizers, config
+/// and run directory.
+fn two_step_run() -> (Vec<PolicyEpisode>, Normalizers, PolicyTrainingConfig, tempfile::TempDir) {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 4);
+    let method = Method::VanillaDp;
+    let data = episodes(&batches, &method, &norm);
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method).unwrap() };
+    train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    (data, norm, config, dir)
+}
+
 #[test]
 fn bad_training_settings_and_a_diverging_loss_stop_with_one_line() {
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
@@ -120,12 +133,7 @@ fn bad_training_settings_and_a_diverging_loss_stop_with_one_line() {
 
 #[test]
 fn an_edited_policy_config_is_refused_when_loaded() {
-    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
-    let (batches, norm) = demos(&task, 4);
-    let method = Method::VanillaDp;
-    let dir = tempfile::tempdir().unwrap();
-    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
-    train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let (_, _, _, dir) = two_step_run();
     let path = dir.path().join("config.json");
     let mut run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     run["conditioning"]["obs_horizon"] = serde_json::json!(0);
@@ -136,13 +144,7 @@ fn an_edited_policy_config_is_refused_when_loaded() {
 
 #[test]
 fn a_run_that_starts_over_removes_the_model_of_the_old_configuration() {
-    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
-    let (batches, norm) = demos(&task, 4);
-    let method = Method::VanillaDp;
-    let data = episodes(&batches, &method, &norm);
-    let dir = tempfile::tempdir().unwrap();
-    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
-    train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let (data, norm, config, dir) = two_step_run();
     assert!(dir.path().join("model.safetensors").exists());
     // Another configuration into the same directory, stopped after its first step.
     let other = PolicyTrainingConfig { lr: config.lr / 2.0, ..config };
@@ -154,12 +156,7 @@ fn a_run_that_starts_over_removes_the_model_of_the_old_configuration() {
 
 #[test]
 fn a_damaged_model_file_is_named_not_reported_as_a_bug() {
-    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
-    let (batches, norm) = demos(&task, 4);
-    let method = Method::VanillaDp;
-    let dir = tempfile::tempdir().unwrap();
-    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
-    train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let (_, _, _, dir) = two_step_run();
     std::fs::write(dir.path().join("model.safetensors"), b"not safetensors").unwrap();
     let err = TrainedPolicy::load(dir.path()).err().expect("refused").to_string();
     assert!(err.contains("model.safetensors") && !err.contains("bug"), "{err}");
@@ -167,13 +164,7 @@ fn a_damaged_model_file_is_named_not_reported_as_a_bug() {
 
 #[test]
 fn relabeled_data_of_the_same_lengths_is_a_new_run_and_a_lost_final_model_is_rewritten() {
-    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
-    let (batches, norm) = demos(&task, 4);
-    let method = Method::VanillaDp;
-    let data = episodes(&batches, &method, &norm);
-    let dir = tempfile::tempdir().unwrap();
-    let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
-    train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let (data, norm, config, dir) = two_step_run();
     // Killed after the last checkpoint, before the final model: the rerun writes it.
     std::fs::remove_file(dir.path().join("model.safetensors")).unwrap();
     assert_eq!(train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap().step, 2);

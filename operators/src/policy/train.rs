@@ -50,7 +50,7 @@ use crate::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampl
 use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::SeededVarMap;
 use crate::models::unet::{ConditionalUnet1d, UnetConfig};
-use crate::run_dir::{commit_checkpoint, last_checkpoint, read_json, remove_stale, save_optimizer, save_tensors, save_vars};
+use crate::run_dir::{commit_checkpoint, read_json, resume, save_optimizer, save_tensors, save_vars};
 use crate::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
 use crate::vision::patch::mean_token;
 use crate::vision::tokenize::{TokenizeConfig, tensor_rows, tokenizer_of};
@@ -442,28 +442,19 @@ pub fn train_policy(
     let vars: Vec<Var> = sorted.iter().map(|(_, v)| v.clone()).collect();
     let mut optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
     let mut ema = Ema::new(&vars, config.ema).map_err(model_err)?;
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let last = last_checkpoint(dir);
-    // A state.json that exists but cannot be read is an error, not a reason to start over.
-    let resumed = last.as_ref().map(|l| read_json::<PolicyRunState>(&l.join("state.json"))).transpose()?.filter(|s| s.fingerprint == fingerprint);
-    let mut state = match (resumed, last) {
-        (Some(s), Some(last)) => {
-            let file = |name: &str| last.join(name);
-            model.vars.clone().load(file("model.safetensors")).map_err(|e| Error::model(file("model.safetensors"), e))?;
-            optimizer.load(&file("optimizer.safetensors"), s.step).map_err(|e| Error::model(file("optimizer.safetensors"), e))?;
-            let saved = candle_core::safetensors::load(file("ema.safetensors"), &Device::Cpu).map_err(|e| Error::model(file("ema.safetensors"), e))?;
+    let resumed = resume(dir, &model.vars, &mut optimizer, |s: &PolicyRunState| s.step, |s| s.fingerprint == fingerprint)?;
+    let mut state = match resumed {
+        Some((s, last)) => {
+            let path = last.join("ema.safetensors");
+            let saved = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| Error::model(&path, e))?;
             let averaged = sorted
                 .iter()
-                .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(last.join("ema.safetensors")), format!("lacks {n}"))))
+                .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(&path), format!("lacks {n}"))))
                 .collect::<Result<Vec<_>>>()?;
             ema.restore(averaged, s.step).map_err(model_err)?;
             s
         }
-        _ => {
-            // Starting over: a final model of another configuration must not outlive it.
-            remove_stale(&dir.join("model.safetensors"))?;
-            PolicyRunState { step: 0, metrics: Vec::new(), fingerprint }
-        }
+        None => PolicyRunState { step: 0, metrics: Vec::new(), fingerprint },
     };
     write_json(&dir.join("config.json"), &run)?;
     // Every frame of every episode is a window start, drawn uniformly.
