@@ -693,7 +693,7 @@ struct ExperimentArgs {
     /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos); manipulation: test, quick.
     #[arg(long, default_value = "quick")]
     preset: String,
-    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig).
+    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig, ManipulationExperimentConfig).
     #[arg(long)]
     config: Option<PathBuf>,
     /// point-goal: horizons to run (comma-separated), instead of the preset's.
@@ -1038,7 +1038,7 @@ fn salient(args: &SalientArgs) -> Result<()> {
 fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     use wksp::operators::train_encoder::{EncoderTrainingConfig, load_episodes, train_encoder};
     let flags = &args.training;
-    let more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref()))];
+    let mut more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref()))];
     let dataset = Dataset::open(&args.input)?;
     // The decoder has a slot per member of the largest salient set the dataset was built for,
     // unless the config file or --slots says otherwise.
@@ -1046,7 +1046,6 @@ fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
     if let Some(salient) = wksp::operators::salient::SalientSetsConfig::of_dataset(&dataset) {
         preset.model.slots = salient.max_size;
     }
-    let mut more = more;
     more.push(("model.slots", int(args.slots)));
     let mut config: EncoderTrainingConfig = flags.resolve(&preset, more)?;
     let episodes = load_episodes(&dataset, &mut config.input)?;
