@@ -54,6 +54,9 @@ enum Command {
     Info(InfoArgs),
     /// Draw one episode's camera frames as a filmstrip PNG, with timesteps and event marks.
     Render(RenderArgs),
+    /// Memory probe: how well each feature column tells an episode's hidden variable, by frames
+    /// after its first event (held-out ridge classifier, folds by episode).
+    Probe(ProbeArgs),
     /// Figures of a dataset: `events` draws an episode's per-frame labels over time with its events marked.
     Plot(PlotArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
@@ -548,6 +551,36 @@ struct InfoArgs {
 }
 
 #[derive(Args)]
+struct ProbeArgs {
+    /// Dataset directory.
+    dir: PathBuf,
+    /// Feature columns, comma-separated, each probed on its own (float vectors or tensors).
+    #[arg(long, value_delimiter = ',', default_value = "workspace.token")]
+    features: Vec<String>,
+    /// The hidden variable: a scalar column constant within each episode.
+    #[arg(long, default_value = "privileged.com_offset")]
+    target: String,
+    /// Offset 0 is this bool column's first true frame.
+    #[arg(long, default_value = "privileged.event")]
+    anchor: String,
+    /// First offset, frames.
+    #[arg(long, default_value_t = -20, allow_hyphen_values = true)]
+    from: i64,
+    /// Last offset, frames.
+    #[arg(long, default_value_t = 100)]
+    to: i64,
+    /// Offset step, frames.
+    #[arg(long, default_value_t = 10)]
+    step: usize,
+    /// Folds by episode.
+    #[arg(long, default_value_t = 5)]
+    folds: usize,
+    /// Write report.md and report.json here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Args)]
 struct RunArgs {
     /// Pipeline file (TOML: source, stages, output).
     pipeline: PathBuf,
@@ -889,6 +922,28 @@ fn plot(args: &PlotArgs) -> Result<()> {
         events.len(),
         out.display()
     );
+    Ok(())
+}
+
+fn probe(args: &ProbeArgs) -> Result<()> {
+    use wksp::pipelines::probe::{ProbeConfig, probe};
+    let config = ProbeConfig {
+        features: args.features.clone(),
+        target: args.target.clone(),
+        anchor: args.anchor.clone(),
+        from: args.from,
+        to: args.to,
+        step: args.step,
+        folds: args.folds,
+        ..ProbeConfig::default()
+    };
+    let report = probe(&args.dir, &config)?;
+    let markdown = report.to_markdown();
+    print!("{markdown}");
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        wksp::pipelines::experiments::write_report(out, &report, &markdown)?;
+    }
     Ok(())
 }
 
@@ -1280,13 +1335,15 @@ fn eval(args: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Experiments run their cells on parallel threads (`jobs`), so each candle op runs on one
-/// thread: measured on 2 cores with 2 jobs, a policy step takes 104 ms this way and 158 ms with
+/// The PointGoal experiment (and the quickstart) runs its cells on parallel threads (`jobs`), so
+/// each candle op runs on one thread there; the other experiments train one model at a time and
+/// keep candle's pool: measured on 2 cores with 2 jobs, a policy step takes 104 ms this way and 158 ms with
 /// candle's 2-thread pool spinning against the other job (`examples/policy_step_timing.rs`).
 /// `wksp bench --threads N` runs candle's pool on N threads.
 fn candle_threads_for(command: &Command) {
     let threads = match command {
-        Command::Quickstart(_) | Command::Experiment(_) if std::env::var_os("RAYON_NUM_THREADS").is_none() => 1,
+        Command::Quickstart(_) if std::env::var_os("RAYON_NUM_THREADS").is_none() => 1,
+        Command::Experiment(a) if matches!(a.experiment, ExperimentName::PointGoal) && std::env::var_os("RAYON_NUM_THREADS").is_none() => 1,
         Command::Bench(a) => a.threads.max(1),
         _ => return,
     };
@@ -1336,6 +1393,7 @@ fn main() {
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
         Command::Render(a) => render(a),
+        Command::Probe(a) => probe(a),
         Command::Plot(a) => plot(a),
         Command::Info(a) => Dataset::open(&a.dir).map_err(anyhow::Error::from).and_then(|d| print_info(&d, true)),
         Command::Run(a) => run(a),

@@ -4,6 +4,7 @@
 pub mod config;
 pub mod experiments;
 pub mod plot;
+pub mod probe;
 pub mod run;
 pub mod source;
 

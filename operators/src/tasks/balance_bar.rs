@@ -41,6 +41,9 @@ pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     keyframe: crate::events::KeyframeConfig { ignore_before: 22, sample_rate: 2, cooldown: 96, max_events: 1 },
 };
 
+/// What an episode hides until the first lift, constant within it: the centre of mass.
+pub const HIDDEN_VARIABLE: &str = "privileged.com_offset";
+
 /// The paper's prompts for BalanceBar (appendix C).
 pub const PROMPTS: manipulation::Prompts = manipulation::Prompts {
     task: "lift the brown bar so that it stays level",
@@ -54,6 +57,13 @@ const THICK: f64 = 0.03;
 const MASS: f64 = 0.5;
 /// Grasps within this distance of a point count as "at" it, m.
 const AT: f64 = 0.03;
+/// The event's "still close to the table": the bar's middle below this height, m, which
+/// covers the expert's whole first lift (to 0.15 m). The tilt that reveals the centre of mass
+/// develops during the lift (about 7 degrees when the lift starts, 35 after six steps, 43 after
+/// ten), so an event that ended at 0.1 m put the median event frame at the lift's first step,
+/// where the frame's tokens tell the centre of mass no better than chance (`wksp probe`: 0.40
+/// from the event patch, 0.55 from all patches; 0.87 and 1.00 ten steps later).
+const EVENT_HEIGHT: f64 = 0.16;
 const PRIVILEGED: [(&str, PrivilegedKind); 6] = [
     ("privileged.com_offset", PrivilegedKind::Float),
     ("privileged.tilt", PrivilegedKind::Float),
@@ -225,7 +235,7 @@ impl Recordable for BalanceBarEnv {
     fn event(&self) -> bool {
         let tcp = self.station.arm.tcp_pose(&self.station.scene).translation.vector;
         let held = self.station.arm.grasped() == Some(self.bar);
-        held && self.along(&tcp).abs() < AT && tcp.z > THICK && self.bar_pose().translation.vector.z < 0.1
+        held && self.along(&tcp).abs() < AT && tcp.z > THICK && self.bar_pose().translation.vector.z < EVENT_HEIGHT
     }
     fn privileged(&self) -> Vec<PrivilegedValue> {
         let middle = self.bar_pose().translation.vector;

@@ -33,6 +33,9 @@ use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::robot::RobotModel;
 use crate::sim::scene::{Look, colors, cuboid, to_pose};
 
+/// What an episode hides once the drawer is closed, constant within it: the cube's drawer.
+pub const HIDDEN_VARIABLE: &str = "privileged.drawer";
+
 /// The paper's labeling parameters for DrawerRecall (appendix C, table "Parameters for VLM Prompting").
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 2,

@@ -115,6 +115,17 @@ pub fn builtin_labeling(task: &str) -> Option<manipulation::Labeling> {
     })
 }
 
+/// The column of a built-in Franka task's hidden variable (constant within an episode, shown
+/// once, needed later), for the memory probe; None where the memory is not one such value
+/// (CubeDrop's and HalfAndHalf's counts change as the episode goes).
+pub fn builtin_hidden_variable(task: &str) -> Option<&'static str> {
+    match task {
+        "balance-bar" => Some(balance_bar::HIDDEN_VARIABLE),
+        "drawer-recall" => Some(drawer_recall::HIDDEN_VARIABLE),
+        _ => None,
+    }
+}
+
 /// The prompts (paper appendix C) of a built-in Franka task by its CLI name.
 pub fn builtin_prompts(task: &str) -> Option<manipulation::Prompts> {
     Some(match task {

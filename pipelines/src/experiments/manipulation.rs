@@ -38,7 +38,7 @@ use wksp_operators::policy::Method;
 use wksp_operators::policy::rollout::{EvalConfig, EvalSummary};
 use wksp_operators::policy::train::{ImageFeatures, PolicyTrainingConfig};
 use wksp_operators::salient::SalientSetsConfig;
-use wksp_operators::tasks::builtin_labeling;
+use wksp_operators::tasks::{builtin_hidden_variable, builtin_labeling};
 use wksp_operators::train_encoder::{self, EncoderInput, EncoderTrainingConfig};
 use wksp_operators::vision::TokenizeConfig;
 use wksp_operators::vision::patch::SupervisionTarget;
@@ -46,6 +46,7 @@ use wksp_operators::{Error, Result};
 
 use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
+use crate::probe::{ProbeConfig, ProbeReport, probe};
 
 /// The Franka tasks, in report order.
 pub const TASKS: [&str; 4] = ["cube-drop", "drawer-recall", "balance-bar", "half-and-half"];
@@ -170,6 +171,10 @@ pub struct ManipulationCell {
     pub wall_seconds: f64,
     /// Fingerprint of the configuration that produced it.
     pub fingerprint: String,
+    /// Wksp on a task with a hidden variable: how well the workspace tokens, and the camera's
+    /// tokens, tell it at each offset from the first true event (on the demos).
+    #[serde(default)]
+    pub probe: Option<ProbeReport>,
 }
 
 /// The experiment's report.
@@ -234,6 +239,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         }
         let started = Instant::now();
         let method = config.method(name, cap, labeling.keyframe.max_events)?;
+        let mut memory_probe = None;
         let (data, encoder, extra_steps, features) = match method {
             Method::VanillaDp | Method::HistoryDp { .. } => (demos.clone(), None, 0, image()),
             Method::Keyframe { .. } => {
@@ -265,7 +271,14 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
                 let state = train_encoder::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
                 log(&format!("{task} encoder: {} steps, best val loss {:.4}", state.step, state.best_val.map_or(f64::NAN, |b| b.0)));
                 let encode = vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })];
-                (pipeline(workers, SourceConfig::Dataset { path: salient }, encode, dir.join("demos-encoded"))?, Some(encoder_dir), state.step, None)
+                let encoded = pipeline(workers, SourceConfig::Dataset { path: salient }, encode, dir.join("demos-encoded"))?;
+                if let Some(hidden) = builtin_hidden_variable(task) {
+                    let features = vec![wksp_operators::schema::WORKSPACE_TOKEN.into(), "tokens.global".into()];
+                    let report = probe(&encoded, &ProbeConfig { features, target: hidden.into(), ..ProbeConfig::default() })?;
+                    log(&format!("{task} memory probe:\n{}", report.to_markdown()));
+                    memory_probe = Some(report);
+                }
+                (encoded, Some(encoder_dir), state.step, None)
             }
         };
         let method_dir = dir.join(name);
@@ -281,6 +294,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
             final_loss: tail.iter().map(|m| m.1).sum::<f64>() / tail.len().max(1) as f64,
             wall_seconds: started.elapsed().as_secs_f64(),
             fingerprint: fingerprint_of(name),
+            probe: memory_probe,
         };
         write_json(&method_dir.join("cell.json"), &cell)?;
         log(&format!(
@@ -359,6 +373,12 @@ impl ManipulationReport {
                 x.wall_seconds,
                 x.eval.mean_replan_ms
             ));
+        }
+        for x in self.cells.iter().filter(|x| x.probe.is_some()) {
+            if let Some(p) = &x.probe {
+                s.push_str(&format!("\n## {} {}: memory probe\n\n", x.task, x.method));
+                s.push_str(p.to_markdown().split_once("\n\n").map_or("", |(_, rest)| rest));
+            }
         }
         s
     }
