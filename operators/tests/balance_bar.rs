@@ -2,7 +2,6 @@
 //! second lift at the centre of mass is level, and a second grasp at the middle is a memory
 //! error.
 
-use arrow::array::Array;
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Int64Type};
 use wksp_operators::tasks::balance_bar::{BalanceBar, BalanceBarConfig};

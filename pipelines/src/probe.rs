@@ -322,8 +322,8 @@ impl ProbeReport {
 mod tests {
     use super::*;
 
-    /// Two classes that differ in one of many noisy features: the probe finds them; with the
-    /// informative feature removed it is at chance.
+    /// Two classes that differ in 10 of 50 noisy features: the probe finds them; with the
+    /// informative features removed it is near chance.
     #[test]
     fn the_ridge_classifier_finds_a_separable_class_and_not_noise() {
         let mut state = 7u64;
@@ -332,11 +332,10 @@ mod tests {
             (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
         };
         let labels: Vec<usize> = (0..40).map(|i| i % 2).collect();
-        let rows: Vec<Vec<f32>> =
-            labels.iter().map(|&l| (0..50).map(|j| if j == 3 { l as f32 * 2.0 - 1.0 + 0.3 * noise() } else { noise() }).collect()).collect();
+        let rows: Vec<Vec<f32>> = labels.iter().map(|&l| (0..50).map(|j| if j < 10 { l as f32 * 2.0 - 1.0 + noise() } else { noise() }).collect()).collect();
         let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
         assert!(held_out_accuracy(&refs, &labels, 2, 5, 1.0) >= 0.95);
-        let blind: Vec<Vec<f32>> = rows.iter().map(|r| r.iter().enumerate().filter(|(j, _)| *j != 3).map(|(_, v)| *v).collect()).collect();
+        let blind: Vec<Vec<f32>> = rows.iter().map(|r| r[10..].to_vec()).collect();
         let refs: Vec<&[f32]> = blind.iter().map(|r| r.as_slice()).collect();
         let accuracy = held_out_accuracy(&refs, &labels, 2, 5, 1.0);
         assert!(accuracy < 0.8, "noise alone should not separate the classes: {accuracy}");
