@@ -71,8 +71,9 @@ pub struct ProbePoint {
     pub offset: i64,
     /// Episodes long enough to have this frame.
     pub episodes: usize,
-    /// Held-out accuracy per feature column, in [`ProbeConfig::features`] order.
-    pub accuracy: Vec<f64>,
+    /// Held-out accuracy per feature column, in [`ProbeConfig::features`] order (None with
+    /// fewer than two episodes per fold).
+    pub accuracy: Vec<Option<f64>>,
     /// The most frequent class's share of those episodes.
     pub chance: f64,
 }
@@ -173,12 +174,12 @@ fn chance(labels: &[usize], classes: usize) -> f64 {
     counts.iter().max().map_or(0.0, |&m| m as f64 / labels.len().max(1) as f64)
 }
 
-/// Accuracy of a kernel ridge classifier over folds by sample position (NaN with fewer than
-/// two samples per fold on average).
-pub fn held_out_accuracy(rows: &[&[f32]], labels: &[usize], classes: usize, folds: usize, ridge: f64) -> f64 {
+/// Accuracy of a kernel ridge classifier over folds by sample position (None with fewer than
+/// two samples per fold).
+pub fn held_out_accuracy(rows: &[&[f32]], labels: &[usize], classes: usize, folds: usize, ridge: f64) -> Option<f64> {
     let n = rows.len();
     if n < 2 * folds {
-        return f64::NAN;
+        return None;
     }
     let mut correct = 0;
     for fold in 0..folds {
@@ -193,7 +194,7 @@ pub fn held_out_accuracy(rows: &[&[f32]], labels: &[usize], classes: usize, fold
         );
         correct += test.iter().zip(predicted).filter(|(i, p)| labels[**i] == *p).count();
     }
-    correct as f64 / n as f64
+    Some(correct as f64 / n as f64)
 }
 
 /// Trains a ridge classifier on `train` (features standardized by the training rows; the
@@ -310,7 +311,7 @@ impl ProbeReport {
         for p in &self.points {
             s.push_str(&format!("| {} | {} | {:.2} |", p.offset, p.episodes, p.chance));
             for a in &p.accuracy {
-                s.push_str(&if a.is_nan() { " - |".to_string() } else { format!(" {a:.2} |") });
+                s.push_str(&a.map_or(" - |".to_string(), |a| format!(" {a:.2} |")));
             }
             s.push('\n');
         }
@@ -334,10 +335,11 @@ mod tests {
         let labels: Vec<usize> = (0..40).map(|i| i % 2).collect();
         let rows: Vec<Vec<f32>> = labels.iter().map(|&l| (0..50).map(|j| if j < 10 { l as f32 * 2.0 - 1.0 + noise() } else { noise() }).collect()).collect();
         let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
-        assert!(held_out_accuracy(&refs, &labels, 2, 5, 1.0) >= 0.95);
+        assert!(held_out_accuracy(&refs, &labels, 2, 5, 1.0).unwrap() >= 0.95);
+        assert_eq!(held_out_accuracy(&refs[..9], &labels[..9], 2, 5, 1.0), None, "fewer than two samples per fold");
         let blind: Vec<Vec<f32>> = rows.iter().map(|r| r[10..].to_vec()).collect();
         let refs: Vec<&[f32]> = blind.iter().map(|r| r.as_slice()).collect();
-        let accuracy = held_out_accuracy(&refs, &labels, 2, 5, 1.0);
+        let accuracy = held_out_accuracy(&refs, &labels, 2, 5, 1.0).unwrap();
         assert!(accuracy < 0.8, "noise alone should not separate the classes: {accuracy}");
     }
 }
