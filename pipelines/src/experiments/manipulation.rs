@@ -274,9 +274,14 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
                 let encoded = pipeline(workers, SourceConfig::Dataset { path: salient }, encode, dir.join("demos-encoded"))?;
                 if let Some(hidden) = builtin_hidden_variable(task) {
                     let features = vec![wksp_operators::schema::WORKSPACE_TOKEN.into(), "tokens.global".into()];
-                    let report = probe(&encoded, &ProbeConfig { features, target: hidden.into(), ..ProbeConfig::default() })?;
-                    log(&format!("{task} memory probe:\n{}", report.to_markdown()));
-                    memory_probe = Some(report);
+                    // A diagnostic: a run too small to probe (one class among its demos) goes on without it.
+                    match probe(&encoded, &ProbeConfig { features, target: hidden.into(), ..ProbeConfig::default() }) {
+                        Ok(report) => {
+                            log(&format!("{task} memory probe:\n{}", report.to_markdown()));
+                            memory_probe = Some(report);
+                        }
+                        Err(e) => log(&format!("{task} memory probe skipped: {e}")),
+                    }
                 }
                 (encoded, Some(encoder_dir), state.step, None)
             }
