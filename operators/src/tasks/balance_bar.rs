@@ -61,8 +61,8 @@ const AT: f64 = 0.03;
 /// covers the expert's whole first lift (to 0.15 m). The tilt that reveals the centre of mass
 /// develops during the lift (about 7 degrees when the lift starts, 35 after six steps, 43 after
 /// ten), so an event that ended at 0.1 m put the median event frame at the lift's first step,
-/// where the frame's tokens tell the centre of mass no better than chance (`wksp probe`: 0.40
-/// from the event patch, 0.55 from all patches; 0.87 and 1.00 ten steps later).
+/// where the frame's tokens tell the centre of mass little better than chance (`wksp probe
+/// --features tokens.global` on 60 demos: 0.52 there, 1.00 ten steps later; README).
 const EVENT_HEIGHT: f64 = 0.16;
 const PRIVILEGED: [(&str, PrivilegedKind); 6] = [
     ("privileged.com_offset", PrivilegedKind::Float),
