@@ -554,27 +554,27 @@ struct InfoArgs {
 struct ProbeArgs {
     /// Dataset directory.
     dir: PathBuf,
-    /// Feature columns, comma-separated, each probed on its own (float vectors or tensors).
-    #[arg(long, value_delimiter = ',', default_value = "workspace.token")]
-    features: Vec<String>,
-    /// The hidden variable: a scalar column constant within each episode.
-    #[arg(long, default_value = "privileged.com_offset")]
-    target: String,
-    /// Offset 0 is this bool column's first true frame.
-    #[arg(long, default_value = "privileged.event")]
-    anchor: String,
-    /// First offset, frames.
-    #[arg(long, default_value_t = -20, allow_hyphen_values = true)]
-    from: i64,
-    /// Last offset, frames.
-    #[arg(long, default_value_t = 100)]
-    to: i64,
-    /// Offset step, frames.
-    #[arg(long, default_value_t = 10)]
-    step: usize,
-    /// Folds by episode.
-    #[arg(long, default_value_t = 5)]
-    folds: usize,
+    /// Feature columns, comma-separated, each probed on its own (float vectors or tensors; default workspace.token).
+    #[arg(long, value_delimiter = ',')]
+    features: Option<Vec<String>>,
+    /// The hidden variable: a scalar column constant within each episode (default privileged.com_offset).
+    #[arg(long)]
+    target: Option<String>,
+    /// Offset 0 is this bool column's first true frame (default privileged.event).
+    #[arg(long)]
+    anchor: Option<String>,
+    /// First offset, frames (default -20).
+    #[arg(long, allow_hyphen_values = true)]
+    from: Option<i64>,
+    /// Last offset, frames (default 100).
+    #[arg(long)]
+    to: Option<i64>,
+    /// Offset step, frames (default 10).
+    #[arg(long)]
+    step: Option<usize>,
+    /// Folds by episode (default 5).
+    #[arg(long)]
+    folds: Option<usize>,
     /// Write report.md and report.json here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -927,15 +927,17 @@ fn plot(args: &PlotArgs) -> Result<()> {
 
 fn probe(args: &ProbeArgs) -> Result<()> {
     use wksp::pipelines::probe::{ProbeConfig, probe};
+    // Defaults live in `ProbeConfig::default`; a flag replaces one.
+    let defaults = ProbeConfig::default();
     let config = ProbeConfig {
-        features: args.features.clone(),
-        target: args.target.clone(),
-        anchor: args.anchor.clone(),
-        from: args.from,
-        to: args.to,
-        step: args.step,
-        folds: args.folds,
-        ..ProbeConfig::default()
+        features: args.features.clone().unwrap_or(defaults.features),
+        target: args.target.clone().unwrap_or(defaults.target),
+        anchor: args.anchor.clone().unwrap_or(defaults.anchor),
+        from: args.from.unwrap_or(defaults.from),
+        to: args.to.unwrap_or(defaults.to),
+        step: args.step.unwrap_or(defaults.step),
+        folds: args.folds.unwrap_or(defaults.folds),
+        ridge: defaults.ridge,
     };
     let report = probe(&args.dir, &config)?;
     let markdown = report.to_markdown();
@@ -1342,8 +1344,11 @@ fn eval(args: &EvalArgs) -> Result<()> {
 /// `wksp bench --threads N` runs candle's pool on N threads.
 fn candle_threads_for(command: &Command) {
     let threads = match command {
-        Command::Quickstart(_) if std::env::var_os("RAYON_NUM_THREADS").is_none() => 1,
-        Command::Experiment(a) if matches!(a.experiment, ExperimentName::PointGoal) && std::env::var_os("RAYON_NUM_THREADS").is_none() => 1,
+        Command::Quickstart(_) | Command::Experiment(ExperimentArgs { experiment: ExperimentName::PointGoal, .. })
+            if std::env::var_os("RAYON_NUM_THREADS").is_none() =>
+        {
+            1
+        }
         Command::Bench(a) => a.threads.max(1),
         _ => return,
     };
