@@ -21,7 +21,7 @@ use wksp::operators::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerCon
 use wksp::operators::models::optim::{AdamW, AdamWConfig, clip_grad_norm};
 use wksp::operators::models::seeded_init::{SeededVarMap, normals};
 use wksp::operators::models::unet::{ConditionalUnet1d, UnetConfig};
-use wksp::operators::models::workspace::{ObservationInput, SetLossConfig, WorkspaceModelConfig, set_loss};
+use wksp::operators::models::workspace::{ObservationInput, SetLossConfig, SlotInput, WorkspaceModelConfig, set_loss};
 use wksp::operators::train_encoder::WorkspaceModel;
 
 /// All cases, as the JSON both sides read.
@@ -130,6 +130,7 @@ pub fn run_case(c: &Value) -> candle_core::Result<f64> {
                 trunk_hidden: u(c, "trunk_hidden"),
                 trunk_layers: u(c, "trunk_layers"),
                 feature_dim: u(c, "feature_dim"),
+                slot: SlotInput::Learned,
             };
             let model = WorkspaceModel::new(&config, 0).map_err(candle_core::Error::wrap)?;
             let named: HashMap<String, Var> = model.vars.data().lock().map_err(|_| candle_core::Error::Msg("lock".into()))?.clone();
@@ -138,7 +139,7 @@ pub fn run_case(c: &Value) -> candle_core::Result<f64> {
             let obs_shape: Vec<usize> = if patches > 0 { vec![b, t, patches, f] } else { vec![b, t, f] };
             let obs = Tensor::from_vec(normals(&mut rng, obs_shape.iter().product()), obs_shape, &dev)?;
             let proprio = Tensor::from_vec(normals(&mut rng, b * t * config.proprio_dim), (b, t, config.proprio_dim), &dev)?;
-            let z = Tensor::from_vec(normals(&mut rng, b * t * config.hidden), (b, t, config.hidden), &dev)?;
+            let z = model.encoder.slot_inputs(b, t, |n| normals(&mut rng, n))?;
             let k = u(c, "set_size");
             let targets: Vec<Vec<Vec<f32>>> = (0..b * t).map(|_| (0..k).map(|_| normals(&mut rng, config.feature_dim)).collect()).collect();
             median_ms(

@@ -327,12 +327,12 @@ impl WorkspaceModel {
         Ok(Self { encoder, decoder, vars, config: config.clone() })
     }
 
-    /// The workspace tokens w_t `[T, D]` of one episode, in one causal pass, with slots z drawn
-    /// from (`seed`, episode).
+    /// The workspace tokens w_t `[T, D]` of one episode, in one causal pass (slots z, when
+    /// drawn, from (`seed`, episode)).
     pub fn workspace_tokens(&self, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<Tensor> {
         let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
         let mut run = || -> candle_core::Result<Tensor> {
-            let batch = EncoderBatch::new(&[episode], proprio_dims, self.config.hidden, &mut rng)?;
+            let batch = EncoderBatch::new(&[episode], proprio_dims, &self.encoder, &mut rng)?;
             self.encoder.forward(&batch.obs, &batch.proprio, &batch.z, false)?.squeeze(0)
         };
         run().map_err(model_err)
@@ -366,7 +366,7 @@ struct EncoderBatch {
 }
 
 impl EncoderBatch {
-    fn new(episodes: &[&EncoderEpisode], proprio_dims: usize, hidden: usize, rng: &mut ChaCha8Rng) -> candle_core::Result<Self> {
+    fn new(episodes: &[&EncoderEpisode], proprio_dims: usize, encoder: &WorkspaceEncoder, rng: &mut ChaCha8Rng) -> candle_core::Result<Self> {
         let (b, t) = (episodes.len(), episodes.iter().map(|e| e.len()).max().unwrap_or(0));
         let observation = episodes[0].observation;
         let width = step_width(observation);
@@ -385,7 +385,7 @@ impl EncoderBatch {
         Ok(Self {
             obs,
             proprio: Tensor::from_vec(proprio, (b, t, proprio_dims), &Device::Cpu)?,
-            z: Tensor::from_vec(normals(rng, b * t * hidden), (b, t, hidden), &Device::Cpu)?,
+            z: encoder.slot_inputs(b, t, |n| normals(rng, n))?,
             steps: Tensor::from_vec(steps, episodes.iter().map(|e| e.len()).sum::<usize>(), &Device::Cpu)?,
             targets: episodes.iter().flat_map(|e| e.targets.iter().cloned()).collect(),
         })
@@ -473,7 +473,7 @@ pub fn train_encoder(
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
     let loss_of = |idx: &[usize], rng: &mut ChaCha8Rng, train: bool| -> candle_core::Result<(Tensor, f32, f32)> {
         let batch: Vec<&EncoderEpisode> = idx.iter().map(|&i| &episodes[i]).collect();
-        let batch = EncoderBatch::new(&batch, config.proprio_dims, config.model.hidden, rng)?;
+        let batch = EncoderBatch::new(&batch, config.proprio_dims, &model.encoder, rng)?;
         let (features, logits) = batch.decode(&model, train)?;
         let l = set_loss(&features, &logits, &batch.targets, &config.loss)?;
         Ok((l.total, l.feature, l.active))
@@ -553,7 +553,7 @@ pub type SlotReadings = Vec<Vec<(f32, Vec<f32>)>>;
 pub fn decode_episode(model: &WorkspaceModel, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<SlotReadings> {
     let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
     let mut run = || -> candle_core::Result<SlotReadings> {
-        let (features, logits) = EncoderBatch::new(&[episode], proprio_dims, model.config.hidden, &mut rng)?.decode(model, false)?;
+        let (features, logits) = EncoderBatch::new(&[episode], proprio_dims, &model.encoder, &mut rng)?.decode(model, false)?;
         let probs = candle_nn::ops::sigmoid(&logits)?.to_vec2::<f32>()?;
         let features = features.to_vec3::<f32>()?;
         Ok(probs.into_iter().zip(features).map(|(p, f)| p.into_iter().zip(f).collect()).collect())
@@ -564,6 +564,7 @@ pub fn decode_episode(model: &WorkspaceModel, episode: &EncoderEpisode, proprio_
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::models::workspace::SlotInput;
 
     fn episode(episode: i64, steps: usize, rng: &mut ChaCha8Rng) -> EncoderEpisode {
         let observation = ObservationInput::Patches { patches: 3, dim: 4 };
@@ -583,10 +584,11 @@ mod tests {
             trunk_hidden: 8,
             slots: 2,
             feature_dim: 4,
+            slot: SlotInput::Noise, // the padding check below reuses the batch's drawn slots
             ..WorkspaceModelConfig::state(2, 2)
         };
         let model = WorkspaceModel::new(&config, 3).unwrap();
-        let batch = EncoderBatch::new(&[&short, &long], 2, 8, &mut rng).unwrap();
+        let batch = EncoderBatch::new(&[&short, &long], 2, &model.encoder, &mut rng).unwrap();
         assert_eq!(batch.steps.to_vec1::<u32>().unwrap(), vec![0, 1, 2, 5, 6, 7, 8, 9]);
         let (features, logits) = batch.decode(&model, false).unwrap();
         assert_eq!(features.dims(), &[8, 2, 4]);

@@ -3,21 +3,24 @@
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use wksp_operators::models::workspace::{ObservationInput, SetDecoder, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
+use wksp_operators::models::workspace::{ObservationInput, SetDecoder, SetLossConfig, SlotInput, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
 
 fn configs() -> Vec<WorkspaceModelConfig> {
     let state = WorkspaceModelConfig { hidden: 32, slots: 3, trunk_hidden: 24, ..WorkspaceModelConfig::state(3, 1) };
     let patches = WorkspaceModelConfig { observation: ObservationInput::Patches { patches: 5, dim: 6 }, feature_dim: 6, proprio_dim: 2, ..state.clone() };
-    vec![state, patches]
+    let drawn = WorkspaceModelConfig { slot: SlotInput::Noise, ..patches.clone() };
+    vec![state, patches, drawn]
 }
 
-fn inputs(c: &WorkspaceModelConfig, b: usize, t: usize, dev: &Device) -> (Tensor, Tensor, Tensor) {
+/// Observations, proprio and the encoder's slot inputs for B histories of T steps.
+fn inputs(enc: &WorkspaceEncoder, b: usize, t: usize, dev: &Device) -> (Tensor, Tensor, Tensor) {
+    let c = enc.config();
     let obs = match c.observation {
         ObservationInput::State { dim } => Tensor::randn(0f32, 1., (b, t, dim), dev).unwrap(),
         ObservationInput::Patches { patches, dim } => Tensor::randn(0f32, 1., (b, t, patches, dim), dev).unwrap(),
     };
     let proprio = Tensor::randn(0f32, 1., (b, t, c.proprio_dim), dev).unwrap();
-    let z = Tensor::randn(0f32, 1., (b, t, c.hidden), dev).unwrap();
+    let z = enc.slot_inputs(b, t, |n| Tensor::randn(0f32, 1., n, dev).unwrap().to_vec1().unwrap()).unwrap();
     (obs, proprio, z)
 }
 
@@ -27,13 +30,13 @@ fn the_kv_cached_step_equals_the_full_causal_pass() {
     for c in configs() {
         let map = VarMap::new();
         let enc = WorkspaceEncoder::new(&c, VarBuilder::from_varmap(&map, DType::F32, &dev).pp("encoder")).unwrap();
-        let (obs, proprio, z) = inputs(&c, 2, 7, &dev);
+        let (obs, proprio, z) = inputs(&enc, 2, 7, &dev);
         let full = enc.forward(&obs, &proprio, &z, false).unwrap();
         let mut cache = enc.new_cache();
         for t in 0..7 {
             let w = enc.step(&obs.i((.., t..t + 1)).unwrap(), &proprio.i((.., t..t + 1)).unwrap(), &z.i((.., t..t + 1)).unwrap(), &mut cache).unwrap();
             let diff = (w.squeeze(1).unwrap() - full.i((.., t)).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff < 1e-5, "{:?}: step {t} differs by {diff}", c.observation);
+            assert!(diff < 1e-5, "{:?} {:?}: step {t} differs by {diff}", c.observation, c.slot);
         }
         // Causality: changing the future leaves the past untouched.
         let mut later = obs.to_vec3::<f32>().ok();
@@ -55,7 +58,7 @@ fn every_parameter_receives_a_nonzero_gradient() {
         let vb = VarBuilder::from_varmap(&map, DType::F32, &dev);
         let enc = WorkspaceEncoder::new(&c, vb.pp("encoder")).unwrap();
         let dec = SetDecoder::new(&c, vb.pp("decoder")).unwrap();
-        let (obs, proprio, z) = inputs(&c, 2, 4, &dev);
+        let (obs, proprio, z) = inputs(&enc, 2, 4, &dev);
         let w = enc.forward(&obs, &proprio, &z, true).unwrap();
         let (feat, logits) = dec.forward(&w.reshape((8, c.hidden)).unwrap(), true).unwrap();
         let targets: Vec<Vec<Vec<f32>>> = (0..8).map(|n| (0..n % 3).map(|k| vec![0.5 * k as f32; c.feature_dim]).collect()).collect();
@@ -87,4 +90,34 @@ fn the_set_loss_follows_its_definition() {
     let l = set_loss(&feat, &logits, &[vec![vec![2.0, 3.0]]], &cfg).unwrap();
     assert!((l.feature - 1.0).abs() < 1e-6);
     assert!((l.total.to_scalar::<f32>().unwrap() - 2.0).abs() < 1e-6);
+}
+
+#[test]
+fn a_learned_slot_is_one_trained_vector_and_draws_no_noise() {
+    let dev = Device::Cpu;
+    let c = &configs()[1];
+    let map = VarMap::new();
+    let enc = WorkspaceEncoder::new(c, VarBuilder::from_varmap(&map, DType::F32, &dev).pp("encoder")).unwrap();
+    let z = enc.slot_inputs(2, 3, |_| panic!("a learned slot draws no noise")).unwrap();
+    assert_eq!(z.dims(), &[2, 3, c.hidden]);
+    let slot = map.data().lock().unwrap()["encoder.slot"].as_tensor().to_vec1::<f32>().unwrap();
+    for row in z.reshape((6, c.hidden)).unwrap().to_vec2::<f32>().unwrap() {
+        assert_eq!(row, slot);
+    }
+    // Drawn slots take the draws, in order, and add no variable.
+    let drawn = WorkspaceModelConfig { slot: SlotInput::Noise, ..c.clone() };
+    let map = VarMap::new();
+    let enc = WorkspaceEncoder::new(&drawn, VarBuilder::from_varmap(&map, DType::F32, &dev).pp("encoder")).unwrap();
+    let z = enc.slot_inputs(1, 2, |n| (0..n).map(|i| i as f32).collect()).unwrap();
+    assert_eq!(z.flatten_all().unwrap().to_vec1::<f32>().unwrap(), (0..2 * c.hidden).map(|i| i as f32).collect::<Vec<_>>());
+    assert!(!map.data().lock().unwrap().contains_key("encoder.slot"));
+}
+
+#[test]
+fn a_config_written_before_the_slot_field_reads_as_drawn_slots() {
+    let mut json = serde_json::to_value(WorkspaceModelConfig::state(3, 1)).unwrap();
+    assert_eq!(json["slot"], "learned");
+    json.as_object_mut().unwrap().remove("slot");
+    let old: WorkspaceModelConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(old.slot, SlotInput::Noise);
 }

@@ -4,13 +4,14 @@
 //!
 //! Encoder tokens per timestep t, in order: the observation token (a cross-attention pooler with
 //! one learned query over the patch tokens, or a linear map of a state observation), the
-//! proprio token (an MLP), and the input slot z_t ~ N(0, I). A learned embedding marks the
+//! proprio token (an MLP), and the input slot z_t ([`SlotInput`]: one learned vector initialized
+//! from N(0, I), or a fresh N(0, I) draw per call for encoders trained before it). A learned embedding marks the
 //! position within the timestep, a fixed sinusoid the timestep; a causal transformer runs over
 //! the 3T tokens and its output at slot t is w_t. [`WorkspaceEncoder::step`] does the same one
 //! timestep at a time with a KV cache.
 //!
 //! `VarBuilder` paths are the checkpoint keys: `encoder.obs_proj`, `encoder.pooler.*`,
-//! `encoder.proprio.*`, `encoder.within_step`, `encoder.blocks.{i}.*`, `encoder.ln_f`,
+//! `encoder.proprio.*`, `encoder.within_step`, `encoder.slot` (learned slots only), `encoder.blocks.{i}.*`, `encoder.ln_f`,
 //! `decoder.queries`, `decoder.layers.{i}.*`, `decoder.ln`, `decoder.trunk.{i}`,
 //! `decoder.feature`, `decoder.existence`.
 
@@ -37,6 +38,28 @@ pub enum ObservationInput {
         /// Width of a patch token.
         dim: usize,
     },
+}
+
+/// What fills the input slot z_t whose encoder output is the workspace token w_t.
+///
+/// The paper's z_t are "initialized to be N(0, I)": read as a learned input, since a fresh
+/// draw per step is noise the token carries into the policy. Measured (README, "Why Wksp does
+/// not remember on BalanceBar"): with fresh draws, the slots' noise made up 0.0485 of the
+/// 0.0495 variance of a 300-step BalanceBar token across episodes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SlotInput {
+    /// One learned vector `encoder.slot` `[D]`, initialized from N(0, I), at every timestep.
+    Learned,
+    /// A fresh z_t ~ N(0, I) per timestep and call (encoders trained before `Learned`).
+    Noise,
+}
+
+impl SlotInput {
+    /// What a configuration without the field means: the encoders written before it.
+    fn written_before_the_field() -> Self {
+        Self::Noise
+    }
 }
 
 /// Workspace model sizes (paper table "Hyperparameters for Workspace Training").
@@ -71,6 +94,9 @@ pub struct WorkspaceModelConfig {
     pub trunk_layers: usize,
     /// Width of a reconstructed salient element (the patch width, or the state width).
     pub feature_dim: usize,
+    /// What fills the input slot z_t.
+    #[serde(default = "SlotInput::written_before_the_field")]
+    pub slot: SlotInput,
 }
 
 impl WorkspaceModelConfig {
@@ -91,6 +117,7 @@ impl WorkspaceModelConfig {
             trunk_hidden: 64,
             trunk_layers: 2,
             feature_dim: obs_dim,
+            slot: SlotInput::Learned,
         }
     }
 }
@@ -106,6 +133,8 @@ pub struct WorkspaceEncoder {
     tokenizer: ObsTokenizer,
     proprio: Mlp,
     within_step: Tensor,
+    /// The learned slot `[D]`, or None when z_t is drawn per call.
+    slot: Option<Tensor>,
     blocks: Vec<SelfAttentionBlock>,
     ln_f: LayerNorm,
 }
@@ -130,9 +159,23 @@ impl WorkspaceEncoder {
             tokenizer,
             proprio: Mlp::new(config.proprio_dim, d, d, vb.pp("proprio"))?,
             within_step: vb.get_with_hints((3, d), "within_step", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            slot: match config.slot {
+                SlotInput::Learned => Some(vb.get_with_hints(d, "slot", Init::Randn { mean: 0.0, stdev: 1.0 })?),
+                SlotInput::Noise => None,
+            },
             blocks,
             ln_f: LayerNorm::new(d, vb.pp("ln_f"))?,
         })
+    }
+
+    /// The slot inputs z `[B, T, D]` for B histories of T steps: the learned slot at every step,
+    /// or `noise(B * T * D)` standard normal draws.
+    pub fn slot_inputs(&self, b: usize, t: usize, noise: impl FnOnce(usize) -> Vec<f32>) -> Result<Tensor> {
+        let d = self.config.hidden;
+        match &self.slot {
+            Some(slot) => slot.reshape((1, 1, d))?.broadcast_as((b, t, d))?.contiguous(),
+            None => Tensor::from_vec(noise(b * t * d), (b, t, d), &candle_core::Device::Cpu),
+        }
     }
 
     /// Observation tokens: `[B, T, F]` (state) or `[B, T, P, F]` (patches) -> `[B, T, D]`.

@@ -252,7 +252,7 @@ pub fn evaluate(
                     r.history.memory.push(r.keyframes.memory());
                 }
                 Deployment::Wksp { model, backbone } => {
-                    let (hidden, proprio_dims) = (model.config.hidden, model.config.proprio_dim);
+                    let proprio_dims = model.config.proprio_dim;
                     let state = Tensor::from_slice(&raw, (1, 1, raw.len()), &Device::Cpu).map_err(model_err)?;
                     let obs = match (backbone, model.config.observation) {
                         (Some((backbone, camera)), ObservationInput::Patches { patches, dim }) => {
@@ -262,7 +262,7 @@ pub fn evaluate(
                     };
                     let mut step = || -> candle_core::Result<Vec<f32>> {
                         let proprio = state.narrow(2, 0, proprio_dims)?.contiguous()?;
-                        let z = Tensor::from_vec(normals(&mut r.z_rng, hidden), (1, 1, hidden), &Device::Cpu)?;
+                        let z = model.encoder.slot_inputs(1, 1, |n| normals(&mut r.z_rng, n))?;
                         model.encoder.step(&obs, &proprio, &z, &mut r.cache)?.flatten_all()?.to_vec1::<f32>()
                     };
                     let token = step().map_err(model_err)?;
