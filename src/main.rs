@@ -534,7 +534,7 @@ struct EncodeArgs {
     /// A `wksp train-encoder` run directory.
     #[arg(long)]
     run: PathBuf,
-    /// Seed of the slots z.
+    /// Seed of the slots z of an encoder with drawn slots (`slot = "noise"`; a learned slot draws none).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Output dataset directory.

@@ -7,7 +7,7 @@
 //! encoder's observation: `observation.state` itself for a state encoder, the patch-token
 //! column it was trained on (`tokens.global`) for an image one; one episode at a time.
 //! Out: the input plus `workspace.token` (FixedSizeList<Float32, D>): w_t, from the causal
-//! pass over the episode's frames 0..=t with slots z drawn from (seed, episode).
+//! pass over the episode's frames 0..=t with slots z (drawn, for an encoder with `SlotInput::Noise`, from (seed, episode)).
 //!
 //! # State
 //! Per episode: frames are held until the episode ends, then encoded in one causal pass (equal
@@ -36,7 +36,7 @@ pub use crate::schema::WORKSPACE_TOKEN;
 pub struct EncodeConfig {
     /// A `wksp train-encoder` run directory (`config.json`, `model.safetensors`).
     pub run: PathBuf,
-    /// Seed of the slots z.
+    /// Seed of the slots z of an encoder with drawn slots (a learned slot draws none).
     #[serde(default)]
     pub seed: u64,
 }
