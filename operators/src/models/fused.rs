@@ -10,6 +10,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::linear::repeat_rows;
+
 /// `mish(x) = x · tanh(softplus(x))` (f32), with gradient
 /// `tanh(sp) + x · (1 − tanh²(sp)) · sigmoid(x)`.
 pub fn mish(x: &Tensor) -> Result<Tensor> {
@@ -88,7 +90,13 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Resul
     if x.dtype() != DType::F32 {
         return candle_nn::ops::layer_norm_slow(x, weight, bias, eps);
     }
-    x.contiguous()?.apply_op1(Normalize { eps })?.broadcast_mul(weight)?.broadcast_add(bias)
+    // The affine part over rows through `repeat_rows`: its gradient to weight and bias is a
+    // matmul, not candle's strided reduction of a broadcast (see `models::linear`).
+    let normalized = x.contiguous()?.apply_op1(Normalize { eps })?;
+    let d = weight.elem_count();
+    let rows = normalized.elem_count() / d.max(1);
+    let flat = normalized.reshape((rows, d))?;
+    ((flat * repeat_rows(weight, rows)?)? + repeat_rows(bias, rows)?)?.reshape(normalized.shape())
 }
 
 /// `(x − mean) / √(var + eps)` over the last dimension, without an affine part (GroupNorm's

@@ -6,6 +6,7 @@ pub mod conv;
 pub mod diffusion_policy;
 pub mod ema;
 pub mod fused;
+pub mod linear;
 pub mod matching;
 pub mod noise_scheduler;
 pub mod optim;

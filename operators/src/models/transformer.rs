@@ -5,7 +5,9 @@
 //! Shapes: `B` batch, `T` tokens, `D` model width, `H` heads, `D/H` head width.
 
 use candle_core::{DType, Device, Result, Tensor};
-use candle_nn::{Init, Linear, Module, VarBuilder, linear};
+use candle_nn::{Init, Module, VarBuilder};
+
+use super::linear::{Linear, linear};
 
 /// Layer norm over the last dimension, `y = (x − mean) / √(var + eps) · weight + bias`.
 #[derive(Debug, Clone)]

@@ -16,7 +16,9 @@
 //! right (candle's are not).
 
 use candle_core::{D, Module, Result, Tensor};
-use candle_nn::{Init, Linear, VarBuilder, linear};
+use candle_nn::{Init, VarBuilder};
+
+use super::linear::{Linear, linear};
 
 use super::conv::{Conv1d, conv1d};
 use serde::{Deserialize, Serialize};

@@ -16,7 +16,9 @@
 //! `decoder.feature`, `decoder.existence`.
 
 use candle_core::{D, IndexOp, Result, Tensor};
-use candle_nn::{Init, Linear, Module, VarBuilder, linear};
+use candle_nn::{Init, Module, VarBuilder};
+
+use super::linear::{Linear, linear, repeat_rows};
 use serde::{Deserialize, Serialize};
 
 use super::matching::match_slots;
@@ -173,7 +175,7 @@ impl WorkspaceEncoder {
     pub fn slot_inputs(&self, b: usize, t: usize, noise: impl FnOnce(usize) -> Vec<f32>) -> Result<Tensor> {
         let d = self.config.hidden;
         match &self.slot {
-            Some(slot) => slot.reshape((1, 1, d))?.broadcast_as((b, t, d))?.contiguous(),
+            Some(slot) => repeat_rows(slot, b * t)?.reshape((b, t, d)),
             None => Tensor::from_vec(noise(b * t * d), (b, t, d), &candle_core::Device::Cpu),
         }
     }
@@ -185,7 +187,7 @@ impl WorkspaceEncoder {
             ObsTokenizer::Patches { proj, query, attn } => {
                 let (b, t, p, f) = obs.dims4()?;
                 let kv = proj.forward(&obs.reshape((b * t, p, f))?)?;
-                let q = query.broadcast_as((b * t, 1, self.config.hidden))?.contiguous()?;
+                let q = repeat_rows(&query.reshape((1, self.config.hidden))?, b * t)?; // [B T, 1, D]
                 attn.forward(&q, &kv, None)?.reshape((b, t, self.config.hidden))
             }
         }
@@ -198,7 +200,7 @@ impl WorkspaceEncoder {
         let (b, t, d) = o.dims3()?;
         let step = sinusoidal(t0 + t, d, o.device())?.i(t0..t0 + t)?.unsqueeze(1)?; // [T, 1, D]
         let x = Tensor::stack(&[&o, &p, z], 2)?; // [B, T, 3, D]
-        let x = x.broadcast_add(&self.within_step)?.broadcast_add(&step)?;
+        let x = (x + repeat_rows(&self.within_step, b * t)?.reshape((b, t, 3, d))?)?.broadcast_add(&step)?;
         x.reshape((b, 3 * t, d))
     }
 
@@ -272,10 +274,9 @@ impl SetDecoder {
 
     /// w `[N, D]` -> (features `[N, m, F]`, existence logits `[N, m]`).
     pub fn forward(&self, w: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
-        let (n, d) = w.dims2()?;
-        let (m, _) = self.queries.dims2()?;
+        let n = w.dim(0)?;
         let memory = w.unsqueeze(1)?;
-        let mut q = self.queries.unsqueeze(0)?.broadcast_as((n, m, d))?.contiguous()?;
+        let mut q = repeat_rows(&self.queries, n)?; // [N, m, D]
         for layer in &self.layers {
             q = layer.forward(&q, &memory, train)?;
         }
