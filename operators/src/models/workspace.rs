@@ -4,23 +4,22 @@
 //!
 //! Encoder tokens per timestep t, in order: the observation token (a cross-attention pooler with
 //! one learned query over the patch tokens, or a linear map of a state observation), the
-//! proprio token (an MLP), and the input slot z_t ([`SlotInput`]: one learned vector initialized
-//! from N(0, I), or a fresh N(0, I) draw per call for encoders trained before it). A learned embedding marks the
-//! position within the timestep, a fixed sinusoid the timestep; a causal transformer runs over
-//! the 3T tokens and its output at slot t is w_t. [`WorkspaceEncoder::step`] does the same one
-//! timestep at a time with a KV cache.
+//! proprio token (an MLP), and the input slot z_t ([`SlotInput`]: one learned vector
+//! initialized from N(0, I), or a fresh N(0, I) draw per call for encoders trained before it).
+//! A learned embedding marks the position within the timestep, a fixed sinusoid the timestep;
+//! a causal transformer runs over the 3T tokens and its output at slot t is w_t.
+//! [`WorkspaceEncoder::step`] does the same one timestep at a time with a KV cache.
 //!
 //! `VarBuilder` paths are the checkpoint keys: `encoder.obs_proj`, `encoder.pooler.*`,
-//! `encoder.proprio.*`, `encoder.within_step`, `encoder.slot` (learned slots only), `encoder.blocks.{i}.*`, `encoder.ln_f`,
-//! `decoder.queries`, `decoder.layers.{i}.*`, `decoder.ln`, `decoder.trunk.{i}`,
-//! `decoder.feature`, `decoder.existence`.
+//! `encoder.proprio.*`, `encoder.within_step`, `encoder.slot` (learned slots only),
+//! `encoder.blocks.{i}.*`, `encoder.ln_f`, `decoder.queries`, `decoder.layers.{i}.*`,
+//! `decoder.ln`, `decoder.trunk.{i}`, `decoder.feature`, `decoder.existence`.
 
 use candle_core::{D, IndexOp, Result, Tensor};
 use candle_nn::{Init, Module, VarBuilder};
-
-use super::linear::{Linear, linear, repeat_rows};
 use serde::{Deserialize, Serialize};
 
+use super::linear::{Linear, linear, repeat_rows};
 use super::matching::match_slots;
 use super::transformer::{Attention, CrossAttentionBlock, KvCache, LayerNorm, Mlp, SelfAttentionBlock, causal_mask, sinusoidal};
 
@@ -176,7 +175,7 @@ impl WorkspaceEncoder {
         let d = self.config.hidden;
         match &self.slot {
             Some(slot) => repeat_rows(slot, b * t)?.reshape((b, t, d)),
-            None => Tensor::from_vec(noise(b * t * d), (b, t, d), &candle_core::Device::Cpu),
+            None => Tensor::from_vec(noise(b * t * d), (b, t, d), self.within_step.device()),
         }
     }
 
