@@ -7,11 +7,13 @@
 //! restored.
 //!
 //! Why not `broadcast_add`: candle's backward of a broadcast sums the gradient over the
-//! broadcast dimensions with a strided reduction, about 750 ms for a `[136192, 64]` gradient
-//! on this project's 2-core machine (the pooler's keys of one batch of 16 BalanceBar episodes:
-//! 2128 frames x 64 patches). Here the parameter enters through a rank-one matmul `1_N p`,
-//! whose backward is the matmul `1_Nᵀ g`, about 8 ms for the same gradient. The forward values
-//! are the same to the bit (each row is `1.0 * p`).
+//! broadcast dimensions with a strided reduction. Here the parameter enters through a rank-one
+//! matmul `1_N p`, whose backward is the matmul `1_Nᵀ g`. `cargo run --example
+//! bias_gradient_timing` (the pooler's keys of one batch of 16 BalanceBar episodes, 2128
+//! frames x 64 patches, a `[2128, 64, 64]` output): the whole backward 397-502 ms with
+//! `broadcast_add`, 192-226 ms with `repeat_rows` (three runs each, a build beside them), the
+//! rest being candle's bookkeeping of the output's own gradient. The forward values are the
+//! same to the bit (each row is `1.0 * p`).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
