@@ -1,5 +1,6 @@
 //! Fused ops with their own backward pass, for the hot paths on CPU: Mish (the U-Net's
-//! activation), softmax over the last dimension and layer norm (the transformers').
+//! activation), softmax over the last dimension, plain or causal, and layer norm (the
+//! transformers').
 //!
 //! Composed from candle ops, each is five to nine kernels forward and as many temporaries in
 //! backward (candle's own fused `softmax_last_dim` and `LayerNorm` have no backward at all);
@@ -82,7 +83,24 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if x.dtype() != DType::F32 {
         return candle_nn::ops::softmax(x, D::Minus1);
     }
-    x.contiguous()?.apply_op1(Softmax)
+    x.contiguous()?.apply_op1(Softmax { causal: false })
+}
+
+/// Causal softmax of attention scores `[.., Tq, Tk]` (Tq ≤ Tk): query i sees keys
+/// `0..=Tk − Tq + i` (the cached ones and the new ones up to itself); the others get weight 0
+/// and gradient 0. One op in place of adding a `[Tq, Tk]` mask of −inf, whose sum is another
+/// scores-sized tensor in each direction.
+pub fn causal_softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    let (tq, tk) = (x.dim(D::Minus2)?, x.dim(D::Minus1)?);
+    if tq > tk {
+        candle_core::bail!("causal softmax: {tq} queries over {tk} keys");
+    }
+    if x.dtype() != DType::F32 {
+        let mask: Vec<f32> = (0..tq).flat_map(|i| (0..tk).map(move |j| if j <= tk - tq + i { 0.0 } else { f32::NEG_INFINITY })).collect();
+        let mask = Tensor::from_vec(mask, (tq, tk), x.device())?.to_dtype(x.dtype())?;
+        return candle_nn::ops::softmax(&x.broadcast_add(&mask)?, D::Minus1);
+    }
+    x.contiguous()?.apply_op1(Softmax { causal: true })
 }
 
 /// Layer norm over the last dimension: `(x − mean) / √(var + eps) · weight + bias` (f32).
@@ -111,15 +129,16 @@ pub fn normalize_last_dim(x: &Tensor, eps: f32) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Normalize { eps })
 }
 
-/// Runs `kernel(row, out)` over each last-dimension row of a contiguous f32 tensor.
-fn per_row(storage: &CpuStorage, layout: &Layout, op: &str, kernel: impl Fn(&[f32], &mut [f32]) + Sync) -> Result<(CpuStorage, Shape)> {
+/// Runs `kernel(i, row, out)` over each last-dimension row of a contiguous f32 tensor, `i`
+/// being the row's index.
+fn per_row(storage: &CpuStorage, layout: &Layout, op: &str, kernel: impl Fn(usize, &[f32], &mut [f32]) + Sync) -> Result<(CpuStorage, Shape)> {
     let x = f32_slice(storage, layout, op)?;
     let n = row_len(layout, op)?;
     let mut y = vec![0f32; x.len()];
     if x.len() < PARALLEL_FROM {
-        x.chunks(n).zip(y.chunks_mut(n)).for_each(|(row, out)| kernel(row, out));
+        x.chunks(n).zip(y.chunks_mut(n)).enumerate().for_each(|(i, (row, out))| kernel(i, row, out));
     } else {
-        x.par_chunks(n).zip(y.par_chunks_mut(n)).for_each(|(row, out)| kernel(row, out));
+        x.par_chunks(n).zip(y.par_chunks_mut(n)).enumerate().for_each(|(i, (row, out))| kernel(i, row, out));
     }
     Ok((CpuStorage::F32(y), layout.shape().clone()))
 }
@@ -155,14 +174,22 @@ fn row_len(layout: &Layout, op: &str) -> Result<usize> {
     layout.shape().dims().last().copied().filter(|&n| n > 0).ok_or_else(|| candle_core::Error::Msg(format!("{op}: empty last dimension")))
 }
 
-struct Softmax;
+/// Softmax over rows, all entries or (causal) the first `Tk − Tq + i + 1` of row i of each
+/// `[Tq, Tk]` matrix. The backward needs no mask: masked entries have y = 0.
+struct Softmax {
+    causal: bool,
+}
 
 impl CustomOp1 for Softmax {
     fn name(&self) -> &'static str {
-        "softmax-last-dim"
+        if self.causal { "causal-softmax-last-dim" } else { "softmax-last-dim" }
     }
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        per_row(storage, layout, "softmax", |row, out| {
+        let dims = layout.shape().dims();
+        let (tq, tk) = (dims.len().checked_sub(2).map_or(1, |i| dims[i]), dims.last().copied().unwrap_or(0));
+        per_row(storage, layout, "softmax", |i, row, out| {
+            let seen = if self.causal { (tk + 1 + i % tq.max(1)).saturating_sub(tq).min(row.len()) } else { row.len() };
+            let (row, out) = (&row[..seen], &mut out[..seen]);
             let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let mut sum = 0.0;
             for (o, &v) in out.iter_mut().zip(row) {
@@ -211,7 +238,7 @@ impl CustomOp1 for Normalize {
         "layer-norm"
     }
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        per_row(storage, layout, "layer norm", |row, out| {
+        per_row(storage, layout, "layer norm", |_, row, out| {
             let (mean, inv) = moments(row, self.eps);
             for (o, &v) in out.iter_mut().zip(row) {
                 *o = (v - mean) * inv;
@@ -302,6 +329,26 @@ mod tests {
         let (v, g) =
             compare(|t| softmax_last_dim(&t.broadcast_add(&mask)?), |t| candle_nn::ops::softmax(&t.broadcast_add(&mask)?, candle_core::D::Minus1), &x, &w);
         assert!(v < 1e-6 && g < 1e-5, "value gap {v}, gradient gap {g}");
+    }
+
+    #[test]
+    fn causal_softmax_equals_softmax_under_a_causal_mask_with_and_without_cached_keys() {
+        // The last size runs on rayon's threads.
+        for (tq, tk) in [(7, 7), (3, 8), (1, 5), (250, 260)] {
+            let values: Vec<f32> = (0..2 * tq * tk).map(|i| ((i * 37 % 101) as f32 - 50.0) / 13.0).collect();
+            let x = Var::from_vec(values, (2, tq, tk), &Device::Cpu).unwrap();
+            let w = Tensor::from_vec((0..2 * tq * tk).map(|i| ((i * 53 % 17) as f32 - 8.0) / 5.0).collect::<Vec<_>>(), (2, tq, tk), &Device::Cpu).unwrap();
+            let mask: Vec<f32> = (0..tq).flat_map(|i| (0..tk).map(move |j| if j <= tk - tq + i { 0.0 } else { f32::NEG_INFINITY })).collect();
+            let mask = Tensor::from_vec(mask, (tq, tk), &Device::Cpu).unwrap();
+            let (v, g) = compare(causal_softmax_last_dim, |t| candle_nn::ops::softmax(&t.broadcast_add(&mask)?, candle_core::D::Minus1), &x, &w);
+            assert!(v < 1e-6 && g < 1e-5, "{tq} x {tk}: value gap {v}, gradient gap {g}");
+            // The f64 path builds the mask itself.
+            let x64 = x.as_tensor().to_dtype(DType::F64).unwrap();
+            let gap = max_gap(&causal_softmax_last_dim(&x64).unwrap().to_dtype(DType::F32).unwrap(), &causal_softmax_last_dim(x.as_tensor()).unwrap());
+            assert!(gap < 1e-6, "{tq} x {tk}: f64 path differs by {gap}");
+        }
+        let x = Tensor::zeros((4, 3), DType::F32, &Device::Cpu).unwrap();
+        assert!(causal_softmax_last_dim(&x).is_err(), "more queries than keys");
     }
 
     #[test]

@@ -42,6 +42,25 @@ pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
     Ok(Linear { weight: layer.weight().clone(), bias: layer.bias().cloned() })
 }
 
+/// `in_dim -> out_dim` without a bias at `vb` (`weight`), initialized as candle-nn's
+/// `linear_no_bias`.
+pub fn linear_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let layer = candle_nn::linear_no_bias(in_dim, out_dim, vb)?;
+    Ok(Linear { weight: layer.weight().clone(), bias: None })
+}
+
+impl Linear {
+    /// The weight, `[out, in]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias, `[out]`.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (out_dim, in_dim) = self.weight.dims2()?;

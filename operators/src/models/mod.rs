@@ -1,7 +1,9 @@
 //! The learning core's models: candle layers with gradients everywhere ([`transformer`]), the
-//! workspace encoder and set decoder ([`workspace`]), exact assignment for the set loss
-//! ([`matching`]) and the diffusion noise schedule ([`noise_scheduler`]).
+//! workspace encoder and set decoder ([`workspace`]) with its image pooler
+//! ([`attention_pool`]), exact assignment for the set loss ([`matching`]) and the diffusion
+//! noise schedule ([`noise_scheduler`]).
 
+pub mod attention_pool;
 pub mod conv;
 pub mod diffusion_policy;
 pub mod ema;

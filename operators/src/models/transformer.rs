@@ -1,6 +1,7 @@
-//! Transformer layers in candle with gradients everywhere: layer norm and softmax are our fused
-//! ops with their own backward ([`super::fused`]; candle's fused `LayerNorm` and
-//! `softmax_last_dim` have none), and self-attention keeps a KV cache for step-by-step decoding.
+//! Transformer layers in candle with gradients everywhere: layer norm and softmax (plain, and
+//! causal without a mask tensor) are our fused ops with their own backward ([`super::fused`];
+//! candle's fused `LayerNorm` and `softmax_last_dim` have none), and self-attention keeps a KV
+//! cache for step-by-step decoding.
 //!
 //! Shapes: `B` batch, `T` tokens, `D` model width, `H` heads, `D/H` head width.
 
@@ -97,25 +98,22 @@ impl Attention {
         x.reshape((b, t, self.heads, d / self.heads))?.transpose(1, 2)?.contiguous()
     }
 
-    fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
         let (b, h, tq, hd) = q.dims4()?;
-        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let scores = match mask {
-            Some(m) => scores.broadcast_add(m)?,
-            None => scores,
-        };
-        let probs = super::fused::softmax_last_dim(&scores)?;
+        // Scaled before the product: the queries are Tk/D times smaller than the scores.
+        let scores = (q / (hd as f64).sqrt())?.matmul(&k.t()?)?;
+        let probs = if causal { super::fused::causal_softmax_last_dim(&scores)? } else { super::fused::softmax_last_dim(&scores)? };
         let out = probs.matmul(v)?.transpose(1, 2)?.reshape((b, tq, h * hd))?;
         self.o.forward(&out)
     }
 
-    /// Queries `[B, Tq, D]` attend to `kv` `[B, Tk, D]`; `mask` is additive `[Tq, Tk]`
-    /// (0 allowed, −inf blocked). Returns `[B, Tq, D]`.
-    pub fn forward(&self, x: &Tensor, kv: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    /// Queries `[B, Tq, D]` attend to `kv` `[B, Tk, D]`, causally or not: with `causal`, query
+    /// i sees keys `0..=Tk − Tq + i`. Returns `[B, Tq, D]`.
+    pub fn forward(&self, x: &Tensor, kv: &Tensor, causal: bool) -> Result<Tensor> {
         let q = self.split(&self.q.forward(x)?)?;
         let k = self.split(&self.k.forward(kv)?)?;
         let v = self.split(&self.v.forward(kv)?)?;
-        self.attend(&q, &k, &v, mask)
+        self.attend(&q, &k, &v, causal)
     }
 
     /// Self-attention of new tokens `[B, n, D]` over the cache plus themselves (causally
@@ -127,23 +125,12 @@ impl Attention {
             Some((k, v)) => (Tensor::cat(&[&k, &k_new], 2)?, Tensor::cat(&[&v, &v_new], 2)?),
             None => (k_new, v_new),
         };
-        let n = x.dim(1)?;
-        let past = k.dim(2)? - n;
-        let mask = causal_mask(n, past, x.device())?;
-        let out = self.attend(&q, &k, &v, Some(&mask))?;
+        let out = self.attend(&q, &k, &v, true)?;
         // Detached: the cache outlives the step, and a tracked one would keep every earlier
         // step's forward graph alive through `cat`.
         cache.kv = Some((k.detach(), v.detach()));
         Ok(out)
     }
-}
-
-/// Additive mask for `n` new tokens after `past` cached ones: token i sees every cached token
-/// and new tokens 0..=i. `[n, past + n]`.
-pub fn causal_mask(n: usize, past: usize, device: &Device) -> Result<Tensor> {
-    let total = past + n;
-    let values: Vec<f32> = (0..n).flat_map(|i| (0..total).map(move |j| if j <= past + i { 0.0 } else { f32::NEG_INFINITY })).collect();
-    Tensor::from_vec(values, (n, total), device)
 }
 
 /// Pre-norm self-attention block: `x + attn(ln1(x))`, then `x + mlp(ln2(x))`.
@@ -169,10 +156,10 @@ impl SelfAttentionBlock {
         })
     }
 
-    /// `[B, T, D] -> [B, T, D]` under an additive `[T, T]` mask.
-    pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    /// `[B, T, D] -> [B, T, D]`, token i attending to tokens `0..=i` if `causal`.
+    pub fn forward(&self, x: &Tensor, causal: bool, train: bool) -> Result<Tensor> {
         let h = self.ln1.forward(x)?;
-        let x = (x + dropout(&self.attn.forward(&h, &h, mask)?, self.dropout, train)?)?;
+        let x = (x + dropout(&self.attn.forward(&h, &h, causal)?, self.dropout, train)?)?;
         let h = self.mlp.forward(&self.ln2.forward(&x)?)?;
         &x + dropout(&h, self.dropout, train)?
     }
@@ -220,7 +207,7 @@ impl CrossAttentionBlock {
     /// Queries `[B, Q, D]` over one memory token `[B, 1, D]` -> `[B, Q, D]`.
     pub fn forward(&self, q: &Tensor, memory: &Tensor, train: bool) -> Result<Tensor> {
         let h = self.ln1.forward(q)?;
-        let q = (q + dropout(&self.self_attn.forward(&h, &h, None)?, self.dropout, train)?)?;
+        let q = (q + dropout(&self.self_attn.forward(&h, &h, false)?, self.dropout, train)?)?;
         let attended = self.cross_o.forward(&self.cross_v.forward(memory)?)?.broadcast_as(q.shape())?;
         let q = (&q + dropout(&attended, self.dropout, train)?)?;
         &q + dropout(&self.mlp.forward(&self.ln2.forward(&q)?)?, self.dropout, train)?

@@ -3,11 +3,12 @@
 //! salient set S_t from w_t, trained with a Hungarian-matched set loss.
 //!
 //! Encoder tokens per timestep t, in order: the observation token (a cross-attention pooler with
-//! one learned query over the patch tokens, or a linear map of a state observation), the
-//! proprio token (an MLP), and the input slot z_t ([`SlotInput`]: one learned vector
-//! initialized from N(0, I), or a fresh N(0, I) draw per call for encoders trained before it).
-//! A learned embedding marks the position within the timestep, a fixed sinusoid the timestep;
-//! a causal transformer runs over the 3T tokens and its output at slot t is w_t.
+//! one learned query over the patch tokens, [`AttentionPooler`], or a linear map of a state
+//! observation), the proprio token (an MLP), and the input slot z_t ([`SlotInput`]: one
+//! learned vector initialized from N(0, I), or a fresh N(0, I) draw per call for encoders
+//! trained before it). A learned embedding marks the position within the timestep, a fixed
+//! sinusoid the timestep; a causal transformer runs over the 3T tokens and its output at slot
+//! t is w_t.
 //! [`WorkspaceEncoder::step`] does the same one timestep at a time with a KV cache.
 //!
 //! `VarBuilder` paths are the checkpoint keys: `encoder.obs_proj`, `encoder.pooler.*`,
@@ -19,9 +20,10 @@ use candle_core::{D, IndexOp, Result, Tensor};
 use candle_nn::{Init, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use super::attention_pool::AttentionPooler;
 use super::linear::{Linear, linear, repeat_rows};
 use super::matching::match_slots;
-use super::transformer::{Attention, CrossAttentionBlock, KvCache, LayerNorm, Mlp, SelfAttentionBlock, causal_mask, sinusoidal};
+use super::transformer::{CrossAttentionBlock, KvCache, LayerNorm, Mlp, SelfAttentionBlock, sinusoidal};
 
 /// How observations enter the encoder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -125,7 +127,7 @@ impl WorkspaceModelConfig {
 
 enum ObsTokenizer {
     State(Linear),
-    Patches { proj: Linear, query: Tensor, attn: Attention },
+    Patches(AttentionPooler),
 }
 
 /// The causal workspace encoder f_φ.
@@ -146,11 +148,7 @@ impl WorkspaceEncoder {
         let d = config.hidden;
         let tokenizer = match config.observation {
             ObservationInput::State { dim } => ObsTokenizer::State(linear(dim, d, vb.pp("obs_proj"))?),
-            ObservationInput::Patches { dim, .. } => ObsTokenizer::Patches {
-                proj: linear(dim, d, vb.pp("obs_proj"))?,
-                query: vb.get_with_hints((1, 1, d), "pooler.query", Init::Randn { mean: 0.0, stdev: 0.02 })?,
-                attn: Attention::new(d, config.pooler_heads, vb.pp("pooler.attn"))?,
-            },
+            ObservationInput::Patches { dim, .. } => ObsTokenizer::Patches(AttentionPooler::new(dim, d, config.pooler_heads, vb.clone())?),
         };
         let blocks = (0..config.layers)
             .map(|i| SelfAttentionBlock::new(d, config.heads, config.mlp_ratio, config.dropout, vb.pp(format!("blocks.{i}"))))
@@ -183,11 +181,9 @@ impl WorkspaceEncoder {
     fn observation_tokens(&self, obs: &Tensor) -> Result<Tensor> {
         match &self.tokenizer {
             ObsTokenizer::State(proj) => proj.forward(obs),
-            ObsTokenizer::Patches { proj, query, attn } => {
+            ObsTokenizer::Patches(pooler) => {
                 let (b, t, p, f) = obs.dims4()?;
-                let kv = proj.forward(&obs.reshape((b * t, p, f))?)?;
-                let q = repeat_rows(&query.reshape((1, self.config.hidden))?, b * t)?; // [B T, 1, D]
-                attn.forward(&q, &kv, None)?.reshape((b, t, self.config.hidden))
+                pooler.forward(&obs.reshape((b * t, p, f))?)?.reshape((b, t, self.config.hidden))
             }
         }
     }
@@ -208,9 +204,8 @@ impl WorkspaceEncoder {
     pub fn forward(&self, obs: &Tensor, proprio: &Tensor, z: &Tensor, train: bool) -> Result<Tensor> {
         let mut x = self.tokens(obs, proprio, z, 0)?;
         let (b, n, d) = x.dims3()?;
-        let mask = causal_mask(n, 0, x.device())?;
         for block in &self.blocks {
-            x = block.forward(&x, Some(&mask), train)?;
+            x = block.forward(&x, true, train)?;
         }
         self.ln_f.forward(&x.reshape((b, n / 3, 3, d))?.i((.., .., 2))?)
     }
