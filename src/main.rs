@@ -738,6 +738,9 @@ struct ExperimentArgs {
     /// manipulation: tasks to run (comma-separated), instead of the preset's.
     #[arg(long, value_delimiter = ',')]
     tasks: Option<Vec<String>>,
+    /// manipulation: the backbone that tokenizes the camera, as for `wksp tokenize` (`builtin`, `dinov2:DIR`, `dinov3:DIR`).
+    #[arg(long)]
+    backbone: Option<String>,
     /// image-label-noise: CubeDrop demonstrations to label.
     #[arg(long, default_value_t = 20)]
     episodes: usize,
@@ -1202,6 +1205,7 @@ fn quickstart(args: &QuickstartArgs) -> Result<()> {
         horizons: None,
         jobs: None,
         tasks: None,
+        backbone: None,
         episodes: 20,
         workers: 2,
         out: args.out.clone(),
@@ -1222,10 +1226,14 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
             run_label_noise(&config, &args.out, &log)?.to_markdown()
         }
         ExperimentName::Manipulation => {
+            use wksp::operators::vision::BackboneConfig;
             use wksp::pipelines::experiments::manipulation::{ManipulationExperimentConfig, run_manipulation_experiment};
             let base = toml::Table::try_from(ManipulationExperimentConfig::preset(&args.preset)?).context("preset as TOML")?;
             let tasks = args.tasks.as_ref().map(|t| toml::Value::Array(t.iter().map(|n| toml::Value::String(n.clone())).collect()));
-            let config: ManipulationExperimentConfig = merged_over(base, args.config.as_deref(), vec![("tasks", tasks)])?;
+            let mut config: ManipulationExperimentConfig = merged_over(base, args.config.as_deref(), vec![("tasks", tasks)])?;
+            if let Some(b) = &args.backbone {
+                config.backbone = BackboneConfig::parse(b)?;
+            }
             run_manipulation_experiment(&config, &args.out, &log)?.to_markdown()
         }
         ExperimentName::ImageLabelNoise => {

@@ -75,3 +75,23 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     assert_eq!(again.cells, report.cells);
     assert_eq!(logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count(), 4);
 }
+
+#[test]
+fn the_manipulation_experiment_tokenizes_with_the_configured_backbone() {
+    use wksp_operators::vision::{BackboneConfig, BuiltinConfig};
+    use wksp_pipelines::experiments::manipulation::{ManipulationExperimentConfig, run_manipulation_experiment};
+    let default = ManipulationExperimentConfig::preset("test").unwrap();
+    // The default backbone stays out of the config, so cells fingerprinted before the field
+    // are reused.
+    assert!(serde_json::to_value(&default).unwrap().get("backbone").is_none());
+    let config = ManipulationExperimentConfig {
+        methods: vec!["vanilla-dp".into()],
+        backbone: BackboneConfig::Builtin(BuiltinConfig { patch_size: 4, ..Default::default() }),
+        ..default
+    };
+    let dir = tempfile::tempdir().unwrap();
+    run_manipulation_experiment(&config, dir.path(), &|_| {}).unwrap();
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("cube-drop/demos/meta/info.json")).unwrap()).unwrap();
+    // 32x32 frames in 4x4 patches: an 8x8 grid (the default 8x8 patches give 4x4).
+    assert_eq!(info["features"]["tokens.global"]["shape"][0], 64, "{}", info["features"]["tokens.global"]);
+}

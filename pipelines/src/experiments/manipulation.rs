@@ -40,8 +40,8 @@ use wksp_operators::policy::train::{ImageFeatures, PolicyTrainingConfig};
 use wksp_operators::salient::SalientSetsConfig;
 use wksp_operators::tasks::{builtin_hidden_variable, builtin_labeling};
 use wksp_operators::train_encoder::{self, EncoderInput, EncoderTrainingConfig};
-use wksp_operators::vision::TokenizeConfig;
 use wksp_operators::vision::patch::SupervisionTarget;
+use wksp_operators::vision::{BackboneConfig, TokenizeConfig};
 use wksp_operators::{Error, Result};
 
 use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
@@ -77,12 +77,20 @@ pub struct ManipulationExperimentConfig {
     pub history_stride: usize,
     /// Most members of a salient set (the decoder's slots).
     pub salient_max_size: usize,
+    /// The frozen backbone that tokenizes the global camera (the built-in one by default;
+    /// left out of the config, and so of the cells' fingerprints, when it is the default).
+    #[serde(default, skip_serializing_if = "is_default_backbone")]
+    pub backbone: BackboneConfig,
     /// Encoder training (its input is set here: the global camera's tokens, patch targets).
     pub encoder: EncoderTrainingConfig,
     /// Policy training (the method and image features are set per run).
     pub policy: PolicyTrainingConfig,
     /// Rollouts (the Keyframe labeler and rule are each task's).
     pub eval: EvalConfig,
+}
+
+fn is_default_backbone(backbone: &BackboneConfig) -> bool {
+    *backbone == BackboneConfig::default()
 }
 
 impl ManipulationExperimentConfig {
@@ -109,6 +117,7 @@ impl ManipulationExperimentConfig {
             label_noise: 0.0,
             history_stride: 20,
             salient_max_size: 8,
+            backbone: BackboneConfig::default(),
             encoder: EncoderTrainingConfig::preset("quick")?,
             policy,
             eval: EvalConfig { episodes: 20, ..EvalConfig::default() },
@@ -223,7 +232,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
     let demos = pipeline(
         workers,
         SourceConfig::Collect(CollectConfig { task: task_config.clone(), episodes: config.demos, seed: config.seed }),
-        vec![StageConfig::Tokenize(TokenizeConfig::default())],
+        vec![StageConfig::Tokenize(TokenizeConfig { backbone: config.backbone.clone(), ..TokenizeConfig::default() })],
         dir.join("demos"),
     )?;
     let identity = serde_json::to_string(config).unwrap_or_default();
