@@ -2,7 +2,10 @@
 //! PointGoal (batch 32 episodes, L = 32, width 64), or on patch tokens (`PATCHES DIM`, e.g.
 //! `16 133 64 64`: a BalanceBar batch of 16 episodes of 133 frames of 8x8 built-in tokens, with
 //! 8 decoder slots): prints milliseconds per phase, averaged over a few steps.
-//! `cargo run --example encoder_step_timing [-- BATCH HORIZON [PATCHES DIM]]`.
+//! `cargo run --example encoder_step_timing [-- BATCH HORIZON [PATCHES DIM]]`. `wksp` keeps
+//! freed memory in the heap (`mallopt` in main.rs); for the same allocator here, run it with
+//! `MALLOC_MMAP_THRESHOLD_=2147483647 MALLOC_TRIM_THRESHOLD_=2147483647` (glibc's variables),
+//! or page faults on every fresh buffer add a third to a patch-token step.
 
 use std::time::Instant;
 

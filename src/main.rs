@@ -2,6 +2,7 @@
 
 mod bench;
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -518,9 +519,15 @@ fn with_step_bar<S>(label: &str, steps: u64, train: impl FnOnce(&mut dyn FnMut(u
             .progress_chars("=> "),
     );
     let started = std::time::Instant::now();
+    // Logs (stderr not a terminal) get no bar: a line every twentieth of the run instead.
+    let plain = !std::io::stderr().is_terminal();
+    let every = steps.div_ceil(20).max(1);
     let result = train(&mut |step, _, loss| {
         bar.set_position(step);
         bar.set_message(format!("loss {loss:.4}"));
+        if plain && (step.is_multiple_of(every) || step == steps) {
+            eprintln!("{label}: step {step}/{steps}, loss {loss:.4}, {:.0} s", started.elapsed().as_secs_f64());
+        }
         true
     });
     bar.finish_and_clear();

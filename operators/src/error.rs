@@ -63,11 +63,17 @@ impl fmt::Display for Location {
     }
 }
 
+/// `"LOCATION: "`, or nothing for an empty location (an error about bytes with no file yet).
+fn located(location: &Location) -> String {
+    let text = location.to_string();
+    if text.is_empty() { text } else { format!("{text}: ") }
+}
+
 /// Errors of wksp stages, by category.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The data does not have the columns or types a stage or the dataset metadata requires.
-    #[error("schema error: {location}: {message}")]
+    #[error("schema error: {}{message}", located(.location))]
     Schema {
         /// Where.
         location: Location,
@@ -75,7 +81,7 @@ pub enum Error {
         message: String,
     },
     /// A value in the data is invalid (NaN, out of range, out of order).
-    #[error("invalid data: {location}: {message}")]
+    #[error("invalid data: {}{message}", located(.location))]
     Data {
         /// Where.
         location: Location,
@@ -174,4 +180,15 @@ impl Error {
 #[macro_export]
 macro_rules! config_err {
     ($($arg:tt)*) => { return Err($crate::Error::Config(format!($($arg)*))) };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_location_prefixes_the_message_only_when_it_names_something() {
+        assert_eq!(Error::data(Location::default(), "bad PNG").to_string(), "invalid data: bad PNG");
+        assert_eq!(Error::data(Location::default().episode(3).frame(7), "bad PNG").to_string(), "invalid data: episode 3, frame 7: bad PNG");
+    }
 }
