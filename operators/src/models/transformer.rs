@@ -100,8 +100,10 @@ impl Attention {
 
     fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
         let (b, h, tq, hd) = q.dims4()?;
-        // Scaled before the product: the queries are Tk/D times smaller than the scores.
-        let scores = (q / (hd as f64).sqrt())?.matmul(&k.t()?)?;
+        // Scaled after the product, as before the causal softmax: scaling the queries would be
+        // cheaper but round differently (1/√d is not a power of two for every width), and the
+        // trained models and the README's tables would change.
+        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
         let probs = if causal { super::fused::causal_softmax_last_dim(&scores)? } else { super::fused::softmax_last_dim(&scores)? };
         let out = probs.matmul(v)?.transpose(1, 2)?.reshape((b, tq, h * hd))?;
         self.o.forward(&out)

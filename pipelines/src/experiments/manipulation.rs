@@ -102,7 +102,10 @@ impl ManipulationExperimentConfig {
         // the 10-number pose; the paper's widths learn control. VanillaDP on 60 BalanceBar state
         // demos, 1500 steps, 20 rollouts: loss 0.52 and 19 control errors with the quick U-Net,
         // loss 0.12 and 4 control errors (16 memory errors) with [64, 128, 256].
-        let mut policy = PolicyTrainingConfig { max_steps: 1500, ..PolicyTrainingConfig::preset("quick", Method::VanillaDp)? };
+        // And the quick preset's learning rate, 3e-3, leaves a Wksp policy at the loss of
+        // predicting no noise (1.0 after 200 steps on 60 BalanceBar demos with a 500-step
+        // encoder's tokens; VanillaDP 0.44); at 1e-3 it falls to 0.40, at 3e-4 to 0.72.
+        let mut policy = PolicyTrainingConfig { max_steps: 1500, lr: 1e-3, ..PolicyTrainingConfig::preset("quick", Method::VanillaDp)? };
         policy.policy.unet.down_dims = vec![64, 128, 256];
         policy.policy.unet.step_embed_dim = 64;
         policy.policy.unet.kernel_size = 5;
