@@ -100,9 +100,8 @@ impl Attention {
 
     fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
         let (b, h, tq, hd) = q.dims4()?;
-        // Scaled after the product, as before the causal softmax: scaling the queries would be
-        // cheaper but round differently (1/√d is not a power of two for every width), and the
-        // trained models and the README's tables would change.
+        // Scaled after the product: scaling the queries first would be cheaper, but where 1/√d
+        // is not a power of two it rounds differently and would change every trained model.
         let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
         let probs = if causal { super::fused::causal_softmax_last_dim(&scores)? } else { super::fused::softmax_last_dim(&scores)? };
         let out = probs.matmul(v)?.transpose(1, 2)?.reshape((b, tq, h * hd))?;
