@@ -1,6 +1,6 @@
 //! Fused ops with their own backward pass, for the hot paths on CPU: Mish (the U-Net's
-//! activation), softmax over the last dimension, plain or causal, and layer norm (the
-//! transformers').
+//! activation), softmax over the last dimension (plain, and attention's: scaled and causal
+//! in one op) and layer norm (the transformers').
 //!
 //! Composed from candle ops, each is five to nine kernels forward and as many temporaries in
 //! backward (candle's own fused `softmax_last_dim` and `LayerNorm` have no backward at all);
@@ -83,24 +83,30 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if x.dtype() != DType::F32 {
         return candle_nn::ops::softmax(x, D::Minus1);
     }
-    x.contiguous()?.apply_op1(Softmax { causal: false })
+    x.contiguous()?.apply_op1(Softmax { causal: false, scale: None })
 }
 
-/// Causal softmax of attention scores `[.., Tq, Tk]` (Tq ≤ Tk): query i sees keys
-/// `0..=Tk − Tq + i` (the cached ones and the new ones up to itself); the others get weight 0
-/// and gradient 0. One op in place of adding a `[Tq, Tk]` mask of −inf, whose sum is another
-/// scores-sized tensor in each direction.
-pub fn causal_softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    let (tq, tk) = (x.dim(D::Minus2)?, x.dim(D::Minus1)?);
-    if tq > tk {
+/// Attention weights from raw scores `[.., Tq, Tk]` (Tq ≤ Tk): `softmax(scores · scale)` over
+/// the last dimension, and with `causal` query i sees keys `0..=Tk − Tq + i` (the cached ones
+/// and the new ones up to itself; the others get weight 0 and gradient 0). One op in place of
+/// scaling the scores and adding a `[Tq, Tk]` mask of −inf, each another scores-sized tensor
+/// in each direction; the same bits as those ops (the scale is applied as candle's affine
+/// applies `scores / √d`, `v · (1/√d)` in f32, forward and backward).
+pub fn attention_softmax(scores: &Tensor, scale: f64, causal: bool) -> Result<Tensor> {
+    let (tq, tk) = (scores.dim(D::Minus2)?, scores.dim(D::Minus1)?);
+    if causal && tq > tk {
         candle_core::bail!("causal softmax: {tq} queries over {tk} keys");
     }
-    if x.dtype() != DType::F32 {
+    if scores.dtype() != DType::F32 {
+        let scaled = (scores * scale)?;
+        if !causal {
+            return candle_nn::ops::softmax(&scaled, D::Minus1);
+        }
         let mask: Vec<f32> = (0..tq).flat_map(|i| (0..tk).map(move |j| if j <= tk - tq + i { 0.0 } else { f32::NEG_INFINITY })).collect();
-        let mask = Tensor::from_vec(mask, (tq, tk), x.device())?.to_dtype(x.dtype())?;
-        return candle_nn::ops::softmax(&x.broadcast_add(&mask)?, D::Minus1);
+        let mask = Tensor::from_vec(mask, (tq, tk), scores.device())?.to_dtype(scores.dtype())?;
+        return candle_nn::ops::softmax(&scaled.broadcast_add(&mask)?, D::Minus1);
     }
-    x.contiguous()?.apply_op1(Softmax { causal: true })
+    scores.contiguous()?.apply_op1(Softmax { causal, scale: Some(scale as f32) })
 }
 
 /// Layer norm over the last dimension: `(x − mean) / √(var + eps) · weight + bias` (f32).
@@ -174,10 +180,12 @@ fn row_len(layout: &Layout, op: &str) -> Result<usize> {
     layout.shape().dims().last().copied().filter(|&n| n > 0).ok_or_else(|| candle_core::Error::Msg(format!("{op}: empty last dimension")))
 }
 
-/// Softmax over rows, all entries or (causal) the first `Tk − Tq + i + 1` of row i of each
-/// `[Tq, Tk]` matrix. The backward needs no mask: masked entries have y = 0.
+/// Softmax over rows of `v · scale` (or of `v`), all entries or (causal) the first
+/// `Tk − Tq + i + 1` of row i of each `[Tq, Tk]` matrix. The backward needs no mask: masked
+/// entries have y = 0.
 struct Softmax {
     causal: bool,
+    scale: Option<f32>,
 }
 
 impl CustomOp1 for Softmax {
@@ -190,22 +198,26 @@ impl CustomOp1 for Softmax {
         per_row(storage, layout, "softmax", |i, row, out| {
             let seen = if self.causal { (tk + 1 + i % tq.max(1)).saturating_sub(tq).min(row.len()) } else { row.len() };
             let (row, out) = (&row[..seen], &mut out[..seen]);
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            // `+ 0.0` as in candle's affine, so the scaled scores are the same bits.
+            let scaled = |v: f32| self.scale.map_or(v, |s| v * s + 0.0);
+            let max = row.iter().map(|&v| scaled(v)).fold(f32::NEG_INFINITY, f32::max);
             let mut sum = 0.0;
             for (o, &v) in out.iter_mut().zip(row) {
-                *o = (v - max).exp();
+                *o = (scaled(v) - max).exp();
                 sum += *o;
             }
             out.iter_mut().for_each(|o| *o /= sum);
         })
     }
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad_res.contiguous()?.apply_op2_no_bwd(res, &SoftmaxBackward)?))
+        Ok(Some(grad_res.contiguous()?.apply_op2_no_bwd(res, &SoftmaxBackward { scale: self.scale })?))
     }
 }
 
-/// `dx = y ⊙ (g − Σ g ⊙ y)` per row, from (g, y).
-struct SoftmaxBackward;
+/// `dx = y ⊙ (g − Σ g ⊙ y)` per row, from (g, y), times the forward's scale.
+struct SoftmaxBackward {
+    scale: Option<f32>,
+}
 
 impl CustomOp2 for SoftmaxBackward {
     fn name(&self) -> &'static str {
@@ -215,7 +227,8 @@ impl CustomOp2 for SoftmaxBackward {
         per_row_pair(s1, l1, s2, l2, "softmax backward", |g, y, out| {
             let dot: f32 = g.iter().zip(y).map(|(a, b)| a * b).sum();
             for ((o, &gi), &yi) in out.iter_mut().zip(g).zip(y) {
-                *o = yi * (gi - dot);
+                let d = yi * (gi - dot);
+                *o = self.scale.map_or(d, |s| d * s + 0.0);
             }
         })
     }
@@ -332,7 +345,7 @@ mod tests {
     }
 
     #[test]
-    fn causal_softmax_equals_softmax_under_a_causal_mask_with_and_without_cached_keys() {
+    fn attention_softmax_is_bit_identical_to_scaling_masking_and_softmax() {
         // The last size runs on rayon's threads.
         for (tq, tk) in [(7, 7), (3, 8), (1, 5), (250, 260)] {
             let values: Vec<f32> = (0..2 * tq * tk).map(|i| ((i * 37 % 101) as f32 - 50.0) / 13.0).collect();
@@ -340,15 +353,28 @@ mod tests {
             let w = Tensor::from_vec((0..2 * tq * tk).map(|i| ((i * 53 % 17) as f32 - 8.0) / 5.0).collect::<Vec<_>>(), (2, tq, tk), &Device::Cpu).unwrap();
             let mask: Vec<f32> = (0..tq).flat_map(|i| (0..tk).map(move |j| if j <= tk - tq + i { 0.0 } else { f32::NEG_INFINITY })).collect();
             let mask = Tensor::from_vec(mask, (tq, tk), &Device::Cpu).unwrap();
-            let (v, g) = compare(causal_softmax_last_dim, |t| candle_nn::ops::softmax(&t.broadcast_add(&mask)?, candle_core::D::Minus1), &x, &w);
-            assert!(v < 1e-6 && g < 1e-5, "{tq} x {tk}: value gap {v}, gradient gap {g}");
+            let scale = 1.0 / 8f64.sqrt();
+            // What attention did before: scores / √d, + mask, then the fused softmax.
+            let composed = |t: &Tensor| softmax_last_dim(&(t / 8f64.sqrt())?.broadcast_add(&mask)?);
+            let (v, g) = compare(|t| attention_softmax(t, scale, true), composed, &x, &w);
+            assert!(v == 0.0 && g == 0.0, "{tq} x {tk}: value gap {v}, gradient gap {g}");
+            let (v, g) = compare(|t| attention_softmax(t, scale, false), |t| softmax_last_dim(&(t / 8f64.sqrt())?), &x, &w);
+            assert!(v == 0.0 && g == 0.0, "{tq} x {tk}, not causal: value gap {v}, gradient gap {g}");
+            let (v, g) = compare(
+                |t| attention_softmax(t, scale, true),
+                |t| candle_nn::ops::softmax(&(t * scale)?.broadcast_add(&mask)?, candle_core::D::Minus1),
+                &x,
+                &w,
+            );
+            assert!(v < 1e-6 && g < 1e-5, "{tq} x {tk} against candle: value gap {v}, gradient gap {g}");
             // The f64 path builds the mask itself.
             let x64 = x.as_tensor().to_dtype(DType::F64).unwrap();
-            let gap = max_gap(&causal_softmax_last_dim(&x64).unwrap().to_dtype(DType::F32).unwrap(), &causal_softmax_last_dim(x.as_tensor()).unwrap());
+            let gap =
+                max_gap(&attention_softmax(&x64, scale, true).unwrap().to_dtype(DType::F32).unwrap(), &attention_softmax(x.as_tensor(), scale, true).unwrap());
             assert!(gap < 1e-6, "{tq} x {tk}: f64 path differs by {gap}");
         }
         let x = Tensor::zeros((4, 3), DType::F32, &Device::Cpu).unwrap();
-        assert!(causal_softmax_last_dim(&x).is_err(), "more queries than keys");
+        assert!(attention_softmax(&x, 1.0, true).is_err(), "more queries than keys");
     }
 
     #[test]

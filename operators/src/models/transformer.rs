@@ -1,5 +1,5 @@
-//! Transformer layers in candle with gradients everywhere: layer norm and softmax (plain, and
-//! causal without a mask tensor) are our fused ops with their own backward ([`super::fused`];
+//! Transformer layers in candle with gradients everywhere: layer norm and softmax (attention's
+//! scaled and causal in one op, no mask tensor) are our fused ops with their own backward ([`super::fused`];
 //! candle's fused `LayerNorm` and `softmax_last_dim` have none), and self-attention keeps a KV
 //! cache for step-by-step decoding.
 //!
@@ -100,10 +100,11 @@ impl Attention {
 
     fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
         let (b, h, tq, hd) = q.dims4()?;
-        // Scaled after the product: scaling the queries first would be cheaper, but where 1/√d
-        // is not a power of two it rounds differently and would change every trained model.
-        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let probs = if causal { super::fused::causal_softmax_last_dim(&scores)? } else { super::fused::softmax_last_dim(&scores)? };
+        // Scaled inside the softmax, after the product: scaling the queries first would be
+        // cheaper, but where 1/√d is not a power of two it rounds differently and would change
+        // every trained model.
+        let scores = q.matmul(&k.t()?)?;
+        let probs = super::fused::attention_softmax(&scores, 1.0 / (hd as f64).sqrt(), causal)?;
         let out = probs.matmul(v)?.transpose(1, 2)?.reshape((b, tq, h * hd))?;
         self.o.forward(&out)
     }
