@@ -32,6 +32,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Module, Result, Shap
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
+use super::fused::f32_slice;
 use super::linear::{Linear, linear, linear_no_bias, repeat_rows};
 
 /// The pooler; see the module docs.
@@ -124,14 +125,6 @@ impl Dims {
     }
 }
 
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
-    let CpuStorage::F32(values) = storage else { candle_core::bail!("pool_patches: only f32 is supported") };
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&values[start..end]),
-        None => candle_core::bail!("pool_patches: inputs must be contiguous"),
-    }
-}
-
 /// The attention weights `a` `[P, H]` of one frame `x` `[P, F]`.
 fn weights(x: &[f32], u: &[f32], dims: Dims) -> Vec<f32> {
     let Dims { p, f, h, .. } = dims;
@@ -166,7 +159,7 @@ impl CustomOp2 for PoolPatches {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let dims = Dims::of(l1, l2)?;
         let Dims { n, p, f, h } = dims;
-        let (x, u) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?);
+        let (x, u) = (f32_slice(s1, l1, "pool_patches")?, f32_slice(s2, l2, "pool_patches")?);
         let mut y = vec![0f32; n * h * f];
         y.par_chunks_mut(h * f).zip(x.par_chunks(p * f)).for_each(|(out, frame)| {
             let a = weights(frame, u, dims);
@@ -203,7 +196,8 @@ impl CustomOp3 for PoolPatchesBackward {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let dims = Dims::of(l1, l2)?;
         let Dims { n, p, f, h } = dims;
-        let (x, u, g) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?, f32_slice(s3, l3)?);
+        let op = "pool_patches backward";
+        let (x, u, g) = (f32_slice(s1, l1, op)?, f32_slice(s2, l2, op)?, f32_slice(s3, l3, op)?);
         if g.len() != n * h * f {
             candle_core::bail!("pool_patches backward: gradient {:?} for output [{n}, {h}, {f}]", l3.shape());
         }

@@ -35,7 +35,8 @@ fn tanh_softplus_and_sigmoid(x: f32) -> (f32, f32) {
     (n / (n + 2.0), e / (1.0 + e))
 }
 
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+/// The values of a contiguous f32 tensor's storage, or an error naming `op`.
+pub(super) fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(values) = storage else { candle_core::bail!("{op}: only f32 is supported") };
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&values[start..end]),
