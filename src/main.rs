@@ -689,6 +689,9 @@ struct EvalArgs {
     /// Output directory (episodes.parquet, summary.json).
     #[arg(long)]
     out: PathBuf,
+    /// Also write every rollout as an episode of a LeRobot dataset here (the task's frames, the actions taken, the method's memory, `eval.outcome`).
+    #[arg(long)]
+    record: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -1304,7 +1307,8 @@ fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
 
 fn eval(args: &EvalArgs) -> Result<()> {
     use wksp::operators::policy::deployment::{DeploymentRecord, KeyframeFlags};
-    use wksp::operators::policy::rollout::{Deployment, EvalConfig, evaluate, write_results};
+    use wksp::operators::policy::recording::write_recording;
+    use wksp::operators::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded, write_results};
     use wksp::operators::policy::train::TrainedPolicy;
     let policy = TrainedPolicy::load(&args.policy)?;
     let horizon = matches!(args.task, TaskName::PointGoal).then_some(args.horizon);
@@ -1333,9 +1337,21 @@ fn eval(args: &EvalArgs) -> Result<()> {
     bar.set_style(
         ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "),
     );
-    let (results, summary) = evaluate(task.as_ref(), &policy, &deployment, &config, |done, _| bar.set_position(done as u64))?;
+    let progress = |done, _| bar.set_position(done as u64);
+    let (results, summary, recorded) = match &args.record {
+        Some(_) => evaluate_recorded(task.as_ref(), &policy, &deployment, &config, progress)?,
+        None => evaluate(task.as_ref(), &policy, &deployment, &config, progress).map(|(r, s)| (r, s, Vec::new()))?,
+    };
     bar.finish_and_clear();
     write_results(&args.out, &results, &summary)?;
+    if let Some(dir) = &args.record {
+        let provenance = serde_json::json!({
+            "policy": args.policy, "encoder": encoder, "method": policy.run.conditioning.method,
+            "task": task.name(), "task_config": task.config_json(), "eval": config,
+        });
+        let info = write_recording(dir, task.as_ref(), provenance, &recorded)?;
+        println!("{}: {} rollouts, {} frames", dir.display(), info.total_episodes, info.total_frames);
+    }
     println!(
         "{}: {} success {}/{} = {:.1}% (95% interval {:.1}% to {:.1}%), outcomes {:?}, {:.2} ms per replan; per episode: {}",
         args.policy.display(),

@@ -148,10 +148,31 @@ fn cube_drop_collects_identically_on_any_worker_count_and_renders_a_filmstrip() 
     assert!(err.contains("no boolean column 'label.event'"), "{err}");
     // The task is also the policies' evaluation environment: same observation and action.
     ok(&["train-policy", s(&d("cd1")), "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
-    let evaluated = ok(&["eval", s(&d("policy")), "--task", "cube-drop", "--target", "1", "--max-steps", "30", "--episodes", "2", "--out", s(&d("eval"))]);
+    let evaluated = ok(&[
+        "eval",
+        s(&d("policy")),
+        "--task",
+        "cube-drop",
+        "--target",
+        "1",
+        "--max-steps",
+        "30",
+        "--episodes",
+        "2",
+        "--out",
+        s(&d("eval")),
+        "--record",
+        s(&d("rollouts")),
+    ]);
     assert!(evaluated.contains("success") && evaluated.contains("/2"), "{evaluated}");
+    assert!(evaluated.contains("2 rollouts, 60 frames"), "30 steps each: {evaluated}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("eval").join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["episodes"], 2, "{summary}");
+    // The recorded rollouts are a dataset like the demonstrations, with the outcome per frame.
+    let info = ok(&["info", s(&d("rollouts"))]);
+    assert!(info.contains("observation.images.global") && info.contains("eval.outcome") && info.contains("eval.replan"), "{info}");
+    let out = ok(&["render", s(&d("rollouts")), "--episode", "1", "--out", s(&d("rollout.png"))]);
+    assert!(out.contains("frames of episode 1"), "{out}");
 }
 
 #[test]

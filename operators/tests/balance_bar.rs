@@ -1,6 +1,6 @@
 //! BalanceBar: the first lift at the middle reveals an off-centre mass as a tilt, the expert's
-//! second lift at the centre of mass is level, and a second grasp at the middle is a memory
-//! error.
+//! second lift at the centre of mass is level, a second lift at the middle is a memory error,
+//! and grasps that never lift the bar are control errors.
 
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Int64Type};
@@ -38,7 +38,7 @@ fn an_off_centre_mass_tilts_the_first_lift_and_the_second_is_level() {
 }
 
 #[test]
-fn a_second_grasp_at_the_middle_is_a_memory_error() {
+fn a_second_lift_at_the_middle_is_a_memory_error() {
     let (centred, heavy_end) = (task(0.0), task(0.12));
     let mut expert = centred.reset(8);
     let mut env = heavy_end.reset(8);
@@ -48,4 +48,35 @@ fn a_second_grasp_at_the_middle_is_a_memory_error() {
         Env::step(&mut env, &a);
     }
     assert_eq!(Env::outcome(&env), Outcome::MemoryError);
+}
+
+#[test]
+fn grasps_that_never_lift_the_bar_are_control_errors_not_memory_errors() {
+    // Down to the bar's middle as the expert goes, then open and close there three times
+    // without lifting: regrasps at the wrong place, but no skill was carried out.
+    let task = BalanceBar::new(BalanceBarConfig {
+        com_offsets: vec![0.12],
+        max_steps: 150,
+        station: StationConfig { image_size: 24, ..Default::default() },
+        ..Default::default()
+    })
+    .unwrap();
+    let mut env = task.reset(8);
+    let mut last = None;
+    while env.privileged()[2] != wksp_operators::tasks::manipulation::FrameValue::Int(1) {
+        let a = env.expert_action().unwrap();
+        Env::step(&mut env, &a);
+        last = Some(a);
+    }
+    let mut hold = last.unwrap();
+    for k in 0..6 * 6 {
+        hold[9] = if (k / 6) % 2 == 0 { 0.08 } else { 0.0 };
+        Env::step(&mut env, &hold);
+    }
+    assert!(matches!(env.privileged()[2], wksp_operators::tasks::manipulation::FrameValue::Int(n) if n >= 3), "{:?}", env.privileged()[2]);
+    while !Env::done(&env) {
+        Env::step(&mut env, &hold);
+    }
+    assert_eq!(Env::t(&env), 150);
+    assert_eq!(Env::outcome(&env), Outcome::ControlError);
 }

@@ -19,7 +19,7 @@ fn the_cube_is_hidden_in_a_drawer_and_the_expert_opens_that_one() {
         Env::step(&mut env, &a);
         let p = env.privileged();
         // Once the other robot is done, every drawer is shut and the cube sits in its drawer.
-        if matches!(p[2], wksp_operators::tasks::manipulation::PrivilegedValue::Bool(true)) && !shut_with_cube {
+        if matches!(p[2], wksp_operators::tasks::manipulation::FrameValue::Bool(true)) && !shut_with_cube {
             assert!(env.openings().iter().all(|&o| o < 0.01), "drawers shut: {:?}", env.openings());
             shut_with_cube = true;
         }
@@ -41,7 +41,7 @@ fn opening_another_drawer_is_a_memory_error() {
     while !Env::done(&env) {
         let Some(own) = env.expert_action() else { break };
         let Some(foreign) = other.expert_action() else { break };
-        let done = matches!(env.privileged()[2], wksp_operators::tasks::manipulation::PrivilegedValue::Bool(true));
+        let done = matches!(env.privileged()[2], wksp_operators::tasks::manipulation::FrameValue::Bool(true));
         Env::step(&mut other, &foreign);
         Env::step(&mut env, if done { &foreign } else { &own });
     }

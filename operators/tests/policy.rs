@@ -7,12 +7,14 @@
 use std::sync::Arc;
 
 use arrow::array::RecordBatch;
+use wksp_operators::dataset::Dataset;
 use wksp_operators::dataset::FeatureStats;
 use wksp_operators::events::KeyframeConfig;
 use wksp_operators::label::OracleLabelerConfig;
 use wksp_operators::models::diffusion_policy::MinMax;
 use wksp_operators::op::{StageRef, run_episodes};
-use wksp_operators::policy::rollout::{Deployment, EvalConfig, evaluate};
+use wksp_operators::policy::recording::{EVAL_OUTCOME, EVAL_REPLAN, write_recording};
+use wksp_operators::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded};
 use wksp_operators::policy::train::{PolicyEpisode, PolicyTrainingConfig, TrainedPolicy, episode_from_batch, train_policy};
 use wksp_operators::policy::{Method, Normalizers};
 use wksp_operators::schema::{ACTION, OBSERVATION_STATE};
@@ -174,4 +176,43 @@ fn relabeled_data_of_the_same_lengths_is_a_new_run_and_a_lost_final_model_is_rew
     moved[0].actions[3][0] += 0.25;
     let state = train_policy(&moved, &norm, &config, dir.path(), |step, _, _| step < 1).unwrap();
     assert_eq!(state.step, 1, "trained from the start on the new data");
+}
+
+#[test]
+fn recorded_rollouts_are_the_same_rollouts_as_a_dataset_with_their_memory_and_outcome() {
+    use arrow::array::{Array, AsArray};
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 8);
+    let method = Method::Keyframe { keyframes: 1 };
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { max_steps: 4, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
+    train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let policy = TrainedPolicy::load(dir.path()).unwrap();
+    let deployment = Deployment::for_method(&method, None).unwrap();
+    let eval = EvalConfig { episodes: 5, keyframe: KEYFRAME, ..Default::default() };
+    let (plain, _) = evaluate(&task, &policy, &deployment, &eval, |_, _| {}).unwrap();
+    let (results, _, recorded) = evaluate_recorded(&task, &policy, &deployment, &eval, |_, _| {}).unwrap();
+    let key = |r: &[wksp_operators::policy::rollout::EpisodeResult]| r.iter().map(|r| (r.episode, r.outcome, r.steps, r.replans)).collect::<Vec<_>>();
+    assert_eq!(key(&plain), key(&results), "recording does not change the rollouts");
+    assert_eq!(recorded.len(), 5);
+    for (frames, result) in recorded.iter().zip(&results) {
+        assert_eq!(frames.num_rows(), result.steps);
+        let replans = frames.column_by_name(EVAL_REPLAN).unwrap().as_boolean().true_count();
+        assert_eq!(replans, result.replans);
+        let outcome = frames.column_by_name(EVAL_OUTCOME).unwrap().as_string::<i32>().clone();
+        assert!(outcome.iter().all(|o| o == Some(result.outcome.as_str())));
+        // The Keyframe rule's FIFO, as the events stage writes it: the goal frame once seen.
+        let memory = frames.column_by_name("event.memory").unwrap().as_list::<i32>().clone();
+        let shown = frames.column_by_name("privileged.salient_step").unwrap().as_primitive::<arrow::datatypes::Int64Type>().value(0);
+        assert_eq!(memory.value(7).as_primitive::<arrow::datatypes::Int64Type>().values(), &[shown], "episode {}", result.episode);
+        assert_eq!(memory.value(0).len(), usize::from(shown == 0));
+    }
+    let out = tempfile::tempdir().unwrap();
+    let root = out.path().join("rollouts");
+    let info = write_recording(&root, &task, serde_json::json!({ "test": 1 }), &recorded).unwrap();
+    assert_eq!((info.total_episodes, info.total_frames), (5, 40));
+    let dataset = Dataset::open(&root).unwrap();
+    assert_eq!(dataset.episodes().len(), 5);
+    let err = write_recording(&out.path().join("none"), &task, serde_json::json!({}), &[]).unwrap_err();
+    assert!(err.to_string().contains("no rollouts"), "{err}");
 }

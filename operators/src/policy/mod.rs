@@ -17,6 +17,7 @@
 //! step in closed loop ([`rollout`]), and [`Conditioning::condition`] reads it the same way in both.
 
 pub mod deployment;
+pub mod recording;
 pub mod rollout;
 pub mod train;
 

@@ -28,7 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::train::TrainedPolicy;
-use super::{History, Method};
+use super::{History, Method, recording};
 use crate::dataset::writer::{write_json, write_parquet};
 use crate::error::{Error, Result};
 use crate::events::KeyframeConfig;
@@ -38,6 +38,7 @@ use crate::models::seeded_init::normals;
 use crate::models::transformer::KvCache;
 use crate::models::workspace::ObservationInput;
 use crate::run_dir::read_json;
+use crate::tasks::recorder::FrameRecorder;
 use crate::tasks::{Env, Outcome, Task, episode_seed};
 use crate::train_encoder::{EncoderTrainingConfig, WorkspaceModel};
 use crate::vision::Backbone;
@@ -164,6 +165,9 @@ struct Rollout {
     queue: std::collections::VecDeque<Vec<f32>>,
     replans: usize,
     replan_ms: f64,
+    /// Recording (`evaluate_recorded`): the frames so far, and this step's raw workspace token.
+    recorder: Option<FrameRecorder>,
+    token: Vec<f32>,
 }
 
 /// Runs `config.episodes` rollouts of `policy` on `task`; `progress(done, total)` after each
@@ -173,8 +177,32 @@ pub fn evaluate(
     policy: &TrainedPolicy,
     deployment: &Deployment,
     config: &EvalConfig,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
+    let (results, summary, _) = run(task, policy, deployment, config, false, progress)?;
+    Ok((results, summary))
+}
+
+/// As [`evaluate`], and also every rollout's frames, in episode order, in the schema of
+/// [`super::recording`] (for [`super::recording::write_recording`]).
+pub fn evaluate_recorded(
+    task: &dyn Task,
+    policy: &TrainedPolicy,
+    deployment: &Deployment,
+    config: &EvalConfig,
+    progress: impl FnMut(usize, usize),
+) -> Result<(Vec<EpisodeResult>, EvalSummary, Vec<RecordBatch>)> {
+    run(task, policy, deployment, config, true, progress)
+}
+
+fn run(
+    task: &dyn Task,
+    policy: &TrainedPolicy,
+    deployment: &Deployment,
+    config: &EvalConfig,
+    record: bool,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(Vec<EpisodeResult>, EvalSummary, Vec<RecordBatch>)> {
     let conditioning = &policy.run.conditioning;
     let norm = &policy.run.normalizers;
     let pc = &policy.run.training.policy;
@@ -200,6 +228,7 @@ pub fn evaluate(
         }
     };
     let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
+    let step_schema = if record { Some(recording::step_schema(task, &conditioning.method, conditioning.token_dim)?) } else { None };
     let mut rollouts: Vec<Rollout> = (0..config.episodes as i64)
         .map(|episode| {
             let env_seed = episode_seed(config.seed, episode);
@@ -207,7 +236,7 @@ pub fn evaluate(
                 Deployment::Wksp { model, .. } => model.encoder.new_cache(),
                 _ => Vec::new(),
             };
-            Rollout {
+            Ok(Rollout {
                 episode,
                 env_seed,
                 env: task.env(env_seed),
@@ -218,9 +247,11 @@ pub fn evaluate(
                 queue: Default::default(),
                 replans: 0,
                 replan_ms: 0.0,
-            }
+                recorder: step_schema.as_ref().map(|s| FrameRecorder::new(s.clone(), task.fps())).transpose()?,
+                token: Vec::new(),
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     let mut replan_round = 0u64;
     loop {
         // Observe: every live rollout records step t.
@@ -268,6 +299,7 @@ pub fn evaluate(
                     let token = step().map_err(model_err)?;
                     let token_norm = norm.token.as_ref().ok_or_else(|| Error::Internal("wksp policy without a token normalizer".into()))?;
                     r.history.tokens.push(token_norm.normalize(&token));
+                    r.token = token;
                 }
             }
             observe_ms[i] = started.elapsed().as_secs_f64() * 1e3;
@@ -299,6 +331,13 @@ pub fn evaluate(
         for &i in &live {
             let r = &mut rollouts[i];
             let action = r.queue.pop_front().ok_or_else(|| Error::Internal("empty action queue after a replan".into()))?;
+            if let Some(recorder) = &mut r.recorder {
+                let mut values = r.env.frame_values(&action).ok_or_else(|| Error::Config(format!("{} cannot record its rollouts", task.name())))?;
+                let memory = matches!(deployment, Deployment::Keyframe).then(|| r.keyframes.memory());
+                let token = matches!(deployment, Deployment::Wksp { .. }).then(|| r.token.clone());
+                values.extend(recording::method_values(needy.contains(&i), memory, token));
+                recorder.push(values)?;
+            }
             r.env.step(&action);
         }
     }
@@ -314,7 +353,13 @@ pub fn evaluate(
         })
         .collect();
     let summary = summarize(conditioning.method.name(), &results);
-    Ok((results, summary))
+    let mut recorded = Vec::new();
+    for (r, result) in rollouts.into_iter().zip(&results) {
+        if let Some(recorder) = r.recorder {
+            recorded.push(recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())?);
+        }
+    }
+    Ok((results, summary, recorded))
 }
 
 /// The patch tokens `[1, patches, dim]` of `env`'s current frame of `camera`, which must have

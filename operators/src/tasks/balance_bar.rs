@@ -4,9 +4,14 @@
 //! must do the same, remembering the tilt it saw.
 //!
 //! A pinch on the bar holds it by a hinge about the finger axis ([`GraspKind::Pivot`]), so an
-//! off-centre grasp lets the heavy end swing down. Success: the second lift is level (tilt
-//! below `level_tolerance` once the gripper is 10 cm up). Memory error: the second grasp is
-//! not at the centre of mass (right skill, wrong place). Control error: otherwise.
+//! off-centre grasp lets the heavy end swing down. A *lift* is a grasp that carries the bar
+//! until the gripper is 10 cm up; grasps that slip or let go before that are missed grasps.
+//! Success: the second lift is level (tilt below `level_tolerance`). Memory error: the second
+//! lift is not level and its grasp was not at the centre of mass (the paper's "right skill,
+//! wrong mode": a memoryless policy lifts at the middle again). Control error: otherwise,
+//! such as never lifting the bar twice (missed grasps: the paper's "fails to execute a
+//! manipulation skill") or a level-less lift at the centre of mass. The episode ends at the
+//! second lift or at `max_steps`.
 //!
 //! # Schema
 //! The manipulation schema ([`super::manipulation`]) plus:
@@ -28,7 +33,7 @@ use rapier3d::prelude::{MassProperties, RigidBodyBuilder, RigidBodyHandle};
 use serde::{Deserialize, Serialize};
 
 use super::Outcome;
-use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, top_down};
+use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig, top_down};
 use crate::error::{Error, Result};
 use crate::sim::franka::{GraspKind, MAX_OPENING};
 use crate::sim::scene::{Look, colors, cuboid, to_pose};
@@ -173,6 +178,11 @@ impl BalanceBarEnv {
         }
     }
 
+    /// The second grasp that lifted the bar, if any.
+    fn second_lift(&self) -> Option<&Attempt> {
+        self.attempts.iter().filter(|a| a.lifted_tilt.is_some()).nth(1)
+    }
+
     /// The expert: lift at the middle and set down, then lift at the centre of mass.
     fn plan(&self) -> Option<LinearPlanner> {
         let s = &self.station;
@@ -237,23 +247,23 @@ impl Recordable for BalanceBarEnv {
         let held = self.station.arm.grasped() == Some(self.bar);
         held && self.along(&tcp).abs() < AT && tcp.z > THICK && self.bar_pose().translation.vector.z < EVENT_HEIGHT
     }
-    fn privileged(&self) -> Vec<PrivilegedValue> {
+    fn privileged(&self) -> Vec<FrameValue> {
         let middle = self.bar_pose().translation.vector;
         let point = self.station.point(&middle);
         vec![
-            PrivilegedValue::Float(self.com as f32),
-            PrivilegedValue::Float(self.tilt() as f32),
-            PrivilegedValue::Int(self.attempts.len() as i64),
-            PrivilegedValue::Floats(vec![middle.x as f32, middle.y as f32, middle.z as f32]),
+            FrameValue::Float(self.com as f32),
+            FrameValue::Float(self.tilt() as f32),
+            FrameValue::Int(self.attempts.len() as i64),
+            FrameValue::Floats(vec![middle.x as f32, middle.y as f32, middle.z as f32]),
             point.clone(),
             point,
         ]
     }
     fn finished(&self) -> bool {
-        self.attempts.get(1).is_some_and(|a| a.lifted_tilt.is_some()) || self.attempts.len() > 2 || self.t >= self.config.max_steps
+        self.second_lift().is_some() || self.t >= self.config.max_steps
     }
     fn outcome(&self) -> Outcome {
-        match self.attempts.get(1) {
+        match self.second_lift() {
             Some(a) if a.lifted_tilt.is_some_and(|t| t <= self.config.level_tolerance) => Outcome::Success,
             Some(a) if (a.offset - self.com).abs() > AT => Outcome::MemoryError,
             _ => Outcome::ControlError,

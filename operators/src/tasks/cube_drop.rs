@@ -27,7 +27,7 @@ use rapier3d::prelude::RigidBodyHandle;
 use serde::{Deserialize, Serialize};
 
 use super::Outcome;
-use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, top_down};
+use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig, top_down};
 use crate::error::{Error, Result};
 use crate::sim::scene::colors;
 
@@ -202,13 +202,13 @@ impl Recordable for CubeDropEnv {
         let over = BOWL_INNER / 2.0 + 0.01;
         (tcp.x - self.bowl.x).abs() < over && (tcp.y - self.bowl.y).abs() < over && tcp.z > BOWL_WALL
     }
-    fn privileged(&self) -> Vec<PrivilegedValue> {
+    fn privileged(&self) -> Vec<FrameValue> {
         let cube = self.cube_pose().translation.vector;
         let point = |p: &Vector3<f64>| self.station.point(p);
-        let v3 = |p: &Vector3<f64>| PrivilegedValue::Floats(vec![p.x as f32, p.y as f32, p.z as f32]);
+        let v3 = |p: &Vector3<f64>| FrameValue::Floats(vec![p.x as f32, p.y as f32, p.z as f32]);
         vec![
-            PrivilegedValue::Int(self.count() as i64),
-            PrivilegedValue::Bool(self.pressed),
+            FrameValue::Int(self.count() as i64),
+            FrameValue::Bool(self.pressed),
             v3(&cube),
             v3(&self.bowl),
             point(&(self.bowl + Vector3::new(0.0, 0.0, BOWL_WALL / 2.0))),

@@ -27,7 +27,7 @@ use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::Outcome;
-use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig, top_down};
+use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig, top_down};
 use crate::error::{Error, Result};
 use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::robot::RobotModel;
@@ -294,14 +294,14 @@ impl Recordable for DrawerRecallEnv {
         let holding = self.station.helper.as_ref().is_some_and(|(h, _)| h.grasped() == Some(self.cube));
         holding && self.openings().iter().any(|&o| o > AJAR)
     }
-    fn privileged(&self) -> Vec<PrivilegedValue> {
+    fn privileged(&self) -> Vec<FrameValue> {
         let point = |p: &Vector3<f64>| self.station.point(p);
         let cube = self.station.scene.pose(self.cube).translation.vector;
         vec![
-            PrivilegedValue::Int(self.target as i64),
-            PrivilegedValue::Floats(self.openings().map(|o| o as f32).to_vec()),
-            PrivilegedValue::Bool(self.helper_done),
-            PrivilegedValue::Floats(vec![cube.x as f32, cube.y as f32, cube.z as f32]),
+            FrameValue::Int(self.target as i64),
+            FrameValue::Floats(self.openings().map(|o| o as f32).to_vec()),
+            FrameValue::Bool(self.helper_done),
+            FrameValue::Floats(vec![cube.x as f32, cube.y as f32, cube.z as f32]),
             point(&self.handle(self.target)),
             point(&cube),
         ]

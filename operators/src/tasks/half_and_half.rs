@@ -30,7 +30,7 @@ use rapier3d::prelude::RigidBodyHandle;
 use serde::{Deserialize, Serialize};
 
 use super::Outcome;
-use super::manipulation::{self, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, PrivilegedValue, Recordable, Station, StationConfig};
+use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig};
 use crate::error::{Error, Result};
 use crate::sim::scene::colors;
 
@@ -202,16 +202,16 @@ impl Recordable for HalfAndHalfEnv {
         let over = BOX_INNER / 2.0 + 0.01;
         self.boxes.iter().any(|b| (tcp.x - b.x).abs() < over && (tcp.y - b.y).abs() < over && tcp.z > BOX_WALL)
     }
-    fn privileged(&self) -> Vec<PrivilegedValue> {
+    fn privileged(&self) -> Vec<FrameValue> {
         let point = |p: &Vector3<f64>| self.station.point(p);
         let tcp = self.station.arm.tcp_pose(&self.station.scene).translation.vector;
         let next = self.next_slot();
         let [left, right] = self.in_boxes();
         vec![
-            PrivilegedValue::Int(self.cubes() as i64),
-            PrivilegedValue::Int(left as i64),
-            PrivilegedValue::Int(right as i64),
-            PrivilegedValue::Int(next.map_or(-1, |i| self.slots[i].goal_box as i64)),
+            FrameValue::Int(self.cubes() as i64),
+            FrameValue::Int(left as i64),
+            FrameValue::Int(right as i64),
+            FrameValue::Int(next.map_or(-1, |i| self.slots[i].goal_box as i64)),
             point(&tcp),
             point(&next.map_or(self.slots[self.slots.len() - 1].start, |i| self.slots[i].start)),
         ]

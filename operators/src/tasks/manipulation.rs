@@ -17,10 +17,12 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
 use ::nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use arrow::array::{ArrayRef, BinaryBuilder, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray, StructArray};
+use arrow::array::RecordBatch;
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use serde::{Deserialize, Serialize};
 
+use super::recorder::FrameRecorder;
+pub use super::recorder::FrameValue;
 use super::{Demonstration, Env, Outcome, Task, episode_seed};
 use crate::error::{Error, Result};
 use crate::events::{KeyframeConfig, WkspEventsConfig};
@@ -177,9 +179,9 @@ impl Station {
 
     /// A world point in the global image as a privileged value: normalized [0, 1] pixel
     /// coordinates (NaN behind the camera), the VLM point format.
-    pub fn point(&self, world: &Vector3<f64>) -> PrivilegedValue {
+    pub fn point(&self, world: &Vector3<f64>) -> FrameValue {
         let uv = self.camera.project_normalized(world).unwrap_or([f64::NAN; 2]);
-        PrivilegedValue::Floats(uv.map(|v| v as f32).to_vec())
+        FrameValue::Floats(uv.map(|v| v as f32).to_vec())
     }
 
     /// The configuration.
@@ -334,21 +336,6 @@ pub enum PrivilegedKind {
     Text,
 }
 
-/// One privileged value of one frame.
-#[derive(Debug, Clone, PartialEq)]
-pub enum PrivilegedValue {
-    /// Boolean.
-    Bool(bool),
-    /// Int64.
-    Int(i64),
-    /// One f32.
-    Float(f32),
-    /// f32 x n (NaN where not visible / not defined).
-    Floats(Vec<f32>),
-    /// Text.
-    Text(String),
-}
-
 /// An expert-driven manipulation episode that can be recorded.
 pub trait Recordable {
     /// The station.
@@ -360,7 +347,7 @@ pub trait Recordable {
     /// The task's event question now.
     fn event(&self) -> bool;
     /// The task's privileged values now, in `privileged_fields` order (after `privileged.event`).
-    fn privileged(&self) -> Vec<PrivilegedValue>;
+    fn privileged(&self) -> Vec<FrameValue>;
     /// Whether the episode has ended.
     fn finished(&self) -> bool;
     /// The outcome so far.
@@ -388,6 +375,9 @@ impl<E: Recordable + Send> Env for E {
     }
     fn outcome(&self) -> Outcome {
         Recordable::outcome(self)
+    }
+    fn frame_values(&self, action: &[f32]) -> Option<Vec<FrameValue>> {
+        Some(frame_values(self, action))
     }
     fn frame(&self, column: &str) -> Option<crate::vision::RgbImage> {
         let station = self.station();
@@ -512,82 +502,28 @@ pub fn pose_names() -> Vec<String> {
     ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper"].map(String::from).to_vec()
 }
 
+/// This step's row of a manipulation task's frame schema after the key columns, with `action`
+/// as the action taken: state, the cameras the station renders, action, the event and the
+/// privileged values.
+pub fn frame_values(env: &dyn Recordable, action: &[f32]) -> Vec<FrameValue> {
+    let station = env.station();
+    let mut values = vec![FrameValue::Floats(station.observation().to_vec()), FrameValue::Image(station.render().png())];
+    if station.config().wrist_camera {
+        values.push(FrameValue::Image(station.wrist_camera().render(&station.scene).png()));
+    }
+    values.push(FrameValue::Floats(action.to_vec()));
+    values.push(FrameValue::Bool(env.event()));
+    values.extend(env.privileged());
+    values
+}
+
 /// Runs the expert to the end (or `max_steps`) and returns the frames and the outcome.
 pub fn record(env: &mut dyn Recordable, schema: &SchemaRef, episode: i64, max_steps: usize, fps: u32) -> Result<(RecordBatch, Outcome)> {
-    let wrist = schema.column_with_name(IMAGE_WRIST).is_some();
-    let mut states = Vec::new();
-    let mut actions = Vec::new();
-    let mut global = BinaryBuilder::new();
-    let mut wrist_images = BinaryBuilder::new();
-    let mut events = Vec::new();
-    let mut privileged: Vec<Vec<PrivilegedValue>> = Vec::new();
-    let mut frames = 0usize;
-    while !env.finished() && frames < max_steps {
+    let mut recorder = FrameRecorder::new(schema.clone(), fps)?;
+    while !env.finished() && recorder.len() < max_steps {
         let Some(action) = env.expert_action() else { break };
-        states.extend(env.station().observation());
-        global.append_value(env.station().render().png());
-        if wrist {
-            let cam = env.station().wrist_camera();
-            wrist_images.append_value(cam.render(&env.station().scene).png());
-        }
-        events.push(env.event());
-        privileged.push(env.privileged());
-        actions.extend(action);
+        recorder.push(frame_values(env, &action))?;
         env.apply(&action);
-        frames += 1;
     }
-    let n = frames;
-    let image = |mut b: BinaryBuilder| -> ArrayRef {
-        let fields = match schema::image_type() {
-            DataType::Struct(f) => f,
-            _ => unreachable!("image_type is a struct"),
-        };
-        Arc::new(StructArray::new(fields, vec![Arc::new(b.finish()), Arc::new(StringArray::new_null(n))], None))
-    };
-    let vector = |v: Vec<f32>, w: usize| -> ArrayRef {
-        Arc::new(FixedSizeListArray::new(Arc::new(Field::new_list_field(DataType::Float32, true)), w as i32, Arc::new(Float32Array::from(v)), None))
-    };
-    let mut columns: Vec<ArrayRef> = vec![
-        Arc::new(Int64Array::from(vec![0; n])),
-        Arc::new(Int64Array::from(vec![episode; n])),
-        Arc::new(Int64Array::from((0..n as i64).collect::<Vec<_>>())),
-        Arc::new(Float32Array::from((0..n).map(|t| t as f32 / fps as f32).collect::<Vec<_>>())),
-        Arc::new(Int64Array::from(vec![0; n])),
-        vector(states, POSE_WIDTH),
-        image(global),
-    ];
-    if wrist {
-        columns.push(image(wrist_images));
-    }
-    columns.push(vector(actions, POSE_WIDTH));
-    columns.push(Arc::new(BooleanArray::from(events)));
-    let first = columns.len();
-    for (k, field) in schema.fields().iter().enumerate().skip(first) {
-        let values = privileged.iter().map(|row| row.get(k - first).cloned());
-        let column: ArrayRef = match field.data_type() {
-            DataType::Boolean => Arc::new(BooleanArray::from(values.map(|v| matches!(v, Some(PrivilegedValue::Bool(true)))).collect::<Vec<_>>())),
-            DataType::Int64 => Arc::new(Int64Array::from(values.map(|v| if let Some(PrivilegedValue::Int(i)) = v { i } else { 0 }).collect::<Vec<_>>())),
-            DataType::Utf8 => {
-                Arc::new(StringArray::from(values.map(|v| if let Some(PrivilegedValue::Text(s)) = v { s } else { String::new() }).collect::<Vec<_>>()))
-            }
-            DataType::Float32 => {
-                Arc::new(Float32Array::from(values.map(|v| if let Some(PrivilegedValue::Float(f)) = v { f } else { f32::NAN }).collect::<Vec<_>>()))
-            }
-            DataType::FixedSizeList(_, w) => {
-                let w = *w as usize;
-                let mut flat = Vec::with_capacity(n * w);
-                for v in values {
-                    match v {
-                        Some(PrivilegedValue::Floats(f)) if f.len() == w => flat.extend(f),
-                        other => return Err(Error::Internal(format!("privileged column '{}' got {other:?}", field.name()))),
-                    }
-                }
-                vector(flat, w)
-            }
-            other => return Err(Error::Internal(format!("privileged column '{}' has type {other}", field.name()))),
-        };
-        columns.push(column);
-    }
-    let batch = RecordBatch::try_new(schema.clone(), columns)?;
-    Ok((batch, env.outcome()))
+    Ok((recorder.finish(episode)?, env.outcome()))
 }

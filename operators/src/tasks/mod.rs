@@ -10,6 +10,7 @@ pub mod drawer_recall;
 pub mod half_and_half;
 pub mod manipulation;
 pub mod point_goal;
+pub mod recorder;
 
 use std::collections::HashMap;
 
@@ -94,6 +95,13 @@ pub trait Env: Send {
     /// for tasks that have it.
     fn frame(&self, column: &str) -> Option<crate::vision::RgbImage> {
         let _ = column;
+        None
+    }
+    /// This step's row of the task's frame schema ([`Task::schema`]) after the key columns, in
+    /// order, with `action` as the action taken (for [`recorder::FrameRecorder`]): what a
+    /// recorded rollout stores. None for a task that cannot record its rollouts.
+    fn frame_values(&self, action: &[f32]) -> Option<Vec<recorder::FrameValue>> {
+        let _ = action;
         None
     }
 }

@@ -27,12 +27,13 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
+use arrow::array::{FixedSizeListArray, Float32Array};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::recorder::{FrameRecorder, FrameValue};
 use super::{Demonstration, Outcome, Task, episode_seed};
 use crate::error::{Error, Result};
 use crate::schema::{self, ACTION, OBSERVATION_STATE, PRIVILEGED_EVENT};
@@ -157,6 +158,17 @@ impl PointGoalEnv {
     pub fn done(&self) -> bool {
         self.t >= self.config.horizon
     }
+    /// This step's frame after the key columns (`observation.state`, `action`, `privileged.goal`,
+    /// `privileged.salient_step`, `privileged.event`), with `action` as the action taken.
+    fn values(&self, action: &[f32]) -> Vec<FrameValue> {
+        vec![
+            FrameValue::Floats(self.observation().to_vec()),
+            FrameValue::Floats(action.to_vec()),
+            FrameValue::Float(self.goal),
+            FrameValue::Int(self.salient_step as i64),
+            FrameValue::Bool(self.t == self.salient_step),
+        ]
+    }
     /// Whether the agent ended within tolerance of g.
     pub fn success(&self) -> bool {
         self.done() && (self.x - self.goal).abs() <= self.config.tolerance
@@ -184,29 +196,13 @@ impl Task for PointGoal {
     }
     fn demonstrate(&self, seed: u64, episode: i64) -> Result<Demonstration> {
         let mut env = self.reset(episode_seed(seed, episode));
-        let n = self.config.horizon;
-        let (mut state, mut action, mut event) = (Vec::with_capacity(3 * n), Vec::with_capacity(n), Vec::with_capacity(n));
+        let mut recorder = FrameRecorder::new(self.schema.clone(), self.config.fps)?;
         while !env.done() {
             let a = env.expert_action();
-            state.extend(env.observation());
-            action.extend(a);
-            event.push(env.t() == env.salient_step());
+            recorder.push(env.values(&a))?;
             env.step(&a);
         }
-        let frames: Vec<i64> = (0..n as i64).collect();
-        let columns: Vec<ArrayRef> = vec![
-            Arc::new(Int64Array::from(vec![0; n])),
-            Arc::new(Int64Array::from(vec![episode; n])),
-            Arc::new(Int64Array::from(frames.clone())),
-            Arc::new(Float32Array::from_iter_values(frames.iter().map(|&f| f as f32 / self.config.fps as f32))),
-            Arc::new(Int64Array::from(vec![0; n])),
-            Arc::new(f32_rows(state, 3)?),
-            Arc::new(f32_rows(action, 1)?),
-            Arc::new(Float32Array::from(vec![env.goal(); n])),
-            Arc::new(Int64Array::from(vec![env.salient_step() as i64; n])),
-            Arc::new(BooleanArray::from(event)),
-        ];
-        Ok(Demonstration { frames: RecordBatch::try_new(self.schema.clone(), columns)?, success: env.success() })
+        Ok(Demonstration { frames: recorder.finish(episode)?, success: env.success() })
     }
     fn env(&self, seed: u64) -> Box<dyn super::Env> {
         Box::new(self.reset(seed))
@@ -228,6 +224,9 @@ impl super::Env for PointGoalEnv {
     }
     fn done(&self) -> bool {
         PointGoalEnv::done(self)
+    }
+    fn frame_values(&self, action: &[f32]) -> Option<Vec<FrameValue>> {
+        Some(self.values(action))
     }
     fn outcome(&self) -> Outcome {
         if self.success() {

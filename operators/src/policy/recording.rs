@@ -1,0 +1,88 @@
+//! Recorded rollouts (`wksp eval --record DIR`): every closed-loop episode as an episode of a
+//! LeRobot v3 dataset, so failures can be looked at with the tools that read demonstrations
+//! (`wksp render`, `wksp info`, `wksp probe`, DuckDB, LeRobot).
+//!
+//! # Schema
+//! The task's demonstration schema ([`crate::tasks::Task::schema`]; `action` is the action the
+//! policy took), then:
+//! | column | type | meaning |
+//! |---|---|---|
+//! | `eval.replan` | bool | a new action chunk was sampled at this step |
+//! | `event.memory` | List<Int64> | keyframe only: the Keyframe rule's FIFO after this step (frame indices), as the events stage writes it |
+//! | `workspace.token` | f32 x D | wksp only: the frozen encoder's token at this step (not normalized), as `wksp encode` writes it |
+//! | `eval.outcome` | string | how the episode ended (`success`, `memory-error`, `control-error`), on every frame |
+//!
+//! "Which episodes failed by memory" is then `SELECT DISTINCT episode_index FROM
+//! 'DIR/data/*/*.parquet' WHERE "eval.outcome" = 'memory-error'`.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+
+use super::Method;
+use crate::dataset::writer::DatasetMeta;
+use crate::dataset::{DatasetInfo, DatasetWriter, StageRecord, WriterOptions, fingerprint};
+use crate::error::{Error, Result};
+use crate::schema::{self, EVENT_MEMORY, WORKSPACE_TOKEN};
+use crate::tasks::Task;
+use crate::tasks::recorder::FrameValue;
+
+/// Whether a chunk was sampled at the step.
+pub const EVAL_REPLAN: &str = "eval.replan";
+/// The episode's outcome.
+pub const EVAL_OUTCOME: &str = "eval.outcome";
+
+/// The columns a rollout of `method` records beside the task's, before `eval.outcome`
+/// (`token_dim`: the width of a Wksp encoder's tokens).
+pub fn method_fields(method: &Method, token_dim: usize) -> Vec<Field> {
+    let mut fields = vec![Field::new(EVAL_REPLAN, DataType::Boolean, false)];
+    match method {
+        Method::Keyframe { .. } => fields.push(Field::new(EVENT_MEMORY, schema::i64_list(), false)),
+        Method::Wksp => fields.push(Field::new(WORKSPACE_TOKEN, schema::f32_vector(token_dim), false)),
+        Method::VanillaDp | Method::HistoryDp { .. } => {}
+    }
+    fields
+}
+
+/// The schema a [`crate::tasks::recorder::FrameRecorder`] fills for one rollout: the task's and
+/// the method's columns (the outcome is appended once the episode has ended).
+pub fn step_schema(task: &dyn Task, method: &Method, token_dim: usize) -> Result<SchemaRef> {
+    schema::with_appended(&task.schema(), method_fields(method, token_dim), "eval --record")
+}
+
+/// The method's values of one step, in [`method_fields`] order.
+pub fn method_values(replan: bool, memory: Option<Vec<i64>>, token: Option<Vec<f32>>) -> Vec<FrameValue> {
+    let mut values = vec![FrameValue::Bool(replan)];
+    values.extend(memory.map(FrameValue::Ints));
+    values.extend(token.map(FrameValue::Floats));
+    values
+}
+
+/// One finished rollout's frames with `eval.outcome` appended.
+pub fn with_outcome(frames: RecordBatch, outcome: &str) -> Result<RecordBatch> {
+    let mut fields: Vec<Field> = frames.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new(EVAL_OUTCOME, DataType::Utf8, false));
+    let mut columns = frames.columns().to_vec();
+    columns.push(Arc::new(StringArray::from(vec![outcome; frames.num_rows()])));
+    Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?)
+}
+
+/// Writes the recorded rollouts `episodes` (in episode order, each with its outcome) of `task`
+/// as the dataset `dir`, with `provenance` (what was evaluated and how) as its one stage. An
+/// interrupted write of the same provenance resumes after the episodes it committed.
+pub fn write_recording(dir: &Path, task: &dyn Task, provenance: serde_json::Value, episodes: &[RecordBatch]) -> Result<DatasetInfo> {
+    let first = episodes.first().ok_or_else(|| Error::Config("no rollouts to record (--episodes 0)".into()))?;
+    let record = StageRecord { stage: "eval".into(), fingerprint: fingerprint(&["eval", &provenance.to_string()]), config: provenance };
+    let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages: vec![record] };
+    let mut writer = DatasetWriter::create(dir, first.schema(), meta, WriterOptions::default())?;
+    let committed = writer.committed().last().map(|r| r.episode_index);
+    for frames in episodes {
+        let episode = crate::batch::episode_of(frames)?;
+        if committed.is_none_or(|last| episode > last) {
+            writer.write_episode(frames)?;
+        }
+    }
+    writer.finish()
+}
