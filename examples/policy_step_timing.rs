@@ -1,6 +1,8 @@
 //! Milliseconds per diffusion-policy training step (forward + loss, backward, AdamW) and per
 //! DDIM replan, for the quick preset's U-Net on PointGoal-sized inputs.
-//! `cargo run --example policy_step_timing -- [batch] [dims,comma,separated] [horizon]`
+//! `cargo run --example policy_step_timing -- [batch] [dims,comma,separated] [horizon] [action_dim] [cond_dim] [kernel] [step_embed]`
+//! (defaults 64 32,64,128 8 1 6 3 32; the manipulation preset's U-Net on BalanceBar's
+//! VanillaDP inputs: `64 64,128,256 8 10 20 5 64`)
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -17,8 +19,9 @@ fn main() -> candle_core::Result<()> {
     let b: usize = args.first().and_then(|s| s.parse().ok()).unwrap_or(64);
     let dims: Vec<usize> = args.get(1).map(|s| s.split(',').filter_map(|d| d.parse().ok()).collect()).unwrap_or(vec![32, 64, 128]);
     let t: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(8);
-    let g = 6;
-    let unet = UnetConfig { action_dim: 1, global_cond_dim: g, step_embed_dim: 32, down_dims: dims.clone(), kernel_size: 3, n_groups: 8, film_scale: true };
+    let arg = |i: usize, default: usize| args.get(i).and_then(|s| s.parse().ok()).unwrap_or(default);
+    let (a, g, kernel_size, step_embed_dim) = (arg(3, 1), arg(4, 6), arg(5, 3), arg(6, 32));
+    let unet = UnetConfig { action_dim: a, global_cond_dim: g, step_embed_dim, down_dims: dims.clone(), kernel_size, n_groups: 8, film_scale: true };
     let config = DiffusionPolicyConfig {
         unet,
         scheduler: NoiseSchedulerConfig::default(),
@@ -36,7 +39,7 @@ fn main() -> candle_core::Result<()> {
     };
     let named: HashMap<String, Var> = map.data().lock().unwrap().clone();
     let mut opt = AdamW::new(named, AdamWConfig::default())?;
-    let actions = Tensor::zeros((b, t, 1), candle_core::DType::F32, &Device::Cpu)?;
+    let actions = Tensor::zeros((b, t, a), candle_core::DType::F32, &Device::Cpu)?;
     let cond = Tensor::zeros((b, g), candle_core::DType::F32, &Device::Cpu)?;
     let (mut fwd, mut bwd, mut upd) = (0.0, 0.0, 0.0);
     let n = 20;
