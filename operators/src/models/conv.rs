@@ -96,9 +96,13 @@ impl Im2col {
         let (b, c, l) = layout.shape().dims3()?;
         Ok((b, c, l, (l + 2 * self.padding - self.k) / self.stride + 1))
     }
-    /// Where window `j` of output column `n` reads the unpadded input, if inside it.
-    fn source(&self, l: usize, n: usize, j: usize) -> Option<usize> {
-        (n * self.stride + j).checked_sub(self.padding).filter(|&i| i < l)
+    /// The output columns whose window `j` reads inside the unpadded input (length `l`; `n`
+    /// columns): column `col` reads `col · stride + j − padding`.
+    fn valid(&self, l: usize, n: usize, j: usize) -> std::ops::Range<usize> {
+        let first = self.padding.saturating_sub(j).div_ceil(self.stride);
+        // The last column with col · stride + j − padding < l.
+        let end = (l + self.padding).saturating_sub(j).div_ceil(self.stride).min(n);
+        first.min(end)..end
     }
 }
 
@@ -113,11 +117,17 @@ impl CustomOp1 for Im2col {
         let mut cols = vec![0f32; c * k * b * n];
         for (row, out) in cols.chunks_mut(b * n).enumerate() {
             let (ch, j) = (row / k, row % k);
+            let valid = self.valid(l, n, j);
             for bi in 0..b {
                 let input = &x[(bi * c + ch) * l..(bi * c + ch + 1) * l];
-                for (col, o) in out[bi * n..(bi + 1) * n].iter_mut().enumerate() {
-                    if let Some(i) = self.source(l, col, j) {
-                        *o = input[i];
+                let out = &mut out[bi * n..(bi + 1) * n];
+                if self.stride == 1 {
+                    // Column n reads input n + j - padding: one contiguous copy.
+                    let first = valid.start + j - self.padding;
+                    out[valid.clone()].copy_from_slice(&input[first..first + valid.len()]);
+                } else {
+                    for col in valid.clone() {
+                        out[col] = input[col * self.stride + j - self.padding];
                     }
                 }
             }
@@ -158,9 +168,13 @@ impl CustomOp1 for Col2im {
             let (bi, ch) = (plane / c, plane % c);
             for j in (0..k).rev() {
                 let row = &g[(ch * k + j) * b * n + bi * n..(ch * k + j) * b * n + (bi + 1) * n];
-                for (col, &v) in row.iter().enumerate() {
-                    if let Some(i) = self.conv.source(l, col, j) {
-                        out[i] += v;
+                let valid = self.conv.valid(l, n, j);
+                if self.conv.stride == 1 {
+                    let first = valid.start + j - self.conv.padding;
+                    out[first..first + valid.len()].iter_mut().zip(&row[valid]).for_each(|(o, &v)| *o += v);
+                } else {
+                    for col in valid {
+                        out[col * self.conv.stride + j - self.conv.padding] += row[col];
                     }
                 }
             }

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Result, Tensor, Var};
+use candle_core::{DType, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 /// AdamW hyperparameters (PyTorch's defaults but for the learning rate).
@@ -58,6 +58,12 @@ impl AdamW {
         for (name, var) in &self.vars {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             let (m, v) = self.moments.get_mut(name).ok_or_else(|| candle_core::Error::Msg(format!("no moments for {name}")))?;
+            if var.dtype() == DType::F32 {
+                let (new_m, new_v, new_p) = fused_update(c, [bc1, bc2], lr, &g.contiguous()?, m, v, var.as_tensor())?;
+                (*m, *v) = (new_m, new_v);
+                var.set(&new_p)?;
+                continue;
+            }
             // Detached, like the EMA: moments outlive the step and must not chain them.
             *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?.detach();
             *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?.detach();
@@ -164,6 +170,31 @@ pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Res
     Ok(norm)
 }
 
+/// One AdamW update of an f32 variable `p` in one pass: `(m, v, p)` after it, new detached
+/// tensors. The same f32 operations in the same order as the composed update (candle's
+/// `t * s`, `t / s` and `t + s` are `t · s' + a'` with `s'` and `a'` rounded to f32), so the
+/// two are bit-identical (test below); composed, it was twelve tensor ops, each a pass and a
+/// buffer, per variable.
+fn fused_update(c: AdamWConfig, [bc1, bc2]: [f64; 2], lr: f64, g: &Tensor, m: &Tensor, v: &Tensor, p: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+    let (g, mut m_out, mut v_out, mut p_out) = (values(g)?, values(m)?, values(v)?, values(p)?);
+    if [m_out.len(), v_out.len(), p_out.len()] != [g.len(); 3] {
+        candle_core::bail!("adamw: gradient of {} values for a variable of {}", g.len(), p_out.len());
+    }
+    let (b1, one_minus_b1, b2, one_minus_b2) = (c.beta1 as f32, (1.0 - c.beta1) as f32, c.beta2 as f32, (1.0 - c.beta2) as f32);
+    let (inv_bc1, inv_bc2, eps) = ((1.0 / bc1) as f32, (1.0 / bc2) as f32, c.eps as f32);
+    let (decay, lr32) = ((1.0 - lr * c.weight_decay) as f32, lr as f32);
+    for (((m, v), p), &g) in m_out.iter_mut().zip(v_out.iter_mut()).zip(p_out.iter_mut()).zip(&g) {
+        // `+ 0.0` where candle's affine adds its zero offset (it turns -0.0 into 0.0).
+        *m = (*m * b1 + 0.0) + (g * one_minus_b1 + 0.0);
+        *v = (*v * b2 + 0.0) + ((g * g) * one_minus_b2 + 0.0);
+        let update = (*m * inv_bc1 + 0.0) / ((*v * inv_bc2 + 0.0).sqrt() * 1.0 + eps);
+        *p = (*p * decay + 0.0) - (update * lr32 + 0.0);
+    }
+    let shape = p.shape();
+    Ok((Tensor::from_vec(m_out, shape, p.device())?, Tensor::from_vec(v_out, shape, p.device())?, Tensor::from_vec(p_out, shape, p.device())?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -202,5 +233,43 @@ mod tests {
         let ga = grads.get(a.as_tensor()).unwrap().to_vec1::<f32>().unwrap()[0];
         let gb = grads.get(b.as_tensor()).unwrap().to_vec1::<f32>().unwrap()[0];
         assert!(((ga * ga + gb * gb).sqrt() - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_fused_update_is_bit_identical_to_the_composed_one() {
+        let dev = Device::Cpu;
+        let c = AdamWConfig { beta1: 0.95, beta2: 0.999, eps: 1e-8, weight_decay: 1e-6 };
+        let start = Tensor::randn(0f32, 1.0, (40, 50), &dev).unwrap();
+        let (fused, composed) = (Var::from_tensor(&start).unwrap(), Var::from_tensor(&start).unwrap());
+        let mut a = AdamW::new(HashMap::from([("w".to_string(), fused.clone())]), c).unwrap();
+        let mut b = AdamW::new(HashMap::from([("w".to_string(), composed.clone())]), c).unwrap();
+        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        let differing = |a: &Tensor, b: &Tensor| bits(a).iter().zip(bits(b)).filter(|(x, y)| *x != y).count();
+        for step in 0..5 {
+            // The same gradients for both, some exactly zero.
+            let g = (Tensor::randn(0f32, 1.0, (40, 50), &dev).unwrap() * (step as f64 - 2.0)).unwrap().relu().unwrap();
+            let grads = |w: &Var| (w.as_tensor() * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            a.step(&grads(&fused), 1e-3).unwrap();
+            composed_step(&mut b, &grads(&composed), 1e-3);
+            assert_eq!(differing(fused.as_tensor(), composed.as_tensor()), 0, "weights after step {step}");
+            let ((am, av), (bm, bv)) = (&a.moments["w"], &b.moments["w"]);
+            assert_eq!((differing(am, bm), differing(av, bv)), (0, 0), "moments after step {step}");
+        }
+    }
+
+    /// The composed update, as `AdamW::step` ran it before the fused kernel.
+    fn composed_step(opt: &mut AdamW, grads: &GradStore, lr: f64) {
+        opt.step += 1;
+        let c = opt.config;
+        let (bc1, bc2) = (1.0 - c.beta1.powi(opt.step as i32), 1.0 - c.beta2.powi(opt.step as i32));
+        for (name, var) in &opt.vars {
+            let g = grads.get(var.as_tensor()).unwrap();
+            let (m, v) = opt.moments.get_mut(name).unwrap();
+            *m = ((&*m * c.beta1).unwrap() + (g * (1.0 - c.beta1)).unwrap()).unwrap().detach();
+            *v = ((&*v * c.beta2).unwrap() + (g.sqr().unwrap() * (1.0 - c.beta2)).unwrap()).unwrap().detach();
+            let update = ((&*m / bc1).unwrap() / ((&*v / bc2).unwrap().sqrt().unwrap() + c.eps).unwrap()).unwrap();
+            let decayed = (var.as_tensor() * (1.0 - lr * c.weight_decay)).unwrap();
+            var.set(&(decayed - (update * lr).unwrap()).unwrap()).unwrap();
+        }
     }
 }
