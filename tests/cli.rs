@@ -427,8 +427,17 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
             .map(|a| a.to_string())
             .collect()
     };
-    let evaluated = ok(&eval(s(&d("task.toml")), s(&d("eval"))).iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(evaluated.contains("/2"), "{evaluated}");
+    let mut recorded = eval(s(&d("task.toml")), s(&d("eval")));
+    recorded.extend(["--record".to_string(), s(&d("rollouts")).to_string()]);
+    let evaluated = ok(&recorded.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(evaluated.contains("/2") && evaluated.contains("2 rollouts, 24 frames"), "{evaluated}");
+    // The recording holds the encoder's token and its decoder's slot probabilities per step.
+    let info = ok(&["info", s(&d("rollouts"))]);
+    assert!(info.contains("workspace.token") && info.contains("workspace.slot_probability"), "{info}");
+    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("rollouts").join("meta/stats.json")).unwrap()).unwrap();
+    let p = &stats["workspace.slot_probability"];
+    let in_unit = |v: &serde_json::Value| v.as_array().unwrap().iter().all(|x| (0.0..=1.0).contains(&x.as_f64().unwrap()));
+    assert!(in_unit(&p["min"]) && in_unit(&p["max"]), "{p}");
     // Frames of another size give another patch grid than the encoder's.
     std::fs::write(d("task64.toml"), "target = 1\n").unwrap();
     let err = fails(&eval(s(&d("task64.toml")), s(&d("eval64"))).iter().map(String::as_str).collect::<Vec<_>>());

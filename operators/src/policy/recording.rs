@@ -10,6 +10,7 @@
 //! | `eval.replan` | bool | a new action chunk was sampled at this step |
 //! | `event.memory` | List<Int64> | keyframe only: the Keyframe rule's FIFO after this step (frame indices), as the events stage writes it |
 //! | `workspace.token` | f32 x D | wksp only: the frozen encoder's token at this step (not normalized), as `wksp encode` writes it |
+//! | `workspace.slot_probability` | f32 x m | wksp only: the set decoder's existence probability of each of its m slots, read from that token (the paper's decoder firing) |
 //! | `eval.outcome` | string | how the episode ended (`success`, `memory-error`, `control-error`), on every frame |
 //!
 //! "Which episodes failed by memory" is then `SELECT DISTINCT episode_index FROM
@@ -21,6 +22,8 @@ use std::sync::Arc;
 use arrow::array::{RecordBatch, StringArray};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 
+use candle_core::{Device, Tensor};
+
 use super::Method;
 use crate::dataset::writer::DatasetMeta;
 use crate::dataset::{DatasetInfo, DatasetWriter, StageRecord, WriterOptions, fingerprint};
@@ -28,36 +31,60 @@ use crate::error::{Error, Result};
 use crate::schema::{self, EVENT_MEMORY, WORKSPACE_TOKEN};
 use crate::tasks::Task;
 use crate::tasks::recorder::FrameValue;
+use crate::train_encoder::WorkspaceModel;
 
 /// Whether a chunk was sampled at the step.
 pub const EVAL_REPLAN: &str = "eval.replan";
 /// The episode's outcome.
 pub const EVAL_OUTCOME: &str = "eval.outcome";
+/// The set decoder's slot existence probabilities.
+pub const SLOT_PROBABILITY: &str = "workspace.slot_probability";
 
-/// The columns a rollout of `method` records beside the task's, before `eval.outcome`
-/// (`token_dim`: the width of a Wksp encoder's tokens).
-pub fn method_fields(method: &Method, token_dim: usize) -> Vec<Field> {
+/// The columns a rollout of `method` records beside the task's, before `eval.outcome`;
+/// `encoder` is a Wksp encoder's (token width, decoder slots).
+pub fn method_fields(method: &Method, encoder: Option<(usize, usize)>) -> Vec<Field> {
     let mut fields = vec![Field::new(EVAL_REPLAN, DataType::Boolean, false)];
-    match method {
-        Method::Keyframe { .. } => fields.push(Field::new(EVENT_MEMORY, schema::i64_list(), false)),
-        Method::Wksp => fields.push(Field::new(WORKSPACE_TOKEN, schema::f32_vector(token_dim), false)),
-        Method::VanillaDp | Method::HistoryDp { .. } => {}
+    if matches!(method, Method::Keyframe { .. }) {
+        fields.push(Field::new(EVENT_MEMORY, schema::i64_list(), false));
+    }
+    if let (Method::Wksp, Some((width, slots))) = (method, encoder) {
+        fields.push(Field::new(WORKSPACE_TOKEN, schema::f32_vector(width), false));
+        // A one-slot decoder's probabilities are a scalar column, as LeRobot stores shape [1].
+        fields.push(if slots == 1 {
+            Field::new(SLOT_PROBABILITY, DataType::Float32, false)
+        } else {
+            Field::new(SLOT_PROBABILITY, schema::f32_vector(slots), false)
+        });
     }
     fields
 }
 
 /// The schema a [`crate::tasks::recorder::FrameRecorder`] fills for one rollout: the task's and
 /// the method's columns (the outcome is appended once the episode has ended).
-pub fn step_schema(task: &dyn Task, method: &Method, token_dim: usize) -> Result<SchemaRef> {
-    schema::with_appended(&task.schema(), method_fields(method, token_dim), "eval --record")
+pub fn step_schema(task: &dyn Task, method: &Method, encoder: Option<(usize, usize)>) -> Result<SchemaRef> {
+    schema::with_appended(&task.schema(), method_fields(method, encoder), "eval --record")
 }
 
-/// The method's values of one step, in [`method_fields`] order.
-pub fn method_values(replan: bool, memory: Option<Vec<i64>>, token: Option<Vec<f32>>) -> Vec<FrameValue> {
+/// The method's values of one step, in [`method_fields`] order: whether it replanned, the
+/// Keyframe FIFO, the Wksp token and its slot probabilities.
+pub fn method_values(replan: bool, memory: Option<Vec<i64>>, wksp: Option<(Vec<f32>, Vec<f32>)>) -> Vec<FrameValue> {
     let mut values = vec![FrameValue::Bool(replan)];
     values.extend(memory.map(FrameValue::Ints));
-    values.extend(token.map(FrameValue::Floats));
+    if let Some((token, probabilities)) = wksp {
+        values.push(FrameValue::Floats(token));
+        values.push(if probabilities.len() == 1 { FrameValue::Float(probabilities[0]) } else { FrameValue::Floats(probabilities) });
+    }
     values
+}
+
+/// The set decoder's existence probability of each slot, read from one workspace token.
+pub fn slot_probabilities(model: &WorkspaceModel, token: &[f32]) -> Result<Vec<f32>> {
+    let read = || -> candle_core::Result<Vec<f32>> {
+        let w = Tensor::from_slice(token, (1, token.len()), &Device::Cpu)?;
+        let (_, logits) = model.decoder.forward(&w, false)?;
+        candle_nn::ops::sigmoid(&logits)?.flatten_all()?.to_vec1::<f32>()
+    };
+    read().map_err(|e| Error::Internal(format!("decoder reading: {e}")))
 }
 
 /// One finished rollout's frames with `eval.outcome` appended.

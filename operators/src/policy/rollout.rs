@@ -228,7 +228,11 @@ fn run(
         }
     };
     let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
-    let step_schema = if record { Some(recording::step_schema(task, &conditioning.method, conditioning.token_dim)?) } else { None };
+    let encoder_shape = match deployment {
+        Deployment::Wksp { model, .. } => Some((model.config.hidden, model.config.slots)),
+        _ => None,
+    };
+    let step_schema = if record { Some(recording::step_schema(task, &conditioning.method, encoder_shape)?) } else { None };
     let mut rollouts: Vec<Rollout> = (0..config.episodes as i64)
         .map(|episode| {
             let env_seed = episode_seed(config.seed, episode);
@@ -334,8 +338,11 @@ fn run(
             if let Some(recorder) = &mut r.recorder {
                 let mut values = r.env.frame_values(&action).ok_or_else(|| Error::Config(format!("{} cannot record its rollouts", task.name())))?;
                 let memory = matches!(deployment, Deployment::Keyframe).then(|| r.keyframes.memory());
-                let token = matches!(deployment, Deployment::Wksp { .. }).then(|| r.token.clone());
-                values.extend(recording::method_values(needy.contains(&i), memory, token));
+                let wksp = match deployment {
+                    Deployment::Wksp { model, .. } => Some((r.token.clone(), recording::slot_probabilities(model, &r.token)?)),
+                    _ => None,
+                };
+                values.extend(recording::method_values(needy.contains(&i), memory, wksp));
                 recorder.push(values)?;
             }
             r.env.step(&action);
