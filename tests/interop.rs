@@ -1,6 +1,7 @@
 //! Python's analytics tools read what wksp writes: `tests/interop/read_dataset.py` checks
 //! datasets of a state and an image task, after each stage, with pyarrow, DuckDB and pandas
-//! (installed by `.ci/run`), in the stored forms LeRobot's loader accepts.
+//! (installed by `.ci/run`), in the stored forms LeRobot's loader accepts; recorded rollouts
+//! too.
 
 use std::process::Command;
 
@@ -24,7 +25,26 @@ fn pyarrow_duckdb_and_pandas_read_the_dataset_as_info_json_describes_it() {
     wksp(&["point", &d("cd-events"), "--pointer", "oracle", "--preset", "cube-drop", "--out", &d("cd-points")]);
     wksp(&["salient", &d("cd-points"), "--max-size", "4", "--out", &d("cd-salient")]);
     wksp(&["collect", "--task", "balance-bar", "--image-size", "32", "--max-steps", "10", "--episodes", "1", "--out", &d("bb")]);
-    for dataset in ["demos", "events", "salient", "cd-salient", "bb"] {
+    // Recorded rollouts: the task's frames plus eval.replan and the eval.outcome strings.
+    wksp(&["train-policy", &d("bb"), "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", &d("bb-policy")]);
+    std::fs::write(dir.path().join("bb.toml"), "[station]\nimage_size = 32\n").unwrap();
+    wksp(&[
+        "eval",
+        &d("bb-policy"),
+        "--task",
+        "balance-bar",
+        "--task-config",
+        &d("bb.toml"),
+        "--max-steps",
+        "6",
+        "--episodes",
+        "2",
+        "--out",
+        &d("bb-eval"),
+        "--record",
+        &d("bb-rollouts"),
+    ]);
+    for dataset in ["demos", "events", "salient", "cd-salient", "bb", "bb-rollouts"] {
         let out = Command::new("python3")
             .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/interop/read_dataset.py"))
             .arg(d(dataset))

@@ -94,6 +94,14 @@ def wksp_datasets(binary, work):
     wksp(binary, "train-encoder", d("cd-salient"), "--tokens", "tokens.global", "--supervision", "patch", "--proprio-dims", "10", "--preset", "test", "--max-steps", "2", "--out", d("cd-encoder"))
     wksp(binary, "encode", d("cd-salient"), "--run", d("cd-encoder"), "--out", d("cd-encoded"))
     made += ["cd", "cd-tokens", "cd-labels", "cd-events", "cd-points", "cd-salient", "cd-encoded"]
+    # Recorded rollouts (`wksp eval --record`): the task's frames plus eval.replan, the
+    # workspace token, the decoder's slot probabilities and eval.outcome.
+    wksp(binary, "train-policy", d("pg-encoded"), "--method", "wksp", "--preset", "test", "--max-steps", "2", "--out", d("pg-policy"))
+    wksp(binary, "eval", d("pg-policy"), "--horizon", "8", "--episodes", "3", "--out", d("pg-eval"), "--record", d("pg-rollouts"))
+    (work / "cd-task.toml").write_text("target = 1\n[station]\nimage_size = 32\nwrist_camera = true\n")
+    wksp(binary, "train-policy", d("cd-encoded"), "--method", "wksp", "--proprio-dims", "10", "--preset", "test", "--max-steps", "2", "--out", d("cd-policy"))
+    wksp(binary, "eval", d("cd-policy"), "--task", "cube-drop", "--task-config", d("cd-task.toml"), "--max-steps", "12", "--episodes", "2", "--out", d("cd-eval"), "--record", d("cd-rollouts"))
+    made += ["pg-rollouts", "cd-rollouts"]
     return made
 
 
