@@ -6,8 +6,15 @@
 //! # Shapes
 //! Frames `[B, H, W, 3]` u8 -> normalized `[B, 3, H, W]` -> patch embedding (a `p x p`
 //! convolution with stride `p`, as a matmul over patchified pixels) `[B, P, D]` -> GELU ->
-//! `h + GELU(conv3x3(h))` on the `H/p x W/p` grid -> per-token layer norm (no affine):
-//! `[B, P, D]`, `P = (H/p) (W/p)`.
+//! `h + GELU(conv3x3(h))` on the `H/p x W/p` grid -> per-token layer norm (no affine) ->
+//! `+ pe(row, col)` and layer norm again (with `position`): `[B, P, D]`, `P = (H/p) (W/p)`.
+//!
+//! `pe` is a fixed 2D sinusoidal embedding (the first D/2 components encode the patch's row,
+//! the others its column, at geometric frequencies). Without it a token says what a patch looks
+//! like but not where it is, so a workspace model taught to reconstruct an object's patch need
+//! not learn where the object lies, and a policy on its tokens cannot find it (BalanceBar: the
+//! tokens told the bar's position along its axis no better than its spread; README). DINO's
+//! tokens carry their position through learned position embeddings.
 //!
 //! Weights are drawn from (seed, layer name) by `models::seeded_init`, so the same config
 //! gives the same tokens on every machine.
@@ -31,11 +38,14 @@ pub struct BuiltinConfig {
     pub dim: usize,
     /// Seed of the frozen weights.
     pub seed: u64,
+    /// Add the position embedding (false: none, what a config written before it reads as).
+    #[serde(default)]
+    pub position: bool,
 }
 
 impl Default for BuiltinConfig {
     fn default() -> Self {
-        Self { patch_size: 8, dim: 64, seed: 0 }
+        Self { patch_size: 8, dim: 64, seed: 0, position: true }
     }
 }
 
@@ -57,6 +67,9 @@ impl BuiltinBackbone {
     pub fn new(config: BuiltinConfig) -> Result<Self> {
         if config.patch_size == 0 || config.dim == 0 {
             return Err(Error::Config("builtin backbone: patch_size and dim must be at least 1".into()));
+        }
+        if config.position && config.dim < 4 {
+            return Err(Error::Config(format!("builtin backbone: the position embedding needs dim >= 4, got {}", config.dim)));
         }
         let (p, d) = (config.patch_size, config.dim);
         let vb = SeededVarMap::builder(&VarMap::new(), config.seed, &Device::Cpu);
@@ -124,8 +137,38 @@ impl Backbone for BuiltinBackbone {
         let grid_major = h.reshape((b, rows, cols, d)).and_then(|h| h.permute((0, 3, 1, 2))).and_then(|h| h.contiguous()).map_err(&err)?;
         let mixed = self.mix.forward(&grid_major).and_then(|m| m.gelu_erf()).and_then(|m| m + &grid_major).map_err(&err)?;
         let tokens = mixed.permute((0, 2, 3, 1)).and_then(|t| t.reshape((b, rows * cols, d))).map_err(&err)?;
-        layer_norm(&tokens).map_err(err)
+        let tokens = layer_norm(&tokens).map_err(&err)?;
+        if !self.config.position {
+            return Ok(tokens);
+        }
+        let pe = Tensor::from_vec(position_embedding(rows, cols, d), (1, rows * cols, d), &Device::Cpu).map_err(&err)?;
+        tokens.broadcast_add(&pe).and_then(|t| layer_norm(&t)).map_err(err)
     }
+}
+
+/// `[rows · cols, d]`: row r, column c of the grid as `sin(r ω_k), cos(r ω_k)` in the first
+/// half and the same of c in the second, `ω_k = 10000^(-4k/d)` (the transformer's sinusoids,
+/// per axis as 2D ViT embeddings do).
+fn position_embedding(rows: usize, cols: usize, d: usize) -> Vec<f32> {
+    let half = d / 2;
+    let axis = |v: usize, out: &mut Vec<f32>, width: usize| {
+        for k in 0..width / 2 {
+            let w = 10000f64.powf(-(2.0 * k as f64) / width as f64);
+            out.push((v as f64 * w).sin() as f32);
+            out.push((v as f64 * w).cos() as f32);
+        }
+        if width % 2 == 1 {
+            out.push(0.0);
+        }
+    };
+    let mut pe = Vec::with_capacity(rows * cols * d);
+    for r in 0..rows {
+        for c in 0..cols {
+            axis(r, &mut pe, half);
+            axis(c, &mut pe, d - half);
+        }
+    }
+    pe
 }
 
 /// Layer norm over the last axis without affine parameters.
@@ -174,5 +217,22 @@ mod tests {
         let other = BuiltinBackbone::new(BuiltinConfig { seed: 1, ..Default::default() }).unwrap().tokens(&[plain]).unwrap().to_vec3::<f32>().unwrap();
         assert_ne!(other[0], t[0]);
         assert!(b.grid(30, 32).unwrap_err().to_string().contains("30x32"));
+    }
+
+    #[test]
+    fn position_tells_identical_patches_apart_and_old_configs_read_without_it() {
+        let plain = image(32, 16, |_, _, c| [200, 30, 30][c]);
+        let tokens = |position: bool| {
+            let b = BuiltinBackbone::new(BuiltinConfig { position, ..Default::default() }).unwrap();
+            b.tokens(std::slice::from_ref(&plain)).unwrap().to_vec3::<f32>().unwrap().remove(0)
+        };
+        let gap = |t: &[Vec<f32>], i: usize, j: usize| t[i].iter().zip(&t[j]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        // Patches 5 and 6 (row 1, columns 1 and 2) see the same pixels and neighbours.
+        let (without, with) = (tokens(false), tokens(true));
+        assert!(gap(&without, 5, 6) < 1e-4, "{}", gap(&without, 5, 6));
+        assert!(gap(&with, 5, 6) > 0.1, "{}", gap(&with, 5, 6));
+        let old: BuiltinConfig = serde_json::from_str(r#"{"patch_size": 8, "dim": 64, "seed": 0}"#).unwrap();
+        assert!(!old.position && BuiltinConfig::default().position);
+        assert!(BuiltinBackbone::new(BuiltinConfig { dim: 2, ..Default::default() }).is_err());
     }
 }
