@@ -1337,6 +1337,10 @@ fn eval(args: &EvalArgs) -> Result<()> {
     bar.set_style(
         ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "),
     );
+    if let Some(dir) = args.record.as_ref().filter(|d| d.join(wksp::operators::dataset::INFO_PATH).exists()) {
+        // Before the rollouts, not after them: the writer would refuse it then.
+        bail!("{} already holds a dataset; remove it or choose another --record", dir.display());
+    }
     let progress = |done, _| bar.set_position(done as u64);
     let (results, summary, recorded) = match &args.record {
         Some(_) => evaluate_recorded(task.as_ref(), &policy, &deployment, &config, progress)?,

@@ -173,6 +173,9 @@ fn cube_drop_collects_identically_on_any_worker_count_and_renders_a_filmstrip() 
     assert!(info.contains("observation.images.global") && info.contains("eval.outcome") && info.contains("eval.replan"), "{info}");
     let out = ok(&["render", s(&d("rollouts")), "--episode", "1", "--out", s(&d("rollout.png"))]);
     assert!(out.contains("frames of episode 1"), "{out}");
+    // An existing recording is refused before any rollout runs.
+    let err = fails(&["eval", s(&d("policy")), "--task", "cube-drop", "--episodes", "1", "--out", s(&d("eval2")), "--record", s(&d("rollouts"))]);
+    assert!(err.contains("already holds a dataset") && !d("eval2").exists(), "{err}");
 }
 
 #[test]
