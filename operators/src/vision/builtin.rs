@@ -12,9 +12,9 @@
 //! `pe` is a fixed 2D sinusoidal embedding (the first D/2 components encode the patch's row,
 //! the others its column, at geometric frequencies). Without it a token says what a patch looks
 //! like but not where it is, so a workspace model taught to reconstruct an object's patch need
-//! not learn where the object lies, and a policy on its tokens cannot find it (BalanceBar: the
-//! tokens told the bar's position along its axis no better than its spread; README). DINO's
-//! tokens carry their position through learned position embeddings.
+//! not learn which patch held it; DINO's tokens carry their position through learned position
+//! embeddings. (It is patch-coarse: on BalanceBar it did not tell the workspace token where
+//! the bar lies along its axis; README, "Why Wksp does not remember on BalanceBar", item 9.)
 //!
 //! Weights are drawn from (seed, layer name) by `models::seeded_init`, so the same config
 //! gives the same tokens on every machine.
