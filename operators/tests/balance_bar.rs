@@ -80,3 +80,9 @@ fn grasps_that_never_lift_the_bar_are_control_errors_not_memory_errors() {
     assert_eq!(Env::t(&env), 150);
     assert_eq!(Env::outcome(&env), Outcome::ControlError);
 }
+
+#[test]
+fn an_episode_cap_of_zero_steps_is_refused_by_name() {
+    let err = BalanceBar::new(BalanceBarConfig { max_steps: 0, ..Default::default() }).err().unwrap();
+    assert!(err.to_string().contains("balance-bar: max_steps must be at least 1"), "{err}");
+}

@@ -81,9 +81,11 @@ fn the_manipulation_experiment_tokenizes_with_the_configured_backbone() {
     use wksp_operators::vision::{BackboneConfig, BuiltinConfig};
     use wksp_pipelines::experiments::manipulation::{ManipulationExperimentConfig, run_manipulation_experiment};
     let default = ManipulationExperimentConfig::preset("test").unwrap();
-    // The default backbone stays out of the config, so cells fingerprinted before the field
-    // are reused.
-    assert!(serde_json::to_value(&default).unwrap().get("backbone").is_none());
+    // Cells fingerprinted before the field (the built-in backbone without position embedding)
+    // are reused; today's default backbone tokenizes differently, so it is fingerprinted.
+    let legacy = ManipulationExperimentConfig { backbone: BackboneConfig::Builtin(BuiltinConfig { position: false, ..Default::default() }), ..default.clone() };
+    assert!(serde_json::to_value(&legacy).unwrap().get("backbone").is_none());
+    assert!(serde_json::to_value(&default).unwrap()["backbone"]["position"] == true);
     let config = ManipulationExperimentConfig {
         methods: vec!["vanilla-dp".into()],
         backbone: BackboneConfig::Builtin(BuiltinConfig { patch_size: 4, ..Default::default() }),

@@ -118,6 +118,9 @@ impl CustomOp1 for Im2col {
         for (row, out) in cols.chunks_mut(b * n).enumerate() {
             let (ch, j) = (row / k, row % k);
             let valid = self.valid(l, n, j);
+            if valid.is_empty() {
+                continue; // this window reads only padding (inputs shorter than the kernel)
+            }
             for bi in 0..b {
                 let input = &x[(bi * c + ch) * l..(bi * c + ch + 1) * l];
                 let out = &mut out[bi * n..(bi + 1) * n];
@@ -169,6 +172,9 @@ impl CustomOp1 for Col2im {
             for j in (0..k).rev() {
                 let row = &g[(ch * k + j) * b * n + bi * n..(ch * k + j) * b * n + (bi + 1) * n];
                 let valid = self.conv.valid(l, n, j);
+                if valid.is_empty() {
+                    continue;
+                }
                 if self.conv.stride == 1 {
                     let first = valid.start + j - self.conv.padding;
                     out[first..first + valid.len()].iter_mut().zip(&row[valid]).for_each(|(o, &v)| *o += v);
@@ -191,7 +197,7 @@ mod tests {
     #[test]
     fn the_fused_im2col_is_bit_identical_to_the_composed_one_values_and_gradients() {
         let dev = Device::Cpu;
-        for (k, padding, stride, l) in [(5, 2, 1, 9), (3, 1, 2, 8), (3, 1, 2, 7), (1, 0, 1, 6), (4, 0, 1, 11)] {
+        for (k, padding, stride, l) in [(5, 2, 1, 9), (5, 2, 1, 2), (5, 2, 1, 1), (3, 1, 2, 8), (3, 1, 2, 7), (3, 1, 2, 1), (1, 0, 1, 6), (4, 0, 1, 11)] {
             let (b, c, o) = (3, 4, 5);
             let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, c, l), &dev).unwrap()).unwrap();
             let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (o, c, k), &dev).unwrap()).unwrap();
@@ -207,7 +213,7 @@ mod tests {
             let (fused, composed) = (run(true), run(false));
             for (name, (a, e)) in ["values", "d/dx", "d/dweight", "d/dbias"].iter().zip(fused.iter().zip(&composed)) {
                 assert_eq!(a.len(), e.len(), "k {k} p {padding} s {stride}: {name}");
-                let bits = |v: &[f32]| v.iter().map(|f| (f + 0.0).to_bits()).collect::<Vec<_>>();
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(a), bits(e), "k {k} p {padding} s {stride}: {name}");
             }
         }

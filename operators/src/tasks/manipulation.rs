@@ -426,6 +426,9 @@ impl<C: Manipulation> ManipulationTask<C> {
     /// Validates `config`.
     pub fn new(config: C) -> Result<Self> {
         config.station().validate()?;
+        if config.max_steps() == 0 {
+            return Err(Error::Config(format!("{}: max_steps must be at least 1 (an episode needs a frame)", C::NAME)));
+        }
         config.validate()?;
         let schema = frame_schema(config.station(), C::PRIVILEGED);
         Ok(Self { config, schema })

@@ -106,7 +106,8 @@ impl FrameRecorder {
     pub fn push(&mut self, values: Vec<FrameValue>) -> Result<()> {
         let fields = &self.schema.fields()[schema::frame_key_fields().len()..];
         if values.len() != self.columns.len() {
-            return Err(Error::Internal(format!("frame {}: {} values for the {} recorded columns", self.frames, values.len(), self.columns.len())));
+            let names: Vec<&str> = fields.iter().map(|f| f.name().as_str()).collect();
+            return Err(Error::Internal(format!("frame {}: {} values for the {} recorded columns {names:?}", self.frames, values.len(), self.columns.len())));
         }
         for ((column, value), field) in self.columns.iter_mut().zip(values).zip(fields) {
             match (column, value) {

@@ -77,9 +77,10 @@ pub struct ManipulationExperimentConfig {
     pub history_stride: usize,
     /// Most members of a salient set (the decoder's slots).
     pub salient_max_size: usize,
-    /// The frozen backbone that tokenizes the global camera (the built-in one by default;
-    /// left out of the config, and so of the cells' fingerprints, when it is the default).
-    #[serde(default, skip_serializing_if = "is_default_backbone")]
+    /// The frozen backbone that tokenizes the global camera (the built-in one by default; left
+    /// out of the config, and so of the cells' fingerprints, when it is the built-in one
+    /// without position embedding, which cells fingerprinted before this field used).
+    #[serde(default, skip_serializing_if = "is_legacy_backbone")]
     pub backbone: BackboneConfig,
     /// Encoder training (its input is set here: the global camera's tokens, patch targets).
     pub encoder: EncoderTrainingConfig,
@@ -89,8 +90,11 @@ pub struct ManipulationExperimentConfig {
     pub eval: EvalConfig,
 }
 
-fn is_default_backbone(backbone: &BackboneConfig) -> bool {
-    *backbone == BackboneConfig::default()
+/// The backbone of cells made before the config named one (and before the built-in backbone's
+/// position embedding): leaving it out keeps their fingerprints, and any other backbone,
+/// today's default included, is written and so fingerprinted.
+fn is_legacy_backbone(backbone: &BackboneConfig) -> bool {
+    *backbone == BackboneConfig::Builtin(wksp_operators::vision::BuiltinConfig { position: false, ..Default::default() })
 }
 
 impl ManipulationExperimentConfig {
