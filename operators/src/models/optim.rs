@@ -52,24 +52,22 @@ impl AdamW {
 
     /// One update with learning rate `lr`; variables without a gradient are left alone.
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
+        self.step_with(grads, lr, true)
+    }
+
+    /// [`AdamW::step`], with f32 variables updated by [`fused_update`] when `fused` (other
+    /// dtypes, and f32 otherwise, take [`composed_update`]).
+    fn step_with(&mut self, grads: &GradStore, lr: f64, fused: bool) -> Result<()> {
         self.step += 1;
         let c = self.config;
-        let (bc1, bc2) = (1.0 - c.beta1.powi(self.step as i32), 1.0 - c.beta2.powi(self.step as i32));
+        let bias_corrections = [1.0 - c.beta1.powi(self.step as i32), 1.0 - c.beta2.powi(self.step as i32)];
         for (name, var) in &self.vars {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             let (m, v) = self.moments.get_mut(name).ok_or_else(|| candle_core::Error::Msg(format!("no moments for {name}")))?;
-            if var.dtype() == DType::F32 {
-                let (new_m, new_v, new_p) = fused_update(c, [bc1, bc2], lr, &g.contiguous()?, m, v, var.as_tensor())?;
-                (*m, *v) = (new_m, new_v);
-                var.set(&new_p)?;
-                continue;
-            }
-            // Detached, like the EMA: moments outlive the step and must not chain them.
-            *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?.detach();
-            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?.detach();
-            let update = ((&*m / bc1)? / ((&*v / bc2)?.sqrt()? + c.eps)?)?;
-            let decayed = (var.as_tensor() * (1.0 - lr * c.weight_decay))?;
-            var.set(&(decayed - (update * lr)?)?)?;
+            let update = if fused && var.dtype() == DType::F32 { fused_update } else { composed_update };
+            let (new_m, new_v, new_p) = update(c, bias_corrections, lr, &g.contiguous()?, m, v, var.as_tensor())?;
+            (*m, *v) = (new_m, new_v);
+            var.set(&new_p)?;
         }
         Ok(())
     }
@@ -170,8 +168,18 @@ pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Res
     Ok(norm)
 }
 
+/// One AdamW update of variable `p` as tensor ops: `(m, v, p)` after it.
+fn composed_update(c: AdamWConfig, [bc1, bc2]: [f64; 2], lr: f64, g: &Tensor, m: &Tensor, v: &Tensor, p: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    // Detached, like the EMA: moments outlive the step and must not chain them.
+    let m = ((m * c.beta1)? + (g * (1.0 - c.beta1))?)?.detach();
+    let v = ((v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?.detach();
+    let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + c.eps)?)?;
+    let p = ((p * (1.0 - lr * c.weight_decay))? - (update * lr)?)?;
+    Ok((m, v, p))
+}
+
 /// One AdamW update of an f32 variable `p` in one pass: `(m, v, p)` after it, new detached
-/// tensors. The same f32 operations in the same order as the composed update (candle's
+/// tensors. The same f32 operations in the same order as [`composed_update`] (candle's
 /// `t * s`, `t / s` and `t + s` are `t · s' + a'` with `s'` and `a'` rounded to f32), so the
 /// two are bit-identical (test below); composed, it was twelve tensor ops, each a pass and a
 /// buffer, per variable.
@@ -250,26 +258,10 @@ mod tests {
             let g = (Tensor::randn(0f32, 1.0, (40, 50), &dev).unwrap() * (step as f64 - 2.0)).unwrap().relu().unwrap();
             let grads = |w: &Var| (w.as_tensor() * &g).unwrap().sum_all().unwrap().backward().unwrap();
             a.step(&grads(&fused), 1e-3).unwrap();
-            composed_step(&mut b, &grads(&composed), 1e-3);
+            b.step_with(&grads(&composed), 1e-3, false).unwrap();
             assert_eq!(differing(fused.as_tensor(), composed.as_tensor()), 0, "weights after step {step}");
             let ((am, av), (bm, bv)) = (&a.moments["w"], &b.moments["w"]);
             assert_eq!((differing(am, bm), differing(av, bv)), (0, 0), "moments after step {step}");
-        }
-    }
-
-    /// The composed update, as `AdamW::step` ran it before the fused kernel.
-    fn composed_step(opt: &mut AdamW, grads: &GradStore, lr: f64) {
-        opt.step += 1;
-        let c = opt.config;
-        let (bc1, bc2) = (1.0 - c.beta1.powi(opt.step as i32), 1.0 - c.beta2.powi(opt.step as i32));
-        for (name, var) in &opt.vars {
-            let g = grads.get(var.as_tensor()).unwrap();
-            let (m, v) = opt.moments.get_mut(name).unwrap();
-            *m = ((&*m * c.beta1).unwrap() + (g * (1.0 - c.beta1)).unwrap()).unwrap().detach();
-            *v = ((&*v * c.beta2).unwrap() + (g.sqr().unwrap() * (1.0 - c.beta2)).unwrap()).unwrap().detach();
-            let update = ((&*m / bc1).unwrap() / ((&*v / bc2).unwrap().sqrt().unwrap() + c.eps).unwrap()).unwrap();
-            let decayed = (var.as_tensor() * (1.0 - lr * c.weight_decay)).unwrap();
-            var.set(&(decayed - (update * lr).unwrap()).unwrap()).unwrap();
         }
     }
 }

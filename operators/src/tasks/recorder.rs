@@ -53,6 +53,8 @@ enum Column {
 /// Collects the frames of one episode of `schema`.
 pub struct FrameRecorder {
     schema: SchemaRef,
+    /// Key columns at the schema's start, filled by [`FrameRecorder::finish`].
+    keys: usize,
     fps: u32,
     columns: Vec<Column>,
     frames: usize,
@@ -84,7 +86,7 @@ impl FrameRecorder {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { schema, fps, columns, frames: 0 })
+        Ok(Self { schema, keys: keys.len(), fps, columns, frames: 0 })
     }
 
     /// The schema recorded.
@@ -104,7 +106,7 @@ impl FrameRecorder {
 
     /// Appends one frame: a value for every column after the key columns, in schema order.
     pub fn push(&mut self, values: Vec<FrameValue>) -> Result<()> {
-        let fields = &self.schema.fields()[schema::frame_key_fields().len()..];
+        let fields = &self.schema.fields()[self.keys..];
         if values.len() != self.columns.len() {
             let names: Vec<&str> = fields.iter().map(|f| f.name().as_str()).collect();
             return Err(Error::Internal(format!("frame {}: {} values for the {} recorded columns {names:?}", self.frames, values.len(), self.columns.len())));
