@@ -12,10 +12,10 @@ use std::sync::Arc;
 use arrow::array::{Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use wksp::operators::Result;
-use wksp::operators::batch::f32_vector_rows;
-use wksp::operators::label::OracleLabelerConfig;
-use wksp::operators::op::{BatchOp, Stage};
-use wksp::operators::schema::{self, ACTION};
+use wksp::operators::core::batch::f32_vector_rows;
+use wksp::operators::stages::label::OracleLabelerConfig;
+use wksp::operators::core::op::{BatchOp, Stage};
+use wksp::operators::core::schema::{self, ACTION};
 use wksp::operators::tasks::point_goal::PointGoalConfig;
 use wksp::pipelines::{CollectConfig, Pipeline, RunSummary, TaskConfig};
 
@@ -26,8 +26,8 @@ impl Stage for ActionNorm {
     fn name(&self) -> &'static str {
         "action-norm"
     }
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::json!({ "column": "action.norm" })
+    fn config_json(&self) -> Result<serde_json::Value> {
+        Ok(serde_json::json!({ "column": "action.norm" }))
     }
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
         schema::require(input, ACTION, self.name(), "a float vector", |t| matches!(t, DataType::FixedSizeList(..)))?;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use wksp::operators::dataset::Dataset;
-use wksp::operators::policy::train::{TrainedPolicy, load_episodes, window};
+use wksp::operators::learn::policy::train::{TrainedPolicy, load_episodes, window};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<PathBuf> = std::env::args().skip(1).map(PathBuf::from).collect();

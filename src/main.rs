@@ -12,8 +12,8 @@ use indexmap::IndexMap;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::de::DeserializeOwned;
 use wksp::operators::dataset::{Dataset, FeatureStats, STATS_PATH, WriterOptions};
-use wksp::operators::events::report::EventReport;
-use wksp::operators::schema::{EVENT_INDEX, EVENT_MEMORY, LABEL_EVENT, PRIVILEGED_EVENT};
+use wksp::operators::stages::events::report::EventReport;
+use wksp::operators::core::schema::{EVENT_INDEX, EVENT_MEMORY, LABEL_EVENT, PRIVILEGED_EVENT};
 use wksp::pipelines::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, Progress, RunSummary, SourceConfig, StageConfig, run_pipeline};
 
 #[derive(Parser)]
@@ -117,37 +117,17 @@ impl DataflowArgs {
     }
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum TaskName {
-    /// The 1D memory task of the paper's section 2.
-    PointGoal,
-    /// Franka: put exactly 5 cubes in a bowl (they vanish from view), then press the button.
-    CubeDrop,
-    /// Franka: split 2 or 4 cubes equally into two boxes the camera cannot see into.
-    HalfAndHalf,
-    /// Franka: lift a bar with an unknown centre of mass level, on the second try.
-    BalanceBar,
-    /// Franka: open the drawer another robot hid a cube in.
-    DrawerRecall,
-}
-
-impl TaskName {
-    fn as_str(self) -> &'static str {
-        match self {
-            Self::PointGoal => "point-goal",
-            Self::CubeDrop => "cube-drop",
-            Self::HalfAndHalf => "half-and-half",
-            Self::BalanceBar => "balance-bar",
-            Self::DrawerRecall => "drawer-recall",
-        }
-    }
+/// The registry's tasks as the values of `--task`, each with its one-line description.
+fn task_names() -> clap::builder::PossibleValuesParser {
+    use wksp::operators::tasks::TaskConfig;
+    clap::builder::PossibleValuesParser::new(TaskConfig::ALL.iter().map(|(name, about)| clap::builder::PossibleValue::new(*name).help(*about)))
 }
 
 #[derive(Args)]
 struct CollectArgs {
     /// Task to collect.
-    #[arg(long, value_enum)]
-    task: Option<TaskName>,
+    #[arg(long, value_parser = task_names())]
+    task: Option<String>,
     /// PointGoal: episode length L (steps until the goal must be reached).
     #[arg(long)]
     horizon: Option<usize>,
@@ -605,16 +585,10 @@ struct QuickstartArgs {
     out: PathBuf,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum MethodName {
-    /// Current and previous observation.
-    VanillaDp,
-    /// Strided history of observations.
-    HistoryDp,
-    /// Keyframes from the Keyframe rule, in context.
-    Keyframe,
-    /// Frozen workspace tokens and proprio.
-    Wksp,
+/// The registry's methods as the values of `--method`, each with its one-line description.
+fn method_names() -> clap::builder::PossibleValuesParser {
+    use wksp::operators::learn::policy::Method;
+    clap::builder::PossibleValuesParser::new(Method::ALL.iter().map(|(name, about)| clap::builder::PossibleValue::new(*name).help(*about)))
 }
 
 #[derive(Args)]
@@ -622,8 +596,8 @@ struct TrainPolicyArgs {
     /// Input dataset (`observation.state`, `action`; keyframe: `event.memory` of the Keyframe rule; wksp: `workspace.token`).
     input: PathBuf,
     /// What the policy is conditioned on.
-    #[arg(long, value_enum)]
-    method: MethodName,
+    #[arg(long, value_parser = method_names())]
+    method: String,
     /// history-dp: observations in context.
     #[arg(long, default_value_t = 8)]
     history_frames: usize,
@@ -645,8 +619,8 @@ struct EvalArgs {
     /// A `wksp train-policy` run directory.
     policy: PathBuf,
     /// Task to roll out in.
-    #[arg(long, value_enum, default_value = "point-goal")]
-    task: TaskName,
+    #[arg(long, value_parser = task_names(), default_value = "point-goal")]
+    task: String,
     /// PointGoal: episode length L (as in the training demos).
     #[arg(long, default_value_t = 32)]
     horizon: usize,
@@ -863,7 +837,7 @@ fn collect(args: &CollectArgs) -> Result<()> {
     let config: CollectConfig = merged(
         args.config.as_deref(),
         vec![
-            ("task", text(args.task.map(TaskName::as_str))),
+            ("task", text(args.task.as_deref())),
             ("horizon", int(args.horizon)),
             ("move_steps", int(args.move_steps)),
             ("target", int(args.target)),
@@ -914,7 +888,7 @@ fn plot(args: &PlotArgs) -> Result<()> {
         .column_by_name(LABEL_EVENT)
         .and_then(|c| c.as_boolean_opt())
         .with_context(|| format!("{}: no boolean column '{LABEL_EVENT}' (run `wksp label` first)", dir.display()))?;
-    let frames = wksp::operators::batch::frame_indices(&batch)?;
+    let frames = wksp::operators::core::batch::frame_indices(&batch)?;
     let detections: Vec<(i64, bool)> = (0..batch.num_rows()).filter(|&r| label.is_valid(r)).map(|r| (frames[r], label.value(r))).collect();
     let truth =
         batch.column_by_name(PRIVILEGED_EVENT).and_then(|c| c.as_boolean_opt()).map(|t| (0..batch.num_rows()).map(|r| t.is_valid(r) && t.value(r)).collect());
@@ -964,10 +938,10 @@ fn probe(args: &ProbeArgs) -> Result<()> {
 
 fn render(args: &RenderArgs) -> Result<()> {
     use arrow::array::{Array, AsArray};
-    use wksp::operators::schema::{EVENT_INDEX, LABEL_EVENT, PRIVILEGED_EVENT};
+    use wksp::operators::core::schema::{EVENT_INDEX, LABEL_EVENT, PRIVILEGED_EVENT};
     use wksp::pipelines::plot::{FilmFrame, filmstrip};
     let (dataset, batch) = read_episode(&args.dir, args.episode)?;
-    let images = wksp::operators::batch::png_rows(&batch, &args.camera).with_context(|| format!("{} (render needs an image column)", args.dir.display()))?;
+    let images = wksp::operators::core::batch::png_rows(&batch, &args.camera).with_context(|| format!("{} (render needs an image column)", args.dir.display()))?;
     let n = batch.num_rows();
     let flags = |name: &str| batch.column_by_name(name).and_then(|c| c.as_boolean_opt().cloned());
     let event_index = batch.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<arrow::datatypes::Int32Type>().cloned());
@@ -994,7 +968,7 @@ fn render(args: &RenderArgs) -> Result<()> {
             continue;
         }
         let what = format!("{} episode {} frame {t} column {}", args.dir.display(), args.episode, args.camera);
-        let png = (*png).with_context(|| format!("{what}: {}", wksp::operators::batch::NO_IMAGE_BYTES))?;
+        let png = (*png).with_context(|| format!("{what}: {}", wksp::operators::core::batch::NO_IMAGE_BYTES))?;
         let (rgb, width, height) = wksp::operators::sim::camera::decode_png(png, &what)?;
         frames.push(FilmFrame { frame: t as i64, rgb, width, height, mark: text, highlight });
     }
@@ -1013,7 +987,8 @@ fn run_one_stage(label: &str, input: &Path, stage: StageConfig, out: &Path, data
 }
 
 fn tokenize(args: &TokenizeArgs) -> Result<()> {
-    use wksp::operators::vision::{BackboneConfig, TokenizeConfig};
+    use wksp::operators::stages::tokenize::TokenizeConfig;
+    use wksp::operators::vision::BackboneConfig;
     let mut config: TokenizeConfig = merged(args.config.as_deref(), vec![("camera", text(args.camera.as_deref())), ("batch_size", int(args.batch_size))])?;
     if let Some(b) = &args.backbone {
         config.backbone = BackboneConfig::parse(b)?;
@@ -1065,7 +1040,7 @@ fn point(args: &PointArgs) -> Result<()> {
         overrides.extend([("pointer.jitter_px", float(args.jitter_px)), ("pointer.drop_rate", float(args.drop_rate)), ("pointer.seed", int(args.seed))]);
     }
     let base = labeling_preset(args.preset.as_deref(), |l| toml::toml! { tracking_interval = (l.tracking_interval) })?;
-    let config: wksp::operators::label::PointConfig = merged_over(base, args.config.as_deref(), overrides)?;
+    let config: wksp::operators::stages::label::PointConfig = merged_over(base, args.config.as_deref(), overrides)?;
     run_one_stage("point", &args.input, StageConfig::Point(config), &args.out, &args.dataflow)
 }
 
@@ -1106,14 +1081,14 @@ fn salient(args: &SalientArgs) -> Result<()> {
 }
 
 fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
-    use wksp::operators::train_encoder::{EncoderTrainingConfig, load_episodes, train_encoder};
+    use wksp::operators::learn::encoder::{EncoderTrainingConfig, load_episodes, train_encoder};
     let flags = &args.training;
     let mut more = vec![("input.tokens", text(args.tokens.as_deref())), ("input.supervision", text(args.supervision.as_deref()))];
     let dataset = Dataset::open(&args.input)?;
     // The decoder has a slot per member of the largest salient set the dataset was built for,
     // unless the config file or --slots says otherwise.
     let mut preset = EncoderTrainingConfig::preset(&flags.preset)?;
-    if let Some(salient) = wksp::operators::salient::SalientSetsConfig::of_dataset(&dataset) {
+    if let Some(salient) = wksp::operators::stages::salient::SalientSetsConfig::of_dataset(&dataset) {
         preset.model.slots = salient.max_size;
     }
     more.push(("model.slots", int(args.slots)));
@@ -1131,7 +1106,7 @@ fn train_encoder(args: &TrainEncoderArgs) -> Result<()> {
 }
 
 fn encode(args: &EncodeArgs) -> Result<()> {
-    let stage = StageConfig::Encode(wksp::operators::encode::EncodeConfig { run: args.run.clone(), seed: args.seed });
+    let stage = StageConfig::Encode(wksp::operators::stages::encode::EncodeConfig { run: args.run.clone(), seed: args.seed });
     run_one_stage("encode", &args.input, stage, &args.out, &args.dataflow)
 }
 
@@ -1275,25 +1250,21 @@ fn point_goal_experiment(args: &ExperimentArgs) -> Result<()> {
     Ok(())
 }
 
-fn method_of(args: &TrainPolicyArgs) -> wksp::operators::policy::Method {
-    use wksp::operators::policy::Method;
-    match args.method {
-        MethodName::VanillaDp => Method::VanillaDp,
-        MethodName::HistoryDp => Method::HistoryDp { frames: args.history_frames, stride: args.history_stride },
-        MethodName::Keyframe => Method::Keyframe { keyframes: args.keyframes },
-        MethodName::Wksp => Method::Wksp,
-    }
+fn method_of(args: &TrainPolicyArgs) -> Result<wksp::operators::learn::policy::Method> {
+    use wksp::operators::learn::policy::{Method, MethodParams};
+    let params = MethodParams { frames: args.history_frames, stride: args.history_stride, keyframes: args.keyframes };
+    Method::from_name(&args.method, &params).map_err(anyhow::Error::msg)
 }
 
 fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
-    use wksp::operators::policy::train::{PolicyTrainingConfig, load_episodes, train_policy};
+    use wksp::operators::learn::policy::train::{PolicyTrainingConfig, load_episodes, train_policy};
     let flags = &args.training;
     let mut config: PolicyTrainingConfig =
-        flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args))?, vec![("image.tokens", text(args.image_features.as_deref()))])?;
+        flags.resolve(&PolicyTrainingConfig::preset(&flags.preset, method_of(args)?)?, vec![("image.tokens", text(args.image_features.as_deref()))])?;
     let dataset = Dataset::open(&args.input)?;
     let (episodes, normalizers) = load_episodes(&dataset, &config.method, config.image.as_mut())?;
     let (state, seconds) = with_step_bar("train-policy", config.max_steps, |progress| train_policy(&episodes, &normalizers, &config, &flags.out, progress))?;
-    wksp::operators::policy::deployment::DeploymentRecord::of_dataset(&dataset, &config.method).save(&flags.out)?;
+    wksp::operators::learn::policy::deployment::DeploymentRecord::of_dataset(&dataset, &config.method).save(&flags.out)?;
     let last = state.metrics.last().map_or(f64::NAN, |m| m.1);
     println!(
         "{}: {} {} steps on {} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors",
@@ -1306,15 +1277,15 @@ fn train_policy(args: &TrainPolicyArgs) -> Result<()> {
 }
 
 fn eval(args: &EvalArgs) -> Result<()> {
-    use wksp::operators::policy::deployment::{DeploymentRecord, KeyframeFlags};
-    use wksp::operators::policy::recording::write_recording;
-    use wksp::operators::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded, write_results};
-    use wksp::operators::policy::train::TrainedPolicy;
+    use wksp::operators::learn::policy::deployment::{DeploymentRecord, KeyframeFlags};
+    use wksp::operators::learn::policy::recording::write_recording;
+    use wksp::operators::learn::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded, write_results};
+    use wksp::operators::learn::policy::train::TrainedPolicy;
     let policy = TrainedPolicy::load(&args.policy)?;
-    let horizon = matches!(args.task, TaskName::PointGoal).then_some(args.horizon);
+    let horizon = (args.task == "point-goal").then_some(args.horizon);
     let task_config: wksp::pipelines::TaskConfig = merged(
         args.task_config.as_deref(),
-        vec![("task", text(Some(args.task.as_str()))), ("horizon", int(horizon)), ("target", int(args.target)), ("max_steps", int(args.max_steps))],
+        vec![("task", text(Some(&args.task))), ("horizon", int(horizon)), ("target", int(args.target)), ("max_steps", int(args.max_steps))],
     )?;
     let task = task_config.build()?;
     let record = DeploymentRecord::load(&args.policy)?;
@@ -1325,7 +1296,7 @@ fn eval(args: &EvalArgs) -> Result<()> {
     let config = EvalConfig {
         episodes: args.episodes,
         seed: args.seed,
-        labeler: wksp::operators::label::OracleLabelerConfig {
+        labeler: wksp::operators::stages::label::OracleLabelerConfig {
             false_positive_rate: args.false_positive_rate.unwrap_or(trained.false_positive_rate),
             false_negative_rate: args.false_negative_rate.unwrap_or(trained.false_negative_rate),
             sample_rate: trained.sample_rate,

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use wksp::operators::dataset::Dataset;
-use wksp::operators::events::report::EventReport;
+use wksp::operators::stages::events::report::EventReport;
 
 fn wksp(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_wksp")).args(args).output().expect("wksp runs")
@@ -287,7 +287,7 @@ fn two_processes_write_the_same_dataset_as_one() {
 
 #[test]
 fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
-    use wksp::operators::label::openai::mock::{MockVlm, MockVlmConfig};
+    use wksp::operators::stages::label::openai::mock::{MockVlm, MockVlmConfig};
     let dir = tempfile::tempdir().unwrap();
     let d = |n: &str| dir.path().join(n);
     ok(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--episodes", "4", "--seed", "3", "--out", s(&d("demos"))]);

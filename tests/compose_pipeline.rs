@@ -20,7 +20,7 @@ fn a_custom_stage_runs_through_the_pipeline_runner_with_provenance() {
     assert_eq!(dataset.info().wksp_stages[2].config, serde_json::json!({ "column": "action.norm" }));
     for frames in dataset.read_episodes() {
         let frames = frames.unwrap();
-        let (action, _) = wksp::operators::batch::f32_vector_rows(&frames, "action").unwrap();
+        let (action, _) = wksp::operators::core::batch::f32_vector_rows(&frames, "action").unwrap();
         let norm = frames.column_by_name("action.norm").unwrap().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec();
         assert_eq!(norm, action.iter().map(|a| a.abs()).collect::<Vec<_>>(), "PointGoal's action is one number");
     }

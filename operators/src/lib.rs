@@ -1,27 +1,27 @@
 //! wksp stages: the dataset format, the operator contract and its dataflow adapters, tasks,
-//! labelers and event post-processing.
+//! labelers and event post-processing, the models and their trainers.
 //!
-//! Every stage is a core with no I/O ([`op::BatchOp`]) built by a validated plan node
-//! ([`op::Stage`]); [`dataflow`] runs stages on timely workers, and [`op::drive_episodes`]
-//! runs them in-process, as the reference.
+//! | folder | what it holds |
+//! |---|---|
+//! | [`core`] | error, schema names, batch helpers, the operator contract and its dataflow adapters |
+//! | [`dataset`] | the LeRobot v3 layout: reader, writer, info, stats |
+//! | [`stages`] | collect, tokenize, label, point, events, salient, encode |
+//! | [`learn`] | the workspace encoder and its trainer, the policy, rollouts, run directories |
+//! | [`models`] | candle layers, one per file |
+//! | [`sim`], [`tasks`] | the Franka simulator and the tasks with their experts |
+//! | [`vision`] | frozen backbones and patch lookup |
+//!
+//! Every stage is a core with no I/O ([`core::op::BatchOp`]) built by a validated plan node
+//! ([`core::op::Stage`]); [`core::dataflow`] runs stages on timely workers, and
+//! [`core::op::drive_episodes`] runs them in-process, as the reference.
 
-pub mod batch;
-pub mod collect;
-pub mod dataflow;
+pub mod core;
 pub mod dataset;
-pub mod encode;
-pub mod error;
-pub mod events;
-pub mod label;
+pub mod learn;
 pub mod models;
-pub mod op;
-pub mod policy;
-pub mod run_dir;
-pub mod salient;
-pub mod schema;
 pub mod sim;
+pub mod stages;
 pub mod tasks;
-pub mod train_encoder;
 pub mod vision;
 
-pub use error::{Error, Location, Result};
+pub use crate::core::error::{Error, Location, Result};

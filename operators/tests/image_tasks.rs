@@ -8,22 +8,24 @@
 use std::sync::Arc;
 
 use arrow::array::{AsArray, RecordBatch};
-use wksp_operators::batch;
-use wksp_operators::encode::{EncodeConfig, WORKSPACE_TOKEN};
-use wksp_operators::events::WkspEventsConfig;
-use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+use wksp_operators::core::batch;
+use wksp_operators::stages::encode::{EncodeConfig, WORKSPACE_TOKEN};
+use wksp_operators::stages::events::WkspEventsConfig;
+use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
 use wksp_operators::models::diffusion_policy::MinMax;
 use wksp_operators::models::workspace::ObservationInput;
-use wksp_operators::op::{StageRef, run_episodes};
-use wksp_operators::policy::train::episode_from_batch as policy_episode;
-use wksp_operators::policy::{Method, Normalizers};
-use wksp_operators::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP, SalientSetsConfig};
+use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::learn::policy::train::episode_from_batch as policy_episode;
+use wksp_operators::learn::policy::methods::VanillaDp;
+use wksp_operators::learn::policy::{Method, Normalizers};
+use wksp_operators::stages::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP, SalientSetsConfig};
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::manipulation::StationConfig;
 use wksp_operators::tasks::{Task, episode_seed};
-use wksp_operators::train_encoder::{EncoderInput, EncoderTrainingConfig, WorkspaceModel, episode_from_batch, train_encoder};
+use wksp_operators::learn::encoder::{EncoderInput, EncoderTrainingConfig, WorkspaceModel, episode_from_batch, train_encoder};
 use wksp_operators::vision::patch::SupervisionTarget;
-use wksp_operators::vision::{BackboneConfig, RgbImage, TokenizeConfig};
+use wksp_operators::stages::tokenize::TokenizeConfig;
+use wksp_operators::vision::{BackboneConfig, RgbImage};
 
 const SEED: u64 = 7;
 
@@ -154,7 +156,7 @@ fn baseline_observations_carry_their_frames_mean_patch_token() {
     let identity = MinMax::new(vec![-1.0; 10], vec![1.0; 10]);
     let norm = Normalizers { obs: identity.clone(), action: identity, token: None, image: Some(image.clone()) };
     for (b, means) in demos.iter().zip(&means) {
-        let episode = policy_episode(b, &Method::VanillaDp, &norm, Some("tokens.global")).unwrap();
+        let episode = policy_episode(b, &Method::VanillaDp(VanillaDp), &norm, Some("tokens.global")).unwrap();
         let (state, _) = batch::f32_vector_rows(b, "observation.state").unwrap();
         for (t, row) in episode.history.obs.iter().enumerate() {
             assert_eq!(row.len(), 74);
@@ -164,6 +166,6 @@ fn baseline_observations_carry_their_frames_mean_patch_token() {
             assert!(row[10..].iter().all(|v| (-1.0001..=1.0001).contains(v)));
         }
     }
-    let err = policy_episode(&demos[0], &Method::VanillaDp, &norm, Some("tokens.wrist")).unwrap_err().to_string();
+    let err = policy_episode(&demos[0], &Method::VanillaDp(VanillaDp), &norm, Some("tokens.wrist")).unwrap_err().to_string();
     assert!(err.contains("tokens.wrist") && err.contains("image features"), "{err}");
 }

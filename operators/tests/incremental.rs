@@ -11,9 +11,9 @@ use differential_dataflow::input::Input;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use timely::dataflow::operators::capture::{Capture, Extract};
-use wksp_operators::events::WkspEventsConfig;
-use wksp_operators::events::incremental::wksp_events_incremental;
-use wksp_operators::events::wksp::wksp_events;
+use wksp_operators::stages::events::WkspEventsConfig;
+use wksp_operators::stages::events::incremental::wksp_events_incremental;
+use wksp_operators::stages::events::wksp::wksp_events;
 
 type Update = ((i64, i64), u64, isize);
 

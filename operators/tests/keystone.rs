@@ -5,11 +5,11 @@
 use std::sync::Arc;
 
 use arrow::array::RecordBatch;
-use wksp_operators::dataflow::{self, CollectSink, EpisodesSource, RunOptions, Split};
-use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
-use wksp_operators::label::OracleLabelerConfig;
-use wksp_operators::op::{StageRef, run_episodes};
-use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::core::dataflow::{self, CollectSink, EpisodesSource, RunOptions, Split};
+use wksp_operators::stages::events::{KeyframeConfig, WkspEventsConfig};
+use wksp_operators::stages::label::OracleLabelerConfig;
+use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 
@@ -58,7 +58,7 @@ fn run_online(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[St
                 row += len;
                 at = (at * 31 + 17) % 1009;
             }
-            sender.end_episode(wksp_operators::batch::episode_of(frames).unwrap()).unwrap();
+            sender.end_episode(wksp_operators::core::batch::episode_of(frames).unwrap()).unwrap();
         }
     });
     let (sink, out) = CollectSink::new();

@@ -9,15 +9,16 @@ use std::sync::Arc;
 use arrow::array::RecordBatch;
 use wksp_operators::dataset::Dataset;
 use wksp_operators::dataset::FeatureStats;
-use wksp_operators::events::KeyframeConfig;
-use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::stages::events::KeyframeConfig;
+use wksp_operators::stages::label::OracleLabelerConfig;
 use wksp_operators::models::diffusion_policy::MinMax;
-use wksp_operators::op::{StageRef, run_episodes};
-use wksp_operators::policy::recording::{EVAL_OUTCOME, EVAL_REPLAN, write_recording};
-use wksp_operators::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded};
-use wksp_operators::policy::train::{PolicyEpisode, PolicyTrainingConfig, TrainedPolicy, episode_from_batch, train_policy};
-use wksp_operators::policy::{Method, Normalizers};
-use wksp_operators::schema::{ACTION, OBSERVATION_STATE};
+use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::learn::policy::recording::{EVAL_OUTCOME, EVAL_REPLAN, write_recording};
+use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded};
+use wksp_operators::learn::policy::train::{PolicyEpisode, PolicyTrainingConfig, TrainedPolicy, episode_from_batch, train_policy};
+use wksp_operators::learn::policy::methods::{HistoryDp, Keyframe, VanillaDp, Wksp};
+use wksp_operators::learn::policy::{Method, Normalizers};
+use wksp_operators::core::schema::{ACTION, OBSERVATION_STATE};
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 
@@ -46,7 +47,7 @@ fn a_keyframe_policy_remembers_the_goal_and_a_vanilla_one_cannot() {
     let (batches, norm) = demos(&task, 64);
     let eval = EvalConfig { episodes: 60, keyframe: KEYFRAME, ..Default::default() };
     let mut rates = Vec::new();
-    for method in [Method::Keyframe { keyframes: 1 }, Method::VanillaDp] {
+    for method in [Method::Keyframe(Keyframe { keyframes: 1 }), Method::VanillaDp(VanillaDp)] {
         let dir = tempfile::tempdir().unwrap();
         let config = PolicyTrainingConfig::preset("test", method.clone()).unwrap();
         train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
@@ -71,7 +72,7 @@ fn a_keyframe_policy_remembers_the_goal_and_a_vanilla_one_cannot() {
 fn a_stopped_policy_run_resumes_to_the_same_weights() {
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
     let (batches, norm) = demos(&task, 8);
-    let method = Method::HistoryDp { frames: 4, stride: 2 };
+    let method = Method::HistoryDp(HistoryDp { frames: 4, stride: 2 });
     let data = episodes(&batches, &method, &norm);
     let config = PolicyTrainingConfig { max_steps: 12, checkpoint_every: 4, batch_size: 8, ..PolicyTrainingConfig::preset("test", method).unwrap() };
     let straight = tempfile::tempdir().unwrap();
@@ -90,9 +91,9 @@ fn a_missing_conditioning_column_is_named_with_its_episode() {
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
     let demo = task.demonstrate(5, 3).unwrap().frames;
     let (_, norm) = demos(&task, 2);
-    let err = episode_from_batch(&demo, &Method::Keyframe { keyframes: 1 }, &norm, None).unwrap_err().to_string();
+    let err = episode_from_batch(&demo, &Method::Keyframe(Keyframe { keyframes: 1 }), &norm, None).unwrap_err().to_string();
     assert!(err.contains("event.memory") && err.contains("episode 3") && err.contains("wksp events"), "{err}");
-    let err = episode_from_batch(&demo, &Method::Wksp, &Normalizers { token: Some(norm.obs.clone()), ..norm }, None).unwrap_err().to_string();
+    let err = episode_from_batch(&demo, &Method::Wksp(Wksp), &Normalizers { token: Some(norm.obs.clone()), ..norm }, None).unwrap_err().to_string();
     assert!(err.contains("workspace.token") && err.contains("wksp encode"), "{err}");
 }
 
@@ -101,7 +102,7 @@ fn a_missing_conditioning_column_is_named_with_its_episode() {
 fn two_step_run() -> (Vec<PolicyEpisode>, Normalizers, PolicyTrainingConfig, tempfile::TempDir) {
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
     let (batches, norm) = demos(&task, 4);
-    let method = Method::VanillaDp;
+    let method = Method::VanillaDp(VanillaDp);
     let data = episodes(&batches, &method, &norm);
     let dir = tempfile::tempdir().unwrap();
     let config = PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", method).unwrap() };
@@ -113,7 +114,7 @@ fn two_step_run() -> (Vec<PolicyEpisode>, Normalizers, PolicyTrainingConfig, tem
 fn bad_training_settings_and_a_diverging_loss_stop_with_one_line() {
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
     let (batches, norm) = demos(&task, 4);
-    let method = Method::VanillaDp;
+    let method = Method::VanillaDp(VanillaDp);
     let data = episodes(&batches, &method, &norm);
     let base = PolicyTrainingConfig::preset("test", method.clone()).unwrap();
     for (config, want) in [
@@ -183,7 +184,7 @@ fn recorded_rollouts_are_the_same_rollouts_as_a_dataset_with_their_memory_and_ou
     use arrow::array::{Array, AsArray};
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
     let (batches, norm) = demos(&task, 8);
-    let method = Method::Keyframe { keyframes: 1 };
+    let method = Method::Keyframe(Keyframe { keyframes: 1 });
     let dir = tempfile::tempdir().unwrap();
     let config = PolicyTrainingConfig { max_steps: 4, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
     train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
@@ -192,7 +193,7 @@ fn recorded_rollouts_are_the_same_rollouts_as_a_dataset_with_their_memory_and_ou
     let eval = EvalConfig { episodes: 5, keyframe: KEYFRAME, ..Default::default() };
     let (plain, _) = evaluate(&task, &policy, &deployment, &eval, |_, _| {}).unwrap();
     let (results, _, recorded) = evaluate_recorded(&task, &policy, &deployment, &eval, |_, _| {}).unwrap();
-    let key = |r: &[wksp_operators::policy::rollout::EpisodeResult]| r.iter().map(|r| (r.episode, r.outcome, r.steps, r.replans)).collect::<Vec<_>>();
+    let key = |r: &[wksp_operators::learn::policy::rollout::EpisodeResult]| r.iter().map(|r| (r.episode, r.outcome, r.steps, r.replans)).collect::<Vec<_>>();
     assert_eq!(key(&plain), key(&results), "recording does not change the rollouts");
     assert_eq!(recorded.len(), 5);
     for (frames, result) in recorded.iter().zip(&results) {

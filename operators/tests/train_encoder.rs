@@ -6,13 +6,13 @@
 use std::sync::Arc;
 
 use arrow::array::RecordBatch;
-use wksp_operators::events::WkspEventsConfig;
-use wksp_operators::label::OracleLabelerConfig;
-use wksp_operators::op::{StageRef, run_episodes};
-use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::stages::events::WkspEventsConfig;
+use wksp_operators::stages::label::OracleLabelerConfig;
+use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
-use wksp_operators::train_encoder::{EncoderEpisode, EncoderTrainingConfig, WorkspaceModel, decode_episode, episode_from_batch, train_encoder};
+use wksp_operators::learn::encoder::{EncoderEpisode, EncoderTrainingConfig, WorkspaceModel, decode_episode, episode_from_batch, train_encoder};
 
 fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<(f32, usize)>) {
     let task = PointGoal::new(PointGoalConfig { horizon, ..Default::default() }).unwrap();
@@ -24,7 +24,7 @@ fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<
     let mut truth = Vec::new();
     let demos: Vec<_> = (0..episodes).map(|e| task.demonstrate(3, e).unwrap()).collect();
     for d in &demos {
-        let env = task.reset(wksp_operators::tasks::episode_seed(3, wksp_operators::batch::episode_of(&d.frames).unwrap()));
+        let env = task.reset(wksp_operators::tasks::episode_seed(3, wksp_operators::core::batch::episode_of(&d.frames).unwrap()));
         truth.push((env.goal(), env.salient_step()));
     }
     let out = run_episodes(&stages, &task.schema(), demos.into_iter().map(|d| Ok(d.frames))).unwrap();
@@ -78,8 +78,8 @@ fn a_stopped_run_resumes_to_the_same_weights() {
 
 #[test]
 fn encoding_a_dataset_is_the_same_on_one_and_two_workers() {
-    use wksp_operators::dataflow::{self, CollectSink, EpisodesSource, RunOptions};
-    use wksp_operators::encode::{EncodeConfig, WORKSPACE_TOKEN};
+    use wksp_operators::core::dataflow::{self, CollectSink, EpisodesSource, RunOptions};
+    use wksp_operators::stages::encode::{EncodeConfig, WORKSPACE_TOKEN};
     let (episodes, _) = salient_episodes(8, 12);
     let config = EncoderTrainingConfig { max_steps: 10, eval_every: 10, batch_size: 4, ..EncoderTrainingConfig::preset("test").unwrap() };
     let run = tempfile::tempdir().unwrap();
@@ -97,5 +97,5 @@ fn encoding_a_dataset_is_the_same_on_one_and_two_workers() {
     assert_eq!(outs[0], outs[1]);
     assert_eq!(outs[0].len(), 12);
     let tokens = outs[0][0].column_by_name(WORKSPACE_TOKEN).unwrap();
-    assert_eq!(tokens.data_type(), &wksp_operators::schema::f32_vector(config.model.hidden));
+    assert_eq!(tokens.data_type(), &wksp_operators::core::schema::f32_vector(config.model.hidden));
 }

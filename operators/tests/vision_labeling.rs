@@ -8,19 +8,20 @@ use std::sync::atomic::Ordering;
 
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::Int32Type;
-use wksp_operators::batch;
-use wksp_operators::events::WkspEventsConfig;
-use wksp_operators::label::openai::mock::{MockVlm, MockVlmConfig, mock_answer};
-use wksp_operators::label::openai::{
+use wksp_operators::core::batch;
+use wksp_operators::stages::events::WkspEventsConfig;
+use wksp_operators::stages::label::openai::mock::{MockVlm, MockVlmConfig, mock_answer};
+use wksp_operators::stages::label::openai::{
     ChatRequest, ClientConfig, OpenAiLabelerConfig, OpenAiPointerConfig, PointFormat, PromptsConfig, VlmClient, parse_points, parse_yes_no,
 };
-use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-use wksp_operators::op::{StageRef, run_episodes};
-use wksp_operators::salient::{SALIENT_KIND, SALIENT_PATCH, SALIENT_STEP, SalientSetsConfig};
+use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::stages::salient::{SALIENT_KIND, SALIENT_PATCH, SALIENT_STEP, SalientSetsConfig};
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::manipulation::StationConfig;
-use wksp_operators::vision::{BackboneConfig, RgbImage, TokenGrid, TokenizeConfig, patch_of};
+use wksp_operators::stages::tokenize::TokenizeConfig;
+use wksp_operators::vision::{BackboneConfig, RgbImage, TokenGrid, patch_of};
 
 fn demo(episode: i64) -> (RecordBatch, arrow::datatypes::SchemaRef) {
     let task = CubeDrop::new(CubeDropConfig { target: 1, max_steps: 400, station: StationConfig { image_size: 32, ..Default::default() } }).unwrap();
@@ -55,7 +56,7 @@ fn tokens_match_the_backbone_and_do_not_depend_on_batching() {
     let whole = run(vec![Arc::new(config.clone())], std::slice::from_ref(&frames));
     let field = whole[0].schema().field_with_name("tokens.global").unwrap().clone();
     assert_eq!(TokenGrid::of_field(&field), Some(TokenGrid::full([4, 4])));
-    let (tokens, patches, dim) = wksp_operators::vision::tokenize::tensor_rows(&whole[0], "tokens.global").unwrap();
+    let (tokens, patches, dim) = wksp_operators::stages::tokenize::tensor_rows(&whole[0], "tokens.global").unwrap();
     assert_eq!((patches, dim), (16, 64));
     let backbone = BackboneConfig::default().build().unwrap();
     let t = 5;
@@ -64,7 +65,7 @@ fn tokens_match_the_backbone_and_do_not_depend_on_batching() {
     assert_eq!(&tokens[t * 16 * 64..(t + 1) * 16 * 64], &direct[..]);
     let single = run(vec![Arc::new(TokenizeConfig { batch_size: 1, ..Default::default() })], &[frames.slice(0, 3), frames.slice(3, frames.num_rows() - 3)]);
     // Other batch sizes change only the matmul's blocking: equal to float rounding.
-    let (split, _, _) = wksp_operators::vision::tokenize::tensor_rows(&single[0], "tokens.global").unwrap();
+    let (split, _, _) = wksp_operators::stages::tokenize::tensor_rows(&single[0], "tokens.global").unwrap();
     let worst = split.iter().zip(&tokens).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
     assert!(worst < 1e-4, "{worst}");
 }

@@ -23,18 +23,13 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
-use wksp_operators::encode::EncodeConfig;
-use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
-use wksp_operators::label::{OpenAiLabelerConfig, OracleLabelerConfig, PointConfig};
-use wksp_operators::op::StageRef;
-use wksp_operators::salient::SalientSetsConfig;
-use wksp_operators::tasks::Task;
-use wksp_operators::tasks::balance_bar::{BalanceBar, BalanceBarConfig};
-use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
-use wksp_operators::tasks::drawer_recall::{DrawerRecall, DrawerRecallConfig};
-use wksp_operators::tasks::half_and_half::{HalfAndHalf, HalfAndHalfConfig};
-use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
-use wksp_operators::vision::TokenizeConfig;
+use wksp_operators::stages::encode::EncodeConfig;
+use wksp_operators::stages::events::{KeyframeConfig, WkspEventsConfig};
+use wksp_operators::stages::label::{OpenAiLabelerConfig, OracleLabelerConfig, PointConfig};
+use wksp_operators::core::op::StageRef;
+use wksp_operators::stages::salient::SalientSetsConfig;
+pub use wksp_operators::tasks::TaskConfig;
+use wksp_operators::stages::tokenize::TokenizeConfig;
 use wksp_operators::{Error, Result};
 
 /// A whole pipeline, as `wksp run` reads it.
@@ -68,41 +63,6 @@ pub enum SourceConfig {
         /// Its directory.
         path: PathBuf,
     },
-}
-
-/// Tasks that can be collected.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "task", rename_all = "kebab-case")]
-pub enum TaskConfig {
-    /// The 1D memory task of the paper's section 2.
-    PointGoal(PointGoalConfig),
-    /// Franka: put exactly N cubes in a bowl, then press the button (paper section 4).
-    CubeDrop(CubeDropConfig),
-    /// Franka: split 2 or 4 cubes equally into two boxes the camera cannot see into.
-    HalfAndHalf(HalfAndHalfConfig),
-    /// Franka: lift a bar with an unknown centre of mass level, on the second try.
-    BalanceBar(BalanceBarConfig),
-    /// Franka: open the drawer another robot hid a cube in.
-    DrawerRecall(DrawerRecallConfig),
-}
-
-impl Default for TaskConfig {
-    fn default() -> Self {
-        Self::PointGoal(PointGoalConfig::default())
-    }
-}
-
-impl TaskConfig {
-    /// The validated task.
-    pub fn build(&self) -> Result<Arc<dyn Task>> {
-        match self {
-            Self::PointGoal(c) => Ok(Arc::new(PointGoal::new(c.clone())?)),
-            Self::CubeDrop(c) => Ok(Arc::new(CubeDrop::new(c.clone())?)),
-            Self::HalfAndHalf(c) => Ok(Arc::new(HalfAndHalf::new(c.clone())?)),
-            Self::BalanceBar(c) => Ok(Arc::new(BalanceBar::new(c.clone())?)),
-            Self::DrawerRecall(c) => Ok(Arc::new(DrawerRecall::new(c.clone())?)),
-        }
-    }
 }
 
 /// Collection parameters.
@@ -195,6 +155,7 @@ pub fn point_goal_rules() -> Vec<(&'static str, EventsConfig)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use wksp_operators::tasks::point_goal::PointGoalConfig;
 
     #[test]
     fn the_documented_example_parses() {

@@ -24,7 +24,7 @@ use arrow::datatypes::{DataType, Float32Type, Float64Type, Int64Type};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use wksp_operators::dataset::Dataset;
-use wksp_operators::error::Location;
+use wksp_operators::core::error::Location;
 use wksp_operators::{Error, Result};
 
 /// Probe parameters.
@@ -114,7 +114,7 @@ pub fn probe(root: &Path, config: &ProbeConfig) -> Result<ProbeReport> {
     let mut without_anchor = 0;
     for batch in dataset.read_episodes() {
         let batch = batch?;
-        let episode = wksp_operators::batch::episode_of(&batch)?;
+        let episode = wksp_operators::core::batch::episode_of(&batch)?;
         let loc = Location::file(root).episode(episode);
         let Some(anchor) = first_true(&batch, &config.anchor, &loc)? else {
             without_anchor += 1;

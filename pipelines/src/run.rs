@@ -9,11 +9,11 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
-use wksp_operators::collect::CollectSource;
-use wksp_operators::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
+use wksp_operators::stages::collect::CollectSource;
+use wksp_operators::core::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
 use wksp_operators::dataset::writer::DatasetMeta;
 use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, INFO_PATH, StageRecord, WriterOptions, fingerprint};
-use wksp_operators::op::{Stage, StageRef};
+use wksp_operators::core::op::{Stage, StageRef};
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
 
@@ -83,7 +83,7 @@ fn plan(source: &SourceConfig, stages: &[StageRef]) -> Result<(Planned, DatasetM
         Planned::Collect(..) => meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default(),
     };
     for s in stages {
-        let config = s.config_json();
+        let config = s.config_json()?;
         let fp = fingerprint(&[&previous, s.name(), &config.to_string()]);
         meta.stages.push(StageRecord { stage: s.name().into(), config, fingerprint: fp.clone() });
         previous = fp;
@@ -129,7 +129,7 @@ pub fn run_pipeline(config: &PipelineConfig, timely: timely::Config, writer_opti
 ///
 /// ```no_run
 /// # use wksp_pipelines::run::Pipeline;
-/// # use wksp_operators::label::OracleLabelerConfig;
+/// # use wksp_operators::stages::label::OracleLabelerConfig;
 /// let summary = Pipeline::from_dataset("demos").stage(OracleLabelerConfig::default()).write("labels").run(2)?;
 /// # Ok::<(), wksp_operators::Error>(())
 /// ```

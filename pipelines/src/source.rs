@@ -4,7 +4,7 @@ use std::collections::BTreeSet;
 
 use arrow::datatypes::SchemaRef;
 use wksp_operators::Result;
-use wksp_operators::dataflow::{FrameSource, SourceItem};
+use wksp_operators::core::dataflow::{FrameSource, SourceItem};
 use wksp_operators::dataset::Dataset;
 
 /// Reads a dataset's episodes, leaving out those already written (when resuming).
@@ -31,7 +31,7 @@ impl FrameSource for DatasetSource {
         let skip = &self.skip;
         let wanted = self.dataset.episodes().iter().map(|e| e.episode_index).filter(|e| !skip.contains(e)).collect::<BTreeSet<_>>();
         Ok(Box::new(self.dataset.read_episodes().flat_map(move |frames| {
-            let frames = match frames.and_then(|f| wksp_operators::batch::episode_of(&f).map(|e| (e, f))) {
+            let frames = match frames.and_then(|f| wksp_operators::core::batch::episode_of(&f).map(|e| (e, f))) {
                 Ok(x) => x,
                 Err(e) => return vec![Err(e)],
             };

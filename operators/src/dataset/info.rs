@@ -10,8 +10,8 @@ use indexmap::IndexMap;
 use serde::{Deserialize, Serialize};
 
 use super::stats::FeatureStats;
-use crate::error::{Error, Location, Result};
-use crate::schema;
+use crate::core::error::{Error, Location, Result};
+use crate::core::schema;
 
 /// One feature (column) of `info.json`: `dtype`, `shape`, `names`.
 ///

@@ -23,9 +23,9 @@ use super::info::{DatasetInfo, EpisodeRecord};
 use super::stored;
 use super::writer::{partial_dir, read_episode_rows};
 use super::{EPISODES_PATH, FeatureStats, INFO_PATH, STATS_PATH, TASKS_PATH, data_file_path};
-use crate::batch;
-use crate::error::{Error, Location, Result};
-use crate::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE, WORKSPACE_TOKEN};
+use crate::core::batch;
+use crate::core::error::{Error, Location, Result};
+use crate::core::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE, WORKSPACE_TOKEN};
 
 /// An opened, validated dataset.
 #[derive(Debug, Clone)]

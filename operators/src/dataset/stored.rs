@@ -22,8 +22,8 @@ use arrow::array::{Array, ArrayRef, AsArray, FixedSizeListArray, ListArray, Reco
 use arrow::buffer::{NullBuffer, OffsetBuffer};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 
-use crate::error::{Error, Location, Result};
-use crate::schema;
+use crate::core::error::{Error, Location, Result};
+use crate::core::schema;
 
 /// Field metadata (and feature info) key of a flat-stored list of vectors: the vectors' width.
 pub const ROW_WIDTH: &str = "wksp.row_width";
@@ -241,7 +241,7 @@ mod tests {
 
     #[test]
     fn a_list_of_points_is_stored_flat_and_read_back_whole() {
-        let points = crate::batch::points_array(&[Some(vec![[0.1, 0.2], [0.3, 0.4]]), None, Some(vec![]), Some(vec![[0.5, 0.6]])]);
+        let points = crate::core::batch::points_array(&[Some(vec![[0.1, 0.2], [0.3, 0.4]]), None, Some(vec![]), Some(vec![[0.5, 0.6]])]);
         let field = Field::new("label.point.event", points.data_type().clone(), true);
         let schema = Arc::new(Schema::new(vec![field.clone()]));
         let batch = RecordBatch::try_new(schema.clone(), vec![Arc::new(points)]).unwrap().slice(1, 3);

@@ -29,9 +29,9 @@ use serde::{Deserialize, Serialize};
 use super::info::{DatasetInfo, EpisodeRecord, StageRecord, feature_of};
 use super::stats::FeatureStats;
 use super::{CODEBASE_VERSION, DATA_PATH_TEMPLATE, EPISODES_PATH, INFO_PATH, PARTIAL_SUFFIX, STATS_PATH, TASKS_PATH, data_file_path};
-use crate::batch;
-use crate::error::{Error, Location, Result};
-use crate::schema::{EPISODE_INDEX, INDEX};
+use crate::core::batch;
+use crate::core::error::{Error, Location, Result};
+use crate::core::schema::{EPISODE_INDEX, INDEX};
 
 /// Size bounds of the files a writer produces.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -107,7 +107,7 @@ impl DatasetWriter {
         if root.join(INFO_PATH).exists() {
             return Err(Error::Config(format!("{} already holds a dataset; remove it or choose another output", root.display())));
         }
-        for key in crate::schema::FRAME_KEY_COLUMNS {
+        for key in crate::core::schema::FRAME_KEY_COLUMNS {
             if schema.column_with_name(key).is_none() {
                 return Err(Error::schema(Location::default().column(key), "the dataset writer needs every key column"));
             }
@@ -206,13 +206,13 @@ impl DatasetWriter {
     }
 
     fn episode_tasks(&self, frames: &RecordBatch, episode: i64) -> Result<Vec<String>> {
-        let indices: BTreeSet<i64> = batch::i64_column(frames, crate::schema::TASK_INDEX)?.values().iter().copied().collect();
+        let indices: BTreeSet<i64> = batch::i64_column(frames, crate::core::schema::TASK_INDEX)?.values().iter().copied().collect();
         indices
             .into_iter()
             .map(|i| {
                 self.meta.tasks.get(i as usize).cloned().ok_or_else(|| {
                     Error::data(
-                        Location::default().column(crate::schema::TASK_INDEX).episode(episode),
+                        Location::default().column(crate::core::schema::TASK_INDEX).episode(episode),
                         format!("task_index {i} but only {} tasks are known", self.meta.tasks.len()),
                     )
                 })

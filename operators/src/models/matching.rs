@@ -5,7 +5,7 @@
 //! n <= m (a tall matrix is solved transposed). For the set decoder, [`match_slots`] reduces
 //! "m slots to |S_t| targets or the null target" to that rectangular problem.
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 /// The minimum-cost assignment of a `rows x cols` row-major cost matrix: `(row, col)` pairs,
 /// one per row if `rows <= cols`, else one per column, sorted by row.

@@ -9,7 +9,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 /// Schedule parameters (Diffusion Policy's: 100 steps, `squaredcos_cap_v2`, clip at 1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -157,8 +157,8 @@ pub fn decode_png(bytes: &[u8], what: &str) -> crate::Result<(Vec<u8>, usize, us
     let mut reader = decoder.read_info().map_err(|e| bad(e.to_string()))?;
     // The header is untrusted: refuse a size we would not render before allocating for it.
     let (w, h) = reader.info().size();
-    if w as usize > crate::schema::MAX_IMAGE_SIDE || h as usize > crate::schema::MAX_IMAGE_SIDE {
-        return Err(bad(format!("the header declares {w}x{h} pixels, more than {} a side", crate::schema::MAX_IMAGE_SIDE)));
+    if w as usize > crate::core::schema::MAX_IMAGE_SIDE || h as usize > crate::core::schema::MAX_IMAGE_SIDE {
+        return Err(bad(format!("the header declares {w}x{h} pixels, more than {} a side", crate::core::schema::MAX_IMAGE_SIDE)));
     }
     let mut buf = vec![0; reader.output_buffer_size()];
     let info = reader.next_frame(&mut buf).map_err(|e| bad(e.to_string()))?;

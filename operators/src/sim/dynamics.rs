@@ -187,7 +187,7 @@ mod tests {
             .iter()
             .enumerate()
             .map(|(i, j)| {
-                let u = crate::label::uniform(seed, i as u64, 7);
+                let u = crate::stages::label::uniform(seed, i as u64, 7);
                 j.lower + (j.upper - j.lower) * u
             })
             .collect()
@@ -219,7 +219,7 @@ mod tests {
         // power of gravity torques equals the rate of change of potential energy.
         let model = RobotModel::panda();
         let q = random_q(&model, 5);
-        let qd: Vec<f64> = (0..model.dof()).map(|i| crate::label::uniform(9, i as u64, 1) - 0.5).collect();
+        let qd: Vec<f64> = (0..model.dof()).map(|i| crate::stages::label::uniform(9, i as u64, 1) - 0.5).collect();
         let kin = Kinematics::new(&model, Isometry3::identity(), &q);
         let qdv = DVector::from_column_slice(&qd);
         let ke_matrix = 0.5 * (qdv.transpose() * kin.mass_matrix() * &qdv)[0];

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use nalgebra::{Isometry3, Matrix3, Translation3, Unit, UnitQuaternion, Vector3};
 
-use crate::error::{Error, Location, Result};
+use crate::core::error::{Error, Location, Result};
 
 /// The Franka Panda description shipped in `data/robots/panda.urdf`.
 pub const PANDA_URDF: &str = include_str!("../../../data/robots/panda.urdf");

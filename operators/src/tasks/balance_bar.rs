@@ -34,7 +34,7 @@ use serde::{Deserialize, Serialize};
 
 use super::Outcome;
 use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig, top_down};
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 use crate::sim::franka::{GraspKind, MAX_OPENING};
 use crate::sim::scene::{Look, colors, cuboid, to_pose};
 
@@ -42,8 +42,8 @@ use crate::sim::scene::{Look, colors, cuboid, to_pose};
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 2,
     sample_rate: 4,
-    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 16, max_events: 1 },
-    keyframe: crate::events::KeyframeConfig { ignore_before: 22, sample_rate: 2, cooldown: 96, max_events: 1 },
+    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 16, max_events: 1 },
+    keyframe: crate::stages::events::KeyframeConfig { ignore_before: 22, sample_rate: 2, cooldown: 96, max_events: 1 },
 };
 
 /// What an episode hides until the first lift, constant within it: the centre of mass.
@@ -275,6 +275,8 @@ impl Manipulation for BalanceBarConfig {
     type Episode = BalanceBarEnv;
     const NAME: &'static str = "balance-bar";
     const PROMPTS: manipulation::Prompts = PROMPTS;
+    const LABELING: manipulation::Labeling = LABELING;
+    const HIDDEN_VARIABLE: Option<&'static str> = Some(HIDDEN_VARIABLE);
     const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
     fn station(&self) -> &StationConfig {
         &self.station

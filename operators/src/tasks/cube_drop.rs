@@ -28,15 +28,15 @@ use serde::{Deserialize, Serialize};
 
 use super::Outcome;
 use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig, top_down};
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 use crate::sim::scene::colors;
 
 /// The paper's labeling parameters for CubeDrop (appendix C, table "Parameters for VLM Prompting").
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 2,
     sample_rate: 5,
-    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 20, max_events: 5 },
-    keyframe: crate::events::KeyframeConfig { ignore_before: 0, sample_rate: 5, cooldown: 30, max_events: 5 },
+    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 20, max_events: 5 },
+    keyframe: crate::stages::events::KeyframeConfig { ignore_before: 0, sample_rate: 5, cooldown: 30, max_events: 5 },
 };
 
 /// The paper's prompts for CubeDrop (appendix C).
@@ -232,6 +232,7 @@ impl Manipulation for CubeDropConfig {
     type Episode = CubeDropEnv;
     const NAME: &'static str = "cube-drop";
     const PROMPTS: manipulation::Prompts = PROMPTS;
+    const LABELING: manipulation::Labeling = LABELING;
     const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
     fn station(&self) -> &StationConfig {
         &self.station

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use super::Outcome;
 use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig, top_down};
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::robot::RobotModel;
 use crate::sim::scene::{Look, colors, cuboid, to_pose};
@@ -40,8 +40,8 @@ pub const HIDDEN_VARIABLE: &str = "privileged.drawer";
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 2,
     sample_rate: 5,
-    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 15, max_events: 1 },
-    keyframe: crate::events::KeyframeConfig { ignore_before: 100, sample_rate: 15, cooldown: 1300, max_events: 1 },
+    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 15, max_events: 1 },
+    keyframe: crate::stages::events::KeyframeConfig { ignore_before: 100, sample_rate: 15, cooldown: 1300, max_events: 1 },
 };
 
 /// The paper's prompts for DrawerRecall (appendix C).
@@ -329,6 +329,8 @@ impl Manipulation for DrawerRecallConfig {
     type Episode = DrawerRecallEnv;
     const NAME: &'static str = "drawer-recall";
     const PROMPTS: manipulation::Prompts = PROMPTS;
+    const LABELING: manipulation::Labeling = LABELING;
+    const HIDDEN_VARIABLE: Option<&'static str> = Some(HIDDEN_VARIABLE);
     const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
     fn station(&self) -> &StationConfig {
         &self.station

@@ -31,15 +31,15 @@ use serde::{Deserialize, Serialize};
 
 use super::Outcome;
 use super::manipulation::{self, FrameValue, LinearPlanner, Manipulation, POSE_WIDTH, PrivilegedKind, Recordable, Station, StationConfig};
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 use crate::sim::scene::colors;
 
 /// The paper's labeling parameters for HalfAndHalf (appendix C, table "Parameters for VLM Prompting").
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 0,
     sample_rate: 5,
-    wksp: crate::events::WkspEventsConfig { min_event_separation_steps: 75, max_events: 4 },
-    keyframe: crate::events::KeyframeConfig { ignore_before: 50, sample_rate: 5, cooldown: 300, max_events: 4 },
+    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 75, max_events: 4 },
+    keyframe: crate::stages::events::KeyframeConfig { ignore_before: 50, sample_rate: 5, cooldown: 300, max_events: 4 },
 };
 
 /// The paper's prompts for HalfAndHalf (appendix C).
@@ -235,6 +235,7 @@ impl Manipulation for HalfAndHalfConfig {
     type Episode = HalfAndHalfEnv;
     const NAME: &'static str = "half-and-half";
     const PROMPTS: manipulation::Prompts = PROMPTS;
+    const LABELING: manipulation::Labeling = LABELING;
     const PRIVILEGED: &'static [(&'static str, PrivilegedKind)] = &PRIVILEGED;
     fn station(&self) -> &StationConfig {
         &self.station

@@ -23,10 +23,10 @@ use serde::{Deserialize, Serialize};
 
 use super::recorder::FrameRecorder;
 pub use super::recorder::FrameValue;
-use super::{Demonstration, Env, Outcome, Task, episode_seed};
-use crate::error::{Error, Result};
-use crate::events::{KeyframeConfig, WkspEventsConfig};
-use crate::schema::{self, ACTION, IMAGE_GLOBAL, IMAGE_WRIST, OBSERVATION_STATE, PRIVILEGED_EVENT};
+use super::{Demonstration, Env, Outcome, Task, TaskSpec, episode_seed};
+use crate::core::error::{Error, Result};
+use crate::stages::events::{KeyframeConfig, WkspEventsConfig};
+use crate::core::schema::{self, ACTION, IMAGE_GLOBAL, IMAGE_WRIST, OBSERVATION_STATE, PRIVILEGED_EVENT};
 use crate::sim::camera::{Camera, Image, Intrinsics};
 use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::osc::{rotation_from_6d, rotation_to_6d};
@@ -399,6 +399,11 @@ pub trait Manipulation: Serialize + Clone + Send + Sync + 'static {
     const NAME: &'static str;
     /// The task's prompts (paper appendix C).
     const PROMPTS: Prompts;
+    /// The task's labeling parameters (paper appendix C).
+    const LABELING: Labeling;
+    /// The column of its hidden variable (constant within an episode, shown once, needed
+    /// later) for the memory probe; None where the memory is not one such value.
+    const HIDDEN_VARIABLE: Option<&'static str> = None;
     /// The privileged columns after `privileged.event`.
     const PRIVILEGED: &'static [(&'static str, PrivilegedKind)];
     /// The simulation settings.
@@ -442,6 +447,17 @@ impl<C: Manipulation> ManipulationTask<C> {
     /// A fresh episode for episode seed `seed`.
     pub fn reset(&self, seed: u64) -> C::Episode {
         self.config.reset(seed)
+    }
+}
+
+impl<C: Manipulation + Default + PartialEq + serde::de::DeserializeOwned> TaskSpec for C {
+    const NAME: &'static str = C::NAME;
+    const ABOUT: &'static str = C::PROMPTS.task;
+    const LABELING: Option<Labeling> = Some(C::LABELING);
+    const PROMPTS: Option<Prompts> = Some(C::PROMPTS);
+    const HIDDEN_VARIABLE: Option<&'static str> = C::HIDDEN_VARIABLE;
+    fn build(&self) -> Result<std::sync::Arc<dyn Task>> {
+        Ok(std::sync::Arc::new(ManipulationTask::new(self.clone())?))
     }
 }
 

@@ -2,7 +2,8 @@
 //!
 //! A [`Task`] turns an episode seed into one expert episode in the demonstration schema
 //! (key columns, `observation.state`, `action`, `privileged.*`), so that collection is the
-//! same loop for every task and any number of workers.
+//! same loop for every task and any number of workers. Every task is one file, listed once in
+//! the [`tasks!`] registry, from which [`TaskConfig`] and the CLI's list follow.
 
 pub mod balance_bar;
 pub mod cube_drop;
@@ -16,9 +17,11 @@ use std::collections::HashMap;
 
 use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
-use crate::error::Result;
+use crate::core::error::Result;
 
 /// One expert episode and whether the expert succeeded.
 #[derive(Debug, Clone)]
@@ -109,38 +112,107 @@ pub trait Env: Send {
 /// The seed of episode `episode` of a dataset seeded with `seed` (splitmix64 of both), so
 /// that episodes are independent of which worker records them.
 pub fn episode_seed(seed: u64, episode: i64) -> u64 {
-    crate::label::mix(seed, episode as u64, 0x5eed)
+    crate::stages::label::mix(seed, episode as u64, 0x5eed)
 }
 
-/// The labeling parameters (paper appendix C) of a built-in Franka task by its CLI name.
-pub fn builtin_labeling(task: &str) -> Option<manipulation::Labeling> {
-    Some(match task {
-        "cube-drop" => cube_drop::LABELING,
-        "drawer-recall" => drawer_recall::LABELING,
-        "balance-bar" => balance_bar::LABELING,
-        "half-and-half" => half_and_half::LABELING,
-        _ => return None,
-    })
+/// A task's entry in the registry, implemented by its configuration: its name, how it is built,
+/// and what labeling and the memory probe need of it.
+pub trait TaskSpec: Serialize + DeserializeOwned + Default + Clone + PartialEq {
+    /// The CLI name (`point-goal`), also the `task` tag of configs.
+    const NAME: &'static str;
+    /// One line for `--help`.
+    const ABOUT: &'static str;
+    /// The labeling parameters (paper appendix C), for tasks that have them.
+    const LABELING: Option<manipulation::Labeling> = None;
+    /// The prompts (paper appendix C), for tasks with images.
+    const PROMPTS: Option<manipulation::Prompts> = None;
+    /// The hidden variable's column, for the memory probe ([`builtin_hidden_variable`]).
+    const HIDDEN_VARIABLE: Option<&'static str> = None;
+    /// The validated task.
+    fn build(&self) -> Result<Arc<dyn Task>>;
 }
 
-/// The column of a built-in Franka task's hidden variable (constant within an episode, shown
-/// once, needed later), for the memory probe; None where the memory is not one such value
-/// (CubeDrop's and HalfAndHalf's counts change as the episode goes).
-pub fn builtin_hidden_variable(task: &str) -> Option<&'static str> {
-    match task {
-        "balance-bar" => Some(balance_bar::HIDDEN_VARIABLE),
-        "drawer-recall" => Some(drawer_recall::HIDDEN_VARIABLE),
-        _ => None,
+/// The registry: `Variant(Config)`, one line per task. The variant's kebab-case name is the
+/// `task` tag of configs and must equal the config's `NAME` (a test checks it).
+macro_rules! tasks {
+    ($($variant:ident($config:ty)),* $(,)?) => {
+        /// A task and its parameters, tagged by the task's name (`task = "cube-drop"`).
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(tag = "task", rename_all = "kebab-case")]
+        pub enum TaskConfig {
+            $(
+                #[doc = concat!("`", stringify!($config), "`.")]
+                $variant($config),
+            )*
+        }
+
+        impl TaskConfig {
+            /// Every task's name, in registry order.
+            pub const NAMES: &[&str] = &[$(<$config as TaskSpec>::NAME),*];
+            /// Every task's name and one-line description, in registry order.
+            pub const ALL: &[(&str, &str)] = &[$((<$config as TaskSpec>::NAME, <$config as TaskSpec>::ABOUT)),*];
+
+            /// The validated task.
+            pub fn build(&self) -> Result<Arc<dyn Task>> {
+                match self { $(Self::$variant(c) => c.build()),* }
+            }
+
+            /// Its name.
+            pub fn name(&self) -> &'static str {
+                match self { $(Self::$variant(_) => <$config as TaskSpec>::NAME),* }
+            }
+        }
+
+        /// The labeling parameters (paper appendix C) of a built-in task by its CLI name.
+        pub fn builtin_labeling(task: &str) -> Option<manipulation::Labeling> {
+            $(if task == <$config as TaskSpec>::NAME { return <$config as TaskSpec>::LABELING; })*
+            None
+        }
+
+        /// The prompts (paper appendix C) of a built-in task by its CLI name.
+        pub fn builtin_prompts(task: &str) -> Option<manipulation::Prompts> {
+            $(if task == <$config as TaskSpec>::NAME { return <$config as TaskSpec>::PROMPTS; })*
+            None
+        }
+
+        /// The column of a built-in task's hidden variable (constant within an episode, shown
+        /// once, needed later), for the memory probe; None where the memory is not one such
+        /// value (CubeDrop's and HalfAndHalf's counts change as the episode goes).
+        pub fn builtin_hidden_variable(task: &str) -> Option<&'static str> {
+            $(if task == <$config as TaskSpec>::NAME { return <$config as TaskSpec>::HIDDEN_VARIABLE; })*
+            None
+        }
+    };
+}
+
+tasks! {
+    PointGoal(point_goal::PointGoalConfig),
+    CubeDrop(cube_drop::CubeDropConfig),
+    HalfAndHalf(half_and_half::HalfAndHalfConfig),
+    BalanceBar(balance_bar::BalanceBarConfig),
+    DrawerRecall(drawer_recall::DrawerRecallConfig),
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        Self::PointGoal(point_goal::PointGoalConfig::default())
     }
 }
 
-/// The prompts (paper appendix C) of a built-in Franka task by its CLI name.
-pub fn builtin_prompts(task: &str) -> Option<manipulation::Prompts> {
-    Some(match task {
-        "cube-drop" => cube_drop::PROMPTS,
-        "drawer-recall" => drawer_recall::PROMPTS,
-        "balance-bar" => balance_bar::PROMPTS,
-        "half-and-half" => half_and_half::PROMPTS,
-        _ => return None,
-    })
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_registered_task_builds_by_its_tag_and_names_itself() {
+        for name in TaskConfig::NAMES {
+            let config: TaskConfig = serde_json::from_value(serde_json::json!({ "task": name })).unwrap();
+            assert_eq!(config.name(), *name);
+            assert_eq!(config.build().unwrap().name(), *name);
+            assert_eq!(serde_json::to_value(&config).unwrap()["task"], *name);
+        }
+        assert_eq!(builtin_labeling("balance-bar"), Some(balance_bar::LABELING));
+        assert_eq!(builtin_labeling("point-goal"), None);
+        assert_eq!(builtin_hidden_variable("drawer-recall"), Some(drawer_recall::HIDDEN_VARIABLE));
+    }
 }

@@ -34,15 +34,15 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::recorder::{FrameRecorder, FrameValue};
-use super::{Demonstration, Outcome, Task, episode_seed};
-use crate::error::{Error, Result};
-use crate::schema::{self, ACTION, OBSERVATION_STATE, PRIVILEGED_EVENT};
+use super::{Demonstration, Outcome, Task, TaskSpec, episode_seed};
+use crate::core::error::{Error, Result};
+use crate::core::schema::{self, ACTION, OBSERVATION_STATE, PRIVILEGED_EVENT};
 
 /// PointGoal's Wksp event rule, defined once: one event per episode; positives closer than 4
 /// frames are one run (the experiment, `wksp experiment label-noise` and the README's tour).
-pub const WKSP_EVENTS: crate::events::WkspEventsConfig = crate::events::WkspEventsConfig { min_event_separation_steps: 4, max_events: 1 };
+pub const WKSP_EVENTS: crate::stages::events::WkspEventsConfig = crate::stages::events::WkspEventsConfig { min_event_separation_steps: 4, max_events: 1 };
 /// PointGoal's Keyframe rule: every labeled frame classified, a FIFO of one keyframe.
-pub const KEYFRAME: crate::events::KeyframeConfig = crate::events::KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 };
+pub const KEYFRAME: crate::stages::events::KeyframeConfig = crate::stages::events::KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 };
 
 /// `privileged.goal`: the goal g.
 pub const PRIVILEGED_GOAL: &str = "privileged.goal";
@@ -175,9 +175,17 @@ impl PointGoalEnv {
     }
 }
 
+impl TaskSpec for PointGoalConfig {
+    const NAME: &'static str = "point-goal";
+    const ABOUT: &'static str = "The 1D memory task of the paper's section 2: reach the goal shown once at the start.";
+    fn build(&self) -> Result<std::sync::Arc<dyn Task>> {
+        Ok(std::sync::Arc::new(PointGoal::new(self.clone())?))
+    }
+}
+
 impl Task for PointGoal {
     fn name(&self) -> &'static str {
-        "point-goal"
+        <PointGoalConfig as TaskSpec>::NAME
     }
     fn config_json(&self) -> serde_json::Value {
         serde_json::to_value(&self.config).unwrap_or_default()

@@ -17,8 +17,8 @@ use arrow::array::{
 };
 use arrow::datatypes::{DataType, Field, SchemaRef};
 
-use crate::error::{Error, Result};
-use crate::schema;
+use crate::core::error::{Error, Result};
+use crate::core::schema;
 
 /// One value of one frame's column.
 #[derive(Debug, Clone, PartialEq)]

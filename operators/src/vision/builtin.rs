@@ -25,7 +25,7 @@ use candle_nn::init::Init;
 use serde::{Deserialize, Serialize};
 
 use super::{Backbone, RgbImage, TokenGrid, candle};
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 use crate::models::seeded_init::SeededVarMap;
 
 /// Built-in backbone parameters.

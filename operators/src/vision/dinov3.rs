@@ -23,7 +23,7 @@ use serde::Deserialize;
 use super::preprocess::Preprocessor;
 use super::vit::{Layer, LayerKeys, load_dir, patch_grid, patch_tokens, weights};
 use super::{Backbone, RgbImage, TokenGrid};
-use crate::error::{Error, Location, Result};
+use crate::core::error::{Error, Location, Result};
 
 /// The keys of a `DINOv3ViTModel` `config.json` the forward pass needs.
 #[derive(Debug, Clone, Deserialize)]

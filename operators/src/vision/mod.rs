@@ -1,5 +1,6 @@
-//! The vision path: frozen backbones that turn camera frames into patch tokens, the tokenize
-//! stage that stores them once as a tensor column, and patch lookup from labeled points.
+//! The vision path: frozen backbones that turn camera frames into patch tokens, and patch
+//! lookup from labeled points (the tokenize stage that stores tokens as a tensor column is
+//! [`crate::stages::tokenize`]).
 //!
 //! A backbone maps an RGB frame to `[patches, dim]` tokens on a `rows x cols` grid, row-major
 //! (patch `r * cols + c` covers grid row `r`, column `c`), and says which part of the original
@@ -11,17 +12,15 @@ pub mod dinov2;
 pub mod dinov3;
 pub mod patch;
 pub mod preprocess;
-pub mod tokenize;
 mod vit;
 
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 pub use builtin::{BuiltinBackbone, BuiltinConfig};
 pub use patch::{TokenGrid, patch_of};
-pub use tokenize::{TokenizeConfig, Tokenizer};
 
 /// An 8-bit RGB frame, row-major, `height * width * 3` bytes.
 #[derive(Debug, Clone, PartialEq)]
@@ -87,6 +86,19 @@ impl BackboneConfig {
             Some(("dinov2", path)) if !path.is_empty() => Ok(Self::Dinov2 { path: path.into() }),
             Some(("dinov3", path)) if !path.is_empty() => Ok(Self::Dinov3 { path: path.into() }),
             _ => Err(Error::Config(format!("unknown backbone '{text}': expected builtin, dinov2:PATH or dinov3:PATH"))),
+        }
+    }
+
+    /// The patch grid and token width for frames of `height x width`, from the model's
+    /// configuration only (no weights are read): what the tokenize stage's plan needs.
+    pub fn token_shape(&self, height: usize, width: usize) -> Result<(TokenGrid, usize)> {
+        match self {
+            Self::Builtin(c) => {
+                let backbone = BuiltinBackbone::new(c.clone())?;
+                Ok((backbone.grid(height, width)?, backbone.dim()))
+            }
+            Self::Dinov2 { path } => vit::token_shape(path, height, width, "dinov2"),
+            Self::Dinov3 { path } => vit::token_shape(path, height, width, "dinov3"),
         }
     }
 

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::core::error::{Error, Result};
 
 /// Field metadata key of a token column: its [`TokenGrid`] as JSON.
 pub const TOKEN_GRID_METADATA: &str = "wksp.token_grid";

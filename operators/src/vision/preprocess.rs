@@ -12,7 +12,7 @@ use std::path::Path;
 use serde::Deserialize;
 
 use super::RgbImage;
-use crate::error::{Error, Location, Result};
+use crate::core::error::{Error, Location, Result};
 
 /// `size` / `crop_size` of a preprocessor config.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

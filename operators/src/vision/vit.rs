@@ -14,7 +14,7 @@ use candle_nn::{LayerNorm, Linear, VarBuilder};
 
 use super::preprocess::Preprocessor;
 use super::{RgbImage, TokenGrid, candle};
-use crate::error::{Error, Location, Result};
+use crate::core::error::{Error, Location, Result};
 
 /// Reads a model directory's `config.json`, `model.safetensors` (as a `VarBuilder`) and
 /// `preprocessor_config.json`.
@@ -26,6 +26,21 @@ pub(crate) fn load_dir<C: serde::de::DeserializeOwned>(dir: &Path) -> Result<(C,
     let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| Error::model(&weights, e))?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
     Ok((config, vb, Preprocessor::load(dir)?))
+}
+
+/// The patch grid and token width (`hidden_size`) of a ViT model directory for frames of
+/// `height x width`, from `config.json` and `preprocessor_config.json` alone.
+pub(crate) fn token_shape(dir: &Path, height: usize, width: usize, name: &str) -> Result<(TokenGrid, usize)> {
+    #[derive(serde::Deserialize)]
+    struct Shape {
+        hidden_size: usize,
+        patch_size: usize,
+    }
+    let config_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
+    let shape: Shape = serde_json::from_str(&text).map_err(|e| Error::schema(Location::file(&config_path), format!("not a config this backbone reads: {e}")))?;
+    let ([h, w], view) = Preprocessor::load(dir)?.geometry(height, width)?;
+    Ok((patch_grid(h, w, shape.patch_size, view, name)?, shape.hidden_size))
 }
 
 /// A weight-loading error naming the directory and the missing or misshapen key.

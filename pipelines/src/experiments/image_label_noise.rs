@@ -19,11 +19,11 @@ use arrow::array::{AsArray, RecordBatch};
 use arrow::datatypes::{Int8Type, Int32Type};
 use serde::{Deserialize, Serialize};
 use wksp_operators::dataset::Dataset;
-use wksp_operators::events::report::EventReport;
-use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-use wksp_operators::salient::{SALIENT_KIND, SALIENT_PATCH, SalientSetsConfig};
+use wksp_operators::stages::events::report::EventReport;
+use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+use wksp_operators::stages::salient::{SALIENT_KIND, SALIENT_PATCH, SalientSetsConfig};
 use wksp_operators::tasks::cube_drop::{CubeDropConfig, LABELING};
-use wksp_operators::vision::TokenizeConfig;
+use wksp_operators::stages::tokenize::TokenizeConfig;
 use wksp_operators::{Error, Location, Result};
 
 use super::{Log, check_rates, pipeline, write_report};

@@ -19,8 +19,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use wksp_operators::Result;
 use wksp_operators::dataset::Dataset;
-use wksp_operators::events::report::EventReport;
-use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::stages::events::report::EventReport;
+use wksp_operators::stages::label::OracleLabelerConfig;
 use wksp_operators::tasks::point_goal::PointGoalConfig;
 
 use super::{Log, check_rates, pipeline, write_report};

@@ -32,16 +32,19 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use wksp_operators::dataset::Dataset;
 use wksp_operators::dataset::writer::write_json;
-use wksp_operators::encode::EncodeConfig;
-use wksp_operators::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-use wksp_operators::policy::Method;
-use wksp_operators::policy::rollout::{EvalConfig, EvalSummary};
-use wksp_operators::policy::train::{ImageFeatures, PolicyTrainingConfig};
-use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::stages::encode::EncodeConfig;
+use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+use wksp_operators::learn::policy::methods::VanillaDp;
+use wksp_operators::learn::policy::{Memory, Method, MethodParams};
+use wksp_operators::learn::policy::rollout::{EvalConfig, EvalSummary};
+use wksp_operators::learn::policy::train::{ImageFeatures, PolicyTrainingConfig};
+use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::tasks::{builtin_hidden_variable, builtin_labeling};
-use wksp_operators::train_encoder::{self, EncoderInput, EncoderTrainingConfig};
+use wksp_operators::learn::encoder::train as encoder_training;
+use wksp_operators::learn::encoder::{EncoderInput, EncoderTrainingConfig};
 use wksp_operators::vision::patch::SupervisionTarget;
-use wksp_operators::vision::{BackboneConfig, TokenizeConfig};
+use wksp_operators::stages::tokenize::TokenizeConfig;
+use wksp_operators::vision::BackboneConfig;
 use wksp_operators::{Error, Result};
 
 use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
@@ -50,16 +53,13 @@ use crate::probe::{ProbeConfig, ProbeReport, probe};
 
 /// The Franka tasks, in report order.
 pub const TASKS: [&str; 4] = ["cube-drop", "drawer-recall", "balance-bar", "half-and-half"];
-/// The methods, in report order.
-pub const METHODS: [&str; 4] = ["vanilla-dp", "history-dp", "keyframe", "wksp"];
-
 /// Experiment parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ManipulationExperimentConfig {
     /// Tasks to run (of [`TASKS`]).
     pub tasks: Vec<String>,
-    /// Methods to run (of [`METHODS`]).
+    /// Methods to run (of [`Method::ALL`]).
     pub methods: Vec<String>,
     /// Expert demos per task (the paper: 272; 300 for HalfAndHalf).
     pub demos: usize,
@@ -109,13 +109,13 @@ impl ManipulationExperimentConfig {
         // And the quick preset's learning rate, 3e-3, leaves a Wksp policy at the loss of
         // predicting no noise (1.0 after 200 steps on 60 BalanceBar demos with a 500-step
         // encoder's tokens; VanillaDP 0.44); at 1e-3 it falls to 0.40, at 3e-4 to 0.72.
-        let mut policy = PolicyTrainingConfig { max_steps: 1500, lr: 1e-3, ..PolicyTrainingConfig::preset("quick", Method::VanillaDp)? };
+        let mut policy = PolicyTrainingConfig { max_steps: 1500, lr: 1e-3, ..PolicyTrainingConfig::preset("quick", Method::VanillaDp(VanillaDp))? };
         policy.policy.unet.down_dims = vec![64, 128, 256];
         policy.policy.unet.step_embed_dim = 64;
         policy.policy.unet.kernel_size = 5;
         let base = Self {
             tasks: TASKS.map(String::from).to_vec(),
-            methods: METHODS.map(String::from).to_vec(),
+            methods: Method::names().into_iter().map(String::from).collect(),
             demos: 40,
             seed: 1,
             image_size: 64,
@@ -138,7 +138,7 @@ impl ManipulationExperimentConfig {
                 max_steps: Some(40),
                 salient_max_size: 4,
                 encoder: EncoderTrainingConfig { max_steps: 2, eval_every: 1, ..EncoderTrainingConfig::preset("test")? },
-                policy: PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", Method::VanillaDp)? },
+                policy: PolicyTrainingConfig { max_steps: 2, ..PolicyTrainingConfig::preset("test", Method::VanillaDp(VanillaDp))? },
                 eval: EvalConfig { episodes: 2, ..EvalConfig::default() },
                 ..base
             },
@@ -160,13 +160,9 @@ impl ManipulationExperimentConfig {
 
     /// `cap`: the episode cap (HistoryDP's span); `keyframes`: the Keyframe rule's FIFO size.
     fn method(&self, name: &str, cap: usize, keyframes: usize) -> Result<Method> {
-        Ok(match name {
-            "vanilla-dp" => Method::VanillaDp,
-            "history-dp" => Method::HistoryDp { frames: cap.div_ceil(self.history_stride.max(1)), stride: self.history_stride.max(1) },
-            "keyframe" => Method::Keyframe { keyframes: keyframes.max(1) },
-            "wksp" => Method::Wksp,
-            other => return Err(Error::Config(format!("unknown method '{other}' (one of {METHODS:?})"))),
-        })
+        let stride = self.history_stride.max(1);
+        let params = MethodParams { frames: cap.div_ceil(stride), stride, keyframes: keyframes.max(1) };
+        Method::from_name(name, &params).map_err(|e| Error::Config(format!("manipulation: {e}")))
     }
 }
 
@@ -256,16 +252,16 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         let started = Instant::now();
         let method = config.method(name, cap, labeling.keyframe.max_events)?;
         let mut memory_probe = None;
-        let (data, encoder, extra_steps, features) = match method {
-            Method::VanillaDp | Method::HistoryDp { .. } => (demos.clone(), None, 0, image()),
-            Method::Keyframe { .. } => {
+        let (data, encoder, extra_steps, features) = match method.memory() {
+            Memory::Observations => (demos.clone(), None, 0, image()),
+            Memory::Keyframes => {
                 let stages = vec![
                     StageConfig::Label(LabelConfig::Oracle(oracle(labeling.keyframe.sample_rate.max(1) as usize))),
                     StageConfig::Events(EventsConfig::Keyframe(labeling.keyframe)),
                 ];
                 (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join("demos-keyframe"))?, None, 0, image())
             }
-            Method::Wksp => {
+            Memory::WorkspaceTokens => {
                 let point = PointConfig {
                     pointer: PointerConfig::Oracle(OraclePointerConfig { seed: config.seed, ..Default::default() }),
                     tracking_interval: labeling.tracking_interval,
@@ -282,14 +278,14 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
                 encoder.input = EncoderInput { tokens: Some("tokens.global".into()), supervision: SupervisionTarget::Patch, tokenizer: None };
                 encoder.model.slots = config.salient_max_size;
                 encoder.proprio_dims = 10;
-                let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
+                let episodes = encoder_training::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
                 let encoder_dir = dir.join("encoder");
-                let state = train_encoder::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
+                let state = encoder_training::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
                 log(&format!("{task} encoder: {} steps, best val loss {:.4}", state.step, state.best_val.map_or(f64::NAN, |b| b.0)));
                 let encode = vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })];
                 let encoded = pipeline(workers, SourceConfig::Dataset { path: salient }, encode, dir.join("demos-encoded"))?;
                 if let Some(hidden) = builtin_hidden_variable(task) {
-                    let features = vec![wksp_operators::schema::WORKSPACE_TOKEN.into(), "tokens.global".into()];
+                    let features = vec![wksp_operators::core::schema::WORKSPACE_TOKEN.into(), "tokens.global".into()];
                     // A diagnostic: a run too small to probe (one class among its demos) goes on without it.
                     match probe(&encoded, &ProbeConfig { features, target: hidden.into(), ..ProbeConfig::default() }) {
                         Ok(report) => {

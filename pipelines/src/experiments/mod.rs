@@ -18,9 +18,9 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::dataset::{Dataset, WriterOptions};
-use wksp_operators::policy::deployment::DeploymentRecord;
-use wksp_operators::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
-use wksp_operators::policy::train::{PolicyRunState, PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
+use wksp_operators::learn::policy::deployment::DeploymentRecord;
+use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
+use wksp_operators::learn::policy::train::{PolicyRunState, PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
 

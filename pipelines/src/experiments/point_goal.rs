@@ -26,23 +26,22 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use wksp_operators::dataset::Dataset;
 use wksp_operators::dataset::writer::write_json;
-use wksp_operators::encode::EncodeConfig;
-use wksp_operators::events::{KeyframeConfig, WkspEventsConfig};
-use wksp_operators::label::OracleLabelerConfig;
+use wksp_operators::stages::encode::EncodeConfig;
+use wksp_operators::stages::events::{KeyframeConfig, WkspEventsConfig};
+use wksp_operators::stages::label::OracleLabelerConfig;
 use wksp_operators::models::workspace::WorkspaceModelConfig;
-use wksp_operators::policy::Method;
-use wksp_operators::policy::rollout::{EvalConfig, EvalSummary};
-use wksp_operators::policy::train::PolicyTrainingConfig;
-use wksp_operators::salient::SalientSetsConfig;
+use wksp_operators::learn::policy::methods::VanillaDp;
+use wksp_operators::learn::policy::{Memory, Method, MethodParams};
+use wksp_operators::learn::policy::rollout::{EvalConfig, EvalSummary};
+use wksp_operators::learn::policy::train::PolicyTrainingConfig;
+use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
-use wksp_operators::train_encoder::{self, EncoderTrainingConfig};
+use wksp_operators::learn::encoder::train as encoder_training;
+use wksp_operators::learn::encoder::{EncoderTrainingConfig};
 use wksp_operators::{Error, Result};
 
 use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
-
-/// The methods, in report order.
-pub const METHODS: [&str; 4] = ["vanilla-dp", "history-dp", "keyframe", "wksp"];
 
 /// Experiment parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -52,7 +51,7 @@ pub struct PointGoalExperimentConfig {
     pub horizons: Vec<usize>,
     /// Demo counts N.
     pub demos: Vec<usize>,
-    /// Methods to run (of [`METHODS`]).
+    /// Methods to run (of [`Method::ALL`]).
     pub methods: Vec<String>,
     /// Seed of the demonstrations.
     pub seed: u64,
@@ -80,11 +79,11 @@ impl PointGoalExperimentConfig {
     /// quick models, for a long CPU run).
     pub fn preset(name: &str) -> Result<Self> {
         let encoder = EncoderTrainingConfig::preset(if name == "test" { "test" } else { "quick" })?;
-        let policy = PolicyTrainingConfig::preset(if name == "test" { "test" } else { "quick" }, Method::VanillaDp)?;
+        let policy = PolicyTrainingConfig::preset(if name == "test" { "test" } else { "quick" }, Method::VanillaDp(VanillaDp))?;
         let base = Self {
             horizons: vec![8, 16, 32, 64],
             demos: vec![200],
-            methods: METHODS.iter().map(|m| m.to_string()).collect(),
+            methods: Method::names().into_iter().map(String::from).collect(),
             seed: 1,
             labeler: OracleLabelerConfig::default(),
             wksp_events: wksp_operators::tasks::point_goal::WKSP_EVENTS,
@@ -115,14 +114,9 @@ impl PointGoalExperimentConfig {
     }
 
     fn method(&self, name: &str, horizon: usize) -> Result<Method> {
-        Ok(match name {
-            "vanilla-dp" => Method::VanillaDp,
-            // The full history: every step since the start is in context.
-            "history-dp" => Method::HistoryDp { frames: horizon, stride: 1 },
-            "keyframe" => Method::Keyframe { keyframes: self.keyframe.max_events },
-            "wksp" => Method::Wksp,
-            other => return Err(Error::Config(format!("unknown method '{other}' ({})", METHODS.join(", ")))),
-        })
+        // HistoryDP: the full history, every step since the start in context.
+        let params = MethodParams { frames: horizon, stride: 1, keyframes: self.keyframe.max_events };
+        Method::from_name(name, &params).map_err(|e| Error::Config(format!("point-goal: {e}")))
     }
 }
 
@@ -228,19 +222,19 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         }
         let started = Instant::now();
         let method = config.method(name, horizon)?;
-        let (data, encoder, extra_seconds, extra_steps) = match method {
-            Method::Keyframe { .. } => {
+        let (data, encoder, extra_seconds, extra_steps) = match method.memory() {
+            Memory::Keyframes => {
                 let events = StageConfig::Events(EventsConfig::Keyframe(config.keyframe));
                 (pipeline(1, collect.clone(), vec![label.clone(), events], dir.join("demos-keyframe"))?, None, 0.0, 0)
             }
-            Method::VanillaDp | Method::HistoryDp { .. } => (salient()?, None, 0.0, 0),
-            Method::Wksp => {
+            Memory::Observations => (salient()?, None, 0.0, 0),
+            Memory::WorkspaceTokens => {
                 let t0 = Instant::now();
                 let salient = salient()?;
                 let mut encoder = config.encoder.clone();
-                let episodes = train_encoder::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
+                let episodes = encoder_training::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
                 let encoder_dir = dir.join("encoder");
-                let state = train_encoder::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
+                let state = encoder_training::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
                 let encoded = pipeline(
                     1,
                     SourceConfig::Dataset { path: salient },

@@ -1,0 +1,195 @@
+//! What a method keeps at deployment besides the observations, one implementation per
+//! [`Memory`]: nothing (VanillaDP, HistoryDP), the Keyframe rule run on the labeler's answers in
+//! the loop (Keyframe: the oracle with its noise, the cost workspace models remove), or the frozen
+//! encoder run one step at a time with its KV cache and no labeler (Wksp; an image encoder first
+//! runs the frozen backbone of the tokenize stage it was trained after on the camera's frame).
+//!
+//! [`Deployment`] is loaded once per evaluation; [`Deployment::start`] gives each rollout its own
+//! [`RolloutMemory`], which the closed loop ([`super::rollout`]) asks to observe every step.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::{History, Memory, Method, Normalizers, recording};
+use crate::core::error::{Error, Result};
+use crate::learn::encoder::{EncoderTrainingConfig, WorkspaceModel};
+use crate::learn::run_dir::read_json;
+use crate::models::seeded_init::normals;
+use crate::models::transformer::KvCache;
+use crate::models::workspace::ObservationInput;
+use crate::stages::events::KeyframeConfig;
+use crate::stages::events::keyframe::KeyframeState;
+use crate::stages::label::{OracleLabelerConfig, mix};
+use crate::tasks::Env;
+use crate::tasks::recorder::FrameValue;
+use crate::vision::Backbone;
+
+/// What a method needs besides the policy at deployment, by its [`Memory`].
+pub enum Deployment {
+    /// VanillaDP, HistoryDP: nothing.
+    Observations,
+    /// Keyframe: the in-loop labeler and rule (from the evaluation's config).
+    Keyframe,
+    /// Wksp: the frozen encoder (a `wksp train-encoder` run; its proprio input is the first
+    /// `config.proprio_dim` observation components).
+    Wksp {
+        /// The encoder.
+        model: Box<WorkspaceModel>,
+        /// Image encoders: the backbone and the image column it tokenizes.
+        backbone: Option<(Box<dyn Backbone>, String)>,
+    },
+}
+
+/// One rollout's memory: what its method observes each step beyond the observation.
+pub trait RolloutMemory {
+    /// Observes step `t` of `env` (`raw`: its observation, not normalized) and pushes this
+    /// step's memory into `history` (whose `obs` already holds step `t`).
+    fn observe(&mut self, env: &dyn Env, t: usize, raw: &[f32], history: &mut History) -> Result<()>;
+    /// This step's values of the method's recorded columns ([`recording::method_fields`] after
+    /// `eval.replan`).
+    fn recorded(&self) -> Result<Vec<FrameValue>>;
+}
+
+/// Where the Keyframe memory comes from at deployment.
+pub struct KeyframeLoop<'a> {
+    /// The labeler asked in the loop.
+    pub labeler: &'a OracleLabelerConfig,
+    /// The rule run on its answers.
+    pub rule: &'a KeyframeConfig,
+}
+
+impl Deployment {
+    /// Loads what `method` needs; `encoder` is the encoder run of a Wksp policy.
+    pub fn for_method(method: &Method, encoder: Option<&Path>) -> Result<Self> {
+        Ok(match method.memory() {
+            Memory::Observations => Self::Observations,
+            Memory::Keyframes => Self::Keyframe,
+            Memory::WorkspaceTokens => {
+                let run = encoder.ok_or_else(|| Error::Config(format!("a {} policy needs its encoder run (--encoder DIR)", method.name())))?;
+                let training: EncoderTrainingConfig = read_json(&run.join("config.json"))?;
+                let backbone = match (&training.input.tokens, &training.input.tokenizer) {
+                    (None, _) => None,
+                    (Some(tokens), None) => {
+                        return Err(Error::Config(format!(
+                            "{}: the encoder observes {tokens} but its dataset does not say which tokenize stage made them",
+                            run.display()
+                        )));
+                    }
+                    (Some(_), Some(tokenizer)) => Some((tokenizer.backbone.build()?, tokenizer.camera.clone())),
+                };
+                Self::Wksp { model: Box::new(WorkspaceModel::load(run)?), backbone }
+            }
+        })
+    }
+
+    /// The encoder's (token width, decoder slots), for a Wksp deployment.
+    pub fn encoder_shape(&self) -> Option<(usize, usize)> {
+        match self {
+            Self::Wksp { model, .. } => Some((model.config.hidden, model.config.slots)),
+            _ => None,
+        }
+    }
+
+    /// A fresh memory for rollout `episode` of an evaluation seeded with `seed`.
+    pub fn start<'a>(&'a self, keyframe: KeyframeLoop<'a>, normalizers: &'a Normalizers, seed: u64, episode: i64) -> Result<Box<dyn RolloutMemory + 'a>> {
+        Ok(match self {
+            Self::Observations => Box::new(NoMemory),
+            Self::Keyframe => Box::new(KeyframeMemory { state: KeyframeState::new(keyframe.rule), labeler: keyframe, episode }),
+            Self::Wksp { model, backbone } => Box::new(WorkspaceMemory {
+                model,
+                backbone: backbone.as_ref().map(|(b, camera)| (b.as_ref(), camera.as_str())),
+                normalizer: normalizers.token.as_ref().ok_or_else(|| Error::Internal("wksp policy without a token normalizer".into()))?,
+                cache: model.encoder.new_cache(),
+                z_rng: ChaCha8Rng::seed_from_u64(mix(seed, episode as u64, 3)),
+                token: Vec::new(),
+            }),
+        })
+    }
+}
+
+struct NoMemory;
+
+impl RolloutMemory for NoMemory {
+    fn observe(&mut self, _: &dyn Env, _: usize, _: &[f32], _: &mut History) -> Result<()> {
+        Ok(())
+    }
+    fn recorded(&self) -> Result<Vec<FrameValue>> {
+        Ok(Vec::new())
+    }
+}
+
+/// The labeler answers on its sampled frames; the causal rule keeps its FIFO.
+struct KeyframeMemory<'a> {
+    state: KeyframeState,
+    labeler: KeyframeLoop<'a>,
+    episode: i64,
+}
+
+impl RolloutMemory for KeyframeMemory<'_> {
+    fn observe(&mut self, env: &dyn Env, t: usize, _: &[f32], history: &mut History) -> Result<()> {
+        let labeler = self.labeler.labeler;
+        let sampled = t.is_multiple_of(labeler.sample_rate.max(1));
+        let label = sampled.then(|| labeler.answer(env.event(), self.episode, t as i64));
+        self.state.push(self.labeler.rule, t as i64, label);
+        history.memory.push(self.state.memory());
+        Ok(())
+    }
+    fn recorded(&self) -> Result<Vec<FrameValue>> {
+        Ok(vec![FrameValue::Ints(self.state.memory())])
+    }
+}
+
+/// The frozen encoder, one step at a time.
+struct WorkspaceMemory<'a> {
+    model: &'a WorkspaceModel,
+    backbone: Option<(&'a dyn Backbone, &'a str)>,
+    normalizer: &'a crate::models::diffusion_policy::MinMax,
+    cache: Vec<KvCache>,
+    z_rng: ChaCha8Rng,
+    /// This step's token, not normalized (what is recorded).
+    token: Vec<f32>,
+}
+
+impl RolloutMemory for WorkspaceMemory<'_> {
+    fn observe(&mut self, env: &dyn Env, _: usize, raw: &[f32], history: &mut History) -> Result<()> {
+        let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
+        let state = Tensor::from_slice(raw, (1, 1, raw.len()), &Device::Cpu).map_err(model_err)?;
+        let obs = match (self.backbone, self.model.config.observation) {
+            (Some((backbone, camera)), ObservationInput::Patches { patches, dim }) => {
+                camera_tokens(env, backbone, camera, [patches, dim])?.unsqueeze(0).map_err(model_err)?
+            }
+            _ => state.clone(),
+        };
+        let (model, z_rng, cache) = (self.model, &mut self.z_rng, &mut self.cache);
+        let mut step = || -> candle_core::Result<Vec<f32>> {
+            let proprio = state.narrow(2, 0, model.config.proprio_dim)?.contiguous()?;
+            let z = model.encoder.slot_inputs(1, 1, |n| normals(z_rng, n))?;
+            model.encoder.step(&obs, &proprio, &z, cache)?.flatten_all()?.to_vec1::<f32>()
+        };
+        self.token = step().map_err(model_err)?;
+        history.tokens.push(self.normalizer.normalize(&self.token));
+        Ok(())
+    }
+    fn recorded(&self) -> Result<Vec<FrameValue>> {
+        let probabilities = recording::slot_probabilities(self.model, &self.token)?;
+        let slots = if probabilities.len() == 1 { FrameValue::Float(probabilities[0]) } else { FrameValue::Floats(probabilities) };
+        Ok(vec![FrameValue::Floats(self.token.clone()), slots])
+    }
+}
+
+/// The patch tokens `[1, patches, dim]` of `env`'s current frame of `camera`, which must have
+/// the training data's `shape`.
+pub(crate) fn camera_tokens(env: &dyn Env, backbone: &dyn Backbone, camera: &str, shape: [usize; 2]) -> Result<Tensor> {
+    let frame = env.frame(camera).ok_or_else(|| Error::Config(format!("the policy observes {camera} but the task renders no such camera")))?;
+    let tokens = backbone.tokens(&[frame])?;
+    if tokens.dims() != [1, shape[0], shape[1]] {
+        return Err(Error::Config(format!(
+            "{camera} frames give {:?} tokens but the training data had {shape:?}: roll out at the demonstrations' image size",
+            &tokens.dims()[1..]
+        )));
+    }
+    Ok(tokens)
+}

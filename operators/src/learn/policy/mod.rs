@@ -1,0 +1,138 @@
+//! One diffusion policy, four conditionings: the methods the paper compares (section 4,
+//! "Baselines"). Everything a method changes is *what the policy is conditioned on* at step t;
+//! the network, the schedule, training and the rollout loop are shared. Each method is one file
+//! of [`methods`], listed once in its registry.
+//!
+//! | method | condition at step t (each observation normalized to [-1, 1]) |
+//! |---|---|
+//! | `vanilla-dp` | `o_{t-To+1} .. o_t` (To = 2: the previous and current observation) |
+//! | `history-dp` | `frames` observations strided back from t: `o_{t-(frames-1)·stride} .. o_{t-stride}, o_t` |
+//! | `keyframe` | the Keyframe rule's FIFO of keyframe observations, each with a presence flag, then `o_{t-To+1} .. o_t` |
+//! | `wksp` | `[w_k, proprio_k]` for `k = t-To+1 .. t`: frozen workspace tokens and the proprio part of the observation |
+//!
+//! On image tasks a baseline's o_t is `observation.state` followed by the frame's mean patch
+//! token (`train::ImageFeatures`); Wksp sees frames only through w_t.
+//!
+//! Steps before 0 repeat step 0 (Diffusion Policy's padding). [`History`] holds one episode's
+//! past as a method needs it; it is filled from a dataset for training ([`train`]) and step by
+//! step in closed loop ([`rollout`]), and [`Conditioning::condition`] reads it the same way in both.
+
+pub mod deployment;
+pub mod memory;
+pub mod methods;
+pub mod recording;
+pub mod rollout;
+pub mod train;
+
+use serde::{Deserialize, Serialize};
+
+pub use methods::{Memory, Method, MethodParams, PolicyMethod};
+
+use crate::models::diffusion_policy::MinMax;
+
+/// One episode's past as the policy sees it, normalized; row t is step t.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct History {
+    /// Observations.
+    pub obs: Vec<Vec<f32>>,
+    /// Keyframe: the rule's FIFO after each step (frame indices, oldest first).
+    pub memory: Vec<Vec<i64>>,
+    /// Wksp: the workspace token of each step.
+    pub tokens: Vec<Vec<f32>>,
+}
+
+impl History {
+    /// Steps recorded.
+    pub fn len(&self) -> usize {
+        self.obs.len()
+    }
+    /// Whether no step is recorded.
+    pub fn is_empty(&self) -> bool {
+        self.obs.is_empty()
+    }
+}
+
+/// How a method turns a [`History`] into the policy's condition vector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Conditioning {
+    /// The method.
+    pub method: Method,
+    /// To.
+    pub obs_horizon: usize,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Wksp: the proprio part is the first `proprio_dims` observation components.
+    pub proprio_dims: usize,
+    /// Wksp: workspace token width.
+    pub token_dim: usize,
+}
+
+impl Conditioning {
+    /// Checks the sizes against the method.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.obs_horizon == 0 || self.obs_dim == 0 {
+            return Err("obs_horizon and the observation width must be positive".into());
+        }
+        self.method.validate(self)
+    }
+
+    /// Width of the condition vector.
+    pub fn cond_dim(&self) -> usize {
+        self.method.cond_dim(self)
+    }
+
+    /// Appends the condition at step `t` of `history` (which holds steps 0..=t at least) to `out`.
+    pub fn condition(&self, history: &History, t: usize, out: &mut Vec<f32>) {
+        self.method.condition(self, history, t, out);
+    }
+}
+
+/// The normalizers a policy was trained with (min-max from the training dataset's stats).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalizers {
+    /// `observation.state`.
+    pub obs: MinMax,
+    /// `action`.
+    pub action: MinMax,
+    /// `workspace.token` (Wksp only).
+    pub token: Option<MinMax>,
+    /// The mean patch token of image features (policies trained with them).
+    #[serde(default)]
+    pub image: Option<MinMax>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn history(n: usize) -> History {
+        History {
+            obs: (0..n).map(|t| vec![t as f32, -(t as f32)]).collect(),
+            memory: (0..n).map(|t| if t >= 3 { vec![3] } else { vec![] }).collect(),
+            tokens: (0..n).map(|t| vec![10.0 + t as f32]).collect(),
+        }
+    }
+
+    use super::methods::{HistoryDp, Keyframe, VanillaDp, Wksp};
+
+    fn cond(method: Method, t: usize) -> Vec<f32> {
+        let c = Conditioning { method, obs_horizon: 2, obs_dim: 2, proprio_dims: 1, token_dim: 1 };
+        c.validate().unwrap();
+        let mut out = Vec::new();
+        c.condition(&history(8), t, &mut out);
+        assert_eq!(out.len(), c.cond_dim());
+        out
+    }
+
+    #[test]
+    fn each_method_reads_the_documented_steps() {
+        assert_eq!(cond(Method::VanillaDp(VanillaDp), 0), vec![0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(cond(Method::VanillaDp(VanillaDp), 5), vec![4.0, -4.0, 5.0, -5.0]);
+        assert_eq!(cond(Method::HistoryDp(HistoryDp { frames: 3, stride: 2 }), 5), vec![1.0, -1.0, 3.0, -3.0, 5.0, -5.0]);
+        assert_eq!(cond(Method::HistoryDp(HistoryDp { frames: 3, stride: 2 }), 2), vec![0.0, 0.0, 0.0, 0.0, 2.0, -2.0]);
+        assert_eq!(cond(Method::Keyframe(Keyframe { keyframes: 1 }), 2), vec![0.0, 0.0, -1.0, 1.0, -1.0, 2.0, -2.0]);
+        assert_eq!(cond(Method::Keyframe(Keyframe { keyframes: 1 }), 6), vec![3.0, -3.0, 1.0, 5.0, -5.0, 6.0, -6.0]);
+        assert_eq!(cond(Method::Wksp(Wksp), 6), vec![15.0, 5.0, 16.0, 6.0]);
+    }
+}

@@ -1,0 +1,102 @@
+//! Recorded rollouts (`wksp eval --record DIR`): every closed-loop episode as an episode of a
+//! LeRobot v3 dataset, so failures can be looked at with the tools that read demonstrations
+//! (`wksp render`, `wksp info`, `wksp probe`, DuckDB, LeRobot).
+//!
+//! # Schema
+//! The task's demonstration schema ([`crate::tasks::Task::schema`]; `action` is the action the
+//! policy took), then:
+//! | column | type | meaning |
+//! |---|---|---|
+//! | `eval.replan` | bool | a new action chunk was sampled at this step |
+//! | `event.memory` | List<Int64> | keyframe only: the Keyframe rule's FIFO after this step (frame indices), as the events stage writes it |
+//! | `workspace.token` | f32 x D | wksp only: the frozen encoder's token at this step (not normalized), as `wksp encode` writes it |
+//! | `workspace.slot_probability` | f32 x m (f32 when m = 1) | wksp only: the set decoder's existence probability of each of its m slots, read from that token (the paper's decoder firing) |
+//! | `eval.outcome` | string | how the episode ended (`success`, `memory-error`, `control-error`), on every frame |
+//!
+//! "Which episodes failed by memory" is then `SELECT DISTINCT episode_index FROM
+//! 'DIR/data/*/*.parquet' WHERE "eval.outcome" = 'memory-error'`.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+
+use candle_core::{Device, Tensor};
+
+use super::{Memory, Method};
+use crate::dataset::writer::DatasetMeta;
+use crate::dataset::{DatasetInfo, DatasetWriter, StageRecord, WriterOptions, fingerprint};
+use crate::core::error::{Error, Result};
+use crate::core::schema::{self, EVENT_MEMORY, WORKSPACE_TOKEN};
+use crate::tasks::Task;
+use crate::learn::encoder::WorkspaceModel;
+
+/// Whether a chunk was sampled at the step.
+pub const EVAL_REPLAN: &str = "eval.replan";
+/// The episode's outcome.
+pub const EVAL_OUTCOME: &str = "eval.outcome";
+/// The set decoder's slot existence probabilities.
+pub const SLOT_PROBABILITY: &str = "workspace.slot_probability";
+
+/// The columns a rollout of `method` records beside the task's, before `eval.outcome`;
+/// `encoder` is a Wksp encoder's (token width, decoder slots).
+pub fn method_fields(method: &Method, encoder: Option<(usize, usize)>) -> Vec<Field> {
+    let mut fields = vec![Field::new(EVAL_REPLAN, DataType::Boolean, false)];
+    if method.memory() == Memory::Keyframes {
+        fields.push(Field::new(EVENT_MEMORY, schema::i64_list(), false));
+    }
+    if let (Memory::WorkspaceTokens, Some((width, slots))) = (method.memory(), encoder) {
+        fields.push(Field::new(WORKSPACE_TOKEN, schema::f32_vector(width), false));
+        // A one-slot decoder's probabilities are a scalar column, as LeRobot stores shape [1].
+        fields.push(if slots == 1 {
+            Field::new(SLOT_PROBABILITY, DataType::Float32, false)
+        } else {
+            Field::new(SLOT_PROBABILITY, schema::f32_vector(slots), false)
+        });
+    }
+    fields
+}
+
+/// The schema a [`crate::tasks::recorder::FrameRecorder`] fills for one rollout: the task's and
+/// the method's columns (the outcome is appended once the episode has ended).
+pub fn step_schema(task: &dyn Task, method: &Method, encoder: Option<(usize, usize)>) -> Result<SchemaRef> {
+    schema::with_appended(&task.schema(), method_fields(method, encoder), "eval --record")
+}
+
+/// The set decoder's existence probability of each slot, read from one workspace token.
+pub fn slot_probabilities(model: &WorkspaceModel, token: &[f32]) -> Result<Vec<f32>> {
+    let read = || -> candle_core::Result<Vec<f32>> {
+        let w = Tensor::from_slice(token, (1, token.len()), &Device::Cpu)?;
+        let (_, logits) = model.decoder.forward(&w, false)?;
+        candle_nn::ops::sigmoid(&logits)?.flatten_all()?.to_vec1::<f32>()
+    };
+    read().map_err(|e| Error::Internal(format!("decoder reading: {e}")))
+}
+
+/// One finished rollout's frames with `eval.outcome` appended.
+pub fn with_outcome(frames: RecordBatch, outcome: &str) -> Result<RecordBatch> {
+    let mut fields: Vec<Field> = frames.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new(EVAL_OUTCOME, DataType::Utf8, false));
+    let mut columns = frames.columns().to_vec();
+    columns.push(Arc::new(StringArray::from(vec![outcome; frames.num_rows()])));
+    Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?)
+}
+
+/// Writes the recorded rollouts `episodes` (in episode order, each with its outcome) of `task`
+/// as the dataset `dir`, with `provenance` (what was evaluated and how) as its one stage. An
+/// interrupted write of the same provenance resumes after the episodes it committed.
+pub fn write_recording(dir: &Path, task: &dyn Task, provenance: serde_json::Value, episodes: &[RecordBatch]) -> Result<DatasetInfo> {
+    let first = episodes.first().ok_or_else(|| Error::Config("no rollouts to record (--episodes 0)".into()))?;
+    let record = StageRecord { stage: "eval".into(), fingerprint: fingerprint(&["eval", &provenance.to_string()]), config: provenance };
+    let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages: vec![record] };
+    let mut writer = DatasetWriter::create(dir, first.schema(), meta, WriterOptions::default())?;
+    let committed = writer.committed().last().map(|r| r.episode_index);
+    for frames in episodes {
+        let episode = crate::core::batch::episode_of(frames)?;
+        if committed.is_none_or(|last| episode > last) {
+            writer.write_episode(frames)?;
+        }
+    }
+    writer.finish()
+}

@@ -1,0 +1,116 @@
+//! Event-time error of post-processed events against the privileged ground truth.
+//!
+//! Truth events are the middle frames of the runs of consecutive `privileged.event` frames
+//! (for PointGoal: `t_s`). Detected events are the `event.memory` of an episode's last frame.
+//! The i-th truth event is paired with the i-th detected event, in time order: the pair's
+//! error is their distance in frames; unpaired truths are misses, unpaired detections are
+//! spurious. `penalized` also counts each miss as an error of the episode's length, so that a
+//! rule cannot look good by detecting nothing.
+
+use arrow::array::{Array, AsArray, RecordBatch};
+use arrow::datatypes::Int64Type;
+
+use crate::core::batch;
+use crate::dataset::Dataset;
+use crate::core::error::{Error, Location, Result};
+use crate::core::schema::{EVENT_MEMORY, PRIVILEGED_EVENT};
+
+use super::wksp::wksp_events;
+
+/// Totals over episodes.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EventReport {
+    /// Episodes seen.
+    pub episodes: usize,
+    /// Truth events over all episodes.
+    pub truth_events: usize,
+    /// Detected events over all episodes.
+    pub detected_events: usize,
+    /// Truth events paired with a detection.
+    pub paired: usize,
+    /// Pairs at exactly the right frame.
+    pub exact: usize,
+    /// Sum of |truth - detected| over pairs.
+    pub abs_error_sum: f64,
+    /// The episode length, summed over missed truth events.
+    pub miss_penalty_sum: f64,
+}
+
+impl EventReport {
+    /// Adds one episode.
+    pub fn push(&mut self, truth: &[i64], detected: &[i64], length: usize) {
+        self.episodes += 1;
+        self.truth_events += truth.len();
+        self.detected_events += detected.len();
+        for (t, d) in truth.iter().zip(detected) {
+            self.paired += 1;
+            self.exact += usize::from(t == d);
+            self.abs_error_sum += (t - d).abs() as f64;
+        }
+        self.miss_penalty_sum += truth.len().saturating_sub(detected.len()) as f64 * length as f64;
+    }
+
+    /// Truth events without a detection.
+    pub fn missed(&self) -> usize {
+        self.truth_events - self.paired
+    }
+    /// Detections without a truth event.
+    pub fn spurious(&self) -> usize {
+        self.detected_events - self.paired
+    }
+    /// Mean |truth - detected| over pairs.
+    pub fn mean_abs_error(&self) -> f64 {
+        if self.paired == 0 { f64::NAN } else { self.abs_error_sum / self.paired as f64 }
+    }
+    /// Mean error per truth event, misses counted as the episode length.
+    pub fn mean_penalized_error(&self) -> f64 {
+        if self.truth_events == 0 { f64::NAN } else { (self.abs_error_sum + self.miss_penalty_sum) / self.truth_events as f64 }
+    }
+
+    /// Adds the episodes of a batch stream with `privileged.event` and `event.memory`.
+    pub fn push_episode_batch(&mut self, frames: &RecordBatch) -> Result<()> {
+        let episode = batch::episode_of(frames)?;
+        let loc = Location::default().episode(episode);
+        let truth_col = frames
+            .column_by_name(PRIVILEGED_EVENT)
+            .and_then(|c| c.as_boolean_opt())
+            .ok_or_else(|| Error::schema(loc.clone().column(PRIVILEGED_EVENT), "needed as ground truth for the event-time error"))?;
+        let memory = frames
+            .column_by_name(EVENT_MEMORY)
+            .and_then(|c| c.as_list_opt::<i32>())
+            .ok_or_else(|| Error::schema(loc.column(EVENT_MEMORY), "missing: run `wksp events` first"))?;
+        let indices = batch::frame_indices(frames)?;
+        let truth_frames: Vec<i64> = (0..frames.num_rows()).filter(|&r| truth_col.is_valid(r) && truth_col.value(r)).map(|r| indices[r]).collect();
+        let truth = wksp_events(&truth_frames, 1, usize::MAX);
+        let detected: Vec<i64> = match frames.num_rows() {
+            0 => Vec::new(),
+            n => memory.value(n - 1).as_primitive::<Int64Type>().values().to_vec(),
+        };
+        self.push(&truth, &detected, frames.num_rows());
+        Ok(())
+    }
+
+    /// The report over every episode of a dataset.
+    pub fn of_dataset(dataset: &Dataset) -> Result<Self> {
+        let mut report = Self::default();
+        for frames in dataset.read_episodes() {
+            report.push_episode_batch(&frames?)?;
+        }
+        Ok(report)
+    }
+
+    /// A short human-readable summary.
+    pub fn render(&self) -> String {
+        format!(
+            "event-time error: {:.3} frames mean over {} paired events ({} exact); {} missed, {} spurious, of {} true events in {} episodes; with misses counted as the episode length: {:.3}",
+            self.mean_abs_error(),
+            self.paired,
+            self.exact,
+            self.missed(),
+            self.spurious(),
+            self.truth_events,
+            self.episodes,
+            self.mean_penalized_error()
+        )
+    }
+}
