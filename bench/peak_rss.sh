@@ -8,9 +8,9 @@ $BIN collect --task point-goal --horizon 32 --episodes 200 --seed 1 --out $D/pg 
 for s in 200 1000; do echo "train-policy vanilla-dp quick, $s steps: $(rss $BIN train-policy $D/pg --method vanilla-dp --preset quick --max-steps $s --out $D/p$s)"; done
 $BIN collect --task cube-drop --target 1 --episodes 6 --seed 5 --out $D/cd > /dev/null
 $BIN tokenize $D/cd --out $D/t > /dev/null
-$BIN label $D/t --preset cube-drop --out $D/l > /dev/null
-$BIN events $D/l --preset cube-drop --max-events 1 --out $D/e > /dev/null
-$BIN point $D/e --pointer oracle --preset cube-drop --out $D/pt > /dev/null
+$BIN label $D/t --task cube-drop --out $D/l > /dev/null
+$BIN events $D/l --task cube-drop --max-events 1 --out $D/e > /dev/null
+$BIN point $D/e --pointer oracle --task cube-drop --out $D/pt > /dev/null
 $BIN salient $D/pt --max-size 4 --out $D/s > /dev/null
 $BIN train-encoder $D/s --tokens tokens.global --supervision patch --proprio-dims 10 --preset quick --max-steps 2 --out $D/enc > /dev/null
 $BIN encode $D/s --run $D/enc --out $D/w > /dev/null

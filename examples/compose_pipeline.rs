@@ -13,9 +13,9 @@ use arrow::array::{Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use wksp::operators::Result;
 use wksp::operators::core::batch::f32_vector_rows;
-use wksp::operators::stages::label::OracleLabelerConfig;
 use wksp::operators::core::op::{BatchOp, Stage};
 use wksp::operators::core::schema::{self, ACTION};
+use wksp::operators::stages::label::OracleLabelerConfig;
 use wksp::operators::tasks::point_goal::PointGoalConfig;
 use wksp::pipelines::{CollectConfig, Pipeline, RunSummary, TaskConfig};
 

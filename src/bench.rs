@@ -16,13 +16,13 @@ use candle_nn::VarMap;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
+use wksp::operators::learn::encoder::WorkspaceModel;
 use wksp::operators::models::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig};
 use wksp::operators::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
 use wksp::operators::models::optim::{AdamW, AdamWConfig, clip_grad_norm};
 use wksp::operators::models::seeded_init::{SeededVarMap, normals};
 use wksp::operators::models::unet::{ConditionalUnet1d, UnetConfig};
 use wksp::operators::models::workspace::{ObservationInput, SetLossConfig, SlotInput, WorkspaceModelConfig, set_loss};
-use wksp::operators::learn::encoder::WorkspaceModel;
 
 /// All cases, as the JSON both sides read.
 pub fn cases(presets: &[String], repeats: usize) -> Vec<Value> {
@@ -238,12 +238,12 @@ pub fn bench(presets: &[String], repeats: usize, threads: usize, python: &str, r
 /// 224x224 (random weights of the real architecture).
 pub fn vision(repeats: usize) -> Result<()> {
     use std::time::Instant;
+    use wksp::operators::core::op::{Stage, drive_episodes};
     use wksp::operators::stages::label::openai::mock::{MockVlm, MockVlmConfig};
     use wksp::operators::stages::label::openai::{ClientConfig, OpenAiLabelerConfig, PromptsConfig};
-    use wksp::operators::core::op::{Stage, drive_episodes};
+    use wksp::operators::stages::tokenize::TokenizeConfig;
     use wksp::operators::tasks::Task;
     use wksp::operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
-    use wksp::operators::stages::tokenize::TokenizeConfig;
 
     let task = CubeDrop::new(CubeDropConfig {
         station: wksp::operators::tasks::manipulation::StationConfig { image_size: 64, ..Default::default() },

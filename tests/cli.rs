@@ -380,19 +380,19 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     ok(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--episodes", "6", "--seed", "5", "--out", s(&d("demos"))]);
     ok(&["tokenize", s(&d("demos")), "--out", s(&d("tokens"))]);
     // The paper's CubeDrop labeling parameters (appendix C), flags over them.
-    ok(&["label", s(&d("tokens")), "--labeler", "oracle", "--preset", "cube-drop", "--out", s(&d("labels"))]);
-    ok(&["events", s(&d("labels")), "--preset", "cube-drop", "--max-events", "1", "--out", s(&d("events"))]);
-    ok(&["point", s(&d("events")), "--pointer", "oracle", "--preset", "cube-drop", "--out", s(&d("points"))]);
+    ok(&["label", s(&d("tokens")), "--labeler", "oracle", "--task", "cube-drop", "--out", s(&d("labels"))]);
+    ok(&["events", s(&d("labels")), "--task", "cube-drop", "--max-events", "1", "--out", s(&d("events"))]);
+    ok(&["point", s(&d("events")), "--pointer", "oracle", "--task", "cube-drop", "--out", s(&d("points"))]);
     let stages = Dataset::open(&d("points")).unwrap().info().wksp_stages.clone();
     let config = |stage: &str| stages.iter().find(|s| s.stage == stage).unwrap().config.clone();
     assert_eq!(config("label")["oracle"]["sample_rate"], 5, "{:?}", config("label"));
     assert_eq!(config("events")["wksp"], serde_json::json!({"min_event_separation_steps": 20, "max_events": 1}));
     assert_eq!(config("point")["tracking_interval"], 2);
-    ok(&["events", s(&d("labels")), "--preset", "drawer-recall", "--rule", "keyframe", "--out", s(&d("keyframes"))]);
+    ok(&["events", s(&d("labels")), "--task", "drawer-recall", "--rule", "keyframe", "--out", s(&d("keyframes"))]);
     let keyframe = Dataset::open(&d("keyframes")).unwrap().info().wksp_stages.last().unwrap().config.clone();
     assert_eq!(keyframe["keyframe"], serde_json::json!({"cooldown": 1300, "ignore_before": 100, "sample_rate": 15, "max_events": 1}));
-    let err = fails(&["events", s(&d("labels")), "--preset", "point-goal", "--out", s(&d("bad"))]);
-    assert!(err.contains("--preset point-goal"), "{err}");
+    let err = fails(&["events", s(&d("labels")), "--task", "point-goal", "--out", s(&d("bad"))]);
+    assert!(err.contains("--task point-goal"), "{err}");
     ok(&["salient", s(&d("points")), "--max-size", "2", "--out", s(&d("salient"))]);
     let enc = d("encoder");
     let trained = ok(&[

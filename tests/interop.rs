@@ -20,9 +20,9 @@ fn pyarrow_duckdb_and_pandas_read_the_dataset_as_info_json_describes_it() {
     // An image task: one-number privileged columns, points, patch tokens.
     wksp(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--episodes", "2", "--seed", "5", "--out", &d("cd")]);
     wksp(&["tokenize", &d("cd"), "--out", &d("cd-tokens")]);
-    wksp(&["label", &d("cd-tokens"), "--preset", "cube-drop", "--out", &d("cd-labels")]);
-    wksp(&["events", &d("cd-labels"), "--preset", "cube-drop", "--out", &d("cd-events")]);
-    wksp(&["point", &d("cd-events"), "--pointer", "oracle", "--preset", "cube-drop", "--out", &d("cd-points")]);
+    wksp(&["label", &d("cd-tokens"), "--task", "cube-drop", "--out", &d("cd-labels")]);
+    wksp(&["events", &d("cd-labels"), "--task", "cube-drop", "--out", &d("cd-events")]);
+    wksp(&["point", &d("cd-events"), "--pointer", "oracle", "--task", "cube-drop", "--out", &d("cd-points")]);
     wksp(&["salient", &d("cd-points"), "--max-size", "4", "--out", &d("cd-salient")]);
     wksp(&["collect", "--task", "balance-bar", "--image-size", "32", "--max-steps", "10", "--episodes", "1", "--out", &d("bb")]);
     // Recorded rollouts: the task's frames plus eval.replan and the eval.outcome strings.

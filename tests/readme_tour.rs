@@ -35,10 +35,10 @@ fn substitute(args: &[String], repo: &Path) -> Option<Vec<String>> {
         return None; // two processes over TCP: `two_processes_write_the_same_dataset_as_one` in tests/cli.rs
     }
     if line.contains("--labeler openai") {
-        return to("wksp label T --labeler oracle --preset cube-drop --out L"); // no VLM server: the line's "or --labeler oracle"
+        return to("wksp label T --labeler oracle --task cube-drop --out L"); // no VLM server: the line's "or --labeler oracle"
     }
     if line.contains("--pointer openai") {
-        return to("wksp point EV --pointer oracle --jitter-px 2 --drop-rate 0.1 --preset cube-drop --out PT"); // no pointing server: the line's alternative
+        return to("wksp point EV --pointer oracle --jitter-px 2 --drop-rate 0.1 --task cube-drop --out PT"); // no pointing server: the line's alternative
     }
     if line.contains("dinov3:") {
         // No downloaded weights: the tiny DINOv3 directory of the goldens, on the 64x64 frames.

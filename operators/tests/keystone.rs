@@ -6,9 +6,9 @@ use std::sync::Arc;
 
 use arrow::array::RecordBatch;
 use wksp_operators::core::dataflow::{self, CollectSink, EpisodesSource, RunOptions, Split};
+use wksp_operators::core::op::{StageRef, run_episodes};
 use wksp_operators::stages::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::stages::label::OracleLabelerConfig;
-use wksp_operators::core::op::{StageRef, run_episodes};
 use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};

@@ -7,18 +7,18 @@
 use std::sync::Arc;
 
 use arrow::array::RecordBatch;
+use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::core::schema::{ACTION, OBSERVATION_STATE};
 use wksp_operators::dataset::Dataset;
 use wksp_operators::dataset::FeatureStats;
-use wksp_operators::stages::events::KeyframeConfig;
-use wksp_operators::stages::label::OracleLabelerConfig;
-use wksp_operators::models::diffusion_policy::MinMax;
-use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::learn::policy::methods::{HistoryDp, Keyframe, VanillaDp, Wksp};
 use wksp_operators::learn::policy::recording::{EVAL_OUTCOME, EVAL_REPLAN, write_recording};
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded};
 use wksp_operators::learn::policy::train::{PolicyEpisode, PolicyTrainingConfig, TrainedPolicy, episode_from_batch, train_policy};
-use wksp_operators::learn::policy::methods::{HistoryDp, Keyframe, VanillaDp, Wksp};
 use wksp_operators::learn::policy::{Method, Normalizers};
-use wksp_operators::core::schema::{ACTION, OBSERVATION_STATE};
+use wksp_operators::models::diffusion_policy::MinMax;
+use wksp_operators::stages::events::KeyframeConfig;
+use wksp_operators::stages::label::OracleLabelerConfig;
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 

@@ -6,13 +6,13 @@
 use std::sync::Arc;
 
 use arrow::array::RecordBatch;
+use wksp_operators::core::op::{StageRef, run_episodes};
+use wksp_operators::learn::encoder::{EncoderEpisode, EncoderTrainingConfig, WorkspaceModel, decode_episode, episode_from_batch, train_encoder};
 use wksp_operators::stages::events::WkspEventsConfig;
 use wksp_operators::stages::label::OracleLabelerConfig;
-use wksp_operators::core::op::{StageRef, run_episodes};
 use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
-use wksp_operators::learn::encoder::{EncoderEpisode, EncoderTrainingConfig, WorkspaceModel, decode_episode, episode_from_batch, train_encoder};
 
 fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<(f32, usize)>) {
     let task = PointGoal::new(PointGoalConfig { horizon, ..Default::default() }).unwrap();

@@ -9,18 +9,18 @@ use std::sync::atomic::Ordering;
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::Int32Type;
 use wksp_operators::core::batch;
+use wksp_operators::core::op::{StageRef, run_episodes};
 use wksp_operators::stages::events::WkspEventsConfig;
 use wksp_operators::stages::label::openai::mock::{MockVlm, MockVlmConfig, mock_answer};
 use wksp_operators::stages::label::openai::{
     ChatRequest, ClientConfig, OpenAiLabelerConfig, OpenAiPointerConfig, PointFormat, PromptsConfig, VlmClient, parse_points, parse_yes_no,
 };
 use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
-use wksp_operators::core::op::{StageRef, run_episodes};
 use wksp_operators::stages::salient::{SALIENT_KIND, SALIENT_PATCH, SALIENT_STEP, SalientSetsConfig};
+use wksp_operators::stages::tokenize::TokenizeConfig;
 use wksp_operators::tasks::Task;
 use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
 use wksp_operators::tasks::manipulation::StationConfig;
-use wksp_operators::stages::tokenize::TokenizeConfig;
 use wksp_operators::vision::{BackboneConfig, RgbImage, TokenGrid, patch_of};
 
 fn demo(episode: i64) -> (RecordBatch, arrow::datatypes::SchemaRef) {

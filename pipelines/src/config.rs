@@ -23,13 +23,13 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
+use wksp_operators::core::op::StageRef;
 use wksp_operators::stages::encode::EncodeConfig;
 use wksp_operators::stages::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::stages::label::{OpenAiLabelerConfig, OracleLabelerConfig, PointConfig};
-use wksp_operators::core::op::StageRef;
 use wksp_operators::stages::salient::SalientSetsConfig;
-pub use wksp_operators::tasks::TaskConfig;
 use wksp_operators::stages::tokenize::TokenizeConfig;
+pub use wksp_operators::tasks::TaskConfig;
 use wksp_operators::{Error, Result};
 
 /// A whole pipeline, as `wksp run` reads it.

@@ -2,11 +2,15 @@
 //! configs that describe them (TOML files for `wksp run`, flags for the other verbs).
 
 pub mod config;
+pub mod eval;
 pub mod experiments;
+pub mod inspect;
 pub mod plot;
 pub mod probe;
+pub mod resolve;
 pub mod run;
 pub mod source;
+pub mod train;
 
 pub use config::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, SourceConfig, StageConfig, TaskConfig};
 pub use run::{Pipeline, Progress, RunSummary, run_pipeline};

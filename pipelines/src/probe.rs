@@ -23,8 +23,8 @@ use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::{DataType, Float32Type, Float64Type, Int64Type};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
-use wksp_operators::dataset::Dataset;
 use wksp_operators::core::error::Location;
+use wksp_operators::dataset::Dataset;
 use wksp_operators::{Error, Result};
 
 /// Probe parameters.

@@ -9,11 +9,11 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
-use wksp_operators::stages::collect::CollectSource;
 use wksp_operators::core::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
+use wksp_operators::core::op::{Stage, StageRef};
 use wksp_operators::dataset::writer::DatasetMeta;
 use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, INFO_PATH, StageRecord, WriterOptions, fingerprint};
-use wksp_operators::core::op::{Stage, StageRef};
+use wksp_operators::stages::collect::CollectSource;
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
 

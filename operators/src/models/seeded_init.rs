@@ -43,7 +43,8 @@ impl SimpleBackend for SeededVarMap {
             }
             return Ok(v.as_tensor().clone());
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(crate::stages::label::mix(self.seed, u64::from_str_radix(&crate::dataset::fingerprint(&[name]), 16).unwrap_or(0), 7));
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(crate::stages::label::mix(self.seed, u64::from_str_radix(&crate::dataset::fingerprint(&[name]), 16).unwrap_or(0), 7));
         let n = shape.elem_count();
         let values: Vec<f32> = match init {
             Init::Const(c) => vec![c as f32; n],

@@ -21,12 +21,12 @@ use arrow::datatypes::{DataType, Field, SchemaRef};
 use serde::{Deserialize, Serialize};
 
 use crate::core::error::{Error, Result};
-use crate::models::workspace::ObservationInput;
 use crate::core::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
-use crate::learn::run_dir::read_json;
 use crate::core::schema::{self, OBSERVATION_STATE};
-use crate::tasks::point_goal::f32_rows;
 use crate::learn::encoder::{EncoderInput, EncoderTrainingConfig, WorkspaceModel, observations};
+use crate::learn::run_dir::read_json;
+use crate::models::workspace::ObservationInput;
+use crate::tasks::point_goal::f32_rows;
 
 pub use crate::core::schema::WORKSPACE_TOKEN;
 

@@ -17,11 +17,11 @@ use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, RecordBatch
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use serde::{Deserialize, Serialize};
 
-use crate::vision::{Backbone, BackboneConfig, RgbImage, TokenGrid, candle};
 use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
 use crate::core::op::{BatchOp, Stage, config_value};
 use crate::core::schema::{self, EPISODE_INDEX, FRAME_INDEX, IMAGE_GLOBAL, OBSERVATION_IMAGES_PREFIX};
+use crate::vision::{Backbone, BackboneConfig, RgbImage, TokenGrid, candle};
 
 /// Prefix of token columns: `tokens.<camera>`.
 pub const TOKENS_PREFIX: &str = "tokens.";

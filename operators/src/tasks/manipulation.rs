@@ -25,13 +25,13 @@ use super::recorder::FrameRecorder;
 pub use super::recorder::FrameValue;
 use super::{Demonstration, Env, Outcome, Task, TaskSpec, episode_seed};
 use crate::core::error::{Error, Result};
-use crate::stages::events::{KeyframeConfig, WkspEventsConfig};
 use crate::core::schema::{self, ACTION, IMAGE_GLOBAL, IMAGE_WRIST, OBSERVATION_STATE, PRIVILEGED_EVENT};
 use crate::sim::camera::{Camera, Image, Intrinsics};
 use crate::sim::franka::{Command, Franka, MAX_OPENING, READY};
 use crate::sim::osc::{rotation_from_6d, rotation_to_6d};
 use crate::sim::robot::RobotModel;
 use crate::sim::scene::{Scene, colors};
+use crate::stages::events::{KeyframeConfig, WkspEventsConfig};
 
 /// Width of `observation.state` and `action`.
 pub const POSE_WIDTH: usize = 10;

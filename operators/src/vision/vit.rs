@@ -38,7 +38,8 @@ pub(crate) fn token_shape(dir: &Path, height: usize, width: usize, name: &str) -
     }
     let config_path = dir.join("config.json");
     let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
-    let shape: Shape = serde_json::from_str(&text).map_err(|e| Error::schema(Location::file(&config_path), format!("not a config this backbone reads: {e}")))?;
+    let shape: Shape =
+        serde_json::from_str(&text).map_err(|e| Error::schema(Location::file(&config_path), format!("not a config this backbone reads: {e}")))?;
     let ([h, w], view) = Preprocessor::load(dir)?.geometry(height, width)?;
     Ok((patch_grid(h, w, shape.patch_size, view, name)?, shape.hidden_size))
 }

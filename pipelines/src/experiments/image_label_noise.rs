@@ -22,8 +22,8 @@ use wksp_operators::dataset::Dataset;
 use wksp_operators::stages::events::report::EventReport;
 use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
 use wksp_operators::stages::salient::{SALIENT_KIND, SALIENT_PATCH, SalientSetsConfig};
-use wksp_operators::tasks::cube_drop::{CubeDropConfig, LABELING};
 use wksp_operators::stages::tokenize::TokenizeConfig;
+use wksp_operators::tasks::cube_drop::{CubeDropConfig, LABELING};
 use wksp_operators::{Error, Location, Result};
 
 use super::{Log, check_rates, pipeline, write_report};

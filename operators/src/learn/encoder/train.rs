@@ -40,18 +40,18 @@ use serde::{Deserialize, Serialize};
 
 use super::model::WorkspaceModel;
 use crate::core::batch;
+use crate::core::error::{Error, Location, Result};
+use crate::core::schema::OBSERVATION_STATE;
 use crate::dataset::Dataset;
 use crate::dataset::writer::{write_json, write_parquet};
-use crate::core::error::{Error, Location, Result};
-use crate::stages::label::mix;
+use crate::learn::run_dir::{commit_checkpoint, resume, save_optimizer, save_vars};
 use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::normals;
 use crate::models::workspace::{ObservationInput, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
-use crate::learn::run_dir::{commit_checkpoint, resume, save_optimizer, save_vars};
+use crate::stages::label::mix;
 use crate::stages::salient::{SALIENT_PATCH, SALIENT_POINT, SALIENT_STEP};
-use crate::core::schema::OBSERVATION_STATE;
-use crate::vision::patch::SupervisionTarget;
 use crate::stages::tokenize::{TokenizeConfig, tensor_rows, tokenizer_of};
+use crate::vision::patch::SupervisionTarget;
 
 /// What the encoder observes and what its decoder reconstructs.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]

@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::{Memory, Method};
+use crate::core::error::{Error, Result};
 use crate::dataset::Dataset;
 use crate::dataset::writer::write_json;
-use crate::core::error::{Error, Result};
 use crate::stages::events::KeyframeConfig;
 use crate::stages::label::OracleLabelerConfig;
 

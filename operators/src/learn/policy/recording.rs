@@ -25,12 +25,12 @@ use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use candle_core::{Device, Tensor};
 
 use super::{Memory, Method};
-use crate::dataset::writer::DatasetMeta;
-use crate::dataset::{DatasetInfo, DatasetWriter, StageRecord, WriterOptions, fingerprint};
 use crate::core::error::{Error, Result};
 use crate::core::schema::{self, EVENT_MEMORY, WORKSPACE_TOKEN};
-use crate::tasks::Task;
+use crate::dataset::writer::DatasetMeta;
+use crate::dataset::{DatasetInfo, DatasetWriter, StageRecord, WriterOptions, fingerprint};
 use crate::learn::encoder::WorkspaceModel;
+use crate::tasks::Task;
 
 /// Whether a chunk was sampled at the step.
 pub const EVAL_REPLAN: &str = "eval.replan";

@@ -26,8 +26,8 @@ use super::train::TrainedPolicy;
 use super::{History, recording};
 
 pub use super::memory::Deployment;
-use crate::dataset::writer::{write_json, write_parquet};
 use crate::core::error::{Error, Result};
+use crate::dataset::writer::{write_json, write_parquet};
 use crate::stages::events::KeyframeConfig;
 use crate::stages::label::{OracleLabelerConfig, mix};
 use crate::tasks::recorder::{FrameRecorder, FrameValue};
@@ -155,10 +155,7 @@ fn run(
     if let Some((hidden, _)) = deployment.encoder_shape()
         && hidden != conditioning.token_dim
     {
-        return Err(Error::Config(format!(
-            "the encoder's tokens are {hidden} wide but the policy was trained on {}-wide tokens",
-            conditioning.token_dim
-        )));
+        return Err(Error::Config(format!("the encoder's tokens are {hidden} wide but the policy was trained on {}-wide tokens", conditioning.token_dim)));
     }
     let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
     // Baselines trained with image features: the backbone of their tokenize stage.

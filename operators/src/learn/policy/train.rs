@@ -38,22 +38,22 @@ use serde::{Deserialize, Serialize};
 
 use super::{Conditioning, History, Memory, Method, Normalizers};
 use crate::core::batch;
+use crate::core::error::{Error, Location, Result};
+use crate::core::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
 use crate::dataset::Dataset;
 use crate::dataset::stats::Accumulator;
 use crate::dataset::writer::{write_json, write_parquet};
-use crate::stages::encode::WORKSPACE_TOKEN;
-use crate::core::error::{Error, Location, Result};
-use crate::stages::label::mix;
+use crate::learn::run_dir::{commit_checkpoint, read_json, resume, save_optimizer, save_tensors, save_vars};
 use crate::models::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig, MinMax};
 use crate::models::ema::{Ema, EmaConfig};
 use crate::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
 use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::SeededVarMap;
 use crate::models::unet::{ConditionalUnet1d, UnetConfig};
-use crate::learn::run_dir::{commit_checkpoint, read_json, resume, save_optimizer, save_tensors, save_vars};
-use crate::core::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
-use crate::vision::patch::mean_token;
+use crate::stages::encode::WORKSPACE_TOKEN;
+use crate::stages::label::mix;
 use crate::stages::tokenize::{TokenizeConfig, tensor_rows, tokenizer_of};
+use crate::vision::patch::mean_token;
 
 /// Image tasks: the frozen backbone features every observation carries.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -11,9 +11,9 @@ use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::Int64Type;
 
 use crate::core::batch;
-use crate::dataset::Dataset;
 use crate::core::error::{Error, Location, Result};
 use crate::core::schema::{EVENT_MEMORY, PRIVILEGED_EVENT};
+use crate::dataset::Dataset;
 
 use super::wksp::wksp_events;
 

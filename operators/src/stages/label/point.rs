@@ -31,11 +31,11 @@ use rand_chacha::ChaCha8Rng;
 use super::mix;
 use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
-use crate::models::seeded_init::standard_normal;
 use crate::core::op::{BatchOp, Stage};
 use crate::core::schema::{
     self, EPISODE_INDEX, EVENT_INDEX, FRAME_INDEX, IMAGE_GLOBAL, LABEL_POINT_EVENT, LABEL_POINT_TRANSIENT, PRIVILEGED_POINT_EVENT, PRIVILEGED_POINT_TRANSIENT,
 };
+use crate::models::seeded_init::standard_normal;
 
 /// Which of the task's two point prompts a request asks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]

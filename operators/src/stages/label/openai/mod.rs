@@ -105,7 +105,9 @@ impl Stage for OpenAiLabelerConfig {
         "label"
     }
     fn config_json(&self) -> Result<serde_json::Value> {
-        Ok(serde_json::json!({ "labeler": "openai", "client": self.client.provenance(), "prompts": self.prompts, "sample_rate": self.sample_rate, "camera": self.camera }))
+        Ok(
+            serde_json::json!({ "labeler": "openai", "client": self.client.provenance(), "prompts": self.prompts, "sample_rate": self.sample_rate, "camera": self.camera }),
+        )
     }
     fn plan(&self, input: &SchemaRef) -> Result<SchemaRef> {
         self.checked(input).map(|(_, output)| output)

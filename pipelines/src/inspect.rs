@@ -1,0 +1,168 @@
+//! What `wksp info`, `wksp render` and `wksp plot events` show of a dataset: a text summary
+//! (episodes, features, provenance, label coverage, events and their error against the truth),
+//! one episode's frames as a filmstrip, and one episode's labels and events over time.
+//!
+//! # Schema in
+//! Any wksp or LeRobot v3 dataset; the filmstrip needs an image column, the timeline
+//! `label.event`. Marks come from `event.index` (post-processed events), else `label.event`
+//! (labeler answers), else `privileged.event` (true event onsets), where the dataset has them.
+
+use std::path::{Path, PathBuf};
+
+use arrow::array::{Array, AsArray, RecordBatch};
+use arrow::datatypes::Int32Type;
+use indexmap::IndexMap;
+use wksp_operators::core::batch;
+use wksp_operators::core::schema::{EVENT_INDEX, EVENT_MEMORY, LABEL_EVENT, PRIVILEGED_EVENT};
+use wksp_operators::dataset::{Dataset, FeatureStats, STATS_PATH};
+use wksp_operators::stages::events::report::EventReport;
+use wksp_operators::{Error, Result};
+
+use crate::plot::{EventTimeline, FilmFrame, event_timeline, filmstrip};
+
+/// The dataset at `dir` and its episode `episode` as one batch.
+pub fn read_episode(dir: &Path, episode: i64) -> Result<(Dataset, RecordBatch)> {
+    let dataset = Dataset::open(dir)?;
+    for frames in dataset.read_episodes() {
+        let frames = frames?;
+        if batch::episode_of(&frames)? == episode {
+            return Ok((dataset, frames));
+        }
+    }
+    Err(Error::Config(format!("{}: no episode {episode}", dir.display())))
+}
+
+/// The dataset's summary, one line per fact; with `full`, also its tasks, features and
+/// provenance.
+pub fn summary(dataset: &Dataset, full: bool) -> Result<String> {
+    let mut lines = Vec::new();
+    let info = dataset.info();
+    let root = dataset.root();
+    lines.push(format!("{}: {} episodes, {} frames at {} fps, {} task(s)", root.display(), info.total_episodes, info.total_frames, info.fps, info.total_tasks));
+    if full {
+        for (i, t) in dataset.tasks().iter().enumerate() {
+            lines.push(format!("  task {i}: {t}"));
+        }
+        lines.push("features:".to_string());
+        for (name, f) in &info.features {
+            let names = f.names.as_ref().map(|n| format!(" {n:?}")).unwrap_or_default();
+            lines.push(format!("  {name:<28} {:<8} {:?}{names}", f.dtype, f.shape));
+        }
+        lines.push("produced by:".to_string());
+        for s in &info.wksp_stages {
+            lines.push(format!("  {:<8} {}  {}", s.stage, s.fingerprint, s.config));
+        }
+    }
+    let stats_path = root.join(STATS_PATH);
+    let text = std::fs::read_to_string(&stats_path).map_err(|e| Error::io(&stats_path, e))?;
+    let stats: IndexMap<String, FeatureStats> = serde_json::from_str(&text).map_err(|e| Error::Json { path: stats_path.clone(), source: e })?;
+    if let Some(s) = stats.get(LABEL_EVENT) {
+        let labeled = s.rows();
+        lines.push(format!(
+            "labels: {labeled} of {} frames labeled ({:.1}% coverage), {:.1}% of them positive",
+            info.total_frames,
+            100.0 * labeled as f64 / info.total_frames.max(1) as f64,
+            100.0 * s.mean.first().copied().unwrap_or(0.0)
+        ));
+    }
+    if let Some(s) = stats.get(EVENT_INDEX) {
+        lines.push(format!(
+            "events: {} over {} episodes ({:.2} per episode)",
+            s.rows(),
+            info.total_episodes,
+            s.rows() as f64 / info.total_episodes.max(1) as f64
+        ));
+    }
+    if info.features.contains_key(EVENT_MEMORY) && info.features.contains_key(PRIVILEGED_EVENT) {
+        lines.push(EventReport::of_dataset(dataset)?.render());
+    }
+    Ok(lines.join("\n") + "\n")
+}
+
+/// Draws episode `episode` of `dir`'s labeler answers, true events and post-processed events
+/// over time into the PNG `out`; returns a line saying what was drawn.
+pub fn events_figure(dir: &Path, episode: i64, out: &Path) -> Result<String> {
+    let (dataset, frames) = read_episode(dir, episode)?;
+    let label = frames
+        .column_by_name(LABEL_EVENT)
+        .and_then(|c| c.as_boolean_opt())
+        .ok_or_else(|| Error::Config(format!("{}: no boolean column '{LABEL_EVENT}' (run `wksp label` first)", dir.display())))?;
+    let indices = batch::frame_indices(&frames)?;
+    let detections: Vec<(i64, bool)> = (0..frames.num_rows()).filter(|&r| label.is_valid(r)).map(|r| (indices[r], label.value(r))).collect();
+    let truth =
+        frames.column_by_name(PRIVILEGED_EVENT).and_then(|c| c.as_boolean_opt()).map(|t| (0..frames.num_rows()).map(|r| t.is_valid(r) && t.value(r)).collect());
+    let events = frames
+        .column_by_name(EVENT_INDEX)
+        .and_then(|c| c.as_primitive_opt::<Int32Type>())
+        .map_or_else(Vec::new, |e| (0..frames.num_rows()).filter(|&r| e.is_valid(r)).map(|r| indices[r]).collect());
+    let title = format!(
+        "{} episode {episode}: labeler yes (red) / no (grey), truth (green), events (blue)",
+        dataset.root().file_name().and_then(|n| n.to_str()).unwrap_or("")
+    );
+    let timeline = EventTimeline { frames: frames.num_rows(), detections: detections.clone(), truth, events: events.clone() };
+    event_timeline(&title, &timeline, out)?;
+    Ok(format!(
+        "{}: episode {episode}: {} labeled frames ({} yes), {} events -> {}",
+        dir.display(),
+        detections.len(),
+        detections.iter().filter(|d| d.1).count(),
+        events.len(),
+        out.display()
+    ))
+}
+
+/// A filmstrip of one episode's frames.
+#[derive(Debug, Clone)]
+pub struct FilmstripRequest {
+    /// The dataset.
+    pub dir: PathBuf,
+    /// The episode.
+    pub episode: i64,
+    /// The image column.
+    pub camera: String,
+    /// Every k-th frame (None: about 32 frames in all); marked frames are always shown.
+    pub every: Option<usize>,
+    /// Frames per row.
+    pub columns: usize,
+    /// The PNG to write.
+    pub out: PathBuf,
+}
+
+/// Draws the filmstrip `request` asks for; returns a line saying what was drawn.
+pub fn episode_filmstrip(request: &FilmstripRequest) -> Result<String> {
+    let FilmstripRequest { dir, episode, camera, every, columns, out } = request;
+    let (dataset, frames) = read_episode(dir, *episode)?;
+    let images = batch::png_rows(&frames, camera).map_err(|e| Error::Config(format!("{} (render needs an image column): {e}", dir.display())))?;
+    let n = frames.num_rows();
+    let flags = |name: &str| frames.column_by_name(name).and_then(|c| c.as_boolean_opt().cloned());
+    let event_index = frames.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<Int32Type>().cloned());
+    let (label, truth) = (flags(LABEL_EVENT), flags(PRIVILEGED_EVENT));
+    // Marks: post-processed events first, else labeler answers, else true event onsets.
+    let mark = |t: usize| -> (String, bool) {
+        if let Some(e) = &event_index {
+            return if e.is_valid(t) { (format!("event {}", e.value(t)), true) } else { (String::new(), false) };
+        }
+        if let Some(l) = &label {
+            return if l.is_valid(t) && l.value(t) { ("yes".into(), true) } else { (String::new(), false) };
+        }
+        match &truth {
+            Some(p) if p.value(t) && (t == 0 || !p.value(t - 1)) => ("event".into(), true),
+            _ => (String::new(), false),
+        }
+    };
+    let every = every.unwrap_or_else(|| n.div_ceil(32)).max(1);
+    let mut film = Vec::new();
+    for (t, png) in images.iter().enumerate().take(n) {
+        let (text, highlight) = mark(t);
+        if t % every != 0 && !highlight {
+            continue;
+        }
+        let what = format!("{} episode {episode} frame {t} column {camera}", dir.display());
+        let png = png.ok_or_else(|| Error::Config(format!("{what}: {}", batch::NO_IMAGE_BYTES)))?;
+        let (rgb, width, height) = wksp_operators::sim::camera::decode_png(png, &what)?;
+        film.push(FilmFrame { frame: t as i64, rgb, width, height, mark: text, highlight });
+    }
+    let title = format!("{}  episode {episode}  ({n} frames, every {every}th shown; red: events)", dataset.tasks().first().map_or("", String::as_str));
+    filmstrip(&title, &film, *columns, 128, out)?;
+    Ok(format!("{}: {} frames of episode {episode} -> {}", dir.display(), film.len(), out.display()))
+}

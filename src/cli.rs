@@ -1,0 +1,826 @@
+//! The `wksp` command line's arguments. Each verb's flags that set configuration keys derive
+//! `Serialize` into the TOML table of the keys they set (flags not given are left out), and
+//! `wksp_pipelines::resolve` lays that table over the preset or defaults and the `--config`
+//! file: one key, one meaning, whether written in a file or as a flag.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use serde::Serialize;
+use wksp::operators::dataset::WriterOptions;
+
+#[derive(Parser)]
+#[command(name = "wksp", version, about = "Workspace models: VLM-distilled memory for robot policies, as Arrow dataflows", propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Run the main job on built-in defaults: the PointGoal experiment's quick preset (all four methods, L in 8..64).
+    Quickstart(QuickstartArgs),
+    /// Record expert demonstrations of a task as a LeRobot v3 dataset.
+    Collect(CollectArgs),
+    /// Run a frozen backbone over a camera column once: adds `tokens.<camera>` ([patches, dim] per frame).
+    Tokenize(TokenizeArgs),
+    /// Label a dataset's frames with answers to the task's event question.
+    Label(LabelArgs),
+    /// Point at the task's objects on event frames and every tracking interval (after `events`): adds `label.point.event` / `.transient`.
+    Point(PointArgs),
+    /// Post-process event labels into events (Wksp median rule or Keyframe rising edges).
+    Events(EventsArgs),
+    /// Build salient sets S_t (events persist, transients at their frame) from post-processed events.
+    Salient(SalientArgs),
+    /// Train the workspace encoder and set decoder on a dataset with salient sets.
+    TrainEncoder(TrainEncoderArgs),
+    /// Embed every frame with a trained encoder (adds `workspace.token`).
+    Encode(EncodeArgs),
+    /// Train a diffusion policy for one method (vanilla-dp, history-dp, keyframe, wksp) on a dataset.
+    TrainPolicy(TrainPolicyArgs),
+    /// Roll a trained policy out in closed loop: success rate with a 95% interval, per-episode Parquet.
+    Eval(EvalArgs),
+    /// Run a whole experiment: `point-goal` (success vs. horizon, all methods) or `label-noise` (event rules under noisy labels).
+    Experiment(ExperimentArgs),
+    /// Time one encoder training step, one policy training step and one replan, in candle and in PyTorch CPU.
+    Bench(BenchArgs),
+    /// Summarize a dataset: episodes, frames, features, label coverage, events.
+    Info(InfoArgs),
+    /// Draw one episode's camera frames as a filmstrip PNG, with timesteps and event marks.
+    Render(RenderArgs),
+    /// Memory probe: how well each feature column tells an episode's hidden variable, by frames
+    /// after its first event (held-out ridge classifier, folds by episode).
+    Probe(ProbeArgs),
+    /// Figures of a dataset: `events` draws an episode's per-frame labels over time with its events marked.
+    Plot(PlotArgs),
+    /// Run a whole pipeline described by a TOML file as one timely dataflow.
+    Run(RunArgs),
+}
+
+/// Workers and processes of the timely dataflow (timely's own -n/-p/-h options).
+#[derive(Args, Clone)]
+pub struct DataflowArgs {
+    /// Worker threads per process.
+    #[arg(short = 'w', long, default_value_t = 1)]
+    pub workers: usize,
+    /// Number of processes (each runs this same command with its own --process).
+    #[arg(short = 'n', long, default_value_t = 1)]
+    pub processes: usize,
+    /// Index of this process, 0..processes.
+    #[arg(short = 'p', long, default_value_t = 0)]
+    pub process: usize,
+    /// File with one host:port per line, one line per process (default: localhost:2101+i); timely's -h, spelled out so that -h is help.
+    #[arg(long)]
+    pub hostfile: Option<PathBuf>,
+    /// Bound on a data file's size, MB (a new file is started once one holds this much).
+    #[arg(long, default_value_t = 100.0)]
+    pub data_file_mb: f64,
+}
+
+impl DataflowArgs {
+    pub fn timely(&self) -> Result<timely::Config> {
+        if self.workers == 0 || self.processes == 0 {
+            bail!("--workers and --processes must be at least 1");
+        }
+        let communication = if self.processes > 1 {
+            if self.process >= self.processes {
+                bail!("--process {} is not below --processes {}", self.process, self.processes);
+            }
+            let addresses = match &self.hostfile {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path).with_context(|| format!("reading hostfile {}", path.display()))?;
+                    let hosts: Vec<String> = text.lines().map(str::trim).filter(|l| !l.is_empty()).take(self.processes).map(String::from).collect();
+                    if hosts.len() < self.processes {
+                        bail!("{}: {} addresses for --processes {}", path.display(), hosts.len(), self.processes);
+                    }
+                    hosts
+                }
+                None => (0..self.processes).map(|i| format!("localhost:{}", 2101 + i)).collect(),
+            };
+            timely::CommunicationConfig::Cluster { threads: self.workers, process: self.process, addresses, report: false, zerocopy: false }
+        } else if self.workers > 1 {
+            timely::CommunicationConfig::Process(self.workers)
+        } else {
+            timely::CommunicationConfig::Thread
+        };
+        Ok(timely::Config { communication, worker: timely::WorkerConfig::default() })
+    }
+    pub fn writer(&self) -> WriterOptions {
+        WriterOptions { data_file_bytes: (self.data_file_mb.max(0.0) * 1024.0 * 1024.0) as u64, ..WriterOptions::default() }
+    }
+}
+
+/// The registry's tasks as the values of `--task`, each with its one-line description.
+pub fn task_names() -> clap::builder::PossibleValuesParser {
+    use wksp::operators::tasks::TaskConfig;
+    clap::builder::PossibleValuesParser::new(TaskConfig::ALL.iter().map(|(name, about)| clap::builder::PossibleValue::new(*name).help(*about)))
+}
+
+/// `collect`: the flags are the keys of [`wksp::pipelines::CollectConfig`].
+#[derive(Args, Serialize)]
+pub struct CollectArgs {
+    /// Task to collect.
+    #[arg(long, value_parser = task_names())]
+    pub task: Option<String>,
+    /// PointGoal: episode length L (steps until the goal must be reached).
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// PointGoal: steps the expert takes to move to the goal at the end.
+    #[arg(long)]
+    pub move_steps: Option<usize>,
+    /// CubeDrop: cubes to put in the bowl (the paper: 5).
+    #[arg(long)]
+    pub target: Option<usize>,
+    /// Franka tasks: episode cap in policy steps.
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    #[command(flatten)]
+    pub station: StationFlags,
+    /// Number of episodes.
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Dataset seed (episode e depends only on the seed and e).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// TOML file with the same keys as these flags (task, horizon, episodes, seed, ...); flags override it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    #[serde(skip)]
+    pub dataflow: DataflowArgs,
+}
+
+/// The Franka station's flags (`station.*` keys).
+#[derive(Args, Serialize)]
+pub struct StationFlags {
+    /// Franka tasks: square camera image side in pixels (64 .. 224).
+    #[arg(long)]
+    pub image_size: Option<usize>,
+    /// Franka tasks: also record the wrist camera.
+    #[arg(long)]
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub wrist_camera: bool,
+}
+
+#[derive(Args)]
+pub struct RenderArgs {
+    /// Dataset directory (with an image column).
+    pub dir: PathBuf,
+    /// Episode index.
+    #[arg(long, default_value_t = 0)]
+    pub episode: i64,
+    /// Image column.
+    #[arg(long, default_value = "observation.images.global")]
+    pub camera: String,
+    /// Show every k-th frame (default: about 32 frames in all); event frames are always shown.
+    #[arg(long)]
+    pub every: Option<usize>,
+    /// Frames per row.
+    #[arg(long, default_value_t = 8)]
+    pub columns: usize,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct PlotArgs {
+    #[command(subcommand)]
+    pub figure: PlotFigure,
+}
+
+#[derive(Subcommand)]
+pub enum PlotFigure {
+    /// One episode's labeler answers per frame (and the truth, where the dataset has it) over time, post-processed events as lines.
+    Events {
+        /// Dataset directory with `label.event` (and `event.index` after `wksp events`).
+        dir: PathBuf,
+        /// Episode index.
+        #[arg(long, default_value_t = 0)]
+        episode: i64,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LabelerName {
+    /// Answers from privileged simulator state, with seeded noise.
+    Oracle,
+    /// A VLM behind an OpenAI-compatible chat-completions server (vLLM, SGLang, Ollama, mistral.rs).
+    #[value(name = "openai")]
+    OpenAi,
+}
+
+/// Flags of a VLM behind an OpenAI-compatible server (labelers and pointers named `openai`):
+/// the `client.*` and `prompts.task` keys.
+#[derive(Args, Serialize)]
+pub struct VlmArgs {
+    #[command(flatten)]
+    pub client: ClientFlags,
+    #[command(flatten)]
+    pub prompts: PromptFlags,
+}
+
+/// The VLM client's flags.
+#[derive(Args, Serialize)]
+pub struct ClientFlags {
+    /// Base URL of a server, e.g. http://localhost:8000/v1 (repeat for several; requests go round-robin).
+    #[arg(long = "endpoint")]
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub endpoints: Vec<String>,
+    /// The served model name.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Requests in flight at once per worker.
+    #[arg(long)]
+    pub max_in_flight: Option<usize>,
+    /// Response cache directory (a rerun pays for nothing twice).
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+    /// Environment variable holding the API key.
+    #[arg(long)]
+    pub api_key_env: Option<String>,
+}
+
+/// The prompts' flag.
+#[derive(Args, Serialize)]
+pub struct PromptFlags {
+    /// Use a built-in task's prompts (paper appendix C): cube-drop, drawer-recall, balance-bar, half-and-half.
+    #[arg(long = "prompts", id = "prompts")]
+    pub task: Option<String>,
+}
+
+impl VlmArgs {
+    /// Whether any of these flags was given.
+    pub fn given(&self) -> bool {
+        let c = &self.client;
+        !c.endpoints.is_empty()
+            || c.model.is_some()
+            || self.prompts.task.is_some()
+            || c.max_in_flight.is_some()
+            || c.cache_dir.is_some()
+            || c.api_key_env.is_some()
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PointerName {
+    /// True points from privileged simulator state, with jitter and drops.
+    Oracle,
+    /// A pointing VLM behind an OpenAI-compatible server (Molmo, Molmo2, Qwen3-VL, a JSON wrapper).
+    #[value(name = "openai")]
+    OpenAi,
+}
+
+/// `point`: `tracking_interval` and the `pointer.*` keys of [`wksp::operators::stages::label::PointConfig`].
+#[derive(Args, Serialize)]
+pub struct PointArgs {
+    /// Input dataset with `event.index` (from `wksp events`) and an image column.
+    #[serde(skip)]
+    pub input: PathBuf,
+    /// The paper's labeling parameters of this Franka task (appendix C, table "Parameters for VLM Prompting"): cube-drop, drawer-recall, balance-bar or half-and-half; --config and the flags override them.
+    #[arg(long)]
+    #[serde(skip)]
+    pub task: Option<String>,
+    /// Ask the transient prompt every k frames (0: never).
+    #[arg(long)]
+    pub tracking_interval: Option<i64>,
+    #[command(flatten)]
+    pub pointer: PointerFlags,
+    /// TOML file with the point stage's keys (tracking_interval, [pointer] kind = "oracle" | "openai", ...); flags override it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    #[serde(skip)]
+    pub dataflow: DataflowArgs,
+}
+
+/// The pointer's flags (`pointer.*` keys).
+#[derive(Args, Serialize)]
+pub struct PointerFlags {
+    /// Pointer.
+    #[arg(long = "pointer", value_enum)]
+    pub kind: Option<PointerName>,
+    /// Oracle: standard deviation of the point jitter, pixels.
+    #[arg(long)]
+    pub jitter_px: Option<f64>,
+    /// Oracle: probability that an answer is dropped.
+    #[arg(long)]
+    pub drop_rate: Option<f64>,
+    /// Oracle: seed of the noise.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// openai: how the model writes points (molmo, molmo2, qwen3-vl, json).
+    #[arg(long)]
+    pub format: Option<String>,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub vlm: VlmArgs,
+}
+
+/// `label`: the keys of [`wksp::pipelines::LabelConfig`].
+#[derive(Args, Serialize)]
+pub struct LabelArgs {
+    /// Input dataset.
+    #[serde(skip)]
+    pub input: PathBuf,
+    /// The paper's labeling parameters of this Franka task (appendix C, table "Parameters for VLM Prompting"): cube-drop, drawer-recall, balance-bar or half-and-half; --config and the flags override them.
+    #[arg(long)]
+    #[serde(skip)]
+    pub task: Option<String>,
+    /// Labeler.
+    #[arg(long, value_enum)]
+    pub labeler: Option<LabelerName>,
+    /// Oracle: probability that a true "no" is answered "yes".
+    #[arg(long)]
+    pub false_positive_rate: Option<f64>,
+    /// Oracle: probability that a true "yes" is answered "no".
+    #[arg(long)]
+    pub false_negative_rate: Option<f64>,
+    /// Label every k-th frame (frame_index % k == 0).
+    #[arg(long)]
+    pub sample_rate: Option<usize>,
+    /// Seed of the oracle's noise.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub vlm: VlmArgs,
+    /// TOML file with the same keys as these flags (labeler, false_positive_rate, ...); flags override it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    #[serde(skip)]
+    pub dataflow: DataflowArgs,
+}
+
+/// `tokenize`: the keys of [`wksp::operators::stages::tokenize::TokenizeConfig`].
+#[derive(Args, Serialize)]
+pub struct TokenizeArgs {
+    /// Input dataset with an image column.
+    #[serde(skip)]
+    pub input: PathBuf,
+    /// Backbone: `builtin` (the seeded convolutional patch encoder, no weights), `dinov2:DIR` or `dinov3:DIR` (a Hugging Face model directory: config.json, model.safetensors, preprocessor_config.json).
+    #[arg(long)]
+    #[serde(skip)]
+    pub backbone: Option<String>,
+    /// Image column to tokenize.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Frames per backbone call.
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// TOML file with the tokenize stage's keys (backbone, camera, batch_size); flags override it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    #[serde(skip)]
+    pub dataflow: DataflowArgs,
+}
+
+#[derive(Clone, Copy, ValueEnum, Serialize, PartialEq)]
+#[serde(rename_all = "lowercase")]
+pub enum RuleName {
+    /// Median frame of each run of positives (offline, paper appendix C.2).
+    Wksp,
+    /// Rising edges with cooldown and a FIFO (causal, the Keyframe baseline).
+    Keyframe,
+}
+
+/// `events`: the keys of [`wksp::pipelines::EventsConfig`].
+#[derive(Args, Serialize)]
+pub struct EventsArgs {
+    /// Input dataset with `label.event`.
+    #[serde(skip)]
+    pub input: PathBuf,
+    /// The paper's labeling parameters of this Franka task (appendix C, table "Parameters for VLM Prompting"): cube-drop, drawer-recall, balance-bar or half-and-half; --config and the flags override them.
+    #[arg(long)]
+    #[serde(skip)]
+    pub task: Option<String>,
+    /// Post-processing rule.
+    #[arg(long, value_enum)]
+    pub rule: Option<RuleName>,
+    /// Wksp: a gap larger than this between positives starts a new event.
+    #[arg(long)]
+    pub min_event_separation_steps: Option<i64>,
+    /// Wksp: keep the first N events; Keyframe: FIFO capacity.
+    #[arg(long)]
+    pub max_events: Option<usize>,
+    /// Keyframe: never classify frames before this one.
+    #[arg(long)]
+    pub ignore_before: Option<i64>,
+    /// Keyframe: frames skipped after a keyframe.
+    #[arg(long)]
+    pub cooldown: Option<i64>,
+    /// Keyframe: classify every k-th frame.
+    #[arg(long)]
+    pub sample_rate: Option<i64>,
+    /// TOML file with the same keys as these flags (rule, max_events, ...); flags override it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    #[serde(skip)]
+    pub dataflow: DataflowArgs,
+}
+
+/// `salient`: the keys of [`wksp::operators::stages::salient::SalientSetsConfig`].
+#[derive(Args, Serialize)]
+pub struct SalientArgs {
+    /// Input dataset with `event.memory`.
+    #[serde(skip)]
+    pub input: PathBuf,
+    /// m: the most members a salient set may have (the set decoder's slots).
+    #[arg(long)]
+    pub max_size: Option<usize>,
+    /// Add the current observation as a transient token every k frames (0: never).
+    #[arg(long)]
+    pub tracking_interval: Option<i64>,
+    /// TOML file with the same keys as these flags; flags override it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Output dataset directory.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    #[serde(skip)]
+    pub dataflow: DataflowArgs,
+}
+
+/// `train-encoder`: the keys of [`wksp::operators::learn::encoder::EncoderTrainingConfig`].
+#[derive(Args, Serialize)]
+pub struct TrainEncoderArgs {
+    /// Input dataset with `salient.step` (from `wksp salient`).
+    #[serde(skip)]
+    pub input: PathBuf,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub training: TrainingFlags,
+    #[command(flatten)]
+    #[serde(rename = "input")]
+    pub encoder_input: EncoderInputFlags,
+    #[command(flatten)]
+    pub model: EncoderModelFlags,
+}
+
+/// What the encoder observes and reconstructs (`input.*` keys).
+#[derive(Args, Serialize)]
+pub struct EncoderInputFlags {
+    /// Image tasks: the patch-token column the encoder observes (from `wksp tokenize`, e.g. tokens.global); state tasks observe observation.state.
+    #[arg(long)]
+    pub tokens: Option<String>,
+    /// Image tasks: what the decoder reconstructs of a salient member: patch (its patch token, the paper's method), point (its labeled point) or image (its frame's mean token).
+    #[arg(long)]
+    pub supervision: Option<String>,
+}
+
+/// The encoder model's flags (`model.*` keys).
+#[derive(Args, Serialize)]
+pub struct EncoderModelFlags {
+    /// Decoder slots m (default: the dataset's salient --max-size, from its provenance).
+    #[arg(long)]
+    pub slots: Option<usize>,
+}
+
+/// The flags `train-encoder` and `train-policy` share.
+#[derive(Args, Serialize)]
+pub struct TrainingFlags {
+    /// Starting configuration: test (seconds), quick (the PointGoal experiment's sizes, CPU), paper (the paper's sizes, for a GPU).
+    #[arg(long, default_value = "quick")]
+    #[serde(skip)]
+    pub preset: String,
+    /// Training steps.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Batch size: episodes (train-encoder) or windows (train-policy).
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Peak learning rate.
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Seed of initialization, batches and noise (and of the encoder's split and slots).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// The proprio input (encoder; wksp policies): the first this many components of observation.state (2 for PointGoal, 10 for the Franka pose).
+    #[arg(long)]
+    pub proprio_dims: Option<usize>,
+    /// TOML file with the training config's keys laid over the preset; flags override it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Run directory (config.json, model.safetensors, metrics.parquet, last/); an interrupted run there resumes.
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct EncodeArgs {
+    /// Input dataset with `observation.state`.
+    pub input: PathBuf,
+    /// A `wksp train-encoder` run directory.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Seed of the slots z of an encoder with drawn slots (`slot = "noise"`; a learned slot draws none).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output dataset directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub dataflow: DataflowArgs,
+}
+
+#[derive(Args)]
+pub struct InfoArgs {
+    /// Dataset directory.
+    pub dir: PathBuf,
+}
+
+#[derive(Args)]
+pub struct ProbeArgs {
+    /// Dataset directory.
+    pub dir: PathBuf,
+    /// Feature columns, comma-separated, each probed on its own (float vectors or tensors; default workspace.token).
+    #[arg(long, value_delimiter = ',')]
+    pub features: Option<Vec<String>>,
+    /// The hidden variable: a scalar column constant within each episode (default privileged.com_offset).
+    #[arg(long)]
+    pub target: Option<String>,
+    /// Offset 0 is this bool column's first true frame (default privileged.event).
+    #[arg(long)]
+    pub anchor: Option<String>,
+    /// First offset, frames (default -20).
+    #[arg(long, allow_hyphen_values = true)]
+    pub from: Option<i64>,
+    /// Last offset, frames (default 100).
+    #[arg(long)]
+    pub to: Option<i64>,
+    /// Offset step, frames (default 10).
+    #[arg(long)]
+    pub step: Option<usize>,
+    /// Folds by episode (default 5).
+    #[arg(long)]
+    pub folds: Option<usize>,
+    /// Write report.md and report.json here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct RunArgs {
+    /// Pipeline file (TOML: source, stages, output).
+    pub pipeline: PathBuf,
+    /// Override the pipeline's output directory.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub dataflow: DataflowArgs,
+}
+
+#[derive(Args)]
+pub struct QuickstartArgs {
+    /// Directory of the experiment (datasets, runs, report.md, success_vs_horizon.png).
+    #[arg(long, default_value = "wksp-quickstart")]
+    pub out: PathBuf,
+}
+
+/// The registry's methods as the values of `--method`, each with its one-line description.
+pub fn method_names() -> clap::builder::PossibleValuesParser {
+    use wksp::operators::learn::policy::Method;
+    clap::builder::PossibleValuesParser::new(Method::ALL.iter().map(|(name, about)| clap::builder::PossibleValue::new(*name).help(*about)))
+}
+
+/// `train-policy`: the keys of [`wksp::operators::learn::policy::train::PolicyTrainingConfig`]
+/// (the method and its parameters choose the preset).
+#[derive(Args, Serialize)]
+pub struct TrainPolicyArgs {
+    /// Input dataset (`observation.state`, `action`; keyframe: `event.memory` of the Keyframe rule; wksp: `workspace.token`).
+    #[serde(skip)]
+    pub input: PathBuf,
+    /// What the policy is conditioned on.
+    #[arg(long, value_parser = method_names())]
+    #[serde(skip)]
+    pub method: String,
+    /// history-dp: observations in context.
+    #[arg(long, default_value_t = 8)]
+    #[serde(skip)]
+    pub history_frames: usize,
+    /// history-dp: steps between them.
+    #[arg(long, default_value_t = 1)]
+    #[serde(skip)]
+    pub history_stride: usize,
+    /// keyframe: keyframe slots in context.
+    #[arg(long, default_value_t = 1)]
+    #[serde(skip)]
+    pub keyframes: usize,
+    #[command(flatten)]
+    pub image: ImageFeatureFlags,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub training: TrainingFlags,
+}
+
+/// The baselines' image features (`image.*` keys).
+#[derive(Args, Serialize)]
+pub struct ImageFeatureFlags {
+    /// Image tasks, the baselines: append each frame's mean patch token from this token column (from `wksp tokenize`, e.g. tokens.global) to its observation; rollouts run the same backbone on the camera.
+    #[arg(long = "image-features")]
+    pub tokens: Option<String>,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// A `wksp train-policy` run directory.
+    pub policy: PathBuf,
+    /// Task to roll out in.
+    #[arg(long, value_parser = task_names(), default_value = "point-goal")]
+    pub task: String,
+    /// PointGoal: episode length L (as in the training demos).
+    #[arg(long, default_value_t = 32)]
+    pub horizon: usize,
+    /// CubeDrop: cubes to put in the bowl (as in the training demos).
+    #[arg(long)]
+    pub target: Option<usize>,
+    /// Franka tasks: episode cap in policy steps.
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// TOML file with the task's keys, as `wksp collect --config` takes them (flags override it).
+    #[arg(long)]
+    pub task_config: Option<PathBuf>,
+    /// wksp: the encoder run whose tokens the policy was trained on (default: the one RUN/deployment.json records).
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
+    /// Rollouts.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Seed of the environments and of sampling.
+    #[arg(long, default_value_t = 1_000_003)]
+    pub seed: u64,
+    /// keyframe: false-positive rate of the labeler in the loop (default: the training labels' rate, from RUN/deployment.json).
+    #[arg(long)]
+    pub false_positive_rate: Option<f64>,
+    /// keyframe: false-negative rate of the labeler in the loop (default: the training labels' rate).
+    #[arg(long)]
+    pub false_negative_rate: Option<f64>,
+    /// keyframe: the Keyframe rule's settings, recorded from the training data in RUN/deployment.json (a flag must agree with it): frames never classified.
+    #[arg(long)]
+    pub ignore_before: Option<i64>,
+    /// keyframe: classify every this many frames.
+    #[arg(long)]
+    pub sample_rate: Option<i64>,
+    /// keyframe: frames skipped after a keyframe.
+    #[arg(long)]
+    pub cooldown: Option<i64>,
+    /// keyframe: FIFO capacity.
+    #[arg(long)]
+    pub max_events: Option<usize>,
+    /// Output directory (episodes.parquet, summary.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write every rollout as an episode of a LeRobot dataset here (the task's frames, the actions taken, the method's memory, `eval.outcome`).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Sizes: quick (the PointGoal experiment's), image (the quick encoder on whole CubeDrop episodes of 64x64 built-in tokens), paper (the paper's tables; slow on a CPU).
+    #[arg(long, value_delimiter = ',', default_value = "quick,paper")]
+    pub presets: Vec<String>,
+    /// Timed steps per case (the median is reported).
+    #[arg(long, default_value_t = 10)]
+    pub repeats: usize,
+    /// Threads for both candle (RAYON_NUM_THREADS) and PyTorch (torch.set_num_threads).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Python with torch, lerobot, diffusers and scipy.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// Time candle only.
+    #[arg(long)]
+    pub rust_only: bool,
+    /// Time the vision path instead: tokenization frames/s and labeling against a 50 ms loopback server.
+    #[arg(long)]
+    pub vision: bool,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum ExperimentName {
+    /// Success vs. horizon L for all four methods (paper section 2).
+    PointGoal,
+    /// Event-time error of the Wksp and Keyframe rules, clean and noisy labels (PointGoal).
+    LabelNoise,
+    /// CubeDrop with oracle labels at noise 0, 0.05, 0.1, 0.2: event-time error of both rules and salient-set recall.
+    ImageLabelNoise,
+    /// The four methods on the Franka tasks (the paper's main result): success, failure classes.
+    Manipulation,
+}
+
+#[derive(Args)]
+pub struct ExperimentArgs {
+    /// Which experiment.
+    #[arg(value_enum)]
+    pub experiment: ExperimentName,
+    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos); manipulation: test, quick.
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig, ManipulationExperimentConfig).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// point-goal: horizons to run (comma-separated), instead of the preset's.
+    #[arg(long, value_delimiter = ',')]
+    pub horizons: Option<Vec<usize>>,
+    /// point-goal: threads running horizons side by side.
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// manipulation: tasks to run (comma-separated), instead of the preset's.
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Option<Vec<String>>,
+    /// manipulation: the backbone that tokenizes the camera, as for `wksp tokenize` (`builtin`, `dinov2:DIR`, `dinov3:DIR`).
+    #[arg(long)]
+    pub backbone: Option<String>,
+    /// image-label-noise: CubeDrop demonstrations to label.
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// image-label-noise: timely workers.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Output directory; a rerun into it resumes.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl ExperimentArgs {
+    /// The flags that set keys of this experiment's config, as a table over it.
+    pub fn flags(&self) -> toml::Table {
+        let mut table = toml::Table::new();
+        let mut set = |key: &str, value: Option<toml::Value>| {
+            if let Some(v) = value {
+                table.insert(key.to_string(), v);
+            }
+        };
+        match self.experiment {
+            ExperimentName::PointGoal => {
+                set("horizons", self.horizons.as_ref().map(|h| h.iter().map(|&l| toml::Value::Integer(l as i64)).collect::<Vec<_>>().into()));
+                set("jobs", self.jobs.map(|j| toml::Value::Integer(j as i64)));
+            }
+            ExperimentName::Manipulation => {
+                set("tasks", self.tasks.as_ref().map(|t| t.iter().map(|n| toml::Value::String(n.clone())).collect::<Vec<_>>().into()))
+            }
+            ExperimentName::ImageLabelNoise => {
+                set("episodes", Some(toml::Value::Integer(self.episodes as i64)));
+                set("workers", Some(toml::Value::Integer(self.workers as i64)));
+            }
+            ExperimentName::LabelNoise => {}
+        }
+        table
+    }
+}
+
+/// `eval`'s task flags: the keys of [`wksp::pipelines::TaskConfig`] (the horizon is PointGoal's).
+#[derive(Serialize)]
+pub struct EvalTaskFlags<'a> {
+    task: &'a str,
+    horizon: Option<usize>,
+    target: Option<usize>,
+    max_steps: Option<usize>,
+}
+
+impl EvalArgs {
+    /// The task flags, as a table over `--task-config`.
+    pub fn task_flags(&self) -> EvalTaskFlags<'_> {
+        EvalTaskFlags { task: &self.task, horizon: (self.task == "point-goal").then_some(self.horizon), target: self.target, max_steps: self.max_steps }
+    }
+}
