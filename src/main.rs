@@ -195,7 +195,7 @@ fn train_policy(args: &cli::TrainPolicyArgs) -> Result<()> {
     let dataset = Dataset::open(&args.input)?;
     let ((state, episodes), seconds) =
         with_step_bar("train-policy", config.max_steps, |progress| wksp::pipelines::train::train_policy_on(&dataset, config.clone(), &flags.out, progress))?;
-    let last = state.metrics.last().map_or(f64::NAN, |m| m.1);
+    let last = state.metrics.last().map_or(f64::NAN, |m| m.loss);
     println!(
         "{}: {} {} steps on {episodes} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors",
         flags.out.display(),

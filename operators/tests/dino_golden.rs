@@ -88,3 +88,30 @@ fn dinov3_matches_transformers() {
     assert_eq!(model.grid(24, 24).unwrap(), TokenGrid::full([6, 6]));
     assert!(worst(&flat(model.tokens(&[frame]).unwrap()), &want[3 * 32..]) < 1e-4);
 }
+
+#[test]
+fn a_tokenize_plan_reads_the_model_config_but_no_weights_and_its_build_loads_them_once() {
+    use std::sync::Arc;
+    use wksp_operators::core::op::Stage;
+    use wksp_operators::core::schema;
+    use wksp_operators::stages::tokenize::TokenizeConfig;
+    use wksp_operators::vision::BackboneConfig;
+    // The model directory without its weights.
+    let dir = tempfile::tempdir().unwrap();
+    for file in ["config.json", "preprocessor_config.json"] {
+        std::fs::copy(golden_dir("dinov3-tiny").join(file), dir.path().join(file)).unwrap();
+    }
+    let field = schema::image_field(schema::IMAGE_GLOBAL, 64, 64);
+    let input = Arc::new(arrow::datatypes::Schema::new(vec![
+        arrow::datatypes::Field::new(schema::EPISODE_INDEX, arrow::datatypes::DataType::Int64, false),
+        arrow::datatypes::Field::new(schema::FRAME_INDEX, arrow::datatypes::DataType::Int64, false),
+        field,
+    ]));
+    let stage = TokenizeConfig { backbone: BackboneConfig::Dinov3 { path: dir.path().to_path_buf() }, ..Default::default() };
+    let planned = stage.plan(&input).unwrap();
+    // The same output schema as the loaded model gives, from the real directory.
+    let full = TokenizeConfig { backbone: BackboneConfig::Dinov3 { path: golden_dir("dinov3-tiny") }, ..Default::default() };
+    assert_eq!(planned, full.build(&input).unwrap().output_schema());
+    let err = stage.build(&input).err().unwrap().to_string();
+    assert!(err.contains("model.safetensors"), "{err}");
+}

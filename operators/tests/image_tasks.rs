@@ -113,7 +113,7 @@ fn an_image_encoder_trains_embeds_and_sees_the_recorded_frames() {
     config.proprio_dims = 10;
     let dir = tempfile::tempdir().unwrap();
     let state = train_encoder(&episodes, &config, dir.path(), |_, _, _| true).unwrap();
-    let vals: Vec<f64> = state.metrics.iter().filter(|m| m.1 == "val").map(|m| m.2).collect();
+    let vals: Vec<f64> = state.metrics.iter().filter(|m| m.split == "val").map(|m| m.loss).collect();
     assert!(vals.iter().all(|v| v.is_finite()) && state.best_val.unwrap().0 < vals[0], "validation loss fell: {vals:?}");
 
     // The encode stage writes w_t of the causal pass over each episode.

@@ -38,7 +38,7 @@ fn the_decoder_recalls_the_goal_only_after_it_was_shown() {
     let config = EncoderTrainingConfig::preset("test").unwrap();
     let state = train_encoder(&episodes, &config, dir.path(), |_, _, _| true).unwrap();
     let (best, _) = state.best_val.unwrap();
-    let first_val = state.metrics.iter().find(|m| m.1 == "val").unwrap().2;
+    let first_val = state.metrics.iter().find(|m| m.split == "val").unwrap().loss;
     assert!(best < first_val, "validation loss improved: {first_val} -> {best}");
     assert!(dir.path().join("metrics.parquet").exists() && dir.path().join("model.safetensors").exists());
 
@@ -98,4 +98,12 @@ fn encoding_a_dataset_is_the_same_on_one_and_two_workers() {
     assert_eq!(outs[0].len(), 12);
     let tokens = outs[0][0].column_by_name(WORKSPACE_TOKEN).unwrap();
     assert_eq!(tokens.data_type(), &wksp_operators::core::schema::f32_vector(config.model.hidden));
+    // The plan reads the run's config only; the provenance needs the weights, and says so.
+    let stage = &stages[0];
+    assert_eq!(stage.plan(&task.schema()).unwrap(), outs[0][0].schema());
+    std::fs::remove_file(run.path().join("model.safetensors")).unwrap();
+    assert_eq!(stage.plan(&task.schema()).unwrap(), outs[0][0].schema());
+    let err = stage.config_json().unwrap_err().to_string();
+    assert!(err.contains("model.safetensors"), "{err}");
+    assert!(stage.build(&task.schema()).err().unwrap().to_string().contains("model.safetensors"));
 }

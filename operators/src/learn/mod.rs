@@ -5,3 +5,4 @@
 pub mod encoder;
 pub mod policy;
 pub mod run_dir;
+pub mod training;

@@ -229,28 +229,30 @@ impl CustomOp3 for PoolPatchesBackward {
             });
             return Ok((CpuStorage::F32(dx), Shape::from((n, p, f))));
         }
-        let du = x
-            .par_chunks(p * f)
-            .zip(g.par_chunks(h * f))
-            .fold(
-                || vec![0f32; f * h],
-                |mut du, (frame, g)| {
+        // Partial sums over blocks of a fixed number of frames, in parallel, then the blocks
+        // added in order: the same bits on any number of threads (a rayon fold splits where
+        // work stealing happens to, and float addition does not reassociate).
+        const FRAMES_PER_BLOCK: usize = 8;
+        let partials: Vec<Vec<f32>> = x
+            .par_chunks(p * f * FRAMES_PER_BLOCK)
+            .zip(g.par_chunks(h * f * FRAMES_PER_BLOCK))
+            .map(|(frames, grads)| {
+                let mut du = vec![0f32; f * h];
+                for (frame, g) in frames.chunks(p * f).zip(grads.chunks(h * f)) {
                     let (_, ds) = score_grad(frame, g);
                     for (row, ds_row) in frame.chunks(f).zip(ds.chunks(h)) {
                         for (fi, &xv) in row.iter().enumerate() {
                             du[fi * h..(fi + 1) * h].iter_mut().zip(ds_row).for_each(|(o, &s)| *o += xv * s);
                         }
                     }
-                    du
-                },
-            )
-            .reduce(
-                || vec![0f32; f * h],
-                |mut a, b| {
-                    a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
-                    a
-                },
-            );
+                }
+                du
+            })
+            .collect();
+        let mut du = vec![0f32; f * h];
+        for part in partials {
+            du.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+        }
         Ok((CpuStorage::F32(du), Shape::from((f, h))))
     }
 }
@@ -308,6 +310,28 @@ mod tests {
         }
         let (ours, theirs) = (ga.get(x.as_tensor()).unwrap(), gb.get(x.as_tensor()).unwrap());
         assert!(max_diff(ours, theirs) < 1e-3, "patch gradients differ by {}", max_diff(ours, theirs));
+    }
+
+    #[test]
+    fn the_query_gradient_has_the_same_bits_on_any_number_of_threads() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1., (53, 6, 5), &dev).unwrap();
+        let u = Var::randn(0f32, 1., (5, 2), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1., (53, 2, 5), &dev).unwrap();
+        let gradient = |threads: usize| -> Vec<u32> {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let y = pool_patches(&x, u.as_tensor()).unwrap();
+                let grads = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+                grads.get(u.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect()
+            })
+        };
+        let one = gradient(1);
+        for threads in [2, 3, 4] {
+            for _ in 0..5 {
+                assert_eq!(gradient(threads), one, "{threads} threads");
+            }
+        }
     }
 
     #[test]

@@ -5,12 +5,7 @@
 //! same loop for every task and any number of workers. Every task is one file, listed once in
 //! the [`tasks!`] registry, from which [`TaskConfig`] and the CLI's list follow.
 
-pub mod balance_bar;
-pub mod cube_drop;
-pub mod drawer_recall;
-pub mod half_and_half;
 pub mod manipulation;
-pub mod point_goal;
 pub mod recorder;
 
 use std::collections::HashMap;
@@ -132,25 +127,28 @@ pub trait TaskSpec: Serialize + DeserializeOwned + Default + Clone + PartialEq {
     fn build(&self) -> Result<Arc<dyn Task>>;
 }
 
-/// The registry: `Variant(Config)`, one line per task. The variant's kebab-case name is the
-/// `task` tag of configs and must equal the config's `NAME` (a test checks it).
+/// The registry: `Variant(file::Config)`, one line per task (it declares the file's module).
+/// The variant's kebab-case name is the `task` tag of configs and must equal the config's
+/// `NAME` (a test checks it).
 macro_rules! tasks {
-    ($($variant:ident($config:ty)),* $(,)?) => {
+    ($($variant:ident($module:ident::$config:ident)),* $(,)?) => {
+        $(pub mod $module;)*
+
         /// A task and its parameters, tagged by the task's name (`task = "cube-drop"`).
         #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
         #[serde(tag = "task", rename_all = "kebab-case")]
         pub enum TaskConfig {
             $(
-                #[doc = concat!("`", stringify!($config), "`.")]
-                $variant($config),
+                #[doc = concat!("`", stringify!($module::$config), "`.")]
+                $variant($module::$config),
             )*
         }
 
         impl TaskConfig {
             /// Every task's name, in registry order.
-            pub const NAMES: &[&str] = &[$(<$config as TaskSpec>::NAME),*];
+            pub const NAMES: &[&str] = &[$(<$module::$config as TaskSpec>::NAME),*];
             /// Every task's name and one-line description, in registry order.
-            pub const ALL: &[(&str, &str)] = &[$((<$config as TaskSpec>::NAME, <$config as TaskSpec>::ABOUT)),*];
+            pub const ALL: &[(&str, &str)] = &[$((<$module::$config as TaskSpec>::NAME, <$module::$config as TaskSpec>::ABOUT)),*];
 
             /// The validated task.
             pub fn build(&self) -> Result<Arc<dyn Task>> {
@@ -159,19 +157,19 @@ macro_rules! tasks {
 
             /// Its name.
             pub fn name(&self) -> &'static str {
-                match self { $(Self::$variant(_) => <$config as TaskSpec>::NAME),* }
+                match self { $(Self::$variant(_) => <$module::$config as TaskSpec>::NAME),* }
             }
         }
 
         /// The labeling parameters (paper appendix C) of a built-in task by its CLI name.
         pub fn builtin_labeling(task: &str) -> Option<manipulation::Labeling> {
-            $(if task == <$config as TaskSpec>::NAME { return <$config as TaskSpec>::LABELING; })*
+            $(if task == <$module::$config as TaskSpec>::NAME { return <$module::$config as TaskSpec>::LABELING; })*
             None
         }
 
         /// The prompts (paper appendix C) of a built-in task by its CLI name.
         pub fn builtin_prompts(task: &str) -> Option<manipulation::Prompts> {
-            $(if task == <$config as TaskSpec>::NAME { return <$config as TaskSpec>::PROMPTS; })*
+            $(if task == <$module::$config as TaskSpec>::NAME { return <$module::$config as TaskSpec>::PROMPTS; })*
             None
         }
 
@@ -179,7 +177,7 @@ macro_rules! tasks {
         /// once, needed later), for the memory probe; None where the memory is not one such
         /// value (CubeDrop's and HalfAndHalf's counts change as the episode goes).
         pub fn builtin_hidden_variable(task: &str) -> Option<&'static str> {
-            $(if task == <$config as TaskSpec>::NAME { return <$config as TaskSpec>::HIDDEN_VARIABLE; })*
+            $(if task == <$module::$config as TaskSpec>::NAME { return <$module::$config as TaskSpec>::HIDDEN_VARIABLE; })*
             None
         }
     };

@@ -308,7 +308,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
             method: name.clone(),
             eval: summary,
             training_steps: state.step + extra_steps,
-            final_loss: tail.iter().map(|m| m.1).sum::<f64>() / tail.len().max(1) as f64,
+            final_loss: tail.iter().map(|m| m.loss).sum::<f64>() / tail.len().max(1) as f64,
             wall_seconds: started.elapsed().as_secs_f64(),
             fingerprint: fingerprint_of(name),
             probe: memory_probe,

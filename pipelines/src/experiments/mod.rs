@@ -18,9 +18,8 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::dataset::{Dataset, WriterOptions};
-use wksp_operators::learn::policy::deployment::DeploymentRecord;
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
-use wksp_operators::learn::policy::train::{PolicyRunState, PolicyTrainingConfig, TrainedPolicy, load_episodes, train_policy};
+use wksp_operators::learn::policy::train::{PolicyRunState, PolicyTrainingConfig, TrainedPolicy};
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
 
@@ -61,18 +60,16 @@ pub fn finished_cell<C: DeserializeOwned>(dir: &Path, current: impl Fn(&C) -> bo
 pub fn train_and_evaluate(
     task: &dyn Task,
     data: &Path,
-    mut training: PolicyTrainingConfig,
+    training: PolicyTrainingConfig,
     encoder: Option<&Path>,
     eval: &EvalConfig,
     dir: &Path,
 ) -> Result<(PolicyRunState, EvalSummary)> {
-    let dataset = Dataset::open(data)?;
-    let (episodes, normalizers) = load_episodes(&dataset, &training.method, training.image.as_mut())?;
     let run = dir.join("policy");
-    let state = train_policy(&episodes, &normalizers, &training, &run, |_, _, _| true)?;
-    DeploymentRecord::of_dataset(&dataset, &training.method).save(&run)?;
+    let method = training.method.clone();
+    let (state, _) = crate::train::train_policy_on(&Dataset::open(data)?, training, &run, &mut |_, _, _| true)?;
     let policy = TrainedPolicy::load(&run)?;
-    let deployment = Deployment::for_method(&training.method, encoder)?;
+    let deployment = Deployment::for_method(&method, encoder)?;
     let (results, summary) = evaluate(task, &policy, &deployment, eval, |_, _| {})?;
     write_results(&dir.join("eval"), &results, &summary)?;
     Ok((state, summary))

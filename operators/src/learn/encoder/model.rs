@@ -11,6 +11,7 @@ use candle_nn::VarMap;
 use super::train::EncoderTrainingConfig;
 use crate::core::error::{Error, Result};
 use crate::learn::run_dir::read_json;
+use crate::learn::training::model_err;
 use crate::models::seeded_init::SeededVarMap;
 use crate::models::workspace::{SetDecoder, WorkspaceEncoder, WorkspaceModelConfig};
 
@@ -43,8 +44,4 @@ impl WorkspaceModel {
         model.vars.load(run.join("model.safetensors")).map_err(|e| Error::model(run.join("model.safetensors"), e))?;
         Ok(model)
     }
-}
-
-fn model_err(e: candle_core::Error) -> Error {
-    Error::Internal(format!("model: {e}"))
 }

@@ -30,8 +30,8 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
-use arrow::datatypes::{DataType, Field, Int64Type, Schema};
+use arrow::array::{Array, ArrayRef, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Int64Type};
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -43,8 +43,9 @@ use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
 use crate::core::schema::OBSERVATION_STATE;
 use crate::dataset::Dataset;
-use crate::dataset::writer::{write_json, write_parquet};
-use crate::learn::run_dir::{commit_checkpoint, resume, save_optimizer, save_vars};
+use crate::dataset::writer::write_json;
+use crate::learn::run_dir::{commit_checkpoint, save_optimizer, save_vars};
+use crate::learn::training::{self, Checkpoints, MetricRow, RunState, model_err, named_vars, run_steps, write_metrics};
 use crate::models::optim::{AdamW, AdamWConfig, WarmupCosine, clip_grad_norm};
 use crate::models::seeded_init::normals;
 use crate::models::workspace::{ObservationInput, SetLossConfig, WorkspaceEncoder, WorkspaceModelConfig, set_loss};
@@ -299,10 +300,73 @@ pub struct EncoderRunState {
     pub step: u64,
     /// Best validation loss so far, and its step.
     pub best_val: Option<(f64, u64)>,
-    /// Metric rows: (step, split, loss, feature, active, lr).
-    pub metrics: Vec<(u64, String, f64, f64, f64, f64)>,
+    /// Metric rows, in order.
+    pub metrics: Vec<EncoderMetrics>,
     /// Fingerprint of the config and data the run was started with.
     pub fingerprint: String,
+}
+
+impl RunState for EncoderRunState {
+    fn step(&self) -> u64 {
+        self.step
+    }
+    fn fingerprint(&self) -> &str {
+        &self.fingerprint
+    }
+}
+
+/// One row of the encoder's metrics: a training step, or a validation pass after it. In
+/// `state.json` a row is the array `[step, split, loss, feature, active, lr]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(from = "(u64, String, f64, f64, f64, f64)", into = "(u64, String, f64, f64, f64, f64)")]
+pub struct EncoderMetrics {
+    /// The step it follows.
+    pub step: u64,
+    /// `train` or `val`.
+    pub split: String,
+    /// The set loss.
+    pub loss: f64,
+    /// Its feature (reconstruction) part.
+    pub feature: f64,
+    /// Its existence part.
+    pub active: f64,
+    /// The learning rate of the step.
+    pub lr: f64,
+}
+
+impl From<(u64, String, f64, f64, f64, f64)> for EncoderMetrics {
+    fn from((step, split, loss, feature, active, lr): (u64, String, f64, f64, f64, f64)) -> Self {
+        Self { step, split, loss, feature, active, lr }
+    }
+}
+
+impl From<EncoderMetrics> for (u64, String, f64, f64, f64, f64) {
+    fn from(m: EncoderMetrics) -> Self {
+        (m.step, m.split, m.loss, m.feature, m.active, m.lr)
+    }
+}
+
+impl MetricRow for EncoderMetrics {
+    fn fields() -> Vec<Field> {
+        vec![
+            Field::new("step", DataType::Int64, false),
+            Field::new("split", DataType::Utf8, false),
+            Field::new("loss", DataType::Float32, false),
+            Field::new("feature", DataType::Float32, false),
+            Field::new("active", DataType::Float32, false),
+            Field::new("lr", DataType::Float64, false),
+        ]
+    }
+    fn columns(rows: &[Self]) -> Vec<ArrayRef> {
+        vec![
+            Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.step as i64))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.split.as_str()))),
+            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.loss as f32))),
+            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.feature as f32))),
+            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.active as f32))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.lr))),
+        ]
+    }
 }
 
 impl WorkspaceModel {
@@ -316,10 +380,6 @@ impl WorkspaceModel {
         };
         run().map_err(model_err)
     }
-}
-
-fn model_err(e: candle_core::Error) -> Error {
-    Error::Internal(format!("model: {e}"))
 }
 
 /// A batch of episodes padded at the end to the longest, T steps.
@@ -378,7 +438,7 @@ pub fn train_encoder(
     episodes: &[EncoderEpisode],
     config: &EncoderTrainingConfig,
     run: &Path,
-    mut progress: impl FnMut(u64, u64, f64) -> bool,
+    progress: impl FnMut(u64, u64, f64) -> bool,
 ) -> Result<EncoderRunState> {
     let first = episodes.first().ok_or_else(|| Error::Config("encoder training: the dataset has no episodes".into()))?;
     if let Some(e) = episodes.iter().find(|e| e.observation != first.observation || e.state_dim != first.state_dim) {
@@ -427,19 +487,11 @@ pub fn train_encoder(
     let data_id = content.hex();
     let fingerprint = crate::dataset::fingerprint(&[&serde_json::to_string(&config).unwrap_or_default(), &data_id]);
     let model = WorkspaceModel::new(&config.model, config.seed)?;
-    let vars: Vec<Var> = {
-        let data = model.vars.data().lock().map_err(|_| Error::Internal("var map poisoned".into()))?;
-        let mut named: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        named.into_iter().map(|(_, v)| v).collect()
-    };
-    let named = model.vars.data().lock().map_err(|_| Error::Internal("var map poisoned".into()))?.clone();
+    let (named, sorted) = named_vars(&model.vars)?;
+    let vars: Vec<Var> = sorted.into_iter().map(|(_, v)| v).collect();
     let mut optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
-    let resumed = resume(run, &model.vars, &mut optimizer, |s: &EncoderRunState| s.step, |s| s.fingerprint == fingerprint)?;
-    let mut state = match resumed {
-        Some((s, _)) => s,
-        None => EncoderRunState { step: 0, best_val: None, metrics: Vec::new(), fingerprint },
-    };
+    let fresh = || EncoderRunState { step: 0, best_val: None, metrics: Vec::new(), fingerprint: fingerprint.clone() };
+    let (mut state, _) = training::start(run, &model.vars, &mut optimizer, &fingerprint, fresh)?;
     write_json(&run.join("config.json"), &config)?;
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
     let loss_of = |idx: &[usize], rng: &mut ChaCha8Rng, train: bool| -> candle_core::Result<(Tensor, f32, f32)> {
@@ -449,7 +501,7 @@ pub fn train_encoder(
         let l = set_loss(&features, &logits, &batch.targets, &config.loss)?;
         Ok((l.total, l.feature, l.active))
     };
-    while state.step < config.max_steps {
+    let step = |state: &mut EncoderRunState, optimizer: &mut AdamW| -> Result<f64> {
         let step = state.step;
         let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, step, 1));
         let idx: Vec<usize> = (0..config.batch_size).map(|_| train[rng.random_range(0..train.len())]).collect();
@@ -461,59 +513,37 @@ pub fn train_encoder(
         let lr = schedule.lr(step);
         optimizer.step(&grads, lr).map_err(model_err)?;
         state.step += 1;
-        state.metrics.push((state.step, "train".into(), loss, f64::from(feature), f64::from(active), lr));
-        let go_on = progress(state.step, config.max_steps, loss);
-        if state.step % config.eval_every == 0 || state.step == config.max_steps {
-            let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, 0, 2));
-            let (mut sum, mut f_sum, mut a_sum) = (0.0, 0.0, 0.0);
-            let chunks: Vec<&[usize]> = val.chunks(config.batch_size.max(1)).collect();
-            for chunk in &chunks {
-                let (l, f, a) = loss_of(chunk, &mut rng, false).map_err(model_err)?;
-                sum += f64::from(l.to_scalar::<f32>().map_err(model_err)?) * chunk.len() as f64;
-                f_sum += f64::from(f) * chunk.len() as f64;
-                a_sum += f64::from(a) * chunk.len() as f64;
-            }
-            let n = val.len() as f64;
-            let val_loss = sum / n;
-            state.metrics.push((state.step, "val".into(), val_loss, f_sum / n, a_sum / n, lr));
-            if state.best_val.is_none_or(|(best, _)| val_loss < best) {
-                state.best_val = Some((val_loss, state.step));
-                save_vars(&model.vars, &run.join("model.safetensors"))?;
-            }
-            commit_checkpoint(run, |last| {
-                save_vars(&model.vars, &last.join("model.safetensors"))?;
-                save_optimizer(&optimizer, &last.join("optimizer.safetensors"))?;
-                write_json(&last.join("state.json"), &state)
-            })?;
-            write_parquet(&run.join("metrics.parquet"), &metrics_batch(&state.metrics)?)?;
+        state.metrics.push(EncoderMetrics { step: state.step, split: "train".into(), loss, feature: f64::from(feature), active: f64::from(active), lr });
+        Ok(loss)
+    };
+    // A checkpoint validates first and keeps the best weights as the run's model.
+    let checkpoint = |state: &mut EncoderRunState, optimizer: &mut AdamW| -> Result<()> {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, 0, 2));
+        let (mut sum, mut f_sum, mut a_sum) = (0.0, 0.0, 0.0);
+        for chunk in val.chunks(config.batch_size.max(1)) {
+            let (l, f, a) = loss_of(chunk, &mut rng, false).map_err(model_err)?;
+            sum += f64::from(l.to_scalar::<f32>().map_err(model_err)?) * chunk.len() as f64;
+            f_sum += f64::from(f) * chunk.len() as f64;
+            a_sum += f64::from(a) * chunk.len() as f64;
         }
-        if !go_on {
-            break;
+        let n = val.len() as f64;
+        let val_loss = sum / n;
+        let lr = schedule.lr(state.step - 1);
+        state.metrics.push(EncoderMetrics { step: state.step, split: "val".into(), loss: val_loss, feature: f_sum / n, active: a_sum / n, lr });
+        if state.best_val.is_none_or(|(best, _)| val_loss < best) {
+            state.best_val = Some((val_loss, state.step));
+            save_vars(&model.vars, &run.join("model.safetensors"))?;
         }
-    }
+        commit_checkpoint(run, |last| {
+            save_vars(&model.vars, &last.join("model.safetensors"))?;
+            save_optimizer(optimizer, &last.join("optimizer.safetensors"))?;
+            write_json(&last.join("state.json"), &state)
+        })?;
+        write_metrics(&run.join("metrics.parquet"), &state.metrics)
+    };
+    let when = Checkpoints { every: config.eval_every, max_steps: config.max_steps, on_stop: false };
+    run_steps(&mut state, &mut optimizer, when, step, checkpoint, progress)?;
     Ok(state)
-}
-
-fn metrics_batch(rows: &[(u64, String, f64, f64, f64, f64)]) -> Result<RecordBatch> {
-    let schema = Schema::new(vec![
-        Field::new("step", DataType::Int64, false),
-        Field::new("split", DataType::Utf8, false),
-        Field::new("loss", DataType::Float32, false),
-        Field::new("feature", DataType::Float32, false),
-        Field::new("active", DataType::Float32, false),
-        Field::new("lr", DataType::Float64, false),
-    ]);
-    Ok(RecordBatch::try_new(
-        Arc::new(schema),
-        vec![
-            Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.0 as i64))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1.as_str()))),
-            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.2 as f32))),
-            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.3 as f32))),
-            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.4 as f32))),
-            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.5))),
-        ],
-    )?)
 }
 
 /// Per step, each slot's (existence probability, feature).

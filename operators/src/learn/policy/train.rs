@@ -28,8 +28,8 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch};
-use arrow::datatypes::{DataType, Field, Int64Type, Schema};
+use arrow::array::{Array, ArrayRef, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch};
+use arrow::datatypes::{DataType, Field, Int64Type};
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
 use rand::{Rng, SeedableRng};
@@ -42,8 +42,9 @@ use crate::core::error::{Error, Location, Result};
 use crate::core::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
 use crate::dataset::Dataset;
 use crate::dataset::stats::Accumulator;
-use crate::dataset::writer::{write_json, write_parquet};
-use crate::learn::run_dir::{commit_checkpoint, read_json, resume, save_optimizer, save_tensors, save_vars};
+use crate::dataset::writer::write_json;
+use crate::learn::run_dir::{commit_checkpoint, read_json, save_optimizer, save_tensors, save_vars};
+use crate::learn::training::{self, Checkpoints, MetricRow, RunState, model_err, named_vars, run_steps, write_metrics};
 use crate::models::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig, MinMax};
 use crate::models::ema::{Ema, EmaConfig};
 use crate::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
@@ -324,10 +325,56 @@ pub fn load_episodes(dataset: &Dataset, method: &Method, image: Option<&mut Imag
 pub struct PolicyRunState {
     /// Steps done.
     pub step: u64,
-    /// Metric rows: (step, loss, lr).
-    pub metrics: Vec<(u64, f64, f64)>,
+    /// Metric rows, one per step.
+    pub metrics: Vec<PolicyMetrics>,
     /// Fingerprint of the config and data the run was started with.
     pub fingerprint: String,
+}
+
+impl RunState for PolicyRunState {
+    fn step(&self) -> u64 {
+        self.step
+    }
+    fn fingerprint(&self) -> &str {
+        &self.fingerprint
+    }
+}
+
+/// One training step's metrics. In `state.json` a row is the array `[step, loss, lr]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(from = "(u64, f64, f64)", into = "(u64, f64, f64)")]
+pub struct PolicyMetrics {
+    /// The step.
+    pub step: u64,
+    /// The diffusion loss.
+    pub loss: f64,
+    /// The learning rate.
+    pub lr: f64,
+}
+
+impl From<(u64, f64, f64)> for PolicyMetrics {
+    fn from((step, loss, lr): (u64, f64, f64)) -> Self {
+        Self { step, loss, lr }
+    }
+}
+
+impl From<PolicyMetrics> for (u64, f64, f64) {
+    fn from(m: PolicyMetrics) -> Self {
+        (m.step, m.loss, m.lr)
+    }
+}
+
+impl MetricRow for PolicyMetrics {
+    fn fields() -> Vec<Field> {
+        vec![Field::new("step", DataType::Int64, false), Field::new("loss", DataType::Float32, false), Field::new("lr", DataType::Float64, false)]
+    }
+    fn columns(rows: &[Self]) -> Vec<ArrayRef> {
+        vec![
+            Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.step as i64))),
+            Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.loss as f32))),
+            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.lr))),
+        ]
+    }
 }
 
 /// A policy in memory: network, schedule, conditioning and normalizers.
@@ -382,10 +429,6 @@ impl TrainedPolicy {
     }
 }
 
-fn model_err(e: candle_core::Error) -> Error {
-    Error::Internal(format!("policy model: {e}"))
-}
-
 /// The condition and action window of frame `t` of `episode`, appended to `cond` and `actions`.
 pub fn window(conditioning: &Conditioning, config: &DiffusionPolicyConfig, episode: &PolicyEpisode, t: usize, cond: &mut Vec<f32>, actions: &mut Vec<f32>) {
     conditioning.condition(&episode.history, t, cond);
@@ -404,7 +447,7 @@ pub fn train_policy(
     normalizers: &Normalizers,
     config: &PolicyTrainingConfig,
     dir: &Path,
-    mut progress: impl FnMut(u64, u64, f64) -> bool,
+    progress: impl FnMut(u64, u64, f64) -> bool,
 ) -> Result<PolicyRunState> {
     let first = episodes.first().ok_or_else(|| Error::Config("policy training: the dataset has no episodes".into()))?;
     let (obs_dim, action_dim) = (first.history.obs[0].len(), first.actions[0].len());
@@ -436,32 +479,29 @@ pub fn train_policy(
     }
     let data_id = content.hex();
     let fingerprint = crate::dataset::fingerprint(&[&serde_json::to_string(&run).unwrap_or_default(), &data_id]);
-    let named: HashMap<String, Var> = model.vars.data().lock().map_err(|_| Error::Internal("var map poisoned".into()))?.clone();
-    let mut sorted: Vec<(String, Var)> = named.clone().into_iter().collect();
-    sorted.sort_by(|a, b| a.0.cmp(&b.0));
+    let (named, sorted) = named_vars(&model.vars)?;
     let vars: Vec<Var> = sorted.iter().map(|(_, v)| v.clone()).collect();
-    let mut optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
-    let mut ema = Ema::new(&vars, config.ema).map_err(model_err)?;
-    let resumed = resume(dir, &model.vars, &mut optimizer, |s: &PolicyRunState| s.step, |s| s.fingerprint == fingerprint)?;
-    let mut state = match resumed {
-        Some((s, last)) => {
-            let path = last.join("ema.safetensors");
-            let saved = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| Error::model(&path, e))?;
-            let averaged = sorted
-                .iter()
-                .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(&path), format!("lacks {n}"))))
-                .collect::<Result<Vec<_>>>()?;
-            ema.restore(averaged, s.step).map_err(model_err)?;
-            s
-        }
-        None => PolicyRunState { step: 0, metrics: Vec::new(), fingerprint },
-    };
+    let optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
+    let ema = Ema::new(&vars, config.ema).map_err(model_err)?;
+    let mut learner = (optimizer, ema);
+    let fresh = || PolicyRunState { step: 0, metrics: Vec::new(), fingerprint: fingerprint.clone() };
+    let (mut state, last) = training::start(dir, &model.vars, &mut learner.0, &fingerprint, fresh)?;
+    if let Some(last) = last {
+        let path = last.join("ema.safetensors");
+        let saved = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| Error::model(&path, e))?;
+        let averaged = sorted
+            .iter()
+            .map(|(n, _)| saved.get(n).cloned().ok_or_else(|| Error::data(Location::file(&path), format!("lacks {n}"))))
+            .collect::<Result<Vec<_>>>()?;
+        learner.1.restore(averaged, state.step).map_err(model_err)?;
+    }
     write_json(&dir.join("config.json"), &run)?;
     // Every frame of every episode is a window start, drawn uniformly.
     let starts: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.actions.len()).map(move |t| (e, t))).collect();
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
     let (g, h) = (conditioning.cond_dim(), config.policy.pred_horizon);
-    while state.step < config.max_steps {
+    let averaged = |ema: &Ema| -> HashMap<String, Tensor> { sorted.iter().map(|(n, _)| n.clone()).zip(ema.averaged()).collect() };
+    let step = |state: &mut PolicyRunState, (optimizer, ema): &mut (AdamW, Ema)| -> Result<f64> {
         let step = state.step;
         let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, step, 11));
         let (mut cond, mut actions) = (Vec::with_capacity(config.batch_size * g), Vec::with_capacity(config.batch_size * h * action_dim));
@@ -484,40 +524,29 @@ pub fn train_policy(
         optimizer.step(&grads, lr).map_err(model_err)?;
         ema.update().map_err(model_err)?;
         state.step += 1;
-        state.metrics.push((state.step, loss, lr));
-        let go_on = progress(state.step, config.max_steps, loss);
-        if state.step % config.checkpoint_every == 0 || state.step == config.max_steps || !go_on {
-            let averaged: HashMap<String, Tensor> = sorted.iter().map(|(n, _)| n.clone()).zip(ema.averaged()).collect();
-            commit_checkpoint(dir, |last| {
-                save_vars(&model.vars, &last.join("model.safetensors"))?;
-                save_tensors(&averaged, &last.join("ema.safetensors"))?;
-                save_optimizer(&optimizer, &last.join("optimizer.safetensors"))?;
-                write_json(&last.join("state.json"), &state)
-            })?;
-            write_parquet(&dir.join("metrics.parquet"), &metrics_batch(&state.metrics)?)?;
-            if state.step == config.max_steps {
-                save_tensors(&averaged, &dir.join("model.safetensors"))?;
-            }
+        state.metrics.push(PolicyMetrics { step: state.step, loss, lr });
+        Ok(loss)
+    };
+    // The run's model is the average of the weights, written at the last step.
+    let checkpoint = |state: &mut PolicyRunState, (optimizer, ema): &mut (AdamW, Ema)| -> Result<()> {
+        let averaged = averaged(ema);
+        commit_checkpoint(dir, |last| {
+            save_vars(&model.vars, &last.join("model.safetensors"))?;
+            save_tensors(&averaged, &last.join("ema.safetensors"))?;
+            save_optimizer(optimizer, &last.join("optimizer.safetensors"))?;
+            write_json(&last.join("state.json"), &state)
+        })?;
+        write_metrics(&dir.join("metrics.parquet"), &state.metrics)?;
+        if state.step == config.max_steps {
+            save_tensors(&averaged, &dir.join("model.safetensors"))?;
         }
-        if !go_on {
-            break;
-        }
-    }
+        Ok(())
+    };
+    let when = Checkpoints { every: config.checkpoint_every, max_steps: config.max_steps, on_stop: true };
+    run_steps(&mut state, &mut learner, when, step, checkpoint, progress)?;
     // A run killed between its last checkpoint and the final model resumes here at max_steps.
     if state.step == config.max_steps && !dir.join("model.safetensors").exists() {
-        let averaged: HashMap<String, Tensor> = sorted.iter().map(|(n, _)| n.clone()).zip(ema.averaged()).collect();
-        save_tensors(&averaged, &dir.join("model.safetensors"))?;
+        save_tensors(&averaged(&learner.1), &dir.join("model.safetensors"))?;
     }
     Ok(state)
-}
-
-fn metrics_batch(rows: &[(u64, f64, f64)]) -> Result<RecordBatch> {
-    let schema =
-        Schema::new(vec![Field::new("step", DataType::Int64, false), Field::new("loss", DataType::Float32, false), Field::new("lr", DataType::Float64, false)]);
-    let columns: Vec<Arc<dyn Array>> = vec![
-        Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.0 as i64))),
-        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.1 as f32))),
-        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.2))),
-    ];
-    Ok(RecordBatch::try_new(Arc::new(schema), columns)?)
 }

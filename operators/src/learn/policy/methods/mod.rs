@@ -6,19 +6,9 @@
 //! history needs beyond observations ([`Memory`]): none, the Keyframe rule's FIFO (labeled in
 //! the loop at deployment) or the frozen encoder's workspace tokens. Training data, deployment
 //! and recorded rollouts follow from the memory, so adding a method that uses one of the three
-//! is this folder's one new file and one line in `methods!`.
-
-mod history_dp;
-mod keyframe;
-mod vanilla_dp;
-mod wksp;
+//! is this folder's one new file and its one line in `methods!`.
 
 use serde::{Deserialize, Serialize};
-
-pub use history_dp::HistoryDp;
-pub use keyframe::Keyframe;
-pub use vanilla_dp::VanillaDp;
-pub use wksp::Wksp;
 
 use super::{Conditioning, History};
 
@@ -81,10 +71,16 @@ pub(crate) fn recent_observations(c: &Conditioning, history: &History, t: usize,
     }
 }
 
-/// The registry: `Variant(Type)`, one line per method. The variant's kebab-case name is the
-/// serde tag of run configs and must equal the type's `NAME` (a test checks it).
+/// The registry: `Variant(file::Type)`, one line per method (it declares the file's module).
+/// The variant's kebab-case name is the serde tag of run configs and must equal the type's
+/// `NAME` (a test checks it).
 macro_rules! methods {
-    ($($variant:ident($ty:ty)),* $(,)?) => {
+    ($($variant:ident($module:ident::$ty:ident)),* $(,)?) => {
+        $(
+            mod $module;
+            pub use $module::$ty;
+        )*
+
         /// What a policy is conditioned on: one variant per method of the registry.
         #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
         #[serde(rename_all = "kebab-case", tag = "method")]
@@ -133,10 +129,10 @@ macro_rules! methods {
 }
 
 methods! {
-    VanillaDp(VanillaDp),
-    HistoryDp(HistoryDp),
-    Keyframe(Keyframe),
-    Wksp(Wksp),
+    VanillaDp(vanilla_dp::VanillaDp),
+    HistoryDp(history_dp::HistoryDp),
+    Keyframe(keyframe::Keyframe),
+    Wksp(wksp::Wksp),
 }
 
 impl Method {
