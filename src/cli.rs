@@ -568,9 +568,11 @@ pub struct InfoArgs {
     pub dir: PathBuf,
 }
 
-#[derive(Args)]
+/// `probe`: the keys of [`wksp::pipelines::probe::ProbeConfig`].
+#[derive(Args, Serialize)]
 pub struct ProbeArgs {
     /// Dataset directory.
+    #[serde(skip)]
     pub dir: PathBuf,
     /// Feature columns, comma-separated, each probed on its own (float vectors or tensors; default workspace.token).
     #[arg(long, value_delimiter = ',')]
@@ -595,6 +597,7 @@ pub struct ProbeArgs {
     pub folds: Option<usize>,
     /// Write report.md and report.json here.
     #[arg(long)]
+    #[serde(skip)]
     pub out: Option<PathBuf>,
 }
 

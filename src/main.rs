@@ -249,18 +249,7 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
 
 fn probe(args: &cli::ProbeArgs) -> Result<()> {
     use wksp::pipelines::probe::{ProbeConfig, probe};
-    // Defaults live in `ProbeConfig::default`; a flag replaces one.
-    let defaults = ProbeConfig::default();
-    let config = ProbeConfig {
-        features: args.features.clone().unwrap_or(defaults.features),
-        target: args.target.clone().unwrap_or(defaults.target),
-        anchor: args.anchor.clone().unwrap_or(defaults.anchor),
-        from: args.from.unwrap_or(defaults.from),
-        to: args.to.unwrap_or(defaults.to),
-        step: args.step.unwrap_or(defaults.step),
-        folds: args.folds.unwrap_or(defaults.folds),
-        ridge: defaults.ridge,
-    };
+    let config = resolve_flags(&ProbeConfig::default(), None, args)?;
     let report = probe(&args.dir, &config)?;
     let markdown = report.to_markdown();
     print!("{markdown}");
