@@ -157,6 +157,22 @@ fn out_of_order_episodes_and_existing_outputs_are_refused() {
     assert!(err.contains("already holds a dataset"), "{err}");
 }
 
+#[test]
+fn a_second_writer_of_the_same_output_fails_at_once_and_leaves_the_first_ones_staging() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("d");
+    let t = task();
+    let mut first = DatasetWriter::create(&root, t.schema(), meta("fp"), few_episode_files()).unwrap();
+    first.write_episode(&t.demonstrate(5, 0).unwrap().frames).unwrap();
+    // Another pipeline's writer would start over and delete the staging: it is refused instead.
+    let err = DatasetWriter::create(&root, t.schema(), meta("other"), few_episode_files()).err().unwrap().to_string();
+    assert!(err.contains(&format!("in use by pid {}", std::process::id())), "{err}");
+    first.write_episode(&t.demonstrate(5, 1).unwrap().frames).unwrap();
+    let info = first.finish().unwrap();
+    assert_eq!(info.total_episodes, 2);
+    assert!(!dir.path().join("d.lock").exists());
+}
+
 // ---- bad inputs ----
 
 fn good_dataset(dir: &Path) -> PathBuf {

@@ -107,3 +107,16 @@ fn encoding_a_dataset_is_the_same_on_one_and_two_workers() {
     assert!(err.contains("model.safetensors"), "{err}");
     assert!(stage.build(&task.schema()).err().unwrap().to_string().contains("model.safetensors"));
 }
+
+#[test]
+fn a_second_trainer_of_the_same_run_directory_fails_at_once() {
+    let (episodes, _) = salient_episodes(8, 8);
+    let config = EncoderTrainingConfig { max_steps: 2, eval_every: 2, batch_size: 2, ..EncoderTrainingConfig::preset("test").unwrap() };
+    let run = tempfile::tempdir().unwrap();
+    let held = wksp_operators::core::lock::DirLock::acquire(run.path(), "training run").unwrap();
+    let err = train_encoder(&episodes, &config, run.path(), |_, _, _| true).unwrap_err().to_string();
+    assert!(err.contains("training run is in use by pid"), "{err}");
+    assert!(!run.path().join("config.json").exists(), "nothing written");
+    drop(held);
+    train_encoder(&episodes, &config, run.path(), |_, _, _| true).unwrap();
+}

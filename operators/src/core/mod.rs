@@ -5,5 +5,6 @@
 pub mod batch;
 pub mod dataflow;
 pub mod error;
+pub mod lock;
 pub mod op;
 pub mod schema;

@@ -6,7 +6,8 @@
 //! Out: the LeRobot v3 layout of [`crate::dataset`].
 //!
 //! # Atomicity and resume
-//! Everything is written under `DIR.partial/`. A data file is written as `*.parquet.tmp` and
+//! The writer holds the lock `DIR.lock` ([`crate::core::lock`]) while it writes; a second
+//! writer of the same output fails at once. Everything is written under `DIR.partial/`. A data file is written as `*.parquet.tmp` and
 //! renamed when closed; then `progress.json` (rewritten atomically) records it with its
 //! episodes. [`DatasetWriter::finish`] writes the metadata and renames `DIR.partial` to `DIR`.
 //! A writer created again with the same fingerprint keeps the closed files and reports their
@@ -31,6 +32,7 @@ use super::stats::FeatureStats;
 use super::{CODEBASE_VERSION, DATA_PATH_TEMPLATE, EPISODES_PATH, INFO_PATH, PARTIAL_SUFFIX, STATS_PATH, TASKS_PATH, data_file_path};
 use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
+use crate::core::lock::DirLock;
 use crate::core::schema::{EPISODE_INDEX, INDEX};
 
 /// Size bounds of the files a writer produces.
@@ -99,11 +101,14 @@ pub struct DatasetWriter {
     options: WriterOptions,
     progress: Progress,
     open: Option<OpenFile>,
+    /// Held while writing: a second writer of the same output fails at once.
+    _lock: DirLock,
 }
 
 impl DatasetWriter {
     /// Starts (or resumes) writing the dataset `root` with frames of `schema`.
     pub fn create(root: &Path, schema: SchemaRef, meta: DatasetMeta, options: WriterOptions) -> Result<Self> {
+        let lock = DirLock::acquire(root, "output")?;
         if root.join(INFO_PATH).exists() {
             return Err(Error::Config(format!("{} already holds a dataset; remove it or choose another output", root.display())));
         }
@@ -135,7 +140,7 @@ impl DatasetWriter {
             }
         };
         let stored = super::stored::stored_schema(&schema);
-        Ok(Self { root: root.to_path_buf(), staging, schema, stored, meta, options, progress, open: None })
+        Ok(Self { root: root.to_path_buf(), staging, schema, stored, meta, options, progress, open: None, _lock: lock })
     }
 
     /// Episodes a writer of `root` with `fingerprint` would resume from, read without touching

@@ -453,6 +453,8 @@ pub fn train_encoder(
     if let Some(e) = episodes.iter().find(|e| e.is_empty()) {
         return Err(Error::data(Location::default().episode(e.episode), "an episode with no frames"));
     }
+    // One trainer per run directory: a second one fails at once instead of mixing checkpoints.
+    let _lock = crate::core::lock::DirLock::acquire(run, "training run")?;
     crate::models::optim::check_training("encoder training", config.lr, config.grad_clip, config.batch_size, ("eval_every", config.eval_every))
         .map_err(Error::Config)?;
     let mut config = config.clone();

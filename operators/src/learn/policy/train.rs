@@ -455,6 +455,8 @@ pub fn train_policy(
     if let Some(e) = episodes.iter().find(|e| e.history.is_empty() || e.history.obs[0].len() != obs_dim || e.actions[0].len() != action_dim) {
         return Err(Error::data(Location::default().episode(e.episode), "episodes must be non-empty and share observation and action widths"));
     }
+    // One trainer per run directory: a second one fails at once instead of mixing checkpoints.
+    let _lock = crate::core::lock::DirLock::acquire(dir, "training run")?;
     crate::models::optim::check_training("policy training", config.lr, config.grad_clip, config.batch_size, ("checkpoint_every", config.checkpoint_every))
         .map_err(Error::Config)?;
     if config.image.is_some() && config.method.memory() == Memory::WorkspaceTokens {
