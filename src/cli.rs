@@ -255,7 +255,7 @@ pub struct ClientFlags {
 #[derive(Args, Serialize)]
 pub struct PromptFlags {
     /// Use a built-in task's prompts (paper appendix C): cube-drop, drawer-recall, balance-bar, half-and-half.
-    #[arg(long = "prompts", id = "prompts")]
+    #[arg(long = "prompts", id = "prompts", value_name = "PROMPTS")]
     pub task: Option<String>,
 }
 
@@ -314,7 +314,7 @@ pub struct PointArgs {
 #[derive(Args, Serialize)]
 pub struct PointerFlags {
     /// Pointer.
-    #[arg(long = "pointer", value_enum)]
+    #[arg(long = "pointer", value_enum, value_name = "POINTER")]
     pub kind: Option<PointerName>,
     /// Oracle: standard deviation of the point jitter, pixels.
     #[arg(long)]
@@ -659,7 +659,7 @@ pub struct TrainPolicyArgs {
 #[derive(Args, Serialize)]
 pub struct ImageFeatureFlags {
     /// Image tasks, the baselines: append each frame's mean patch token from this token column (from `wksp tokenize`, e.g. tokens.global) to its observation; rollouts run the same backbone on the camera.
-    #[arg(long = "image-features")]
+    #[arg(long = "image-features", value_name = "IMAGE_FEATURES")]
     pub tokens: Option<String>,
 }
 
@@ -688,6 +688,9 @@ pub struct EvalArgs {
     /// Rollouts.
     #[arg(long, default_value_t = 100)]
     pub episodes: usize,
+    /// Rollouts alive at once (episodes run in waves of this many: bounded memory; each rollout's noise is its own).
+    #[arg(long, default_value_t = 32)]
+    pub wave: usize,
     /// Seed of the environments and of sampling.
     #[arg(long, default_value_t = 1_000_003)]
     pub seed: u64,

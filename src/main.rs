@@ -136,6 +136,15 @@ fn label(args: &cli::LabelArgs) -> Result<()> {
 }
 
 fn point(args: &cli::PointArgs) -> Result<()> {
+    let p = &args.pointer;
+    let openai = matches!(p.kind, Some(cli::PointerName::OpenAi));
+    let oracle = matches!(p.kind, Some(cli::PointerName::Oracle)) || (p.kind.is_none() && args.config.is_none());
+    if openai && (p.jitter_px.is_some() || p.drop_rate.is_some() || p.seed.is_some()) {
+        bail!("--jitter-px, --drop-rate and --seed are oracle flags; --pointer openai asks a server");
+    }
+    if oracle && (p.vlm.given() || p.format.is_some()) {
+        bail!("--format, --endpoint, --model, --prompts, --max-in-flight, --cache-dir and --api-key-env need --pointer openai");
+    }
     let mut flags = table_of(args, "the flags")?;
     if args.config.is_none() && args.pointer.kind.is_none() {
         // Without a file or --pointer, the oracle.
@@ -218,6 +227,7 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
         false_positive_rate: args.false_positive_rate,
         false_negative_rate: args.false_negative_rate,
         keyframe: KeyframeFlags { ignore_before: args.ignore_before, sample_rate: args.sample_rate, cooldown: args.cooldown, max_events: args.max_events },
+        wave: args.wave,
         out: args.out.clone(),
         record: args.record.clone(),
     };

@@ -217,3 +217,31 @@ fn recorded_rollouts_are_the_same_rollouts_as_a_dataset_with_their_memory_and_ou
     let err = write_recording(&out.path().join("none"), &task, serde_json::json!({}), &[]).unwrap_err();
     assert!(err.to_string().contains("no rollouts"), "{err}");
 }
+
+#[test]
+fn rollouts_in_waves_of_any_size_are_the_same_rollouts() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 8);
+    let method = Method::VanillaDp(VanillaDp);
+    let dir = tempfile::tempdir().unwrap();
+    let config = PolicyTrainingConfig { max_steps: 30, ..PolicyTrainingConfig::preset("test", method.clone()).unwrap() };
+    train_policy(&episodes(&batches, &method, &norm), &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let policy = TrainedPolicy::load(dir.path()).unwrap();
+    let deployment = Deployment::for_method(&method, None).unwrap();
+    let rollouts = |wave: usize| {
+        let eval = EvalConfig { episodes: 7, wave, ..Default::default() };
+        let (_, _, recorded) = evaluate_recorded(&task, &policy, &deployment, &eval, |_, _| {}).unwrap();
+        recorded.iter().map(|frames| wksp_operators::core::batch::f32_vector_rows(frames, "action").unwrap().0).collect::<Vec<_>>()
+    };
+    let all = rollouts(100);
+    // A rollout's noise is its own; what its batch changes is the last bits of the network's
+    // batched matmuls (7e-7 here), not its rollout.
+    for wave in [1, 3] {
+        let got = rollouts(wave);
+        assert_eq!(got.iter().map(Vec::len).collect::<Vec<_>>(), all.iter().map(Vec::len).collect::<Vec<_>>(), "wave {wave}");
+        let worst = got.iter().zip(&all).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0f32, f32::max);
+        assert!(worst < 1e-5, "wave {wave}: actions differ by {worst}");
+    }
+    let eval = EvalConfig { episodes: 2, wave: 0, ..Default::default() };
+    assert!(evaluate(&task, &policy, &deployment, &eval, |_, _| {}).err().unwrap().to_string().contains("wave"));
+}

@@ -146,7 +146,7 @@ impl StageConfig {
 }
 
 /// The event rules for PointGoal's one-frame event, as the quickstart compares them
-/// ([`point_goal::WKSP_EVENTS`], [`point_goal::KEYFRAME`]).
+/// ([`wksp_operators::tasks::point_goal::WKSP_EVENTS`], [`wksp_operators::tasks::point_goal::KEYFRAME`]).
 pub fn point_goal_rules() -> Vec<(&'static str, EventsConfig)> {
     use wksp_operators::tasks::point_goal;
     vec![("wksp", EventsConfig::Wksp(point_goal::WKSP_EVENTS)), ("keyframe", EventsConfig::Keyframe(point_goal::KEYFRAME))]

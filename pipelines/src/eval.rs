@@ -33,6 +33,8 @@ pub struct EvalRequest {
     pub false_negative_rate: Option<f64>,
     /// Keyframe: rule settings, each of which must agree with the recorded rule.
     pub keyframe: KeyframeFlags,
+    /// Rollouts alive at once.
+    pub wave: usize,
     /// Where `episodes.parquet` and `summary.json` go.
     pub out: PathBuf,
     /// Also record every rollout as a dataset here.
@@ -58,6 +60,7 @@ pub fn run_eval(request: &EvalRequest, progress: impl FnMut(usize, usize)) -> Re
             seed: request.seed,
         },
         keyframe: record.keyframe(request.keyframe, &request.policy)?,
+        wave: request.wave,
     };
     if let Some(dir) = request.record.as_ref().filter(|d| d.join(INFO_PATH).exists()) {
         // Before the rollouts, not after them: the writer would refuse it then.

@@ -47,11 +47,17 @@ pub fn table_of(value: &impl Serialize, what: &str) -> Result<toml::Table> {
     toml::Table::try_from(value).map_err(|e| Error::Internal(format!("{what} as TOML: {e}")))
 }
 
-/// Lays `top` over `base`: a table replaces key by key, anything else whole.
+/// The keys that say which variant a table is (`[backbone] kind`, `[method] method`, ...).
+const TAGS: [&str; 5] = ["kind", "task", "method", "labeler", "rule"];
+
+/// Lays `top` over `base`: a table replaces key by key, anything else whole; a table whose
+/// variant tag changes (`kind = "dinov2"` over `kind = "builtin"`) replaces the whole table,
+/// since the old variant's keys mean nothing to the new one.
 pub fn overlay(base: &mut toml::Table, top: toml::Table) {
+    let retagged = |b: &toml::Table, t: &toml::Table| TAGS.iter().any(|k| matches!((b.get(*k), t.get(*k)), (Some(old), Some(new)) if old != new));
     for (k, v) in top {
         match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => overlay(b, t),
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) if !retagged(b, &t) => overlay(b, t),
             (_, v) => {
                 base.insert(k, v);
             }
@@ -125,6 +131,13 @@ mod tests {
         // No flags given: the empty station table of the flags changes nothing.
         let config: Config = resolve(&preset(), None, &Flags::default()).unwrap();
         assert_eq!(config, preset());
+    }
+
+    #[test]
+    fn a_table_of_another_variant_replaces_the_whole_table() {
+        let mut base: toml::Table = toml::from_str("[backbone]\nkind = \"builtin\"\ndim = 64\n[pointer]\nkind = \"oracle\"\n").unwrap();
+        overlay(&mut base, toml::from_str("[backbone]\nkind = \"dinov2\"\npath = \"d\"\n[pointer]\njitter_px = 2.0\n").unwrap());
+        assert_eq!(base, toml::from_str("[backbone]\nkind = \"dinov2\"\npath = \"d\"\n[pointer]\nkind = \"oracle\"\njitter_px = 2.0\n").unwrap());
     }
 
     #[test]

@@ -17,7 +17,7 @@
 //! | `privileged.event` | Boolean | the source: ground truth of the task's event question |
 //! | `label.event` | Boolean, null where not sampled | the labeler |
 //! | `event.index` | Int32, null where not an event | post-processing: ordinal of the event |
-//! | `event.memory` | List<Int64> | post-processing: event frames remembered at this frame |
+//! | `event.memory` | `List<Int64>` | post-processing: event frames remembered at this frame |
 //! | `observation.images.<camera>` | Struct<bytes: Binary, path: Utf8> | the simulator: PNG bytes (LeRobot's image feature) |
 
 use std::sync::Arc;

@@ -118,13 +118,32 @@ impl DiffusionPolicy {
         (pred - eps)?.sqr()?.mean_all()
     }
 
-    /// Samples normalized action sequences `[B, T, A]` for conditions `[B, G]`.
+    /// Samples normalized action sequences `[B, T, A]` for conditions `[B, G]`, all noise
+    /// drawn from one stream seeded with `seed`.
     pub fn sample(&self, cond: &Tensor, seed: u64) -> Result<Tensor> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        self.sample_with(cond, |n| normals(&mut rng, n))
+    }
+
+    /// As [`Self::sample`], row `i`'s noise from its own stream seeded with `seeds[i]`: a row's
+    /// draws do not depend on which other rows share its batch.
+    pub fn sample_rows(&self, cond: &Tensor, seeds: &[u64]) -> Result<Tensor> {
+        if seeds.len() != cond.dim(0)? {
+            candle_core::bail!("{} seeds for {} conditions", seeds.len(), cond.dim(0)?);
+        }
+        let mut rngs: Vec<ChaCha8Rng> = seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
+        self.sample_with(cond, |n| {
+            let per_row = n / rngs.len().max(1);
+            rngs.iter_mut().flat_map(|rng| normals(rng, per_row)).collect()
+        })
+    }
+
+    /// The sampling loop; `noise(n)` draws `n = B * T * A` standard normals, row-major.
+    fn sample_with(&self, cond: &Tensor, mut noise: impl FnMut(usize) -> Vec<f32>) -> Result<Tensor> {
         let b = cond.dim(0)?;
         let (t, a) = (self.config.pred_horizon, self.config.unet.action_dim);
         let device: &Device = cond.device();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut x = Tensor::from_vec(normals(&mut rng, b * t * a), (b, t, a), device)?;
+        let mut x = Tensor::from_vec(noise(b * t * a), (b, t, a), device)?;
         let plan = self.scheduler.plan(self.config.sampler, self.config.inference_steps).map_err(candle_core::Error::wrap)?;
         let range = self.scheduler.config().clip_sample_range;
         for k in &plan {
@@ -139,7 +158,7 @@ impl DiffusionPolicy {
                 next = (next + (&eps * k.c)?)?;
             }
             if k.sigma > 0.0 {
-                next = (next + (Tensor::from_vec(normals(&mut rng, b * t * a), (b, t, a), device)? * k.sigma)?)?;
+                next = (next + (Tensor::from_vec(noise(b * t * a), (b, t, a), device)? * k.sigma)?)?;
             }
             // Detached: only the last sample is needed, not the graph of every denoising pass.
             x = next.detach();

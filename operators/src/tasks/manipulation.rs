@@ -242,7 +242,7 @@ pub struct Prompts {
 }
 
 /// A task's labeling parameters (paper appendix C, table "Parameters for VLM Prompting"):
-/// what `wksp label`, `wksp events` and `wksp point` take for it with `--preset TASK`.
+/// what `wksp label`, `wksp events` and `wksp point` take for it with `--task TASK`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct Labeling {
     /// Transient points every this many frames (0: none; HalfAndHalf has no transient prompt).
@@ -328,7 +328,7 @@ pub enum PrivilegedKind {
     Bool,
     /// Int64.
     Int,
-    /// One f32 (a scalar column: LeRobot stores shape [1] as a scalar).
+    /// One f32 (a scalar column: LeRobot stores shape `[1]` as a scalar).
     Float,
     /// f32 x n, n > 1.
     Floats(usize),

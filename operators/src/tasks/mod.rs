@@ -3,7 +3,7 @@
 //! A [`Task`] turns an episode seed into one expert episode in the demonstration schema
 //! (key columns, `observation.state`, `action`, `privileged.*`), so that collection is the
 //! same loop for every task and any number of workers. Every task is one file, listed once in
-//! the [`tasks!`] registry, from which [`TaskConfig`] and the CLI's list follow.
+//! the `tasks!` registry, from which [`TaskConfig`] and the CLI's list follow.
 
 pub mod manipulation;
 pub mod recorder;

@@ -27,7 +27,7 @@ pub enum FrameValue {
     Bool(bool),
     /// Int64.
     Int(i64),
-    /// One f32 (a scalar column: LeRobot stores shape [1] as a scalar).
+    /// One f32 (a scalar column: LeRobot stores shape `[1]` as a scalar).
     Float(f32),
     /// f32 x n (NaN where not visible / not defined).
     Floats(Vec<f32>),

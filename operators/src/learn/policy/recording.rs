@@ -8,7 +8,7 @@
 //! | column | type | meaning |
 //! |---|---|---|
 //! | `eval.replan` | bool | a new action chunk was sampled at this step |
-//! | `event.memory` | List<Int64> | keyframe only: the Keyframe rule's FIFO after this step (frame indices), as the events stage writes it |
+//! | `event.memory` | `List<Int64>` | keyframe only: the Keyframe rule's FIFO after this step (frame indices), as the events stage writes it |
 //! | `workspace.token` | f32 x D | wksp only: the frozen encoder's token at this step (not normalized), as `wksp encode` writes it |
 //! | `workspace.slot_probability` | f32 x m (f32 when m = 1) | wksp only: the set decoder's existence probability of each of its m slots, read from that token (the paper's decoder firing) |
 //! | `eval.outcome` | string | how the episode ended (`success`, `memory-error`, `control-error`), on every frame |

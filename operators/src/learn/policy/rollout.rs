@@ -1,6 +1,9 @@
 //! Closed-loop evaluation (Diffusion Policy's env runner): receding horizon with action chunks.
 //! Every `action_horizon` steps the policy samples `pred_horizon` actions and executes
-//! `a_t .. a_{t+Ta-1}`; episodes run side by side and replan in one batch.
+//! `a_t .. a_{t+Ta-1}`; episodes run side by side in waves of `wave` and replan in one batch.
+//! A rollout's sampling noise comes from (seed, episode, its replan count) alone, so its chunks
+//! do not depend on which rollouts share its wave or batch (beyond the last bits of batched
+//! matmuls).
 //!
 //! At deployment each method builds its own [`History`] from what a robot would have: the
 //! observations, and what its [`super::memory::RolloutMemory`] observes each step (nothing, the
@@ -46,11 +49,20 @@ pub struct EvalConfig {
     pub labeler: OracleLabelerConfig,
     /// Keyframe: the rule run on its answers (as in training).
     pub keyframe: KeyframeConfig,
+    /// Rollouts alive at once (their environments, encoder caches and recordings): episodes
+    /// run in waves of this many, which bounds memory. A rollout's noise is its own, so the
+    /// wave changes only the last bits of the network's batched arithmetic.
+    #[serde(default = "default_wave")]
+    pub wave: usize,
+}
+
+fn default_wave() -> usize {
+    32
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { episodes: 100, seed: 1_000_003, labeler: OracleLabelerConfig::default(), keyframe: KeyframeConfig::default() }
+        Self { episodes: 100, seed: 1_000_003, labeler: OracleLabelerConfig::default(), keyframe: KeyframeConfig::default(), wave: default_wave() }
     }
 }
 
@@ -173,101 +185,105 @@ fn run(
     let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
     let step_schema = if record { Some(recording::step_schema(task, &conditioning.method, deployment.encoder_shape())?) } else { None };
     let keyframe = || KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe };
-    let mut rollouts: Vec<Rollout> = (0..config.episodes as i64)
-        .map(|episode| {
-            let env_seed = episode_seed(config.seed, episode);
-            Ok(Rollout {
-                episode,
-                env_seed,
-                env: task.env(env_seed),
-                history: History::default(),
-                memory: deployment.start(keyframe(), norm, config.seed, episode)?,
-                queue: Default::default(),
-                replans: 0,
-                replan_ms: 0.0,
-                recorder: step_schema.as_ref().map(|s| FrameRecorder::new(s.clone(), task.fps())).transpose()?,
+    if config.wave == 0 {
+        return Err(Error::Config("eval: wave must be at least 1 (rollouts alive at once)".into()));
+    }
+    let (mut results, mut recorded) = (Vec::with_capacity(config.episodes), Vec::new());
+    for first in (0..config.episodes).step_by(config.wave) {
+        let wave = first as i64..(first + config.wave).min(config.episodes) as i64;
+        let mut rollouts: Vec<Rollout> = wave
+            .map(|episode| {
+                let env_seed = episode_seed(config.seed, episode);
+                Ok(Rollout {
+                    episode,
+                    env_seed,
+                    env: task.env(env_seed),
+                    history: History::default(),
+                    memory: deployment.start(keyframe(), norm, config.seed, episode)?,
+                    queue: Default::default(),
+                    replans: 0,
+                    replan_ms: 0.0,
+                    recorder: step_schema.as_ref().map(|s| FrameRecorder::new(s.clone(), task.fps())).transpose()?,
+                })
             })
-        })
-        .collect::<Result<_>>()?;
-    let mut replan_round = 0u64;
-    loop {
-        // Observe: every live rollout records step t.
-        let live: Vec<usize> = (0..rollouts.len()).filter(|&i| !rollouts[i].env.done()).collect();
-        if live.is_empty() {
-            break;
-        }
-        let mut observe_ms = vec![0.0; rollouts.len()];
-        for &i in &live {
-            let started = Instant::now();
-            let r = &mut rollouts[i];
-            let t = r.env.t();
-            let raw = r.env.observation();
-            if raw.len() != state_dim {
-                return Err(Error::Config(format!("the environment's observations are {} wide, the policy's {state_dim}", raw.len())));
+            .collect::<Result<_>>()?;
+        loop {
+            // Observe: every live rollout records step t.
+            let live: Vec<usize> = (0..rollouts.len()).filter(|&i| !rollouts[i].env.done()).collect();
+            if live.is_empty() {
+                break;
             }
-            let mut obs = norm.obs.normalize(&raw);
-            if let Some((backbone, camera, shape, image_norm)) = &image {
-                let tokens = camera_tokens(r.env.as_ref(), backbone.as_ref(), camera, *shape)?;
-                obs.extend(image_norm.normalize(&mean_token(&tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(model_err)?, shape[1])));
-            }
-            r.history.obs.push(obs);
-            r.memory.observe(r.env.as_ref(), t, &raw, &mut r.history)?;
-            observe_ms[i] = started.elapsed().as_secs_f64() * 1e3;
-        }
-        for &i in &live {
-            rollouts[i].replan_ms += observe_ms[i];
-        }
-        // Replan, in one batch, the rollouts whose chunk is used up.
-        let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].queue.is_empty()).collect();
-        if !needy.is_empty() {
-            let started = Instant::now();
-            let mut cond = Vec::with_capacity(needy.len() * conditioning.cond_dim());
-            for &i in &needy {
-                let r = &rollouts[i];
-                conditioning.condition(&r.history, r.env.t(), &mut cond);
-            }
-            let chunks = policy.act(&cond, mix(config.seed, replan_round, 5))?;
-            replan_round += 1;
-            let share = started.elapsed().as_secs_f64() * 1e3 / needy.len() as f64;
-            for (&i, chunk) in needy.iter().zip(chunks) {
+            let mut observe_ms = vec![0.0; rollouts.len()];
+            for &i in &live {
+                let started = Instant::now();
                 let r = &mut rollouts[i];
-                let start = pc.obs_horizon - 1;
-                r.queue.extend(chunk.into_iter().skip(start).take(pc.action_horizon));
-                r.replans += 1;
-                r.replan_ms += share;
+                let t = r.env.t();
+                let raw = r.env.observation();
+                if raw.len() != state_dim {
+                    return Err(Error::Config(format!("the environment's observations are {} wide, the policy's {state_dim}", raw.len())));
+                }
+                let mut obs = norm.obs.normalize(&raw);
+                if let Some((backbone, camera, shape, image_norm)) = &image {
+                    let tokens = camera_tokens(r.env.as_ref(), backbone.as_ref(), camera, *shape)?;
+                    obs.extend(image_norm.normalize(&mean_token(&tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(model_err)?, shape[1])));
+                }
+                r.history.obs.push(obs);
+                r.memory.observe(r.env.as_ref(), t, &raw, &mut r.history)?;
+                observe_ms[i] = started.elapsed().as_secs_f64() * 1e3;
             }
-            progress(rollouts.iter().filter(|r| r.env.done()).count(), rollouts.len());
+            for &i in &live {
+                rollouts[i].replan_ms += observe_ms[i];
+            }
+            // Replan, in one batch, the rollouts whose chunk is used up.
+            let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].queue.is_empty()).collect();
+            if !needy.is_empty() {
+                let started = Instant::now();
+                let mut cond = Vec::with_capacity(needy.len() * conditioning.cond_dim());
+                for &i in &needy {
+                    let r = &rollouts[i];
+                    conditioning.condition(&r.history, r.env.t(), &mut cond);
+                }
+                // Each rollout's noise from (seed, episode, its replan count) alone.
+                let seeds: Vec<u64> = needy.iter().map(|&i| mix(mix(config.seed, rollouts[i].episode as u64, 5), rollouts[i].replans as u64, 6)).collect();
+                let chunks = policy.act_rows(&cond, &seeds)?;
+                let share = started.elapsed().as_secs_f64() * 1e3 / needy.len() as f64;
+                for (&i, chunk) in needy.iter().zip(chunks) {
+                    let r = &mut rollouts[i];
+                    let start = pc.obs_horizon - 1;
+                    r.queue.extend(chunk.into_iter().skip(start).take(pc.action_horizon));
+                    r.replans += 1;
+                    r.replan_ms += share;
+                }
+                progress(results.len() + rollouts.iter().filter(|r| r.env.done()).count(), config.episodes);
+            }
+            for &i in &live {
+                let r = &mut rollouts[i];
+                let action = r.queue.pop_front().ok_or_else(|| Error::Internal("empty action queue after a replan".into()))?;
+                if let Some(recorder) = &mut r.recorder {
+                    let mut values = r.env.frame_values(&action).ok_or_else(|| Error::Config(format!("{} cannot record its rollouts", task.name())))?;
+                    values.push(FrameValue::Bool(needy.contains(&i)));
+                    values.extend(r.memory.recorded()?);
+                    recorder.push(values)?;
+                }
+                r.env.step(&action);
+            }
         }
-        for &i in &live {
-            let r = &mut rollouts[i];
-            let action = r.queue.pop_front().ok_or_else(|| Error::Internal("empty action queue after a replan".into()))?;
-            if let Some(recorder) = &mut r.recorder {
-                let mut values = r.env.frame_values(&action).ok_or_else(|| Error::Config(format!("{} cannot record its rollouts", task.name())))?;
-                values.push(FrameValue::Bool(needy.contains(&i)));
-                values.extend(r.memory.recorded()?);
-                recorder.push(values)?;
+        for r in rollouts {
+            let result = EpisodeResult {
+                episode: r.episode,
+                env_seed: r.env_seed,
+                outcome: r.env.outcome(),
+                steps: r.env.t(),
+                replans: r.replans,
+                replan_ms: r.replan_ms / r.replans.max(1) as f64,
+            };
+            if let Some(recorder) = r.recorder {
+                recorded.push(recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())?);
             }
-            r.env.step(&action);
+            results.push(result);
         }
     }
-    let results: Vec<EpisodeResult> = rollouts
-        .iter()
-        .map(|r| EpisodeResult {
-            episode: r.episode,
-            env_seed: r.env_seed,
-            outcome: r.env.outcome(),
-            steps: r.env.t(),
-            replans: r.replans,
-            replan_ms: r.replan_ms / r.replans.max(1) as f64,
-        })
-        .collect();
     let summary = summarize(conditioning.method.name(), &results);
-    let mut recorded = Vec::new();
-    for (r, result) in rollouts.into_iter().zip(&results) {
-        if let Some(recorder) = r.recorder {
-            recorded.push(recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())?);
-        }
-    }
     Ok((results, summary, recorded))
 }
 

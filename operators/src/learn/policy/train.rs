@@ -415,14 +415,24 @@ impl TrainedPolicy {
         Ok(policy)
     }
 
-    /// Samples action chunks for a batch of conditions `[B, G]`: `B` rows of `pred_horizon`
-    /// denormalized actions, each `action_dim` wide.
+    /// Action chunks (denormalized) for a batch of condition vectors, `cond` holding `B`
+    /// rows of the condition width; all noise from `seed`.
     pub fn act(&self, cond: &[f32], seed: u64) -> Result<Vec<Vec<Vec<f32>>>> {
+        self.act_with(cond, |policy, cond| policy.sample(cond, seed))
+    }
+
+    /// As [`Self::act`], row `i`'s noise from `seeds[i]` alone (closed loop: a rollout's
+    /// chunks do not depend on which rollouts replan beside it).
+    pub fn act_rows(&self, cond: &[f32], seeds: &[u64]) -> Result<Vec<Vec<Vec<f32>>>> {
+        self.act_with(cond, |policy, cond| policy.sample_rows(cond, seeds))
+    }
+
+    fn act_with(&self, cond: &[f32], sample: impl Fn(&DiffusionPolicy, &Tensor) -> candle_core::Result<Tensor>) -> Result<Vec<Vec<Vec<f32>>>> {
         let g = self.run.conditioning.cond_dim();
         let b = cond.len() / g.max(1);
         let run = || -> candle_core::Result<Vec<Vec<Vec<f32>>>> {
             let cond = Tensor::from_slice(cond, (b, g), &Device::Cpu)?;
-            self.policy.sample(&cond, seed)?.to_vec3::<f32>()
+            sample(&self.policy, &cond)?.to_vec3::<f32>()
         };
         let sampled = run().map_err(model_err)?;
         Ok(sampled.into_iter().map(|chunk| chunk.into_iter().map(|a| self.run.normalizers.action.denormalize(&a)).collect()).collect())

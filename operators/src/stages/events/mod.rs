@@ -3,7 +3,7 @@
 //!
 //! Both rules write the same two columns, so everything downstream reads them alike:
 //! `event.index` (Int32, the event's ordinal on an event frame, null elsewhere) and
-//! `event.memory` (List<Int64>, the event frames remembered at this frame).
+//! `event.memory` (`List<Int64>`, the event frames remembered at this frame).
 //!
 //! - [`wksp`]: offline, over the whole episode: the median frame of each run of positives.
 //! - [`keyframe`]: causal, as a deployed Keyframe baseline sees it: rising edges.

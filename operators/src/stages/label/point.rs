@@ -209,6 +209,8 @@ impl Stage for PointConfig {
         schema::require(input, EPISODE_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, FRAME_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, EVENT_INDEX, stage, "Int32 event ordinals (run `wksp events` first)", |t| t == &DataType::Int32)?;
+        // The pointer's own checks (rates, columns, its client's config); building one sends nothing.
+        self.make_pointer(input, 0)?;
         schema::with_appended(
             input,
             vec![Field::new(LABEL_POINT_EVENT, schema::points_type(), true), Field::new(LABEL_POINT_TRANSIENT, schema::points_type(), true)],

@@ -1,4 +1,4 @@
-//! The methods the paper compares, one file each, listed once in [`methods!`] below: the
+//! The methods the paper compares, one file each, listed once in `methods!` below: the
 //! registry from which the CLI, the pipeline configs and the experiments take their lists.
 //!
 //! A method says what the policy is conditioned on at step t ([`PolicyMethod::condition`],

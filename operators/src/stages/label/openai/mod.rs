@@ -110,7 +110,10 @@ impl Stage for OpenAiLabelerConfig {
         )
     }
     fn plan(&self, input: &SchemaRef) -> Result<SchemaRef> {
-        self.checked(input).map(|(_, output)| output)
+        let (_, output) = self.checked(input)?;
+        // The client's config (endpoints, model, API key variable); building one sends nothing.
+        VlmClient::new(&self.client, 0, "label (openai)")?;
+        Ok(output)
     }
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
         self.build_on_worker(input, 0, 1)
