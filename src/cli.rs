@@ -56,6 +56,8 @@ pub enum Command {
     Plot(PlotArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
     Run(RunArgs),
+    /// Bound a VLM response cache: remove the least recently used replies until it holds at most --max-mb.
+    CachePrune(CachePruneArgs),
 }
 
 /// Workers and processes of the timely dataflow (timely's own -n/-p/-h options).
@@ -599,6 +601,15 @@ pub struct ProbeArgs {
     #[arg(long)]
     #[serde(skip)]
     pub out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct CachePruneArgs {
+    /// The cache directory (a labeler's or pointer's `cache_dir`).
+    pub dir: PathBuf,
+    /// The most the cache may hold afterwards, MB.
+    #[arg(long, allow_hyphen_values = true)]
+    pub max_mb: f64,
 }
 
 #[derive(Args)]

@@ -63,6 +63,7 @@ fn main() {
         }
         Command::Info(a) => Dataset::open(&a.dir).and_then(|d| inspect::summary(&d, true)).map_err(anyhow::Error::from).and_then(|text| write_stdout(&text)),
         Command::Run(a) => run(a),
+        Command::CachePrune(a) => cache_prune(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
@@ -280,6 +281,23 @@ fn run(args: &cli::RunArgs) -> Result<()> {
     if summary.info.is_some() {
         write_stdout(&inspect::summary(&Dataset::open(&summary.output)?, false)?)?;
     }
+    Ok(())
+}
+
+fn cache_prune(args: &cli::CachePruneArgs) -> Result<()> {
+    if !(args.max_mb.is_finite() && args.max_mb >= 0.0) {
+        bail!("--max-mb must be a size in MB (>= 0), got {}", args.max_mb);
+    }
+    let report = wksp::operators::stages::label::openai::cache::prune(&args.dir, (args.max_mb * 1024.0 * 1024.0) as u64)?;
+    let mb = |b: u64| b as f64 / (1024.0 * 1024.0);
+    println!(
+        "{}: kept {} replies ({:.1} MB), removed {} ({:.1} MB), least recently used first",
+        args.dir.display(),
+        report.kept,
+        mb(report.kept_bytes),
+        report.removed,
+        mb(report.removed_bytes)
+    );
     Ok(())
 }
 

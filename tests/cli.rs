@@ -352,6 +352,10 @@ fn tokenize_and_openai_labeling_killed_midway_resume_without_asking_twice() {
     let twice = answered.values().filter(|&&n| n == 2).count();
     assert!(twice <= 8 && answered.values().all(|&n| n <= 2), "{twice} asked twice");
     assert_eq!(answered.values().sum::<u64>() as usize, frames + twice);
+    // The cache is bounded on demand: least recently used replies go first.
+    let pruned = ok(&["cache-prune", s(&d("cache-ref")), "--max-mb", "0"]);
+    assert!(pruned.contains(&format!("kept 0 replies (0.0 MB), removed {frames}")), "{pruned}");
+    assert!(fails(&["cache-prune", s(&d("cache-ref")), "--max-mb", "-1"]).contains("--max-mb"));
     // Two timely workers, each with its own server: both are used, and the labels are the same.
     let other = MockVlm::start(MockVlmConfig::default()).unwrap();
     let config = d("workers.toml");

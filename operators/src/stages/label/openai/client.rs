@@ -250,8 +250,11 @@ impl VlmClient {
     }
 
     fn cached(&self, key: &str) -> Option<String> {
-        let text = std::fs::read_to_string(self.cache_path(key)?).ok()?;
+        let path = self.cache_path(key)?;
+        let text = std::fs::read_to_string(&path).ok()?;
         let value: serde_json::Value = serde_json::from_str(&text).ok()?;
+        // Used now: `wksp cache-prune` removes the least recently used entries first.
+        super::cache::touch(&path);
         value["reply"].as_str().map(String::from)
     }
 

@@ -11,6 +11,7 @@
 //! # State
 //! Stateless; each batch's sampled frames are sent together, `max_in_flight` at a time.
 
+pub mod cache;
 pub mod client;
 pub mod mock;
 pub mod parse;
