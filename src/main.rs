@@ -288,8 +288,8 @@ fn cache_prune(args: &cli::CachePruneArgs) -> Result<()> {
     if !(args.max_mb.is_finite() && args.max_mb >= 0.0) {
         bail!("--max-mb must be a size in MB (>= 0), got {}", args.max_mb);
     }
-    let report = wksp::operators::stages::label::openai::cache::prune(&args.dir, (args.max_mb * 1024.0 * 1024.0) as u64)?;
-    let mb = |b: u64| b as f64 / (1024.0 * 1024.0);
+    let report = wksp::operators::stages::label::openai::cache::prune(&args.dir, (args.max_mb * 1e6) as u64)?;
+    let mb = |b: u64| b as f64 / 1e6;
     println!(
         "{}: kept {} replies ({:.1} MB), removed {} ({:.1} MB), least recently used first",
         args.dir.display(),

@@ -74,6 +74,10 @@ pub struct DatasetInfo {
     /// The stages that produced this dataset, oldest first.
     #[serde(default)]
     pub wksp_stages: Vec<StageRecord>,
+    /// The wksp version that wrote it (provenance; not part of the fingerprint, so a newer
+    /// binary still finds an identical pipeline's output up to date).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wksp_version: Option<String>,
 }
 
 impl DatasetInfo {
@@ -87,7 +91,8 @@ impl DatasetInfo {
     pub fn fingerprint(&self) -> String {
         match self.wksp_stages.last() {
             Some(s) => s.fingerprint.clone(),
-            None => super::fingerprint(&[&serde_json::to_string(self).unwrap_or_default()]),
+            // Which version wrote it is provenance, not identity.
+            None => super::fingerprint(&[&serde_json::to_string(&Self { wksp_version: None, ..self.clone() }).unwrap_or_default()]),
         }
     }
 

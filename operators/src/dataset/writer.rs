@@ -276,6 +276,7 @@ impl DatasetWriter {
             video_path: None,
             features,
             wksp_stages: self.meta.stages.clone(),
+            wksp_version: Some(env!("CARGO_PKG_VERSION").to_string()),
         };
         write_parquet(&self.staging.join(TASKS_PATH), &tasks_batch(&self.meta.tasks)?)?;
         write_parquet(&self.staging.join(EPISODES_PATH), &episodes_batch(episodes)?)?;

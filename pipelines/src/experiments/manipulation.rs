@@ -238,7 +238,9 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         vec![StageConfig::Tokenize(TokenizeConfig { backbone: config.backbone.clone(), ..TokenizeConfig::default() })],
         dir.join("demos"),
     )?;
-    let identity = serde_json::to_string(config).unwrap_or_default();
+    // The eval's `wave` changes how rollouts are scheduled, not what they compute.
+    let identity =
+        serde_json::to_string(&ManipulationExperimentConfig { eval: EvalConfig { wave: 0, ..config.eval.clone() }, ..config.clone() }).unwrap_or_default();
     let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, task, method]);
     let reuse = |method: &str| finished_cell(&dir.join(method), |c: &ManipulationCell| c.fingerprint == fingerprint_of(method));
     let image = || Some(ImageFeatures { tokens: "tokens.global".into(), tokenizer: None, patches: 0 });

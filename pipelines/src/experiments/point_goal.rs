@@ -206,8 +206,9 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
     let label = StageConfig::Label(LabelConfig::Oracle(config.labeler.clone()));
     let tag = format!("L={horizon} N={demos}");
     let mut cells = Vec::new();
-    // `jobs` changes how cells are scheduled, not what they compute.
-    let identity = serde_json::to_string(&PointGoalExperimentConfig { jobs: 0, ..config.clone() }).unwrap_or_default();
+    // `jobs` and the eval's `wave` change how cells are scheduled, not what they compute.
+    let identity = serde_json::to_string(&PointGoalExperimentConfig { jobs: 0, eval: EvalConfig { wave: 0, ..config.eval.clone() }, ..config.clone() })
+        .unwrap_or_default();
     let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, method, &horizon.to_string(), &demos.to_string()]);
     let reuse = |method: &str| finished_cell(&dir.join(method), |c: &Cell| c.fingerprint == fingerprint_of(method));
     // Datasets are made only when a method that needs them runs (a finished one is up to date).

@@ -49,8 +49,8 @@ pub struct EvalConfig {
     pub labeler: OracleLabelerConfig,
     /// Keyframe: the rule run on its answers (as in training).
     pub keyframe: KeyframeConfig,
-    /// Rollouts alive at once (their environments, encoder caches and recordings): episodes
-    /// run in waves of this many, which bounds memory. A rollout's noise is its own, so the
+    /// Rollouts alive at once (their environments and encoder caches; recorded frames are
+    /// kept until the end): episodes run in waves of this many, which bounds memory. A rollout's noise is its own, so the
     /// wave changes only the last bits of the network's batched arithmetic.
     #[serde(default = "default_wave")]
     pub wave: usize,

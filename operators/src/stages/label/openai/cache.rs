@@ -47,21 +47,34 @@ pub fn prune(dir: &Path, max_bytes: u64) -> Result<PruneReport> {
             if path.extension().is_none_or(|x| x != "json") {
                 continue;
             }
-            let meta = std::fs::metadata(&path).map_err(|e| Error::io(&path, e))?;
+            let meta = match std::fs::metadata(&path) {
+                Ok(meta) => meta,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                Err(e) => return Err(Error::io(&path, e)),
+            };
             entries.push((meta.modified().unwrap_or(SystemTime::UNIX_EPOCH), meta.len(), path));
         }
     }
     // Newest first; ties by path, so a prune is the same on every run.
     entries.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| a.2.cmp(&b.2)));
     let mut report = PruneReport { kept: 0, kept_bytes: 0, removed: 0, removed_bytes: 0 };
+    // The newest entries that fit are kept; from the first that does not, every older one goes.
+    let mut full = false;
     for (_, size, path) in entries {
-        if report.kept_bytes + size <= max_bytes {
+        full = full || report.kept_bytes + size > max_bytes;
+        if !full {
             report.kept += 1;
             report.kept_bytes += size;
-        } else {
-            std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
-            report.removed += 1;
-            report.removed_bytes += size;
+            continue;
+        }
+        match std::fs::remove_file(&path) {
+            Ok(()) => {
+                report.removed += 1;
+                report.removed_bytes += size;
+            }
+            // Removed meanwhile (another prune): nothing to do.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(Error::io(&path, e)),
         }
     }
     Ok(report)
@@ -87,11 +100,13 @@ mod tests {
         let old = entry(dir.path(), 'a', 100, 300);
         let middle = entry(dir.path(), 'b', 100, 200);
         let new = entry(dir.path(), 'c', 100, 100);
+        let small_and_oldest = entry(dir.path(), 'd', 10, 400);
         std::fs::write(dir.path().join("notes.txt"), "not an entry").unwrap();
         touch(&old); // a hit: now the newest
+        // The oldest entry would fit in the room left, but it is older than one that did not.
         let report = prune(dir.path(), 250).unwrap();
-        assert_eq!(report, PruneReport { kept: 2, kept_bytes: 200, removed: 1, removed_bytes: 100 });
-        assert!(old.exists() && new.exists() && !middle.exists());
+        assert_eq!(report, PruneReport { kept: 2, kept_bytes: 200, removed: 2, removed_bytes: 110 });
+        assert!(old.exists() && new.exists() && !middle.exists() && !small_and_oldest.exists());
         assert!(dir.path().join("notes.txt").exists());
         assert_eq!(prune(dir.path(), 0).unwrap().removed, 2);
         assert!(prune(&dir.path().join("none"), 0).unwrap_err().to_string().contains("none"));
