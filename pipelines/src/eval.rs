@@ -7,8 +7,8 @@ use std::path::PathBuf;
 
 use wksp_operators::dataset::{DatasetInfo, INFO_PATH};
 use wksp_operators::learn::policy::deployment::{DeploymentRecord, KeyframeFlags};
-use wksp_operators::learn::policy::recording::write_recording;
-use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, evaluate_recorded, write_results};
+use wksp_operators::learn::policy::recording::{RecordingWriter, recording_schema};
+use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, evaluate_into, write_results};
 use wksp_operators::learn::policy::train::TrainedPolicy;
 use wksp_operators::stages::label::OracleLabelerConfig;
 use wksp_operators::tasks::TaskConfig;
@@ -66,20 +66,25 @@ pub fn run_eval(request: &EvalRequest, progress: impl FnMut(usize, usize)) -> Re
         // Before the rollouts, not after them: the writer would refuse it then.
         return Err(Error::Config(format!("{} already holds a dataset; remove it or choose another --record", dir.display())));
     }
-    let (results, summary, recorded) = match &request.record {
-        Some(_) => evaluate_recorded(task.as_ref(), &policy, &deployment, &config, progress)?,
-        None => evaluate(task.as_ref(), &policy, &deployment, &config, progress).map(|(r, s)| (r, s, Vec::new()))?,
-    };
-    write_results(&request.out, &results, &summary)?;
-    let info = match &request.record {
+    let (results, summary, writer) = match &request.record {
+        None => {
+            let (results, summary) = evaluate(task.as_ref(), &policy, &deployment, &config, progress)?;
+            (results, summary, None)
+        }
+        Some(_) if request.episodes == 0 => return Err(Error::Config("no rollouts to record (--episodes 0)".into())),
         Some(dir) => {
             let provenance = serde_json::json!({
                 "policy": request.policy, "encoder": encoder, "method": policy.run.conditioning.method,
                 "task": task.name(), "task_config": task.config_json(), "eval": config,
             });
-            Some(write_recording(dir, task.as_ref(), provenance, &recorded)?)
+            // Opened (and locked) before the rollouts; each wave's rollouts are written as it ends.
+            let schema = recording_schema(task.as_ref(), &policy.run.conditioning.method, deployment.encoder_shape())?;
+            let mut writer = RecordingWriter::create(dir, task.as_ref(), provenance, schema)?;
+            let (results, summary) = evaluate_into(task.as_ref(), &policy, &deployment, &config, progress, |frames| writer.push(&frames))?;
+            (results, summary, Some(writer))
         }
-        None => None,
     };
+    write_results(&request.out, &results, &summary)?;
+    let info = writer.map(RecordingWriter::finish).transpose()?;
     Ok((summary, info))
 }

@@ -83,20 +83,55 @@ pub fn with_outcome(frames: RecordBatch, outcome: &str) -> Result<RecordBatch> {
     Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?)
 }
 
+/// The schema of a recorded rollout as written: [`step_schema`] then `eval.outcome`.
+pub fn recording_schema(task: &dyn Task, method: &Method, encoder: Option<(usize, usize)>) -> Result<SchemaRef> {
+    let outcome = Field::new(EVAL_OUTCOME, DataType::Utf8, false);
+    schema::with_appended(step_schema(task, method, encoder)?.as_ref(), vec![outcome], "eval --record")
+}
+
+/// Writes recorded rollouts as they finish, in episode order, into one dataset: opened (and
+/// locked) before the first rollout runs, so that a second evaluation into the same directory
+/// fails at once and memory holds one wave's frames, not every episode's.
+pub struct RecordingWriter {
+    writer: DatasetWriter,
+    /// The last episode an interrupted write of the same provenance committed.
+    committed: Option<i64>,
+}
+
+impl RecordingWriter {
+    /// Opens `dir` for rollouts of `task` in `schema` ([`recording_schema`]), with `provenance`
+    /// (what was evaluated and how) as its one stage. An interrupted write of the same
+    /// provenance resumes after the episodes it committed.
+    pub fn create(dir: &Path, task: &dyn Task, provenance: serde_json::Value, schema: SchemaRef) -> Result<Self> {
+        let record = StageRecord { stage: "eval".into(), fingerprint: fingerprint(&["eval", &provenance.to_string()]), config: provenance };
+        let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages: vec![record] };
+        let writer = DatasetWriter::create(dir, schema, meta, WriterOptions::default())?;
+        let committed = writer.committed().last().map(|r| r.episode_index);
+        Ok(Self { writer, committed })
+    }
+
+    /// Writes one finished rollout (its frames with `eval.outcome`).
+    pub fn push(&mut self, frames: &RecordBatch) -> Result<()> {
+        let episode = crate::core::batch::episode_of(frames)?;
+        if self.committed.is_none_or(|last| episode > last) {
+            self.writer.write_episode(frames)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the metadata and moves the dataset into place.
+    pub fn finish(self) -> Result<DatasetInfo> {
+        self.writer.finish()
+    }
+}
+
 /// Writes the recorded rollouts `episodes` (in episode order, each with its outcome) of `task`
-/// as the dataset `dir`, with `provenance` (what was evaluated and how) as its one stage. An
-/// interrupted write of the same provenance resumes after the episodes it committed.
+/// as the dataset `dir` at once (see [`RecordingWriter`]).
 pub fn write_recording(dir: &Path, task: &dyn Task, provenance: serde_json::Value, episodes: &[RecordBatch]) -> Result<DatasetInfo> {
     let first = episodes.first().ok_or_else(|| Error::Config("no rollouts to record (--episodes 0)".into()))?;
-    let record = StageRecord { stage: "eval".into(), fingerprint: fingerprint(&["eval", &provenance.to_string()]), config: provenance };
-    let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages: vec![record] };
-    let mut writer = DatasetWriter::create(dir, first.schema(), meta, WriterOptions::default())?;
-    let committed = writer.committed().last().map(|r| r.episode_index);
+    let mut writer = RecordingWriter::create(dir, task, provenance, first.schema())?;
     for frames in episodes {
-        let episode = crate::core::batch::episode_of(frames)?;
-        if committed.is_none_or(|last| episode > last) {
-            writer.write_episode(frames)?;
-        }
+        writer.push(frames)?;
     }
     writer.finish()
 }

@@ -49,8 +49,8 @@ pub struct EvalConfig {
     pub labeler: OracleLabelerConfig,
     /// Keyframe: the rule run on its answers (as in training).
     pub keyframe: KeyframeConfig,
-    /// Rollouts alive at once (their environments and encoder caches; recorded frames are
-    /// kept until the end): episodes run in waves of this many, which bounds memory. A rollout's noise is its own, so the
+    /// Rollouts alive at once (their environments, encoder caches and recorded frames):
+    /// episodes run in waves of this many, which bounds memory. A rollout's noise is its own, so the
     /// wave changes only the last bits of the network's batched arithmetic.
     #[serde(default = "default_wave")]
     pub wave: usize,
@@ -137,12 +137,24 @@ pub fn evaluate(
     config: &EvalConfig,
     progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
-    let (results, summary, _) = run(task, policy, deployment, config, false, progress)?;
-    Ok((results, summary))
+    run(task, policy, deployment, config, None, progress)
 }
 
 /// As [`evaluate`], and also every rollout's frames, in episode order, in the schema of
-/// [`super::recording`] (for [`super::recording::write_recording`]).
+/// [`super::recording::recording_schema`], handed to `sink` as each wave ends (for
+/// [`super::recording::RecordingWriter`]).
+pub fn evaluate_into(
+    task: &dyn Task,
+    policy: &TrainedPolicy,
+    deployment: &Deployment,
+    config: &EvalConfig,
+    progress: impl FnMut(usize, usize),
+    mut sink: impl FnMut(RecordBatch) -> Result<()>,
+) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
+    run(task, policy, deployment, config, Some(&mut sink), progress)
+}
+
+/// As [`evaluate_into`], the frames collected.
 pub fn evaluate_recorded(
     task: &dyn Task,
     policy: &TrainedPolicy,
@@ -150,7 +162,12 @@ pub fn evaluate_recorded(
     config: &EvalConfig,
     progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<EpisodeResult>, EvalSummary, Vec<RecordBatch>)> {
-    run(task, policy, deployment, config, true, progress)
+    let mut recorded = Vec::new();
+    let (results, summary) = evaluate_into(task, policy, deployment, config, progress, |frames| {
+        recorded.push(frames);
+        Ok(())
+    })?;
+    Ok((results, summary, recorded))
 }
 
 fn run(
@@ -158,9 +175,9 @@ fn run(
     policy: &TrainedPolicy,
     deployment: &Deployment,
     config: &EvalConfig,
-    record: bool,
+    mut record: Option<&mut dyn FnMut(RecordBatch) -> Result<()>>,
     mut progress: impl FnMut(usize, usize),
-) -> Result<(Vec<EpisodeResult>, EvalSummary, Vec<RecordBatch>)> {
+) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
     let conditioning = &policy.run.conditioning;
     let norm = &policy.run.normalizers;
     let pc = &policy.run.training.policy;
@@ -183,12 +200,12 @@ fn run(
         }
     };
     let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
-    let step_schema = if record { Some(recording::step_schema(task, &conditioning.method, deployment.encoder_shape())?) } else { None };
+    let step_schema = if record.is_some() { Some(recording::step_schema(task, &conditioning.method, deployment.encoder_shape())?) } else { None };
     let keyframe = || KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe };
     if config.wave == 0 {
         return Err(Error::Config("eval: wave must be at least 1 (rollouts alive at once)".into()));
     }
-    let (mut results, mut recorded) = (Vec::with_capacity(config.episodes), Vec::new());
+    let mut results = Vec::with_capacity(config.episodes);
     for first in (0..config.episodes).step_by(config.wave) {
         let wave = first as i64..(first + config.wave).min(config.episodes) as i64;
         let mut rollouts: Vec<Rollout> = wave
@@ -277,14 +294,14 @@ fn run(
                 replans: r.replans,
                 replan_ms: r.replan_ms / r.replans.max(1) as f64,
             };
-            if let Some(recorder) = r.recorder {
-                recorded.push(recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())?);
+            if let (Some(recorder), Some(sink)) = (r.recorder, record.as_mut()) {
+                sink(recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())?)?;
             }
             results.push(result);
         }
     }
     let summary = summarize(conditioning.method.name(), &results);
-    Ok((results, summary, recorded))
+    Ok((results, summary))
 }
 
 /// The summary of a set of rollouts.
