@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use wksp_operators::dataset::{DatasetInfo, INFO_PATH};
+use wksp_operators::dataset::DatasetInfo;
 use wksp_operators::learn::policy::deployment::{DeploymentRecord, KeyframeFlags};
 use wksp_operators::learn::policy::recording::{RecordingWriter, recording_schema};
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, evaluate_into, write_results};
@@ -62,10 +62,6 @@ pub fn run_eval(request: &EvalRequest, progress: impl FnMut(usize, usize)) -> Re
         keyframe: record.keyframe(request.keyframe, &request.policy)?,
         wave: request.wave,
     };
-    if let Some(dir) = request.record.as_ref().filter(|d| d.join(INFO_PATH).exists()) {
-        // Before the rollouts, not after them: the writer would refuse it then.
-        return Err(Error::Config(format!("{} already holds a dataset; remove it or choose another --record", dir.display())));
-    }
     let (results, summary, writer) = match &request.record {
         None => {
             let (results, summary) = evaluate(task.as_ref(), &policy, &deployment, &config, progress)?;
@@ -77,7 +73,8 @@ pub fn run_eval(request: &EvalRequest, progress: impl FnMut(usize, usize)) -> Re
                 "policy": request.policy, "encoder": encoder, "method": policy.run.conditioning.method,
                 "task": task.name(), "task_config": task.config_json(), "eval": config,
             });
-            // Opened (and locked) before the rollouts; each wave's rollouts are written as it ends.
+            // Opened (and locked) before the rollouts, so an existing dataset there is refused
+            // before any runs; each wave's rollouts are written as it ends.
             let schema = recording_schema(task.as_ref(), &policy.run.conditioning.method, deployment.encoder_shape())?;
             let mut writer = RecordingWriter::create(dir, task.as_ref(), provenance, schema)?;
             let (results, summary) = evaluate_into(task.as_ref(), &policy, &deployment, &config, progress, |frames| writer.push(&frames))?;

@@ -74,10 +74,15 @@ pub fn slot_probabilities(model: &WorkspaceModel, token: &[f32]) -> Result<Vec<f
     read().map_err(|e| Error::Internal(format!("decoder reading: {e}")))
 }
 
+/// The `eval.outcome` column.
+fn outcome_field() -> Field {
+    Field::new(EVAL_OUTCOME, DataType::Utf8, false)
+}
+
 /// One finished rollout's frames with `eval.outcome` appended.
 pub fn with_outcome(frames: RecordBatch, outcome: &str) -> Result<RecordBatch> {
     let mut fields: Vec<Field> = frames.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
-    fields.push(Field::new(EVAL_OUTCOME, DataType::Utf8, false));
+    fields.push(outcome_field());
     let mut columns = frames.columns().to_vec();
     columns.push(Arc::new(StringArray::from(vec![outcome; frames.num_rows()])));
     Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?)
@@ -85,8 +90,7 @@ pub fn with_outcome(frames: RecordBatch, outcome: &str) -> Result<RecordBatch> {
 
 /// The schema of a recorded rollout as written: [`step_schema`] then `eval.outcome`.
 pub fn recording_schema(task: &dyn Task, method: &Method, encoder: Option<(usize, usize)>) -> Result<SchemaRef> {
-    let outcome = Field::new(EVAL_OUTCOME, DataType::Utf8, false);
-    schema::with_appended(step_schema(task, method, encoder)?.as_ref(), vec![outcome], "eval --record")
+    schema::with_appended(step_schema(task, method, encoder)?.as_ref(), vec![outcome_field()], "eval --record")
 }
 
 /// Writes recorded rollouts as they finish, in episode order, into one dataset: opened (and

@@ -178,6 +178,9 @@ fn run(
     mut record: Option<&mut dyn FnMut(RecordBatch) -> Result<()>>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
+    if config.wave == 0 {
+        return Err(Error::Config("eval: wave must be at least 1 (rollouts alive at once)".into()));
+    }
     let conditioning = &policy.run.conditioning;
     let norm = &policy.run.normalizers;
     let pc = &policy.run.training.policy;
@@ -202,9 +205,6 @@ fn run(
     let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
     let step_schema = if record.is_some() { Some(recording::step_schema(task, &conditioning.method, deployment.encoder_shape())?) } else { None };
     let keyframe = || KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe };
-    if config.wave == 0 {
-        return Err(Error::Config("eval: wave must be at least 1 (rollouts alive at once)".into()));
-    }
     let mut results = Vec::with_capacity(config.episodes);
     for first in (0..config.episodes).step_by(config.wave) {
         let wave = first as i64..(first + config.wave).min(config.episodes) as i64;

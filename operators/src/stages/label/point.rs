@@ -202,6 +202,24 @@ impl Stage for PointConfig {
         Ok(serde_json::json!({ "pointer": pointer, "tracking_interval": self.tracking_interval, "camera": self.camera }))
     }
     fn plan(&self, input: &SchemaRef) -> Result<SchemaRef> {
+        let output = self.checked(input)?;
+        // The pointer's own checks (rates, columns, its client's config); building one sends nothing.
+        self.make_pointer(input, 0)?;
+        Ok(output)
+    }
+    fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
+        self.build_on_worker(input, 0, 1)
+    }
+    fn build_on_worker(&self, input: &SchemaRef, worker: usize, _peers: usize) -> Result<Box<dyn BatchOp>> {
+        let output = self.checked(input)?;
+        let pointer = self.make_pointer(input, worker)?;
+        Ok(Box::new(Points { config: self.clone(), pointer, output }))
+    }
+}
+
+impl PointConfig {
+    /// Checks the config and the stage's own input columns: the output schema.
+    fn checked(&self, input: &SchemaRef) -> Result<SchemaRef> {
         if self.tracking_interval < 0 {
             return Err(Error::Config("point: tracking_interval must be >= 0".into()));
         }
@@ -209,21 +227,11 @@ impl Stage for PointConfig {
         schema::require(input, EPISODE_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, FRAME_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, EVENT_INDEX, stage, "Int32 event ordinals (run `wksp events` first)", |t| t == &DataType::Int32)?;
-        // The pointer's own checks (rates, columns, its client's config); building one sends nothing.
-        self.make_pointer(input, 0)?;
         schema::with_appended(
             input,
             vec![Field::new(LABEL_POINT_EVENT, schema::points_type(), true), Field::new(LABEL_POINT_TRANSIENT, schema::points_type(), true)],
             stage,
         )
-    }
-    fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {
-        self.build_on_worker(input, 0, 1)
-    }
-    fn build_on_worker(&self, input: &SchemaRef, worker: usize, _peers: usize) -> Result<Box<dyn BatchOp>> {
-        let output = self.plan(input)?;
-        let pointer = self.make_pointer(input, worker)?;
-        Ok(Box::new(Points { config: self.clone(), pointer, output }))
     }
 }
 
