@@ -4,10 +4,12 @@
 //! file: one key, one meaning, whether written in a file or as a flag.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use serde::Serialize;
+use wksp::operators::core::cluster::{ClusterAuth, Workers};
 use wksp::operators::dataset::WriterOptions;
 
 #[derive(Parser)]
@@ -73,17 +75,25 @@ pub struct DataflowArgs {
     #[arg(short = 'p', long, default_value_t = 0)]
     pub process: usize,
     /// File with one host:port per line, one line per process (default: localhost:2101+i); timely's -h, spelled out so that -h is help.
+    /// Processes authenticate with the secret in WKSP_CLUSTER_SECRET; without it only loopback addresses are allowed.
     #[arg(long)]
     pub hostfile: Option<PathBuf>,
+    /// Seconds to wait for every other process to connect and prove the cluster secret.
+    #[arg(long, default_value_t = 60.0)]
+    pub connect_timeout: f64,
     /// Bound on a data file's size, MB (a new file is started once one holds this much).
     #[arg(long, default_value_t = 100.0)]
     pub data_file_mb: f64,
 }
 
 impl DataflowArgs {
-    pub fn timely(&self) -> Result<timely::Config> {
+    /// The workers and processes, with the cluster's secret from WKSP_CLUSTER_SECRET.
+    pub fn workers(&self) -> Result<Workers> {
         if self.workers == 0 || self.processes == 0 {
             bail!("--workers and --processes must be at least 1");
+        }
+        if !(self.connect_timeout.is_finite() && self.connect_timeout > 0.0 && self.connect_timeout <= 86_400.0) {
+            bail!("--connect-timeout must be a number of seconds in (0, 86400], not {}", self.connect_timeout);
         }
         let communication = if self.processes > 1 {
             if self.process >= self.processes {
@@ -106,7 +116,8 @@ impl DataflowArgs {
         } else {
             timely::CommunicationConfig::Thread
         };
-        Ok(timely::Config { communication, worker: timely::WorkerConfig::default() })
+        let auth = ClusterAuth { connect_timeout: Duration::from_secs_f64(self.connect_timeout), ..ClusterAuth::from_env() };
+        Ok(Workers { timely: timely::Config { communication, worker: timely::WorkerConfig::default() }, auth })
     }
     pub fn writer(&self) -> WriterOptions {
         WriterOptions { data_file_bytes: (self.data_file_mb.max(0.0) * 1024.0 * 1024.0) as u64, ..WriterOptions::default() }

@@ -371,7 +371,7 @@ fn run_with_progress(label: &str, config: &PipelineConfig, dataflow: &DataflowAr
         b.set_length(total as u64);
         b.set_position(done as u64);
     });
-    let summary = run_pipeline(config, dataflow.timely()?, dataflow.writer(), Some(progress));
+    let summary = run_pipeline(config, dataflow.workers()?, dataflow.writer(), Some(progress));
     bar.finish_and_clear();
     let summary = summary?;
     if summary.up_to_date {

@@ -221,8 +221,10 @@ fn two_processes_write_the_same_dataset_as_one() {
     ok(&["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "25", "--seed", "9", "--out", s(&single)]);
     let multi = dir.path().join("multi");
     let hostfile = dir.path().join("hosts");
+    // Both processes prove the same secret to each other before any frame flows.
     let spawn = |p: &str| {
         Command::new(env!("CARGO_BIN_EXE_wksp"))
+            .env("WKSP_CLUSTER_SECRET", "two-processes")
             .args([
                 "collect",
                 "--task",
@@ -248,9 +250,9 @@ fn two_processes_write_the_same_dataset_as_one() {
             .unwrap()
     };
     // Ports below Linux's ephemeral range (32768..) so the client sockets of tests running
-    // beside this one cannot hold them. A port taken between the probe and timely's bind fails
-    // that process, and its peer waits for it forever, so a try has a deadline and is retried
-    // on another pair.
+    // beside this one cannot hold them. A port taken between the probe and the bind fails that
+    // process, and its peer gives up at its connect deadline, so a try is retried on another
+    // pair.
     let bindable = |port: u16| std::net::TcpListener::bind(("127.0.0.1", port)).is_ok();
     let mut last = String::new();
     for attempt in 0..8u32 {
@@ -283,6 +285,40 @@ fn two_processes_write_the_same_dataset_as_one() {
         let _ = std::fs::remove_dir_all(&multi);
     }
     panic!("no free port pair in 8 tries: {last}");
+}
+
+#[test]
+fn a_cluster_process_with_a_wrong_secret_stops_with_one_line_and_its_peer_at_the_deadline() {
+    let dir = tempfile::tempdir().unwrap();
+    let hostfile = dir.path().join("hosts");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let spare = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    std::fs::write(&hostfile, format!("127.0.0.1:{port}\n127.0.0.1:{}\n", spare.local_addr().unwrap().port())).unwrap();
+    drop((listener, spare));
+    let spawn = |p: &str, secret: &str| {
+        Command::new(env!("CARGO_BIN_EXE_wksp"))
+            .env("WKSP_CLUSTER_SECRET", secret)
+            .args(["collect", "--task", "point-goal", "--horizon", "10", "--episodes", "4", "-n", "2", "-p", p, "--hostfile", s(&hostfile)])
+            .args(["--connect-timeout", "3", "--out", s(&dir.path().join("out"))])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let start = std::time::Instant::now();
+    let zero = spawn("0", "right");
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let one = spawn("1", "wrong").wait_with_output().unwrap();
+    let one_err = String::from_utf8_lossy(&one.stderr);
+    assert!(!one.status.success() && one_err.contains("refused this process") && one_err.contains("WKSP_CLUSTER_SECRET"), "{one_err}");
+    assert!(!one_err.contains("panicked"), "{one_err}");
+    let zero = zero.wait_with_output().unwrap();
+    let zero_err = String::from_utf8_lossy(&zero.stderr);
+    assert!(!zero.status.success() && zero_err.contains("process 1 did not connect within 3 s"), "{zero_err}");
+    assert!(zero_err.contains("refused a connection") && !zero_err.contains("panicked"), "{zero_err}");
+    assert!(start.elapsed() < std::time::Duration::from_secs(20));
+    assert!(!dir.path().join("out").join("meta").exists(), "nothing was committed");
 }
 
 #[test]

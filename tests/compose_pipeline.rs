@@ -26,3 +26,33 @@ fn a_custom_stage_runs_through_the_pipeline_runner_with_provenance() {
     }
     assert!(example::compose(&out).unwrap().up_to_date, "the same pipeline into the same output is up to date");
 }
+
+#[test]
+fn a_stage_over_other_numbers_made_by_the_same_stages_is_not_up_to_date() {
+    use wksp::operators::dataset::{DatasetWriter, StageRecord, WriterOptions, writer::DatasetMeta};
+    use wksp::operators::stages::label::OracleLabelerConfig;
+    use wksp::operators::tasks::Task;
+    use wksp::operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+    use wksp::pipelines::Pipeline;
+    let dir = tempfile::tempdir().unwrap();
+    let task = PointGoal::new(PointGoalConfig { horizon: 16, ..Default::default() }).unwrap();
+    // Two inputs with the same provenance (as a VLM's nondeterministic relabel would give), other numbers.
+    let input = |name: &str, seed: u64| {
+        let root = dir.path().join(name);
+        let stages = vec![StageRecord { stage: "collect".into(), config: serde_json::json!({}), fingerprint: "same".into() }];
+        let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages };
+        let mut w = DatasetWriter::create(&root, task.schema(), meta, WriterOptions::default()).unwrap();
+        for e in 0..4 {
+            w.write_episode(&task.demonstrate(seed, e).unwrap().frames).unwrap();
+        }
+        w.finish().unwrap();
+        root
+    };
+    let (a, b) = (input("a", 1), input("b", 2));
+    let out = dir.path().join("labels");
+    let label = |from: &std::path::Path| Pipeline::from_dataset(from).stage(OracleLabelerConfig::default()).write(&out).run(1);
+    assert!(!label(&a).unwrap().up_to_date);
+    assert!(label(&a).unwrap().up_to_date, "the same input again is up to date");
+    let err = label(&b).unwrap_err().to_string();
+    assert!(err.contains("already holds a dataset made by another pipeline"), "{err}");
+}

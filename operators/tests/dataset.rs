@@ -91,6 +91,36 @@ fn round_trip_with_many_files_and_chunks() {
 }
 
 #[test]
+fn each_data_file_s_sha256_is_recorded_as_written_and_other_numbers_are_another_identity() {
+    use sha2::{Digest, Sha256};
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("d");
+    write(&root, 0..6, small_files());
+    let info = Dataset::open(&root).unwrap().info().clone();
+    let hashes = info.wksp_data_sha256.clone().expect("the writer records content hashes");
+    let files = data_files(&root);
+    assert!(files.len() > 1 && hashes.len() == files.len(), "{} hashes for {} files", hashes.len(), files.len());
+    for file in &files {
+        let relative = file.strip_prefix(&root).unwrap().to_string_lossy().to_string();
+        let read_back: String = Sha256::digest(std::fs::read(file).unwrap()).iter().map(|b| format!("{b:02x}")).collect();
+        assert_eq!(hashes[&relative], read_back, "{relative}");
+    }
+    // The same stages over other numbers: the same fingerprint (how it was made), another identity.
+    let other = dir.path().join("other");
+    let t = task();
+    let mut w = DatasetWriter::create(&other, t.schema(), meta("fp"), small_files()).unwrap();
+    for e in 0..6 {
+        w.write_episode(&t.demonstrate(6, e).unwrap().frames).unwrap();
+    }
+    let other = w.finish().unwrap();
+    assert_eq!(other.fingerprint(), info.fingerprint());
+    assert_ne!(other.identity(), info.identity());
+    // Datasets from before content hashes keep the identity they had.
+    let old = wksp_operators::dataset::DatasetInfo { wksp_data_sha256: None, ..info.clone() };
+    assert_eq!(old.identity(), old.fingerprint());
+}
+
+#[test]
 fn a_killed_writer_leaves_no_complete_dataset_and_a_rerun_resumes_identically() {
     let dir = tempfile::tempdir().unwrap();
     let reference = dir.path().join("reference");

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
+use wksp_operators::core::cluster::Workers;
 use wksp_operators::core::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
 use wksp_operators::core::op::{Stage, StageRef};
 use wksp_operators::dataset::writer::DatasetMeta;
@@ -79,7 +80,7 @@ fn plan(source: &SourceConfig, stages: &[StageRef]) -> Result<(Planned, DatasetM
         }
     };
     let mut previous = match &planned {
-        Planned::Read(d) => d.info().fingerprint(),
+        Planned::Read(d) => d.info().identity(),
         Planned::Collect(..) => meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default(),
     };
     for s in stages {
@@ -115,11 +116,11 @@ impl EpisodeSink for WriterSink {
     }
 }
 
-/// Runs `config` on the workers and processes of `timely`. Only process 0 writes; the other
-/// processes return `info: None`.
-pub fn run_pipeline(config: &PipelineConfig, timely: timely::Config, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
+/// Runs `config` on `workers` (a `timely::Config`, or [`Workers`] with a cluster's secret).
+/// Only process 0 writes; the other processes return `info: None`.
+pub fn run_pipeline(config: &PipelineConfig, workers: impl Into<Workers>, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
     let stages: Vec<StageRef> = config.stages.iter().map(|s| s.to_stage()).collect();
-    run_stages(&config.source, stages, config.output.clone(), timely, writer_options, progress)
+    run_stages(&config.source, stages, config.output.clone(), workers.into(), writer_options, progress)
 }
 
 /// A pipeline composed in Rust: a source, stages (the built-in configs, or any [`Stage`] of
@@ -169,10 +170,11 @@ impl Pipeline {
         let timely = if workers > 1 { timely::Config::process(workers) } else { timely::Config::thread() };
         self.run_with(timely, WriterOptions::default(), None)
     }
-    /// Runs on the workers and processes of `timely`, with the writer's options and progress.
-    pub fn run_with(&self, timely: timely::Config, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
+    /// Runs on `workers` (a `timely::Config`, or [`Workers`] with a cluster's secret), with
+    /// the writer's options and progress.
+    pub fn run_with(&self, workers: impl Into<Workers>, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
         let output = self.output.clone().ok_or_else(|| Error::Config("a pipeline needs an output: call .write(DIR) before .run".into()))?;
-        run_stages(&self.source, self.stages.clone(), output, timely, writer_options, progress)
+        run_stages(&self.source, self.stages.clone(), output, workers.into(), writer_options, progress)
     }
 }
 
@@ -180,7 +182,7 @@ fn run_stages(
     source: &SourceConfig,
     stages: Vec<StageRef>,
     output: PathBuf,
-    timely: timely::Config,
+    workers: Workers,
     writer_options: WriterOptions,
     progress: Option<Progress>,
 ) -> Result<RunSummary> {
@@ -199,7 +201,7 @@ fn run_stages(
         )));
     }
     let schema = dataflow::validate(&planned_schema(&planned), &stages)?;
-    let process_zero = !matches!(&timely.communication, timely::CommunicationConfig::Cluster { process, .. } if *process != 0);
+    let process_zero = workers.process() == 0;
     // Episodes an interrupted run already wrote: every process skips them alike.
     let (writer, committed) = if process_zero {
         let writer = DatasetWriter::create(&output, schema, meta, writer_options)?;
@@ -216,7 +218,7 @@ fn run_stages(
         let writer = writer.ok_or_else(|| Error::Internal("process 0 has no writer".into()))?;
         Ok(Box::new(WriterSink { writer, written: resumed, expected, progress, info: slot }))
     };
-    dataflow::run(timely, source, stages, make_sink, RunOptions::default())?;
+    dataflow::run(workers, source, stages, make_sink, RunOptions::default())?;
     let info = info_slot.lock().map_err(|_| Error::Internal("info slot poisoned".into()))?.take();
     Ok(RunSummary { output, up_to_date: false, resumed_episodes: resumed, info, expert_success: collect.map(|c| c.successes()) })
 }

@@ -37,6 +37,7 @@ use timely::dataflow::operators::generic::Operator;
 use timely::dataflow::{InputHandle, ProbeHandle, Stream};
 
 use crate::core::batch::{self, Frames};
+use crate::core::cluster::{self, Workers};
 use crate::core::error::{Error, Location, Result};
 use crate::core::op::{BatchOp, StageRef};
 use crate::core::schema::EPISODE_INDEX;
@@ -203,22 +204,22 @@ pub fn validate(source: &SchemaRef, stages: &[StageRef]) -> Result<SchemaRef> {
     crate::core::op::plan_chain(stages, source)
 }
 
-/// Runs `source -> stages -> sink` on the workers and processes of `config`. `make_sink` is
-/// called only in process 0, whose worker 0 owns the sink.
+/// Runs `source -> stages -> sink` on the workers and processes of `workers` (a
+/// `timely::Config`, or [`Workers`] with a cluster's secret: the processes of a cluster are
+/// connected and authenticated by [`crate::core::cluster`]). `make_sink` is called only in
+/// process 0, whose worker 0 owns the sink.
 pub fn run(
-    config: timely::Config,
+    workers: impl Into<Workers>,
     source: Arc<dyn FrameSource>,
     stages: Vec<StageRef>,
     make_sink: impl FnOnce() -> Result<Box<dyn EpisodeSink>>,
     options: RunOptions,
 ) -> Result<()> {
+    let workers = workers.into();
     let output_schema = validate(&source.schema(), &stages)?;
-    let process = match &config.communication {
-        timely::CommunicationConfig::Cluster { process, .. } => *process,
-        _ => 0,
-    };
+    let process = workers.process();
     let sink: Arc<Mutex<Option<Box<dyn EpisodeSink>>>> = Arc::new(Mutex::new(if process == 0 { Some(make_sink()?) } else { None }));
-    let guards = timely::execute(config, move |worker| -> Result<()> {
+    let guards = cluster::execute(workers, move |worker| -> Result<()> {
         let (index, peers) = (worker.index(), worker.peers());
         let errors: ErrorSlot = Rc::default();
         let owned_sink = if index == 0 { sink.lock().map_err(|_| Error::Internal("sink lock poisoned".into()))?.take() } else { None };
@@ -288,8 +289,7 @@ pub fn run(
             sink.finish()?;
         }
         Ok(())
-    })
-    .map_err(Error::Dataflow)?;
+    })?;
     for result in guards.join() {
         result.map_err(Error::Dataflow)??;
     }

@@ -3,6 +3,7 @@
 //! timely adapters ([`dataflow`]).
 
 pub mod batch;
+pub mod cluster;
 pub mod dataflow;
 pub mod error;
 pub mod lock;

@@ -78,6 +78,10 @@ pub struct DatasetInfo {
     /// binary still finds an identical pipeline's output up to date).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wksp_version: Option<String>,
+    /// The SHA-256 of each data file, by relative path, computed as wksp wrote it (absent in
+    /// datasets that wksp did not write, or wrote before content hashes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wksp_data_sha256: Option<IndexMap<String, String>>,
 }
 
 impl DatasetInfo {
@@ -93,6 +97,20 @@ impl DatasetInfo {
             Some(s) => s.fingerprint.clone(),
             // Which version wrote it is provenance, not identity.
             None => super::fingerprint(&[&serde_json::to_string(&Self { wksp_version: None, ..self.clone() }).unwrap_or_default()]),
+        }
+    }
+
+    /// What a downstream stage's fingerprint chains on: [`Self::fingerprint`] (how the data
+    /// was made) together with the data files' content hashes where they are recorded, so
+    /// that the same pipeline over other numbers is another input.
+    pub fn identity(&self) -> String {
+        match &self.wksp_data_sha256 {
+            Some(hashes) if self.wksp_stages.last().is_some() => {
+                let content: Vec<String> = hashes.iter().map(|(path, hash)| format!("{path}={hash}")).collect();
+                super::fingerprint(&[&self.fingerprint(), &content.join("\n")])
+            }
+            // Without stages the fingerprint hashes the whole info text, hashes included.
+            _ => self.fingerprint(),
         }
     }
 

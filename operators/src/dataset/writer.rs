@@ -13,9 +13,16 @@
 //! A writer created again with the same fingerprint keeps the closed files and reports their
 //! episodes in [`DatasetWriter::committed`], so the caller skips them; with another
 //! fingerprint the stale staging directory is discarded.
+//!
+//! # Content hashes
+//! Each data file's SHA-256 is computed from the bytes as they are written (so it costs no
+//! second read) and recorded in `info.json` as `wksp_data_sha256`, by relative path: `sha256sum`
+//! checks it, and a downstream stage's fingerprint covers it ([`DatasetInfo::identity`]), so a
+//! rebuilt input with other numbers is a new input, not an up-to-date one.
 
 use std::collections::{BTreeSet, HashMap};
 use std::fs::File;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -26,6 +33,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use super::info::{DatasetInfo, EpisodeRecord, StageRecord, feature_of};
 use super::stats::FeatureStats;
@@ -78,6 +86,10 @@ struct Progress {
     fingerprint: String,
     /// Closed data files, as (chunk, file).
     files: Vec<(usize, usize)>,
+    /// The SHA-256 (hex) of each closed file, as `files` (empty in progress files of writers
+    /// older than content hashes: such files are hashed by reading them at finish).
+    #[serde(default)]
+    hashes: Vec<String>,
     /// Episodes in the closed files, in order.
     episodes: Vec<EpisodeRecord>,
 }
@@ -86,7 +98,7 @@ struct OpenFile {
     chunk: usize,
     file: usize,
     tmp: PathBuf,
-    writer: ArrowWriter<File>,
+    writer: ArrowWriter<HashingFile>,
     episodes: Vec<EpisodeRecord>,
 }
 
@@ -232,7 +244,7 @@ impl DatasetWriter {
         let dir = path.parent().ok_or_else(|| Error::Internal("data path has no parent".into()))?;
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         let tmp = path.with_extension("parquet.tmp");
-        let f = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let f = HashingFile { file: File::create(&tmp).map_err(|e| Error::io(&tmp, e))?, hash: Sha256::new() };
         let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
         let writer = ArrowWriter::try_new(f, self.stored.clone(), Some(props)).map_err(|e| Error::parquet(&tmp, e))?;
         Ok(OpenFile { chunk, file, tmp, writer, episodes: Vec::new() })
@@ -240,10 +252,13 @@ impl DatasetWriter {
 
     fn close_file(&mut self) -> Result<()> {
         let Some(open) = self.open.take() else { return Ok(()) };
-        let file = open.writer.into_inner().map_err(|e| Error::parquet(&open.tmp, e))?;
+        let HashingFile { file, hash } = open.writer.into_inner().map_err(|e| Error::parquet(&open.tmp, e))?;
         file.sync_all().map_err(|e| Error::io(&open.tmp, e))?;
         let path = self.staging.join(data_file_path(open.chunk, open.file));
         std::fs::rename(&open.tmp, &path).map_err(|e| Error::io(&path, e))?;
+        if self.progress.hashes.len() == self.progress.files.len() {
+            self.progress.hashes.push(hex(&hash.finalize()));
+        }
         self.progress.files.push((open.chunk, open.file));
         self.progress.episodes.extend(open.episodes);
         write_progress(&self.staging, &self.progress)
@@ -254,6 +269,15 @@ impl DatasetWriter {
         self.close_file()?;
         let episodes = &self.progress.episodes;
         let total_frames = episodes.last().map_or(0, |e| e.dataset_to_index) as usize;
+        let mut data_sha256 = IndexMap::new();
+        for (k, &(chunk, file)) in self.progress.files.iter().enumerate() {
+            let relative = data_file_path(chunk, file);
+            let hash = match self.progress.hashes.get(k) {
+                Some(h) if self.progress.hashes.len() == self.progress.files.len() => h.clone(),
+                _ => sha256_of_file(&self.staging.join(&relative))?,
+            };
+            data_sha256.insert(relative, hash);
+        }
         // Features describe the stored columns, the form LeRobot's loader reads.
         let features = self
             .stored
@@ -277,6 +301,7 @@ impl DatasetWriter {
             features,
             wksp_stages: self.meta.stages.clone(),
             wksp_version: Some(env!("CARGO_PKG_VERSION").to_string()),
+            wksp_data_sha256: Some(data_sha256),
         };
         write_parquet(&self.staging.join(TASKS_PATH), &tasks_batch(&self.meta.tasks)?)?;
         write_parquet(&self.staging.join(EPISODES_PATH), &episodes_batch(episodes)?)?;
@@ -293,6 +318,41 @@ impl DatasetWriter {
         std::fs::remove_file(&progress).map_err(|e| Error::io(&progress, e))?;
         std::fs::rename(&self.staging, &self.root).map_err(|e| Error::io(&self.root, e))?;
         Ok(info)
+    }
+}
+
+/// A data file being written, hashed as its bytes go by.
+struct HashingFile {
+    file: File,
+    hash: Sha256,
+}
+
+impl Write for HashingFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.hash.update(&buf[..n]);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The SHA-256 of a file read back (for files a writer older than content hashes closed).
+pub fn sha256_of_file(path: &Path) -> Result<String> {
+    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut hash = Sha256::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = std::io::Read::read(&mut file, &mut buf).map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            return Ok(hex(&hash.finalize()));
+        }
+        hash.update(&buf[..n]);
     }
 }
 
