@@ -66,9 +66,26 @@ fn main() {
         Command::CachePrune(a) => cache_prune(a),
     };
     if let Err(e) = result {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_line(&e));
         std::process::exit(1);
     }
+}
+
+/// The error and its causes on one line. wksp's own errors already end with their cause
+/// (`path: No such file or directory`), so a cause the line ends with is not repeated.
+fn error_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.ends_with(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
 }
 
 /// `base`, then the `--config` file, then the flags `flags` serializes to.

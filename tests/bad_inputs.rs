@@ -6,6 +6,8 @@
 //!
 //! Cases are grouped by what they need built first (a PointGoal dataset, a tiny CubeDrop
 //! image dataset, a trained policy), one test per group, so the groups run in parallel.
+//! `WKSP_CATALOGUE_PRINT=1 cargo test --test bad_inputs -- --nocapture` prints every case's
+//! error line.
 
 use std::io::{Read, Write};
 use std::net::TcpListener;
@@ -19,11 +21,14 @@ use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
 
+/// Builds a case's input in the directory given and returns the command line.
+type Setup = Box<dyn Fn(&Path) -> Vec<String>>;
+
 /// One malformed input: `setup` builds it in its own directory and gives the command line;
 /// the error line must contain every string of `names`.
 struct Case {
     name: &'static str,
-    setup: Box<dyn Fn(&Path) -> Vec<String>>,
+    setup: Setup,
     names: Vec<String>,
 }
 
@@ -52,6 +57,9 @@ fn run_catalogue(cases: Vec<Case>) -> usize {
             let missing: Vec<&String> = c.names.iter().filter(|n| !errors[0].contains(n.as_str())).collect();
             (!missing.is_empty()).then(|| format!("the error does not name {missing:?}"))
         };
+        if std::env::var_os("WKSP_CATALOGUE_PRINT").is_some() {
+            println!("{}: {}", c.name, errors.first().unwrap_or(&""));
+        }
         if let Some(problem) = problem {
             failures.push(format!("{}: {problem}\n  wksp {}\n  stderr: {}", c.name, args.join(" "), stderr.trim()));
         }
@@ -263,7 +271,7 @@ fn malformed_datasets_are_named_with_their_file_column_episode_and_frame() {
                 info(&d)
             }
         }),
-        case("episodes table: a data file that does not exist", &["data_file_index", "episode 0"], {
+        case("episodes table: a data file that does not exist", &[EPISODES, "episode 0", "file-007.parquet"], {
             let f = f.clone();
             move |dir| {
                 let d = f(dir);
@@ -389,13 +397,18 @@ fn malformed_datasets_are_named_with_their_file_column_episode_and_frame() {
                 label(&d)
             }
         }),
-        case("data file: an episode index that the episodes table does not hold", &["episode_index"], {
+        case("data file: an episode index that the episodes table does not hold", &[DATA, "episode 40", "meta/episodes"], {
             let f = f.clone();
             move |dir| {
                 let d = f(dir);
                 let batch = read_parquet(&d.join(DATA));
-                let e: Vec<i64> = batch.column_by_name("episode_index").unwrap().as_primitive::<arrow::datatypes::Int64Type>().values().iter().map(|&e| e + 40).collect();
-                edit_column(&d.join(DATA), "episode_index", Some((Field::new("episode_index", DataType::Int64, false), Arc::new(arrow::array::Int64Array::from(e)))));
+                let e: Vec<i64> =
+                    batch.column_by_name("episode_index").unwrap().as_primitive::<arrow::datatypes::Int64Type>().values().iter().map(|&e| e + 40).collect();
+                edit_column(
+                    &d.join(DATA),
+                    "episode_index",
+                    Some((Field::new("episode_index", DataType::Int64, false), Arc::new(arrow::array::Int64Array::from(e)))),
+                );
                 label(&d)
             }
         }),
@@ -452,7 +465,7 @@ fn malformed_datasets_are_named_with_their_file_column_episode_and_frame() {
             }
         }),
         case("pipeline: an unknown stage kind", &["p.toml", "nope"], move |dir| {
-            std::fs::write(dir.join("p.toml"), "output = \"out\"\n[source]\nkind = \"dataset\"\npath = \"d\"\n[[stages]]\nkind = \"nope\"\n").unwrap();
+            std::fs::write(dir.join("p.toml"), "output = \"out\"\n[source]\nkind = \"dataset\"\npath = \"d\"\n[[stages]]\nstage = \"nope\"\n").unwrap();
             args(&["run", &s(&dir.join("p.toml"))])
         }),
     ]);
@@ -476,10 +489,23 @@ fn edit_frame(d: &Path, frame: usize, bytes: Vec<u8>) {
     let mut rows: Vec<Option<Vec<u8>>> = (0..b.len()).map(|r| Some(b.value(r).to_vec())).collect();
     rows[frame] = Some(bytes);
     let new_bytes: ArrayRef = Arc::new(BinaryArray::from_iter(rows));
-    let columns: Vec<ArrayRef> = images.column_names().iter().map(|n| if *n == "bytes" { new_bytes.clone() } else { images.column_by_name(n).unwrap().clone() }).collect();
+    let columns: Vec<ArrayRef> =
+        images.column_names().iter().map(|n| if *n == "bytes" { new_bytes.clone() } else { images.column_by_name(n).unwrap().clone() }).collect();
     let fields = images.fields().clone();
     let new = arrow::array::StructArray::try_new(fields, columns, images.nulls().cloned()).unwrap();
     edit_column(&path, "observation.images.global", Some((field, Arc::new(new))));
+}
+
+/// CRC-32 (IEEE), as PNG chunks carry it.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xedb8_8320 } else { crc >> 1 };
+        }
+    }
+    !crc
 }
 
 fn png(width: u32, height: u32) -> Vec<u8> {
@@ -523,13 +549,16 @@ fn malformed_frames_models_and_replies_are_named() {
                 tokenize(&d)
             }
         }),
-        case("PNG: a header declaring 100000 x 100000", &["observation.images.global", "frame 2"], {
+        case("PNG: a header declaring 100000 x 100000", &["observation.images.global", "frame 2", "100000x100000"], {
             let f = f.clone();
             move |dir| {
                 let d = f(dir);
+                // IHDR's width and height, with the chunk's CRC made right again.
                 let mut bytes = png(32, 32);
                 bytes[16..20].copy_from_slice(&100_000u32.to_be_bytes());
                 bytes[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+                let crc = crc32(&bytes[12..29]);
+                bytes[29..33].copy_from_slice(&crc.to_be_bytes());
                 edit_frame(&d, 2, bytes);
                 tokenize(&d)
             }
@@ -599,8 +628,23 @@ fn malformed_frames_models_and_replies_are_named() {
         move |dir: &Path| {
             let d = f(dir);
             let endpoint = serve_forever(reply);
-            std::fs::write(dir.join("client.toml"), "[labeler.client]\nmax_retries = 1\nbackoff_ms = 1\n").unwrap();
-            args(&["label", &s(&d), "--labeler", "openai", "--endpoint", &endpoint, "--task", "cube-drop", "--config", "client.toml", "--out", "out"])
+            std::fs::write(dir.join("client.toml"), "[client]\nmax_retries = 1\nbackoff_ms = 1\n").unwrap();
+            args(&[
+                "label",
+                &s(&d),
+                "--labeler",
+                "openai",
+                "--endpoint",
+                &endpoint,
+                "--model",
+                "mock",
+                "--prompts",
+                "cube-drop",
+                "--config",
+                "client.toml",
+                "--out",
+                "out",
+            ])
         }
     };
     cases.extend([
@@ -608,7 +652,7 @@ fn malformed_frames_models_and_replies_are_named() {
         case("HTTP: a reply without choices", &["127.0.0.1", "choices"], vlm("HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 15\r\n\r\n{\"choices\": []}")),
         case("HTTP: a 429 with Retry-After: NaN", &["127.0.0.1", "429"], vlm("HTTP/1.1 429 Too Many Requests\r\nretry-after: NaN\r\ncontent-length: 0\r\n\r\n")),
         case("HTTP: a 503 with Retry-After: -1", &["127.0.0.1", "503"], vlm("HTTP/1.1 503 Service Unavailable\r\nretry-after: -1\r\ncontent-length: 0\r\n\r\n")),
-        case("HTTP: a 500 with Retry-After: 1e30", &["127.0.0.1", "500"], vlm("HTTP/1.1 500 Internal Server Error\r\nretry-after: 1e30\r\ncontent-length: 0\r\n\r\n")),
+        case("HTTP: a 500 with Retry-After: inf", &["127.0.0.1", "500"], vlm("HTTP/1.1 500 Internal Server Error\r\nretry-after: inf\r\ncontent-length: 0\r\n\r\n")),
         case("HTTP: a reply of unparseable text", &["127.0.0.1"], vlm("HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 61\r\n\r\n{\"choices\": [{\"message\": {\"content\": \"I cannot say, sorry\"}}]}")),
     ]);
     assert!(run_catalogue(cases) >= 14);
@@ -632,13 +676,22 @@ fn serve_forever(reply: &'static str) -> String {
                     request.extend_from_slice(&buf[..n]);
                     if let Some(end) = request.windows(4).position(|w| w == b"\r\n\r\n") {
                         let head = String::from_utf8_lossy(&request[..end]).to_lowercase();
-                        let length = head.lines().find_map(|l| l.strip_prefix("content-length:")).and_then(|v| v.trim().parse::<usize>().ok()).unwrap_or(0);
-                        if request.len() >= end + 4 + length {
+                        let whole = if head.contains("transfer-encoding: chunked") {
+                            request.ends_with(b"\r\n0\r\n\r\n")
+                        } else {
+                            let length = head.lines().find_map(|l| l.strip_prefix("content-length:")).and_then(|v| v.trim().parse::<usize>().ok()).unwrap_or(0);
+                            request.len() >= end + 4 + length
+                        };
+                        if whole {
                             break;
                         }
                     }
                 }
                 let _ = stream.write_all(reply.as_bytes());
+                // Close only after the client is done, so that it reads the reply rather than a reset.
+                let _ = stream.shutdown(std::net::Shutdown::Write);
+                let _ = stream.set_read_timeout(Some(std::time::Duration::from_secs(2)));
+                while matches!(stream.read(&mut buf), Ok(n) if n > 0) {}
             });
         }
     });
@@ -659,7 +712,7 @@ fn malformed_runs_and_checkpoints_are_named() {
     let eval = |r: &Path| args(&["eval", &s(r), "--task", "point-goal", "--episodes", "2", "--out", "out"]);
     let resume = {
         let pg = pg.clone();
-        move |r: &Path| args(&["train-policy", &s(&pg), "--method", "vanilla-dp", "--preset", "test", "--max-steps", "4", "--out", &s(r)])
+        move |r: &Path| args(&["train-policy", &s(&pg), "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", &s(r)])
     };
     let r = run_copy.clone();
     let cases = vec![
@@ -684,7 +737,7 @@ fn malformed_runs_and_checkpoints_are_named() {
             let r = r.clone();
             move |dir| {
                 let run = r(dir);
-                edit_json(&run.join("config.json"), |v| v["policy"]["obs_horizon"] = json!(0));
+                edit_json(&run.join("config.json"), |v| v["training"]["policy"]["obs_horizon"] = json!(0));
                 eval(&run)
             }
         }),
@@ -696,16 +749,11 @@ fn malformed_runs_and_checkpoints_are_named() {
                 eval(&run)
             }
         }),
-        case("policy run: stats of another width", &["observation.state"], {
+        case("policy run: normalizers of another width", &["config.json", "normalizers"], {
             let r = r.clone();
             move |dir| {
                 let run = r(dir);
-                let stats = std::fs::read_dir(&run).unwrap().flatten().map(|e| e.path()).find(|p| p.to_string_lossy().contains("stats")).unwrap();
-                edit_json(&stats, |v| {
-                    if let Some(state) = v.get_mut("observation.state") {
-                        state["min"] = json!([0.0]);
-                    }
-                });
+                edit_json(&run.join("config.json"), |v| v["normalizers"]["obs"]["min"] = json!([0.0]));
                 eval(&run)
             }
         }),
@@ -723,7 +771,12 @@ fn malformed_runs_and_checkpoints_are_named() {
             let resume = resume.clone();
             move |dir| {
                 let run = r(dir);
-                let weights = std::fs::read_dir(run.join("last")).unwrap().flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "safetensors")).unwrap();
+                let weights = std::fs::read_dir(run.join("last"))
+                    .unwrap()
+                    .flatten()
+                    .map(|e| e.path())
+                    .find(|p| p.extension().is_some_and(|e| e == "safetensors"))
+                    .unwrap();
                 let bytes = std::fs::read(&weights).unwrap();
                 std::fs::write(&weights, &bytes[..bytes.len() / 2]).unwrap();
                 resume(&run)
@@ -737,7 +790,7 @@ fn malformed_runs_and_checkpoints_are_named() {
                 a
             }
         }),
-        case("eval: a policy of another task", &["cube-drop"], {
+        case("eval: a policy of another task", &["task cube-drop", "observations are 10 wide", "observes 3"], {
             let r = r.clone();
             move |dir| args(&["eval", &s(&r(dir)), "--task", "cube-drop", "--episodes", "1", "--out", "out"])
         }),

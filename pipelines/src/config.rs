@@ -48,7 +48,7 @@ pub struct PipelineConfig {
 impl PipelineConfig {
     /// Parses a TOML pipeline file.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        toml::from_str(text).map_err(|e| Error::Config(format!("{origin}: {e}")))
+        toml::from_str(text).map_err(|e| Error::Config(format!("{origin}: {}", crate::resolve::toml_error(text, &e))))
     }
 }
 

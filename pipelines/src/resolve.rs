@@ -34,7 +34,7 @@ pub fn resolve<T: Serialize + DeserializeOwned>(base: &T, file: Option<&Path>, f
 pub fn resolve_table<T: DeserializeOwned>(mut table: toml::Table, file: Option<&Path>, flags: &impl Serialize) -> Result<T> {
     if let Some(path) = file {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let from_file = text.parse::<toml::Table>().map_err(|e| Error::Config(format!("{}: {}", path.display(), one_line(&e.to_string()))))?;
+        let from_file = toml::from_str::<toml::Table>(&text).map_err(|e| Error::Config(format!("{}: {}", path.display(), toml_error(&text, &e))))?;
         overlay(&mut table, from_file);
     }
     overlay(&mut table, pruned(table_of(flags, "the flags")?));
@@ -80,6 +80,20 @@ fn pruned(table: toml::Table) -> toml::Table {
 }
 
 /// toml puts the key path on a second line; errors here are one line.
+/// A TOML error of `text` on one line: `line L, column C: message` (the toml crate's own
+/// message draws the line over several).
+pub fn toml_error(text: &str, e: &toml::de::Error) -> String {
+    match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+            format!("line {line}, column {column}: {}", one_line(e.message()))
+        }
+        None => one_line(e.message()),
+    }
+}
+
 fn one_line(text: &str) -> String {
     text.trim().split('\n').map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(" ")
 }

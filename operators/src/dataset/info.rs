@@ -197,17 +197,19 @@ fn feature_type(f: &Feature) -> Option<DataType> {
         "string" => DataType::Utf8,
         _ => return None,
     };
+    // Arrow's list widths are i32: a larger declared width is unsupported, never wrapped.
+    let width = |n: &i64| i32::try_from(*n).ok().filter(|&n| n > 0);
     match f.shape.as_slice() {
         [1] => Some(scalar),
         [-1] => Some(DataType::List(Arc::new(Field::new_list_field(scalar, true)))),
-        [n] if *n > 0 => Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *n as i32)),
-        [-1, n] if *n > 0 => {
-            let row = DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *n as i32);
+        [n] => Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), width(n)?)),
+        [-1, n] => {
+            let row = DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), width(n)?);
             Some(DataType::List(Arc::new(Field::new_list_field(row, true))))
         }
-        [rows, cols] if *rows > 0 && *cols > 0 => {
-            let row = DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), *cols as i32);
-            Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(row, true)), *rows as i32))
+        [rows, cols] => {
+            let row = DataType::FixedSizeList(Arc::new(Field::new_list_field(scalar, true)), width(cols)?);
+            Some(DataType::FixedSizeList(Arc::new(Field::new_list_field(row, true)), width(rows)?))
         }
         _ => None,
     }

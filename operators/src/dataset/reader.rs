@@ -61,8 +61,15 @@ impl Dataset {
         check_totals(&info, &info_path, &episodes, &episodes_path)?;
         let mut files: Vec<PathBuf> = Vec::new();
         for e in &episodes {
-            let f = root.join(data_file_path(e.data_chunk_index, e.data_file_index));
+            let relative = data_file_path(e.data_chunk_index, e.data_file_index);
+            let f = root.join(&relative);
             if files.last() != Some(&f) {
+                if !f.is_file() {
+                    return Err(Error::data(
+                        Location::file(&episodes_path).episode(e.episode_index),
+                        format!("its data file {relative} (data/chunk_index {}, data/file_index {}) does not exist", e.data_chunk_index, e.data_file_index),
+                    ));
+                }
                 if files.contains(&f) {
                     return Err(Error::data(Location::file(&episodes_path).episode(e.episode_index), "episodes of one data file are not contiguous"));
                 }
@@ -107,13 +114,27 @@ impl Dataset {
         serde_json::from_str(&text).map_err(|e| Error::Json { path, source: e })
     }
 
-    /// Statistics of the given features (one read of `stats.json`), or an error naming the
-    /// first feature without them and the stats file.
+    /// Statistics of the given features (one read of `stats.json`), each checked against the
+    /// feature's width in info.json, or an error naming the stats file, the feature and what
+    /// is missing or of the wrong length.
     pub fn feature_stats(&self, features: &[&str]) -> Result<Vec<FeatureStats>> {
         let mut stats = self.stats()?;
+        let at = |f: &str| Location::file(self.root.join(STATS_PATH)).column(f);
         features
             .iter()
-            .map(|&f| stats.remove(f).ok_or_else(|| Error::data(Location::file(self.root.join(STATS_PATH)).column(f), "no statistics for this feature")))
+            .map(|&f| {
+                let s = stats.remove(f).ok_or_else(|| Error::data(at(f), "no statistics for this feature"))?;
+                let width: Option<usize> =
+                    self.info.features.get(f).filter(|d| d.dtype != "image").map(|d| d.shape.iter().map(|&n| n.max(0) as usize).product());
+                if let Some(width) = width {
+                    for (key, values) in [("min", &s.min), ("max", &s.max), ("mean", &s.mean), ("std", &s.std)] {
+                        if values.len() != width {
+                            return Err(Error::data(at(f), format!("'{key}' has {} values but the feature has {width} components", values.len())));
+                        }
+                    }
+                }
+                Ok(s)
+            })
             .collect()
     }
 

@@ -42,8 +42,12 @@ pub struct DiffusionPolicyConfig {
 impl DiffusionPolicyConfig {
     /// Checks horizons against each other and against the U-Net's down-sampling.
     pub fn validate(&self) -> std::result::Result<(), String> {
+        self.unet.validate()?;
         self.unet.check_horizon(self.pred_horizon)?;
-        if self.obs_horizon == 0 || self.action_horizon == 0 || self.obs_horizon + self.action_horizon - 1 > self.pred_horizon {
+        if self.obs_horizon == 0 || self.action_horizon == 0 {
+            return Err(format!("obs_horizon and action_horizon must be at least 1 (got {} and {})", self.obs_horizon, self.action_horizon));
+        }
+        if self.obs_horizon + self.action_horizon - 1 > self.pred_horizon {
             return Err(format!(
                 "need obs_horizon + action_horizon - 1 <= pred_horizon (got {} + {} - 1 > {})",
                 self.obs_horizon, self.action_horizon, self.pred_horizon

@@ -49,6 +49,24 @@ impl UnetConfig {
         1 << self.down_dims.len().saturating_sub(1)
     }
 
+    /// Checks the sizes: at least one level, positive widths, an odd kernel, and channels
+    /// that divide into `n_groups` groups.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.down_dims.is_empty() || self.down_dims.contains(&0) {
+            return Err(format!("unet.down_dims must be one or more positive widths, not {:?}", self.down_dims));
+        }
+        if self.action_dim == 0 || self.step_embed_dim == 0 {
+            return Err("unet.action_dim and unet.step_embed_dim must be at least 1".into());
+        }
+        if self.kernel_size.is_multiple_of(2) {
+            return Err(format!("unet.kernel_size must be odd, not {}", self.kernel_size));
+        }
+        if self.n_groups == 0 || self.down_dims.iter().any(|d| d % self.n_groups != 0) {
+            return Err(format!("unet.n_groups must be at least 1 and divide every down_dims width ({:?}), not {}", self.down_dims, self.n_groups));
+        }
+        Ok(())
+    }
+
     /// Checks a prediction horizon against the down-sampling.
     pub fn check_horizon(&self, horizon: usize) -> std::result::Result<(), String> {
         let m = self.horizon_multiple();
@@ -201,8 +219,8 @@ impl ConditionalUnet1d {
     /// The network at `vb` with LeRobot's parameter names.
     pub fn new(config: &UnetConfig, vb: VarBuilder) -> Result<Self> {
         let c = config;
-        if c.n_groups == 0 || c.down_dims.is_empty() || c.kernel_size.is_multiple_of(2) || c.down_dims.iter().any(|d| d % c.n_groups != 0) {
-            candle_core::bail!("U-Net: need at least one level, an odd kernel and channels divisible by {} groups", c.n_groups);
+        if let Err(e) = c.validate() {
+            candle_core::bail!("U-Net: {e}");
         }
         let e = c.step_embed_dim;
         let cond_dim = e + c.global_cond_dim;

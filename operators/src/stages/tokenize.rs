@@ -95,7 +95,11 @@ impl Stage for TokenizeConfig {
     }
     fn plan(&self, input: &SchemaRef) -> Result<SchemaRef> {
         let [height, width] = self.frame_size(input)?;
-        let (grid, dim) = self.backbone.token_shape(height, width).map_err(|e| Error::schema(Location::default().column(&self.camera), e.to_string()))?;
+        // Errors that name their own file (the model's config) pass through as they are.
+        let (grid, dim) = self.backbone.token_shape(height, width).map_err(|e| match e {
+            Error::Config(m) => Error::schema(Location::default().column(&self.camera), m),
+            other => other,
+        })?;
         self.output(input, &grid, dim)
     }
     fn build(&self, input: &SchemaRef) -> Result<Box<dyn BatchOp>> {

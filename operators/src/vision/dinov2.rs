@@ -23,7 +23,7 @@ use candle_nn::LayerNorm;
 use serde::Deserialize;
 
 use super::preprocess::Preprocessor;
-use super::vit::{Layer, LayerKeys, load_dir, patch_grid, patch_tokens, weights};
+use super::vit::{Layer, LayerKeys, check_sizes, load_dir, patch_grid, patch_tokens, weights};
 use super::{Backbone, RgbImage, TokenGrid};
 use crate::core::error::{Error, Location, Result};
 
@@ -68,6 +68,8 @@ impl Dinov2 {
         if config.use_swiglu_ffn {
             return Err(Error::schema(loc(), "use_swiglu_ffn (ViT-g) is not supported"));
         }
+        let sizes = [("hidden_size", config.hidden_size), ("num_attention_heads", config.num_attention_heads), ("patch_size", config.patch_size)];
+        check_sizes(&dir.join("config.json"), &sizes)?;
         if config.hidden_act != "gelu" {
             return Err(Error::schema(loc(), format!("hidden_act '{}' is not supported (gelu)", config.hidden_act)));
         }
@@ -81,7 +83,13 @@ impl Dinov2 {
         let patch_embed = candle_nn::conv2d(3, d, p, conv, e.pp("patch_embeddings.projection")).map_err(&err)?;
         let cls = e.get((1, 1, d), "cls_token").map_err(&err)?;
         let all = e.get_unchecked("position_embeddings").map_err(&err)?;
-        let n = all.dim(1).map_err(&err)? - 1;
+        let n = match all.dims() {
+            [1, rows, width] if *rows > 1 && *width == d => rows - 1,
+            dims => {
+                let at = Location::file(dir.join("model.safetensors")).column("embeddings.position_embeddings");
+                return Err(Error::schema(at, format!("shape {dims:?}, expected [1, 1 + positions, {d}] with at least one position")));
+            }
+        };
         let cls_position = all.narrow(1, 0, 1).map_err(&err)?;
         let positions = all.narrow(1, 1, n).and_then(|t| t.reshape((n, d))).map_err(&err)?;
         let eps = config.layer_norm_eps;

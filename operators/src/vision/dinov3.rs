@@ -21,7 +21,7 @@ use candle_nn::LayerNorm;
 use serde::Deserialize;
 
 use super::preprocess::Preprocessor;
-use super::vit::{Layer, LayerKeys, load_dir, patch_grid, patch_tokens, weights};
+use super::vit::{Layer, LayerKeys, check_sizes, load_dir, patch_grid, patch_tokens, weights};
 use super::{Backbone, RgbImage, TokenGrid};
 use crate::core::error::{Error, Location, Result};
 
@@ -66,6 +66,8 @@ impl Dinov3 {
         if config.use_gated_mlp {
             return Err(Error::schema(loc(), "use_gated_mlp (the 7B model) is not supported"));
         }
+        let sizes = [("hidden_size", config.hidden_size), ("num_attention_heads", config.num_attention_heads), ("patch_size", config.patch_size)];
+        check_sizes(&dir.join("config.json"), &sizes)?;
         if config.hidden_act != "gelu" {
             return Err(Error::schema(loc(), format!("hidden_act '{}' is not supported (gelu)", config.hidden_act)));
         }

@@ -40,8 +40,18 @@ pub(crate) fn token_shape(dir: &Path, height: usize, width: usize, name: &str) -
     let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
     let shape: Shape =
         serde_json::from_str(&text).map_err(|e| Error::schema(Location::file(&config_path), format!("not a config this backbone reads: {e}")))?;
+    check_sizes(&config_path, &[("hidden_size", shape.hidden_size), ("patch_size", shape.patch_size)])?;
     let ([h, w], view) = Preprocessor::load(dir)?.geometry(height, width)?;
     Ok((patch_grid(h, w, shape.patch_size, view, name)?, shape.hidden_size))
+}
+
+/// Checks the sizes a ViT config must give as at least 1 (a zero would divide by zero or
+/// build empty layers), naming the first that does not.
+pub(crate) fn check_sizes(config_path: &Path, sizes: &[(&str, usize)]) -> Result<()> {
+    match sizes.iter().find(|(_, v)| *v == 0) {
+        Some((key, _)) => Err(Error::schema(Location::file(config_path), format!("{key} must be at least 1"))),
+        None => Ok(()),
+    }
 }
 
 /// A weight-loading error naming the directory and the missing or misshapen key.

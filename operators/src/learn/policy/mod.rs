@@ -102,6 +102,33 @@ pub struct Normalizers {
     pub image: Option<MinMax>,
 }
 
+impl Normalizers {
+    /// Checks every normalizer's width against what the policy observes and acts: `min` and
+    /// `max` of one length each, state plus image features `conditioning.obs_dim` wide, the
+    /// action `action_dim` wide, the token `conditioning.token_dim` wide.
+    pub fn validate(&self, conditioning: &Conditioning, action_dim: usize) -> std::result::Result<(), String> {
+        let image = self.image.as_ref().map_or(0, |m| m.min.len());
+        let expected = [
+            ("obs", Some(&self.obs), conditioning.obs_dim.checked_sub(image)),
+            ("action", Some(&self.action), Some(action_dim)),
+            ("token", self.token.as_ref(), Some(conditioning.token_dim)),
+            ("image", self.image.as_ref(), Some(image)),
+        ];
+        for (name, norm, width) in expected {
+            let Some(norm) = norm else { continue };
+            if norm.min.len() != norm.max.len() || Some(norm.min.len()) != width {
+                return Err(format!(
+                    "normalizers.{name}: min and max have {} and {} values, expected {} each",
+                    norm.min.len(),
+                    norm.max.len(),
+                    width.map_or_else(|| "fewer image features".to_string(), |w| w.to_string())
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -237,7 +237,11 @@ fn run(
                 let t = r.env.t();
                 let raw = r.env.observation();
                 if raw.len() != state_dim {
-                    return Err(Error::Config(format!("the environment's observations are {} wide, the policy's {state_dim}", raw.len())));
+                    return Err(Error::Config(format!(
+                        "task {}: its observations are {} wide, but the policy observes {state_dim} (was it trained on another task?)",
+                        task.name(),
+                        raw.len()
+                    )));
                 }
                 let mut obs = norm.obs.normalize(&raw);
                 if let Some((backbone, camera, shape, image_norm)) = &image {

@@ -406,6 +406,7 @@ impl TrainedPolicy {
         let invalid = |m: String| Error::data(Location::file(&path), m);
         run.training.policy.validate().map_err(invalid)?;
         run.conditioning.validate().map_err(invalid)?;
+        run.normalizers.validate(&run.conditioning, run.training.policy.unet.action_dim).map_err(invalid)?;
         let mut policy = Self::new(run)?;
         let weights = dir.join("model.safetensors");
         if !weights.exists() {
