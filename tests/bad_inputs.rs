@@ -687,6 +687,8 @@ fn serve_forever(reply: &'static str) -> String {
                         }
                     }
                 }
+                // No keep-alive: a retry must come on a new connection, not on this closing one.
+                let reply = reply.replacen("\r\n", "\r\nconnection: close\r\n", 1);
                 let _ = stream.write_all(reply.as_bytes());
                 // Close only after the client is done, so that it reads the reply rather than a reset.
                 let _ = stream.shutdown(std::net::Shutdown::Write);

@@ -115,3 +115,33 @@ fn a_tokenize_plan_reads_the_model_config_but_no_weights_and_its_build_loads_the
     let err = stage.build(&input).err().unwrap().to_string();
     assert!(err.contains("model.safetensors"), "{err}");
 }
+
+#[test]
+fn the_tokenize_stage_records_its_weights_hash_and_a_rollout_refuses_other_weights() {
+    use sha2::{Digest, Sha256};
+    use wksp_operators::core::op::Stage;
+    use wksp_operators::stages::tokenize::TokenizeConfig;
+    use wksp_operators::vision::BackboneConfig;
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(golden_dir("dinov3-tiny")).unwrap().flatten() {
+        std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+    }
+    let weights = dir.path().join("model.safetensors");
+    let sha256 = |bytes: &[u8]| -> String { Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect() };
+    let stage = TokenizeConfig { backbone: BackboneConfig::Dinov3 { path: dir.path().to_path_buf() }, ..Default::default() };
+    let recorded = stage.config_json().unwrap();
+    let original = std::fs::read(&weights).unwrap();
+    assert_eq!(recorded["weights_sha256"], serde_json::json!(sha256(&original)), "the provenance holds sha256sum's hash");
+    let pinned: TokenizeConfig = serde_json::from_value(recorded.clone()).unwrap();
+    assert!(pinned.build_backbone().is_ok(), "the same weights load");
+    // Other weights in the same directory (one byte of the last tensor changed): another
+    // fingerprint for the stage, and a refusal where the old hash was recorded.
+    let mut changed = original.clone();
+    *changed.last_mut().unwrap() ^= 1;
+    std::fs::write(&weights, &changed).unwrap();
+    assert_ne!(stage.config_json().unwrap(), recorded);
+    let err = pinned.build_backbone().err().unwrap().to_string();
+    assert!(err.contains("model.safetensors") && err.contains("not the weights these tokens"), "{err}");
+    // The builtin backbone has no weights file, and records no hash.
+    assert!(TokenizeConfig::default().config_json().unwrap().get("weights_sha256").is_none());
+}

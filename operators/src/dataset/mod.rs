@@ -24,6 +24,8 @@ pub use reader::Dataset;
 pub use stats::FeatureStats;
 pub use writer::{DatasetWriter, WriterOptions};
 
+use crate::core::error::{Error, Result};
+
 /// `meta/info.json`.
 pub const INFO_PATH: &str = "meta/info.json";
 /// `meta/stats.json`.
@@ -64,6 +66,27 @@ pub fn fingerprint_bytes(parts: &[&[u8]]) -> String {
         h.update(part);
     }
     h.hex()
+}
+
+/// Bytes as lowercase hex.
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The SHA-256 (hex, as `sha256sum` prints it) of a file, read in pieces so that a large
+/// weights file is never held whole.
+pub fn sha256_of_file(path: &std::path::Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut hash = Sha256::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = std::io::Read::read(&mut file, &mut buf).map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            return Ok(hex(&hash.finalize()));
+        }
+        hash.update(&buf[..n]);
+    }
 }
 
 /// [`fingerprint_bytes`] fed part by part: what a trainer hashes of its episodes' numbers, so

@@ -257,7 +257,7 @@ impl DatasetWriter {
         let path = self.staging.join(data_file_path(open.chunk, open.file));
         std::fs::rename(&open.tmp, &path).map_err(|e| Error::io(&path, e))?;
         if self.progress.hashes.len() == self.progress.files.len() {
-            self.progress.hashes.push(hex(&hash.finalize()));
+            self.progress.hashes.push(super::hex(&hash.finalize()));
         }
         self.progress.files.push((open.chunk, open.file));
         self.progress.episodes.extend(open.episodes);
@@ -274,7 +274,7 @@ impl DatasetWriter {
             let relative = data_file_path(chunk, file);
             let hash = match self.progress.hashes.get(k) {
                 Some(h) if self.progress.hashes.len() == self.progress.files.len() => h.clone(),
-                _ => sha256_of_file(&self.staging.join(&relative))?,
+                _ => super::sha256_of_file(&self.staging.join(&relative))?,
             };
             data_sha256.insert(relative, hash);
         }
@@ -335,24 +335,6 @@ impl Write for HashingFile {
     }
     fn flush(&mut self) -> std::io::Result<()> {
         self.file.flush()
-    }
-}
-
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
-/// The SHA-256 of a file read back (for files a writer older than content hashes closed).
-pub fn sha256_of_file(path: &Path) -> Result<String> {
-    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut hash = Sha256::new();
-    let mut buf = vec![0u8; 1 << 16];
-    loop {
-        let n = std::io::Read::read(&mut file, &mut buf).map_err(|e| Error::io(path, e))?;
-        if n == 0 {
-            return Ok(hex(&hash.finalize()));
-        }
-        hash.update(&buf[..n]);
     }
 }
 

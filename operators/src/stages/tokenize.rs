@@ -54,15 +54,46 @@ pub struct TokenizeConfig {
     pub camera: String,
     /// Frames per backbone call.
     pub batch_size: usize,
+    /// SHA-256 of the backbone's weights file. The stage records it in its provenance when it
+    /// runs, so other weights in the same directory make another output; a rollout checks
+    /// the weights it loads against it; given in a config, the weights must match it. Absent
+    /// for the builtin backbone, and in outputs written before wksp recorded it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub weights_sha256: Option<String>,
 }
 
 impl Default for TokenizeConfig {
     fn default() -> Self {
-        Self { backbone: BackboneConfig::default(), camera: IMAGE_GLOBAL.to_string(), batch_size: 32 }
+        Self { backbone: BackboneConfig::default(), camera: IMAGE_GLOBAL.to_string(), batch_size: 32, weights_sha256: None }
     }
 }
 
 impl TokenizeConfig {
+    /// This config with the hash of the backbone's weights filled in, streamed from the file;
+    /// an error naming the file when a hash was given and the weights differ.
+    pub fn pinned(&self) -> Result<Self> {
+        let Some(file) = self.backbone.weights_file() else { return Ok(self.clone()) };
+        if !file.is_file() {
+            // Nothing to hash: plan and build report the missing model, config.json first.
+            return Ok(self.clone());
+        }
+        let hash = crate::dataset::sha256_of_file(&file)?;
+        if let Some(expected) = self.weights_sha256.as_ref().filter(|e| **e != hash) {
+            return Err(Error::model(
+                &file,
+                format!("SHA-256 {hash}, but {expected} was recorded: not the weights these tokens (and any model trained on them) were made with"),
+            ));
+        }
+        Ok(Self { weights_sha256: Some(hash), ..self.clone() })
+    }
+
+    /// The backbone, its weights checked against the recorded hash first: what a rollout
+    /// builds to make the tokens its policy was trained on.
+    pub fn build_backbone(&self) -> Result<Box<dyn crate::vision::Backbone>> {
+        self.pinned()?;
+        self.backbone.build()
+    }
+
     /// Checks the input columns; the frames' `[height, width]`.
     fn frame_size(&self, input: &SchemaRef) -> Result<[usize; 2]> {
         if self.batch_size == 0 {
@@ -91,7 +122,7 @@ impl Stage for TokenizeConfig {
         "tokenize"
     }
     fn config_json(&self) -> Result<serde_json::Value> {
-        config_value("tokenize", self)
+        config_value("tokenize", &self.pinned()?)
     }
     fn plan(&self, input: &SchemaRef) -> Result<SchemaRef> {
         let [height, width] = self.frame_size(input)?;

@@ -102,6 +102,15 @@ impl BackboneConfig {
         }
     }
 
+    /// The file of trained weights this backbone loads, if any (the builtin one is seeded,
+    /// and its config is its identity).
+    pub fn weights_file(&self) -> Option<std::path::PathBuf> {
+        match self {
+            Self::Builtin(_) => None,
+            Self::Dinov2 { path } | Self::Dinov3 { path } => Some(path.join("model.safetensors")),
+        }
+    }
+
     /// Builds the backbone (loads weights where there are any).
     pub fn build(&self) -> Result<Box<dyn Backbone>> {
         match self {

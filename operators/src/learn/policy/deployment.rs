@@ -51,8 +51,10 @@ impl DeploymentRecord {
         }
     }
 
-    /// Writes `RUN/deployment.json`.
+    /// Writes `RUN/deployment.json` under the run's lock, so that it never lands beside the
+    /// weights of another trainer that took the run directory meanwhile.
     pub fn save(&self, run: &Path) -> Result<()> {
+        let _lock = crate::core::lock::DirLock::acquire(run, "training run")?;
         write_json(&run.join(DEPLOYMENT_PATH), self)
     }
 

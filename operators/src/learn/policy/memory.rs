@@ -78,7 +78,7 @@ impl Deployment {
                             run.display()
                         )));
                     }
-                    (Some(_), Some(tokenizer)) => Some((tokenizer.backbone.build()?, tokenizer.camera.clone())),
+                    (Some(_), Some(tokenizer)) => Some((tokenizer.build_backbone()?, tokenizer.camera.clone())),
                 };
                 Self::Wksp { model: Box::new(WorkspaceModel::load(run)?), backbone }
             }

@@ -199,7 +199,7 @@ fn run(
                 .as_ref()
                 .ok_or_else(|| Error::Config(format!("the policy's image features ({}) name no tokenize stage in its dataset", features.tokens)))?;
             let image_norm = norm.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
-            Some((tokenizer.backbone.build()?, tokenizer.camera.clone(), [features.patches, image_norm.min.len()], image_norm))
+            Some((tokenizer.build_backbone()?, tokenizer.camera.clone(), [features.patches, image_norm.min.len()], image_norm))
         }
     };
     let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
