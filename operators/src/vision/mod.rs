@@ -41,8 +41,8 @@ impl RgbImage {
     }
 }
 
-/// A frozen image backbone.
-pub trait Backbone: Send {
+/// A frozen image backbone (shared by the sessions of a policy server, hence `Sync`).
+pub trait Backbone: Send + Sync {
     /// A short name for provenance and errors (`builtin`, `dinov2`, `dinov3`).
     fn name(&self) -> &str;
     /// Token width.

@@ -13,6 +13,7 @@ use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::session::Sensors;
 use super::{History, Memory, Method, Normalizers, recording};
 use crate::core::error::{Error, Result};
 use crate::learn::encoder::{EncoderTrainingConfig, WorkspaceModel};
@@ -23,7 +24,6 @@ use crate::models::workspace::ObservationInput;
 use crate::stages::events::KeyframeConfig;
 use crate::stages::events::keyframe::KeyframeState;
 use crate::stages::label::{OracleLabelerConfig, mix};
-use crate::tasks::Env;
 use crate::tasks::recorder::FrameValue;
 use crate::vision::Backbone;
 
@@ -44,16 +44,18 @@ pub enum Deployment {
 }
 
 /// One rollout's memory: what its method observes each step beyond the observation.
-pub trait RolloutMemory {
-    /// Observes step `t` of `env` (`raw`: its observation, not normalized) and pushes this
-    /// step's memory into `history` (whose `obs` already holds step `t`).
-    fn observe(&mut self, env: &dyn Env, t: usize, raw: &[f32], history: &mut History) -> Result<()>;
+pub trait RolloutMemory: Send {
+    /// Observes step `t` (`raw`: its observation, not normalized; `sensors`: the frame and
+    /// event answer where the method reads them) and pushes this step's memory into `history`
+    /// (whose `obs` already holds step `t`).
+    fn observe(&mut self, sensors: &dyn Sensors, t: usize, raw: &[f32], history: &mut History) -> Result<()>;
     /// This step's values of the method's recorded columns ([`recording::method_fields`] after
     /// `eval.replan`).
     fn recorded(&self) -> Result<Vec<FrameValue>>;
 }
 
 /// Where the Keyframe memory comes from at deployment.
+#[derive(Clone, Copy)]
 pub struct KeyframeLoop<'a> {
     /// The labeler asked in the loop.
     pub labeler: &'a OracleLabelerConfig,
@@ -85,6 +87,14 @@ impl Deployment {
         })
     }
 
+    /// The camera column a Wksp image encoder reads, if it reads one.
+    pub fn camera(&self) -> Option<&str> {
+        match self {
+            Self::Wksp { backbone: Some((_, camera)), .. } => Some(camera),
+            _ => None,
+        }
+    }
+
     /// The encoder's (token width, decoder slots), for a Wksp deployment.
     pub fn encoder_shape(&self) -> Option<(usize, usize)> {
         match self {
@@ -113,7 +123,7 @@ impl Deployment {
 struct NoMemory;
 
 impl RolloutMemory for NoMemory {
-    fn observe(&mut self, _: &dyn Env, _: usize, _: &[f32], _: &mut History) -> Result<()> {
+    fn observe(&mut self, _: &dyn Sensors, _: usize, _: &[f32], _: &mut History) -> Result<()> {
         Ok(())
     }
     fn recorded(&self) -> Result<Vec<FrameValue>> {
@@ -129,10 +139,18 @@ struct KeyframeMemory<'a> {
 }
 
 impl RolloutMemory for KeyframeMemory<'_> {
-    fn observe(&mut self, env: &dyn Env, t: usize, _: &[f32], history: &mut History) -> Result<()> {
+    fn observe(&mut self, sensors: &dyn Sensors, t: usize, _: &[f32], history: &mut History) -> Result<()> {
         let labeler = self.labeler.labeler;
         let sampled = t.is_multiple_of(labeler.sample_rate.max(1));
-        let label = sampled.then(|| labeler.answer(env.event(), self.episode, t as i64));
+        let label = match sampled {
+            true => {
+                let truth = sensors
+                    .event()
+                    .ok_or_else(|| Error::Config(format!("step {t}: a keyframe policy needs the event answer on its labeler's sampled steps")))?;
+                Some(labeler.answer(truth, self.episode, t as i64))
+            }
+            false => None,
+        };
         self.state.push(self.labeler.rule, t as i64, label);
         history.memory.push(self.state.memory());
         Ok(())
@@ -154,12 +172,12 @@ struct WorkspaceMemory<'a> {
 }
 
 impl RolloutMemory for WorkspaceMemory<'_> {
-    fn observe(&mut self, env: &dyn Env, _: usize, raw: &[f32], history: &mut History) -> Result<()> {
+    fn observe(&mut self, sensors: &dyn Sensors, _: usize, raw: &[f32], history: &mut History) -> Result<()> {
         let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
         let state = Tensor::from_slice(raw, (1, 1, raw.len()), &Device::Cpu).map_err(model_err)?;
         let obs = match (self.backbone, self.model.config.observation) {
             (Some((backbone, camera)), ObservationInput::Patches { patches, dim }) => {
-                camera_tokens(env, backbone, camera, [patches, dim])?.unsqueeze(0).map_err(model_err)?
+                camera_tokens(sensors, backbone, camera, [patches, dim])?.unsqueeze(0).map_err(model_err)?
             }
             _ => state.clone(),
         };
@@ -180,10 +198,10 @@ impl RolloutMemory for WorkspaceMemory<'_> {
     }
 }
 
-/// The patch tokens `[1, patches, dim]` of `env`'s current frame of `camera`, which must have
-/// the training data's `shape`.
-pub(crate) fn camera_tokens(env: &dyn Env, backbone: &dyn Backbone, camera: &str, shape: [usize; 2]) -> Result<Tensor> {
-    let frame = env.frame(camera).ok_or_else(|| Error::Config(format!("the policy observes {camera} but the task renders no such camera")))?;
+/// The patch tokens `[1, patches, dim]` of the current frame of `camera`, which must have the
+/// training data's `shape`.
+pub(crate) fn camera_tokens(sensors: &dyn Sensors, backbone: &dyn Backbone, camera: &str, shape: [usize; 2]) -> Result<Tensor> {
+    let frame = sensors.frame(camera).ok_or_else(|| Error::Config(format!("the policy observes {camera} but no such camera frame was given")))?;
     let tokens = backbone.tokens(&[frame])?;
     if tokens.dims() != [1, shape[0], shape[1]] {
         return Err(Error::Config(format!(

@@ -24,18 +24,18 @@ use arrow::array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, S
 use arrow::datatypes::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
-use super::memory::{KeyframeLoop, RolloutMemory, camera_tokens};
+use super::memory::KeyframeLoop;
+use super::recording;
+use super::session::{Controller, EnvSensors, Session};
 use super::train::TrainedPolicy;
-use super::{History, recording};
 
 pub use super::memory::Deployment;
 use crate::core::error::{Error, Result};
 use crate::dataset::writer::{write_json, write_parquet};
 use crate::stages::events::KeyframeConfig;
-use crate::stages::label::{OracleLabelerConfig, mix};
+use crate::stages::label::OracleLabelerConfig;
 use crate::tasks::recorder::{FrameRecorder, FrameValue};
 use crate::tasks::{Env, Outcome, Task, episode_seed};
-use crate::vision::patch::mean_token;
 
 /// Evaluation parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -119,10 +119,7 @@ struct Rollout<'a> {
     episode: i64,
     env_seed: u64,
     env: Box<dyn Env>,
-    history: History,
-    memory: Box<dyn RolloutMemory + 'a>,
-    queue: std::collections::VecDeque<Vec<f32>>,
-    replans: usize,
+    session: Session<'a>,
     replan_ms: f64,
     /// Recording (`evaluate_recorded`): the frames so far.
     recorder: Option<FrameRecorder>,
@@ -181,30 +178,9 @@ fn run(
     if config.wave == 0 {
         return Err(Error::Config("eval: wave must be at least 1 (rollouts alive at once)".into()));
     }
-    let conditioning = &policy.run.conditioning;
-    let norm = &policy.run.normalizers;
-    let pc = &policy.run.training.policy;
-    if let Some((hidden, _)) = deployment.encoder_shape()
-        && hidden != conditioning.token_dim
-    {
-        return Err(Error::Config(format!("the encoder's tokens are {hidden} wide but the policy was trained on {}-wide tokens", conditioning.token_dim)));
-    }
-    let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
-    // Baselines trained with image features: the backbone of their tokenize stage.
-    let image = match &policy.run.training.image {
-        None => None,
-        Some(features) => {
-            let tokenizer = features
-                .tokenizer
-                .as_ref()
-                .ok_or_else(|| Error::Config(format!("the policy's image features ({}) name no tokenize stage in its dataset", features.tokens)))?;
-            let image_norm = norm.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
-            Some((tokenizer.build_backbone()?, tokenizer.camera.clone(), [features.patches, image_norm.min.len()], image_norm))
-        }
-    };
-    let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |(_, _, [_, dim], _)| *dim);
-    let step_schema = if record.is_some() { Some(recording::step_schema(task, &conditioning.method, deployment.encoder_shape())?) } else { None };
-    let keyframe = || KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe };
+    let controller = Controller::new(policy, deployment, KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe }, format!("task {}", task.name()))?;
+    let method = &policy.run.conditioning.method;
+    let step_schema = if record.is_some() { Some(recording::step_schema(task, method, deployment.encoder_shape())?) } else { None };
     let mut results = Vec::with_capacity(config.episodes);
     for first in (0..config.episodes).step_by(config.wave) {
         let wave = first as i64..(first + config.wave).min(config.episodes) as i64;
@@ -215,10 +191,7 @@ fn run(
                     episode,
                     env_seed,
                     env: task.env(env_seed),
-                    history: History::default(),
-                    memory: deployment.start(keyframe(), norm, config.seed, episode)?,
-                    queue: Default::default(),
-                    replans: 0,
+                    session: controller.session(config.seed, episode)?,
                     replan_ms: 0.0,
                     recorder: step_schema.as_ref().map(|s| FrameRecorder::new(s.clone(), task.fps())).transpose()?,
                 })
@@ -230,73 +203,46 @@ fn run(
             if live.is_empty() {
                 break;
             }
-            let mut observe_ms = vec![0.0; rollouts.len()];
             for &i in &live {
                 let started = Instant::now();
                 let r = &mut rollouts[i];
-                let t = r.env.t();
                 let raw = r.env.observation();
-                if raw.len() != state_dim {
-                    return Err(Error::Config(format!(
-                        "task {}: its observations are {} wide, but the policy observes {state_dim} (was it trained on another task?)",
-                        task.name(),
-                        raw.len()
-                    )));
-                }
-                let mut obs = norm.obs.normalize(&raw);
-                if let Some((backbone, camera, shape, image_norm)) = &image {
-                    let tokens = camera_tokens(r.env.as_ref(), backbone.as_ref(), camera, *shape)?;
-                    obs.extend(image_norm.normalize(&mean_token(&tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(model_err)?, shape[1])));
-                }
-                r.history.obs.push(obs);
-                r.memory.observe(r.env.as_ref(), t, &raw, &mut r.history)?;
-                observe_ms[i] = started.elapsed().as_secs_f64() * 1e3;
-            }
-            for &i in &live {
-                rollouts[i].replan_ms += observe_ms[i];
+                controller.observe(&mut r.session, &EnvSensors(r.env.as_ref()), r.env.t(), &raw)?;
+                r.replan_ms += started.elapsed().as_secs_f64() * 1e3;
             }
             // Replan, in one batch, the rollouts whose chunk is used up.
-            let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].queue.is_empty()).collect();
+            let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].session.needs_replan()).collect();
             if !needy.is_empty() {
                 let started = Instant::now();
-                let mut cond = Vec::with_capacity(needy.len() * conditioning.cond_dim());
-                for &i in &needy {
-                    let r = &rollouts[i];
-                    conditioning.condition(&r.history, r.env.t(), &mut cond);
-                }
-                // Each rollout's noise from (seed, episode, its replan count) alone.
-                let seeds: Vec<u64> = needy.iter().map(|&i| mix(mix(config.seed, rollouts[i].episode as u64, 5), rollouts[i].replans as u64, 6)).collect();
-                let chunks = policy.act_rows(&cond, &seeds)?;
+                let mut sessions: Vec<&mut Session> = rollouts.iter_mut().enumerate().filter(|(i, _)| needy.contains(i)).map(|(_, r)| &mut r.session).collect();
+                controller.replan(&mut sessions)?;
                 let share = started.elapsed().as_secs_f64() * 1e3 / needy.len() as f64;
-                for (&i, chunk) in needy.iter().zip(chunks) {
-                    let r = &mut rollouts[i];
-                    let start = pc.obs_horizon - 1;
-                    r.queue.extend(chunk.into_iter().skip(start).take(pc.action_horizon));
-                    r.replans += 1;
-                    r.replan_ms += share;
+                for &i in &needy {
+                    rollouts[i].replan_ms += share;
                 }
                 progress(results.len() + rollouts.iter().filter(|r| r.env.done()).count(), config.episodes);
             }
             for &i in &live {
                 let r = &mut rollouts[i];
-                let action = r.queue.pop_front().ok_or_else(|| Error::Internal("empty action queue after a replan".into()))?;
+                let action = r.session.next_action()?;
                 if let Some(recorder) = &mut r.recorder {
                     let mut values = r.env.frame_values(&action).ok_or_else(|| Error::Config(format!("{} cannot record its rollouts", task.name())))?;
                     values.push(FrameValue::Bool(needy.contains(&i)));
-                    values.extend(r.memory.recorded()?);
+                    values.extend(r.session.recorded()?);
                     recorder.push(values)?;
                 }
                 r.env.step(&action);
             }
         }
         for r in rollouts {
+            let replans = r.session.replans();
             let result = EpisodeResult {
                 episode: r.episode,
                 env_seed: r.env_seed,
                 outcome: r.env.outcome(),
                 steps: r.env.t(),
-                replans: r.replans,
-                replan_ms: r.replan_ms / r.replans.max(1) as f64,
+                replans,
+                replan_ms: r.replan_ms / replans.max(1) as f64,
             };
             if let (Some(recorder), Some(sink)) = (r.recorder, record.as_mut()) {
                 sink(recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())?)?;
@@ -304,7 +250,7 @@ fn run(
             results.push(result);
         }
     }
-    let summary = summarize(conditioning.method.name(), &results);
+    let summary = summarize(method.name(), &results);
     Ok((results, summary))
 }
 

@@ -1,0 +1,219 @@
+//! One rollout's deployment state, the same in closed-loop evaluation ([`super::rollout`]) and
+//! behind the policy server (`wksp serve`): a [`Controller`] is the trained policy with what
+//! its method needs at deployment, loaded once; a [`Session`] is one episode's history, its
+//! method's memory (the Wksp encoder's KV cache, the Keyframe FIFO) and its queue of actions.
+//!
+//! Per control step: [`Controller::observe`] records the step's observation (and, for the
+//! methods that need them, the camera frame and the event answer, through [`Sensors`]); when
+//! [`Session::needs_replan`], [`Controller::replan`] samples the next chunk of every waiting
+//! session in one batch; [`Session::next_action`] gives the action to take. A session's
+//! sampling noise comes from (seed, episode, its replan count) alone, so its chunks do not
+//! depend on which sessions share its batch (beyond the last bits of batched matmuls).
+
+use std::collections::VecDeque;
+
+use super::History;
+use super::memory::{Deployment, KeyframeLoop, RolloutMemory, camera_tokens};
+use super::train::TrainedPolicy;
+use crate::core::error::{Error, Result};
+use crate::models::diffusion_policy::MinMax;
+use crate::stages::label::mix;
+use crate::tasks::Env;
+use crate::tasks::recorder::FrameValue;
+use crate::vision::patch::mean_token;
+use crate::vision::{Backbone, RgbImage};
+
+/// What a deployed policy may read at a step besides the state: camera frames, and the true
+/// answer to the task's event question (what the Keyframe method's in-loop labeler is asked;
+/// on a robot, the answer its VLM gave).
+pub trait Sensors {
+    /// The frame of the camera whose image column is `column`, if there is one.
+    fn frame(&self, column: &str) -> Option<RgbImage>;
+    /// The event answer, if known.
+    fn event(&self) -> Option<bool>;
+}
+
+/// A simulated environment's sensors: its cameras, and the true event answer.
+pub struct EnvSensors<'e>(pub &'e dyn Env);
+
+impl Sensors for EnvSensors<'_> {
+    fn frame(&self, column: &str) -> Option<RgbImage> {
+        self.0.frame(column)
+    }
+    fn event(&self) -> Option<bool> {
+        Some(self.0.event())
+    }
+}
+
+/// A baseline's image features: the frozen backbone of its tokenize stage, the camera, the
+/// training data's token shape, and their normalizer.
+struct ImageFeatures<'a> {
+    backbone: Box<dyn Backbone>,
+    camera: String,
+    shape: [usize; 2],
+    norm: &'a MinMax,
+}
+
+/// A trained policy ready to act: loaded once, shared by every session.
+pub struct Controller<'a> {
+    /// The policy.
+    pub policy: &'a TrainedPolicy,
+    deployment: &'a Deployment,
+    keyframe: KeyframeLoop<'a>,
+    image: Option<ImageFeatures<'a>>,
+    /// Width of the raw state the policy observes.
+    pub state_dim: usize,
+    /// Who sends the observations, for errors (`task cube-drop`, `the client`).
+    source: String,
+}
+
+impl<'a> Controller<'a> {
+    /// Checks `deployment` against `policy` and loads a baseline's image backbone; `source`
+    /// names who will send the observations.
+    pub fn new(policy: &'a TrainedPolicy, deployment: &'a Deployment, keyframe: KeyframeLoop<'a>, source: impl Into<String>) -> Result<Self> {
+        let conditioning = &policy.run.conditioning;
+        if let Some((hidden, _)) = deployment.encoder_shape()
+            && hidden != conditioning.token_dim
+        {
+            return Err(Error::Config(format!("the encoder's tokens are {hidden} wide but the policy was trained on {}-wide tokens", conditioning.token_dim)));
+        }
+        let image = match &policy.run.training.image {
+            None => None,
+            Some(features) => {
+                let tokenizer = features
+                    .tokenizer
+                    .as_ref()
+                    .ok_or_else(|| Error::Config(format!("the policy's image features ({}) name no tokenize stage in its dataset", features.tokens)))?;
+                let norm = policy.run.normalizers.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
+                Some(ImageFeatures { backbone: tokenizer.build_backbone()?, camera: tokenizer.camera.clone(), shape: [features.patches, norm.min.len()], norm })
+            }
+        };
+        let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |i| i.shape[1]);
+        Ok(Self { policy, deployment, keyframe, image, state_dim, source: source.into() })
+    }
+
+    /// The camera columns the policy reads (a baseline's image features; a Wksp image
+    /// encoder's frames).
+    pub fn cameras(&self) -> Vec<String> {
+        let mut cameras: Vec<String> = self.image.iter().map(|i| i.camera.clone()).collect();
+        if let Some(camera) = self.deployment.camera() {
+            cameras.push(camera.to_string());
+        }
+        cameras
+    }
+
+    /// Whether the method reads the event answer (Keyframe's in-loop labeler).
+    pub fn needs_event(&self) -> bool {
+        matches!(self.deployment, Deployment::Keyframe)
+    }
+
+    /// A fresh session for episode `episode` of a run seeded with `seed`.
+    pub fn session(&self, seed: u64, episode: i64) -> Result<Session<'a>> {
+        Ok(Session {
+            seed,
+            episode,
+            history: History::default(),
+            memory: self.deployment.start(self.keyframe, &self.policy.run.normalizers, seed, episode)?,
+            queue: VecDeque::new(),
+            replans: 0,
+        })
+    }
+
+    /// Records step `t` of `session`: `raw` is the state (not normalized), `sensors` what else
+    /// the method reads.
+    pub fn observe(&self, session: &mut Session, sensors: &dyn Sensors, t: usize, raw: &[f32]) -> Result<()> {
+        if raw.len() != self.state_dim {
+            return Err(Error::Config(format!(
+                "{}: its observations are {} wide, but the policy observes {} (was it trained on another task?)",
+                self.source,
+                raw.len(),
+                self.state_dim
+            )));
+        }
+        if t != session.history.len() {
+            return Err(Error::Config(format!("{}: step {t} observed, but the session is at step {}", self.source, session.history.len())));
+        }
+        if raw.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Config(format!("{}: step {t}: the state is not finite", self.source)));
+        }
+        let mut obs = self.policy.run.normalizers.obs.normalize(raw);
+        if let Some(image) = &self.image {
+            let tokens = camera_tokens(sensors, image.backbone.as_ref(), &image.camera, image.shape)?;
+            let values = tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| Error::Internal(format!("rollout: {e}")))?;
+            obs.extend(image.norm.normalize(&mean_token(&values, image.shape[1])));
+        }
+        session.history.obs.push(obs);
+        session.memory.observe(sensors, t, raw, &mut session.history)
+    }
+
+    /// Samples the next chunk of every session in `sessions` (each of which needs one) in one
+    /// batch, and queues its first `action_horizon` actions from the current step on.
+    pub fn replan(&self, sessions: &mut [&mut Session]) -> Result<()> {
+        if sessions.is_empty() {
+            return Ok(());
+        }
+        let conditioning = &self.policy.run.conditioning;
+        let mut cond = Vec::with_capacity(sessions.len() * conditioning.cond_dim());
+        for s in sessions.iter() {
+            let t = s.history.len().checked_sub(1).ok_or_else(|| Error::Internal("replan before the first observation".into()))?;
+            conditioning.condition(&s.history, t, &mut cond);
+        }
+        let seeds: Vec<u64> = sessions.iter().map(|s| s.noise_seed()).collect();
+        let chunks = self.policy.act_rows(&cond, &seeds)?;
+        for (s, chunk) in sessions.iter_mut().zip(chunks) {
+            s.accept(chunk, self);
+        }
+        Ok(())
+    }
+
+    /// The condition row of `session` at its current step (for a caller that batches itself).
+    pub fn condition(&self, session: &Session, out: &mut Vec<f32>) -> Result<()> {
+        let t = session.history.len().checked_sub(1).ok_or_else(|| Error::Internal("replan before the first observation".into()))?;
+        self.policy.run.conditioning.condition(&session.history, t, out);
+        Ok(())
+    }
+}
+
+/// One episode at deployment; see the module docs.
+pub struct Session<'a> {
+    seed: u64,
+    episode: i64,
+    history: History,
+    memory: Box<dyn RolloutMemory + 'a>,
+    queue: VecDeque<Vec<f32>>,
+    replans: usize,
+}
+
+impl Session<'_> {
+    /// Whether the action queue is used up, so that the current step needs a new chunk.
+    pub fn needs_replan(&self) -> bool {
+        self.queue.is_empty()
+    }
+    /// Chunks sampled so far.
+    pub fn replans(&self) -> usize {
+        self.replans
+    }
+    /// Steps observed so far.
+    pub fn steps(&self) -> usize {
+        self.history.len()
+    }
+    /// The seed of the next chunk's noise: (seed, episode, replan count) alone.
+    pub fn noise_seed(&self) -> u64 {
+        mix(mix(self.seed, self.episode as u64, 5), self.replans as u64, 6)
+    }
+    /// Queues a sampled chunk (denormalized, `pred_horizon` rows): the actions from the current
+    /// step on, `action_horizon` of them.
+    pub fn accept(&mut self, chunk: Vec<Vec<f32>>, controller: &Controller) {
+        let pc = &controller.policy.run.training.policy;
+        self.queue.extend(chunk.into_iter().skip(pc.obs_horizon - 1).take(pc.action_horizon));
+        self.replans += 1;
+    }
+    /// The action to take now.
+    pub fn next_action(&mut self) -> Result<Vec<f32>> {
+        self.queue.pop_front().ok_or_else(|| Error::Internal("no action queued: replan first".into()))
+    }
+    /// This step's values of the method's recorded columns.
+    pub fn recorded(&self) -> Result<Vec<FrameValue>> {
+        self.memory.recorded()
+    }
+}
