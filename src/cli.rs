@@ -43,6 +43,8 @@ pub enum Command {
     TrainPolicy(TrainPolicyArgs),
     /// Roll a trained policy out in closed loop: success rate with a 95% interval, per-episode Parquet.
     Eval(EvalArgs),
+    /// Serve a trained policy over HTTP: one session per episode, replans batched across sessions.
+    Serve(ServeArgs),
     /// Run a whole experiment: `point-goal` (success vs. horizon, all methods) or `label-noise` (event rules under noisy labels).
     Experiment(ExperimentArgs),
     /// Time one encoder training step, one policy training step and one replan, in candle and in PyTorch CPU.
@@ -687,8 +689,12 @@ pub struct ImageFeatureFlags {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// A `wksp train-policy` run directory.
-    pub policy: PathBuf,
+    /// A `wksp train-policy` run directory (not with --server, whose policy it is).
+    #[arg(required_unless_present = "server")]
+    pub policy: Option<PathBuf>,
+    /// Drive the rollouts through a running `wksp serve` at this address (host:port) instead of in process.
+    #[arg(long, conflicts_with_all = ["policy", "encoder", "record", "false_positive_rate", "false_negative_rate", "ignore_before", "sample_rate", "cooldown", "max_events"])]
+    pub server: Option<String>,
     /// Task to roll out in.
     #[arg(long, value_parser = task_names(), default_value = "point-goal")]
     pub task: String,
@@ -743,6 +749,36 @@ pub struct EvalArgs {
 }
 
 #[derive(Args)]
+pub struct ServeArgs {
+    /// A `wksp train-policy` run directory.
+    pub policy: PathBuf,
+    /// wksp: the encoder run (default: the one RUN/deployment.json records).
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
+    /// Address to listen on (loopback by default; port 0 picks a free one).
+    #[arg(long, default_value = "127.0.0.1:7070")]
+    pub listen: String,
+    /// Requests handled at once.
+    #[arg(long, default_value_t = 16)]
+    pub threads: usize,
+    /// Sessions idle this many seconds are closed.
+    #[arg(long, default_value_t = 300.0)]
+    pub idle_timeout: f64,
+    /// Sessions open at most.
+    #[arg(long, default_value_t = 1024)]
+    pub max_sessions: usize,
+    /// Milliseconds a replan waits for other sessions' replans to share its batch.
+    #[arg(long, default_value_t = 5.0)]
+    pub batch_window_ms: f64,
+    /// keyframe: false-positive rate of the in-loop labeler (default: the training labels' rate).
+    #[arg(long)]
+    pub false_positive_rate: Option<f64>,
+    /// keyframe: false-negative rate of the in-loop labeler.
+    #[arg(long)]
+    pub false_negative_rate: Option<f64>,
+}
+
+#[derive(Args)]
 pub struct BenchArgs {
     /// Sizes: quick (the PointGoal experiment's), image (the quick encoder on whole CubeDrop episodes of 64x64 built-in tokens), paper (the paper's tables; slow on a CPU).
     #[arg(long, value_delimiter = ',', default_value = "quick,paper")]
@@ -762,6 +798,24 @@ pub struct BenchArgs {
     /// Time the vision path instead: tokenization frames/s and labeling against a 50 ms loopback server.
     #[arg(long)]
     pub vision: bool,
+    /// Load the policy server instead: this policy run behind `wksp serve` on loopback, N clients rolling out --serve-task.
+    #[arg(long)]
+    pub serve: Option<PathBuf>,
+    /// --serve: the encoder run of a Wksp policy (default: the recorded one).
+    #[arg(long, requires = "serve")]
+    pub encoder: Option<PathBuf>,
+    /// --serve: the task the clients roll out.
+    #[arg(long, value_parser = task_names(), default_value = "point-goal", requires = "serve")]
+    pub serve_task: String,
+    /// --serve: TOML file with the task's keys (PointGoal's horizon, a Franka task's episode cap).
+    #[arg(long, requires = "serve")]
+    pub serve_task_config: Option<PathBuf>,
+    /// --serve: concurrent client counts.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16,64", requires = "serve")]
+    pub clients: Vec<usize>,
+    /// --serve: episodes each client rolls out.
+    #[arg(long, default_value_t = 2, requires = "serve")]
+    pub serve_episodes: usize,
 }
 
 #[derive(Clone, Copy, ValueEnum)]

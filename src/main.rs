@@ -42,8 +42,10 @@ fn main() {
         }
         Command::TrainPolicy(a) => train_policy(a),
         Command::Eval(a) => eval(a),
+        Command::Serve(a) => serve(a),
         Command::Experiment(a) => experiment(a),
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
+        Command::Bench(a) if a.serve.is_some() => bench_serve(a),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
         Command::Render(a) => {
             let request = inspect::FilmstripRequest {
@@ -234,34 +236,49 @@ fn train_policy(args: &cli::TrainPolicyArgs) -> Result<()> {
 
 fn eval(args: &cli::EvalArgs) -> Result<()> {
     use wksp::operators::learn::policy::deployment::KeyframeFlags;
-    use wksp::pipelines::eval::{EvalRequest, run_eval};
+    use wksp::pipelines::eval::{EvalRequest, run_eval, run_remote_eval};
     let task = resolve_table(toml::Table::new(), args.task_config.as_deref(), &args.task_flags())?;
-    let request = EvalRequest {
-        policy: args.policy.clone(),
-        task,
-        encoder: args.encoder.clone(),
-        episodes: args.episodes,
-        seed: args.seed,
-        false_positive_rate: args.false_positive_rate,
-        false_negative_rate: args.false_negative_rate,
-        keyframe: KeyframeFlags { ignore_before: args.ignore_before, sample_rate: args.sample_rate, cooldown: args.cooldown, max_events: args.max_events },
-        wave: args.wave,
-        out: args.out.clone(),
-        record: args.record.clone(),
-    };
     let bar = ProgressBar::new(args.episodes as u64);
     bar.set_style(
         ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "),
     );
-    let result = run_eval(&request, |done, _| bar.set_position(done as u64));
-    bar.finish_and_clear();
-    let (summary, recorded) = result?;
-    if let (Some(dir), Some(info)) = (&args.record, recorded) {
-        println!("{}: {} rollouts, {} frames", dir.display(), info.total_episodes, info.total_frames);
-    }
+    let (summary, who) = match (&args.server, &args.policy) {
+        (Some(server), _) => {
+            let result = run_remote_eval(server, &task, args.episodes, args.seed, args.wave, &args.out, |done, _| bar.set_position(done as u64));
+            bar.finish_and_clear();
+            (result?, format!("{server} (served)"))
+        }
+        (None, Some(policy)) => {
+            let request = EvalRequest {
+                policy: policy.clone(),
+                task,
+                encoder: args.encoder.clone(),
+                episodes: args.episodes,
+                seed: args.seed,
+                false_positive_rate: args.false_positive_rate,
+                false_negative_rate: args.false_negative_rate,
+                keyframe: KeyframeFlags {
+                    ignore_before: args.ignore_before,
+                    sample_rate: args.sample_rate,
+                    cooldown: args.cooldown,
+                    max_events: args.max_events,
+                },
+                wave: args.wave,
+                out: args.out.clone(),
+                record: args.record.clone(),
+            };
+            let result = run_eval(&request, |done, _| bar.set_position(done as u64));
+            bar.finish_and_clear();
+            let (summary, recorded) = result?;
+            if let (Some(dir), Some(info)) = (&args.record, recorded) {
+                println!("{}: {} rollouts, {} frames", dir.display(), info.total_episodes, info.total_frames);
+            }
+            (summary, policy.display().to_string())
+        }
+        (None, None) => anyhow::bail!("eval needs a policy run directory or --server"),
+    };
     println!(
-        "{}: {} success {}/{} = {:.1}% (95% interval {:.1}% to {:.1}%), outcomes {:?}, {:.2} ms per replan; per episode: {}",
-        args.policy.display(),
+        "{who}: {} success {}/{} = {:.1}% (95% interval {:.1}% to {:.1}%), outcomes {:?}, {:.2} ms per replan; per episode: {}",
         summary.method,
         summary.successes,
         summary.episodes,
@@ -271,6 +288,69 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
         summary.outcomes,
         summary.mean_replan_ms,
         args.out.join("episodes.parquet").display()
+    );
+    Ok(())
+}
+
+/// `wksp bench --serve`: the policy server under N clients.
+fn bench_serve(args: &cli::BenchArgs) -> Result<()> {
+    use wksp::operators::learn::policy::deployment::KeyframeFlags;
+    let policy = args.serve.as_deref().context("--serve names the policy run")?;
+    let table: toml::Table = toml::from_str(&format!("task = \"{}\"", args.serve_task))?;
+    let task: wksp::pipelines::TaskConfig = resolve_table(table, args.serve_task_config.as_deref(), &toml::Table::new())?;
+    let task = task.build()?;
+    let loaded = wksp::pipelines::eval::load_policy(policy, args.encoder.as_deref(), None, None, KeyframeFlags::default(), 0)?;
+    let report = wksp::pipelines::serve::load::measure(&loaded, task.as_ref(), &args.clients, args.serve_episodes, 1_000_003)?;
+    println!(
+        "{} policy {} on {}, {} episodes per client; in process: {:.2} ms per replanning step (p50)",
+        loaded.policy.run.conditioning.method.name(),
+        policy.display(),
+        task.name(),
+        args.serve_episodes,
+        report.in_process_p50_ms
+    );
+    println!("| clients | replans | replans/s | p50 ms | p99 ms | mean batch |");
+    println!("|---|---|---|---|---|---|");
+    for r in &report.rows {
+        println!("| {} | {} | {:.1} | {:.2} | {:.2} | {:.2} |", r.clients, r.replans, r.replans_per_s, r.p50_ms, r.p99_ms, r.mean_batch);
+    }
+    Ok(())
+}
+
+/// `wksp serve`: until SIGINT or SIGTERM, after which the requests in flight finish.
+fn serve(args: &cli::ServeArgs) -> Result<()> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use wksp::operators::learn::policy::deployment::KeyframeFlags;
+    use wksp::pipelines::serve::{ServeConfig, serve};
+    let idle_ok = args.idle_timeout.is_finite() && args.idle_timeout > 0.0;
+    if !(idle_ok && (0.0..=1000.0).contains(&args.batch_window_ms)) {
+        anyhow::bail!("--idle-timeout must be a positive number of seconds and --batch-window-ms in [0, 1000]");
+    }
+    let loaded = wksp::pipelines::eval::load_policy(
+        &args.policy,
+        args.encoder.as_deref(),
+        args.false_positive_rate,
+        args.false_negative_rate,
+        KeyframeFlags::default(),
+        0,
+    )?;
+    let config = ServeConfig {
+        listen: args.listen.clone(),
+        threads: args.threads,
+        idle_timeout: std::time::Duration::from_secs_f64(args.idle_timeout),
+        max_sessions: args.max_sessions,
+        batch_window: std::time::Duration::from_secs_f64(args.batch_window_ms / 1e3),
+        ..ServeConfig::default()
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed)).context("installing the SIGINT/SIGTERM handler")?;
+    let method = loaded.policy.run.conditioning.method.name().to_string();
+    let stats = serve(&loaded, &config, &stop, |addr| eprintln!("wksp serve: {method} policy {} on http://{addr}/v1 (Ctrl-C stops)", args.policy.display()))?;
+    eprintln!(
+        "wksp serve: stopped after {} requests ({} refused), {} replans in {} batches, {} sessions expired",
+        stats.requests, stats.refused, stats.replans, stats.batches, stats.expired
     );
     Ok(())
 }

@@ -3,13 +3,14 @@
 //! write the results (`OUT/episodes.parquet`, `OUT/summary.json`) and, when asked, every rollout
 //! as an episode of a LeRobot dataset (see [`wksp_operators::learn::policy::recording`]).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use wksp_operators::dataset::DatasetInfo;
 use wksp_operators::learn::policy::deployment::{DeploymentRecord, KeyframeFlags};
 use wksp_operators::learn::policy::recording::{RecordingWriter, recording_schema};
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, evaluate_into, write_results};
 use wksp_operators::learn::policy::train::TrainedPolicy;
+use wksp_operators::stages::events::KeyframeConfig;
 use wksp_operators::stages::label::OracleLabelerConfig;
 use wksp_operators::tasks::TaskConfig;
 use wksp_operators::{Error, Result};
@@ -41,27 +42,54 @@ pub struct EvalRequest {
     pub record: Option<PathBuf>,
 }
 
+/// A trained policy with what its run recorded for deployment: the Wksp encoder, the
+/// Keyframe rule and its in-loop labeler (what `wksp eval` and `wksp serve` load).
+pub struct LoadedPolicy {
+    /// The policy.
+    pub policy: TrainedPolicy,
+    /// What its method needs besides the policy.
+    pub deployment: Deployment,
+    /// The encoder run, for a Wksp policy.
+    pub encoder: Option<PathBuf>,
+    /// Keyframe: the labeler asked in the loop (its seed is each rollout's or session's).
+    pub labeler: OracleLabelerConfig,
+    /// Keyframe: the rule run on its answers.
+    pub keyframe: KeyframeConfig,
+}
+
+/// Loads the policy run `dir` for deployment: `encoder` overrides the recorded encoder run,
+/// the rates override the in-loop labeler's (default: the training labels' rates), and each
+/// Keyframe flag must agree with the recorded rule.
+pub fn load_policy(
+    dir: &Path,
+    encoder: Option<&Path>,
+    false_positive_rate: Option<f64>,
+    false_negative_rate: Option<f64>,
+    keyframe: KeyframeFlags,
+    seed: u64,
+) -> Result<LoadedPolicy> {
+    let policy = TrainedPolicy::load(dir)?;
+    let record = DeploymentRecord::load(dir)?;
+    let encoder = record.encoder(encoder, dir)?;
+    let deployment = Deployment::for_method(&policy.run.conditioning.method, encoder.as_deref())?;
+    let trained = record.labeler.clone().unwrap_or_default();
+    let labeler = OracleLabelerConfig {
+        false_positive_rate: false_positive_rate.unwrap_or(trained.false_positive_rate),
+        false_negative_rate: false_negative_rate.unwrap_or(trained.false_negative_rate),
+        sample_rate: trained.sample_rate,
+        seed,
+    };
+    let keyframe = record.keyframe(keyframe, dir)?;
+    Ok(LoadedPolicy { policy, deployment, encoder, labeler, keyframe })
+}
+
 /// Runs `request`; `progress(done, total)` after each replan. Returns the summary and the
 /// recorded dataset's info when it was asked for.
 pub fn run_eval(request: &EvalRequest, progress: impl FnMut(usize, usize)) -> Result<(EvalSummary, Option<DatasetInfo>)> {
-    let policy = TrainedPolicy::load(&request.policy)?;
     let task = request.task.build()?;
-    let record = DeploymentRecord::load(&request.policy)?;
-    let encoder = record.encoder(request.encoder.as_deref(), &request.policy)?;
-    let deployment = Deployment::for_method(&policy.run.conditioning.method, encoder.as_deref())?;
-    let trained = record.labeler.clone().unwrap_or_default();
-    let config = EvalConfig {
-        episodes: request.episodes,
-        seed: request.seed,
-        labeler: OracleLabelerConfig {
-            false_positive_rate: request.false_positive_rate.unwrap_or(trained.false_positive_rate),
-            false_negative_rate: request.false_negative_rate.unwrap_or(trained.false_negative_rate),
-            sample_rate: trained.sample_rate,
-            seed: request.seed,
-        },
-        keyframe: record.keyframe(request.keyframe, &request.policy)?,
-        wave: request.wave,
-    };
+    let LoadedPolicy { policy, deployment, encoder, labeler, keyframe } =
+        load_policy(&request.policy, request.encoder.as_deref(), request.false_positive_rate, request.false_negative_rate, request.keyframe, request.seed)?;
+    let config = EvalConfig { episodes: request.episodes, seed: request.seed, labeler, keyframe, wave: request.wave };
     let (results, summary, writer) = match &request.record {
         None => {
             let (results, summary) = evaluate(task.as_ref(), &policy, &deployment, &config, progress)?;
@@ -84,4 +112,22 @@ pub fn run_eval(request: &EvalRequest, progress: impl FnMut(usize, usize)) -> Re
     write_results(&request.out, &results, &summary)?;
     let info = writer.map(RecordingWriter::finish).transpose()?;
     Ok((summary, info))
+}
+
+/// Runs `episodes` rollouts of `task` through the policy server at `server` (`wksp eval
+/// --server`), seeded as `wksp eval` seeds them, `wave` at once, and writes the results to
+/// `out`: the same outcomes as in-process evaluation of the served policy.
+pub fn run_remote_eval(
+    server: &str,
+    task: &TaskConfig,
+    episodes: usize,
+    seed: u64,
+    wave: usize,
+    out: &Path,
+    progress: impl FnMut(usize, usize),
+) -> Result<EvalSummary> {
+    let task = task.build()?;
+    let (results, summary) = crate::serve::client::evaluate_remote(server, task.as_ref(), episodes, seed, wave, progress)?;
+    write_results(out, &results, &summary)?;
+    Ok(summary)
 }

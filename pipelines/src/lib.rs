@@ -9,6 +9,7 @@ pub mod plot;
 pub mod probe;
 pub mod resolve;
 pub mod run;
+pub mod serve;
 pub mod source;
 pub mod train;
 

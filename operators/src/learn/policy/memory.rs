@@ -107,7 +107,13 @@ impl Deployment {
     pub fn start<'a>(&'a self, keyframe: KeyframeLoop<'a>, normalizers: &'a Normalizers, seed: u64, episode: i64) -> Result<Box<dyn RolloutMemory + 'a>> {
         Ok(match self {
             Self::Observations => Box::new(NoMemory),
-            Self::Keyframe => Box::new(KeyframeMemory { state: KeyframeState::new(keyframe.rule), labeler: keyframe, episode }),
+            // The in-loop labeler's noise is seeded by the session, as the evaluation seeds it.
+            Self::Keyframe => Box::new(KeyframeMemory {
+                state: KeyframeState::new(keyframe.rule),
+                labeler: OracleLabelerConfig { seed, ..keyframe.labeler.clone() },
+                rule: keyframe.rule,
+                episode,
+            }),
             Self::Wksp { model, backbone } => Box::new(WorkspaceMemory {
                 model,
                 backbone: backbone.as_ref().map(|(b, camera)| (b.as_ref(), camera.as_str())),
@@ -134,13 +140,14 @@ impl RolloutMemory for NoMemory {
 /// The labeler answers on its sampled frames; the causal rule keeps its FIFO.
 struct KeyframeMemory<'a> {
     state: KeyframeState,
-    labeler: KeyframeLoop<'a>,
+    labeler: OracleLabelerConfig,
+    rule: &'a KeyframeConfig,
     episode: i64,
 }
 
 impl RolloutMemory for KeyframeMemory<'_> {
     fn observe(&mut self, sensors: &dyn Sensors, t: usize, _: &[f32], history: &mut History) -> Result<()> {
-        let labeler = self.labeler.labeler;
+        let labeler = &self.labeler;
         let sampled = t.is_multiple_of(labeler.sample_rate.max(1));
         let label = match sampled {
             true => {
@@ -151,7 +158,7 @@ impl RolloutMemory for KeyframeMemory<'_> {
             }
             false => None,
         };
-        self.state.push(self.labeler.rule, t as i64, label);
+        self.state.push(self.rule, t as i64, label);
         history.memory.push(self.state.memory());
         Ok(())
     }

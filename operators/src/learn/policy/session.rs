@@ -107,6 +107,11 @@ impl<'a> Controller<'a> {
         matches!(self.deployment, Deployment::Keyframe)
     }
 
+    /// The steps on which a Keyframe policy reads the event answer: every this many.
+    pub fn event_every(&self) -> usize {
+        self.keyframe.labeler.sample_rate.max(1)
+    }
+
     /// A fresh session for episode `episode` of a run seeded with `seed`.
     pub fn session(&self, seed: u64, episode: i64) -> Result<Session<'a>> {
         Ok(Session {
@@ -143,7 +148,10 @@ impl<'a> Controller<'a> {
             obs.extend(image.norm.normalize(&mean_token(&values, image.shape[1])));
         }
         session.history.obs.push(obs);
-        session.memory.observe(sensors, t, raw, &mut session.history)
+        // A step the memory refuses (no frame, no event answer) leaves the session as it was.
+        session.memory.observe(sensors, t, raw, &mut session.history).inspect_err(|_| {
+            session.history.obs.pop();
+        })
     }
 
     /// Samples the next chunk of every session in `sessions` (each of which needs one) in one
