@@ -146,6 +146,15 @@ fn a_keyframe_policy_served_to_point_goal_rollouts_gives_the_in_process_episodes
         let error: serde_json::Value = serde_json::from_str(&reply).unwrap();
         assert!(error["error"].as_str().is_some_and(|e| !e.is_empty() && !e.contains('\n')), "{reply}");
     }
+    // The Python example client, standard library only.
+    let example =
+        Command::new("python3").args([concat!(env!("CARGO_MANIFEST_DIR"), "/examples/policy_client.py"), &server.addr, "--steps", "5"]).output().unwrap();
+    let printed = String::from_utf8_lossy(&example.stdout);
+    assert!(
+        example.status.success() && printed.contains("t=4 action=") && printed.contains("(new chunk)"),
+        "{printed}{}",
+        String::from_utf8_lossy(&example.stderr)
+    );
     let (status, _) = server.raw(b"GARBAGE\r\n\r\n");
     assert!((400..500).contains(&status) || status == 0, "a request line that is not HTTP");
     let (status, reply) = server.post(&step, "{\"t\": 0, \"state\": [0.1, 0.2, 0.3], \"event\": false}");
