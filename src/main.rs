@@ -323,9 +323,9 @@ fn serve(args: &cli::ServeArgs) -> Result<()> {
     use std::sync::atomic::{AtomicBool, Ordering};
     use wksp::operators::learn::policy::deployment::KeyframeFlags;
     use wksp::pipelines::serve::{ServeConfig, serve};
-    let idle_ok = args.idle_timeout.is_finite() && args.idle_timeout > 0.0;
+    let idle_ok = args.idle_timeout.is_finite() && args.idle_timeout > 0.0 && args.idle_timeout <= 1e7;
     if !(idle_ok && (0.0..=1000.0).contains(&args.batch_window_ms)) {
-        anyhow::bail!("--idle-timeout must be a positive number of seconds and --batch-window-ms in [0, 1000]");
+        anyhow::bail!("--idle-timeout must be a number of seconds in (0, 1e7] and --batch-window-ms in [0, 1000]");
     }
     let loaded = wksp::pipelines::eval::load_policy(
         &args.policy,

@@ -84,6 +84,34 @@ fn peers_with_the_secret_connect_after_a_port_scan_a_stray_and_a_silent_connecti
 }
 
 #[test]
+fn a_real_peer_behind_silent_and_trickling_connections_still_gets_in() {
+    let addrs = addresses(2);
+    let zero = {
+        let addrs = addrs.clone();
+        thread::spawn(move || connect_sockets(0, &addrs, &auth(Some("k"), 20.0)))
+    };
+    // Two silent connections and one that trickles a byte every 100 ms, all ahead of the real
+    // peer in the listener's queue: each costs at most the 300 ms handshake timeout.
+    let silent: Vec<TcpStream> = (0..2).map(|_| dial(&addrs[0])).collect();
+    let mut trickle = dial(&addrs[0]);
+    let trickler = thread::spawn(move || {
+        for _ in 0..40 {
+            if trickle.write_all(b"W").is_err() {
+                break;
+            }
+            thread::sleep(Duration::from_millis(100));
+        }
+    });
+    let started = Instant::now();
+    let one = connect_sockets(1, &addrs, &ClusterAuth { handshake_timeout: Duration::from_millis(200), ..auth(Some("k"), 20.0) });
+    assert!(one.is_ok(), "{:?}", one.err().map(|e| e.to_string()));
+    assert!(zero.join().unwrap().is_ok());
+    assert!(started.elapsed() < Duration::from_secs(5), "{:?}", started.elapsed());
+    drop(silent);
+    trickler.join().unwrap();
+}
+
+#[test]
 fn a_wrong_secret_is_refused_with_one_line_on_both_sides() {
     let addrs = addresses(2);
     let start = Instant::now();

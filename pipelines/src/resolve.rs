@@ -79,7 +79,6 @@ fn pruned(table: toml::Table) -> toml::Table {
         .collect()
 }
 
-/// toml puts the key path on a second line; errors here are one line.
 /// A TOML error of `text` on one line: `line L, column C: message` (the toml crate's own
 /// message draws the line over several).
 pub fn toml_error(text: &str, e: &toml::de::Error) -> String {
@@ -94,6 +93,7 @@ pub fn toml_error(text: &str, e: &toml::de::Error) -> String {
     }
 }
 
+/// toml puts the key path on a second line; errors here are one line.
 fn one_line(text: &str) -> String {
     text.trim().split('\n').map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(" ")
 }

@@ -24,9 +24,11 @@
 //! | 3 | j → i | `1` and `HMAC(key, "answer" ‖ nonce_i ‖ nonce_j ‖ j ‖ i ‖ n)` (32), or `0` (refused) |
 //!
 //! Fresh nonces on both sides rule out replays, and the two labels rule out reflecting one
-//! side's proof back at it. The listener refuses a bad connection with a one-line warning on
-//! stderr and goes on waiting for its real peers; a dialer whose peer refuses it, or fails to
-//! prove the secret, stops with an error.
+//! side's proof back at it. The listener proves one connection at a time, each within
+//! `handshake_timeout` however slowly its bytes come, refuses a bad one with a one-line
+//! warning on stderr and goes on waiting for its real peers; so a stray delays the setup by at
+//! most that timeout. A dialer that gets no greeting in time dials again until the deadline;
+//! one whose peer refuses it, or fails to prove the secret, stops with an error.
 
 use std::any::Any;
 use std::io::{Read, Write};
@@ -234,27 +236,42 @@ fn dial(setup: &Setup, j: usize, address: &str, resolved: &[SocketAddr]) -> Resu
             std::thread::sleep(left.min(Duration::from_millis(100)));
             continue;
         };
-        set_timeouts(&stream, auth.handshake_timeout).map_err(|e| remote(e.to_string()))?;
-        return match dial_handshake(&mut stream, me, j, n, key) {
+        stream.set_write_timeout(Some(auth.handshake_timeout)).map_err(|e| remote(e.to_string()))?;
+        let by = Instant::now() + auth.handshake_timeout;
+        return match dial_handshake(&mut stream, me, j, n, key, by) {
             Ok(()) => Ok(stream),
-            Err(message) => Err(remote(message)),
+            // No greeting yet: the listener may be busy refusing a stray; dial again.
+            Err(Dialed::NoGreeting(_)) if Instant::now() < deadline => continue,
+            Err(Dialed::NoGreeting(message) | Dialed::Failed(message)) => Err(remote(message)),
         };
     }
 }
 
-fn dial_handshake(stream: &mut TcpStream, me: usize, j: usize, n: usize, key: &[u8]) -> std::result::Result<(), String> {
+/// How a dialed handshake failed: before the listener's greeting (worth another try), or after.
+enum Dialed {
+    NoGreeting(String),
+    Failed(String),
+}
+
+impl From<String> for Dialed {
+    fn from(message: String) -> Self {
+        Self::Failed(message)
+    }
+}
+
+fn dial_handshake(stream: &mut TcpStream, me: usize, j: usize, n: usize, key: &[u8], by: Instant) -> std::result::Result<(), Dialed> {
     let lost = |e: std::io::Error| format!("{}: not a wksp process, or a wksp of another version", broke_off(&e));
     let mut hello = [0u8; 16 + 32 + 16];
-    stream.read_exact(&mut hello).map_err(lost)?;
+    read_by(stream, &mut hello, by).map_err(|e| Dialed::NoGreeting(lost(e)))?;
     if &hello[..16] != MAGIC {
-        return Err("answered with something other than a wksp cluster handshake".into());
+        return Err(Dialed::Failed("answered with something other than a wksp cluster handshake".into()));
     }
     let nonce_j: [u8; 32] = hello[16..48].try_into().map_err(|_| "short nonce".to_string())?;
     let (their_index, their_n) = (u64_at(&hello, 48), u64_at(&hello, 56));
     if their_index != j as u64 || their_n != n as u64 {
-        return Err(format!(
+        return Err(Dialed::Failed(format!(
             "says it is process {their_index} of {their_n}, where this process expects process {j} of {n}: the hostfiles or --processes differ"
-        ));
+        )));
     }
     let nonce_i: [u8; 32] = rand::random();
     let mut reply = Vec::with_capacity(16 + 8 + 32 + 32);
@@ -264,15 +281,35 @@ fn dial_handshake(stream: &mut TcpStream, me: usize, j: usize, n: usize, key: &[
     reply.extend_from_slice(&proof(key, b"dial", &nonce_j, &nonce_i, me, j, n)?);
     stream.write_all(&reply).map_err(lost)?;
     let mut status = [0u8; 1];
-    stream.read_exact(&mut status).map_err(lost)?;
+    read_by(stream, &mut status, by).map_err(lost)?;
     if status[0] != 1 {
-        return Err(format!("refused this process: the cluster secret ({SECRET_ENV}) differs between the processes"));
+        return Err(Dialed::Failed(format!("refused this process: the cluster secret ({SECRET_ENV}) differs between the processes")));
     }
     let mut answer = [0u8; 32];
-    stream.read_exact(&mut answer).map_err(lost)?;
+    read_by(stream, &mut answer, by).map_err(lost)?;
     verifier(key, b"answer", &nonce_i, &nonce_j, j, me, n)?
         .verify_slice(&answer)
-        .map_err(|_| format!("failed to prove the cluster secret ({SECRET_ENV}): a different secret, or not a wksp peer"))
+        .map_err(|_| Dialed::Failed(format!("failed to prove the cluster secret ({SECRET_ENV}): a different secret, or not a wksp peer")))
+}
+
+/// Fills `buf` from `stream` by the instant `by`, however the bytes trickle in: each read
+/// waits only for the time left, so a slow sender cannot stretch a handshake.
+fn read_by(stream: &mut TcpStream, buf: &mut [u8], by: Instant) -> std::io::Result<()> {
+    let mut filled = 0;
+    while filled < buf.len() {
+        let left = by.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(std::io::ErrorKind::TimedOut.into());
+        }
+        stream.set_read_timeout(Some(left))?;
+        match stream.read(&mut buf[filled..]) {
+            Ok(0) => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+            Ok(k) => filled += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
 }
 
 /// Accepts connections until every process above `me` is connected and proven; a connection
@@ -298,11 +335,12 @@ fn accept_all(setup: &Setup, address: &str, listener: &TcpListener, dial_failed:
         }
         match listener.accept() {
             Ok((mut stream, from)) => {
+                let by = Instant::now() + auth.handshake_timeout;
                 let proven = stream
                     .set_nonblocking(false)
-                    .and_then(|_| set_timeouts(&stream, auth.handshake_timeout))
+                    .and_then(|_| stream.set_write_timeout(Some(auth.handshake_timeout)))
                     .map_err(|e| e.to_string())
-                    .and_then(|_| accept_handshake(&mut stream, me, n, key, &peers));
+                    .and_then(|_| accept_handshake(&mut stream, me, n, key, &peers, by));
                 match proven {
                     Ok(i) => peers[i - me - 1] = Some(stream),
                     Err(reason) => eprintln!("wksp cluster: process {me} refused a connection from {from}: {reason}"),
@@ -316,7 +354,7 @@ fn accept_all(setup: &Setup, address: &str, listener: &TcpListener, dial_failed:
 }
 
 /// The listener's side; returns the proven peer's process index.
-fn accept_handshake(stream: &mut TcpStream, me: usize, n: usize, key: &[u8], peers: &[Option<TcpStream>]) -> std::result::Result<usize, String> {
+fn accept_handshake(stream: &mut TcpStream, me: usize, n: usize, key: &[u8], peers: &[Option<TcpStream>], by: Instant) -> std::result::Result<usize, String> {
     let lost = |e: std::io::Error| broke_off(&e);
     let nonce_j: [u8; 32] = rand::random();
     let mut hello = Vec::with_capacity(16 + 32 + 16);
@@ -327,11 +365,11 @@ fn accept_handshake(stream: &mut TcpStream, me: usize, n: usize, key: &[u8], pee
     stream.write_all(&hello).map_err(lost)?;
     // The magic first, so that a client of another protocol is named as such at once.
     let mut reply = [0u8; 16 + 8 + 32 + 32];
-    stream.read_exact(&mut reply[..16]).map_err(lost)?;
+    read_by(stream, &mut reply[..16], by).map_err(lost)?;
     if &reply[..16] != MAGIC {
         return Err("not a wksp cluster handshake".into());
     }
-    stream.read_exact(&mut reply[16..]).map_err(lost)?;
+    read_by(stream, &mut reply[16..], by).map_err(lost)?;
     let claimed = u64_at(&reply, 16);
     let nonce_i: [u8; 32] = reply[24..56].try_into().map_err(|_| "short nonce".to_string())?;
     let refuse = |stream: &mut TcpStream, reason: String| {
@@ -362,11 +400,6 @@ fn broke_off(e: &std::io::Error) -> String {
         std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut => "the handshake timed out".into(),
         _ => format!("the handshake broke off ({e})"),
     }
-}
-
-fn set_timeouts(stream: &TcpStream, timeout: Duration) -> std::io::Result<()> {
-    stream.set_read_timeout(Some(timeout))?;
-    stream.set_write_timeout(Some(timeout))
 }
 
 fn u64_at(bytes: &[u8], at: usize) -> u64 {

@@ -124,8 +124,9 @@ impl Dataset {
             .iter()
             .map(|&f| {
                 let s = stats.remove(f).ok_or_else(|| Error::data(at(f), "no statistics for this feature"))?;
-                let width: Option<usize> =
-                    self.info.features.get(f).filter(|d| d.dtype != "image").map(|d| d.shape.iter().map(|&n| n.max(0) as usize).product());
+                // Variable-length features (a -1 in the shape) have no fixed width to check.
+                let fixed = |d: &&crate::dataset::Feature| d.dtype != "image" && d.shape.iter().all(|&n| n > 0);
+                let width: Option<usize> = self.info.features.get(f).filter(fixed).map(|d| d.shape.iter().map(|&n| n as usize).product());
                 if let Some(width) = width {
                     for (key, values) in [("min", &s.min), ("max", &s.max), ("mean", &s.mean), ("std", &s.std)] {
                         if values.len() != width {

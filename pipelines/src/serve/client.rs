@@ -22,7 +22,7 @@ pub struct Client {
 impl Client {
     /// A client of the server at `server` (`host:port` or `http://host:port`).
     pub fn new(server: &str) -> Self {
-        let base = if server.starts_with("http://") { server.trim_end_matches('/').to_string() } else { format!("http://{server}") };
+        let base = if server.contains("://") { server.trim_end_matches('/').to_string() } else { format!("http://{server}") };
         let agent = ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(Duration::from_secs(120))).build().new_agent();
         Self { agent, base }
     }

@@ -66,8 +66,9 @@ pub fn measure(loaded: &LoadedPolicy, task: &dyn Task, clients: &[usize], episod
         let stop = AtomicBool::new(false);
         let (tx, rx) = crossbeam_channel::bounded(1);
         let (stats, outcome) = std::thread::scope(|scope| {
+            // `tx` moves into the callback, so a server that fails before listening closes it.
             let server = scope.spawn(|| {
-                serve(loaded, &config, &stop, |addr| {
+                serve(loaded, &config, &stop, move |addr| {
                     let _ = tx.send(addr);
                 })
             });

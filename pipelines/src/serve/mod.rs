@@ -9,8 +9,13 @@
 //! noise is its own, so a session's actions do not depend on who shares its batch.
 //!
 //! Sessions idle for `idle_timeout` are closed. A malformed request gets a 4xx and a one-line
-//! reason; nothing a client sends takes the server down. When `stop` is set, every handler
+//! reason, and a handler that panics costs its request only. When `stop` is set, every handler
 //! finishes its request in flight, and the server returns.
+//!
+//! Limits: there is no authentication or TLS, and tiny_http sets no read timeout, so a client
+//! that sends headers and then stalls holds a handler thread (`threads` of them hold the
+//! server). Keep it on loopback or a trusted network, or behind a proxy that bounds request
+//! time and size. A body declared over [`protocol::MAX_BODY_BYTES`] is not answered at all.
 //!
 //! [`client`] speaks the protocol (`wksp eval --server`); [`load`] measures it under N clients.
 
@@ -121,7 +126,7 @@ pub fn serve(loaded: &LoadedPolicy, config: &ServeConfig, stop: &AtomicBool, rea
         tiny_http::Server::http(&config.listen).map_err(|e| Error::Remote { endpoint: config.listen.clone(), message: format!("cannot listen: {e}") })?;
     let address = server.server_addr().to_ip().ok_or_else(|| Error::Internal("the server has no IP address".into()))?;
     let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe };
-    let controller = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "the client")?;
+    let controller = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "the client")?.with_labeler_seed_per_session();
     let (jobs, queue) = crossbeam_channel::unbounded();
     let shared = Shared {
         controller,
@@ -143,14 +148,20 @@ pub fn serve(loaded: &LoadedPolicy, config: &ServeConfig, stop: &AtomicBool, rea
         scope.spawn(|| batch_replans(&shared, &queue, &handlers_done));
         for _ in 0..config.threads {
             scope.spawn(|| {
+                // Counted however the handler ends, so that the batching thread always stops.
+                let _done = Done(&handlers_done);
                 while !stop.load(Ordering::Relaxed) {
                     match server.recv_timeout(Duration::from_millis(50)) {
-                        Ok(Some(request)) => answer(&shared, request),
+                        // A bug in one request's handling costs that request, not the server.
+                        Ok(Some(request)) => {
+                            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| answer(&shared, request))).is_err() {
+                                eprintln!("wksp serve: a request's handler panicked (a bug in wksp); serving on");
+                            }
+                        }
                         Ok(None) => {}
                         Err(e) => eprintln!("wksp serve: accepting a request: {e}"),
                     }
                 }
-                handlers_done.fetch_add(1, Ordering::SeqCst);
             });
         }
     });
@@ -161,6 +172,15 @@ pub fn serve(loaded: &LoadedPolicy, config: &ServeConfig, stop: &AtomicBool, rea
         refused: shared.refused.load(Ordering::Relaxed),
         expired: shared.expired.load(Ordering::Relaxed),
     })
+}
+
+/// Counts a handler thread as done when dropped.
+struct Done<'a>(&'a AtomicUsize);
+
+impl Drop for Done<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_add(1, Ordering::SeqCst);
+    }
 }
 
 /// The batching thread: takes a replan, gathers the others in flight (within the window),
@@ -185,7 +205,9 @@ fn batch_replans(shared: &Shared, queue: &Receiver<Job>, handlers_done: &AtomicU
         let seeds: Vec<u64> = batch.iter().map(|j| j.seed).collect();
         shared.batches.fetch_add(1, Ordering::Relaxed);
         shared.replans.fetch_add(batch.len() as u64, Ordering::Relaxed);
-        match shared.controller.policy.act_rows(&cond, &seeds) {
+        let sampled = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| shared.controller.policy.act_rows(&cond, &seeds)))
+            .unwrap_or_else(|_| Err(Error::Internal("the policy panicked while sampling".into())));
+        match sampled {
             Ok(chunks) => {
                 for (job, chunk) in batch.into_iter().zip(chunks) {
                     let _ = job.reply.send(Ok(chunk));
@@ -203,6 +225,14 @@ fn batch_replans(shared: &Shared, queue: &Receiver<Job>, handlers_done: &AtomicU
 /// Answers one request; never panics on what the client sent.
 fn answer(shared: &Shared, mut request: tiny_http::Request) {
     shared.requests.fetch_add(1, Ordering::Relaxed);
+    if request.body_length().is_some_and(|n| n > MAX_BODY_BYTES) {
+        // tiny_http drains an unread body on drop into one buffer of the declared length, which
+        // a huge Content-Length turns into an abort. Such a request is leaked unanswered: its
+        // client waits, one connection is lost, the server lives.
+        shared.refused.fetch_add(1, Ordering::Relaxed);
+        std::mem::forget(request);
+        return;
+    }
     let (status, body) = match read_body(&mut request) {
         Ok(body) => route(shared, request.method(), request.url(), &body),
         Err(reply) => reply,
@@ -218,10 +248,10 @@ fn answer(shared: &Shared, mut request: tiny_http::Request) {
     let _ = request.respond(response);
 }
 
+/// The longest a step waits for its chunk.
+const REPLAN_TIMEOUT: Duration = Duration::from_secs(60);
+
 fn read_body(request: &mut tiny_http::Request) -> std::result::Result<Vec<u8>, Reply> {
-    if request.body_length().is_some_and(|n| n > MAX_BODY_BYTES) {
-        return Err(error(413, format!("the body is larger than {MAX_BODY_BYTES} bytes")));
-    }
     let mut body = Vec::new();
     request.as_reader().take(MAX_BODY_BYTES as u64 + 1).read_to_end(&mut body).map_err(|e| error(400, format!("reading the body: {e}")))?;
     if body.len() > MAX_BODY_BYTES {
@@ -343,10 +373,10 @@ fn step_in_flight(shared: &Shared, id: u64, body: &[u8]) -> Reply {
         if shared.jobs.send(Job { cond, seed: slot.session.noise_seed(), reply: tx }).is_err() {
             return error(503, "the server is shutting down");
         }
-        match rx.recv() {
+        match rx.recv_timeout(REPLAN_TIMEOUT) {
             Ok(Ok(chunk)) => slot.session.accept(chunk, c),
             Ok(Err(e)) => return error(500, e),
-            Err(_) => return error(503, "the server is shutting down"),
+            Err(_) => return error(503, "no chunk was sampled in time: the server is overloaded or shutting down"),
         }
     }
     match slot.session.next_action() {

@@ -27,7 +27,9 @@ use wksp_operators::vision::RgbImage;
 /// The largest request body accepted, bytes.
 pub const MAX_BODY_BYTES: usize = 16 << 20;
 /// The largest frame side accepted, pixels.
-pub const MAX_FRAME_SIDE: usize = 4096;
+pub const MAX_FRAME_SIDE: usize = 2048;
+/// The most frames one step may carry.
+pub const MAX_FRAMES: usize = 4;
 
 /// `POST /v1/sessions`: what seeds the session's noise (and a Keyframe policy's in-loop
 /// labeler), as `wksp eval` seeds rollout `episode` of an evaluation seeded with `seed`.
@@ -145,12 +147,15 @@ pub fn decode_open(body: &[u8]) -> Result<OpenRequest, String> {
     serde_json::from_slice(body).map_err(|e| format!("not an open request: {e}"))
 }
 
-/// Decodes a step request: JSON, a finite state, frames that decode to at most
-/// [`MAX_FRAME_SIDE`] a side.
+/// Decodes a step request: JSON, a finite state, at most [`MAX_FRAMES`] frames of at most
+/// [`MAX_FRAME_SIDE`] a side (PNG headers checked before decoding).
 pub fn decode_step(body: &[u8]) -> Result<Observation, String> {
     let request: StepRequest = serde_json::from_slice(body).map_err(|e| format!("not a step request: {e}"))?;
     if let Some(i) = request.state.iter().position(|v| !v.is_finite()) {
         return Err(format!("state[{i}] is not finite"));
+    }
+    if request.frames.len() > MAX_FRAMES {
+        return Err(format!("{} frames; at most {MAX_FRAMES} cameras per step", request.frames.len()));
     }
     let frames = request.frames.iter().map(|(column, frame)| Ok((column.clone(), decode_frame(column, frame)?))).collect::<Result<_, String>>()?;
     Ok(Observation { t: request.t, state: request.state, event: request.event, frames })
@@ -169,8 +174,24 @@ fn decode_frame(column: &str, frame: &Frame) -> Result<RgbImage, String> {
             }
             Ok(RgbImage { pixels, width: *width, height: *height })
         }
-        Frame::Png { png } => RgbImage::from_png(&b64(png)?, &format!("frames.{column}")).map_err(|e| e.to_string()),
+        Frame::Png { png } => {
+            let bytes = b64(png)?;
+            // The header's size checked before the decoder allocates for it.
+            if let Some((width, height)) = png_size(&bytes)
+                && (width == 0 || height == 0 || width > MAX_FRAME_SIDE || height > MAX_FRAME_SIDE)
+            {
+                return Err(format!("frames.{column}: a {width}x{height} PNG; sides must be 1..={MAX_FRAME_SIDE}"));
+            }
+            RgbImage::from_png(&bytes, &format!("frames.{column}")).map_err(|e| e.to_string())
+        }
     }
+}
+
+/// The width and height a PNG's IHDR chunk declares.
+fn png_size(bytes: &[u8]) -> Option<(usize, usize)> {
+    let be = |at: usize| bytes.get(at..at + 4).map(|b| u32::from_be_bytes([b[0], b[1], b[2], b[3]]) as usize);
+    (bytes.get(12..16) == Some(b"IHDR")).then_some(())?;
+    Some((be(16)?, be(20)?))
 }
 
 /// A frame as the client sends it: raw RGB, base64.

@@ -104,13 +104,20 @@ impl Deployment {
     }
 
     /// A fresh memory for rollout `episode` of an evaluation seeded with `seed`.
-    pub fn start<'a>(&'a self, keyframe: KeyframeLoop<'a>, normalizers: &'a Normalizers, seed: u64, episode: i64) -> Result<Box<dyn RolloutMemory + 'a>> {
+    /// `labeler_seed` seeds a Keyframe memory's in-loop labeler.
+    pub fn start<'a>(
+        &'a self,
+        keyframe: KeyframeLoop<'a>,
+        labeler_seed: u64,
+        normalizers: &'a Normalizers,
+        seed: u64,
+        episode: i64,
+    ) -> Result<Box<dyn RolloutMemory + 'a>> {
         Ok(match self {
             Self::Observations => Box::new(NoMemory),
-            // The in-loop labeler's noise is seeded by the session, as the evaluation seeds it.
             Self::Keyframe => Box::new(KeyframeMemory {
                 state: KeyframeState::new(keyframe.rule),
-                labeler: OracleLabelerConfig { seed, ..keyframe.labeler.clone() },
+                labeler: OracleLabelerConfig { seed: labeler_seed, ..keyframe.labeler.clone() },
                 rule: keyframe.rule,
                 episode,
             }),

@@ -65,6 +65,10 @@ pub struct Controller<'a> {
     pub state_dim: usize,
     /// Who sends the observations, for errors (`task cube-drop`, `the client`).
     source: String,
+    /// Whether each session seeds the in-loop labeler with its own seed (a server, whose
+    /// clients seed their sessions as `wksp eval` seeds its run) rather than with the
+    /// labeler's configured seed (an evaluation).
+    labeler_seed_per_session: bool,
 }
 
 impl<'a> Controller<'a> {
@@ -89,7 +93,13 @@ impl<'a> Controller<'a> {
             }
         };
         let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |i| i.shape[1]);
-        Ok(Self { policy, deployment, keyframe, image, state_dim, source: source.into() })
+        Ok(Self { policy, deployment, keyframe, image, state_dim, source: source.into(), labeler_seed_per_session: false })
+    }
+
+    /// Seeds each session's in-loop labeler with the session's seed (what a server needs).
+    pub fn with_labeler_seed_per_session(mut self) -> Self {
+        self.labeler_seed_per_session = true;
+        self
     }
 
     /// The camera columns the policy reads (a baseline's image features; a Wksp image
@@ -114,11 +124,12 @@ impl<'a> Controller<'a> {
 
     /// A fresh session for episode `episode` of a run seeded with `seed`.
     pub fn session(&self, seed: u64, episode: i64) -> Result<Session<'a>> {
+        let labeler_seed = if self.labeler_seed_per_session { seed } else { self.keyframe.labeler.seed };
         Ok(Session {
             seed,
             episode,
             history: History::default(),
-            memory: self.deployment.start(self.keyframe, &self.policy.run.normalizers, seed, episode)?,
+            memory: self.deployment.start(self.keyframe, labeler_seed, &self.policy.run.normalizers, seed, episode)?,
             queue: VecDeque::new(),
             replans: 0,
         })
