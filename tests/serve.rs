@@ -155,10 +155,23 @@ fn a_keyframe_policy_served_to_point_goal_rollouts_gives_the_in_process_episodes
         "{printed}{}",
         String::from_utf8_lossy(&example.stderr)
     );
+    // A body declared at 2^64 - 1 bytes would make tiny_http allocate that much: refused
+    // unanswered, and the server lives.
+    let mut huge = TcpStream::connect(&server.addr).unwrap();
+    huge.write_all(format!("POST {step} HTTP/1.1\r\nHost: x\r\nContent-Length: {}\r\n\r\n{{", u64::MAX).as_bytes()).unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    drop(huge);
+    let (status, _) = server.raw(b"GET /v1/health HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+    assert_eq!(status, 200, "the server answers after a huge declared body");
     let (status, _) = server.raw(b"GARBAGE\r\n\r\n");
     assert!((400..500).contains(&status) || status == 0, "a request line that is not HTTP");
     let (status, reply) = server.post(&step, "{\"t\": 0, \"state\": [0.1, 0.2, 0.3], \"event\": false}");
     assert_eq!(status, 200, "the refused steps left the session at step 0: {reply}");
+    // A step sent again (a lost reply) gets the same reply and does not advance the session.
+    let (status, again) = server.post(&step, "{\"t\": 0, \"state\": [0.1, 0.2, 0.3], \"event\": false}");
+    assert_eq!((status, &again), (200, &reply));
+    let (status, next) = server.post(&step, "{\"t\": 1, \"state\": [0.1, 0.2, 0.3], \"event\": false}");
+    assert_eq!(status, 200, "{next}");
     let status = server.stop();
     assert!(status.success(), "SIGINT stops the server cleanly: {status:?}");
 }

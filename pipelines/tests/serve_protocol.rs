@@ -113,4 +113,15 @@ fn the_valid_request_decodes_with_both_frame_forms() {
     );
     assert!(decode_step(br#"{"t": 0, "state": [1.0], "velocity": 2}"#).unwrap_err().contains("velocity"));
     assert_eq!(decode_open(b"").unwrap(), Default::default());
+    // A PNG whose header declares 100000 x 100000 is refused before the decoder allocates.
+    let mut png = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut png, 2, 2);
+        enc.set_color(png::ColorType::Rgb);
+        enc.write_header().unwrap().write_image_data(&[0u8; 12]).unwrap();
+    }
+    png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+    png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+    let body = format!(r#"{{"t": 0, "state": [1.0], "frames": {{"c": {{"png": "{}"}}}}}}"#, base64::engine::general_purpose::STANDARD.encode(&png));
+    assert!(decode_step(body.as_bytes()).unwrap_err().contains("a 100000x100000 PNG"));
 }

@@ -83,10 +83,12 @@ pub struct ServeStats {
     pub expired: u64,
 }
 
-/// One session and when it was last used.
+/// One session, when it was last used, and its last step's reply (sent again to a client
+/// that repeats that step, say after losing the reply).
 struct Slot<'a> {
     session: Session<'a>,
     last_used: Instant,
+    last_reply: Option<(usize, String)>,
 }
 
 /// A replan waiting for its batch: the session's condition row and noise seed, and where the
@@ -323,7 +325,7 @@ fn open(shared: &Shared, body: &[u8]) -> Reply {
             break id;
         }
     };
-    sessions.insert(id, Arc::new(Mutex::new(Slot { session, last_used: Instant::now() })));
+    sessions.insert(id, Arc::new(Mutex::new(Slot { session, last_used: Instant::now(), last_reply: None })));
     drop(sessions);
     let c = &shared.controller;
     let pc = &c.policy.run.training.policy;
@@ -356,6 +358,11 @@ fn step_in_flight(shared: &Shared, id: u64, body: &[u8]) -> Reply {
     let Some(slot) = shared.sessions.lock().ok().and_then(|s| s.get(&id).cloned()) else { return error(404, format!("no session {id:016x}")) };
     let Ok(mut slot) = slot.lock() else { return error(500, "the session is poisoned") };
     slot.last_used = Instant::now();
+    if let Some((t, reply)) = &slot.last_reply
+        && *t == observation.t
+    {
+        return (200, reply.clone());
+    }
     let c = &shared.controller;
     if let Err(e) = c.observe(&mut slot.session, &observation, observation.t, &observation.state) {
         return match e {
@@ -380,7 +387,11 @@ fn step_in_flight(shared: &Shared, id: u64, body: &[u8]) -> Reply {
         }
     }
     match slot.session.next_action() {
-        Ok(action) => json(200, &StepReply { action, replanned }),
+        Ok(action) => {
+            let reply = json(200, &StepReply { action, replanned });
+            slot.last_reply = Some((observation.t, reply.1.clone()));
+            reply
+        }
         Err(e) => error(500, e),
     }
 }

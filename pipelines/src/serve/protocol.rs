@@ -12,7 +12,8 @@
 //! cameras the session lists in `cameras` (`{"rgb": base64, "width", "height"}` of raw 8-bit
 //! RGB rows, or `{"png": base64}`), and `event`, the answer to the task's event question, on
 //! the steps a Keyframe policy's labeler samples (`needs_event`). The reply is the action to
-//! take now; `replanned` says that a new chunk was sampled at this step. Every error is a
+//! take now; `replanned` says that a new chunk was sampled at this step. A step sent again
+//! (the same `t`, say after a lost reply) gets the same reply, and changes nothing. Every error is a
 //! 4xx (the request) or 5xx (the server) with `{"error": "one line"}`.
 //!
 //! Decoding is pure (bytes in, a request or a one-line reason out), so it is fuzzed as such.
