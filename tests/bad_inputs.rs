@@ -509,14 +509,7 @@ fn crc32(bytes: &[u8]) -> u32 {
 }
 
 fn png(width: u32, height: u32) -> Vec<u8> {
-    let mut out = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut out, width, height);
-        enc.set_color(png::ColorType::Rgb);
-        let mut w = enc.write_header().unwrap();
-        w.write_image_data(&vec![128u8; (width * height * 3) as usize]).unwrap();
-    }
-    out
+    wksp::operators::sim::camera::encode_png(&vec![128u8; (width * height * 3) as usize], width as usize, height as usize)
 }
 
 #[test]

@@ -7,6 +7,7 @@
 
 use base64::Engine;
 use proptest::prelude::*;
+use wksp_operators::sim::camera::encode_png;
 use wksp_operators::vision::RgbImage;
 use wksp_pipelines::serve::protocol::{Frame, StepRequest, decode_open, decode_step, encode_frame};
 
@@ -18,12 +19,7 @@ fn cases() -> ProptestConfig {
 /// A valid step request with a raw frame and a PNG frame.
 fn valid_step() -> Vec<u8> {
     let image = RgbImage { pixels: (0..4 * 3 * 3).map(|i| i as u8).collect(), width: 4, height: 3 };
-    let mut png = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut png, 2, 2);
-        enc.set_color(png::ColorType::Rgb);
-        enc.write_header().unwrap().write_image_data(&[7u8; 12]).unwrap();
-    }
+    let png = encode_png(&[7u8; 12], 2, 2);
     let mut frames = std::collections::BTreeMap::new();
     frames.insert("observation.images.global".to_string(), encode_frame(&image));
     frames.insert("observation.images.wrist".to_string(), Frame::Png { png: base64::engine::general_purpose::STANDARD.encode(&png) });
@@ -114,12 +110,7 @@ fn the_valid_request_decodes_with_both_frame_forms() {
     assert!(decode_step(br#"{"t": 0, "state": [1.0], "velocity": 2}"#).unwrap_err().contains("velocity"));
     assert_eq!(decode_open(b"").unwrap(), Default::default());
     // A PNG whose header declares 100000 x 100000 is refused before the decoder allocates.
-    let mut png = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut png, 2, 2);
-        enc.set_color(png::ColorType::Rgb);
-        enc.write_header().unwrap().write_image_data(&[0u8; 12]).unwrap();
-    }
+    let mut png = encode_png(&[0u8; 12], 2, 2);
     png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
     png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
     let body = format!(r#"{{"t": 0, "state": [1.0], "frames": {{"c": {{"png": "{}"}}}}}}"#, base64::engine::general_purpose::STANDARD.encode(&png));

@@ -171,11 +171,9 @@ impl<'a> Controller<'a> {
         if sessions.is_empty() {
             return Ok(());
         }
-        let conditioning = &self.policy.run.conditioning;
-        let mut cond = Vec::with_capacity(sessions.len() * conditioning.cond_dim());
+        let mut cond = Vec::with_capacity(sessions.len() * self.policy.run.conditioning.cond_dim());
         for s in sessions.iter() {
-            let t = s.history.len().checked_sub(1).ok_or_else(|| Error::Internal("replan before the first observation".into()))?;
-            conditioning.condition(&s.history, t, &mut cond);
+            self.condition(s, &mut cond)?;
         }
         let seeds: Vec<u64> = sessions.iter().map(|s| s.noise_seed()).collect();
         let chunks = self.policy.act_rows(&cond, &seeds)?;

@@ -282,7 +282,7 @@ fn sha256_hex(parts: &[&[u8]]) -> String {
         hash.update((part.len() as u64).to_le_bytes());
         hash.update(part);
     }
-    hash.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    crate::dataset::hex(&hash.finalize())
 }
 
 /// Writes `bytes` to `path` through a uniquely named temporary file and a rename, so that a
