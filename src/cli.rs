@@ -719,6 +719,9 @@ pub struct EvalArgs {
     /// Rollouts alive at once (episodes run in waves of this many: bounded memory; each rollout's noise is its own).
     #[arg(long, default_value_t = 32)]
     pub wave: usize,
+    /// Worker threads the waves are spread over (wave k on worker k mod N: results and the recording do not depend on N).
+    #[arg(short = 'w', long, default_value_t = 1, conflicts_with = "server")]
+    pub workers: usize,
     /// Seed of the environments and of sampling.
     #[arg(long, default_value_t = 1_000_003)]
     pub seed: u64,

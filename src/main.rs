@@ -264,10 +264,12 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
                     max_events: args.max_events,
                 },
                 wave: args.wave,
+                workers: args.workers,
                 out: args.out.clone(),
                 record: args.record.clone(),
             };
-            let result = run_eval(&request, |done, _| bar.set_position(done as u64));
+            let shown = bar.clone();
+            let result = run_eval(&request, Some(std::sync::Arc::new(move |done, _| shown.set_position(done as u64))));
             bar.finish_and_clear();
             let (summary, recorded) = result?;
             if let (Some(dir), Some(info)) = (&args.record, recorded) {

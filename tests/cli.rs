@@ -470,10 +470,18 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
             .map(|a| a.to_string())
             .collect()
     };
-    let mut recorded = eval(s(&d("task.toml")), s(&d("eval")));
-    recorded.extend(["--record".to_string(), s(&d("rollouts")).to_string()]);
-    let evaluated = ok(&recorded.iter().map(String::as_str).collect::<Vec<_>>());
+    let record = |out: &str, rollouts: &Path, workers: &str| -> String {
+        let mut args = eval(s(&d("task.toml")), out);
+        args.extend(["--wave", "1", "--workers", workers, "--record", s(rollouts)].map(String::from));
+        ok(&args.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let evaluated = record(s(&d("eval")), &d("rollouts"), "1");
     assert!(evaluated.contains("/2") && evaluated.contains("2 rollouts, 24 frames"), "{evaluated}");
+    // Two workers, one wave each: the same recording byte for byte, and the same results.
+    record(s(&d("eval-2w")), &d("rollouts-2w"), "2");
+    assert_same_dataset(&d("rollouts"), &d("rollouts-2w"));
+    let outcomes = |dir: &str| std::fs::read_to_string(d(dir).join("summary.json")).unwrap().lines().filter(|l| !l.contains("replan_ms")).collect::<String>();
+    assert_eq!(outcomes("eval"), outcomes("eval-2w"));
     // The recording holds the encoder's token and its decoder's slot probabilities per step.
     let info = ok(&["info", s(&d("rollouts"))]);
     assert!(info.contains("workspace.token") && info.contains("workspace.slot_probability"), "{info}");

@@ -7,6 +7,7 @@
 use std::sync::Arc;
 
 use arrow::array::RecordBatch;
+use wksp_operators::core::dataflow::{self, CollectSink, RunOptions};
 use wksp_operators::core::op::{StageRef, run_episodes};
 use wksp_operators::core::schema::{ACTION, OBSERVATION_STATE};
 use wksp_operators::dataset::Dataset;
@@ -14,6 +15,7 @@ use wksp_operators::dataset::FeatureStats;
 use wksp_operators::learn::policy::methods::{HistoryDp, Keyframe, VanillaDp, Wksp};
 use wksp_operators::learn::policy::recording::{EVAL_OUTCOME, EVAL_REPLAN, write_recording};
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, evaluate, evaluate_recorded};
+use wksp_operators::learn::policy::rollout_source::RolloutSource;
 use wksp_operators::learn::policy::train::{PolicyEpisode, PolicyTrainingConfig, TrainedPolicy, episode_from_batch, train_policy};
 use wksp_operators::learn::policy::{Method, Normalizers};
 use wksp_operators::models::diffusion_policy::MinMax;
@@ -242,6 +244,21 @@ fn rollouts_in_waves_of_any_size_are_the_same_rollouts() {
         let worst = got.iter().zip(&all).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0f32, f32::max);
         assert!(worst < 1e-5, "wave {wave}: actions differ by {worst}");
     }
+    // As a dataflow source, wave k runs on worker k mod W: the same batches, so the same bits
+    // on any worker count, and the same as the loop's.
+    let eval = EvalConfig { episodes: 7, wave: 3, ..Default::default() };
+    let (looped, _, in_loop) = evaluate_recorded(&task, &policy, &deployment, &eval, |_, _| {}).unwrap();
+    let (task, policy, deployment) = (Arc::new(task), Arc::new(policy), Arc::new(deployment));
+    for workers in [1, 3] {
+        let source = Arc::new(RolloutSource::new(task.clone(), policy.clone(), deployment.clone(), eval.clone(), true).unwrap());
+        let (sink, out) = CollectSink::new();
+        dataflow::run(timely::Config::process(workers), source.clone(), vec![], || Ok(Box::new(sink)), RunOptions::default()).unwrap();
+        assert!(*out.lock().unwrap() == in_loop, "{workers} workers");
+        let key =
+            |r: &[wksp_operators::learn::policy::rollout::EpisodeResult]| r.iter().map(|r| (r.episode, r.outcome, r.steps, r.replans)).collect::<Vec<_>>();
+        assert_eq!(key(&source.results().unwrap()), key(&looped), "{workers} workers");
+    }
     let eval = EvalConfig { episodes: 2, wave: 0, ..Default::default() };
-    assert!(evaluate(&task, &policy, &deployment, &eval, |_, _| {}).err().unwrap().to_string().contains("wave"));
+    assert!(evaluate(task.as_ref(), &policy, &deployment, &eval, |_, _| {}).err().unwrap().to_string().contains("wave"));
+    assert!(RolloutSource::new(task, policy, deployment, eval, false).err().unwrap().to_string().contains("wave"));
 }

@@ -4,11 +4,16 @@
 //! as an episode of a LeRobot dataset (see [`wksp_operators::learn::policy::recording`]).
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use arrow::array::RecordBatch;
+use wksp_operators::core::dataflow::{self, CollectSink, EpisodeSink, FrameSource, RunOptions};
 
 use wksp_operators::dataset::DatasetInfo;
 use wksp_operators::learn::policy::deployment::{DeploymentRecord, KeyframeFlags};
-use wksp_operators::learn::policy::recording::{RecordingWriter, recording_schema};
-use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, evaluate_into, write_results};
+use wksp_operators::learn::policy::recording::RecordingWriter;
+use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, summarize, write_results};
+use wksp_operators::learn::policy::rollout_source::{RolloutProgress, RolloutSource};
 use wksp_operators::learn::policy::train::TrainedPolicy;
 use wksp_operators::stages::events::KeyframeConfig;
 use wksp_operators::stages::label::OracleLabelerConfig;
@@ -34,8 +39,10 @@ pub struct EvalRequest {
     pub false_negative_rate: Option<f64>,
     /// Keyframe: rule settings, each of which must agree with the recorded rule.
     pub keyframe: KeyframeFlags,
-    /// Rollouts alive at once.
+    /// Rollouts alive at once, per worker (a wave is replanned in one batch).
     pub wave: usize,
+    /// Worker threads the waves are spread over (the results do not depend on it).
+    pub workers: usize,
     /// Where `episodes.parquet` and `summary.json` go.
     pub out: PathBuf,
     /// Also record every rollout as a dataset here.
@@ -83,35 +90,66 @@ pub fn load_policy(
     Ok(LoadedPolicy { policy, deployment, encoder, labeler, keyframe })
 }
 
-/// Runs `request`; `progress(done, total)` after each replan. Returns the summary and the
-/// recorded dataset's info when it was asked for.
-pub fn run_eval(request: &EvalRequest, progress: impl FnMut(usize, usize)) -> Result<(EvalSummary, Option<DatasetInfo>)> {
+/// Runs `request` as a dataflow on `request.workers` threads (the rollouts of [`RolloutSource`],
+/// into the recording's dataset writer when asked); `progress(done, total)` as waves end.
+/// Returns the summary and the recorded dataset's info when it was asked for.
+pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Result<(EvalSummary, Option<DatasetInfo>)> {
+    if request.workers == 0 {
+        return Err(Error::Config("eval: --workers must be at least 1".into()));
+    }
+    if request.record.is_some() && request.episodes == 0 {
+        return Err(Error::Config("no rollouts to record (--episodes 0)".into()));
+    }
     let task = request.task.build()?;
     let LoadedPolicy { policy, deployment, encoder, labeler, keyframe } =
         load_policy(&request.policy, request.encoder.as_deref(), request.false_positive_rate, request.false_negative_rate, request.keyframe, request.seed)?;
     let config = EvalConfig { episodes: request.episodes, seed: request.seed, labeler, keyframe, wave: request.wave };
-    let (results, summary, writer) = match &request.record {
-        None => {
-            let (results, summary) = evaluate(task.as_ref(), &policy, &deployment, &config, progress)?;
-            (results, summary, None)
-        }
-        Some(_) if request.episodes == 0 => return Err(Error::Config("no rollouts to record (--episodes 0)".into())),
+    let method = policy.run.conditioning.method.clone();
+    let mut source = RolloutSource::new(task.clone(), Arc::new(policy), Arc::new(deployment), config.clone(), request.record.is_some())?;
+    if let Some(progress) = progress {
+        source = source.with_progress(progress);
+    }
+    let source = Arc::new(source);
+    let info = Arc::new(Mutex::new(None));
+    let sink: Box<dyn EpisodeSink> = match &request.record {
+        None => Box::new(CollectSink::new().0),
         Some(dir) => {
             let provenance = serde_json::json!({
-                "policy": request.policy, "encoder": encoder, "method": policy.run.conditioning.method,
+                "policy": request.policy, "encoder": encoder, "method": method,
                 "task": task.name(), "task_config": task.config_json(), "eval": config,
             });
             // Opened (and locked) before the rollouts, so an existing dataset there is refused
-            // before any runs; each wave's rollouts are written as it ends.
-            let schema = recording_schema(task.as_ref(), &policy.run.conditioning.method, deployment.encoder_shape())?;
-            let mut writer = RecordingWriter::create(dir, task.as_ref(), provenance, schema)?;
-            let (results, summary) = evaluate_into(task.as_ref(), &policy, &deployment, &config, progress, |frames| writer.push(&frames))?;
-            (results, summary, Some(writer))
+            // before any runs; the writer takes each episode as the dataflow's frontier passes it.
+            let writer = RecordingWriter::create(dir, task.as_ref(), provenance, source.schema())?;
+            Box::new(RecordingSink { writer, info: info.clone() })
         }
     };
+    dataflow::run(timely::Config::process(request.workers), source.clone(), vec![], || Ok(sink), RunOptions::default())?;
+    let results = source.results()?;
+    if results.len() != request.episodes {
+        return Err(Error::Internal(format!("eval: {} of {} rollouts came back", results.len(), request.episodes)));
+    }
+    let summary = summarize(method.name(), &results);
     write_results(&request.out, &results, &summary)?;
-    let info = writer.map(RecordingWriter::finish).transpose()?;
+    let info = info.lock().map_err(|_| Error::Internal("recording info poisoned".into()))?.take();
     Ok((summary, info))
+}
+
+/// The recording's writer as the dataflow's sink.
+struct RecordingSink {
+    writer: RecordingWriter,
+    info: Arc<Mutex<Option<DatasetInfo>>>,
+}
+
+impl EpisodeSink for RecordingSink {
+    fn episode(&mut self, frames: RecordBatch) -> Result<()> {
+        self.writer.push(&frames)
+    }
+    fn finish(self: Box<Self>) -> Result<()> {
+        let info = self.writer.finish()?;
+        *self.info.lock().map_err(|_| Error::Internal("recording info poisoned".into()))? = Some(info);
+        Ok(())
+    }
 }
 
 /// Runs `episodes` rollouts of `task` through the policy server at `server` (`wksp eval

@@ -22,6 +22,7 @@ pub mod memory;
 pub mod methods;
 pub mod recording;
 pub mod rollout;
+pub mod rollout_source;
 pub mod session;
 pub mod train;
 

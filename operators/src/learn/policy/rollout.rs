@@ -16,12 +16,13 @@
 //! counts, mean replan latency.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
 use arrow::array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
-use arrow::datatypes::{DataType, Field, Schema};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use serde::{Deserialize, Serialize};
 
 use super::memory::KeyframeLoop;
@@ -175,66 +176,96 @@ fn run(
     mut record: Option<&mut dyn FnMut(RecordBatch) -> Result<()>>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
-    if config.wave == 0 {
-        return Err(Error::Config("eval: wave must be at least 1 (rollouts alive at once)".into()));
-    }
     let controller = Controller::new(policy, deployment, KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe }, format!("task {}", task.name()))?;
     let method = &policy.run.conditioning.method;
     let step_schema = if record.is_some() { Some(recording::step_schema(task, method, deployment.encoder_shape())?) } else { None };
     let mut results = Vec::with_capacity(config.episodes);
-    for first in (0..config.episodes).step_by(config.wave) {
-        let wave = first as i64..(first + config.wave).min(config.episodes) as i64;
-        let mut rollouts: Vec<Rollout> = wave
-            .map(|episode| {
-                let env_seed = episode_seed(config.seed, episode);
-                Ok(Rollout {
-                    episode,
-                    env_seed,
-                    env: task.env(env_seed),
-                    session: controller.session(config.seed, episode)?,
-                    replan_ms: 0.0,
-                    recorder: step_schema.as_ref().map(|s| FrameRecorder::new(s.clone(), task.fps())).transpose()?,
-                })
-            })
-            .collect::<Result<_>>()?;
-        loop {
-            // Observe: every live rollout records step t.
-            let live: Vec<usize> = (0..rollouts.len()).filter(|&i| !rollouts[i].env.done()).collect();
-            if live.is_empty() {
-                break;
+    for wave in waves(config)? {
+        let done = results.len();
+        for (result, frames) in run_wave(&controller, task, config, wave, step_schema.as_ref(), &mut |in_wave| progress(done + in_wave, config.episodes))? {
+            if let (Some(frames), Some(sink)) = (frames, record.as_mut()) {
+                sink(frames)?;
             }
-            for &i in &live {
-                let started = Instant::now();
-                let r = &mut rollouts[i];
-                let raw = r.env.observation();
-                controller.observe(&mut r.session, &EnvSensors(r.env.as_ref()), r.env.t(), &raw)?;
-                r.replan_ms += started.elapsed().as_secs_f64() * 1e3;
-            }
-            // Replan, in one batch, the rollouts whose chunk is used up.
-            let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].session.needs_replan()).collect();
-            if !needy.is_empty() {
-                let started = Instant::now();
-                let mut sessions: Vec<&mut Session> = rollouts.iter_mut().enumerate().filter(|(i, _)| needy.contains(i)).map(|(_, r)| &mut r.session).collect();
-                controller.replan(&mut sessions)?;
-                let share = started.elapsed().as_secs_f64() * 1e3 / needy.len() as f64;
-                for &i in &needy {
-                    rollouts[i].replan_ms += share;
-                }
-                progress(results.len() + rollouts.iter().filter(|r| r.env.done()).count(), config.episodes);
-            }
-            for &i in &live {
-                let r = &mut rollouts[i];
-                let action = r.session.next_action()?;
-                if let Some(recorder) = &mut r.recorder {
-                    let mut values = r.env.frame_values(&action).ok_or_else(|| Error::Config(format!("{} cannot record its rollouts", task.name())))?;
-                    values.push(FrameValue::Bool(needy.contains(&i)));
-                    values.extend(r.session.recorded()?);
-                    recorder.push(values)?;
-                }
-                r.env.step(&action);
-            }
+            results.push(result);
         }
-        for r in rollouts {
+    }
+    let summary = summarize(method.name(), &results);
+    Ok((results, summary))
+}
+
+/// The waves of `config`: episodes `0..episodes` in consecutive runs of `wave`. A wave is the
+/// unit of batching, so the same waves (whoever runs them) give the same bits.
+pub fn waves(config: &EvalConfig) -> Result<Vec<Range<i64>>> {
+    if config.wave == 0 {
+        return Err(Error::Config("eval: wave must be at least 1 (rollouts alive at once)".into()));
+    }
+    Ok((0..config.episodes).step_by(config.wave).map(|first| first as i64..(first + config.wave).min(config.episodes) as i64).collect())
+}
+
+/// Rolls out the episodes `wave` side by side, replanning in one batch; `progress(done)` after
+/// each replan, with the wave's episodes finished so far. Returns each episode's result and, with
+/// `step_schema` ([`recording::step_schema`]), its frames with `eval.outcome`, in episode order.
+pub fn run_wave(
+    controller: &Controller,
+    task: &dyn Task,
+    config: &EvalConfig,
+    wave: Range<i64>,
+    step_schema: Option<&SchemaRef>,
+    progress: &mut dyn FnMut(usize),
+) -> Result<Vec<(EpisodeResult, Option<RecordBatch>)>> {
+    let mut rollouts: Vec<Rollout> = wave
+        .map(|episode| {
+            let env_seed = episode_seed(config.seed, episode);
+            Ok(Rollout {
+                episode,
+                env_seed,
+                env: task.env(env_seed),
+                session: controller.session(config.seed, episode)?,
+                replan_ms: 0.0,
+                recorder: step_schema.map(|s| FrameRecorder::new(s.clone(), task.fps())).transpose()?,
+            })
+        })
+        .collect::<Result<_>>()?;
+    loop {
+        // Observe: every live rollout records step t.
+        let live: Vec<usize> = (0..rollouts.len()).filter(|&i| !rollouts[i].env.done()).collect();
+        if live.is_empty() {
+            break;
+        }
+        for &i in &live {
+            let started = Instant::now();
+            let r = &mut rollouts[i];
+            let raw = r.env.observation();
+            controller.observe(&mut r.session, &EnvSensors(r.env.as_ref()), r.env.t(), &raw)?;
+            r.replan_ms += started.elapsed().as_secs_f64() * 1e3;
+        }
+        // Replan, in one batch, the rollouts whose chunk is used up.
+        let needy: Vec<usize> = live.iter().copied().filter(|&i| rollouts[i].session.needs_replan()).collect();
+        if !needy.is_empty() {
+            let started = Instant::now();
+            let mut sessions: Vec<&mut Session> = rollouts.iter_mut().enumerate().filter(|(i, _)| needy.contains(i)).map(|(_, r)| &mut r.session).collect();
+            controller.replan(&mut sessions)?;
+            let share = started.elapsed().as_secs_f64() * 1e3 / needy.len() as f64;
+            for &i in &needy {
+                rollouts[i].replan_ms += share;
+            }
+            progress(rollouts.iter().filter(|r| r.env.done()).count());
+        }
+        for &i in &live {
+            let r = &mut rollouts[i];
+            let action = r.session.next_action()?;
+            if let Some(recorder) = &mut r.recorder {
+                let mut values = r.env.frame_values(&action).ok_or_else(|| Error::Config(format!("{} cannot record its rollouts", task.name())))?;
+                values.push(FrameValue::Bool(needy.contains(&i)));
+                values.extend(r.session.recorded()?);
+                recorder.push(values)?;
+            }
+            r.env.step(&action);
+        }
+    }
+    rollouts
+        .into_iter()
+        .map(|r| {
             let replans = r.session.replans();
             let result = EpisodeResult {
                 episode: r.episode,
@@ -244,14 +275,10 @@ fn run(
                 replans,
                 replan_ms: r.replan_ms / replans.max(1) as f64,
             };
-            if let (Some(recorder), Some(sink)) = (r.recorder, record.as_mut()) {
-                sink(recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())?)?;
-            }
-            results.push(result);
-        }
-    }
-    let summary = summarize(method.name(), &results);
-    Ok((results, summary))
+            let frames = r.recorder.map(|recorder| recording::with_outcome(recorder.finish(r.episode)?, result.outcome.as_str())).transpose()?;
+            Ok((result, frames))
+        })
+        .collect()
 }
 
 /// The summary of a set of rollouts.
