@@ -100,6 +100,18 @@ fn a_keyframe_policy_served_to_point_goal_rollouts_gives_the_in_process_episodes
         wksp(&["eval", "--server", &server.addr, "--task", "point-goal", "--horizon", "8", "--episodes", "6", "--wave", "3", "--out", s(&d("remote"))]);
     assert!(remote.contains("keyframe success"), "{remote}");
     assert_eq!(episodes(&d("remote")), episodes(&d("local")));
+    // A rollout the server refuses (another task's observations) still closes its session.
+    let sessions = || {
+        let (_, body) = server.raw(b"GET /v1/health HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+        serde_json::from_str::<serde_json::Value>(&body).unwrap()["sessions"].as_u64().unwrap()
+    };
+    assert_eq!(sessions(), 0, "every served rollout closed its session");
+    let refused = Command::new(env!("CARGO_BIN_EXE_wksp"))
+        .args(["eval", "--server", &server.addr, "--task", "cube-drop", "--max-steps", "4", "--episodes", "2", "--out", s(&d("refused"))])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("wide"), "{}", String::from_utf8_lossy(&refused.stderr));
+    assert_eq!(sessions(), 0, "a failed rollout closed its session");
 
     // Malformed requests: a 4xx and one line each; the server serves on.
     // Sessions keep to themselves: a session's actions are the same alone and interleaved

@@ -83,23 +83,31 @@ pub fn rollout(client: &Client, task: &dyn Task, seed: u64, episode: i64) -> Res
     let session = client.open(&OpenRequest { seed, episode })?;
     let info = session.info.clone();
     let mut replan_ms = Vec::new();
-    while !env.done() {
-        let t = env.t();
-        let mut frames = std::collections::BTreeMap::new();
-        for camera in &info.cameras {
-            let frame =
-                env.frame(camera).ok_or_else(|| Error::Config(format!("the served policy observes {camera} but {} renders no such camera", task.name())))?;
-            frames.insert(camera.clone(), encode_frame(&frame));
+    let mut drive = || -> Result<()> {
+        while !env.done() {
+            let t = env.t();
+            let mut frames = std::collections::BTreeMap::new();
+            for camera in &info.cameras {
+                let frame = env
+                    .frame(camera)
+                    .ok_or_else(|| Error::Config(format!("the served policy observes {camera} but {} renders no such camera", task.name())))?;
+                frames.insert(camera.clone(), encode_frame(&frame));
+            }
+            let event = (info.needs_event && t.is_multiple_of(info.event_every.max(1))).then(|| env.event());
+            let started = Instant::now();
+            let reply = session.step(&StepRequest { t, state: env.observation(), event, frames })?;
+            if reply.replanned {
+                replan_ms.push(started.elapsed().as_secs_f64() * 1e3);
+            }
+            env.step(&reply.action);
         }
-        let event = (info.needs_event && t.is_multiple_of(info.event_every.max(1))).then(|| env.event());
-        let started = Instant::now();
-        let reply = session.step(&StepRequest { t, state: env.observation(), event, frames })?;
-        if reply.replanned {
-            replan_ms.push(started.elapsed().as_secs_f64() * 1e3);
-        }
-        env.step(&reply.action);
-    }
-    session.close()?;
+        Ok(())
+    };
+    // A failed rollout still closes its session, so the server does not hold it until it expires.
+    let driven = drive();
+    let closed = session.close();
+    driven?;
+    closed?;
     let replans = replan_ms.len();
     let result =
         EpisodeResult { episode, env_seed, outcome: env.outcome(), steps: env.t(), replans, replan_ms: replan_ms.iter().sum::<f64>() / replans.max(1) as f64 };
