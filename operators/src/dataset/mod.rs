@@ -17,6 +17,7 @@ pub mod info;
 pub mod reader;
 pub mod stats;
 pub mod stored;
+pub mod video;
 pub mod writer;
 
 pub use info::{DatasetInfo, EpisodeRecord, Feature, StageRecord};
