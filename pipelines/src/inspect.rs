@@ -162,7 +162,10 @@ pub fn episode_filmstrip(request: &FilmstripRequest) -> Result<String> {
         let (rgb, width, height) = wksp_operators::sim::camera::decode_png(png, &what)?;
         film.push(FilmFrame { frame: t as i64, rgb, width, height, mark: text, highlight });
     }
-    let title = format!("{}  episode {episode}  ({n} frames, every {every}th shown; red: events)", dataset.tasks().first().map_or("", String::as_str));
+    // The episode's own task (its first frame's task_index), not the dataset's first.
+    let task = batch::i64_column(&frames, wksp_operators::core::schema::TASK_INDEX).ok().filter(|c| !c.is_empty()).map(|c| c.value(0));
+    let task = task.and_then(|i| dataset.tasks().get(usize::try_from(i).ok()?)).map_or("", String::as_str);
+    let title = format!("{task}  episode {episode}  ({n} frames, every {every}th shown; red: events)");
     filmstrip(&title, &film, *columns, 128, out)?;
     Ok(format!("{}: {} frames of episode {episode} -> {}", dir.display(), film.len(), out.display()))
 }

@@ -4,8 +4,9 @@
    sets, patch tokens and workspace tokens are added; `LeRobotDataset(repo_id, root=D)` loads
    each dataset and every feature of a first and a last frame has the shape info.json declares.
 2. LeRobot writes (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`): image,
-   scalar and vector features, several tasks; wksp's verbs (info, tokenize, label, events,
-   render, train-policy) read it.
+   scalar and vector features, several tasks, once with the camera as PNG images and once as
+   AV1 video (LeRobot's default); wksp's verbs (info, tokenize, label, events, render,
+   train-policy) read both.
 
 Usage (LeRobot from the pinned requirements, in a virtual environment):
     python3 -m venv V && V/bin/pip install -r bench/requirements.txt
@@ -46,7 +47,8 @@ def expected_shape(feature):
 
 def lerobot_reads(root, name):
     info = json.loads((root / "meta/info.json").read_text())
-    ds = LeRobotDataset(f"wksp/{name}", root=root)
+    # PyAV bundles its own FFmpeg; torchcodec needs a system FFmpeg of its own version.
+    ds = LeRobotDataset(f"wksp/{name}", root=root, video_backend="pyav")
     if len(ds) != info["total_frames"] or ds.num_episodes != info["total_episodes"]:
         fail(f"{name}: LeRobot sees {len(ds)} frames, {ds.num_episodes} episodes; info.json {info['total_frames']}, {info['total_episodes']}")
     for i in (0, len(ds) - 1):
@@ -68,7 +70,7 @@ def lerobot_reads(root, name):
                 fail(f"{name}: frame {i} {key} has shape {shape}, info.json {feature['shape']} (LeRobot: {want})")
         if "task" not in item:
             fail(f"{name}: frame {i} has no task text")
-    print(f"ok: LeRobotDataset reads wksp's {name}: {len(ds)} frames, {ds.num_episodes} episodes, {len(info['features'])} features")
+    print(f"ok: LeRobotDataset reads {name}: {len(ds)} frames, {ds.num_episodes} episodes, {len(info['features'])} features")
 
 
 def wksp_datasets(binary, work):
@@ -105,22 +107,24 @@ def wksp_datasets(binary, work):
     return made
 
 
-def lerobot_writes(root):
-    """A dataset as LeRobot's recorder writes one: images, scalar and vector features, two tasks."""
+def lerobot_writes(root, videos=False):
+    """A dataset as LeRobot's recorder writes one: images (or, with `videos`, AV1 video at
+    64x64, the smallest SVT-AV1 encodes), scalar and vector features, two tasks."""
+    side = 64 if videos else 32
     features = {
         "observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-        "observation.images.global": {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
+        "observation.images.global": {"dtype": "video" if videos else "image", "shape": (side, side, 3), "names": ["height", "width", "channels"]},
         "action": {"dtype": "float32", "shape": (1,), "names": ["u"]},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "privileged.event": {"dtype": "bool", "shape": (1,), "names": None},
     }
-    ds = LeRobotDataset.create("user/recorded", fps=20, features=features, root=root, use_videos=False)
+    ds = LeRobotDataset.create("user/recorded", fps=20, features=features, root=root, use_videos=videos)
     rng = np.random.default_rng(0)
     for episode, task in enumerate(["pick the cube", "open the drawer", "pick the cube"]):
         for t in range(12):
             ds.add_frame({
                 "observation.state": rng.normal(size=3).astype(np.float32),
-                "observation.images.global": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+                "observation.images.global": rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
                 "action": np.array([t / 12], dtype=np.float32),
                 "next.reward": np.array([float(t == 11)], dtype=np.float32),
                 "privileged.event": np.array([t == 4 + episode], dtype=bool),
@@ -135,12 +139,13 @@ def wksp_reads(binary, root, work):
     info = wksp(binary, "info", root)
     if "36" not in info or "3 episodes" not in info:
         fail(f"wksp info on LeRobot's dataset:\n{info}")
-    wksp(binary, "tokenize", root, "--out", work / "lr-tokens")
-    wksp(binary, "label", root, "--labeler", "oracle", "--out", work / "lr-labels")
-    wksp(binary, "events", work / "lr-labels", "--rule", "wksp", "--max-events", "1", "--out", work / "lr-events")
-    wksp(binary, "render", root, "--episode", "1", "--out", work / "lr-film.png")
-    wksp(binary, "train-policy", root, "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", work / "lr-policy")
-    print(f"ok: wksp reads LeRobot's dataset: info, tokenize, label, events, render, train-policy")
+    out = work / f"{root.name}-out"
+    wksp(binary, "tokenize", root, "--out", out / "tokens")
+    wksp(binary, "label", root, "--labeler", "oracle", "--out", out / "labels")
+    wksp(binary, "events", out / "labels", "--rule", "wksp", "--max-events", "1", "--out", out / "events")
+    wksp(binary, "render", root, "--episode", "1", "--out", out / "film.png")
+    wksp(binary, "train-policy", root, "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", out / "policy")
+    print(f"ok: wksp reads LeRobot's {root.name}: info, tokenize, label, events, render, train-policy")
 
 
 def main():
@@ -152,9 +157,10 @@ def main():
     work.mkdir(parents=True, exist_ok=True)
     for name in wksp_datasets(args.wksp, work):
         lerobot_reads(work / name, name)
-    lerobot_writes(work / "lerobot-recorded")
-    lerobot_reads(work / "lerobot-recorded", "lerobot-recorded")
-    wksp_reads(args.wksp, work / "lerobot-recorded", work)
+    for name, videos in [("lerobot-recorded", False), ("lerobot-recorded-video", True)]:
+        lerobot_writes(work / name, videos=videos)
+        lerobot_reads(work / name, name)
+        wksp_reads(args.wksp, work / name, work)
     print(f"all ok ({work})")
 
 

@@ -101,6 +101,14 @@ pub fn image_field(name: &str, height: usize, width: usize) -> Field {
     Field::new(name, image_type(), false).with_metadata(std::collections::HashMap::from([(IMAGE_SHAPE_METADATA.to_string(), shape)]))
 }
 
+/// An image column of PNG-encoded frames (`path` null), of [`image_type`].
+pub fn image_array(pngs: &[Vec<u8>]) -> Result<arrow::array::ArrayRef> {
+    use arrow::array::{BinaryArray, StringArray, StructArray};
+    let DataType::Struct(fields) = image_type() else { return Err(Error::Internal("image_type is a struct".into())) };
+    let bytes = BinaryArray::from_iter_values(pngs.iter().map(Vec::as_slice));
+    Ok(Arc::new(StructArray::try_new(fields, vec![Arc::new(bytes), Arc::new(StringArray::new_null(pngs.len()))], None)?))
+}
+
 /// `[height, width, channels]` of an image field, if it is one.
 pub fn image_shape(field: &Field) -> Option<[usize; 3]> {
     if !types_compatible(&image_type(), field.data_type()) {

@@ -31,6 +31,14 @@ pub struct Feature {
     pub info: Option<BTreeMap<String, serde_json::Value>>,
 }
 
+impl Feature {
+    /// Camera frames: `image` (PNG bytes in the data files) or `video` (MP4 files beside them,
+    /// see [`super::video`]); either reads as an image column.
+    pub fn is_frames(&self) -> bool {
+        self.dtype == "image" || self.dtype == "video"
+    }
+}
+
 /// What produced a dataset: one record per stage, oldest first.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StageRecord {
@@ -114,6 +122,24 @@ impl DatasetInfo {
         }
     }
 
+    /// The features stored as videos, in column order.
+    pub fn video_keys(&self) -> Vec<String> {
+        self.features.iter().filter(|(_, f)| f.dtype == "video").map(|(k, _)| k.clone()).collect()
+    }
+
+    /// The relative path of a video file: `video_path` with the camera, chunk and file filled
+    /// in (LeRobot's template `videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4`).
+    pub fn video_file_path(&self, key: &str, chunk: usize, file: usize) -> Option<String> {
+        let template = self.video_path.as_deref()?;
+        let path = template
+            .replace("{video_key}", key)
+            .replace("{chunk_index:03d}", &format!("{chunk:03}"))
+            .replace("{file_index:03d}", &format!("{file:03}"))
+            .replace("{chunk_index}", &chunk.to_string())
+            .replace("{file_index}", &file.to_string());
+        (!path.contains('{')).then_some(path)
+    }
+
     /// The Arrow schema the features describe.
     pub fn arrow_schema(&self, path: &Path) -> Result<SchemaRef> {
         let fields = self
@@ -126,7 +152,7 @@ impl DatasetInfo {
                 // The in-memory forms of the stored ones (`stored`): one-element vectors, lists of vectors.
                 let ty = if f.shape == [1] && super::stored::is_vector_feature(name) { super::stored::unit_list(&ty) } else { ty };
                 let key = schema::FRAME_KEY_COLUMNS.contains(&name.as_str());
-                if f.dtype == "image" {
+                if f.is_frames() {
                     return Ok(schema::image_field(name, f.shape[0] as usize, f.shape[1] as usize).with_nullable(true));
                 }
                 let metadata: HashMap<String, String> =
@@ -183,7 +209,7 @@ fn scalar_dtype(ty: &DataType) -> Option<&'static str> {
 }
 
 fn feature_type(f: &Feature) -> Option<DataType> {
-    if f.dtype == "image" {
+    if f.is_frames() {
         let side = 1..=schema::MAX_IMAGE_SIDE as i64;
         return matches!(f.shape.as_slice(), [h, w, 3] if side.contains(h) && side.contains(w)).then(schema::image_type);
     }
@@ -234,4 +260,22 @@ pub struct EpisodeRecord {
     pub dataset_to_index: i64,
     /// Per-feature statistics of the episode (numeric and boolean features).
     pub stats: IndexMap<String, FeatureStats>,
+    /// Where each video feature's frames of the episode are, by feature.
+    #[serde(default, skip_serializing_if = "IndexMap::is_empty")]
+    pub videos: IndexMap<String, VideoSpan>,
+}
+
+/// Where one episode's frames of one video feature are: file `file_index` of chunk
+/// `chunk_index`, from `from_timestamp` to `to_timestamp` seconds into it (the episodes
+/// table's `videos/<camera>/...` columns).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VideoSpan {
+    /// Chunk of the video file.
+    pub chunk_index: usize,
+    /// Index of the file within its chunk.
+    pub file_index: usize,
+    /// Time of the episode's first frame in the file, s.
+    pub from_timestamp: f64,
+    /// Time one frame past the episode's last, s.
+    pub to_timestamp: f64,
 }

@@ -20,7 +20,7 @@ pub mod stored;
 pub mod video;
 pub mod writer;
 
-pub use info::{DatasetInfo, EpisodeRecord, Feature, StageRecord};
+pub use info::{DatasetInfo, EpisodeRecord, Feature, StageRecord, VideoSpan};
 pub use reader::Dataset;
 pub use stats::FeatureStats;
 pub use writer::{DatasetWriter, WriterOptions};

@@ -11,21 +11,29 @@
 //! strictly (a vector of another length is an error, not a null), then rejects nulls and
 //! non-finite values in `action`, `observation.state` and `workspace.token`, naming the episode
 //! and frame.
+//!
+//! # Video features
+//! A `dtype: video` feature has no column in the data files: its frames are decoded from the
+//! episode's MP4 span ([`super::video`]) as the episode is assembled, once per episode and in
+//! order, and enter the batch as an image column of PNG frames, as `dtype: image` ones do, so
+//! every stage reads both alike. [`Dataset::open`] checks that every episode's video files exist.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray, RecordBatch};
-use arrow::datatypes::{DataType, Float32Type, SchemaRef};
+use std::sync::Arc;
+
+use arrow::datatypes::{DataType, Float32Type, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 
-use super::info::{DatasetInfo, EpisodeRecord};
+use super::info::{DatasetInfo, EpisodeRecord, VideoSpan};
 use super::stored;
 use super::writer::{partial_dir, read_episode_rows};
 use super::{EPISODES_PATH, FeatureStats, INFO_PATH, STATS_PATH, TASKS_PATH, data_file_path};
 use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
-use crate::core::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE, WORKSPACE_TOKEN};
+use crate::core::schema::{self, ACTION, EPISODE_INDEX, FRAME_INDEX, OBSERVATION_STATE, TIMESTAMP, WORKSPACE_TOKEN};
 
 /// An opened, validated dataset.
 #[derive(Debug, Clone)]
@@ -33,6 +41,8 @@ pub struct Dataset {
     root: PathBuf,
     info: DatasetInfo,
     schema: SchemaRef,
+    /// `schema` without the video features: what the data files hold.
+    file_schema: SchemaRef,
     tasks: Vec<String>,
     episodes: Vec<EpisodeRecord>,
     files: Vec<PathBuf>,
@@ -57,8 +67,15 @@ impl Dataset {
         let schema = info.arrow_schema(&info_path)?;
         let tasks = read_tasks(&root.join(TASKS_PATH))?;
         let episodes_path = root.join(EPISODES_PATH);
-        let episodes = read_episode_rows(&read_whole(&episodes_path)?, &episodes_path)?;
+        let table = read_whole(&episodes_path)?;
+        let mut episodes = read_episode_rows(&table, &episodes_path)?;
         check_totals(&info, &info_path, &episodes, &episodes_path)?;
+        let videos = info.video_keys();
+        read_video_spans(&table, &episodes_path, &videos, &mut episodes)?;
+        for key in &videos {
+            check_video_files(root, &info, key, &episodes, &episodes_path)?;
+        }
+        let file_schema = Arc::new(Schema::new(schema.fields().iter().filter(|f| !videos.contains(f.name())).cloned().collect::<Vec<_>>()));
         let mut files: Vec<PathBuf> = Vec::new();
         for e in &episodes {
             let relative = data_file_path(e.data_chunk_index, e.data_file_index);
@@ -78,12 +95,12 @@ impl Dataset {
         }
         let mut rows = 0;
         for f in &files {
-            rows += check_file_schema(f, &schema)?;
+            rows += check_file_schema(f, &file_schema)?;
         }
         if rows != info.total_frames {
             return Err(Error::data(Location::file(&info_path), format!("total_frames is {} but the data files hold {rows} rows", info.total_frames)));
         }
-        Ok(Self { root: root.to_path_buf(), info, schema, tasks, episodes, files })
+        Ok(Self { root: root.to_path_buf(), info, schema, file_schema, tasks, episodes, files })
     }
 
     /// The dataset's directory.
@@ -125,7 +142,7 @@ impl Dataset {
             .map(|&f| {
                 let s = stats.remove(f).ok_or_else(|| Error::data(at(f), "no statistics for this feature"))?;
                 // Variable-length features (a -1 in the shape) have no fixed width to check.
-                let fixed = |d: &&crate::dataset::Feature| d.dtype != "image" && d.shape.iter().all(|&n| n > 0);
+                let fixed = |d: &&crate::dataset::Feature| !d.is_frames() && d.shape.iter().all(|&n| n > 0);
                 let width: Option<usize> = self.info.features.get(f).filter(fixed).map(|d| d.shape.iter().map(|&n| n as usize).product());
                 if let Some(width) = width {
                     for (key, values) in [("min", &s.min), ("max", &s.max), ("mean", &s.mean), ("std", &s.std)] {
@@ -178,7 +195,7 @@ impl EpisodeReader<'_> {
 
     /// Emits the assembled episode after checking it against its episode row.
     fn emit(&mut self) -> Result<RecordBatch> {
-        let frames = batch::concat(&self.dataset.schema, &std::mem::take(&mut self.pending))?;
+        let frames = batch::concat(&self.dataset.file_schema, &std::mem::take(&mut self.pending))?;
         self.pending_episode = None;
         let episode = batch::episode_of(&frames)?;
         let path = self.path().to_path_buf();
@@ -200,8 +217,43 @@ impl EpisodeReader<'_> {
                 return Err(Error::data(loc.column(FRAME_INDEX).frame(frame), format!("frame_index should be {f}: frames must be stored in order from 0")));
             }
         }
+        let frames = self.with_videos(frames, expected)?;
         self.next_episode += 1;
         Ok(frames)
+    }
+
+    /// `frames` (the data file's columns) with each video feature's frames decoded from its
+    /// span, in the dataset's column order.
+    fn with_videos(&self, frames: RecordBatch, record: &EpisodeRecord) -> Result<RecordBatch> {
+        if record.videos.is_empty() {
+            return Ok(frames);
+        }
+        let dataset = self.dataset;
+        let times = frames.column_by_name(TIMESTAMP).and_then(|c| arrow::compute::cast(c, &DataType::Float64).ok()).ok_or_else(|| {
+            Error::schema(Location::file(self.path()).column(TIMESTAMP).episode(record.episode_index), "video frames need the timestamp column")
+        })?;
+        let times = times.as_primitive::<arrow::datatypes::Float64Type>();
+        let mut columns = Vec::with_capacity(dataset.schema.fields().len());
+        for field in dataset.schema.fields() {
+            let Some(span) = record.videos.get(field.name()) else {
+                let column = frames.column_by_name(field.name()).ok_or_else(|| Error::Internal(format!("episode batch without {}", field.name())))?;
+                columns.push(column.clone());
+                continue;
+            };
+            let relative = dataset.info.video_file_path(field.name(), span.chunk_index, span.file_index).unwrap_or_default();
+            let at = Location::default().column(field.name()).episode(record.episode_index);
+            let wanted: Vec<f64> = times.values().iter().map(|t| span.from_timestamp + t).collect();
+            let images = super::video::decode_frames(&dataset.root.join(&relative), &wanted, &at)?;
+            if let Some([h, w, _]) = schema::image_shape(field)
+                && let Some(i) = images.iter().position(|im| (im.height, im.width) != (h, w))
+            {
+                let found = &images[i];
+                return Err(Error::data(at.frame(i as i64), format!("{relative}: frames are {}x{}, info.json declares {h}x{w}", found.height, found.width)));
+            }
+            let pngs: Vec<Vec<u8>> = images.iter().map(|im| crate::sim::camera::encode_png(&im.pixels, im.width, im.height)).collect();
+            columns.push(schema::image_array(&pngs)?);
+        }
+        Ok(RecordBatch::try_new(dataset.schema.clone(), columns)?)
     }
 
     fn next_slice(&mut self) -> Result<Option<RecordBatch>> {
@@ -217,7 +269,7 @@ impl EpisodeReader<'_> {
             }
             let path = self.dataset.files[self.file].clone();
             match self.reader.as_mut().and_then(|r| r.next()) {
-                Some(Ok(raw)) => return conform(raw, &self.dataset.schema, &path).map(Some),
+                Some(Ok(raw)) => return conform(raw, &self.dataset.file_schema, &path).map(Some),
                 Some(Err(e)) => return Err(Error::Parquet { path, source: e.into() }),
                 None => {
                     self.reader = None;
@@ -299,6 +351,64 @@ fn read_tasks(path: &Path) -> Result<Vec<String>> {
         *slot = text.value(r).to_string();
     }
     Ok(out)
+}
+
+/// Each video feature's span per episode, from the episodes table's `videos/<key>/chunk_index`,
+/// `file_index`, `from_timestamp` and `to_timestamp` columns.
+fn read_video_spans(table: &RecordBatch, path: &Path, keys: &[String], episodes: &mut [EpisodeRecord]) -> Result<()> {
+    for key in keys {
+        let column = |what: &str, ty: &DataType| -> Result<arrow::array::ArrayRef> {
+            let name = format!("videos/{key}/{what}");
+            let loc = Location::file(path).column(&name);
+            let c = table
+                .column_by_name(&name)
+                .ok_or_else(|| Error::schema(loc.clone(), format!("missing: the episodes table must say where {key}'s frames are")))?;
+            let c = arrow::compute::cast(c, ty).map_err(|e| Error::schema(loc.clone(), format!("not a number column: {e}")))?;
+            if let Some(row) = (0..c.len()).find(|&r| c.is_null(r)) {
+                return Err(Error::data(loc.episode(episodes.get(row).map_or(0, |e| e.episode_index)), "null"));
+            }
+            Ok(c)
+        };
+        let (chunk, file) = (column("chunk_index", &DataType::Int64)?, column("file_index", &DataType::Int64)?);
+        let (from, to) = (column("from_timestamp", &DataType::Float64)?, column("to_timestamp", &DataType::Float64)?);
+        let (chunk, file) = (chunk.as_primitive::<arrow::datatypes::Int64Type>(), file.as_primitive::<arrow::datatypes::Int64Type>());
+        let (from, to) = (from.as_primitive::<arrow::datatypes::Float64Type>(), to.as_primitive::<arrow::datatypes::Float64Type>());
+        for (r, episode) in episodes.iter_mut().enumerate() {
+            let at = |what: &str| Location::file(path).column(format!("videos/{key}/{what}")).episode(episode.episode_index);
+            let index = |what: &str, v: i64| usize::try_from(v).map_err(|_| Error::data(at(what), format!("{v} is negative")));
+            let (from, to) = (from.value(r), to.value(r));
+            if !(from.is_finite() && to.is_finite() && 0.0 <= from && from <= to) {
+                return Err(Error::data(at("from_timestamp"), format!("the span {from} s to {to} s is not a time range")));
+            }
+            let span = VideoSpan {
+                chunk_index: index("chunk_index", chunk.value(r))?,
+                file_index: index("file_index", file.value(r))?,
+                from_timestamp: from,
+                to_timestamp: to,
+            };
+            episode.videos.insert(key.clone(), span);
+        }
+    }
+    Ok(())
+}
+
+/// Every episode's video file of `key` exists.
+fn check_video_files(root: &Path, info: &DatasetInfo, key: &str, episodes: &[EpisodeRecord], episodes_path: &Path) -> Result<()> {
+    let mut seen = std::collections::BTreeSet::new();
+    for e in episodes {
+        let Some(span) = e.videos.get(key) else { continue };
+        if !seen.insert((span.chunk_index, span.file_index)) {
+            continue;
+        }
+        let at = Location::file(episodes_path).column(key).episode(e.episode_index);
+        let relative = info
+            .video_file_path(key, span.chunk_index, span.file_index)
+            .ok_or_else(|| Error::data(at.clone(), format!("meta/info.json's video_path {:?} is not a template wksp can fill", info.video_path)))?;
+        if !root.join(&relative).is_file() {
+            return Err(Error::data(at, format!("its video file {relative} does not exist")));
+        }
+    }
+    Ok(())
 }
 
 fn check_totals(info: &DatasetInfo, info_path: &Path, episodes: &[EpisodeRecord], episodes_path: &Path) -> Result<()> {

@@ -15,10 +15,10 @@
 use std::path::Path;
 use std::sync::Once;
 
-use ffmpeg_next as ffmpeg;
 use ffmpeg::format::Pixel;
 use ffmpeg::software::scaling;
 use ffmpeg::util::frame::video::Video;
+use ffmpeg_next as ffmpeg;
 
 use crate::core::error::{Error, Location, Result};
 use crate::vision::RgbImage;

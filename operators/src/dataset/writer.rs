@@ -215,6 +215,7 @@ impl DatasetWriter {
             dataset_from_index: from,
             dataset_to_index: from + n as i64,
             stats,
+            videos: IndexMap::new(),
         });
         if open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
             self.close_file()?;
@@ -509,6 +510,7 @@ pub fn read_episode_rows(batch: &RecordBatch, path: &Path) -> Result<Vec<Episode
                 dataset_from_index: from,
                 dataset_to_index: to,
                 stats: IndexMap::new(),
+                videos: IndexMap::new(),
             })
         })
         .collect()
