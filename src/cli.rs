@@ -86,6 +86,9 @@ pub struct DataflowArgs {
     /// Bound on a data file's size, MB (a new file is started once one holds this much).
     #[arg(long, default_value_t = 100.0)]
     pub data_file_mb: f64,
+    /// Store camera frames as MP4 videos (LeRobot's `dtype: video`; H.264, yuv420p) instead of PNG bytes in the data files.
+    #[arg(long)]
+    pub video: bool,
 }
 
 impl DataflowArgs {
@@ -122,7 +125,7 @@ impl DataflowArgs {
         Ok(Workers { timely: timely::Config { communication, worker: timely::WorkerConfig::default() }, auth })
     }
     pub fn writer(&self) -> WriterOptions {
-        WriterOptions { data_file_bytes: (self.data_file_mb.max(0.0) * 1024.0 * 1024.0) as u64, ..WriterOptions::default() }
+        WriterOptions { data_file_bytes: (self.data_file_mb.max(0.0) * 1024.0 * 1024.0) as u64, video: self.video, ..WriterOptions::default() }
     }
 }
 

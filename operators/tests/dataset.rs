@@ -30,12 +30,12 @@ fn meta(fingerprint: &str) -> DatasetMeta {
 
 /// Small files: a new data file after every episode or two.
 fn small_files() -> WriterOptions {
-    WriterOptions { data_file_bytes: 1000, chunks_size: 3 }
+    WriterOptions { data_file_bytes: 1000, chunks_size: 3, ..WriterOptions::default() }
 }
 
 /// Files of a few episodes each, so that a killed writer has an open, uncommitted file.
 fn few_episode_files() -> WriterOptions {
-    WriterOptions { data_file_bytes: 1500, chunks_size: 3 }
+    WriterOptions { data_file_bytes: 1500, chunks_size: 3, ..WriterOptions::default() }
 }
 
 fn write(root: &Path, episodes: std::ops::Range<i64>, options: WriterOptions) {

@@ -93,3 +93,78 @@ fn a_missing_or_short_video_is_one_line_naming_camera_file_and_episode() {
     let err = read[1].as_ref().unwrap_err().to_string();
     assert!(err.contains(CAMERA) && err.contains("file-000.mp4") && err.contains("episode 1") && err.contains("frame 5") && !err.contains('\n'), "{err}");
 }
+
+#[test]
+fn demos_written_as_video_read_back_close_to_their_png_frames_and_a_killed_write_resumes() {
+    use wksp_operators::dataset::writer::DatasetMeta;
+    use wksp_operators::dataset::{DatasetWriter, StageRecord, WriterOptions};
+    use wksp_operators::tasks::Task;
+    use wksp_operators::tasks::cube_drop::{CubeDrop, CubeDropConfig};
+    use wksp_operators::tasks::manipulation::StationConfig;
+
+    let station = StationConfig { image_size: 32, wrist_camera: true, ..Default::default() };
+    let task = CubeDrop::new(CubeDropConfig { target: 1, max_steps: 30, station }).unwrap();
+    let demos: Vec<RecordBatch> = (0..3).map(|e| task.demonstrate(2, e).unwrap().frames).collect();
+    let meta = || DatasetMeta {
+        fps: task.fps(),
+        robot_type: None,
+        tasks: vec![task.description()],
+        names: task.names(),
+        stages: vec![StageRecord { stage: "collect".into(), config: serde_json::json!({}), fingerprint: "f".into() }],
+    };
+    // One episode per data file, so that each is committed as it is written.
+    let options = WriterOptions { data_file_bytes: 1, video: true, ..WriterOptions::default() };
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    {
+        let mut writer = DatasetWriter::create(&root, task.schema(), meta(), options).unwrap();
+        for frames in &demos[..2] {
+            writer.write_episode(frames).unwrap();
+        }
+        // Killed while encoding episode 2's video: a half-written file is left behind.
+    }
+    let orphan = dir.path().join("ds.partial/videos/observation.images.wrist/chunk-000/file-002.mp4");
+    std::fs::create_dir_all(orphan.parent().unwrap()).unwrap();
+    std::fs::write(&orphan, b"half a video").unwrap();
+    let mut writer = DatasetWriter::create(&root, task.schema(), meta(), options).unwrap();
+    assert_eq!(writer.committed().iter().map(|e| e.episode_index).collect::<Vec<_>>(), [0, 1]);
+    assert!(!orphan.exists(), "a video of an uncommitted episode is discarded");
+    writer.write_episode(&demos[2]).unwrap();
+    let info = writer.finish().unwrap();
+    assert_eq!(info.video_path.as_deref(), Some(wksp_operators::dataset::VIDEO_PATH_TEMPLATE));
+    for camera in ["observation.images.global", "observation.images.wrist"] {
+        let feature = &info.features[camera];
+        assert_eq!((feature.dtype.as_str(), feature.shape.as_slice()), ("video", &[32i64, 32, 3][..]));
+        assert_eq!(feature.info.as_ref().unwrap()["video.codec"], "h264");
+        for file in 0..3 {
+            let relative = format!("videos/{camera}/chunk-000/file-{file:03}.mp4");
+            assert!(info.wksp_data_sha256.as_ref().unwrap().contains_key(&relative), "{relative} is hashed");
+        }
+    }
+
+    let dataset = Dataset::open(&root).unwrap();
+    let read: Vec<RecordBatch> = dataset.read_episodes().collect::<Result<_, _>>().unwrap();
+    let mut worst = 0f64;
+    for (got, want) in read.iter().zip(&demos) {
+        let types = |b: &RecordBatch| b.schema().fields().iter().map(|f| (f.name().clone(), f.data_type().clone())).collect::<Vec<_>>();
+        assert_eq!(types(got), types(want), "the frames read back in the writer's columns and types");
+        for (i, field) in want.schema().fields().iter().enumerate() {
+            let name = field.name();
+            if name.starts_with("observation.images.") {
+                for (a, b) in batch::png_rows(got, name).unwrap().iter().zip(batch::png_rows(want, name).unwrap()) {
+                    let (a, b) = (RgbImage::from_png(a.unwrap(), "got").unwrap(), RgbImage::from_png(b.unwrap(), "want").unwrap());
+                    let err = a.pixels.iter().zip(&b.pixels).map(|(&x, &y)| (x as f64 - y as f64).abs()).sum::<f64>() / a.pixels.len() as f64;
+                    worst = worst.max(err);
+                }
+            } else if name != "index" {
+                assert_eq!(got.column(i).as_ref(), want.column(i).as_ref(), "{name}");
+            }
+        }
+    }
+    eprintln!("H.264 frames within {worst:.2} levels of 255 (mean absolute error, worst frame) of their PNGs");
+    assert!(worst < 6.0, "{worst}");
+    // Odd frame sides cannot be stored as yuv420p video: refused before anything is written.
+    let odd = CubeDrop::new(CubeDropConfig { target: 1, max_steps: 30, station: StationConfig { image_size: 33, ..Default::default() } }).unwrap();
+    let err = DatasetWriter::create(&dir.path().join("odd"), odd.schema(), meta(), options).err().unwrap().to_string();
+    assert!(err.contains("observation.images.global") && err.contains("even"), "{err}");
+}

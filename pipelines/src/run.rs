@@ -208,7 +208,7 @@ fn run_stages(
         let committed: Vec<i64> = writer.committed().iter().map(|e| e.episode_index).collect();
         (Some(writer), committed)
     } else {
-        (None, DatasetWriter::committed_in(&output, &wanted)?.iter().map(|e| e.episode_index).collect())
+        (None, DatasetWriter::committed_in(&output, &wanted, &writer_options)?.iter().map(|e| e.episode_index).collect())
     };
     let (source, collect) = planned.source(&committed);
     let info_slot = Arc::new(Mutex::new(None));

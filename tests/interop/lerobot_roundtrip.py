@@ -1,6 +1,6 @@
 """LeRobot and wksp read each other's datasets, checked with LeRobot's own code.
 
-1. wksp writes: every task (with and without images), then labels, events, points, salient
+1. wksp writes: every task (with and without images, images as PNG and as video), then labels, events, points, salient
    sets, patch tokens and workspace tokens are added; `LeRobotDataset(repo_id, root=D)` loads
    each dataset and every feature of a first and a last frame has the shape info.json declares.
 2. LeRobot writes (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`): image,
@@ -96,6 +96,9 @@ def wksp_datasets(binary, work):
     wksp(binary, "train-encoder", d("cd-salient"), "--tokens", "tokens.global", "--supervision", "patch", "--proprio-dims", "10", "--preset", "test", "--max-steps", "2", "--out", d("cd-encoder"))
     wksp(binary, "encode", d("cd-salient"), "--run", d("cd-encoder"), "--out", d("cd-encoded"))
     made += ["cd", "cd-tokens", "cd-labels", "cd-events", "cd-points", "cd-salient", "cd-encoded"]
+    # Cameras stored as video (`--video`: H.264 MP4s in LeRobot's layout), both of them.
+    wksp(binary, "collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--wrist-camera", "--episodes", "3", "--seed", "5", "--video", "--out", d("cd-video"))
+    made.append("cd-video")
     # Recorded rollouts (`wksp eval --record`): the task's frames plus eval.replan, the
     # workspace token, the decoder's slot probabilities and eval.outcome.
     wksp(binary, "train-policy", d("pg-encoded"), "--method", "wksp", "--preset", "test", "--max-steps", "2", "--out", d("pg-policy"))

@@ -7,6 +7,7 @@
 //!   meta/tasks.parquet                      task_index -> task text
 //!   meta/episodes/chunk-000/file-000.parquet  one row per episode
 //!   data/chunk-000/file-000.parquet         frames, many episodes per file, bounded size
+//!   videos/<camera>/chunk-000/file-000.mp4  a camera stored as video (`dtype: video`), if any
 //! ```
 //!
 //! A dataset is complete exactly when `DIR/meta/info.json` exists: the writer builds everything
@@ -37,13 +38,15 @@ pub const TASKS_PATH: &str = "meta/tasks.parquet";
 pub const EPISODES_PATH: &str = "meta/episodes/chunk-000/file-000.parquet";
 /// Template of data file paths, as LeRobot writes it into `info.json`.
 pub const DATA_PATH_TEMPLATE: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+/// Template of video paths, as LeRobot writes it into `info.json`.
+pub const VIDEO_PATH_TEMPLATE: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 /// LeRobot dataset format version.
 pub const CODEBASE_VERSION: &str = "v3.0";
 /// Files per chunk directory (LeRobot's default).
 pub const DEFAULT_CHUNKS_SIZE: usize = 1000;
 /// Data file size bound in MB (LeRobot's default).
 pub const DEFAULT_DATA_FILE_SIZE_MB: u64 = 100;
-/// Video file size bound in MB (LeRobot's default; wksp writes no videos yet).
+/// Video file size bound in MB (LeRobot's default; wksp writes one video per episode and camera).
 pub const DEFAULT_VIDEO_FILE_SIZE_MB: u64 = 200;
 /// Suffix of the staging directory of a dataset being written.
 pub const PARTIAL_SUFFIX: &str = ".partial";

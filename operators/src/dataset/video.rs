@@ -158,7 +158,7 @@ pub fn encode_mp4(path: &Path, frames: &[RgbImage], fps: u32) -> Result<()> {
         return Err(fail(format!("frame {i} is {}x{}, frame 0 {width}x{height}", f.width, f.height)));
     }
     let codec = ffmpeg::encoder::find_by_name("libx264").ok_or_else(|| fail("this FFmpeg has no libx264 encoder".into()))?;
-    let mut output = ffmpeg::format::output(path).map_err(|e| fail(format!("opening for writing: {e}")))?;
+    let mut output = ffmpeg::format::output_as(path, "mp4").map_err(|e| fail(format!("opening for writing: {e}")))?;
     let global_header = output.format().flags().contains(ffmpeg::format::Flags::GLOBAL_HEADER);
     let mut stream = output.add_stream(codec).map_err(|e| fail(format!("adding a stream: {e}")))?;
     let time_base = ffmpeg::Rational::new(1, fps as i32);

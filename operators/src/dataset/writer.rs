@@ -14,6 +14,14 @@
 //! episodes in [`DatasetWriter::committed`], so the caller skips them; with another
 //! fingerprint the stale staging directory is discarded.
 //!
+//! # Videos
+//! With [`WriterOptions::video`], every image column is stored as a `dtype: video` feature
+//! instead of PNG bytes in the data files: each episode's frames of each camera become one MP4
+//! ([`super::video::encode_mp4`]) at `videos/<camera>/chunk-XXX/file-XXX.mp4`, file k for the
+//! k-th episode written, and the episodes table gives its span. A video is written (to a
+//! temporary name, then renamed) as its episode is; resuming keeps those of committed
+//! episodes only.
+//!
 //! # Content hashes
 //! Each data file's SHA-256 is computed from the bytes as they are written (so it costs no
 //! second read) and recorded in `info.json` as `wksp_data_sha256`, by relative path: `sha256sum`
@@ -26,7 +34,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float64Builder, Int64Array, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt64Builder};
+use arrow::array::{Array, ArrayRef, Float64Array, Float64Builder, Int64Array, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt64Builder};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use indexmap::IndexMap;
 use parquet::arrow::ArrowWriter;
@@ -35,7 +43,7 @@ use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::info::{DatasetInfo, EpisodeRecord, StageRecord, feature_of};
+use super::info::{DatasetInfo, EpisodeRecord, StageRecord, VideoSpan, feature_of};
 use super::stats::FeatureStats;
 use super::{CODEBASE_VERSION, DATA_PATH_TEMPLATE, EPISODES_PATH, INFO_PATH, PARTIAL_SUFFIX, STATS_PATH, TASKS_PATH, data_file_path};
 use crate::core::batch;
@@ -51,11 +59,14 @@ pub struct WriterOptions {
     pub data_file_bytes: u64,
     /// Data files per chunk directory.
     pub chunks_size: usize,
+    /// Store image columns as MP4 videos (see the module docs).
+    #[serde(default)]
+    pub video: bool,
 }
 
 impl Default for WriterOptions {
     fn default() -> Self {
-        Self { data_file_bytes: super::DEFAULT_DATA_FILE_SIZE_MB * 1024 * 1024, chunks_size: super::DEFAULT_CHUNKS_SIZE }
+        Self { data_file_bytes: super::DEFAULT_DATA_FILE_SIZE_MB * 1024 * 1024, chunks_size: super::DEFAULT_CHUNKS_SIZE, video: false }
     }
 }
 
@@ -107,8 +118,13 @@ pub struct DatasetWriter {
     root: PathBuf,
     staging: PathBuf,
     schema: SchemaRef,
-    /// `schema` as the data files store it (`stored`: the forms LeRobot's loader accepts).
+    /// `schema` as the data files store it (`stored`: the forms LeRobot's loader accepts),
+    /// without the columns stored as videos.
     stored: SchemaRef,
+    /// The columns of `schema` the data files hold (all but the videos), by position.
+    stored_columns: Vec<usize>,
+    /// The image columns stored as videos, with their `[height, width, 3]`.
+    videos: Vec<(String, [usize; 3])>,
     meta: DatasetMeta,
     options: WriterOptions,
     progress: Progress,
@@ -135,7 +151,7 @@ impl DatasetWriter {
             super::stored::check_columns(f)?;
         }
         let staging = partial_dir(root);
-        let fingerprint = meta.fingerprint();
+        let fingerprint = resume_key(&meta.fingerprint(), &options);
         let progress = match read_progress(&staging)? {
             Some(p) if p.fingerprint == fingerprint => {
                 discard_uncommitted(&staging, &p)?;
@@ -151,14 +167,26 @@ impl DatasetWriter {
                 p
             }
         };
-        let stored = super::stored::stored_schema(&schema);
-        Ok(Self { root: root.to_path_buf(), staging, schema, stored, meta, options, progress, open: None, _lock: lock })
+        let videos: Vec<(String, [usize; 3])> = match options.video {
+            true => schema.fields().iter().filter_map(|f| Some((f.name().clone(), crate::core::schema::image_shape(f)?))).collect(),
+            false => Vec::new(),
+        };
+        if let Some((name, [h, w, _])) = videos.iter().find(|(_, [h, w, _])| h % 2 == 1 || w % 2 == 1) {
+            return Err(Error::schema(
+                Location::default().column(name),
+                format!("{h}x{w} frames cannot be stored as video: H.264 in yuv420p needs even sides"),
+            ));
+        }
+        let stored_columns: Vec<usize> = (0..schema.fields().len()).filter(|&i| !videos.iter().any(|(v, _)| v == schema.field(i).name())).collect();
+        let stored = super::stored::stored_schema(&schema.project(&stored_columns)?);
+        Ok(Self { root: root.to_path_buf(), staging, schema, stored, stored_columns, videos, meta, options, progress, open: None, _lock: lock })
     }
 
     /// Episodes a writer of `root` with `fingerprint` would resume from, read without touching
     /// anything (for processes that do not write).
-    pub fn committed_in(root: &Path, fingerprint: &str) -> Result<Vec<EpisodeRecord>> {
-        Ok(read_progress(&partial_dir(root))?.filter(|p| p.fingerprint == fingerprint).map(|p| p.episodes).unwrap_or_default())
+    pub fn committed_in(root: &Path, fingerprint: &str, options: &WriterOptions) -> Result<Vec<EpisodeRecord>> {
+        let key = resume_key(fingerprint, options);
+        Ok(read_progress(&partial_dir(root))?.filter(|p| p.fingerprint == key).map(|p| p.episodes).unwrap_or_default())
     }
 
     /// Episodes already written by an earlier, interrupted writer of the same output.
@@ -201,11 +229,13 @@ impl DatasetWriter {
             .filter_map(|(f, c)| FeatureStats::of_column(c).map(|s| (f.name().clone(), s)))
             .collect::<IndexMap<_, _>>();
         let tasks = self.episode_tasks(&frames, episode)?;
+        let videos = self.write_videos(&frames, episode)?;
         if self.open.is_none() {
             self.open = Some(self.open_file()?);
         }
         let open = self.open.as_mut().ok_or_else(|| Error::Internal("no open data file".into()))?;
-        open.writer.write(&super::stored::to_stored(&frames, &self.stored)?).map_err(|e| Error::parquet(&open.tmp, e))?;
+        let stored = super::stored::to_stored(&frames.project(&self.stored_columns)?, &self.stored)?;
+        open.writer.write(&stored).map_err(|e| Error::parquet(&open.tmp, e))?;
         open.episodes.push(EpisodeRecord {
             episode_index: episode,
             tasks,
@@ -215,12 +245,41 @@ impl DatasetWriter {
             dataset_from_index: from,
             dataset_to_index: from + n as i64,
             stats,
-            videos: IndexMap::new(),
+            videos,
         });
         if open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
             self.close_file()?;
         }
         Ok(())
+    }
+
+    /// Encodes each video column of one episode's `frames` as the MP4 of the next episode
+    /// position; returns their spans.
+    fn write_videos(&self, frames: &RecordBatch, episode: i64) -> Result<IndexMap<String, VideoSpan>> {
+        let position = self.progress.episodes.len() + self.open.as_ref().map_or(0, |o| o.episodes.len());
+        let (chunk, file) = (position / self.options.chunks_size, position % self.options.chunks_size);
+        let mut spans = IndexMap::new();
+        for (name, _) in &self.videos {
+            let at = |frame: usize| Location::default().column(name).episode(episode).frame(frame as i64);
+            let images = batch::png_rows(frames, name)?
+                .iter()
+                .enumerate()
+                .map(|(t, png)| {
+                    let png = png.ok_or_else(|| Error::data(at(t), batch::NO_IMAGE_BYTES))?;
+                    crate::vision::RgbImage::from_png(png, &at(t).to_string())
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let relative = video_file_path(name, chunk, file);
+            let path = self.staging.join(&relative);
+            let dir = path.parent().ok_or_else(|| Error::Internal("video path has no parent".into()))?;
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+            let tmp = path.with_extension("mp4.tmp");
+            super::video::encode_mp4(&tmp, &images, self.meta.fps)?;
+            std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
+            let to = frames.num_rows() as f64 / f64::from(self.meta.fps.max(1));
+            spans.insert(name.clone(), VideoSpan { chunk_index: chunk, file_index: file, from_timestamp: 0.0, to_timestamp: to });
+        }
+        Ok(spans)
     }
 
     fn episode_tasks(&self, frames: &RecordBatch, episode: i64) -> Result<Vec<String>> {
@@ -279,12 +338,26 @@ impl DatasetWriter {
             };
             data_sha256.insert(relative, hash);
         }
-        // Features describe the stored columns, the form LeRobot's loader reads.
+        for e in episodes {
+            for (name, span) in &e.videos {
+                let relative = video_file_path(name, span.chunk_index, span.file_index);
+                data_sha256.insert(relative.clone(), super::sha256_of_file(&self.staging.join(&relative))?);
+            }
+        }
+        // Features describe the stored columns, the form LeRobot's loader reads, and the
+        // videos, in the frames' column order.
+        let mut stored = self.stored.fields().iter();
         let features = self
-            .stored
+            .schema
             .fields()
             .iter()
-            .map(|f| Ok((f.name().clone(), feature_of(f, self.meta.names.get(f.name()).cloned())?)))
+            .map(|f| {
+                if let Some((_, shape)) = self.videos.iter().find(|(v, _)| v == f.name()) {
+                    return Ok((f.name().clone(), video_feature(*shape, self.meta.fps)));
+                }
+                let f = stored.next().ok_or_else(|| Error::Internal("fewer stored columns than frame columns".into()))?;
+                Ok((f.name().clone(), feature_of(f, self.meta.names.get(f.name()).cloned())?))
+            })
             .collect::<Result<IndexMap<_, _>>>()?;
         let info = DatasetInfo {
             codebase_version: CODEBASE_VERSION.into(),
@@ -298,7 +371,7 @@ impl DatasetWriter {
             fps: self.meta.fps,
             splits: [("train".to_string(), format!("0:{}", episodes.len()))].into(),
             data_path: DATA_PATH_TEMPLATE.into(),
-            video_path: None,
+            video_path: (!self.videos.is_empty()).then(|| super::VIDEO_PATH_TEMPLATE.to_string()),
             features,
             wksp_stages: self.meta.stages.clone(),
             wksp_version: Some(env!("CARGO_PKG_VERSION").to_string()),
@@ -366,8 +439,40 @@ fn write_progress(staging: &Path, progress: &Progress) -> Result<()> {
     write_json(&staging.join("progress.json"), progress)
 }
 
-/// Removes data files that `progress` does not list (a half-written file of a killed writer).
+/// What an interrupted write must match to be resumed: the output's fingerprint, and how its
+/// frames are stored (a write with videos does not resume one without).
+fn resume_key(fingerprint: &str, options: &WriterOptions) -> String {
+    if options.video { format!("{fingerprint}+video") } else { fingerprint.to_string() }
+}
+
+/// The relative path of the video of camera `key` in file `file_index` of chunk `chunk_index`.
+fn video_file_path(key: &str, chunk_index: usize, file_index: usize) -> String {
+    format!("videos/{key}/chunk-{chunk_index:03}/file-{file_index:03}.mp4")
+}
+
+/// The `info.json` feature of a video camera of `[height, width, 3]` frames at `fps`, with
+/// the `info` keys LeRobot writes.
+fn video_feature([height, width, channels]: [usize; 3], fps: u32) -> super::Feature {
+    let info = serde_json::json!({
+        "video.height": height, "video.width": width, "video.codec": super::video::CODEC,
+        "video.pix_fmt": super::video::PIXEL_FORMAT, "video.is_depth_map": false, "video.fps": fps,
+        "video.channels": channels, "has_audio": false,
+    });
+    let info = info.as_object().map(|o| o.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
+    super::Feature {
+        dtype: "video".into(),
+        shape: vec![height as i64, width as i64, channels as i64],
+        names: Some(vec!["height".into(), "width".into(), "channels".into()]),
+        info,
+    }
+}
+
+/// Removes data files that `progress` does not list (a half-written file of a killed writer),
+/// and videos of episodes it does not list.
 fn discard_uncommitted(staging: &Path, progress: &Progress) -> Result<()> {
+    let videos: BTreeSet<PathBuf> =
+        progress.episodes.iter().flat_map(|e| e.videos.iter().map(|(k, s)| staging.join(video_file_path(k, s.chunk_index, s.file_index)))).collect();
+    remove_files_except(&staging.join("videos"), &videos)?;
     let keep: BTreeSet<PathBuf> = progress.files.iter().map(|&(c, f)| staging.join(data_file_path(c, f))).collect();
     let data = staging.join("data");
     let Ok(chunks) = std::fs::read_dir(&data) else { return Ok(()) };
@@ -376,6 +481,20 @@ fn discard_uncommitted(staging: &Path, progress: &Progress) -> Result<()> {
             if !keep.contains(&file.path()) {
                 std::fs::remove_file(file.path()).map_err(|e| Error::io(file.path(), e))?;
             }
+        }
+    }
+    Ok(())
+}
+
+/// Removes every file under `dir` (recursively) but those in `keep`.
+fn remove_files_except(dir: &Path, keep: &BTreeSet<PathBuf>) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            remove_files_except(&path, keep)?;
+        } else if !keep.contains(&path) {
+            std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
         }
     }
     Ok(())
@@ -451,6 +570,18 @@ fn episodes_batch(episodes: &[EpisodeRecord]) -> Result<RecordBatch> {
     fields.insert(1, Field::new("tasks", tasks.data_type().clone(), true));
     columns.insert(1, Arc::new(tasks));
 
+    let videos: Vec<String> = episodes.first().map(|e| e.videos.keys().cloned().collect()).unwrap_or_default();
+    for key in &videos {
+        let span = |e: &EpisodeRecord| e.videos.get(key).cloned();
+        for (what, value) in [("chunk_index", (|s: VideoSpan| s.chunk_index as i64) as fn(VideoSpan) -> i64), ("file_index", |s| s.file_index as i64)] {
+            fields.push(Field::new(format!("videos/{key}/{what}"), DataType::Int64, true));
+            columns.push(Arc::new(Int64Array::from_iter(episodes.iter().map(|e| span(e).map(value)))));
+        }
+        for (what, value) in [("from_timestamp", (|s: VideoSpan| s.from_timestamp) as fn(VideoSpan) -> f64), ("to_timestamp", |s| s.to_timestamp)] {
+            fields.push(Field::new(format!("videos/{key}/{what}"), DataType::Float64, true));
+            columns.push(Arc::new(Float64Array::from_iter(episodes.iter().map(|e| span(e).map(value)))));
+        }
+    }
     let features: Vec<String> = episodes.first().map(|e| e.stats.keys().cloned().collect()).unwrap_or_default();
     for feature in features {
         for stat in ["min", "max", "mean", "std"] {
