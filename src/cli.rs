@@ -202,7 +202,10 @@ pub struct RenderArgs {
     /// Frames per row.
     #[arg(long, default_value_t = 8)]
     pub columns: usize,
-    /// Output PNG.
+    /// Write the episode as an MP4 video instead (every frame, scaled 4 times, captioned with its timestep and events; H.264 at the dataset's fps).
+    #[arg(long)]
+    pub mp4: bool,
+    /// Output PNG (MP4 with --mp4).
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -752,6 +755,9 @@ pub struct EvalArgs {
     /// Also write every rollout as an episode of a LeRobot dataset here (the task's frames, the actions taken, the method's memory, `eval.outcome`).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Save the first N rollouts of each outcome (success, memory-error, control-error) as MP4s in OUT/videos/, captioned with the step, the outcome and the method's events.
+    #[arg(long, default_value_t = 0, conflicts_with = "server")]
+    pub videos: usize,
 }
 
 #[derive(Args)]

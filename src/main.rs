@@ -47,6 +47,7 @@ fn main() {
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
         Command::Bench(a) if a.serve.is_some() => bench_serve(a),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
+        Command::Render(a) if a.mp4 => inspect::episode_video(&a.dir, a.episode, &a.camera, &a.out).map(|line| println!("{line}")).map_err(Into::into),
         Command::Render(a) => {
             let request = inspect::FilmstripRequest {
                 dir: a.dir.clone(),
@@ -267,6 +268,7 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
                 workers: args.workers,
                 out: args.out.clone(),
                 record: args.record.clone(),
+                videos: args.videos,
             };
             let shown = bar.clone();
             let result = run_eval(&request, Some(std::sync::Arc::new(move |done, _| shown.set_position(done as u64))));

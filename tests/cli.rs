@@ -482,6 +482,21 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert_same_dataset(&d("rollouts"), &d("rollouts-2w"));
     let outcomes = |dir: &str| std::fs::read_to_string(d(dir).join("summary.json")).unwrap().lines().filter(|l| !l.contains("replan_ms")).collect::<String>();
     assert_eq!(outcomes("eval"), outcomes("eval-2w"));
+    // The first rollout of each outcome as a captioned MP4, and a recorded episode as one.
+    let mut filmed = eval(s(&d("task.toml")), s(&d("eval-videos")));
+    filmed.extend(["--videos", "1"].map(String::from));
+    ok(&filmed.iter().map(String::as_str).collect::<Vec<_>>());
+    let videos: Vec<PathBuf> = std::fs::read_dir(d("eval-videos/videos")).unwrap().flatten().map(|e| e.path()).collect();
+    let classes: std::collections::BTreeSet<String> =
+        videos.iter().map(|p| p.file_name().unwrap().to_str().unwrap().split("-episode-").next().unwrap().to_string()).collect();
+    assert_eq!(videos.len(), classes.len(), "one video per outcome class: {videos:?}");
+    let at = wksp::operators::Location::default();
+    let frames = wksp::operators::dataset::video::decode_frames(&videos[0], &(0..12).map(|t| t as f64 / 20.0).collect::<Vec<_>>(), &at).unwrap();
+    assert_eq!((frames.len(), frames[0].width), (12, 160), "12 steps, each 32 pixels scaled 4 times (and the caption's width)");
+    let out = ok(&["render", s(&d("rollouts")), "--episode", "1", "--mp4", "--out", s(&d("rollout1.mp4"))]);
+    assert!(out.contains("12 frames of episode 1"), "{out}");
+    let err = fails(&["eval", s(&d("policy")), "--task", "point-goal", "--horizon", "8", "--episodes", "1", "--videos", "1", "--out", s(&d("pg-videos"))]);
+    assert!(err.contains("no camera"), "{err}");
     // The recording holds the encoder's token and its decoder's slot probabilities per step.
     let info = ok(&["info", s(&d("rollouts"))]);
     assert!(info.contains("workspace.token") && info.contains("workspace.slot_probability"), "{info}");

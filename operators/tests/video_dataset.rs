@@ -162,7 +162,8 @@ fn demos_written_as_video_read_back_close_to_their_png_frames_and_a_killed_write
         }
     }
     eprintln!("H.264 frames within {worst:.2} levels of 255 (mean absolute error, worst frame) of their PNGs");
-    assert!(worst < 6.0, "{worst}");
+    // 5.9 at CRF 28 on these 32x32 frames; a frame of another step would be off by far more where the arm moves.
+    assert!(worst < 8.0, "{worst}");
     // Odd frame sides cannot be stored as yuv420p video: refused before anything is written.
     let odd = CubeDrop::new(CubeDropConfig { target: 1, max_steps: 30, station: StationConfig { image_size: 33, ..Default::default() } }).unwrap();
     let err = DatasetWriter::create(&dir.path().join("odd"), odd.schema(), meta(), options).err().unwrap().to_string();

@@ -7,11 +7,12 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
-use wksp_operators::core::dataflow::{self, CollectSink, EpisodeSink, FrameSource, RunOptions};
+use arrow::array::{Array, AsArray};
+use wksp_operators::core::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
 
 use wksp_operators::dataset::DatasetInfo;
 use wksp_operators::learn::policy::deployment::{DeploymentRecord, KeyframeFlags};
-use wksp_operators::learn::policy::recording::RecordingWriter;
+use wksp_operators::learn::policy::recording::{EVAL_OUTCOME, RecordingWriter};
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, summarize, write_results};
 use wksp_operators::learn::policy::rollout_source::{RolloutProgress, RolloutSource};
 use wksp_operators::learn::policy::train::TrainedPolicy;
@@ -47,6 +48,9 @@ pub struct EvalRequest {
     pub out: PathBuf,
     /// Also record every rollout as a dataset here.
     pub record: Option<PathBuf>,
+    /// Save the first this many rollouts of each outcome (success, memory error, control
+    /// error) as captioned MP4s in `out/videos/` (0: none).
+    pub videos: usize,
 }
 
 /// A trained policy with what its run recorded for deployment: the Wksp encoder, the
@@ -105,14 +109,26 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
         load_policy(&request.policy, request.encoder.as_deref(), request.false_positive_rate, request.false_negative_rate, request.keyframe, request.seed)?;
     let config = EvalConfig { episodes: request.episodes, seed: request.seed, labeler, keyframe, wave: request.wave };
     let method = policy.run.conditioning.method.clone();
-    let mut source = RolloutSource::new(task.clone(), Arc::new(policy), Arc::new(deployment), config.clone(), request.record.is_some())?;
+    let camera = match request.videos {
+        0 => None,
+        _ => Some(
+            task.schema()
+                .fields()
+                .iter()
+                .find(|f| wksp_operators::core::schema::image_shape(f).is_some())
+                .map(|f| f.name().clone())
+                .ok_or_else(|| Error::Config(format!("--videos: {} has no camera to film", task.name())))?,
+        ),
+    };
+    let recording = request.record.is_some() || camera.is_some();
+    let mut source = RolloutSource::new(task.clone(), Arc::new(policy), Arc::new(deployment), config.clone(), recording)?;
     if let Some(progress) = progress {
         source = source.with_progress(progress);
     }
     let source = Arc::new(source);
     let info = Arc::new(Mutex::new(None));
-    let sink: Box<dyn EpisodeSink> = match &request.record {
-        None => Box::new(CollectSink::new().0),
+    let writer = match &request.record {
+        None => None,
         Some(dir) => {
             let provenance = serde_json::json!({
                 "policy": request.policy, "encoder": encoder, "method": method,
@@ -120,10 +136,18 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
             });
             // Opened (and locked) before the rollouts, so an existing dataset there is refused
             // before any runs; the writer takes each episode as the dataflow's frontier passes it.
-            let writer = RecordingWriter::create(dir, task.as_ref(), provenance, source.schema())?;
-            Box::new(RecordingSink { writer, info: info.clone() })
+            Some(RecordingWriter::create(dir, task.as_ref(), provenance, source.schema())?)
         }
     };
+    let videos = camera.map(|camera| RolloutVideos {
+        camera,
+        dir: request.out.join("videos"),
+        per_outcome: request.videos,
+        method: method.name().to_string(),
+        fps: task.fps(),
+        written: Default::default(),
+    });
+    let sink: Box<dyn EpisodeSink> = Box::new(RecordingSink { writer, videos, info: info.clone() });
     dataflow::run(timely::Config::process(request.workers), source.clone(), vec![], || Ok(sink), RunOptions::default())?;
     let results = source.results()?;
     if results.len() != request.episodes {
@@ -135,19 +159,59 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
     Ok((summary, info))
 }
 
-/// The recording's writer as the dataflow's sink.
+/// The first rollouts of each outcome, filmed (`wksp eval --videos N`).
+struct RolloutVideos {
+    camera: String,
+    dir: PathBuf,
+    per_outcome: usize,
+    method: String,
+    fps: u32,
+    /// Videos written per outcome.
+    written: std::collections::BTreeMap<String, usize>,
+}
+
+impl RolloutVideos {
+    /// Films `frames` (one recorded rollout, in episode order) if its outcome has fewer than
+    /// `per_outcome` videos yet.
+    fn offer(&mut self, frames: &RecordBatch) -> Result<()> {
+        let outcome = frames
+            .column_by_name(EVAL_OUTCOME)
+            .and_then(|c| c.as_string_opt::<i32>().filter(|s| !s.is_empty()).map(|s| s.value(0).to_string()))
+            .ok_or_else(|| Error::Internal("a recorded rollout without its outcome".into()))?;
+        let count = self.written.entry(outcome.clone()).or_default();
+        if *count >= self.per_outcome {
+            return Ok(());
+        }
+        *count += 1;
+        let episode = wksp_operators::core::batch::episode_of(frames)?;
+        let out = self.dir.join(format!("{outcome}-episode-{episode:04}.mp4"));
+        let title = format!("{} episode {episode}: {outcome}", self.method);
+        crate::inspect::write_episode_video(frames, &self.camera, &title, self.fps, &format!("rollout {episode}"), &out).map(|_| ())
+    }
+}
+
+/// The dataflow's sink: the recording's writer, the rollout videos, or neither.
 struct RecordingSink {
-    writer: RecordingWriter,
+    writer: Option<RecordingWriter>,
+    videos: Option<RolloutVideos>,
     info: Arc<Mutex<Option<DatasetInfo>>>,
 }
 
 impl EpisodeSink for RecordingSink {
     fn episode(&mut self, frames: RecordBatch) -> Result<()> {
-        self.writer.push(&frames)
+        if let Some(videos) = &mut self.videos {
+            videos.offer(&frames)?;
+        }
+        match &mut self.writer {
+            Some(writer) => writer.push(&frames),
+            None => Ok(()),
+        }
     }
     fn finish(self: Box<Self>) -> Result<()> {
-        let info = self.writer.finish()?;
-        *self.info.lock().map_err(|_| Error::Internal("recording info poisoned".into()))? = Some(info);
+        if let Some(writer) = self.writer {
+            let info = writer.finish()?;
+            *self.info.lock().map_err(|_| Error::Internal("recording info poisoned".into()))? = Some(info);
+        }
         Ok(())
     }
 }

@@ -18,7 +18,9 @@ use wksp_operators::dataset::{Dataset, FeatureStats, STATS_PATH};
 use wksp_operators::stages::events::report::EventReport;
 use wksp_operators::{Error, Result};
 
-use crate::plot::{EventTimeline, FilmFrame, event_timeline, filmstrip};
+use wksp_operators::learn::policy::recording::{EVAL_OUTCOME, SLOT_PROBABILITY};
+
+use crate::plot::{EventTimeline, FilmFrame, captioned_frame, event_timeline, filmstrip};
 
 /// The dataset at `dir` and its episode `episode` as one batch.
 pub fn read_episode(dir: &Path, episode: i64) -> Result<(Dataset, RecordBatch)> {
@@ -128,44 +130,103 @@ pub struct FilmstripRequest {
     pub out: PathBuf,
 }
 
+/// Each frame's mark and whether it is highlighted: post-processed events first, else labeler
+/// answers, else true event onsets; in recorded rollouts, the Keyframe rule's keyframes and the
+/// Wksp decoder's firing slots (existence probability at least 0.5).
+fn frame_marks(frames: &RecordBatch) -> Vec<(String, bool)> {
+    let flags = |name: &str| frames.column_by_name(name).and_then(|c| c.as_boolean_opt().cloned());
+    let event_index = frames.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<Int32Type>().cloned());
+    let (label, truth) = (flags(LABEL_EVENT), flags(PRIVILEGED_EVENT));
+    let recorded = frames.column_by_name(EVAL_OUTCOME).is_some();
+    // A rollout's keyframes: the frames its FIFO holds at the end.
+    let keyframes: Vec<i64> = match (recorded, frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>().cloned())) {
+        (true, Some(m)) if !m.is_empty() => {
+            m.value(m.len() - 1).as_primitive_opt::<arrow::datatypes::Int64Type>().map_or_else(Vec::new, |v| v.values().to_vec())
+        }
+        _ => Vec::new(),
+    };
+    let firing = batch::f32_vector_rows(frames, SLOT_PROBABILITY)
+        .ok()
+        .map(|(values, width)| values.chunks(width.max(1)).map(|p| p.iter().copied().fold(0f32, f32::max)).collect::<Vec<_>>())
+        .or_else(|| frames.column_by_name(SLOT_PROBABILITY).and_then(|c| c.as_primitive_opt::<arrow::datatypes::Float32Type>()).map(|p| p.values().to_vec()));
+    (0..frames.num_rows())
+        .map(|t| {
+            if keyframes.contains(&(t as i64)) {
+                return ("keyframe".into(), true);
+            }
+            if let Some(p) = firing.as_ref().and_then(|f| f.get(t)).filter(|&&p| p >= 0.5) {
+                return (format!("slot fires, p {p:.2}"), true);
+            }
+            if let Some(e) = &event_index {
+                return if e.is_valid(t) { (format!("event {}", e.value(t)), true) } else { (String::new(), false) };
+            }
+            if let Some(l) = &label {
+                return if l.is_valid(t) && l.value(t) { ("yes".into(), true) } else { (String::new(), false) };
+            }
+            match &truth {
+                Some(p) if p.value(t) && (t == 0 || !p.value(t - 1)) => ("event".into(), true),
+                _ => (String::new(), false),
+            }
+        })
+        .collect()
+}
+
+/// The task text of an episode's first frame.
+fn episode_task<'a>(dataset: &'a Dataset, frames: &RecordBatch) -> &'a str {
+    let task = batch::i64_column(frames, wksp_operators::core::schema::TASK_INDEX).ok().filter(|c| !c.is_empty()).map(|c| c.value(0));
+    task.and_then(|i| dataset.tasks().get(usize::try_from(i).ok()?)).map_or("", String::as_str)
+}
+
+/// Decodes every frame of `camera` in `frames` with its mark.
+fn film_frames(frames: &RecordBatch, camera: &str, what: &str) -> Result<Vec<FilmFrame>> {
+    let images = batch::png_rows(frames, camera).map_err(|e| Error::Config(format!("{what} (it needs an image column): {e}")))?;
+    images
+        .iter()
+        .zip(frame_marks(frames))
+        .enumerate()
+        .map(|(t, (png, (mark, highlight)))| {
+            let at = format!("{what} frame {t} column {camera}");
+            let png = png.ok_or_else(|| Error::Config(format!("{at}: {}", batch::NO_IMAGE_BYTES)))?;
+            let (rgb, width, height) = wksp_operators::sim::camera::decode_png(png, &at)?;
+            Ok(FilmFrame { frame: t as i64, rgb, width, height, mark, highlight })
+        })
+        .collect()
+}
+
+/// Writes the frames of `camera` in one episode's `frames` as an MP4 at `fps`, each scaled 4
+/// times and captioned with `title`, its timestep and its mark; returns the frame count.
+pub fn write_episode_video(frames: &RecordBatch, camera: &str, title: &str, fps: u32, what: &str, out: &Path) -> Result<usize> {
+    let film = film_frames(frames, camera, what)?;
+    let images = film.iter().map(|f| captioned_frame(title, f, 4)).collect::<Result<Vec<_>>>()?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    // Written next to it, then renamed into place.
+    let tmp = out.with_extension("mp4.tmp");
+    wksp_operators::dataset::video::encode_mp4(&tmp, &images, fps)?;
+    std::fs::rename(&tmp, out).map_err(|e| Error::io(out, e))?;
+    Ok(images.len())
+}
+
+/// Writes one dataset episode as a captioned MP4 (`wksp render --mp4`); returns a line saying
+/// what was written.
+pub fn episode_video(dir: &Path, episode: i64, camera: &str, out: &Path) -> Result<String> {
+    let (dataset, frames) = read_episode(dir, episode)?;
+    let title = format!("episode {episode}: {}", episode_task(&dataset, &frames));
+    let what = format!("{} episode {episode}", dir.display());
+    let n = write_episode_video(&frames, camera, &title, dataset.info().fps, &what, out)?;
+    Ok(format!("{}: {n} frames of episode {episode} -> {}", dir.display(), out.display()))
+}
+
 /// Draws the filmstrip `request` asks for; returns a line saying what was drawn.
 pub fn episode_filmstrip(request: &FilmstripRequest) -> Result<String> {
     let FilmstripRequest { dir, episode, camera, every, columns, out } = request;
     let (dataset, frames) = read_episode(dir, *episode)?;
-    let images = batch::png_rows(&frames, camera).map_err(|e| Error::Config(format!("{} (render needs an image column): {e}", dir.display())))?;
     let n = frames.num_rows();
-    let flags = |name: &str| frames.column_by_name(name).and_then(|c| c.as_boolean_opt().cloned());
-    let event_index = frames.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<Int32Type>().cloned());
-    let (label, truth) = (flags(LABEL_EVENT), flags(PRIVILEGED_EVENT));
-    // Marks: post-processed events first, else labeler answers, else true event onsets.
-    let mark = |t: usize| -> (String, bool) {
-        if let Some(e) = &event_index {
-            return if e.is_valid(t) { (format!("event {}", e.value(t)), true) } else { (String::new(), false) };
-        }
-        if let Some(l) = &label {
-            return if l.is_valid(t) && l.value(t) { ("yes".into(), true) } else { (String::new(), false) };
-        }
-        match &truth {
-            Some(p) if p.value(t) && (t == 0 || !p.value(t - 1)) => ("event".into(), true),
-            _ => (String::new(), false),
-        }
-    };
+    let all = film_frames(&frames, camera, &format!("{} episode {episode}", dir.display()))?;
     let every = every.unwrap_or_else(|| n.div_ceil(32)).max(1);
-    let mut film = Vec::new();
-    for (t, png) in images.iter().enumerate().take(n) {
-        let (text, highlight) = mark(t);
-        if t % every != 0 && !highlight {
-            continue;
-        }
-        let what = format!("{} episode {episode} frame {t} column {camera}", dir.display());
-        let png = png.ok_or_else(|| Error::Config(format!("{what}: {}", batch::NO_IMAGE_BYTES)))?;
-        let (rgb, width, height) = wksp_operators::sim::camera::decode_png(png, &what)?;
-        film.push(FilmFrame { frame: t as i64, rgb, width, height, mark: text, highlight });
-    }
-    // The episode's own task (its first frame's task_index), not the dataset's first.
-    let task = batch::i64_column(&frames, wksp_operators::core::schema::TASK_INDEX).ok().filter(|c| !c.is_empty()).map(|c| c.value(0));
-    let task = task.and_then(|i| dataset.tasks().get(usize::try_from(i).ok()?)).map_or("", String::as_str);
-    let title = format!("{task}  episode {episode}  ({n} frames, every {every}th shown; red: events)");
+    let film: Vec<FilmFrame> = all.into_iter().filter(|f| f.frame as usize % every == 0 || f.highlight).collect();
+    let title = format!("{}  episode {episode}  ({n} frames, every {every}th shown; red: events)", episode_task(&dataset, &frames));
     filmstrip(&title, &film, *columns, 128, out)?;
     Ok(format!("{}: {} frames of episode {episode} -> {}", dir.display(), film.len(), out.display()))
 }

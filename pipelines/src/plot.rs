@@ -1,12 +1,14 @@
 //! Figures, PNG via plotters: the experiment's success rate versus horizon L (one line per
 //! method, per demo count when there are several, 95% intervals as error bars), a filmstrip
-//! of an episode's frames, and an episode's labels over time with its events. Text is drawn
+//! of an episode's frames (and its frames captioned for a video), and an episode's labels over
+//! time with its events. Text is drawn
 //! with DejaVu Sans, shipped in `data/fonts/` so that no system font is needed.
 
 use std::path::Path;
 
 use plotters::prelude::*;
 use plotters::style::{FontStyle, register_font};
+use wksp_operators::vision::RgbImage;
 use wksp_operators::{Error, Result};
 
 use crate::experiments::point_goal::Report;
@@ -134,6 +136,38 @@ pub fn filmstrip(title: &str, frames: &[FilmFrame], columns: usize, cell: u32, p
         root.present().map_err(plot_err)?;
     }
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// `frame` scaled `scale` times (nearest neighbour) above a caption bar with `title` and its
+/// timestep and mark, with a red border when it is highlighted: one frame of an episode's
+/// video (`wksp render --mp4`, `wksp eval --videos`). Both sides come out even.
+pub fn captioned_frame(title: &str, frame: &FilmFrame, scale: u32) -> Result<RgbImage> {
+    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
+    let scale = scale.max(1);
+    let (w, h) = (frame.width as u32 * scale, frame.height as u32 * scale);
+    let (width, bar) = ((w.max(160) + 1) & !1, 34u32);
+    let height = (h + bar + 1) & !1;
+    let mut pixels = vec![255u8; (width * height * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
+        for py in 0..h {
+            for px in 0..w {
+                let k = ((py / scale) as usize * frame.width + (px / scale) as usize) * 3;
+                root.draw_pixel((px as i32, py as i32), &RGBColor(frame.rgb[k], frame.rgb[k + 1], frame.rgb[k + 2])).map_err(plot_err)?;
+            }
+        }
+        if frame.highlight {
+            for i in 0..3 {
+                root.draw(&Rectangle::new([(i, i), (w as i32 - 1 - i, h as i32 - 1 - i)], RED.stroke_width(1))).map_err(plot_err)?;
+            }
+        }
+        let text = if frame.mark.is_empty() { format!("t {}", frame.frame) } else { format!("t {}  {}", frame.frame, frame.mark) };
+        let color = if frame.highlight { RED } else { BLACK };
+        root.draw(&Text::new(title.to_string(), (4, h as i32 + 2), ("sans-serif", 13).into_font().color(&BLACK))).map_err(plot_err)?;
+        root.draw(&Text::new(text, (4, h as i32 + 17), ("sans-serif", 13).into_font().color(&color))).map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    Ok(RgbImage { pixels, width: width as usize, height: height as usize })
 }
 
 /// One episode's labels over time, for [`event_timeline`].

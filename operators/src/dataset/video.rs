@@ -10,7 +10,7 @@
 //!
 //! Decoding goes once per episode, in order: one seek to the keyframe at or before the
 //! episode's start, then forward until its end. [`encode_mp4`] writes H.264 in yuv420p with
-//! a keyframe every [`KEYFRAME_INTERVAL`] frames (see its docs for why H.264).
+//! a keyframe every [`KEYFRAME_INTERVAL`] frames (see their docs for why H.264 and why 10).
 
 use std::path::Path;
 use std::sync::Once;
@@ -26,9 +26,15 @@ use crate::vision::RgbImage;
 /// How far a decoded frame's time may be from the time asked for, s (LeRobot's
 /// `LeRobotDataset(tolerance_s=1e-4)`).
 pub const TIMESTAMP_TOLERANCE_S: f64 = 1e-4;
-/// Frames between keyframes in the videos wksp writes (LeRobot encodes with `g=2`, so that a
-/// random frame decodes after at most one other).
-pub const KEYFRAME_INTERVAL: u32 = 2;
+/// Frames between keyframes in the videos wksp writes. LeRobot encodes with `g=2`, so that a
+/// random frame decodes after at most one other; wksp reads episodes in order, and at 10 a
+/// random frame costs at most 9 more small decodes while CubeDrop's 64x64 camera takes half
+/// the bytes of `g=2` (measured in the README's video section).
+pub const KEYFRAME_INTERVAL: u32 = 10;
+/// x264's constant rate factor in the videos wksp writes: on CubeDrop's 64x64 camera, 28 puts
+/// a frame within about 3 of 255 levels of its PNG (mean absolute error) at a twentieth of its
+/// bytes (LeRobot's AV1 default is CRF 30; the README's video section has the measurements).
+pub const CRF: u32 = 28;
 /// The codec wksp writes, as `info.json`'s `video.codec` names it.
 pub const CODEC: &str = "h264";
 /// The pixel format wksp writes.
@@ -140,8 +146,8 @@ fn packed_rgb(frame: &Video) -> RgbImage {
 }
 
 /// Writes `frames` (one size, even sides) as an MP4 at `fps` to `path`: H.264 (libx264, CRF
-/// 23, preset `medium`) in yuv420p, a keyframe every [`KEYFRAME_INTERVAL`] frames, frame i at
-/// time i / fps.
+/// [`CRF`], preset `medium`, one thread) in yuv420p, a keyframe every [`KEYFRAME_INTERVAL`] frames,
+/// frame i at time i / fps.
 ///
 /// H.264 rather than LeRobot's default AV1: every decoder reads it (LeRobot's PyAV and
 /// torchcodec, browsers, video players), and x264 encodes any even size where SVT-AV1 needs
@@ -174,8 +180,11 @@ pub fn encode_mp4(path: &Path, frames: &[RgbImage], fps: u32) -> Result<()> {
         encoder.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
     }
     let mut options = ffmpeg::Dictionary::new();
-    options.set("crf", "23");
+    options.set("crf", &CRF.to_string());
     options.set("preset", "medium");
+    // One thread: episodes are encoded in parallel by the dataflow's workers, and x264's own
+    // threads would compete with them (2 workers on 2 cores ran 2.7 times slower).
+    options.set("threads", "1");
     let mut encoder = encoder.open_with(options).map_err(|e| fail(format!("opening libx264: {e}")))?;
     stream.set_parameters(&encoder);
     stream.set_time_base(time_base);
