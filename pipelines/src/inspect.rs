@@ -225,7 +225,7 @@ pub fn episode_filmstrip(request: &FilmstripRequest) -> Result<String> {
     let n = frames.num_rows();
     let all = film_frames(&frames, camera, &format!("{} episode {episode}", dir.display()))?;
     let every = every.unwrap_or_else(|| n.div_ceil(32)).max(1);
-    let film: Vec<FilmFrame> = all.into_iter().filter(|f| f.frame as usize % every == 0 || f.highlight).collect();
+    let film: Vec<FilmFrame> = all.into_iter().filter(|f| (f.frame as usize).is_multiple_of(every) || f.highlight).collect();
     let title = format!("{}  episode {episode}  ({n} frames, every {every}th shown; red: events)", episode_task(&dataset, &frames));
     filmstrip(&title, &film, *columns, 128, out)?;
     Ok(format!("{}: {} frames of episode {episode} -> {}", dir.display(), film.len(), out.display()))
