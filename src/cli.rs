@@ -722,7 +722,7 @@ pub struct EvalArgs {
     /// Rollouts.
     #[arg(long, default_value_t = 100)]
     pub episodes: usize,
-    /// Rollouts alive at once (episodes run in waves of this many: bounded memory; each rollout's noise is its own).
+    /// Rollouts alive at once per worker (episodes run in waves of this many, each replanned in one batch: bounded memory; each rollout's noise is its own).
     #[arg(long, default_value_t = 32)]
     pub wave: usize,
     /// Worker threads the waves are spread over (wave k on worker k mod N: results and the recording do not depend on N).

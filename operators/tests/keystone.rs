@@ -98,3 +98,48 @@ fn a_schema_error_stops_the_run_before_any_worker_starts() {
     let msg = err.to_string();
     assert!(msg.contains("label.event") && msg.contains("wksp label"), "{msg}");
 }
+
+/// A source whose worker 1 fails after its first episode.
+struct FailingOnWorkerOne(arrow::datatypes::SchemaRef, Vec<RecordBatch>);
+
+impl dataflow::FrameSource for FailingOnWorkerOne {
+    fn schema(&self) -> arrow::datatypes::SchemaRef {
+        self.0.clone()
+    }
+    fn items(&self, worker: usize, peers: usize) -> wksp_operators::Result<Box<dyn Iterator<Item = wksp_operators::Result<dataflow::SourceItem>> + '_>> {
+        let mine: Vec<&RecordBatch> = self.1.iter().skip(worker).step_by(peers).collect();
+        Ok(Box::new(mine.into_iter().enumerate().flat_map(move |(k, b)| {
+            let episode = wksp_operators::core::batch::episode_of(b).unwrap();
+            match (worker, k) {
+                (1, 1) => vec![Err(wksp_operators::Error::Config(format!("episode {episode} failed")))],
+                _ => vec![Ok(dataflow::SourceItem::Frames(b.clone())), Ok(dataflow::SourceItem::EndEpisode(episode))],
+            }
+        })))
+    }
+}
+
+/// Counts the episodes it got and whether it was finished.
+struct FinishFlag(Arc<std::sync::Mutex<(usize, bool)>>);
+
+impl dataflow::EpisodeSink for FinishFlag {
+    fn episode(&mut self, _: RecordBatch) -> wksp_operators::Result<()> {
+        self.0.lock().unwrap().0 += 1;
+        Ok(())
+    }
+    fn finish(self: Box<Self>) -> wksp_operators::Result<()> {
+        self.0.lock().unwrap().1 = true;
+        Ok(())
+    }
+}
+
+#[test]
+fn a_failure_on_another_worker_never_finishes_the_sink() {
+    let (schema, episodes) = demos(3, 8);
+    let state = Arc::new(std::sync::Mutex::new((0, false)));
+    let sink = FinishFlag(state.clone());
+    let err = dataflow::run(timely::Config::process(2), Arc::new(FailingOnWorkerOne(schema, episodes)), vec![], || Ok(Box::new(sink)), RunOptions::default())
+        .unwrap_err();
+    assert!(err.to_string().contains("episode 3 failed"), "{err}");
+    let (written, finished) = *state.lock().unwrap();
+    assert!(!finished, "the sink saw {written} of 8 episodes and must not be finished");
+}

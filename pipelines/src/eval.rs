@@ -148,7 +148,10 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
         written: Default::default(),
     });
     let sink: Box<dyn EpisodeSink> = Box::new(RecordingSink { writer, videos, info: info.clone() });
-    dataflow::run(timely::Config::process(request.workers), source.clone(), vec![], || Ok(sink), RunOptions::default())?;
+    // A worker hands over a whole wave at once: let each run two waves ahead of the slowest,
+    // or the workers would take turns instead of running side by side.
+    let options = RunOptions { max_in_flight: (2 * request.wave.max(1) * request.workers) as u64, ..RunOptions::default() };
+    dataflow::run(timely::Config::process(request.workers), source.clone(), vec![], || Ok(sink), options)?;
     let results = source.results()?;
     if results.len() != request.episodes {
         return Err(Error::Internal(format!("eval: {} of {} rollouts came back", results.len(), request.episodes)));

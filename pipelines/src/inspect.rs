@@ -138,12 +138,12 @@ fn frame_marks(frames: &RecordBatch) -> Vec<(String, bool)> {
     let event_index = frames.column_by_name(EVENT_INDEX).and_then(|c| c.as_primitive_opt::<Int32Type>().cloned());
     let (label, truth) = (flags(LABEL_EVENT), flags(PRIVILEGED_EVENT));
     let recorded = frames.column_by_name(EVAL_OUTCOME).is_some();
-    // A rollout's keyframes: the frames its FIFO holds at the end.
-    let keyframes: Vec<i64> = match (recorded, frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>().cloned())) {
-        (true, Some(m)) if !m.is_empty() => {
-            m.value(m.len() - 1).as_primitive_opt::<arrow::datatypes::Int64Type>().map_or_else(Vec::new, |v| v.values().to_vec())
+    // A rollout's keyframes: every frame its FIFO ever held (later ones push earlier ones out).
+    let keyframes: std::collections::BTreeSet<i64> = match (recorded, frames.column_by_name(EVENT_MEMORY).and_then(|c| c.as_list_opt::<i32>().cloned())) {
+        (true, Some(m)) => {
+            (0..m.len()).filter_map(|r| m.value(r).as_primitive_opt::<arrow::datatypes::Int64Type>().map(|v| v.values().to_vec())).flatten().collect()
         }
-        _ => Vec::new(),
+        _ => Default::default(),
     };
     let firing = batch::f32_vector_rows(frames, SLOT_PROBABILITY)
         .ok()
@@ -203,7 +203,11 @@ pub fn write_episode_video(frames: &RecordBatch, camera: &str, title: &str, fps:
     }
     // Written next to it, then renamed into place.
     let tmp = out.with_extension("mp4.tmp");
-    wksp_operators::dataset::video::encode_mp4(&tmp, &images, fps)?;
+    let encoded = wksp_operators::dataset::video::encode_mp4(&tmp, &images, fps, &wksp_operators::Location::default().column(camera));
+    if encoded.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    encoded.map_err(|e| Error::Config(format!("{what}: {e}")))?;
     std::fs::rename(&tmp, out).map_err(|e| Error::io(out, e))?;
     Ok(images.len())
 }

@@ -191,8 +191,15 @@ fn run_stages(
     let info_path = output.join(INFO_PATH);
     if info_path.exists() {
         let existing = DatasetInfo::load(&info_path)?;
-        if existing.fingerprint() == wanted {
+        // The same output stored otherwise (PNG frames or videos) is not up to date.
+        let has_frames = existing.features.values().any(|f| f.is_frames());
+        let same_storage = !has_frames || existing.video_keys().is_empty() != writer_options.video;
+        if existing.fingerprint() == wanted && same_storage {
             return Ok(RunSummary { output, up_to_date: true, resumed_episodes: 0, info: Some(existing), expert_success: None });
+        }
+        if existing.fingerprint() == wanted {
+            let (has, asked) = if writer_options.video { ("PNG frames", "as video") } else { ("videos", "as PNG") };
+            return Err(Error::Config(format!("{} already holds this pipeline's output with {has}; remove it to store its frames {asked}", output.display())));
         }
         return Err(Error::Config(format!(
             "{} already holds a dataset made by another pipeline (fingerprint {}, this one is {wanted}); remove it or choose another output",

@@ -219,6 +219,9 @@ pub fn run(
     let output_schema = validate(&source.schema(), &stages)?;
     let process = workers.process();
     let sink: Arc<Mutex<Option<Box<dyn EpisodeSink>>>> = Arc::new(Mutex::new(if process == 0 { Some(make_sink()?) } else { None }));
+    // Worker 0 hands the sink back; it is finished only once every worker has succeeded, so a
+    // failure on another worker never leaves a finished output with episodes missing.
+    let finished_sink = sink.clone();
     let guards = cluster::execute(workers, move |worker| -> Result<()> {
         let (index, peers) = (worker.index(), worker.peers());
         let errors: ErrorSlot = Rc::default();
@@ -285,15 +288,19 @@ pub fn run(
         if let Some(e) = errors.borrow_mut().take() {
             return Err(e);
         }
-        if let Some(sink) = sink_cell.borrow_mut().take() {
-            sink.finish()?;
+        if let Some(owned) = sink_cell.borrow_mut().take() {
+            *sink.lock().map_err(|_| Error::Internal("sink lock poisoned".into()))? = Some(owned);
         }
         Ok(())
     })?;
     for result in guards.join() {
         result.map_err(Error::Dataflow)??;
     }
-    Ok(())
+    let owned = finished_sink.lock().map_err(|_| Error::Internal("sink lock poisoned".into()))?.take();
+    match owned {
+        Some(sink) => sink.finish(),
+        None => Ok(()),
+    }
 }
 
 /// Cuts one episode's frames as `split` says.

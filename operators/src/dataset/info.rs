@@ -86,8 +86,8 @@ pub struct DatasetInfo {
     /// binary still finds an identical pipeline's output up to date).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wksp_version: Option<String>,
-    /// The SHA-256 of each data file, by relative path, computed as wksp wrote it (absent in
-    /// datasets that wksp did not write, or wrote before content hashes).
+    /// The SHA-256 of each data file and video, by relative path, computed as wksp wrote them
+    /// (absent in datasets that wksp did not write, or wrote before content hashes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wksp_data_sha256: Option<IndexMap<String, String>>,
 }

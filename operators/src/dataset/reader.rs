@@ -243,6 +243,18 @@ impl EpisodeReader<'_> {
             let relative = dataset.info.video_file_path(field.name(), span.chunk_index, span.file_index).unwrap_or_default();
             let at = Location::default().column(field.name()).episode(record.episode_index);
             let wanted: Vec<f64> = times.values().iter().map(|t| span.from_timestamp + t).collect();
+            // One frame before `to_timestamp` at the latest: a file may hold the next episode
+            // right after it, whose first frame would otherwise match.
+            let tolerance = super::video::TIMESTAMP_TOLERANCE_S;
+            if let Some(f) = wanted.iter().position(|&t| t >= span.to_timestamp - tolerance) {
+                return Err(Error::data(
+                    at.frame(f as i64),
+                    format!(
+                        "{relative}: frame time {:.6} s lies past the episode's video span, {} s to {} s",
+                        wanted[f], span.from_timestamp, span.to_timestamp
+                    ),
+                ));
+            }
             let images = super::video::decode_frames(&dataset.root.join(&relative), &wanted, &at)?;
             if let Some([h, w, _]) = schema::image_shape(field)
                 && let Some(i) = images.iter().position(|im| (im.height, im.width) != (h, w))

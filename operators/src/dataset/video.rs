@@ -57,14 +57,53 @@ pub fn decode_frames(path: &Path, times: &[f64], at: &Location) -> Result<Vec<Rg
     if !path.is_file() {
         return Err(fail("the video file does not exist".into()));
     }
+    if let Some(f) = (0..times.len()).find(|&f| !times[f].is_finite() || (f > 0 && times[f] < times[f - 1])) {
+        return Err(Error::data(at.clone().frame(f as i64), format!("{}: frame time {} s is not finite or goes back in time", path.display(), times[f])));
+    }
     let (Some(&first), Some(&last)) = (times.first(), times.last()) else { return Ok(Vec::new()) };
+    // Seek a second early: the container indexes keyframes by decode time, and with B-frames a
+    // keyframe's display time may lie after frames that follow it in the file. Should the seek
+    // still land after the first frame wanted, decode from the start.
+    let mut decoded = decode_window(path, (first - 1.0).max(0.0), first, last, &fail)?;
+    if first > 1.0 && decoded.iter().map(|d| d.0).fold(f64::INFINITY, f64::min) > first + TIMESTAMP_TOLERANCE_S {
+        decoded = decode_window(path, 0.0, first, last, &fail)?;
+    }
+    // Presentation order, whatever order the frames came out in.
+    decoded.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut out = Vec::with_capacity(times.len());
+    let mut next = 0;
+    for (f, &t) in times.iter().enumerate() {
+        // Both are increasing: advance to the decoded frame nearest to t.
+        while next + 1 < decoded.len() && (decoded[next + 1].0 - t).abs() <= (decoded[next].0 - t).abs() {
+            next += 1;
+        }
+        match decoded.get(next) {
+            Some((found, image)) if (found - t).abs() <= TIMESTAMP_TOLERANCE_S => out.push(image.clone()),
+            Some((found, _)) => {
+                return Err(Error::data(
+                    at.clone().frame(f as i64),
+                    format!(
+                        "{}: no frame at {t:.6} s (the nearest is at {found:.6} s, farther than the tolerance of {TIMESTAMP_TOLERANCE_S} s): the video is shorter than the episode or its timestamps differ",
+                        path.display()
+                    ),
+                ));
+            }
+            None => return Err(Error::data(at.clone().frame(f as i64), format!("{}: no frames from {first:.6} s on", path.display()))),
+        }
+    }
+    Ok(out)
+}
+
+/// The frames of `path` shown from `first` to `last` seconds (within the tolerance), with their
+/// times, decoded after a seek to the keyframe at or before `start` seconds.
+fn decode_window(path: &Path, start: f64, first: f64, last: f64, fail: &dyn Fn(String) -> Error) -> Result<Vec<(f64, RgbImage)>> {
     let mut input = ffmpeg::format::input(path).map_err(|e| fail(format!("not a readable video: {e}")))?;
     let stream = input.streams().best(ffmpeg::media::Type::Video).ok_or_else(|| fail("holds no video stream".into()))?;
     let (index, time_base) = (stream.index(), f64::from(stream.time_base()));
     let context = ffmpeg::codec::context::Context::from_parameters(stream.parameters()).map_err(|e| fail(format!("codec parameters: {e}")))?;
     let mut decoder = context.decoder().video().map_err(|e| fail(format!("no decoder for its codec: {e}")))?;
-    // Seek to the keyframe at or before the first frame (AV_TIME_BASE units, microseconds).
-    let start = ((first - TIMESTAMP_TOLERANCE_S).max(0.0) * 1e6) as i64;
+    // AV_TIME_BASE units (microseconds); the range makes it the keyframe at or before.
+    let start = (start * 1e6) as i64;
     if start > 0 {
         input.seek(start, ..start).map_err(|e| fail(format!("seeking to {first} s: {e}")))?;
     }
@@ -110,28 +149,7 @@ pub fn decode_frames(path: &Path, times: &[f64], at: &Location) -> Result<Vec<Rg
         decoder.send_eof().map_err(|e| fail(format!("decoding: {e}")))?;
         take(&mut decoder, &mut decoded)?;
     }
-    let mut out = Vec::with_capacity(times.len());
-    let mut next = 0;
-    for (f, &t) in times.iter().enumerate() {
-        // Both are increasing: advance to the decoded frame nearest to t.
-        while next + 1 < decoded.len() && (decoded[next + 1].0 - t).abs() <= (decoded[next].0 - t).abs() {
-            next += 1;
-        }
-        match decoded.get(next) {
-            Some((found, image)) if (found - t).abs() <= TIMESTAMP_TOLERANCE_S => out.push(image.clone()),
-            Some((found, _)) => {
-                return Err(Error::data(
-                    at.clone().frame(f as i64),
-                    format!(
-                        "{}: no frame at {t:.6} s (the nearest is at {found:.6} s, farther than the tolerance of {TIMESTAMP_TOLERANCE_S} s): the video is shorter than the episode or its timestamps differ",
-                        path.display()
-                    ),
-                ));
-            }
-            None => return Err(Error::data(at.clone().frame(f as i64), format!("{}: no frames from {first:.6} s on", path.display()))),
-        }
-    }
-    Ok(out)
+    Ok(decoded)
 }
 
 /// A packed `[height, width, 3]` copy of an RGB24 frame (FFmpeg pads its rows).
@@ -147,14 +165,15 @@ fn packed_rgb(frame: &Video) -> RgbImage {
 
 /// Writes `frames` (one size, even sides) as an MP4 at `fps` to `path`: H.264 (libx264, CRF
 /// [`CRF`], preset `medium`, one thread) in yuv420p, a keyframe every [`KEYFRAME_INTERVAL`] frames,
-/// frame i at time i / fps.
+/// frame i at time i / fps; `at` names the camera and episode in errors. The file is synced
+/// to disk before this returns.
 ///
 /// H.264 rather than LeRobot's default AV1: every decoder reads it (LeRobot's PyAV and
 /// torchcodec, browsers, video players), and x264 encodes any even size where SVT-AV1 needs
 /// frames of at least 64 pixels a side.
-pub fn encode_mp4(path: &Path, frames: &[RgbImage], fps: u32) -> Result<()> {
+pub fn encode_mp4(path: &Path, frames: &[RgbImage], fps: u32, at: &Location) -> Result<()> {
     init();
-    let fail = |what: String| Error::data(Location::file(path), what);
+    let fail = |what: String| Error::data(at.clone(), format!("{}: {what}", path.display()));
     let Some(first) = frames.first() else { return Err(fail("no frames to encode".into())) };
     let (width, height) = (first.width, first.height);
     if width % 2 == 1 || height % 2 == 1 || width == 0 || height == 0 {
@@ -219,7 +238,8 @@ pub fn encode_mp4(path: &Path, frames: &[RgbImage], fps: u32) -> Result<()> {
     encoder.send_eof().map_err(|e| fail(format!("flushing the encoder: {e}")))?;
     drain(&mut encoder, &mut output)?;
     output.write_trailer().map_err(|e| fail(format!("writing the trailer: {e}")))?;
-    Ok(())
+    drop(output);
+    std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| Error::io(path, e))
 }
 
 #[cfg(test)]
@@ -242,7 +262,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("v.mp4");
         let frames: Vec<RgbImage> = (0..12).map(|i| frame(i, 32, 24)).collect();
-        encode_mp4(&path, &frames, 10).unwrap();
+        encode_mp4(&path, &frames, 10, &Location::default()).unwrap();
         // A later part alone (a seek), and the whole.
         let at = Location::default().column("observation.images.global").episode(3);
         let part = decode_frames(&path, &[0.5, 0.6, 0.7], &at).unwrap();
@@ -262,6 +282,10 @@ mod tests {
         std::fs::write(dir.path().join("bad.mp4"), b"not a video").unwrap();
         let err = decode_frames(&dir.path().join("bad.mp4"), &[0.0], &at).unwrap_err().to_string();
         assert!(err.contains("not a readable video"), "{err}");
-        assert!(encode_mp4(&dir.path().join("odd.mp4"), &[frame(0, 31, 24)], 10).unwrap_err().to_string().contains("even"));
+        assert!(encode_mp4(&dir.path().join("odd.mp4"), &[frame(0, 31, 24)], 10, &at).unwrap_err().to_string().contains("even"));
+        // Frame times that go back, or are not numbers, are refused before decoding.
+        let err = decode_frames(&path, &[0.2, 0.1], &at).unwrap_err().to_string();
+        assert!(err.contains("frame 1") && err.contains("back in time"), "{err}");
+        assert!(decode_frames(&path, &[f64::NAN], &at).is_err());
     }
 }

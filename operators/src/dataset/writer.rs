@@ -24,7 +24,8 @@
 //!
 //! # Content hashes
 //! Each data file's SHA-256 is computed from the bytes as they are written (so it costs no
-//! second read) and recorded in `info.json` as `wksp_data_sha256`, by relative path: `sha256sum`
+//! second read; videos, which FFmpeg writes, are read once more at finish) and recorded in
+//! `info.json` as `wksp_data_sha256`, by relative path: `sha256sum`
 //! checks it, and a downstream stage's fingerprint covers it ([`DatasetInfo::identity`]), so a
 //! rebuilt input with other numbers is a new input, not an up-to-date one.
 
@@ -274,7 +275,7 @@ impl DatasetWriter {
             let dir = path.parent().ok_or_else(|| Error::Internal("video path has no parent".into()))?;
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
             let tmp = path.with_extension("mp4.tmp");
-            super::video::encode_mp4(&tmp, &images, self.meta.fps)?;
+            super::video::encode_mp4(&tmp, &images, self.meta.fps, &Location::default().column(name).episode(episode))?;
             std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
             let to = frames.num_rows() as f64 / f64::from(self.meta.fps.max(1));
             spans.insert(name.clone(), VideoSpan { chunk_index: chunk, file_index: file, from_timestamp: 0.0, to_timestamp: to });

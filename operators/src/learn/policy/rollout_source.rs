@@ -46,6 +46,8 @@ pub struct RolloutSource {
     schema: SchemaRef,
     results: Mutex<BTreeMap<i64, EpisodeResult>>,
     finished: AtomicUsize,
+    /// The largest count shown so far (workers report out of order).
+    shown: AtomicUsize,
     progress: Option<RolloutProgress>,
 }
 
@@ -60,7 +62,18 @@ impl RolloutSource {
             // Nothing flows but the episodes' ends.
             false => (None, Arc::new(Schema::empty())),
         };
-        Ok(Self { task, policy, deployment, config, step_schema, schema, results: Mutex::new(BTreeMap::new()), finished: AtomicUsize::new(0), progress: None })
+        Ok(Self {
+            task,
+            policy,
+            deployment,
+            config,
+            step_schema,
+            schema,
+            results: Mutex::new(BTreeMap::new()),
+            finished: AtomicUsize::new(0),
+            shown: AtomicUsize::new(0),
+            progress: None,
+        })
     }
 
     /// Reports progress to `progress`.
@@ -100,7 +113,9 @@ impl FrameSource for RolloutSource {
                 Ok(items) => {
                     let episodes = items.iter().filter(|i| matches!(i, SourceItem::EndEpisode(_))).count();
                     let finished = self.finished.fetch_add(episodes, Ordering::Relaxed) + episodes;
-                    if let Some(progress) = &self.progress {
+                    if let Some(progress) = &self.progress
+                        && self.shown.fetch_max(finished, Ordering::Relaxed) < finished
+                    {
                         progress(finished, self.config.episodes);
                     }
                     items.into_iter().map(Ok).collect::<Vec<_>>()
