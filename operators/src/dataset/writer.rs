@@ -260,7 +260,7 @@ impl DatasetWriter {
         let position = self.progress.episodes.len() + self.open.as_ref().map_or(0, |o| o.episodes.len());
         let (chunk, file) = (position / self.options.chunks_size, position % self.options.chunks_size);
         let mut spans = IndexMap::new();
-        for (name, _) in &self.videos {
+        for (name, [height, width, _]) in &self.videos {
             let at = |frame: usize| Location::default().column(name).episode(episode).frame(frame as i64);
             let images = batch::png_rows(frames, name)?
                 .iter()
@@ -270,6 +270,11 @@ impl DatasetWriter {
                     crate::vision::RgbImage::from_png(png, &at(t).to_string())
                 })
                 .collect::<Result<Vec<_>>>()?;
+            // The declared size is what readers check the decoded frames against.
+            if let Some(t) = images.iter().position(|im| (im.height, im.width) != (*height, *width)) {
+                let found = &images[t];
+                return Err(Error::data(at(t), format!("a {}x{} frame in a column of {height}x{width} frames", found.height, found.width)));
+            }
             let relative = video_file_path(name, chunk, file);
             let path = self.staging.join(&relative);
             let dir = path.parent().ok_or_else(|| Error::Internal("video path has no parent".into()))?;
