@@ -45,6 +45,8 @@ pub enum Command {
     Eval(EvalArgs),
     /// Serve a trained policy over HTTP: one session per episode, replans batched across sessions.
     Serve(ServeArgs),
+    /// Export a VanillaDP policy on state observations as a LeRobot pretrained_model directory (DiffusionPolicy.from_pretrained loads it).
+    ExportPolicy(ExportPolicyArgs),
     /// Run a whole experiment: `point-goal` (success vs. horizon, all methods) or `label-noise` (event rules under noisy labels).
     Experiment(ExperimentArgs),
     /// Time one encoder training step, one policy training step and one replan, in candle and in PyTorch CPU.
@@ -758,6 +760,18 @@ pub struct EvalArgs {
     /// Save the first N rollouts of each outcome (success, memory-error, control-error) as MP4s in OUT/videos/, captioned with the step, the outcome and the method's events.
     #[arg(long, default_value_t = 0, conflicts_with = "server")]
     pub videos: usize,
+}
+
+#[derive(Args)]
+pub struct ExportPolicyArgs {
+    /// A `wksp train-policy` run directory (method vanilla-dp, state observations).
+    pub policy: PathBuf,
+    /// The LeRobot directory to write (config.json, model.safetensors, the pre- and post-processors, wksp_reference.safetensors).
+    #[arg(long)]
+    pub lerobot: PathBuf,
+    /// How many leading observation components are LeRobot's observation.state (the rest are observation.environment_state; default: all but the last).
+    #[arg(long)]
+    pub robot_state_dims: Option<usize>,
 }
 
 #[derive(Args)]

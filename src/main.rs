@@ -43,6 +43,7 @@ fn main() {
         Command::TrainPolicy(a) => train_policy(a),
         Command::Eval(a) => eval(a),
         Command::Serve(a) => serve(a),
+        Command::ExportPolicy(a) => export_policy(a),
         Command::Experiment(a) => experiment(a),
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
         Command::Bench(a) if a.serve.is_some() => bench_serve(a),
@@ -292,6 +293,19 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
         summary.outcomes,
         summary.mean_replan_ms,
         args.out.join("episodes.parquet").display()
+    );
+    Ok(())
+}
+
+/// `wksp export-policy RUN --lerobot OUT`.
+fn export_policy(a: &cli::ExportPolicyArgs) -> Result<()> {
+    let summary = wksp::pipelines::export::export_lerobot_policy(&a.policy, &a.lerobot, a.robot_state_dims)?;
+    println!(
+        "{}: LeRobot diffusion policy, {} tensors; observation.state {} and observation.environment_state {} components",
+        summary.out.display(),
+        summary.tensors,
+        summary.split.0,
+        summary.split.1
     );
     Ok(())
 }

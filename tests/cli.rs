@@ -148,6 +148,25 @@ fn cube_drop_collects_identically_on_any_worker_count_and_renders_a_filmstrip() 
     assert!(err.contains("no boolean column 'label.event'"), "{err}");
     // The task is also the policies' evaluation environment: same observation and action.
     ok(&["train-policy", s(&d("cd1")), "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
+    // A VanillaDP policy on the state exports as a LeRobot pretrained_model directory
+    // (tests/interop/lerobot_policy.py checks it with LeRobot itself).
+    let out = ok(&["export-policy", s(&d("policy")), "--lerobot", s(&d("lerobot-policy"))]);
+    assert!(out.contains("observation.state 9 and observation.environment_state 1 components"), "{out}");
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("lerobot-policy/config.json")).unwrap()).unwrap();
+    assert_eq!((config["type"].as_str(), config["n_obs_steps"].as_u64(), config["noise_scheduler_type"].as_str()), (Some("diffusion"), Some(2), Some("DDIM")));
+    let header = |path: &Path| -> serde_json::Value {
+        let bytes = std::fs::read(path).unwrap();
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        serde_json::from_slice(&bytes[8..8 + n]).unwrap()
+    };
+    let weights = header(&d("lerobot-policy/model.safetensors"));
+    let names: Vec<&String> = weights.as_object().unwrap().keys().filter(|k| *k != "__metadata__").collect();
+    assert!(names.len() > 100 && names.iter().all(|k| k.starts_with("diffusion.unet.")), "{names:?}");
+    let stats = header(&d("lerobot-policy/policy_preprocessor_step_3_normalizer_processor.safetensors"));
+    for key in ["observation.state.min", "observation.environment_state.max", "action.min"] {
+        assert!(stats.get(key).is_some(), "{key} in {stats}");
+    }
+    assert!(header(&d("lerobot-policy/wksp_reference.safetensors")).get("sample").is_some());
     let evaluated = ok(&[
         "eval",
         s(&d("policy")),
@@ -461,6 +480,8 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert!(err.contains("pixels"), "{err}");
     ok(&["encode", s(&d("salient")), "--run", s(&enc), "--out", s(&d("encoded"))]);
     ok(&["train-policy", s(&d("encoded")), "--method", "wksp", "--proprio-dims", "10", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
+    let err = fails(&["export-policy", s(&d("policy")), "--lerobot", s(&d("lerobot"))]);
+    assert!(err.contains("no LeRobot counterpart"), "{err}");
     let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("policy/config.json")).unwrap()).unwrap();
     assert_eq!(run["conditioning"]["proprio_dims"], 10, "the whole pose beside w_t");
     std::fs::write(d("task.toml"), "target = 1\n[station]\nimage_size = 32\n").unwrap();

@@ -4,6 +4,7 @@
 pub mod config;
 pub mod eval;
 pub mod experiments;
+pub mod export;
 pub mod inspect;
 pub mod plot;
 pub mod probe;

@@ -142,6 +142,18 @@ impl DiffusionPolicy {
         })
     }
 
+    /// As [`Self::sample`] from the given initial noise `[B, T, A]` (row-major): the DDIM
+    /// sampler then draws nothing more, which is how another implementation's samples are
+    /// compared with ours (`wksp export-policy --lerobot`).
+    pub fn sample_from_noise(&self, cond: &Tensor, noise: Vec<f32>) -> Result<Tensor> {
+        let want = cond.dim(0)? * self.config.pred_horizon * self.config.unet.action_dim;
+        if noise.len() != want || self.config.sampler != Sampler::Ddim {
+            candle_core::bail!("{} noise values for {want}, or a sampler other than DDIM (which draws more noise)", noise.len());
+        }
+        let mut noise = Some(noise);
+        self.sample_with(cond, |_| noise.take().unwrap_or_default())
+    }
+
     /// The sampling loop; `noise(n)` draws `n = B * T * A` standard normals, row-major.
     fn sample_with(&self, cond: &Tensor, mut noise: impl FnMut(usize) -> Vec<f32>) -> Result<Tensor> {
         let b = cond.dim(0)?;
