@@ -28,7 +28,7 @@ use rand::SeedableRng;
 use rand::distr::{Distribution, Uniform};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
-use wksp_operators::dataset::writer::{write_atomic, write_json};
+use wksp_operators::dataset::writer::write_json;
 use wksp_operators::learn::policy::Method;
 use wksp_operators::learn::policy::train::TrainedPolicy;
 use wksp_operators::models::diffusion_policy::MinMax;
@@ -187,11 +187,10 @@ fn part(norm: &MinMax, range: std::ops::Range<usize>) -> MinMax {
     MinMax::new(norm.min[range.clone()].to_vec(), norm.max[range].to_vec())
 }
 
-/// Writes `tensors` as a safetensors file, atomically.
+/// Writes `tensors` as a safetensors file, atomically (a synced temporary file, renamed).
 fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
     let tmp = path.with_extension("safetensors.tmp");
     candle_core::safetensors::save(tensors, &tmp).map_err(|e| Error::model(&tmp, e))?;
-    let bytes = std::fs::read(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::remove_file(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    write_atomic(path, &bytes)
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }

@@ -479,17 +479,8 @@ fn discard_uncommitted(staging: &Path, progress: &Progress) -> Result<()> {
     let videos: BTreeSet<PathBuf> =
         progress.episodes.iter().flat_map(|e| e.videos.iter().map(|(k, s)| staging.join(video_file_path(k, s.chunk_index, s.file_index)))).collect();
     remove_files_except(&staging.join("videos"), &videos)?;
-    let keep: BTreeSet<PathBuf> = progress.files.iter().map(|&(c, f)| staging.join(data_file_path(c, f))).collect();
-    let data = staging.join("data");
-    let Ok(chunks) = std::fs::read_dir(&data) else { return Ok(()) };
-    for chunk in chunks.flatten() {
-        for file in std::fs::read_dir(chunk.path()).map_err(|e| Error::io(chunk.path(), e))?.flatten() {
-            if !keep.contains(&file.path()) {
-                std::fs::remove_file(file.path()).map_err(|e| Error::io(file.path(), e))?;
-            }
-        }
-    }
-    Ok(())
+    let data: BTreeSet<PathBuf> = progress.files.iter().map(|&(c, f)| staging.join(data_file_path(c, f))).collect();
+    remove_files_except(&staging.join("data"), &data)
 }
 
 /// Removes every file under `dir` (recursively) but those in `keep`.
