@@ -55,6 +55,8 @@ pub enum Command {
     Info(InfoArgs),
     /// Draw one episode's camera frames as a filmstrip PNG, with timesteps and event marks.
     Render(RenderArgs),
+    /// Write one episode as a Rerun recording (.rrd): frames with the VLM's points and the salient patches, state, action, labels, events, and an encoder's slot probabilities and token components.
+    View(ViewArgs),
     /// Memory probe: how well each feature column tells an episode's hidden variable, by frames
     /// after its first event (held-out ridge classifier, folds by episode).
     Probe(ProbeArgs),
@@ -208,6 +210,21 @@ pub struct RenderArgs {
     #[arg(long)]
     pub mp4: bool,
     /// Output PNG (MP4 with --mp4).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct ViewArgs {
+    /// Dataset directory (any wksp or LeRobot dataset; a recorded rollout too).
+    pub dir: PathBuf,
+    /// Episode index.
+    #[arg(long, default_value_t = 0)]
+    pub episode: i64,
+    /// A `wksp train-encoder` run: embed the episode with its encoder (slots seeded 0, as `wksp encode` by default) and draw its decoder's slot probabilities and the tokens' principal components.
+    #[arg(long)]
+    pub encoder: Option<PathBuf>,
+    /// Output Rerun recording (open it with `rerun E.rrd`).
     #[arg(long)]
     pub out: PathBuf,
 }

@@ -60,6 +60,10 @@ fn main() {
             };
             inspect::episode_filmstrip(&request).map(|line| println!("{line}")).map_err(Into::into)
         }
+        Command::View(a) => {
+            let request = wksp::pipelines::view::ViewRequest { dir: a.dir.clone(), episode: a.episode, encoder: a.encoder.clone(), out: a.out.clone() };
+            wksp::pipelines::view::episode_view(&request).map(|line| println!("{line}")).map_err(Into::into)
+        }
         Command::Probe(a) => probe(a),
         Command::Plot(a) => {
             let cli::PlotFigure::Events { dir, episode, out } = &a.figure;

@@ -478,6 +478,13 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert!(err.contains("tokens.wrist") && err.contains("episode 0"), "{err}");
     let err = fails(&["train-encoder", s(&d("salient")), "--tokens", "tokens.global", "--supervision", "pixels", "--preset", "test", "--out", s(&d("bad"))]);
     assert!(err.contains("pixels"), "{err}");
+    // One episode as a Rerun recording: frames, points, salient boxes, and the encoder's view.
+    let viewed = ok(&["view", s(&d("salient")), "--episode", "1", "--encoder", s(&enc), "--out", s(&d("view/salient.rrd"))]);
+    for entity in ["cameras/global/vlm_points", "cameras/global/salient", "workspace/slot_probability", "workspace/principal_components", "vlm/event"] {
+        assert!(viewed.contains(entity), "{entity}: {viewed}");
+    }
+    assert!(!d("view/salient.rrd.tmp").exists());
+    rerun_reads(&d("view/salient.rrd"), &d("salient"), 1, &["workspace/slot_probability", "workspace/principal_components"]);
     ok(&["encode", s(&d("salient")), "--run", s(&enc), "--out", s(&d("encoded"))]);
     ok(&["train-policy", s(&d("encoded")), "--method", "wksp", "--proprio-dims", "10", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
     let err = fails(&["export-policy", s(&d("policy")), "--lerobot", s(&d("lerobot"))]);
@@ -515,6 +522,10 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     let frames = wksp::operators::dataset::video::decode_frames(&videos[0], &(0..12).map(|t| t as f64 / 20.0).collect::<Vec<_>>(), &at).unwrap();
     assert_eq!((frames.len(), frames[0].width), (12, 160), "12 steps, each 32 pixels scaled 4 times (and the caption's width)");
     let out = ok(&["render", s(&d("rollouts")), "--episode", "1", "--mp4", "--out", s(&d("rollout1.mp4"))]);
+    // A recorded rollout's own tokens and slot probabilities, without the encoder run.
+    let viewed = ok(&["view", s(&d("rollouts")), "--episode", "1", "--out", s(&d("view/rollout.rrd"))]);
+    assert!(viewed.contains("eval/outcome") && viewed.contains("workspace/slot_probability"), "{viewed}");
+    rerun_reads(&d("view/rollout.rrd"), &d("rollouts"), 1, &["workspace/slot_probability", "workspace/principal_components", "eval/replan"]);
     assert!(out.contains("12 frames of episode 1"), "{out}");
     let err = fails(&["eval", s(&d("policy")), "--task", "point-goal", "--horizon", "8", "--episodes", "1", "--videos", "1", "--out", s(&d("pg-videos"))]);
     assert!(err.contains("no camera"), "{err}");
@@ -564,6 +575,25 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert!(evaluated.contains("/2"), "{evaluated}");
     let err = fails(&["train-policy", s(&d("encoded")), "--method", "wksp", "--image-features", "tokens.global", "--preset", "test", "--out", s(&d("bad"))]);
     assert!(err.contains("image features are for the baselines"), "{err}");
+}
+
+/// Checks a `wksp view` recording with Rerun's own reader (`tests/interop/rerun_view.py`) where
+/// the Python SDK is installed (`bash .ci/run` installs it); says so and skips otherwise.
+fn rerun_reads(rrd: &Path, dataset: &Path, episode: i64, expect: &[&str]) {
+    let python = std::env::var("WKSP_RERUN_PYTHON").unwrap_or_else(|_| "python3".into());
+    if !std::process::Command::new(&python).args(["-c", "import rerun"]).output().is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: {python} has no rerun-sdk (pip install -r tests/interop/requirements-rerun.txt)");
+        return;
+    }
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/interop/rerun_view.py");
+    let mut command = std::process::Command::new(&python);
+    command.args([script, s(rrd), s(dataset), &episode.to_string()]);
+    for entity in expect {
+        command.args(["--expect", entity]);
+    }
+    let out = command.output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && text.contains("all ok"), "{text}");
 }
 
 /// Every file under `root`.

@@ -3,6 +3,7 @@
 //! (installed by `.ci/run`), in the stored forms LeRobot's loader accepts; recorded rollouts
 //! too.
 
+use std::path::Path;
 use std::process::Command;
 
 #[test]
@@ -52,4 +53,36 @@ fn pyarrow_duckdb_and_pandas_read_the_dataset_as_info_json_describes_it() {
             .expect("python3 runs (bash .ci/run installs pyarrow, duckdb and pandas)");
         assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     }
+}
+
+/// FFmpeg's prober reads the MP4s wksp writes (`tests/interop/ffprobe_videos.py`): a `--video`
+/// collection's files (H.264, yuv420p, info.json's fps, size and frame count) and a `render
+/// --mp4` episode. Skipped, with a line saying so, where ffprobe is not installed (`bash .ci/run`
+/// installs Debian's ffmpeg).
+#[test]
+fn ffprobe_reads_the_videos_wksp_writes() {
+    if !Command::new("ffprobe").arg("-version").output().is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: no ffprobe (apt-get install ffmpeg)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let wksp = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_wksp")).args(args).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    wksp(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--max-steps", "15", "--episodes", "2", "--video", "--out", &d("cv")]);
+    wksp(&["render", &d("cv"), "--episode", "1", "--mp4", "--out", &d("e1.mp4")]);
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/interop/ffprobe_videos.py");
+    let frames = wksp::operators::dataset::Dataset::open(Path::new(&d("cv"))).unwrap().info().total_frames;
+    let frames_of_1 = {
+        let dataset = wksp::operators::dataset::Dataset::open(Path::new(&d("cv"))).unwrap();
+        dataset.read_episodes().map(Result::unwrap).find(|b| wksp::operators::core::batch::episode_of(b).unwrap() == 1).unwrap().num_rows()
+    };
+    for args in [vec![d("cv")], vec!["--mp4".into(), d("e1.mp4"), frames_of_1.to_string()]] {
+        let out = Command::new("python3").arg(script).args(&args).output().unwrap();
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success() && text.contains("all ok"), "{args:?}: {text}");
+    }
+    assert!(frames > frames_of_1, "two episodes");
 }

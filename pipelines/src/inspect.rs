@@ -172,7 +172,7 @@ fn frame_marks(frames: &RecordBatch) -> Vec<(String, bool)> {
 }
 
 /// The task text of an episode's first frame.
-fn episode_task<'a>(dataset: &'a Dataset, frames: &RecordBatch) -> &'a str {
+pub(crate) fn episode_task<'a>(dataset: &'a Dataset, frames: &RecordBatch) -> &'a str {
     let task = batch::i64_column(frames, wksp_operators::core::schema::TASK_INDEX).ok().filter(|c| !c.is_empty()).map(|c| c.value(0));
     task.and_then(|i| dataset.tasks().get(usize::try_from(i).ok()?)).map_or("", String::as_str)
 }

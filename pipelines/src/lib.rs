@@ -13,6 +13,7 @@ pub mod run;
 pub mod serve;
 pub mod source;
 pub mod train;
+pub mod view;
 
 pub use config::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, SourceConfig, StageConfig, TaskConfig};
 pub use run::{Pipeline, Progress, RunSummary, run_pipeline};
