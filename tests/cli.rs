@@ -198,6 +198,19 @@ fn cube_drop_collects_identically_on_any_worker_count_and_renders_a_filmstrip() 
 }
 
 #[test]
+fn a_video_dataset_is_decoded_by_every_worker_and_tokenizes_the_same_on_any_worker_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    ok(&["collect", "--task", "cube-drop", "--target", "1", "--image-size", "32", "--max-steps", "12", "--episodes", "5", "--video", "--out", s(&d("cv"))]);
+    // Each worker decodes its own share of the episodes' videos; the output is the same bytes.
+    ok(&["tokenize", s(&d("cv")), "--workers", "1", "--out", s(&d("t1"))]);
+    ok(&["tokenize", s(&d("cv")), "--workers", "2", "--out", s(&d("t2"))]);
+    assert_same_dataset(&d("t1"), &d("t2"));
+    let out = ok(&["render", s(&d("cv")), "--episode", "3", "--out", s(&d("e3.png"))]);
+    assert!(out.contains("episode 3"), "{out}");
+}
+
+#[test]
 fn a_pipeline_file_runs_as_one_dataflow_on_any_worker_count() {
     let dir = tempfile::tempdir().unwrap();
     let pipeline = dir.path().join("p.toml");

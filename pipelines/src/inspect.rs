@@ -25,11 +25,10 @@ use crate::plot::{EventTimeline, FilmFrame, captioned_frame, event_timeline, fil
 /// The dataset at `dir` and its episode `episode` as one batch.
 pub fn read_episode(dir: &Path, episode: i64) -> Result<(Dataset, RecordBatch)> {
     let dataset = Dataset::open(dir)?;
-    for frames in dataset.read_episodes() {
-        let frames = frames?;
-        if batch::episode_of(&frames)? == episode {
-            return Ok((dataset, frames));
-        }
+    // Only this episode's videos are decoded.
+    let found = dataset.read_episodes_where(|e| e == episode).next().transpose()?;
+    if let Some(frames) = found {
+        return Ok((dataset, frames));
     }
     Err(Error::Config(format!("{}: no episode {episode}", dir.display())))
 }

@@ -1,4 +1,5 @@
-//! A [`FrameSource`] over a dataset on disk: worker 0 reads its episodes in order.
+//! A [`FrameSource`] over a dataset on disk: worker 0 reads its episodes in order; a dataset
+//! with video cameras is read by every worker, each decoding its share of the episodes.
 
 use std::collections::BTreeSet;
 
@@ -24,21 +25,25 @@ impl FrameSource for DatasetSource {
     fn schema(&self) -> SchemaRef {
         self.dataset.schema().clone()
     }
-    fn items(&self, worker: usize, _peers: usize) -> Result<Box<dyn Iterator<Item = Result<SourceItem>> + '_>> {
-        if worker != 0 {
-            return Ok(Box::new(std::iter::empty()));
-        }
+    fn items(&self, worker: usize, peers: usize) -> Result<Box<dyn Iterator<Item = Result<SourceItem>> + '_>> {
         let skip = &self.skip;
-        let wanted = self.dataset.episodes().iter().map(|e| e.episode_index).filter(|e| !skip.contains(e)).collect::<BTreeSet<_>>();
-        Ok(Box::new(self.dataset.read_episodes().flat_map(move |frames| {
-            let frames = match frames.and_then(|f| wksp_operators::core::batch::episode_of(&f).map(|e| (e, f))) {
+        let wanted: Vec<i64> = self.dataset.episodes().iter().map(|e| e.episode_index).filter(|e| !skip.contains(e)).collect();
+        // Video cameras decode in the reader: every worker reads the (small) data files and
+        // decodes every peers-th wanted episode. Frames stored in the data files are read by
+        // worker 0 alone, once.
+        let wanted: BTreeSet<i64> = if self.dataset.info().video_keys().is_empty() {
+            if worker != 0 {
+                return Ok(Box::new(std::iter::empty()));
+            }
+            wanted.into_iter().collect()
+        } else {
+            wanted.into_iter().enumerate().filter(|(rank, _)| rank % peers.max(1) == worker).map(|(_, e)| e).collect()
+        };
+        Ok(Box::new(self.dataset.read_episodes_where(move |e| wanted.contains(&e)).flat_map(|frames| {
+            let (episode, frames) = match frames.and_then(|f| wksp_operators::core::batch::episode_of(&f).map(|e| (e, f))) {
                 Ok(x) => x,
                 Err(e) => return vec![Err(e)],
             };
-            let (episode, frames) = frames;
-            if !wanted.contains(&episode) {
-                return Vec::new();
-            }
             vec![Ok(SourceItem::Frames(frames)), Ok(SourceItem::EndEpisode(episode))]
         })))
     }

@@ -158,8 +158,16 @@ impl Dataset {
 
     /// Reads the episodes one batch each, in order, validating as it goes.
     pub fn read_episodes(&self) -> EpisodeReader<'_> {
+        self.read_episodes_where(|_| true)
+    }
+
+    /// Reads the episodes `keep` accepts (by `episode_index`), in order. Every episode's rows
+    /// are still read and validated, but only kept ones have their videos decoded, so readers
+    /// that split a video dataset's episodes between them split the decoding too.
+    pub fn read_episodes_where<'a>(&'a self, keep: impl Fn(i64) -> bool + 'a) -> EpisodeReader<'a> {
         EpisodeReader {
             dataset: self,
+            keep: Box::new(keep),
             file: 0,
             reader: None,
             pending: Vec::new(),
@@ -174,6 +182,8 @@ impl Dataset {
 /// Iterator over the episodes of a [`Dataset`]; see [`Dataset::read_episodes`].
 pub struct EpisodeReader<'a> {
     dataset: &'a Dataset,
+    /// Which episodes are returned (the others are read, checked and dropped).
+    keep: Box<dyn Fn(i64) -> bool + 'a>,
     file: usize,
     reader: Option<ParquetRecordBatchReader>,
     /// Slices of the episode being assembled.
@@ -193,8 +203,9 @@ impl EpisodeReader<'_> {
         &self.dataset.files[self.file.min(self.dataset.files.len().saturating_sub(1))]
     }
 
-    /// Emits the assembled episode after checking it against its episode row.
-    fn emit(&mut self) -> Result<RecordBatch> {
+    /// Emits the assembled episode after checking it against its episode row: `None` for an
+    /// episode `keep` drops.
+    fn emit(&mut self) -> Result<Option<RecordBatch>> {
         let frames = batch::concat(&self.dataset.file_schema, &std::mem::take(&mut self.pending))?;
         self.pending_episode = None;
         let episode = batch::episode_of(&frames)?;
@@ -217,9 +228,11 @@ impl EpisodeReader<'_> {
                 return Err(Error::data(loc.column(FRAME_INDEX).frame(frame), format!("frame_index should be {f}: frames must be stored in order from 0")));
             }
         }
-        let frames = self.with_videos(frames, expected)?;
         self.next_episode += 1;
-        Ok(frames)
+        if !(self.keep)(episode) {
+            return Ok(None);
+        }
+        self.with_videos(frames, expected).map(Some)
     }
 
     /// `frames` (the data file's columns) with each video feature's frames decoded from its
@@ -301,11 +314,18 @@ impl EpisodeReader<'_> {
                 return Ok(Some(done));
             }
             let Some(slice) = self.next_slice()? else {
-                return if self.pending.is_empty() { Ok(None) } else { self.emit().map(Some) };
+                if self.pending.is_empty() {
+                    return Ok(None);
+                }
+                match self.emit()? {
+                    Some(done) => return Ok(Some(done)),
+                    None => continue,
+                }
             };
             for (episode, run) in batch::split_by_episode(&slice)? {
-                if self.pending_episode.is_some_and(|p| p != episode) {
-                    let done = self.emit()?;
+                if self.pending_episode.is_some_and(|p| p != episode)
+                    && let Some(done) = self.emit()?
+                {
                     self.ready.push_back(done);
                 }
                 self.pending_episode = Some(episode);
