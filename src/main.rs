@@ -543,15 +543,20 @@ fn write_stdout(text: &str) -> Result<()> {
 /// each candle op runs on one thread there; the other experiments train one model at a time and
 /// keep candle's pool: measured on 2 cores with 2 jobs, a policy step takes 104 ms this way and 158 ms with
 /// candle's 2-thread pool spinning against the other job (`examples/policy_step_timing.rs`).
-/// `wksp bench --threads N` runs candle's pool on N threads.
+/// `wksp bench --threads N` runs candle's pool on N threads. A dataflow verb on W timely workers
+/// gives each worker's candle ops cores / W threads: `wksp tokenize D --workers 2` over 30
+/// CubeDrop episodes took 21.9-23.5 s with candle's default pool spinning on both workers and
+/// 9.7-11.1 s with one thread each (RAYON_NUM_THREADS=1; 2 cores, another build running).
+/// RAYON_NUM_THREADS, where set, wins.
 fn candle_threads_for(command: &Command) {
+    let unset = std::env::var_os("RAYON_NUM_THREADS").is_none();
     let threads = match command {
-        Command::Quickstart(_) | Command::Experiment(ExperimentArgs { experiment: ExperimentName::PointGoal, .. })
-            if std::env::var_os("RAYON_NUM_THREADS").is_none() =>
-        {
-            1
-        }
+        Command::Quickstart(_) | Command::Experiment(ExperimentArgs { experiment: ExperimentName::PointGoal, .. }) if unset => 1,
         Command::Bench(a) => a.threads.max(1),
+        command if unset => match dataflow_workers(command) {
+            Some(workers) if workers > 1 => (std::thread::available_parallelism().map_or(1, |n| n.get()) / workers).max(1),
+            _ => return,
+        },
         _ => return,
     };
     // SAFETY: called at the start of `main`, before this process starts any thread, so no
@@ -560,6 +565,22 @@ fn candle_threads_for(command: &Command) {
     unsafe {
         std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
     }
+}
+
+/// The timely workers per process of a verb that runs a dataflow.
+fn dataflow_workers(command: &Command) -> Option<usize> {
+    Some(match command {
+        Command::Collect(a) => a.dataflow.workers,
+        Command::Tokenize(a) => a.dataflow.workers,
+        Command::Label(a) => a.dataflow.workers,
+        Command::Point(a) => a.dataflow.workers,
+        Command::Events(a) => a.dataflow.workers,
+        Command::Salient(a) => a.dataflow.workers,
+        Command::Encode(a) => a.dataflow.workers,
+        Command::Run(a) => a.dataflow.workers,
+        Command::Eval(a) => a.workers,
+        _ => return None,
+    })
 }
 
 /// Keeps freed memory in the heap instead of returning it to the kernel, unless
