@@ -544,10 +544,11 @@ fn write_stdout(text: &str) -> Result<()> {
 /// keep candle's pool: measured on 2 cores with 2 jobs, a policy step takes 104 ms this way and 158 ms with
 /// candle's 2-thread pool spinning against the other job (`examples/policy_step_timing.rs`).
 /// `wksp bench --threads N` runs candle's pool on N threads. A dataflow verb on W timely workers
-/// gives each worker's candle ops cores / W threads: `wksp tokenize D --workers 2` over 30
-/// CubeDrop episodes took 21.9-23.5 s with candle's default pool spinning on both workers and
-/// 9.7-11.1 s with one thread each (RAYON_NUM_THREADS=1; 2 cores, another build running).
-/// RAYON_NUM_THREADS, where set, wins.
+/// sets RAYON_NUM_THREADS to cores / W, which the W workers' candle ops then share, instead of
+/// each spinning a pool of all cores against the others: `wksp tokenize D --workers 2` over 30
+/// CubeDrop episodes took 21.9-23.5 s with candle's default pool and 9.7-11.1 s with
+/// RAYON_NUM_THREADS=1 (2 cores, another build running). On many cores this leaves cores idle
+/// (the workers share cores / W threads); RAYON_NUM_THREADS, where set, wins.
 fn candle_threads_for(command: &Command) {
     let unset = std::env::var_os("RAYON_NUM_THREADS").is_none();
     let threads = match command {

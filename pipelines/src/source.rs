@@ -27,17 +27,18 @@ impl FrameSource for DatasetSource {
     }
     fn items(&self, worker: usize, peers: usize) -> Result<Box<dyn Iterator<Item = Result<SourceItem>> + '_>> {
         let skip = &self.skip;
-        let wanted: Vec<i64> = self.dataset.episodes().iter().map(|e| e.episode_index).filter(|e| !skip.contains(e)).collect();
+        let wanted = self.dataset.episodes().iter().map(|e| e.episode_index).filter(|e| !skip.contains(e));
         // Video cameras decode in the reader: every worker reads the (small) data files and
-        // decodes every peers-th wanted episode. Frames stored in the data files are read by
-        // worker 0 alone, once.
+        // decodes the episodes the dataflow routes to it (episode mod peers), so the split holds
+        // whatever each process's resume state says. Frames stored in the data files are read
+        // by worker 0 alone, once.
         let wanted: BTreeSet<i64> = if self.dataset.info().video_keys().is_empty() {
             if worker != 0 {
                 return Ok(Box::new(std::iter::empty()));
             }
-            wanted.into_iter().collect()
+            wanted.collect()
         } else {
-            wanted.into_iter().enumerate().filter(|(rank, _)| rank % peers.max(1) == worker).map(|(_, e)| e).collect()
+            wanted.filter(|e| e.rem_euclid(peers.max(1) as i64) == worker as i64).collect()
         };
         Ok(Box::new(self.dataset.read_episodes_where(move |e| wanted.contains(&e)).flat_map(|frames| {
             let (episode, frames) = match frames.and_then(|f| wksp_operators::core::batch::episode_of(&f).map(|e| (e, f))) {

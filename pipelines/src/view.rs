@@ -2,8 +2,9 @@
 //! Rust SDK and scrubbed through in the Rerun viewer (no viewer is needed to write it): the
 //! camera frames with the VLM's points and the salient patches drawn on them, state and action
 //! as time series, the labeler's answers and the post-processed events, and, given an encoder
-//! run (or a dataset that already holds `workspace.token`), the set decoder's slot
-//! probabilities and the workspace tokens' first principal components.
+//! run, the set decoder's slot probabilities and the workspace tokens' first principal
+//! components (without one: the components of a `workspace.token` column, and a recorded
+//! rollout's slot probabilities).
 //!
 //! # Schema in
 //! Any wksp or LeRobot v3 dataset (`dtype: video` cameras decoded as every verb decodes them).
@@ -88,7 +89,8 @@ pub fn episode_view(request: &ViewRequest) -> Result<String> {
     }
     let tmp = request.out.with_extension("rrd.tmp");
     let rerun_error = |e: &dyn std::fmt::Display| Error::io(&tmp, std::io::Error::other(e.to_string()));
-    let recording = rerun::RecordingStreamBuilder::new("wksp").save(&tmp).map_err(|e| rerun_error(&e))?;
+    // Enabled whatever RERUN says in the environment: the file is what was asked for.
+    let recording = rerun::RecordingStreamBuilder::new("wksp").enabled(true).save(&tmp).map_err(|e| rerun_error(&e))?;
     let logged = log_episode(&recording, &dataset, &frames, workspace.as_ref(), &what);
     let flushed = recording.flush_blocking();
     drop(recording);
@@ -103,7 +105,10 @@ pub fn episode_view(request: &ViewRequest) -> Result<String> {
             return Err(rerun_error(&e));
         }
     };
-    std::fs::rename(&tmp, &request.out).map_err(|e| Error::io(&request.out, e))?;
+    if let Err(e) = std::fs::rename(&tmp, &request.out) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(Error::io(&request.out, e));
+    }
     Ok(format!("{what}: {} frames, {} -> {}", frames.num_rows(), entities.join(", "), request.out.display()))
 }
 
@@ -116,7 +121,12 @@ struct Workspace {
 
 /// The tokens and slot probabilities a recorded rollout or an encoded dataset holds, if any.
 fn recorded_workspace(frames: &RecordBatch) -> Result<Option<Workspace>> {
-    let column = |name: &str| frames.column_by_name(name).is_some().then(|| batch::f32_vector_rows(frames, name)).transpose();
+    let column = |name: &str| match frames.column_by_name(name) {
+        None => Ok(None),
+        // A one-slot decoder's probabilities are recorded as a plain float column.
+        Some(c) if c.data_type() == &DataType::Float32 => Ok(Some((c.as_primitive::<arrow::datatypes::Float32Type>().values().to_vec(), 1))),
+        Some(_) => batch::f32_vector_rows(frames, name).map(Some),
+    };
     let (tokens, slots) = (column(WORKSPACE_TOKEN)?, column(SLOT_PROBABILITY)?);
     Ok((tokens.is_some() || slots.is_some()).then_some(Workspace { tokens, slots }))
 }
@@ -142,10 +152,12 @@ fn encoded_workspace(run: &Path, frames: &RecordBatch, what: &str) -> Result<Wor
 /// The first `k` principal components of `rows` (row-major, `dim` wide) over the rows: each
 /// row's scores (row-major, `k'` wide, `k' = min(k, dim, rows)`) and each component's share of
 /// the total variance. A component's sign is fixed so that its largest loading is positive.
+/// Rows holding a non-finite value give no components.
 pub fn principal_components(rows: &[f32], dim: usize, k: usize) -> (Vec<f32>, Vec<f64>) {
     let n = rows.len().checked_div(dim).unwrap_or(0);
     let k = k.min(dim).min(n);
-    if k == 0 {
+    // An eigensolver on non-finite values need not converge (a diverged encoder's tokens).
+    if k == 0 || rows.iter().any(|v| !v.is_finite()) {
         return (Vec::new(), Vec::new());
     }
     let x = nalgebra::DMatrix::from_row_iterator(n, dim, rows.iter().map(|&v| f64::from(v)));
@@ -233,7 +245,7 @@ fn salient_grid(dataset: &Dataset, frames: &RecordBatch) -> Option<SalientGrid> 
     let tokens = SalientSetsConfig::of_dataset(dataset).map(|c| c.tokens).unwrap_or_else(|| format!("{TOKENS_PREFIX}global"));
     let camera = tokenizer_of(dataset, &tokens)
         .map(|t| t.camera)
-        .unwrap_or_else(|| format!("{OBSERVATION_IMAGES_PREFIX}{}", &tokens[TOKENS_PREFIX.len().min(tokens.len())..]));
+        .unwrap_or_else(|| format!("{OBSERVATION_IMAGES_PREFIX}{}", tokens.strip_prefix(TOKENS_PREFIX).unwrap_or(&tokens)));
     let schema = frames.schema();
     let grid = schema.field_with_name(&tokens).ok().and_then(TokenGrid::of_field)?;
     Some(SalientGrid { camera, grid })
@@ -346,7 +358,9 @@ fn log_episode(rec: &rerun::RecordingStream, dataset: &Dataset, frames: &RecordB
 
     let mut series = Vec::new();
     for (entity, column) in [("observation/state", OBSERVATION_STATE), ("action", ACTION)] {
-        if frames.column_by_name(column).and_then(|c| c.as_fixed_size_list_opt()).is_some() {
+        let float32_vector =
+            frames.column_by_name(column).is_some_and(|c| matches!(c.data_type(), DataType::FixedSizeList(f, _) if f.data_type() == &DataType::Float32));
+        if float32_vector {
             let (rows, width) = batch::f32_vector_rows(frames, column)?;
             let names = component_names(dataset, column, width);
             rec.log_static(entity, &rerun::SeriesLines::new().with_names(names)).map_err(log_error)?;
@@ -476,6 +490,17 @@ mod tests {
     }
 
     #[test]
+    fn a_one_slot_decoders_plain_probability_column_is_one_series() {
+        use arrow::array::Float32Array;
+        use arrow::datatypes::{Field, Schema};
+        let schema = Arc::new(Schema::new(vec![Field::new(SLOT_PROBABILITY, DataType::Float32, false)]));
+        let frames = RecordBatch::try_new(schema, vec![Arc::new(Float32Array::from(vec![0.25, 0.75, 1.0]))]).unwrap();
+        let workspace = recorded_workspace(&frames).unwrap().unwrap();
+        assert_eq!(workspace.slots, Some((vec![0.25, 0.75, 1.0], 1)));
+        assert!(workspace.tokens.is_none());
+    }
+
+    #[test]
     fn principal_components_recover_the_axes_of_an_analytic_cloud() {
         // Rows a_r u + b_r v + c with orthonormal u, v in 4 dimensions and var(a) > var(b): the
         // first component is u with scores a - mean(a), the second v, and the shares are
@@ -499,5 +524,8 @@ mod tests {
         }
         assert_eq!(principal_components(&rows[..4], 4, 3).0.len(), 1, "one row: one component");
         assert!(principal_components(&[], 4, 3).1.is_empty());
+        let mut diverged = rows.clone();
+        diverged[5] = f32::NAN;
+        assert!(principal_components(&diverged, 4, 3).1.is_empty(), "non-finite tokens give no components");
     }
 }

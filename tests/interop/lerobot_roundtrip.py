@@ -5,7 +5,7 @@
    each dataset and every feature of a first and a last frame has the shape info.json declares.
 2. LeRobot writes (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`): image,
    scalar and vector features, several tasks, once with the camera as PNG images and once as
-   AV1 video (LeRobot's default); wksp's verbs (info, tokenize, label, events, render,
+   AV1 video (LeRobot's default); wksp's verbs (info, tokenize, label, events, render, view,
    train-policy) read both.
 
 Usage (LeRobot from the pinned requirements, in a virtual environment):
@@ -147,8 +147,11 @@ def wksp_reads(binary, root, work):
     wksp(binary, "label", root, "--labeler", "oracle", "--out", out / "labels")
     wksp(binary, "events", out / "labels", "--rule", "wksp", "--max-events", "1", "--out", out / "events")
     wksp(binary, "render", root, "--episode", "1", "--out", out / "film.png")
+    wksp(binary, "view", root, "--episode", "1", "--out", out / "episode1.rrd")
+    if not (out / "episode1.rrd").stat().st_size:
+        fail(f"wksp view on LeRobot's {root.name}: an empty recording")
     wksp(binary, "train-policy", root, "--method", "vanilla-dp", "--preset", "test", "--max-steps", "2", "--out", out / "policy")
-    print(f"ok: wksp reads LeRobot's {root.name}: info, tokenize, label, events, render, train-policy")
+    print(f"ok: wksp reads LeRobot's {root.name}: info, tokenize, label, events, render, view, train-policy")
 
 
 def main():

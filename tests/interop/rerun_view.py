@@ -5,7 +5,7 @@
 Rerun's `RrdReader` (rerun-sdk, pinned in tests/interop/requirements-rerun.txt to the Rust
 SDK's version) decodes every chunk of the file. The episode's frames are read from the
 dataset's Parquet files with pyarrow, and the recording must hold, on its `frame` timeline:
-each camera's PNG bytes exactly; `observation.state` and `action` value for value; one
+each camera's PNG bytes exactly (a video camera: one decoded PNG per frame); `observation.state` and `action` value for value; one
 `vlm/event` scalar per labeled frame with the label's value; a box set per frame on the
 salient camera, as many boxes as `salient.patch` has members, each centred on its patch of
 the token grid; and, for every `--expect`ed
@@ -92,6 +92,15 @@ def main():
             fail(f"{name}: the recording's PNG bytes differ from the dataset's")
         print(f"ok {name}: {n} PNG frames, byte for byte")
 
+    # Video cameras hold no bytes in the data files: one decoded frame per row, as a PNG.
+    with open(os.path.join(args.dataset, "meta", "info.json")) as f:
+        videos = [k for k, v in json.load(f)["features"].items() if v["dtype"] == "video"]
+    for name in videos:
+        got = entity("cameras/" + name[len("observation.images."):])
+        if not all(bytes(component(r, ":blob")[0]).startswith(b"\x89PNG") for _, r in got):
+            fail(f"{name}: a frame that is not a PNG")
+        print(f"ok {name} (video): {n} decoded frames")
+
     for name, path in [("observation.state", "observation/state"), ("action", "action")]:
         if name not in table.column_names:
             continue
@@ -114,7 +123,7 @@ def main():
         if len(boxes) != 1:
             fail(f"one salient box entity expected, got {[k for k, _ in boxes]}")
         got = entity(boxes[0][0][1:])
-        if [len(component(r, ":half_sizes") or []) for _, r in got] != sizes:
+        if [f for f, _ in got] != frames or [len(component(r, ":half_sizes") or []) for _, r in got] != sizes:
             fail("salient.patch: box counts differ from the salient sets' sizes")
         # Each box's centre: its patch's centre on the token grid (info.json), in pixels.
         with open(os.path.join(args.dataset, "meta", "info.json")) as f:
@@ -132,6 +141,8 @@ def main():
     for path in args.expect:
         got = entity(path)
         values = [component(r, ":scalars") for _, r in got]
+        if [f for f, _ in got] != frames or not all(values):
+            fail(f"/{path}: not one non-empty row per frame")
         if path.endswith("slot_probability") and not all(0.0 <= p <= 1.0 for row in values for p in row):
             fail(f"/{path}: a probability outside [0, 1]")
         print(f"ok /{path}: {n} rows of {len(values[0])} series")
