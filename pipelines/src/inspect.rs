@@ -144,10 +144,10 @@ fn frame_marks(frames: &RecordBatch) -> Vec<(String, bool)> {
         }
         _ => Default::default(),
     };
-    let firing = batch::f32_vector_rows(frames, SLOT_PROBABILITY)
+    let firing = slot_probability_rows(frames)
         .ok()
-        .map(|(values, width)| values.chunks(width.max(1)).map(|p| p.iter().copied().fold(0f32, f32::max)).collect::<Vec<_>>())
-        .or_else(|| frames.column_by_name(SLOT_PROBABILITY).and_then(|c| c.as_primitive_opt::<arrow::datatypes::Float32Type>()).map(|p| p.values().to_vec()));
+        .flatten()
+        .map(|(values, width)| values.chunks(width.max(1)).map(|p| p.iter().copied().fold(0f32, f32::max)).collect::<Vec<_>>());
     (0..frames.num_rows())
         .map(|t| {
             if keyframes.contains(&(t as i64)) {
@@ -168,6 +168,16 @@ fn frame_marks(frames: &RecordBatch) -> Vec<(String, bool)> {
             }
         })
         .collect()
+}
+
+/// A recorded rollout's slot probabilities, row-major, and the slot count: a fixed-size vector
+/// column, or a one-slot decoder's plain float column; `None` where the frames have none.
+pub(crate) fn slot_probability_rows(frames: &RecordBatch) -> Result<Option<(Vec<f32>, usize)>> {
+    match frames.column_by_name(SLOT_PROBABILITY) {
+        None => Ok(None),
+        Some(c) if c.data_type() == &arrow::datatypes::DataType::Float32 => Ok(Some((c.as_primitive::<arrow::datatypes::Float32Type>().values().to_vec(), 1))),
+        Some(_) => batch::f32_vector_rows(frames, SLOT_PROBABILITY).map(Some),
+    }
 }
 
 /// The task text of an episode's first frame.

@@ -121,13 +121,8 @@ struct Workspace {
 
 /// The tokens and slot probabilities a recorded rollout or an encoded dataset holds, if any.
 fn recorded_workspace(frames: &RecordBatch) -> Result<Option<Workspace>> {
-    let column = |name: &str| match frames.column_by_name(name) {
-        None => Ok(None),
-        // A one-slot decoder's probabilities are recorded as a plain float column.
-        Some(c) if c.data_type() == &DataType::Float32 => Ok(Some((c.as_primitive::<arrow::datatypes::Float32Type>().values().to_vec(), 1))),
-        Some(_) => batch::f32_vector_rows(frames, name).map(Some),
-    };
-    let (tokens, slots) = (column(WORKSPACE_TOKEN)?, column(SLOT_PROBABILITY)?);
+    let tokens = frames.column_by_name(WORKSPACE_TOKEN).is_some().then(|| batch::f32_vector_rows(frames, WORKSPACE_TOKEN)).transpose()?;
+    let slots = crate::inspect::slot_probability_rows(frames)?;
     Ok((tokens.is_some() || slots.is_some()).then_some(Workspace { tokens, slots }))
 }
 
