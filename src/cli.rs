@@ -93,6 +93,9 @@ pub struct DataflowArgs {
     /// Store camera frames as MP4 videos (LeRobot's `dtype: video`; H.264, yuv420p) instead of PNG bytes in the data files.
     #[arg(long)]
     pub video: bool,
+    /// Grow an existing --out made by the same pipeline: with collect, to --episodes (a rerun is then up to date); over a dataset, by the input's episodes the output lacks (an input episode that changed since is refused).
+    #[arg(long)]
+    pub append: bool,
 }
 
 impl DataflowArgs {
@@ -657,6 +660,12 @@ pub struct RunArgs {
     /// Override the pipeline's output directory.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Keep running: each time the dataset source gains episodes (a commit of `collect --append` or a recorder), process the new ones and append them to the output; Ctrl-C stops after the batch in progress.
+    #[arg(long)]
+    pub follow: bool,
+    /// With --follow: seconds between checks of the input.
+    #[arg(long, default_value_t = 0.5)]
+    pub poll: f64,
     #[command(flatten)]
     pub dataflow: DataflowArgs,
 }

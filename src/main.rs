@@ -122,12 +122,12 @@ fn with_default(flags: &impl Serialize, file: Option<&Path>, key: &str, default:
 fn collect(args: &cli::CollectArgs) -> Result<()> {
     let config: CollectConfig = resolve_table(toml::Table::new(), args.config.as_deref(), args)
         .or_else(|e| if args.task.is_none() && args.config.is_none() { bail!("--task is required (e.g. --task point-goal): {e}") } else { Err(e.into()) })?;
-    let pipeline = PipelineConfig { source: SourceConfig::Collect(config), stages: vec![], output: args.out.clone() };
+    let pipeline = PipelineConfig { source: SourceConfig::Collect(config), stages: vec![], output: args.out.clone(), append: args.dataflow.append };
     let start = std::time::Instant::now();
     let summary = run_with_progress("collect", &pipeline, &args.dataflow)?;
     let wall = start.elapsed().as_secs_f64();
     // The speed figure of the simulator: simulated seconds per wall second, per worker (core).
-    if let Some(info) = summary.info.as_ref().filter(|_| !summary.up_to_date && summary.resumed_episodes == 0) {
+    if let Some(info) = summary.info.as_ref().filter(|_| !summary.up_to_date && summary.resumed_episodes == 0 && summary.grown_from.is_none()) {
         let simulated = info.total_frames as f64 / f64::from(info.fps);
         let workers = (args.dataflow.workers * args.dataflow.processes) as f64;
         println!(
@@ -396,11 +396,55 @@ fn run(args: &cli::RunArgs) -> Result<()> {
     if let Some(out) = &args.out {
         config.output = out.clone();
     }
+    config.append |= args.dataflow.append;
+    if args.follow {
+        return follow(&config, args);
+    }
     let summary = run_with_progress("run", &config, &args.dataflow)?;
     if summary.info.is_some() {
         write_stdout(&inspect::summary(&Dataset::open(&summary.output)?, false)?)?;
     }
     Ok(())
+}
+
+/// `wksp run --follow`: one line per batch appended, until Ctrl-C.
+fn follow(config: &PipelineConfig, args: &cli::RunArgs) -> Result<()> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use wksp::pipelines::follow::{FollowOptions, follow_pipeline};
+    if args.dataflow.processes > 1 {
+        bail!("--follow runs in one process (its worker threads: --workers); the processes of a cluster would each see the input at their own moments");
+    }
+    if !(args.poll.is_finite() && args.poll > 0.0 && args.poll <= 3600.0) {
+        bail!("--poll must be a number of seconds in (0, 3600], not {}", args.poll);
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed)).context("installing the SIGINT/SIGTERM handler")?;
+    let options = FollowOptions { poll: std::time::Duration::from_secs_f64(args.poll), stop };
+    eprintln!("wksp run: following {} into {} (Ctrl-C stops)", source_path(config), config.output.display());
+    let mut report = |summary: &RunSummary| {
+        if let Some(info) = summary.info.as_ref().filter(|_| !summary.up_to_date) {
+            let from = summary.grown_from.unwrap_or(0);
+            println!(
+                "{}: {} new episodes, {} episodes, {} frames",
+                summary.output.display(),
+                info.total_episodes - from,
+                info.total_episodes,
+                info.total_frames
+            );
+        }
+    };
+    let workers = || args.dataflow.workers().map_err(|e| wksp::operators::Error::Config(e.to_string()));
+    let batches = follow_pipeline(config, &workers, args.dataflow.writer(), None, &options, &mut report)?;
+    eprintln!("wksp run: stopped after {batches} batches; {} is complete", config.output.display());
+    Ok(())
+}
+
+fn source_path(config: &PipelineConfig) -> String {
+    match &config.source {
+        SourceConfig::Dataset { path } => path.display().to_string(),
+        SourceConfig::Collect(_) => "a collect source".into(),
+    }
 }
 
 fn cache_prune(args: &cli::CachePruneArgs) -> Result<()> {
@@ -472,7 +516,8 @@ fn point_goal_experiment(preset: &str, file: Option<&Path>, flags: &toml::Table,
 /// Runs one stage over a dataset into `out` and prints the output's summary: what every
 /// single-stage verb does.
 fn one_stage(label: &str, input: &Path, stage: StageConfig, out: &Path, dataflow: &DataflowArgs) -> Result<()> {
-    let pipeline = PipelineConfig { source: SourceConfig::Dataset { path: input.to_path_buf() }, stages: vec![stage], output: out.to_path_buf() };
+    let pipeline =
+        PipelineConfig { source: SourceConfig::Dataset { path: input.to_path_buf() }, stages: vec![stage], output: out.to_path_buf(), append: dataflow.append };
     let summary = run_with_progress(label, &pipeline, dataflow)?;
     write_stdout(&inspect::summary(&Dataset::open(&summary.output)?, false)?)
 }
@@ -497,7 +542,17 @@ fn run_with_progress(label: &str, config: &PipelineConfig, dataflow: &DataflowAr
         println!("{}: up to date (same pipeline and input); nothing to do", summary.output.display());
     } else if let Some(info) = &summary.info {
         let resumed = if summary.resumed_episodes > 0 { format!(", resumed after {} episodes", summary.resumed_episodes) } else { String::new() };
-        println!("{}: wrote {} episodes, {} frames{resumed}", summary.output.display(), info.total_episodes, info.total_frames);
+        match summary.grown_from {
+            Some(from) => println!(
+                "{}: appended {} episodes to {}: {} episodes, {} frames{resumed}",
+                summary.output.display(),
+                info.total_episodes - from,
+                from,
+                info.total_episodes,
+                info.total_frames
+            ),
+            None => println!("{}: wrote {} episodes, {} frames{resumed}", summary.output.display(), info.total_episodes, info.total_frames),
+        }
     }
     if let Some((ok, n)) = summary.expert_success.filter(|(_, n)| *n > 0) {
         println!("expert success: {ok}/{n} = {:.1}%", 100.0 * ok as f64 / n as f64);

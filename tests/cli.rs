@@ -796,3 +796,167 @@ fn dash_h_is_help_on_every_verb_and_the_hostfile_is_spelled_out() {
     }
     assert!(ok(&["collect", "--help"]).contains("--hostfile"));
 }
+
+/// What a reader makes of a dataset directory at some moment: None while it is not there, else
+/// its episode count, after checking that every episode reads and that the data files hold
+/// exactly the frames its metadata says (DuckDB's count of every data file, where it is
+/// installed).
+fn read_as_complete(root: &Path) -> Option<usize> {
+    if !root.join("meta/info.json").exists() {
+        return None;
+    }
+    let dataset = Dataset::open(root).unwrap_or_else(|e| panic!("{} reads as complete but wrong: {e}", root.display()));
+    let frames: usize = dataset.read_episodes().map(|b| b.unwrap().num_rows()).sum();
+    assert_eq!(frames, dataset.info().total_frames);
+    let query = format!("import duckdb; print(duckdb.sql(\"select count(*) from read_parquet('{}/data/*/*.parquet')\").fetchone()[0])", s(root));
+    if let Some(out) = Command::new("python3").args(["-c", &query]).output().ok().filter(|o| o.status.success()) {
+        let rows: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+        assert_eq!(rows, dataset.info().total_frames, "DuckDB's count of {}", root.display());
+    }
+    Some(dataset.episodes().len())
+}
+
+#[test]
+fn an_append_killed_anywhere_leaves_the_old_or_the_grown_dataset_and_resumes_to_a_full_collection() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = |episodes: &str, out: &Path, append: bool| -> Vec<String> {
+        let mut a: Vec<String> =
+            ["collect", "--task", "point-goal", "--horizon", "64", "--episodes", episodes, "--seed", "2", "--data-file-mb", "0.05", "--out", s(out)]
+                .iter()
+                .map(|a| a.to_string())
+                .collect();
+        if append {
+            a.push("--append".into());
+        }
+        a
+    };
+    let run = |a: Vec<String>| ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let reference = dir.path().join("reference");
+    run(args("3000", &reference, false));
+    let grown = dir.path().join("grown");
+    run(args("1000", &grown, false));
+    // Kills at several points of one growth to 3000 episodes: as it starts, with files closed,
+    // and late; after each, the directory reads as the old dataset or the grown one.
+    let progress = dir.path().join("grown.partial/progress.json");
+    for closed_beyond_the_base in [0, 3, 12] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_wksp"))
+            .args(args("3000", &grown, true))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let start = std::time::Instant::now();
+        let mut base_files = None;
+        while start.elapsed().as_secs() < 60 {
+            let closed = std::fs::read_to_string(&progress)
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                .map_or(0, |p| p["files"].as_array().map_or(0, Vec::len));
+            let base = *base_files.get_or_insert(closed);
+            if closed >= base + closed_beyond_the_base && closed > 0 {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        // Each kill comes well before the commit (about 45 new files): the old dataset, whole.
+        assert_eq!(read_as_complete(&grown), Some(1000), "killed after {closed_beyond_the_base} new files");
+    }
+    let out = run(args("3000", &grown, true));
+    assert!(out.contains("appended") || out.contains("up to date"), "{out}");
+    assert_eq!(read_as_complete(&grown), Some(3000));
+    assert_same_dataset(&reference, &grown);
+    assert!(run(args("3000", &grown, true)).contains("up to date"));
+    // Another pipeline's output, or more episodes than asked, are refused.
+    let err = fails(&["collect", "--task", "point-goal", "--horizon", "64", "--episodes", "3001", "--seed", "3", "--out", s(&grown), "--append"]);
+    assert!(err.contains("cannot append") && err.contains("another pipeline"), "{err}");
+    let err = fails(&args("2000", &grown, true).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(err.contains("holds 3000 episodes"), "{err}");
+}
+
+#[test]
+fn a_stage_rerun_with_append_processes_only_the_new_input_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |name: &str| dir.path().join(name);
+    let collect = |episodes: &str, out: &Path, append: bool| {
+        let mut a =
+            vec!["collect", "--task", "point-goal", "--horizon", "16", "--episodes", episodes, "--seed", "4", "--data-file-mb", "0.02", "--out", s(out)];
+        if append {
+            a.push("--append");
+        }
+        ok(&a);
+    };
+    let label = |input: &Path, out: &Path| {
+        ok(&["label", s(input), "--false-positive-rate", "0.1", "--seed", "3", "--data-file-mb", "0.02", "--out", s(out), "--append"])
+    };
+    collect("60", &d("demos-all"), false);
+    label(&d("demos-all"), &d("labels-all"));
+    collect("40", &d("demos"), false);
+    label(&d("demos"), &d("labels"));
+    collect("60", &d("demos"), true);
+    let out = label(&d("demos"), &d("labels"));
+    assert!(out.contains("appended 20 episodes to 40"), "{out}");
+    assert_same_dataset(&d("demos-all"), &d("demos"));
+    assert_same_dataset(&d("labels-all"), &d("labels"));
+    // Rerun over the same input: up to date.
+    assert!(label(&d("demos"), &d("labels")).contains("up to date"));
+}
+
+#[test]
+fn a_followed_input_grows_the_output_as_it_is_appended_to_and_ctrl_c_closes_it_as_an_offline_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |name: &str| dir.path().join(name);
+    let collect = |episodes: &str, out: &Path, append: bool| {
+        let mut a =
+            vec!["collect", "--task", "point-goal", "--horizon", "16", "--episodes", episodes, "--seed", "6", "--data-file-mb", "0.02", "--out", s(out)];
+        if append {
+            a.push("--append");
+        }
+        ok(&a);
+    };
+    let pipeline = |input: &Path, output: &Path| {
+        let file = output.with_extension("toml");
+        let text = format!(
+            "output = '{}'\n[source]\nkind = 'dataset'\npath = '{}'\n[[stages]]\nstage = 'label'\nlabeler = 'oracle'\nfalse_positive_rate = 0.2\nsample_rate = 2\n\
+             [[stages]]\nstage = 'events'\nrule = 'wksp'\n",
+            s(output),
+            s(input)
+        );
+        std::fs::write(&file, text).unwrap();
+        file
+    };
+    // Offline, over all 50 episodes at once.
+    collect("50", &d("demos-all"), false);
+    ok(&["run", s(&pipeline(&d("demos-all"), &d("events-all"))), "--data-file-mb", "0.02"]);
+    // Followed: 20 episodes first, then two appends while it runs.
+    collect("20", &d("demos"), false);
+    let followed = pipeline(&d("demos"), &d("events"));
+    let child = Command::new(env!("CARGO_BIN_EXE_wksp"))
+        .args(["run", s(&followed), "--follow", "--poll", "0.05", "--workers", "2", "--data-file-mb", "0.02"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let wait_for = |episodes: usize| {
+        let start = std::time::Instant::now();
+        // Read while the follower commits: a read that straddles a commit can meet the old
+        // info.json and the new episodes table, which the reader refuses; the next read is whole.
+        while Dataset::open(&d("events")).map(|ds| ds.episodes().len()).ok() != Some(episodes) {
+            assert!(start.elapsed().as_secs() < 60, "the followed output never reached {episodes} episodes");
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    };
+    wait_for(20);
+    collect("35", &d("demos"), true);
+    wait_for(35);
+    collect("50", &d("demos"), true);
+    wait_for(50);
+    assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
+    let out = child.wait_with_output().unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("stopped after") && stdout.contains("15 new episodes, 50 episodes"), "{stdout}\n{stderr}");
+    assert_eq!(read_as_complete(&d("events")), Some(50));
+    assert_same_dataset(&d("events-all"), &d("events"));
+}

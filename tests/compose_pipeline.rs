@@ -56,3 +56,35 @@ fn a_stage_over_other_numbers_made_by_the_same_stages_is_not_up_to_date() {
     let err = label(&b).unwrap_err().to_string();
     assert!(err.contains("already holds a dataset made by another pipeline"), "{err}");
 }
+
+#[test]
+fn appending_over_an_input_whose_old_episode_changed_is_refused_with_the_episode() {
+    use wksp::operators::dataset::{DatasetWriter, StageRecord, WriterOptions, writer::DatasetMeta};
+    use wksp::operators::stages::label::OracleLabelerConfig;
+    use wksp::operators::tasks::Task;
+    use wksp::operators::tasks::point_goal::{PointGoal, PointGoalConfig};
+    use wksp::pipelines::Pipeline;
+    let dir = tempfile::tempdir().unwrap();
+    let task = PointGoal::new(PointGoalConfig { horizon: 16, ..Default::default() }).unwrap();
+    // Inputs under one provenance: `episodes`, with episode 2 drawn from another seed in `changed`.
+    let input = |name: &str, episodes: i64, changed: bool| {
+        let root = dir.path().join(name);
+        let stages = vec![StageRecord { stage: "collect".into(), config: serde_json::json!({}), fingerprint: "same".into() }];
+        let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages };
+        let mut w = DatasetWriter::create(&root, task.schema(), meta, WriterOptions::default()).unwrap();
+        for e in 0..episodes {
+            let seed = if changed && e == 2 { 9 } else { 1 };
+            w.write_episode(&task.demonstrate(seed, e).unwrap().frames).unwrap();
+        }
+        w.finish().unwrap();
+        root
+    };
+    let (small, grown, changed) = (input("small", 4, false), input("grown", 6, false), input("changed", 6, true));
+    let out = dir.path().join("labels");
+    let label = |from: &std::path::Path| Pipeline::from_dataset(from).stage(OracleLabelerConfig::default()).write(&out).append().run(1);
+    label(&small).unwrap();
+    let summary = label(&grown).unwrap();
+    assert_eq!((summary.grown_from, summary.info.map(|i| i.total_episodes)), (Some(4), Some(6)));
+    let err = label(&changed).unwrap_err().to_string();
+    assert!(err.contains("episode 2") && err.contains("changed") && err.contains("remove"), "{err}");
+}

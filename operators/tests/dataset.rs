@@ -456,3 +456,123 @@ fn an_undeclared_column_and_a_missing_info_json_are_named() {
     let msg = open_and_read(&dir.path().join("nowhere"));
     assert!(msg.contains("nowhere") && msg.contains("info.json"), "{msg}");
 }
+
+/// Every file of a dataset, relative path -> bytes.
+fn all_files(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut files: Vec<(PathBuf, Vec<u8>)> =
+        glob(root).into_iter().map(|p| (p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap())).collect();
+    files.sort();
+    files
+}
+
+fn append(root: &Path, episodes: std::ops::Range<i64>, options: WriterOptions) -> wksp_operators::dataset::DatasetInfo {
+    let t = task();
+    let mut w = DatasetWriter::append(root, t.schema(), meta("fp"), options).unwrap();
+    let next = w.committed().last().map_or(0, |e| e.episode_index + 1);
+    for e in episodes.filter(|e| *e >= next) {
+        w.write_episode(&t.demonstrate(5, e).unwrap().frames).unwrap();
+    }
+    w.finish().unwrap()
+}
+
+#[test]
+fn appended_episodes_give_the_files_of_one_writer_of_them_all() {
+    for (name, options) in [("one file", WriterOptions::default()), ("small files", small_files()), ("few-episode files", few_episode_files())] {
+        let dir = tempfile::tempdir().unwrap();
+        let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));
+        write(&whole, 0..9, options);
+        write(&grown, 0..4, options);
+        append(&grown, 4..6, options);
+        let info = append(&grown, 6..9, options);
+        assert_eq!(info.total_episodes, 9, "{name}");
+        let (a, b) = (all_files(&whole), all_files(&grown));
+        assert_eq!(a.iter().map(|f| &f.0).collect::<Vec<_>>(), b.iter().map(|f| &f.0).collect::<Vec<_>>(), "{name}");
+        for ((path, x), (_, y)) in a.iter().zip(&b) {
+            assert!(x == y, "{name}: {} differs", path.display());
+        }
+        assert!(!wksp_operators::dataset::writer::partial_dir(&grown).exists(), "{name}: the old tree is removed");
+    }
+}
+
+#[test]
+fn an_append_killed_before_its_commit_leaves_the_old_dataset_and_resumes_to_the_same_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));
+    let options = few_episode_files();
+    write(&whole, 0..10, options);
+    write(&grown, 0..3, options);
+    let before = all_files(&grown);
+    {
+        // A writer dropped without finishing is a killed one: some files closed, one open.
+        let t = task();
+        let mut w = DatasetWriter::append(&grown, t.schema(), meta("fp"), options).unwrap();
+        assert_eq!(w.committed().iter().map(|e| e.episode_index).collect::<Vec<_>>(), [0, 1, 2]);
+        for e in 3..8 {
+            w.write_episode(&t.demonstrate(5, e).unwrap().frames).unwrap();
+        }
+    }
+    assert_eq!(all_files(&grown), before, "the dataset is untouched until the commit");
+    assert_eq!(Dataset::open(&grown).unwrap().episodes().len(), 3);
+    append(&grown, 3..10, options);
+    assert_eq!(all_files(&whole), all_files(&grown));
+}
+
+#[test]
+fn a_dataset_another_tool_wrote_grows_with_new_files_and_the_same_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));
+    write(&whole, 0..6, WriterOptions::default());
+    write(&grown, 0..4, WriterOptions::default());
+    // Without wksp's version its files are not wksp's to rewrite: the new episodes go to a new
+    // file, the old one is kept as it was. (serde_json also sorts the features: the dataset's
+    // columns are now in another order than the task's, which the new episodes follow.)
+    let info_path = grown.join(INFO_PATH);
+    let mut info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info.as_object_mut().unwrap().remove("wksp_version");
+    std::fs::write(&info_path, serde_json::to_string_pretty(&info).unwrap()).unwrap();
+    let old = std::fs::read(data_files(&grown)[0].clone()).unwrap();
+    append(&grown, 4..6, WriterOptions::default());
+    let files = data_files(&grown);
+    assert_eq!(files.len(), 2);
+    assert_eq!(std::fs::read(&files[0]).unwrap(), old);
+    let (a, b) = (Dataset::open(&whole).unwrap(), Dataset::open(&grown).unwrap());
+    let read = |d: &Dataset| d.read_episodes().collect::<wksp_operators::Result<Vec<_>>>().unwrap();
+    let (xa, xb) = (read(&a), read(&b));
+    assert_eq!(xa.len(), xb.len());
+    for (x, y) in xa.iter().zip(&xb) {
+        for field in x.schema().fields() {
+            assert_eq!(x.column_by_name(field.name()), y.column_by_name(field.name()), "{}", field.name());
+        }
+    }
+    assert_ne!(xa[0].schema().field(0).name(), xb[0].schema().field(0).name(), "the grown dataset keeps its own column order");
+    assert_eq!(a.stats().unwrap(), b.stats().unwrap());
+}
+
+#[test]
+fn appends_that_do_not_fit_are_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("d");
+    write(&root, 0..2, WriterOptions::default());
+    let t = task();
+    // Other columns.
+    let other = PointGoal::new(PointGoalConfig { horizon: 16, ..Default::default() }).unwrap().schema();
+    let fields: Vec<Field> = other.fields().iter().filter(|f| f.name() != "action").map(|f| f.as_ref().clone()).collect();
+    let err = DatasetWriter::append(&root, Arc::new(Schema::new(fields)), meta("fp"), WriterOptions::default()).err().unwrap().to_string();
+    assert!(err.contains("cannot append") && err.contains("action"), "{err}");
+    // Another rate.
+    let err = DatasetWriter::append(&root, t.schema(), DatasetMeta { fps: 99, ..meta("fp") }, WriterOptions::default()).err().unwrap().to_string();
+    assert!(err.contains("99 fps"), "{err}");
+    // Other tasks first.
+    let err = DatasetWriter::append(&root, t.schema(), DatasetMeta { tasks: vec!["stack cubes".into()], ..meta("fp") }, WriterOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("tasks"), "{err}");
+    // An episode the dataset already has.
+    let mut w = DatasetWriter::append(&root, t.schema(), meta("fp"), WriterOptions::default()).unwrap();
+    let err = w.write_episode(&t.demonstrate(5, 1).unwrap().frames).unwrap_err().to_string();
+    assert!(err.contains("increasing order"), "{err}");
+    // Not a dataset.
+    let err = DatasetWriter::append(&dir.path().join("none"), t.schema(), meta("fp"), WriterOptions::default()).err().unwrap().to_string();
+    assert!(err.contains("not a dataset"), "{err}");
+}

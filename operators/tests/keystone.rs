@@ -45,7 +45,7 @@ fn run_dataflow(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[
 }
 
 fn run_online(workers: usize, schema: &arrow::datatypes::SchemaRef, stages: &[StageRef], episodes: &[RecordBatch], seed: u64) -> Vec<RecordBatch> {
-    let (sender, source) = dataflow::online(schema.clone());
+    let (sender, source) = dataflow::online(schema.clone(), 16);
     let episodes = episodes.to_vec();
     let feeder = std::thread::spawn(move || {
         // Frames arrive in random-length pieces, as a robot streams them.
@@ -142,4 +142,45 @@ fn a_failure_on_another_worker_never_finishes_the_sink() {
     assert!(err.to_string().contains("episode 3 failed"), "{err}");
     let (written, finished) = *state.lock().unwrap();
     assert!(!finished, "the sink saw {written} of 8 episodes and must not be finished");
+}
+
+/// A sink that takes its time over each episode and counts them.
+struct SlowSink(Arc<std::sync::atomic::AtomicUsize>);
+
+impl dataflow::EpisodeSink for SlowSink {
+    fn episode(&mut self, _frames: RecordBatch) -> wksp_operators::Result<()> {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Ok(())
+    }
+}
+
+#[test]
+fn a_slow_consumer_stalls_the_online_sender_instead_of_queueing_everything() {
+    let (schema, episodes) = demos(5, 60);
+    let (capacity, max_in_flight) = (4, 2);
+    let (sender, source) = dataflow::online(schema.clone(), capacity);
+    let written = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let counted = written.clone();
+    let feeder = std::thread::spawn(move || {
+        // Items (a batch or an episode's end) sent but not yet written, at their most.
+        let (mut sent, mut most_ahead, mut most_queued) = (0usize, 0usize, 0usize);
+        for frames in &episodes {
+            sender.send_frames(frames.clone()).unwrap();
+            sender.end_episode(wksp_operators::core::batch::episode_of(frames).unwrap()).unwrap();
+            sent += 2;
+            most_queued = most_queued.max(sender.queued());
+            most_ahead = most_ahead.max(sent - 2 * counted.load(std::sync::atomic::Ordering::SeqCst));
+        }
+        (most_ahead, most_queued)
+    });
+    let stages: Vec<StageRef> = vec![Arc::new(OracleLabelerConfig::default())];
+    let sink = SlowSink(written.clone());
+    dataflow::run(timely::Config::thread(), Arc::new(source), stages, || Ok(Box::new(sink)), RunOptions { split: Split::Whole, max_in_flight }).unwrap();
+    let (most_ahead, most_queued) = feeder.join().unwrap();
+    assert_eq!(written.load(std::sync::atomic::Ordering::SeqCst), 60);
+    assert!(most_queued <= capacity, "{most_queued} items queued in a channel of {capacity}");
+    // The channel, the episodes in flight and the one the source holds: nothing more is ahead.
+    let bound = capacity + 2 * (max_in_flight as usize + 2);
+    assert!(most_ahead <= bound, "the sender ran {most_ahead} items ahead of the writer (bound {bound})");
 }

@@ -43,6 +43,11 @@ pub struct PipelineConfig {
     pub stages: Vec<StageConfig>,
     /// The output dataset directory.
     pub output: PathBuf,
+    /// Grow an existing output made by the same pipeline instead of refusing it: with a
+    /// `collect` source, to the source's `episodes`; with a dataset source, by the input's
+    /// episodes the output lacks (see [`crate::run`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub append: bool,
 }
 
 impl PipelineConfig {

@@ -5,6 +5,7 @@ pub mod config;
 pub mod eval;
 pub mod experiments;
 pub mod export;
+pub mod follow;
 pub mod inspect;
 pub mod plot;
 pub mod probe;

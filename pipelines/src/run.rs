@@ -4,6 +4,15 @@
 //! input's), which makes reruns cheap: an output with the same fingerprint is up to date and
 //! is left alone, and an interrupted run with the same fingerprint resumes from the data files
 //! it had closed.
+//!
+//! # Growing an output
+//! With `append`, an output made by the same pipeline (the same stages and configs, whatever
+//! the episode counts) grows instead of being refused, through [`DatasetWriter::append`]: a
+//! `collect` source records the episodes from the output's count up to its `episodes`; a
+//! dataset source processes the input's episodes the output lacks. Each episode the output
+//! already holds must still be the input's (the same length and the same statistics of every
+//! column the two share), or the run is refused: an input episode that changed is never kept
+//! stale.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -11,9 +20,10 @@ use std::sync::{Arc, Mutex};
 use arrow::array::RecordBatch;
 use wksp_operators::core::cluster::Workers;
 use wksp_operators::core::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
+use wksp_operators::core::error::Location;
 use wksp_operators::core::op::{Stage, StageRef};
 use wksp_operators::dataset::writer::DatasetMeta;
-use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, INFO_PATH, StageRecord, WriterOptions, fingerprint};
+use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, EpisodeRecord, INFO_PATH, StageRecord, WriterOptions, fingerprint};
 use wksp_operators::stages::collect::CollectSource;
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
@@ -37,6 +47,8 @@ pub struct RunSummary {
     pub info: Option<DatasetInfo>,
     /// Expert (successes, episodes) recorded by this run, for collection.
     pub expert_success: Option<(usize, usize)>,
+    /// Appending: the episodes the output held before this run.
+    pub grown_from: Option<usize>,
 }
 
 /// The planned source: what it reads, before resuming decides which episodes to skip.
@@ -120,7 +132,7 @@ impl EpisodeSink for WriterSink {
 /// Only process 0 writes; the other processes return `info: None`.
 pub fn run_pipeline(config: &PipelineConfig, workers: impl Into<Workers>, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
     let stages: Vec<StageRef> = config.stages.iter().map(|s| s.to_stage()).collect();
-    run_stages(&config.source, stages, config.output.clone(), workers.into(), writer_options, progress)
+    run_stages(&config.source, stages, config.output.clone(), config.append, workers.into(), writer_options, progress)
 }
 
 /// A pipeline composed in Rust: a source, stages (the built-in configs, or any [`Stage`] of
@@ -139,16 +151,17 @@ pub struct Pipeline {
     source: SourceConfig,
     stages: Vec<StageRef>,
     output: Option<PathBuf>,
+    append: bool,
 }
 
 impl Pipeline {
     /// Reads the dataset at `path`.
     pub fn from_dataset(path: impl Into<PathBuf>) -> Self {
-        Self { source: SourceConfig::Dataset { path: path.into() }, stages: Vec::new(), output: None }
+        Self { source: SourceConfig::Dataset { path: path.into() }, stages: Vec::new(), output: None, append: false }
     }
     /// Records expert demonstrations.
     pub fn collect(config: CollectConfig) -> Self {
-        Self { source: SourceConfig::Collect(config), stages: Vec::new(), output: None }
+        Self { source: SourceConfig::Collect(config), stages: Vec::new(), output: None, append: false }
     }
     /// Appends a stage.
     pub fn stage(mut self, stage: impl Stage + 'static) -> Self {
@@ -165,6 +178,11 @@ impl Pipeline {
         self.output = Some(output.into());
         self
     }
+    /// Grows the output if it exists and was made by this pipeline (see the module docs).
+    pub fn append(mut self) -> Self {
+        self.append = true;
+        self
+    }
     /// Runs on `workers` threads of this process.
     pub fn run(&self, workers: usize) -> Result<RunSummary> {
         let timely = if workers > 1 { timely::Config::process(workers) } else { timely::Config::thread() };
@@ -174,7 +192,7 @@ impl Pipeline {
     /// the writer's options and progress.
     pub fn run_with(&self, workers: impl Into<Workers>, writer_options: WriterOptions, progress: Option<Progress>) -> Result<RunSummary> {
         let output = self.output.clone().ok_or_else(|| Error::Config("a pipeline needs an output: call .write(DIR) before .run".into()))?;
-        run_stages(&self.source, self.stages.clone(), output, workers.into(), writer_options, progress)
+        run_stages(&self.source, self.stages.clone(), output, self.append, workers.into(), writer_options, progress)
     }
 }
 
@@ -182,6 +200,7 @@ fn run_stages(
     source: &SourceConfig,
     stages: Vec<StageRef>,
     output: PathBuf,
+    append: bool,
     workers: Workers,
     writer_options: WriterOptions,
     progress: Option<Progress>,
@@ -189,13 +208,38 @@ fn run_stages(
     let (planned, meta, expected) = plan(source, &stages)?;
     let wanted = meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default();
     let info_path = output.join(INFO_PATH);
-    if info_path.exists() {
+    let mut grown_from = None;
+    if info_path.exists() && append {
+        let existing = DatasetInfo::load(&info_path)?;
+        if existing.fingerprint() == wanted {
+            return Ok(RunSummary { output, up_to_date: true, resumed_episodes: 0, info: Some(existing), expert_success: None, grown_from: None });
+        }
+        if !same_pipeline(&existing.wksp_stages, &meta.stages) {
+            return Err(Error::Config(format!(
+                "{}: cannot append: it was made by another pipeline (stages {}; this one runs {}); remove it or choose another output",
+                output.display(),
+                stage_names(&existing.wksp_stages),
+                stage_names(&meta.stages)
+            )));
+        }
+        if existing.total_episodes > expected {
+            return Err(Error::Config(format!(
+                "{}: cannot append: it holds {} episodes, more than the {expected} this pipeline makes",
+                output.display(),
+                existing.total_episodes
+            )));
+        }
+        if let Planned::Read(input) = &planned {
+            check_still_the_input(&Dataset::open(&output)?, input)?;
+        }
+        grown_from = Some(existing.total_episodes);
+    } else if info_path.exists() {
         let existing = DatasetInfo::load(&info_path)?;
         // The same output stored otherwise (PNG frames or videos) is not up to date.
         let has_frames = existing.features.values().any(|f| f.is_frames());
         let same_storage = !has_frames || existing.video_keys().is_empty() != writer_options.video;
         if existing.fingerprint() == wanted && same_storage {
-            return Ok(RunSummary { output, up_to_date: true, resumed_episodes: 0, info: Some(existing), expert_success: None });
+            return Ok(RunSummary { output, up_to_date: true, resumed_episodes: 0, info: Some(existing), expert_success: None, grown_from: None });
         }
         if existing.fingerprint() == wanted {
             let (has, asked) = if writer_options.video { ("PNG frames", "as video") } else { ("videos", "as PNG") };
@@ -211,23 +255,72 @@ fn run_stages(
     let process_zero = workers.process() == 0;
     // Episodes an interrupted run already wrote: every process skips them alike.
     let (writer, committed) = if process_zero {
-        let writer = DatasetWriter::create(&output, schema, meta, writer_options)?;
+        let writer = if grown_from.is_some() {
+            DatasetWriter::append(&output, schema, meta, writer_options)?
+        } else {
+            DatasetWriter::create(&output, schema, meta, writer_options)?
+        };
         let committed: Vec<i64> = writer.committed().iter().map(|e| e.episode_index).collect();
         (Some(writer), committed)
+    } else if grown_from.is_some() {
+        (None, DatasetWriter::committed_in_append(&output, &wanted, &writer_options)?)
     } else {
         (None, DatasetWriter::committed_in(&output, &wanted, &writer_options)?.iter().map(|e| e.episode_index).collect())
     };
     let (source, collect) = planned.source(&committed);
     let info_slot = Arc::new(Mutex::new(None));
     let slot = info_slot.clone();
-    let resumed = committed.len();
+    let resumed = committed.len() - grown_from.unwrap_or(0).min(committed.len());
+    let done = committed.len();
     let make_sink = move || -> Result<Box<dyn EpisodeSink>> {
         let writer = writer.ok_or_else(|| Error::Internal("process 0 has no writer".into()))?;
-        Ok(Box::new(WriterSink { writer, written: resumed, expected, progress, info: slot }))
+        Ok(Box::new(WriterSink { writer, written: done, expected, progress, info: slot }))
     };
     dataflow::run(workers, source, stages, make_sink, RunOptions::default())?;
     let info = info_slot.lock().map_err(|_| Error::Internal("info slot poisoned".into()))?.take();
-    Ok(RunSummary { output, up_to_date: false, resumed_episodes: resumed, info, expert_success: collect.map(|c| c.successes()) })
+    Ok(RunSummary { output, up_to_date: false, resumed_episodes: resumed, info, expert_success: collect.map(|c| c.successes()), grown_from })
+}
+
+/// Whether two provenances describe the same pipeline: the same stages with the same configs,
+/// episode counts of `collect` aside.
+fn same_pipeline(a: &[StageRecord], b: &[StageRecord]) -> bool {
+    let key = |r: &StageRecord| {
+        let mut config = r.config.clone();
+        if r.stage == "collect"
+            && let Some(c) = config.as_object_mut()
+        {
+            c.remove("episodes");
+        }
+        (r.stage.clone(), config)
+    };
+    a.len() == b.len() && a.iter().zip(b).all(|(a, b)| key(a) == key(b))
+}
+
+fn stage_names(stages: &[StageRecord]) -> String {
+    if stages.is_empty() { "none recorded".to_string() } else { stages.iter().map(|s| s.stage.as_str()).collect::<Vec<_>>().join(" -> ") }
+}
+
+/// Refuses to grow `output` when an episode it holds is no longer `input`'s: missing there, of
+/// another length, or with other statistics in a column both have.
+fn check_still_the_input(output: &Dataset, input: &Dataset) -> Result<()> {
+    let inputs: std::collections::HashMap<i64, EpisodeRecord> = input.episode_records()?.into_iter().map(|e| (e.episode_index, e)).collect();
+    let refuse = |episode: i64, why: String| {
+        Error::data(
+            Location::file(input.root()).episode(episode),
+            format!("{why} since {} was made from it; remove {} to recompute it", output.root().display(), output.root().display()),
+        )
+    };
+    for record in output.episode_records()? {
+        let e = record.episode_index;
+        let Some(was) = inputs.get(&e) else { return Err(refuse(e, "the episode is no longer in the input".into())) };
+        if was.length != record.length {
+            return Err(refuse(e, format!("the episode has {} frames, not the {} it had", was.length, record.length)));
+        }
+        if let Some((column, _)) = record.stats.iter().find(|(column, s)| was.stats.get(*column).is_some_and(|now| now != *s)) {
+            return Err(refuse(e, format!("its column {column} changed (other statistics)")));
+        }
+    }
+    Ok(())
 }
 
 fn planned_schema(planned: &Planned) -> arrow::datatypes::SchemaRef {

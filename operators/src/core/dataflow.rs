@@ -391,11 +391,18 @@ impl OnlineSender {
     pub fn end_episode(&self, episode: i64) -> Result<()> {
         self.sender.send(SourceItem::EndEpisode(episode)).map_err(|_| Error::Dataflow("online dataflow has stopped".into()))
     }
+    /// Items waiting in the channel (at most its capacity).
+    pub fn queued(&self) -> usize {
+        self.sender.len()
+    }
 }
 
-/// An online source of `schema` frames and its sender.
-pub fn online(schema: SchemaRef) -> (OnlineSender, OnlineSource) {
-    let (sender, receiver) = crossbeam_channel::unbounded();
+/// An online source of `schema` frames and its sender. The channel holds at most `capacity`
+/// items (frame batches and episode ends); a sender finding it full waits, and the source
+/// takes no more while [`RunOptions::max_in_flight`] episodes are in the dataflow, so a slow
+/// stage stalls the sender instead of growing memory.
+pub fn online(schema: SchemaRef, capacity: usize) -> (OnlineSender, OnlineSource) {
+    let (sender, receiver) = crossbeam_channel::bounded(capacity.max(1));
     (OnlineSender { sender }, OnlineSource { schema, receiver: Mutex::new(Some(receiver)) })
 }
 

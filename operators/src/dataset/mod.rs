@@ -14,6 +14,7 @@
 //! under `DIR.partial/` and renames it into place last, so a killed writer never leaves a
 //! dataset that reads as complete, and a rerun resumes from the files it had closed.
 
+mod append;
 pub mod info;
 pub mod reader;
 pub mod stats;

@@ -103,6 +103,12 @@ impl Dataset {
         Ok(Self { root: root.to_path_buf(), info, schema, file_schema, tasks, episodes, files })
     }
 
+    /// The episode rows with their tasks and statistics (which [`Self::episodes`] leaves out),
+    /// read from the episodes table again.
+    pub fn episode_records(&self) -> Result<Vec<EpisodeRecord>> {
+        super::append::full_episode_records(self)
+    }
+
     /// The dataset's directory.
     pub fn root(&self) -> &Path {
         &self.root
@@ -349,7 +355,7 @@ impl Iterator for EpisodeReader<'_> {
 }
 
 /// Reads a whole small Parquet file into one batch.
-fn read_whole(path: &Path) -> Result<RecordBatch> {
+pub(crate) fn read_whole(path: &Path) -> Result<RecordBatch> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
     // The builder's schema keeps the file's metadata (pandas' index columns); the reader's does not.

@@ -14,6 +14,16 @@
 //! episodes in [`DatasetWriter::committed`], so the caller skips them; with another
 //! fingerprint the stale staging directory is discarded.
 //!
+//! # Appending
+//! [`DatasetWriter::append`] grows a complete dataset (one wksp or LeRobot wrote) with new
+//! episodes: the old files are hard-linked into the staging directory, the new episodes are
+//! written beside them, and [`DatasetWriter::finish`] writes the metadata of the whole and swaps
+//! the grown dataset in atomically ([`super::append`]). A reader sees the old dataset or the
+//! grown one, never a mix; a killed append leaves the old one and resumes like a write. The
+//! old dataset's last data file, if a writer of the whole would still have added episodes to
+//! it, is written again with the new ones, so that growing a wksp dataset gives the files a
+//! single writer of all its episodes gives.
+//!
 //! # Videos
 //! With [`WriterOptions::video`], every image column is stored as a `dtype: video` feature
 //! instead of PNG bytes in the data files: each episode's frames of each camera become one MP4
@@ -130,6 +140,11 @@ pub struct DatasetWriter {
     options: WriterOptions,
     progress: Progress,
     open: Option<OpenFile>,
+    /// Appending: [`Self::finish`] replaces the complete dataset at `root` instead of creating it.
+    replaces: bool,
+    /// Appending to a dataset of another column order: where each of its columns is in the
+    /// episodes given.
+    reorder: Option<Vec<usize>>,
     /// Held while writing: a second writer of the same output fails at once.
     _lock: DirLock,
 }
@@ -151,6 +166,7 @@ impl DatasetWriter {
             feature_of(f, None)?;
             super::stored::check_columns(f)?;
         }
+        let (stored_columns, stored, videos) = stored_layout(&schema, &options)?;
         let staging = partial_dir(root);
         let fingerprint = resume_key(&meta.fingerprint(), &options);
         let progress = match read_progress(&staging)? {
@@ -168,19 +184,138 @@ impl DatasetWriter {
                 p
             }
         };
-        let videos: Vec<(String, [usize; 3])> = match options.video {
-            true => schema.fields().iter().filter_map(|f| Some((f.name().clone(), crate::core::schema::image_shape(f)?))).collect(),
-            false => Vec::new(),
+        Ok(Self {
+            root: root.to_path_buf(),
+            staging,
+            schema,
+            stored,
+            stored_columns,
+            videos,
+            meta,
+            options,
+            progress,
+            open: None,
+            replaces: false,
+            reorder: None,
+            _lock: lock,
+        })
+    }
+
+    /// Starts (or resumes) appending episodes of `schema` to the complete dataset at `root`;
+    /// see the module docs. Its episodes are [`Self::committed`]; new episodes must come after
+    /// them. `meta` describes the grown dataset (its `stages`, the provenance of the whole; the
+    /// dataset's tasks first); names and robot type missing from it are kept from the dataset.
+    /// The chunk size is the dataset's.
+    pub fn append(root: &Path, schema: SchemaRef, mut meta: DatasetMeta, mut options: WriterOptions) -> Result<Self> {
+        let lock = DirLock::acquire(root, "output")?;
+        let base = super::Dataset::open(root)?;
+        // New episodes are written in the dataset's column order.
+        let order = super::append::check_appendable(&base, &schema, meta.fps, &meta.tasks, options.video)?;
+        let reorder = (!order.iter().copied().eq(0..order.len())).then(|| order.clone());
+        let schema = match &reorder {
+            Some(order) => Arc::new(schema.project(order)?),
+            None => schema,
         };
-        if let Some((name, [h, w, _])) = videos.iter().find(|(_, [h, w, _])| h % 2 == 1 || w % 2 == 1) {
-            return Err(Error::schema(
-                Location::default().column(name),
-                format!("{h}x{w} frames cannot be stored as video: H.264 in yuv420p needs even sides"),
-            ));
+        options.chunks_size = base.info().chunks_size.max(1);
+        meta.robot_type = meta.robot_type.or_else(|| base.info().robot_type.clone());
+        for (name, feature) in &base.info().features {
+            if let Some(names) = &feature.names {
+                meta.names.entry(name.clone()).or_insert_with(|| names.clone());
+            }
         }
-        let stored_columns: Vec<usize> = (0..schema.fields().len()).filter(|&i| !videos.iter().any(|(v, _)| v == schema.field(i).name())).collect();
-        let stored = super::stored::stored_schema(&schema.project(&stored_columns)?);
-        Ok(Self { root: root.to_path_buf(), staging, schema, stored, stored_columns, videos, meta, options, progress, open: None, _lock: lock })
+        let (stored_columns, stored, videos) = stored_layout(&schema, &options)?;
+        let records = super::append::full_episode_records(&base)?;
+        let files: Vec<(usize, usize)> = records.iter().map(|r| (r.data_chunk_index, r.data_file_index)).fold(Vec::new(), |mut files, f| {
+            if files.last() != Some(&f) {
+                files.push(f);
+            }
+            files
+        });
+        // The last file is written again only where it is wksp's own layout and stored form,
+        // as a writer of the whole would have gone on filling it.
+        let rewrite = files.last().copied().filter(|&(chunk, file)| {
+            let position = files.len() - 1;
+            base.info().wksp_version.is_some()
+                && (chunk, file) == (position / options.chunks_size, position % options.chunks_size)
+                && parquet_schema(&root.join(data_file_path(chunk, file))).is_some_and(|s| s.fields() == stored.fields())
+        });
+        let staging = partial_dir(root);
+        let key = format!("{}+append:{}", resume_key(&meta.fingerprint(), &options), base.info().identity());
+        let progress = match read_progress(&staging)? {
+            Some(p) if p.fingerprint == key => {
+                discard_uncommitted(&staging, &p)?;
+                p
+            }
+            _ => {
+                if staging.exists() {
+                    std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+                }
+                std::fs::create_dir_all(staging.join("meta")).map_err(|e| Error::io(&staging, e))?;
+                let kept: Vec<(usize, usize)> = files.iter().copied().filter(|f| Some(*f) != rewrite).collect();
+                let episodes: Vec<EpisodeRecord> = records.iter().filter(|r| Some((r.data_chunk_index, r.data_file_index)) != rewrite).cloned().collect();
+                let known = base.info().wksp_data_sha256.clone().unwrap_or_default();
+                let mut hashes: Vec<String> = kept.iter().filter_map(|&(c, f)| known.get(&data_file_path(c, f)).cloned()).collect();
+                if hashes.len() != kept.len() {
+                    hashes.clear(); // hashed by reading them at finish
+                }
+                for &(chunk, file) in &kept {
+                    let relative = data_file_path(chunk, file);
+                    super::append::link_or_copy(&root.join(&relative), &staging.join(&relative))?;
+                }
+                for record in &episodes {
+                    link_videos(root, &staging, record)?;
+                }
+                let p = Progress { fingerprint: key, files: kept, hashes, episodes };
+                write_progress(&staging, &p)?;
+                p
+            }
+        };
+        let mut writer = Self {
+            root: root.to_path_buf(),
+            staging,
+            schema,
+            stored,
+            stored_columns,
+            videos,
+            meta,
+            options,
+            progress,
+            open: None,
+            replaces: true,
+            reorder,
+            _lock: lock,
+        };
+        if let Some(file) = rewrite.filter(|f| !writer.progress.files.contains(f)) {
+            let episodes: Vec<EpisodeRecord> = records.into_iter().filter(|r| (r.data_chunk_index, r.data_file_index) == file).collect();
+            writer.write_again(root, file, &episodes)?;
+        }
+        Ok(writer)
+    }
+
+    /// Writes the episodes of the old dataset's data file `file` (at `root`) into the open file
+    /// again, as they were first written: one write per episode, the same size checks.
+    fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: &[EpisodeRecord]) -> Result<()> {
+        let path = root.join(data_file_path(chunk, file));
+        let rows = super::reader::read_whole(&path)?;
+        let start = episodes.first().map_or(0, |e| e.dataset_from_index);
+        for record in episodes {
+            link_videos(root, &self.staging, record)?;
+            let frames = rows.slice((record.dataset_from_index - start) as usize, record.length);
+            let frames = RecordBatch::try_new(self.stored.clone(), frames.columns().to_vec())?;
+            if self.open.is_none() {
+                self.open = Some(self.open_file()?);
+            }
+            let open = self.open.as_mut().ok_or_else(|| Error::Internal("no open data file".into()))?;
+            if (open.chunk, open.file) != (chunk, file) {
+                return Err(Error::Internal(format!("rewriting data file {chunk}/{file} into {}/{}", open.chunk, open.file)));
+            }
+            open.writer.write(&frames).map_err(|e| Error::parquet(&open.tmp, e))?;
+            open.episodes.push(record.clone());
+            if open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
+                self.close_file()?;
+            }
+        }
+        Ok(())
     }
 
     /// Episodes a writer of `root` with `fingerprint` would resume from, read without touching
@@ -190,9 +325,24 @@ impl DatasetWriter {
         Ok(read_progress(&partial_dir(root))?.filter(|p| p.fingerprint == key).map(|p| p.episodes).unwrap_or_default())
     }
 
-    /// Episodes already written by an earlier, interrupted writer of the same output.
-    pub fn committed(&self) -> &[EpisodeRecord] {
-        &self.progress.episodes
+    /// The episodes an appending writer of `root` with `fingerprint` would start from (the
+    /// dataset's and those of an interrupted append), read without touching anything.
+    pub fn committed_in_append(root: &Path, fingerprint: &str, options: &WriterOptions) -> Result<Vec<i64>> {
+        let base = super::Dataset::open(root)?;
+        let options = WriterOptions { chunks_size: base.info().chunks_size.max(1), ..*options };
+        let key = format!("{}+append:{}", resume_key(fingerprint, &options), base.info().identity());
+        let mut episodes: Vec<i64> = base.episodes().iter().map(|e| e.episode_index).collect();
+        if let Some(p) = read_progress(&partial_dir(root))?.filter(|p| p.fingerprint == key) {
+            let last = episodes.last().copied();
+            episodes.extend(p.episodes.iter().map(|e| e.episode_index).filter(|e| last.is_none_or(|l| *e > l)));
+        }
+        Ok(episodes)
+    }
+
+    /// Episodes already written: by an earlier, interrupted writer of the same output, and,
+    /// when appending, the dataset's own.
+    pub fn committed(&self) -> Vec<&EpisodeRecord> {
+        self.progress.episodes.iter().chain(self.open.iter().flat_map(|o| &o.episodes)).collect()
     }
 
     /// The schema of the frames.
@@ -206,6 +356,14 @@ impl DatasetWriter {
 
     /// Appends one episode's frames.
     pub fn write_episode(&mut self, frames: &RecordBatch) -> Result<()> {
+        let reordered;
+        let frames = match &self.reorder {
+            Some(order) => {
+                reordered = frames.project(order)?;
+                &reordered
+            }
+            None => frames,
+        };
         if frames.schema().fields() != self.schema.fields() {
             return Err(Error::Internal(format!("episode batch schema {:?} differs from the writer's {:?}", frames.schema(), self.schema)));
         }
@@ -257,7 +415,10 @@ impl DatasetWriter {
     /// Encodes each video column of one episode's `frames` as the MP4 of the next episode
     /// position; returns their spans.
     fn write_videos(&self, frames: &RecordBatch, episode: i64) -> Result<IndexMap<String, VideoSpan>> {
-        let position = self.progress.episodes.len() + self.open.as_ref().map_or(0, |o| o.episodes.len());
+        // One file per episode and camera, after every file the dataset has (a dataset LeRobot
+        // wrote may hold several episodes per file).
+        let written = self.progress.episodes.iter().chain(self.open.iter().flat_map(|o| &o.episodes));
+        let position = written.flat_map(|e| e.videos.values()).map(|s| s.chunk_index * self.options.chunks_size + s.file_index + 1).max().unwrap_or(0);
         let (chunk, file) = (position / self.options.chunks_size, position % self.options.chunks_size);
         let mut spans = IndexMap::new();
         for (name, [height, width, _]) in &self.videos {
@@ -304,7 +465,7 @@ impl DatasetWriter {
     }
 
     fn open_file(&self) -> Result<OpenFile> {
-        let n = self.progress.files.len();
+        let n = self.progress.files.iter().map(|&(c, f)| c * self.options.chunks_size + f + 1).max().unwrap_or(0);
         let (chunk, file) = (n / self.options.chunks_size, n % self.options.chunks_size);
         let path = self.staging.join(data_file_path(chunk, file));
         let dir = path.parent().ok_or_else(|| Error::Internal("data path has no parent".into()))?;
@@ -396,7 +557,11 @@ impl DatasetWriter {
         write_json(&self.staging.join(INFO_PATH), &info)?;
         let progress = self.staging.join("progress.json");
         std::fs::remove_file(&progress).map_err(|e| Error::io(&progress, e))?;
-        std::fs::rename(&self.staging, &self.root).map_err(|e| Error::io(&self.root, e))?;
+        if self.replaces {
+            super::append::replace_dir(&self.staging, &self.root)?;
+        } else {
+            std::fs::rename(&self.staging, &self.root).map_err(|e| Error::io(&self.root, e))?;
+        }
         Ok(info)
     }
 }
@@ -416,6 +581,36 @@ impl Write for HashingFile {
     fn flush(&mut self) -> std::io::Result<()> {
         self.file.flush()
     }
+}
+
+/// Which columns the data files hold, in their stored form, and which are stored as videos.
+#[allow(clippy::type_complexity)]
+fn stored_layout(schema: &SchemaRef, options: &WriterOptions) -> Result<(Vec<usize>, SchemaRef, Vec<(String, [usize; 3])>)> {
+    let videos: Vec<(String, [usize; 3])> = match options.video {
+        true => schema.fields().iter().filter_map(|f| Some((f.name().clone(), crate::core::schema::image_shape(f)?))).collect(),
+        false => Vec::new(),
+    };
+    if let Some((name, [h, w, _])) = videos.iter().find(|(_, [h, w, _])| h % 2 == 1 || w % 2 == 1) {
+        return Err(Error::schema(Location::default().column(name), format!("{h}x{w} frames cannot be stored as video: H.264 in yuv420p needs even sides")));
+    }
+    let stored_columns: Vec<usize> = (0..schema.fields().len()).filter(|&i| !videos.iter().any(|(v, _)| v == schema.field(i).name())).collect();
+    let stored = super::stored::stored_schema(&schema.project(&stored_columns)?);
+    Ok((stored_columns, stored, videos))
+}
+
+/// The Arrow schema a Parquet file's footer gives, if it can be read.
+fn parquet_schema(path: &Path) -> Option<SchemaRef> {
+    let file = File::open(path).ok()?;
+    parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).ok().map(|b| b.schema().clone())
+}
+
+/// Links an old episode's videos (at `root`) into `staging`.
+fn link_videos(root: &Path, staging: &Path, record: &EpisodeRecord) -> Result<()> {
+    for (name, span) in &record.videos {
+        let relative = video_file_path(name, span.chunk_index, span.file_index);
+        super::append::link_or_copy(&root.join(&relative), &staging.join(&relative))?;
+    }
+    Ok(())
 }
 
 /// The staging directory of a dataset being written at `root`.

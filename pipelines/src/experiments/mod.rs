@@ -32,7 +32,7 @@ pub type Log<'a> = &'a (dyn Fn(&str) + Sync);
 /// Runs one pipeline on `workers` threads of this process (an output that is up to date is
 /// left alone) and returns its output directory.
 pub fn pipeline(workers: usize, source: SourceConfig, stages: Vec<StageConfig>, output: PathBuf) -> Result<PathBuf> {
-    let config = PipelineConfig { source, stages, output: output.clone() };
+    let config = PipelineConfig { source, stages, output: output.clone(), append: false };
     let timely = match workers {
         0 | 1 => timely::Config::thread(),
         w => timely::Config::process(w),
