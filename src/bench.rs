@@ -370,3 +370,69 @@ fn vit_s14(dir: &std::path::Path) -> Result<()> {
     candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))?;
     Ok(())
 }
+
+/// `wksp bench --online`: the PointGoal pipeline (`data/pipelines/point-goal.toml`: collect,
+/// noisy oracle labels, the Wksp rule) run over `episodes` episodes from scratch, then grown by
+/// `added` episodes with `append` (collect the new ones, label them, commit the grown output),
+/// then one frame of the result relabeled in place; each wall time, and the ratio of the
+/// append to the full run, in one run on this machine. Writes into a temporary directory.
+pub fn online(episodes: usize, added: usize, workers: usize) -> Result<()> {
+    use wksp::operators::dataset::WriterOptions;
+    use wksp::pipelines::relabel::{Correction, relabel};
+    use wksp::pipelines::{PipelineConfig, SourceConfig, run_pipeline};
+
+    let text = include_str!("../data/pipelines/point-goal.toml");
+    let mut config = PipelineConfig::from_toml(text, "data/pipelines/point-goal.toml")?;
+    let dir = tempfile::tempdir()?;
+    config.output = dir.path().join("point-goal-events");
+    let SourceConfig::Collect(collect) = &mut config.source else { anyhow::bail!("the PointGoal pipeline collects its episodes") };
+    collect.episodes = episodes;
+    let timely = || if workers > 1 { timely::Config::process(workers) } else { timely::Config::thread() };
+    let time = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+        let start = Instant::now();
+        f()?;
+        Ok(start.elapsed().as_secs_f64())
+    };
+    let full = time(&mut || Ok(run_pipeline(&config, timely(), WriterOptions::default(), None).map(|_| ())?))?;
+    let mut grown = config.clone();
+    grown.append = true;
+    if let SourceConfig::Collect(c) = &mut grown.source {
+        c.episodes = episodes + added;
+    }
+    let append = time(&mut || {
+        let summary = run_pipeline(&grown, timely(), WriterOptions::default(), None)?;
+        anyhow::ensure!(summary.grown_from == Some(episodes), "the output did not grow from {episodes} episodes");
+        Ok(())
+    })?;
+    let output = grown.output.clone();
+    let frames = wksp::operators::dataset::Dataset::open(&output)?.episodes()[0].length;
+    let correction = Correction { episode: (episodes / 2) as i64, frame: (frames / 2) as i64, answer: true };
+    // Whatever the frame held, one of the two answers changes it.
+    let mut relabeled = 0;
+    let relabel_s = time(&mut || {
+        for answer in [true, false] {
+            let summary = relabel(&output, &[Correction { answer, ..correction }], "bench")?;
+            if summary.info.is_some() {
+                relabeled = summary.recomputed.len().max(summary.rewritten.len());
+                return Ok(());
+            }
+        }
+        anyhow::bail!("neither answer changed the frame")
+    })?;
+    let result = json!({
+        "pipeline": "data/pipelines/point-goal.toml",
+        "workers": workers,
+        "episodes": episodes,
+        "added": added,
+        "full_run_s": full,
+        "append_and_rerun_s": append,
+        "append_over_full": append / full,
+        "relabel_one_frame_s": relabel_s,
+        "relabel_recomputed_episodes": relabeled,
+    });
+    println!("full run of {episodes} episodes: {full:.2} s");
+    println!("append {added} and rerun: {append:.3} s ({:.1}% of the full run)", 100.0 * append / full);
+    println!("relabel one frame: {relabel_s:.3} s ({relabeled} episode recomputed)");
+    println!("{result}");
+    Ok(())
+}

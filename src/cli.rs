@@ -35,6 +35,8 @@ pub enum Command {
     Events(EventsArgs),
     /// Build salient sets S_t (events persist, transients at their frame) from post-processed events.
     Salient(SalientArgs),
+    /// Correct event answers in place: sets `label.event` and recomputes the later stages (events, point, salient) of the episodes it changes only.
+    Relabel(RelabelArgs),
     /// Train the workspace encoder and set decoder on a dataset with salient sets.
     TrainEncoder(TrainEncoderArgs),
     /// Embed every frame with a trained encoder (adds `workspace.token`).
@@ -66,6 +68,26 @@ pub enum Command {
     Run(RunArgs),
     /// Bound a VLM response cache: remove the least recently used replies until it holds at most --max-mb.
     CachePrune(CachePruneArgs),
+}
+
+/// `wksp relabel`.
+#[derive(Args)]
+#[command(group = clap::ArgGroup::new("which").required(true).args(["corrections", "episode"]))]
+pub struct RelabelArgs {
+    /// The dataset, relabeled in place (atomically: a reader sees it before or after).
+    pub dir: PathBuf,
+    /// Corrections: Parquet or CSV with columns episode_index, frame_index, answer (yes/no or Boolean).
+    #[arg(long)]
+    pub corrections: Option<PathBuf>,
+    /// One correction: the episode...
+    #[arg(long, requires_all = ["frame", "answer"], conflicts_with = "corrections")]
+    pub episode: Option<i64>,
+    /// ...its frame...
+    #[arg(long, requires = "episode")]
+    pub frame: Option<i64>,
+    /// ...and the answer: yes or no.
+    #[arg(long, requires = "episode")]
+    pub answer: Option<String>,
 }
 
 /// Workers and processes of the timely dataflow (timely's own -n/-p/-h options).
@@ -173,9 +195,17 @@ pub struct CollectArgs {
     #[serde(skip)]
     pub config: Option<PathBuf>,
     /// Output dataset directory.
-    #[arg(long)]
+    #[arg(long, required_unless_present = "stream_to")]
     #[serde(skip)]
-    pub out: PathBuf,
+    pub out: Option<PathBuf>,
+    /// Stream the episodes to a `[source] kind = "stream"` run listening at ADDR (host:port) instead of writing a dataset.
+    #[arg(long, value_name = "ADDR", conflicts_with = "out")]
+    #[serde(skip)]
+    pub stream_to: Option<String>,
+    /// --stream-to: send only the episodes e with e mod N = K (K/N), so that N senders share a collection.
+    #[arg(long, value_name = "K/N", default_value = "0/1", requires = "stream_to")]
+    #[serde(skip)]
+    pub shard: String,
     #[command(flatten)]
     #[serde(skip)]
     pub dataflow: DataflowArgs,
@@ -850,6 +880,12 @@ pub struct BenchArgs {
     /// Time the vision path instead: tokenization frames/s and labeling against a 50 ms loopback server.
     #[arg(long)]
     pub vision: bool,
+    /// Time the online path instead: the PointGoal pipeline over --online-episodes from scratch, grown by 10 with --append, and one frame relabeled.
+    #[arg(long)]
+    pub online: bool,
+    /// --online: episodes of the full run.
+    #[arg(long, default_value_t = 1000, requires = "online")]
+    pub online_episodes: usize,
     /// Load the policy server instead: this policy run behind `wksp serve` on loopback, N clients rolling out --serve-task.
     #[arg(long)]
     pub serve: Option<PathBuf>,

@@ -35,6 +35,7 @@ fn main() {
         Command::Point(a) => point(a),
         Command::Events(a) => events(a),
         Command::Salient(a) => salient(a),
+        Command::Relabel(a) => relabel(a),
         Command::TrainEncoder(a) => train_encoder(a),
         Command::Encode(a) => {
             let stage = StageConfig::Encode(wksp::operators::stages::encode::EncodeConfig { run: a.run.clone(), seed: a.seed });
@@ -46,6 +47,7 @@ fn main() {
         Command::ExportPolicy(a) => export_policy(a),
         Command::Experiment(a) => experiment(a),
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
+        Command::Bench(a) if a.online => bench::online(a.online_episodes, 10, 1),
         Command::Bench(a) if a.serve.is_some() => bench_serve(a),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
         Command::Render(a) if a.mp4 => inspect::episode_video(&a.dir, a.episode, &a.camera, &a.out).map(|line| println!("{line}")).map_err(Into::into),
@@ -77,6 +79,37 @@ fn main() {
         eprintln!("error: {}", error_line(&e));
         std::process::exit(1);
     }
+}
+
+/// `wksp relabel`: corrections from a file or the flags, applied in place.
+fn relabel(a: &cli::RelabelArgs) -> Result<()> {
+    use wksp::pipelines::relabel::{self, Correction};
+    let started = std::time::Instant::now();
+    let (corrections, origin) = match (&a.corrections, a.episode, a.frame, &a.answer) {
+        (Some(file), ..) => (relabel::read_corrections(file)?, file.display().to_string()),
+        (None, Some(episode), Some(frame), Some(answer)) => {
+            let answer = relabel::parse_answer(answer).with_context(|| format!("--answer {answer}: expected yes or no"))?;
+            (vec![Correction { episode, frame, answer }], "--episode/--frame/--answer".to_string())
+        }
+        _ => bail!("give --corrections FILE, or --episode E --frame F --answer yes|no"),
+    };
+    let summary = relabel::relabel(&a.dir, &corrections, &origin)?;
+    let seconds = started.elapsed().as_secs_f64();
+    if summary.info.is_none() {
+        println!("{}: {} corrections, no answer changed; nothing written ({seconds:.2} s)", a.dir.display(), summary.corrections);
+        return Ok(());
+    }
+    println!(
+        "relabeled {}: {} frames changed in {} episodes ({} with new events); recomputed {} for {} episodes ({} by the differential rule) in {seconds:.2} s",
+        a.dir.display(),
+        summary.changed_frames,
+        summary.rewritten.len(),
+        summary.events_changed,
+        if summary.stages.is_empty() { "nothing".to_string() } else { summary.stages.join(" -> ") },
+        summary.rewritten.len(),
+        summary.recomputed.len(),
+    );
+    Ok(())
 }
 
 /// The error and its causes on one line. wksp's own errors already end with their cause
@@ -122,7 +155,8 @@ fn with_default(flags: &impl Serialize, file: Option<&Path>, key: &str, default:
 fn collect(args: &cli::CollectArgs) -> Result<()> {
     let config: CollectConfig = resolve_table(toml::Table::new(), args.config.as_deref(), args)
         .or_else(|e| if args.task.is_none() && args.config.is_none() { bail!("--task is required (e.g. --task point-goal): {e}") } else { Err(e.into()) })?;
-    let pipeline = PipelineConfig { source: SourceConfig::Collect(config), stages: vec![], output: args.out.clone(), append: args.dataflow.append };
+    let Some(out) = &args.out else { return stream_to(&config, args) };
+    let pipeline = PipelineConfig { source: SourceConfig::Collect(config), stages: vec![], output: out.clone(), append: args.dataflow.append };
     let start = std::time::Instant::now();
     let summary = run_with_progress("collect", &pipeline, &args.dataflow)?;
     let wall = start.elapsed().as_secs_f64();
@@ -136,6 +170,23 @@ fn collect(args: &cli::CollectArgs) -> Result<()> {
             simulated / wall / workers
         );
     }
+    Ok(())
+}
+
+/// `wksp collect --stream-to ADDR`: this shard's expert episodes streamed to a stream source.
+fn stream_to(config: &CollectConfig, args: &cli::CollectArgs) -> Result<()> {
+    let address = args.stream_to.as_deref().context("--out or --stream-to is required")?;
+    let (k, n) = args
+        .shard
+        .split_once('/')
+        .and_then(|(k, n)| Some((k.trim().parse::<usize>().ok()?, n.trim().parse::<usize>().ok()?)))
+        .filter(|(k, n)| k < n)
+        .with_context(|| format!("--shard {}: expected K/N with K < N, such as 0/2", args.shard))?;
+    let task = config.task.build()?;
+    let schema = task.schema();
+    let episodes = (k..config.episodes).step_by(n).map(|e| task.demonstrate(config.seed, e as i64).map(|d| d.frames));
+    let sent = wksp::pipelines::stream::send_episodes(address, &schema, episodes)?;
+    println!("streamed {sent} episodes of {} to {address} (shard {k}/{n})", task.name());
     Ok(())
 }
 
@@ -400,6 +451,11 @@ fn run(args: &cli::RunArgs) -> Result<()> {
     if args.follow {
         return follow(&config, args);
     }
+    if let SourceConfig::Stream(stream) = &config.source {
+        // Ctrl-C ends the streams; the episodes complete by then are committed.
+        ctrlc::set_handler(wksp::pipelines::stream::stop_streams).context("installing the Ctrl-C handler")?;
+        eprintln!("wksp run: listening on {} for {} sender(s) (Ctrl-C stops)", stream.listen, stream.senders);
+    }
     let summary = run_with_progress("run", &config, &args.dataflow)?;
     if summary.info.is_some() {
         write_stdout(&inspect::summary(&Dataset::open(&summary.output)?, false)?)?;
@@ -444,6 +500,7 @@ fn source_path(config: &PipelineConfig) -> String {
     match &config.source {
         SourceConfig::Dataset { path } => path.display().to_string(),
         SourceConfig::Collect(_) => "a collect source".into(),
+        SourceConfig::Stream(stream) => format!("a stream on {}", stream.listen),
     }
 }
 

@@ -960,3 +960,89 @@ fn a_followed_input_grows_the_output_as_it_is_appended_to_and_ctrl_c_closes_it_a
     assert_eq!(read_as_complete(&d("events")), Some(50));
     assert_same_dataset(&d("events-all"), &d("events"));
 }
+
+/// The data files of a dataset (its info.json lists them), relative path -> bytes.
+fn data_files(root: &Path) -> Vec<(String, Vec<u8>)> {
+    let info = Dataset::open(root).unwrap().info().clone();
+    let mut names: Vec<String> = info.wksp_data_sha256.unwrap().keys().cloned().collect();
+    names.sort();
+    names.into_iter().map(|f| (f.clone(), std::fs::read(root.join(&f)).unwrap())).collect()
+}
+
+#[test]
+fn a_stream_run_takes_episodes_from_wksp_collect_and_the_python_sender_as_the_offline_run_would() {
+    let dir = tempfile::tempdir().unwrap();
+    let (demos, offline, streamed) = (dir.path().join("demos"), dir.path().join("offline"), dir.path().join("streamed"));
+    ok(&["collect", "--task", "point-goal", "--horizon", "16", "--episodes", "12", "--seed", "4", "--out", s(&demos)]);
+    let label = "[[stages]]\nstage = 'label'\nlabeler = 'oracle'\nfalse_positive_rate = 0.1\n";
+    let pipeline = dir.path().join("offline.toml");
+    std::fs::write(
+        &pipeline,
+        format!("output = '{}'\n[source]\nkind = 'collect'\ntask = 'point-goal'\nhorizon = 16\nepisodes = 12\nseed = 4\n{label}", s(&offline)),
+    )
+    .unwrap();
+    ok(&["run", s(&pipeline)]);
+    let address = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string();
+    let pipeline = dir.path().join("stream.toml");
+    let toml = format!("output = '{}'\n[source]\nkind = 'stream'\ntask = 'point-goal'\nhorizon = 16\nlisten = '{address}'\nsenders = 2\n{label}", s(&streamed));
+    std::fs::write(&pipeline, toml).unwrap();
+    let (run_tx, run_rx) = std::sync::mpsc::channel();
+    std::thread::spawn({
+        let pipeline = pipeline.clone();
+        move || run_tx.send(Command::new(env!("CARGO_BIN_EXE_wksp")).args(["run", s(&pipeline), "--workers", "2"]).output()).unwrap()
+    });
+    // Even episodes from the simulator, odd ones replayed from the dataset's files by pyarrow.
+    let collect = std::thread::spawn({
+        let address = address.clone();
+        move || ok(&["collect", "--task", "point-goal", "--horizon", "16", "--episodes", "12", "--seed", "4", "--stream-to", &address, "--shard", "0/2"])
+    });
+    let python = Command::new("python3")
+        .args(["examples/stream_sender.py", s(&demos), &address, "--shard", "1/2"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap();
+    assert!(python.status.success(), "{}", String::from_utf8_lossy(&python.stderr));
+    assert!(collect.join().unwrap().contains("streamed 6 episodes"));
+    let run = run_rx.recv_timeout(std::time::Duration::from_secs(120)).unwrap().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert_eq!(data_files(&streamed), data_files(&offline), "the streamed output is the offline run's, file for file");
+
+    // A sender cut mid-stream is named with its episode, which never reaches the output.
+    let cut = dir.path().join("cut");
+    std::fs::write(&pipeline, format!("output = '{}'\n[source]\nkind = 'stream'\ntask = 'point-goal'\nhorizon = 16\nlisten = '{address}'\n", s(&cut))).unwrap();
+    let run = std::thread::spawn({
+        let pipeline = pipeline.clone();
+        move || wksp(&["run", s(&pipeline)])
+    });
+    let python = Command::new("python3")
+        .args(["examples/stream_sender.py", s(&demos), &address, "--cut-after-bytes", "9000"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap();
+    assert!(python.status.success(), "{}", String::from_utf8_lossy(&python.stderr));
+    let run = run.join().unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    let line = stderr.lines().find(|l| l.contains("broke off")).unwrap_or_else(|| panic!("{stderr}"));
+    assert!(line.contains("sender 127.0.0.1:") && line.contains("episode"), "{line}");
+    let kept = Dataset::open(&cut).unwrap();
+    assert!(kept.episodes().len() < 12 && kept.episodes().iter().all(|e| e.length == 16), "only whole episodes are kept");
+}
+
+#[test]
+fn relabel_corrects_one_frame_in_place_and_names_a_bad_correction() {
+    let dir = tempfile::tempdir().unwrap();
+    let (demos, labels, events) = (dir.path().join("demos"), dir.path().join("labels"), dir.path().join("events"));
+    ok(&["collect", "--task", "point-goal", "--horizon", "16", "--episodes", "6", "--seed", "4", "--out", s(&demos)]);
+    ok(&["label", s(&demos), "--out", s(&labels)]);
+    ok(&["events", s(&labels), "--rule", "wksp", "--min-event-separation-steps", "4", "--max-events", "1", "--out", s(&events)]);
+    // The clean oracle says no at frame 15 (the goal is shown early): a yes there is a new event.
+    let out = ok(&["relabel", s(&events), "--episode", "2", "--frame", "15", "--answer", "yes"]);
+    assert!(out.contains("1 frames changed in 1 episodes") && out.contains("recomputed events for 1 episodes (1 by the differential rule)"), "{out}");
+    let info = ok(&["info", s(&events)]);
+    assert!(info.contains("relabel"), "{info}");
+    let err = fails(&["relabel", s(&events), "--episode", "9", "--frame", "0", "--answer", "yes"]);
+    assert!(err.contains("episode 9") && err.contains("no such episode"), "{err}");
+    let err = fails(&["relabel", s(&events), "--episode", "1", "--frame", "0", "--answer", "maybe"]);
+    assert!(err.contains("--answer maybe"), "{err}");
+}

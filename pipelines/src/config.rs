@@ -68,6 +68,30 @@ pub enum SourceConfig {
         /// Its directory.
         path: PathBuf,
     },
+    /// Episodes of a task streamed over TCP as Arrow IPC ([`crate::stream`]).
+    Stream(StreamConfig),
+}
+
+/// A stream source's parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StreamConfig {
+    /// The task whose frames are streamed (their schema, fps and task text).
+    #[serde(flatten)]
+    pub task: TaskConfig,
+    /// Where to listen (loopback unless told otherwise).
+    #[serde(default = "default_listen")]
+    pub listen: String,
+    /// The run ends once this many senders have connected and ended their streams.
+    #[serde(default = "default_senders")]
+    pub senders: usize,
+}
+
+fn default_listen() -> String {
+    "127.0.0.1:7070".into()
+}
+
+fn default_senders() -> usize {
+    1
 }
 
 /// Collection parameters.

@@ -9,10 +9,12 @@ pub mod follow;
 pub mod inspect;
 pub mod plot;
 pub mod probe;
+pub mod relabel;
 pub mod resolve;
 pub mod run;
 pub mod serve;
 pub mod source;
+pub mod stream;
 pub mod train;
 pub mod view;
 

@@ -30,6 +30,7 @@ use wksp_operators::{Error, Result};
 
 use crate::config::{CollectConfig, PipelineConfig, SourceConfig, StageConfig};
 use crate::source::DatasetSource;
+use crate::stream::StreamSource;
 
 /// Called with (episodes written, episodes expected) as the writer progresses.
 pub type Progress = Arc<dyn Fn(usize, usize) + Send + Sync>;
@@ -49,6 +50,8 @@ pub struct RunSummary {
     pub expert_success: Option<(usize, usize)>,
     /// Appending: the episodes the output held before this run.
     pub grown_from: Option<usize>,
+    /// A stream source: one line per stream that failed (its episode in progress dropped).
+    pub failures: Vec<String>,
 }
 
 /// The planned source: what it reads, before resuming decides which episodes to skip.
@@ -56,6 +59,7 @@ pub struct RunSummary {
 enum Planned {
     Collect(Arc<dyn Task>, usize, u64),
     Read(Dataset),
+    Stream(Arc<dyn Task>, Arc<StreamSource>),
 }
 
 impl Planned {
@@ -66,6 +70,10 @@ impl Planned {
                 (source.clone(), Some(source))
             }
             Self::Read(dataset) => (Arc::new(DatasetSource::new(dataset, skip.iter().copied())), None),
+            Self::Stream(_, source) => {
+                source.skipping(skip.iter().copied());
+                (source, None)
+            }
         }
     }
 }
@@ -90,10 +98,18 @@ fn plan(source: &SourceConfig, stages: &[StageRef]) -> Result<(Planned, DatasetM
             let expected = dataset.episodes().len();
             (Planned::Read(dataset), meta, expected)
         }
+        SourceConfig::Stream(c) => {
+            let task = c.task.build()?;
+            let config_json = serde_json::json!({ "task": task.name(), "config": task.config_json(), "senders": c.senders });
+            let record = StageRecord { stage: "stream".into(), fingerprint: fingerprint(&["stream", &config_json.to_string()]), config: config_json };
+            let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages: vec![record] };
+            let source = Arc::new(StreamSource::bind(&c.listen, task.schema(), c.senders)?);
+            (Planned::Stream(task, source), meta, 0)
+        }
     };
     let mut previous = match &planned {
         Planned::Read(d) => d.info().identity(),
-        Planned::Collect(..) => meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default(),
+        Planned::Collect(..) | Planned::Stream(..) => meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default(),
     };
     for s in stages {
         let config = s.config_json()?;
@@ -117,7 +133,7 @@ impl EpisodeSink for WriterSink {
         self.writer.write_episode(&frames)?;
         self.written += 1;
         if let Some(p) = &self.progress {
-            p(self.written, self.expected);
+            p(self.written, self.expected.max(self.written));
         }
         Ok(())
     }
@@ -209,10 +225,27 @@ fn run_stages(
     let wanted = meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default();
     let info_path = output.join(INFO_PATH);
     let mut grown_from = None;
+    if let Planned::Stream(..) = &planned {
+        // What a stream holds depends on what is sent: an existing output is never up to date.
+        if append || info_path.exists() {
+            return Err(Error::Config(format!("{}: a stream source writes a new dataset; remove it or choose another output", output.display())));
+        }
+        if matches!(workers.timely.communication, timely::CommunicationConfig::Cluster { .. }) {
+            return Err(Error::Config("a stream source runs in one process (its worker threads: --workers): it listens on one address".into()));
+        }
+    }
     if info_path.exists() && append {
         let existing = DatasetInfo::load(&info_path)?;
         if existing.fingerprint() == wanted {
-            return Ok(RunSummary { output, up_to_date: true, resumed_episodes: 0, info: Some(existing), expert_success: None, grown_from: None });
+            return Ok(RunSummary {
+                output,
+                up_to_date: true,
+                resumed_episodes: 0,
+                info: Some(existing),
+                expert_success: None,
+                grown_from: None,
+                failures: Vec::new(),
+            });
         }
         if !same_pipeline(&existing.wksp_stages, &meta.stages) {
             return Err(Error::Config(format!(
@@ -239,7 +272,15 @@ fn run_stages(
         let has_frames = existing.features.values().any(|f| f.is_frames());
         let same_storage = !has_frames || existing.video_keys().is_empty() != writer_options.video;
         if existing.fingerprint() == wanted && same_storage {
-            return Ok(RunSummary { output, up_to_date: true, resumed_episodes: 0, info: Some(existing), expert_success: None, grown_from: None });
+            return Ok(RunSummary {
+                output,
+                up_to_date: true,
+                resumed_episodes: 0,
+                info: Some(existing),
+                expert_success: None,
+                grown_from: None,
+                failures: Vec::new(),
+            });
         }
         if existing.fingerprint() == wanted {
             let (has, asked) = if writer_options.video { ("PNG frames", "as video") } else { ("videos", "as PNG") };
@@ -267,6 +308,10 @@ fn run_stages(
     } else {
         (None, DatasetWriter::committed_in(&output, &wanted, &writer_options)?.iter().map(|e| e.episode_index).collect())
     };
+    let stream = match &planned {
+        Planned::Stream(_, source) => Some(source.clone()),
+        _ => None,
+    };
     let (source, collect) = planned.source(&committed);
     let info_slot = Arc::new(Mutex::new(None));
     let slot = info_slot.clone();
@@ -278,7 +323,8 @@ fn run_stages(
     };
     dataflow::run(workers, source, stages, make_sink, RunOptions::default())?;
     let info = info_slot.lock().map_err(|_| Error::Internal("info slot poisoned".into()))?.take();
-    Ok(RunSummary { output, up_to_date: false, resumed_episodes: resumed, info, expert_success: collect.map(|c| c.successes()), grown_from })
+    let failures = stream.map(|s| s.failures()).unwrap_or_default();
+    Ok(RunSummary { output, up_to_date: false, resumed_episodes: resumed, info, expert_success: collect.map(|c| c.successes()), grown_from, failures })
 }
 
 /// Whether two provenances describe the same pipeline: the same stages with the same configs,
@@ -327,5 +373,6 @@ fn planned_schema(planned: &Planned) -> arrow::datatypes::SchemaRef {
     match planned {
         Planned::Collect(task, ..) => task.schema(),
         Planned::Read(d) => d.schema().clone(),
+        Planned::Stream(task, _) => task.schema(),
     }
 }

@@ -32,8 +32,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use timely::container::CapacityContainerBuilder;
 use timely::dataflow::channels::pact::Exchange;
-use timely::dataflow::operators::Probe;
 use timely::dataflow::operators::generic::Operator;
+use timely::dataflow::operators::{Concatenate, Probe};
 use timely::dataflow::{InputHandle, ProbeHandle, Stream};
 
 use crate::core::batch::{self, Frames};
@@ -51,6 +51,19 @@ pub enum SourceItem {
     EndEpisode(i64),
     /// Nothing arrived yet (online sources): the worker makes progress meanwhile.
     Idle,
+    /// An item of one of the worker's lanes ([`FrameSource::lanes`]); the items above are lane 0's.
+    Lane(usize, LaneItem),
+}
+
+/// What one lane of a source hands the dataflow.
+#[derive(Debug, Clone)]
+pub enum LaneItem {
+    /// Frames of the lane's current episode.
+    Frames(RecordBatch),
+    /// The episode has no more frames.
+    EndEpisode(i64),
+    /// The lane sends nothing more.
+    Close,
 }
 
 /// A source of frames; one instance is shared by all workers of a process.
@@ -60,6 +73,17 @@ pub trait FrameSource: Send + Sync {
     /// What worker `worker` of `peers` feeds, in increasing episode order. Each episode must
     /// come from exactly one worker.
     fn items(&self, worker: usize, peers: usize) -> Result<Box<dyn Iterator<Item = Result<SourceItem>> + '_>>;
+    /// Independent inputs of every worker, each in increasing episode order on its own (a
+    /// stream source's senders, which interleave): the dataflow holds one timely input per
+    /// lane, so an episode ends once every lane has passed it. Most sources have one.
+    fn lanes(&self) -> usize {
+        1
+    }
+    /// Whether `episode` was abandoned by the source (a stream that broke off inside it): its
+    /// frames went through the stages, but the sink never gets it.
+    fn abandoned(&self, _episode: i64) -> bool {
+        false
+    }
 }
 
 /// Where finished episodes go; it lives on worker 0 of process 0.
@@ -218,7 +242,8 @@ pub fn run(
     let workers = workers.into();
     let output_schema = validate(&source.schema(), &stages)?;
     let process = workers.process();
-    let sink: Arc<Mutex<Option<Box<dyn EpisodeSink>>>> = Arc::new(Mutex::new(if process == 0 { Some(make_sink()?) } else { None }));
+    let make = || -> Result<Box<dyn EpisodeSink>> { Ok(Box::new(SkipAbandoned { inner: make_sink()?, source: source.clone() })) };
+    let sink: Arc<Mutex<Option<Box<dyn EpisodeSink>>>> = Arc::new(Mutex::new(if process == 0 { Some(make()?) } else { None }));
     // Worker 0 hands the sink back; it is finished only once every worker has succeeded, so a
     // failure on another worker never leaves a finished output with episodes missing.
     let finished_sink = sink.clone();
@@ -235,10 +260,12 @@ pub fn run(
             s = op.output_schema();
             ops.push(op);
         }
-        let mut input: InputHandle<u64, CapacityContainerBuilder<Vec<Frames>>> = InputHandle::new();
+        let lanes = source.lanes().max(1);
+        let mut inputs: Vec<Option<InputHandle<u64, CapacityContainerBuilder<Vec<Frames>>>>> = (0..lanes).map(|_| Some(InputHandle::new())).collect();
         let probe = ProbeHandle::new();
         worker.dataflow::<u64, _, _>(|scope| {
-            let mut stream = input.to_stream(scope);
+            let streams: Vec<FrameStream> = inputs.iter_mut().flatten().map(|input| input.to_stream(scope)).collect();
+            let mut stream = scope.concatenate(streams);
             for op in ops {
                 stream = stream.apply_op(op, errors.clone());
             }
@@ -249,40 +276,57 @@ pub fn run(
                 if errors.borrow().is_some() {
                     break;
                 }
-                match item? {
-                    SourceItem::Frames(frames) => {
+                let (lane, item) = match item? {
+                    SourceItem::Frames(frames) => (0, LaneItem::Frames(frames)),
+                    SourceItem::EndEpisode(episode) => (0, LaneItem::EndEpisode(episode)),
+                    SourceItem::Idle => {
+                        worker.step();
+                        continue;
+                    }
+                    SourceItem::Lane(lane, item) => (lane, item),
+                };
+                let input = inputs.get_mut(lane).ok_or_else(|| Error::Internal(format!("lane {lane} of a source with {lanes}")))?;
+                let Some(open) = input.as_mut() else {
+                    return Err(Error::Internal(format!("lane {lane} was closed")));
+                };
+                match item {
+                    LaneItem::Frames(frames) => {
                         for (episode, run) in batch::split_by_episode(&frames)? {
                             let time = u64::try_from(episode)
                                 .map_err(|_| Error::data(Location::default().column(EPISODE_INDEX).episode(episode), "negative episode index"))?;
-                            if time < *input.time() {
+                            if time < *open.time() {
                                 return Err(Error::data(
                                     Location::default().column(EPISODE_INDEX).episode(episode),
                                     format!("episodes must arrive in increasing order; episode {} was already ended", time),
                                 ));
                             }
-                            input.advance_to(time);
+                            open.advance_to(time);
                             for piece in split(&run, options.split, episode) {
-                                input.send(Frames::new(piece));
+                                open.send(Frames::new(piece));
                             }
                         }
                     }
-                    SourceItem::EndEpisode(episode) => {
+                    LaneItem::EndEpisode(episode) => {
                         let next = episode as u64 + 1;
-                        if next > *input.time() {
-                            input.advance_to(next);
+                        if next > *open.time() {
+                            open.advance_to(next);
                         }
-                        let behind = next.saturating_sub(options.max_in_flight);
-                        worker.step_while(|| probe.less_than(&behind));
+                        // One lane waits for the dataflow to catch up; several cannot, since the
+                        // frontier also waits on the other lanes, whose items come through here.
+                        if lanes == 1 {
+                            let behind = next.saturating_sub(options.max_in_flight);
+                            worker.step_while(|| probe.less_than(&behind));
+                        } else {
+                            worker.step();
+                        }
                     }
-                    SourceItem::Idle => {
-                        worker.step();
-                    }
+                    LaneItem::Close => *input = None,
                 }
             }
             Ok(())
         };
         let fed = feed();
-        drop(input);
+        drop(inputs);
         while worker.step_or_park(Some(Duration::from_millis(1))) {}
         fed?;
         if let Some(e) = errors.borrow_mut().take() {
@@ -300,6 +344,24 @@ pub fn run(
     match owned {
         Some(sink) => sink.finish(),
         None => Ok(()),
+    }
+}
+
+/// The sink, without the episodes the source abandoned.
+struct SkipAbandoned {
+    inner: Box<dyn EpisodeSink>,
+    source: Arc<dyn FrameSource>,
+}
+
+impl EpisodeSink for SkipAbandoned {
+    fn frames(&mut self, frames: &RecordBatch) -> Result<()> {
+        self.inner.frames(frames)
+    }
+    fn episode(&mut self, frames: RecordBatch) -> Result<()> {
+        if self.source.abandoned(batch::episode_of(&frames)?) { Ok(()) } else { self.inner.episode(frames) }
+    }
+    fn finish(self: Box<Self>) -> Result<()> {
+        self.inner.finish()
     }
 }
 

@@ -355,7 +355,7 @@ impl Iterator for EpisodeReader<'_> {
 }
 
 /// Reads a whole small Parquet file into one batch.
-pub(crate) fn read_whole(path: &Path) -> Result<RecordBatch> {
+pub fn read_whole(path: &Path) -> Result<RecordBatch> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
     // The builder's schema keeps the file's metadata (pandas' index columns); the reader's does not.

@@ -24,6 +24,9 @@
 //! it, is written again with the new ones, so that growing a wksp dataset gives the files a
 //! single writer of all its episodes gives.
 //!
+//! [`DatasetWriter::replace`] writes every episode anew and swaps the result in the same way,
+//! for rewrites of rows in place.
+//!
 //! # Videos
 //! With [`WriterOptions::video`], every image column is stored as a `dtype: video` feature
 //! instead of PNG bytes in the data files: each episode's frames of each camera become one MP4
@@ -156,6 +159,22 @@ impl DatasetWriter {
         if root.join(INFO_PATH).exists() {
             return Err(Error::Config(format!("{} already holds a dataset; remove it or choose another output", root.display())));
         }
+        let key = resume_key(&meta.fingerprint(), &options);
+        Self::start(root, schema, meta, options, key, false, lock)
+    }
+
+    /// Starts (or resumes) writing a dataset that replaces the complete one at `root` when
+    /// [`Self::finish`] commits it (atomically, as an append does): every episode is written
+    /// anew, so it serves rewrites of a dataset's rows in place (`wksp relabel`). The old
+    /// dataset stays readable until the commit.
+    pub fn replace(root: &Path, schema: SchemaRef, meta: DatasetMeta, options: WriterOptions) -> Result<Self> {
+        let lock = DirLock::acquire(root, "output")?;
+        let base = DatasetInfo::load(&root.join(INFO_PATH))?;
+        let key = format!("{}+replace:{}", resume_key(&meta.fingerprint(), &options), base.identity());
+        Self::start(root, schema, meta, options, key, true, lock)
+    }
+
+    fn start(root: &Path, schema: SchemaRef, meta: DatasetMeta, options: WriterOptions, fingerprint: String, replaces: bool, lock: DirLock) -> Result<Self> {
         for key in crate::core::schema::FRAME_KEY_COLUMNS {
             if schema.column_with_name(key).is_none() {
                 return Err(Error::schema(Location::default().column(key), "the dataset writer needs every key column"));
@@ -168,7 +187,6 @@ impl DatasetWriter {
         }
         let (stored_columns, stored, videos) = stored_layout(&schema, &options)?;
         let staging = partial_dir(root);
-        let fingerprint = resume_key(&meta.fingerprint(), &options);
         let progress = match read_progress(&staging)? {
             Some(p) if p.fingerprint == fingerprint => {
                 discard_uncommitted(&staging, &p)?;
@@ -195,7 +213,7 @@ impl DatasetWriter {
             options,
             progress,
             open: None,
-            replaces: false,
+            replaces,
             reorder: None,
             _lock: lock,
         })

@@ -1,0 +1,354 @@
+//! A [`FrameSource`] of episodes streamed over TCP as Arrow IPC (`[source] kind = "stream"`),
+//! and the client that streams a task's expert episodes to one (`wksp collect --stream-to`).
+//!
+//! # Protocol
+//! A sender connects to the listening address and writes one Arrow IPC stream (the streaming
+//! format: a schema message, record batches, the end-of-stream marker) of frames in the
+//! pipeline's frame schema: the task's columns, by name, each in its in-memory type or in the
+//! stored form a dataset's data files hold ([`wksp_operators::dataset::stored`]), so a
+//! dataset's Parquet rows can be sent as they are (`examples/stream_sender.py`). A sender's
+//! episodes follow each other in increasing `episode_index`, each whole before the next; an
+//! episode is complete when the sender's next batch is of a later episode, or when its stream
+//! ends with the end-of-stream marker. An episode index comes from one sender only.
+//!
+//! Frames go into the dataflow as they arrive: frame-level stages emit before the episode ends.
+//! Each sender is a lane of the dataflow ([`FrameSource::lanes`]), so the output is in episode
+//! order and equals the offline run over the same episodes.
+//!
+//! # Failures
+//! A stream whose schema differs, whose episodes go backwards or repeat another sender's, or
+//! that breaks off (closed without the end-of-stream marker, a message that does not decode)
+//! loses the episode in progress: it never reaches the output ([`FrameSource::abandoned`]), and
+//! a one-line error names the sender and the episode (on stderr, and in
+//! [`StreamSource::failures`]). The sender's complete episodes are kept.
+//!
+//! # Ending and bounds
+//! The source ends once `senders` streams have ended, or when [`stop_streams`] is called
+//! (Ctrl-C): episodes in progress are then abandoned, and the output closes as an offline run
+//! would. Each worker takes items from a channel of [`QUEUE`] items; a reader finding it full
+//! stops reading its socket, so TCP's flow control stalls the sender.
+
+use std::collections::{BTreeSet, HashMap};
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Duration;
+
+use arrow::array::RecordBatch;
+use arrow::buffer::Buffer;
+use arrow::datatypes::SchemaRef;
+use arrow::ipc::reader::StreamDecoder;
+use arrow::ipc::writer::StreamWriter;
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
+use wksp_operators::core::batch;
+use wksp_operators::core::dataflow::{FrameSource, LaneItem, SourceItem};
+use wksp_operators::dataset::stored;
+use wksp_operators::{Error, Result};
+
+/// How long a sender tries to connect to a run that refuses connections (still starting).
+pub const CONNECT_PATIENCE: Duration = Duration::from_secs(10);
+
+/// Items a worker's channel holds before readers wait.
+pub const QUEUE: usize = 64;
+
+/// Set by [`stop_streams`]: every stream source of the process then ends.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+/// Ends every stream source of this process (the CLI calls it on Ctrl-C).
+pub fn stop_streams() {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Episodes streamed by `senders` TCP clients; see the module docs.
+pub struct StreamSource {
+    schema: SchemaRef,
+    address: SocketAddr,
+    senders: usize,
+    listener: Mutex<Option<TcpListener>>,
+    /// Each worker's receiver, made on the first call of `items`.
+    receivers: OnceLock<Vec<Mutex<Option<Receiver<SourceItem>>>>>,
+    shared: Arc<Shared>,
+}
+
+#[derive(Default)]
+struct Shared {
+    /// Which sender each episode came from.
+    claimed: Mutex<HashMap<i64, String>>,
+    abandoned: Mutex<BTreeSet<i64>>,
+    failures: Mutex<Vec<String>>,
+    /// Episodes an interrupted run already wrote: read and dropped.
+    skip: Mutex<BTreeSet<i64>>,
+}
+
+impl Shared {
+    fn fail(&self, line: String) {
+        eprintln!("error: {line}");
+        if let Ok(mut f) = self.failures.lock() {
+            f.push(line);
+        }
+    }
+}
+
+impl StreamSource {
+    /// Listens on `address` (`127.0.0.1:0` picks a free port: see [`Self::address`]) for
+    /// `senders` streams of `schema` frames.
+    pub fn bind(address: &str, schema: SchemaRef, senders: usize) -> Result<Self> {
+        if senders == 0 {
+            return Err(Error::Config("a stream source needs senders >= 1".into()));
+        }
+        let listener = TcpListener::bind(address).map_err(|e| Error::Config(format!("stream source: cannot listen on {address}: {e}")))?;
+        let address = listener.local_addr().map_err(|e| Error::Config(format!("stream source on {address}: {e}")))?;
+        Ok(Self { schema, address, senders, listener: Mutex::new(Some(listener)), receivers: OnceLock::new(), shared: Arc::default() })
+    }
+
+    /// The address it listens on.
+    pub fn address(&self) -> SocketAddr {
+        self.address
+    }
+
+    /// Drops the frames of `episodes` (those an interrupted run already wrote) as they arrive.
+    pub fn skipping(&self, episodes: impl IntoIterator<Item = i64>) {
+        if let Ok(mut skip) = self.shared.skip.lock() {
+            skip.extend(episodes);
+        }
+    }
+
+    /// One line per failed stream, as printed.
+    pub fn failures(&self) -> Vec<String> {
+        self.shared.failures.lock().map(|f| f.clone()).unwrap_or_default()
+    }
+
+    /// Starts accepting: sender k (in connection order) is lane k, fed to worker k mod `peers`.
+    fn start(&self, peers: usize) -> Vec<Mutex<Option<Receiver<SourceItem>>>> {
+        let (senders, receivers): (Vec<Sender<SourceItem>>, Vec<Receiver<SourceItem>>) = (0..peers).map(|_| crossbeam_channel::bounded(QUEUE)).unzip();
+        let listener = self.listener.lock().ok().and_then(|mut l| l.take());
+        let (schema, shared, count) = (self.schema.clone(), self.shared.clone(), self.senders);
+        std::thread::spawn(move || {
+            let Some(listener) = listener else { return };
+            if listener.set_nonblocking(true).is_err() {
+                return;
+            }
+            let mut lane = 0;
+            while lane < count {
+                if STOP.load(Ordering::SeqCst) {
+                    for l in lane..count {
+                        let _ = senders[l % peers].send(SourceItem::Lane(l, LaneItem::Close));
+                    }
+                    return;
+                }
+                match listener.accept() {
+                    Ok((socket, from)) => {
+                        let (tx, schema, shared) = (senders[lane % peers].clone(), schema.clone(), shared.clone());
+                        std::thread::spawn(move || read_stream(lane, socket, from, &schema, &tx, &shared));
+                        lane += 1;
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(5)),
+                    Err(e) => {
+                        shared.fail(format!("stream source: accepting a sender: {e}"));
+                        std::thread::sleep(Duration::from_millis(50));
+                    }
+                }
+            }
+        });
+        receivers.into_iter().map(|r| Mutex::new(Some(r))).collect()
+    }
+}
+
+impl FrameSource for StreamSource {
+    fn schema(&self) -> SchemaRef {
+        self.schema.clone()
+    }
+    fn lanes(&self) -> usize {
+        self.senders
+    }
+    fn abandoned(&self, episode: i64) -> bool {
+        self.shared.abandoned.lock().map(|a| a.contains(&episode)).unwrap_or(true)
+    }
+    fn items(&self, worker: usize, peers: usize) -> Result<Box<dyn Iterator<Item = Result<SourceItem>> + '_>> {
+        let receivers = self.receivers.get_or_init(|| self.start(peers.max(1)));
+        if receivers.len() != peers.max(1) {
+            return Err(Error::Internal(format!("stream source started for {} workers, asked by {peers}", receivers.len())));
+        }
+        let receiver = receivers[worker].lock().map_err(|_| Error::Internal("stream source poisoned".into()))?.take();
+        let Some(receiver) = receiver else { return Err(Error::Internal(format!("worker {worker} read the stream source twice"))) };
+        // The lanes of other workers are closed here at once.
+        let others: Vec<Result<SourceItem>> =
+            (0..self.senders).filter(|l| l % peers.max(1) != worker).map(|l| Ok(SourceItem::Lane(l, LaneItem::Close))).collect();
+        Ok(Box::new(others.into_iter().chain(std::iter::from_fn(move || match receiver.recv_timeout(Duration::from_millis(1)) {
+            Ok(item) => Some(Ok(item)),
+            Err(RecvTimeoutError::Timeout) => Some(Ok(SourceItem::Idle)),
+            Err(RecvTimeoutError::Disconnected) => None,
+        }))))
+    }
+}
+
+/// A socket read that gives up once the source is stopped.
+struct Stoppable(TcpStream);
+
+impl Read for Stoppable {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        loop {
+            match self.0.read(buf) {
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    if STOP.load(Ordering::SeqCst) {
+                        return Err(std::io::Error::other("the run was stopped"));
+                    }
+                }
+                other => return other,
+            }
+        }
+    }
+}
+
+/// Reads sender `lane`'s stream into `tx`; see the module docs for what fails.
+fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &SchemaRef, tx: &Sender<SourceItem>, shared: &Shared) {
+    let sender = format!("sender {from}");
+    // The episode in progress, and whether it goes to the dataflow (not one a resumed run has).
+    let mut current: Option<(i64, bool)> = None;
+    let send = |item: LaneItem| tx.send(SourceItem::Lane(lane, item)).is_ok();
+    let result = (|| -> std::result::Result<(), String> {
+        socket.set_nonblocking(false).map_err(|e| e.to_string())?;
+        socket.set_read_timeout(Some(Duration::from_millis(100))).map_err(|e| e.to_string())?;
+        let mut socket = Stoppable(socket);
+        let mut decoder = StreamDecoder::new();
+        let mut conform: Option<Conform> = None;
+        let mut chunk = vec![0u8; 1 << 16];
+        loop {
+            let n = socket.read(&mut chunk).map_err(|e| format!("the stream broke off ({e})"))?;
+            if n == 0 {
+                // Bytes after the end-of-stream marker are refused by the decoder ("Unexpected
+                // EOS"), so a probe byte tells a stream that ended from one that was cut.
+                if decoder.decode(&mut Buffer::from(vec![0xFFu8])).is_ok() {
+                    return Err("the stream broke off (closed without the end-of-stream marker)".into());
+                }
+                break;
+            }
+            let mut buffer = Buffer::from(chunk[..n].to_vec());
+            while !buffer.is_empty() {
+                let decoded = decoder.decode(&mut buffer).map_err(|e| format!("the stream does not decode as Arrow IPC ({e})"))?;
+                if conform.is_none()
+                    && let Some(sent) = decoder.schema()
+                {
+                    conform = Some(Conform::new(&sent, schema)?);
+                }
+                let (Some(batch), Some(conform)) = (decoded, &conform) else { continue };
+                for (episode, frames) in batch::split_by_episode(&conform.apply(&batch)?).map_err(|e| e.to_string())? {
+                    if current.map(|(c, _)| c) != Some(episode) {
+                        if let Some((previous, sent)) = current {
+                            if episode < previous {
+                                return Err(format!("episode {episode} came after episode {previous}; a sender's episodes must increase"));
+                            }
+                            if sent && !send(LaneItem::EndEpisode(previous)) {
+                                return Ok(());
+                            }
+                            current = None;
+                        }
+                        let sent = !shared.skip.lock().map_err(|_| "poisoned".to_string())?.contains(&episode);
+                        let mut claimed = shared.claimed.lock().map_err(|_| "poisoned".to_string())?;
+                        if let Some(other) = claimed.get(&episode) {
+                            return Err(format!("episode {episode} already came from {other}"));
+                        }
+                        claimed.insert(episode, sender.clone());
+                        current = Some((episode, sent));
+                    }
+                    if current.is_some_and(|(_, sent)| sent) && !send(LaneItem::Frames(frames)) {
+                        return Ok(());
+                    }
+                }
+            }
+        }
+        if let Some((last, true)) = current.take() {
+            send(LaneItem::EndEpisode(last));
+        }
+        Ok(())
+    })();
+    if let Err(why) = result {
+        match current {
+            Some((episode, true)) => {
+                if let Ok(mut a) = shared.abandoned.lock() {
+                    a.insert(episode);
+                }
+                shared.fail(format!("{sender}, episode {episode}: {why}; the episode is dropped"));
+            }
+            _ => shared.fail(format!("{sender}: {why}")),
+        }
+    }
+    // Abandoned above before its lane closes, so the sink knows it by the time the episode ends.
+    send(LaneItem::Close);
+}
+
+/// How a sender's columns become the frame schema's: by name, each as it is or from its
+/// stored form.
+struct Conform {
+    schema: SchemaRef,
+    /// For each frame column, the sender's column and whether it is in the stored form.
+    columns: Vec<(usize, bool)>,
+}
+
+impl Conform {
+    fn new(sent: &SchemaRef, schema: &SchemaRef) -> std::result::Result<Self, String> {
+        let columns = schema
+            .fields()
+            .iter()
+            .map(|f| {
+                let (i, got) = sent.column_with_name(f.name()).ok_or_else(|| format!("its schema has no column {} (expected {})", f.name(), names(schema)))?;
+                if got.data_type().equals_datatype(f.data_type()) {
+                    Ok((i, false))
+                } else if stored::is_stored_form(f.data_type(), got.data_type()) {
+                    Ok((i, true))
+                } else {
+                    Err(format!("its column {} is {}, expected {}", f.name(), got.data_type(), f.data_type()))
+                }
+            })
+            .collect::<std::result::Result<Vec<_>, String>>()?;
+        if let Some(extra) = sent.fields().iter().find(|f| schema.column_with_name(f.name()).is_none()) {
+            return Err(format!("its schema has a column {} that the frames do not (expected {})", extra.name(), names(schema)));
+        }
+        Ok(Self { schema: schema.clone(), columns })
+    }
+
+    fn apply(&self, batch: &RecordBatch) -> std::result::Result<RecordBatch, String> {
+        let columns =
+            self.schema
+                .fields()
+                .iter()
+                .zip(&self.columns)
+                .map(|(f, &(i, is_stored))| {
+                    if is_stored { stored::to_memory(batch.column(i), f.data_type(), f.name()).map_err(|e| e.to_string()) } else { Ok(batch.column(i).clone()) }
+                })
+                .collect::<std::result::Result<Vec<_>, String>>()?;
+        RecordBatch::try_new(self.schema.clone(), columns).map_err(|e| e.to_string())
+    }
+}
+
+fn names(schema: &SchemaRef) -> String {
+    schema.fields().iter().map(|f| f.name().as_str()).collect::<Vec<_>>().join(", ")
+}
+
+/// Streams `episodes` (one batch each, in increasing episode order) of `schema` to the stream
+/// source at `address` as one Arrow IPC stream, ending it cleanly; returns the episodes sent.
+pub fn send_episodes(address: &str, schema: &SchemaRef, episodes: impl IntoIterator<Item = Result<RecordBatch>>) -> Result<usize> {
+    // The run may still be starting: a refused connection is tried again for a while.
+    let deadline = std::time::Instant::now() + CONNECT_PATIENCE;
+    let socket = loop {
+        match TcpStream::connect(address) {
+            Ok(socket) => break socket,
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused && std::time::Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(50))
+            }
+            Err(e) => return Err(Error::Config(format!("--stream-to {address}: cannot connect: {e}"))),
+        }
+    };
+    let io = |e: std::io::Error| Error::Dataflow(format!("streaming to {address}: {e}"));
+    let mut writer = StreamWriter::try_new(std::io::BufWriter::new(socket), schema)?;
+    let mut sent = 0;
+    for frames in episodes {
+        writer.write(&frames?)?;
+        writer.flush()?;
+        sent += 1;
+    }
+    writer.finish()?;
+    writer.into_inner()?.flush().map_err(io)?;
+    Ok(sent)
+}
