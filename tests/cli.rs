@@ -1027,6 +1027,26 @@ fn a_stream_run_takes_episodes_from_wksp_collect_and_the_python_sender_as_the_of
     assert!(line.contains("sender 127.0.0.1:") && line.contains("episode"), "{line}");
     let kept = Dataset::open(&cut).unwrap();
     assert!(kept.episodes().len() < 12 && kept.episodes().iter().all(|e| e.length == 16), "only whole episodes are kept");
+
+    // Ctrl-C while a second sender is awaited closes the output with the episodes that came.
+    let stopped = dir.path().join("stopped");
+    std::fs::write(
+        &pipeline,
+        format!("output = '{}'\n[source]\nkind = 'stream'\ntask = 'point-goal'\nhorizon = 16\nlisten = '{address}'\nsenders = 2\n{label}", s(&stopped)),
+    )
+    .unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_wksp"))
+        .args(["run", s(&pipeline)])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    ok(&["collect", "--task", "point-goal", "--horizon", "16", "--episodes", "12", "--seed", "4", "--stream-to", &address]);
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(data_files(&stopped), data_files(&offline), "the one sender's episodes, committed at Ctrl-C");
 }
 
 #[test]

@@ -268,6 +268,10 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
     let options = WriterOptions { data_file_bytes: info.data_files_size_in_mb * 1024 * 1024, chunks_size: info.chunks_size.max(1), video: false };
     // The schema the stages plan (the batch run's; reading back can loosen nullability).
     let mut writer = DatasetWriter::replace(dir, planned.clone(), meta, options)?;
+    // The writer holds the dataset's lock from here on; it must still be the dataset read above.
+    if DatasetInfo::load(&dir.join(wksp_operators::dataset::INFO_PATH))?.identity() != info.identity() {
+        return Err(Error::Config(format!("{}: another writer changed it during the relabel; run the relabel again", dir.display())));
+    }
     let committed: BTreeSet<i64> = writer.committed().iter().map(|e| e.episode_index).collect();
     for frames in dataset.read_episodes_where(|e| !committed.contains(&e)) {
         let frames = frames?;
