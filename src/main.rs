@@ -460,6 +460,9 @@ fn run(args: &cli::RunArgs) -> Result<()> {
     if summary.info.is_some() {
         write_stdout(&inspect::summary(&Dataset::open(&summary.output)?, false)?)?;
     }
+    if !summary.failures.is_empty() {
+        eprintln!("wksp run: {} stream(s) failed (above); their episodes in progress were dropped, the rest is committed", summary.failures.len());
+    }
     Ok(())
 }
 

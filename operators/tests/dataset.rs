@@ -495,6 +495,21 @@ fn appended_episodes_give_the_files_of_one_writer_of_them_all() {
 }
 
 #[test]
+fn an_append_with_a_smaller_file_bound_rolls_the_old_last_file_over_into_new_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));
+    write(&whole, 0..9, few_episode_files());
+    write(&grown, 0..5, WriterOptions::default()); // one file with room
+    let info = append(&grown, 5..9, few_episode_files());
+    assert_eq!(info.total_episodes, 9);
+    let grown = Dataset::open(&grown).unwrap();
+    assert!(grown.info().wksp_data_sha256.as_ref().unwrap().len() > 1, "the old episodes went over several files");
+    for (a, b) in Dataset::open(&whole).unwrap().read_episodes().zip(grown.read_episodes()) {
+        assert_eq!(a.unwrap(), b.unwrap());
+    }
+}
+
+#[test]
 fn an_append_killed_before_its_commit_leaves_the_old_dataset_and_resumes_to_the_same_files() {
     let dir = tempfile::tempdir().unwrap();
     let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));

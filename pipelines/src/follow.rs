@@ -46,7 +46,10 @@ pub fn follow_pipeline(
     on_batch: &mut dyn FnMut(&RunSummary),
 ) -> Result<usize> {
     let SourceConfig::Dataset { path: input } = &config.source else {
-        return Err(Error::Config("--follow follows a dataset source ([source] kind = \"dataset\"); a collect source ends".into()));
+        return Err(Error::Config(
+            "--follow follows a dataset source ([source] kind = \"dataset\"); a collect source ends, and a stream source is followed by a plain `wksp run`"
+                .into(),
+        ));
     };
     let config = PipelineConfig { append: true, ..config.clone() };
     let mut seen: Option<String> = None;

@@ -227,7 +227,10 @@ fn run_stages(
     let mut grown_from = None;
     if let Planned::Stream(..) = &planned {
         // What a stream holds depends on what is sent: an existing output is never up to date.
-        if append || info_path.exists() {
+        if append {
+            return Err(Error::Config("a stream source writes a new dataset: --append grows the outputs of collect and dataset sources".into()));
+        }
+        if info_path.exists() {
             return Err(Error::Config(format!("{}: a stream source writes a new dataset; remove it or choose another output", output.display())));
         }
         if matches!(workers.timely.communication, timely::CommunicationConfig::Cluster { .. }) {
@@ -362,11 +365,17 @@ fn check_still_the_input(output: &Dataset, input: &Dataset) -> Result<()> {
         if was.length != record.length {
             return Err(refuse(e, format!("the episode has {} frames, not the {} it had", was.length, record.length)));
         }
-        if let Some((column, _)) = record.stats.iter().find(|(column, s)| was.stats.get(*column).is_some_and(|now| now != *s)) {
+        if let Some((column, _)) = record.stats.iter().find(|(column, s)| was.stats.get(*column).is_some_and(|now| !same_stats(now, s))) {
             return Err(refuse(e, format!("its column {column} changed (other statistics)")));
         }
     }
     Ok(())
+}
+
+/// Equal statistics, a NaN equal to a NaN (the min of a column of points behind the camera).
+fn same_stats(a: &wksp_operators::dataset::FeatureStats, b: &wksp_operators::dataset::FeatureStats) -> bool {
+    let same = |x: &[f64], y: &[f64]| x.len() == y.len() && x.iter().zip(y).all(|(x, y)| x.to_bits() == y.to_bits() || x == y);
+    same(&a.min, &b.min) && same(&a.max, &b.max) && same(&a.mean, &b.mean) && same(&a.std, &b.std) && a.count == b.count
 }
 
 fn planned_schema(planned: &Planned) -> arrow::datatypes::SchemaRef {

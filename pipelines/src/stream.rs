@@ -24,9 +24,13 @@
 //!
 //! # Ending and bounds
 //! The source ends once `senders` streams have ended, or when [`stop_streams`] is called
-//! (Ctrl-C): episodes in progress are then abandoned, and the output closes as an offline run
-//! would. Each worker takes items from a channel of [`QUEUE`] items; a reader finding it full
-//! stops reading its socket, so TCP's flow control stalls the sender.
+//! (Ctrl-C) or the dataflow fails: episodes in progress are then abandoned (a sender's last
+//! episode is in progress until its next batch or its end-of-stream marker arrives), and the
+//! output closes as an offline run would. Each worker takes items from a channel of [`QUEUE`]
+//! items; a reader finding it full stops reading its socket, so TCP's flow control stalls the
+//! sender. That bounds what waits to enter the dataflow, not what is inside it: episodes wait
+//! for the output in episode order, so the episodes a fast sender finishes ahead of a slow one
+//! are held in memory until the slow one passes them.
 
 use std::collections::{BTreeSet, HashMap};
 use std::io::{Read, Write};
@@ -79,9 +83,16 @@ struct Shared {
     failures: Mutex<Vec<String>>,
     /// Episodes an interrupted run already wrote: read and dropped.
     skip: Mutex<BTreeSet<i64>>,
+    /// Set when the dataflow failed ([`FrameSource::cancel`]): every reader stops.
+    cancelled: AtomicBool,
 }
 
 impl Shared {
+    /// Whether readers should stop: Ctrl-C, or the dataflow failed.
+    fn stopping(&self) -> bool {
+        STOP.load(Ordering::SeqCst) || self.cancelled.load(Ordering::SeqCst)
+    }
+
     fn fail(&self, line: String) {
         eprintln!("error: {line}");
         if let Ok(mut f) = self.failures.lock() {
@@ -131,7 +142,7 @@ impl StreamSource {
             }
             let mut lane = 0;
             while lane < count {
-                if STOP.load(Ordering::SeqCst) {
+                if shared.stopping() {
                     for l in lane..count {
                         let _ = senders[l % peers].send(SourceItem::Lane(l, LaneItem::Close));
                     }
@@ -165,6 +176,9 @@ impl FrameSource for StreamSource {
     fn abandoned(&self, episode: i64) -> bool {
         self.shared.abandoned.lock().map(|a| a.contains(&episode)).unwrap_or(true)
     }
+    fn cancel(&self) {
+        self.shared.cancelled.store(true, Ordering::SeqCst);
+    }
     fn items(&self, worker: usize, peers: usize) -> Result<Box<dyn Iterator<Item = Result<SourceItem>> + '_>> {
         let receivers = self.receivers.get_or_init(|| self.start(peers.max(1)));
         if receivers.len() != peers.max(1) {
@@ -183,18 +197,17 @@ impl FrameSource for StreamSource {
     }
 }
 
-/// A socket read that gives up once the source is stopped.
-struct Stoppable(TcpStream);
+/// A socket read that gives up once the source is stopping, even while bytes keep coming.
+struct Stoppable<'a>(TcpStream, &'a Shared);
 
-impl Read for Stoppable {
+impl Read for Stoppable<'_> {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
         loop {
+            if self.1.stopping() {
+                return Err(std::io::Error::other("the run was stopped"));
+            }
             match self.0.read(buf) {
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
-                    if STOP.load(Ordering::SeqCst) {
-                        return Err(std::io::Error::other("the run was stopped"));
-                    }
-                }
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
                 other => return other,
             }
         }
@@ -206,20 +219,32 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
     let sender = format!("sender {from}");
     // The episode in progress, and whether it goes to the dataflow (not one a resumed run has).
     let mut current: Option<(i64, bool)> = None;
-    let send = |item: LaneItem| tx.send(SourceItem::Lane(lane, item)).is_ok();
+    // A full queue waits, unless the source is stopping.
+    let send = |item: LaneItem| {
+        let mut item = SourceItem::Lane(lane, item);
+        loop {
+            match tx.send_timeout(item, Duration::from_millis(100)) {
+                Ok(()) => return true,
+                Err(crossbeam_channel::SendTimeoutError::Timeout(back)) if !shared.stopping() => item = back,
+                Err(_) => return false,
+            }
+        }
+    };
     let result = (|| -> std::result::Result<(), String> {
         socket.set_nonblocking(false).map_err(|e| e.to_string())?;
         socket.set_read_timeout(Some(Duration::from_millis(100))).map_err(|e| e.to_string())?;
-        let mut socket = Stoppable(socket);
+        let mut socket = Stoppable(socket, shared);
         let mut decoder = StreamDecoder::new();
         let mut conform: Option<Conform> = None;
         let mut chunk = vec![0u8; 1 << 16];
         loop {
             let n = socket.read(&mut chunk).map_err(|e| format!("the stream broke off ({e})"))?;
             if n == 0 {
-                // Bytes after the end-of-stream marker are refused by the decoder ("Unexpected
-                // EOS"), so a probe byte tells a stream that ended from one that was cut.
-                if decoder.decode(&mut Buffer::from(vec![0xFFu8])).is_ok() {
+                // `finish` refuses a stream cut inside a message and accepts one at its
+                // end-of-stream marker or between messages; bytes after the marker are refused
+                // ("Unexpected EOS"), so a probe byte then tells the last two apart.
+                let cut = decoder.finish().is_err() || decoder.decode(&mut Buffer::from(vec![0xFFu8])).is_ok();
+                if cut {
                     return Err("the stream broke off (closed without the end-of-stream marker)".into());
                 }
                 break;
@@ -234,6 +259,9 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
                 }
                 let (Some(batch), Some(conform)) = (decoded, &conform) else { continue };
                 for (episode, frames) in batch::split_by_episode(&conform.apply(&batch)?).map_err(|e| e.to_string())? {
+                    if episode < 0 {
+                        return Err(format!("episode_index {episode} is negative"));
+                    }
                     if current.map(|(c, _)| c) != Some(episode) {
                         if let Some((previous, sent)) = current {
                             if episode < previous {
@@ -244,7 +272,18 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
                             }
                             current = None;
                         }
-                        let sent = !shared.skip.lock().map_err(|_| "poisoned".to_string())?.contains(&episode);
+                        let sent = {
+                            let skip = shared.skip.lock().map_err(|_| "poisoned".to_string())?;
+                            // A resumed output cannot take an episode before its last one.
+                            let last = skip.last().copied();
+                            if !skip.contains(&episode) && last.is_some_and(|last| episode < last) {
+                                shared.fail(format!(
+                                    "{sender}, episode {episode}: the resumed output already holds episodes up to {}; the episode is dropped",
+                                    last.unwrap_or_default()
+                                ));
+                            }
+                            !skip.contains(&episode) && last.is_none_or(|last| episode > last)
+                        };
                         let mut claimed = shared.claimed.lock().map_err(|_| "poisoned".to_string())?;
                         if let Some(other) = claimed.get(&episode) {
                             return Err(format!("episode {episode} already came from {other}"));

@@ -84,6 +84,8 @@ pub trait FrameSource: Send + Sync {
     fn abandoned(&self, _episode: i64) -> bool {
         false
     }
+    /// The dataflow failed: an online source stops waiting for input, so that every worker ends.
+    fn cancel(&self) {}
 }
 
 /// Where finished episodes go; it lives on worker 0 of process 0.
@@ -326,6 +328,9 @@ pub fn run(
             Ok(())
         };
         let fed = feed();
+        if fed.is_err() || errors.borrow().is_some() {
+            source.cancel();
+        }
         drop(inputs);
         while worker.step_or_park(Some(Duration::from_millis(1))) {}
         fed?;

@@ -10,7 +10,8 @@
 //! `DIR` sees either the old dataset or the grown one, both complete; then the old tree, now at
 //! `DIR.partial` without a `progress.json`, is removed (a kill before that leaves it behind,
 //! and the next writer of `DIR` discards it). Where the exchange is not available, `DIR` is
-//! renamed aside first: a kill between the two renames leaves no `DIR`, never a wrong one.
+//! renamed aside first (to `DIR.partial.old-<pid>`): a kill between the two renames leaves no
+//! `DIR`, never a wrong one.
 
 use std::path::Path;
 
@@ -152,26 +153,37 @@ pub(super) fn link_or_copy(from: &Path, to: &Path) -> Result<()> {
     std::fs::hard_link(from, to).or_else(|_| std::fs::copy(from, to).map(|_| ())).map_err(|e| Error::io(to, e))
 }
 
-/// Replaces the directory `target` by `staging` (see the module docs); the old tree is removed.
+/// Replaces the directory `target` by `staging` (see the module docs); the old tree is removed
+/// once the new one is in place, as well as it can be (the commit has happened by then).
 pub(super) fn replace_dir(staging: &Path, target: &Path) -> Result<()> {
-    if exchange(staging, target).is_err() {
-        // Without the exchange: the old tree aside, the new one in, the old one removed.
-        let aside = staging.with_extension("old");
-        if aside.exists() {
-            std::fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e))?;
+    match exchange(staging, target) {
+        Ok(()) => {
+            let _ = std::fs::remove_dir_all(staging);
+            Ok(())
         }
-        std::fs::rename(target, &aside).map_err(|e| Error::io(target, e))?;
-        std::fs::rename(staging, target).map_err(|e| Error::io(target, e))?;
-        return std::fs::remove_dir_all(&aside).map_err(|e| Error::io(&aside, e));
+        Err(e) if e.kind() == std::io::ErrorKind::Unsupported => {
+            // Without the exchange: the old tree aside (a name no one else uses), the new one in.
+            let mut name = staging.as_os_str().to_os_string();
+            name.push(format!(".old-{}", std::process::id()));
+            let aside = std::path::PathBuf::from(name);
+            std::fs::rename(target, &aside).map_err(|e| Error::io(target, e))?;
+            std::fs::rename(staging, target).map_err(|e| Error::io(target, e))?;
+            let _ = std::fs::remove_dir_all(&aside);
+            Ok(())
+        }
+        Err(e) => Err(Error::io(target, e)),
     }
-    std::fs::remove_dir_all(staging).map_err(|e| Error::io(staging, e))
 }
 
-/// Swaps two paths atomically.
+/// Swaps two paths atomically; `Unsupported` where the filesystem or kernel cannot.
 #[cfg(target_os = "linux")]
 fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
     use rustix::fs::{CWD, RenameFlags, renameat_with};
-    renameat_with(CWD, a, CWD, b, RenameFlags::EXCHANGE).map_err(std::io::Error::from)
+    use rustix::io::Errno;
+    renameat_with(CWD, a, CWD, b, RenameFlags::EXCHANGE).map_err(|e| match e {
+        Errno::INVAL | Errno::NOSYS | Errno::OPNOTSUPP => std::io::Error::from(std::io::ErrorKind::Unsupported),
+        other => std::io::Error::from(other),
+    })
 }
 
 #[cfg(not(target_os = "linux"))]

@@ -249,8 +249,9 @@ impl DatasetWriter {
             }
             files
         });
-        // The last file is written again only where it is wksp's own layout and stored form,
-        // as a writer of the whole would have gone on filling it.
+        // The last file is written again where it is wksp's own layout and stored form, as a
+        // writer of the whole would have gone on filling it (one that was full closes again
+        // after the same episode: the size checks are the same).
         let rewrite = files.last().copied().filter(|&(chunk, file)| {
             let position = files.len() - 1;
             base.info().wksp_version.is_some()
@@ -310,8 +311,8 @@ impl DatasetWriter {
         Ok(writer)
     }
 
-    /// Writes the episodes of the old dataset's data file `file` (at `root`) into the open file
-    /// again, as they were first written: one write per episode, the same size checks.
+    /// Writes the episodes of the old dataset's data file `file` (at `root`) again, as they were
+    /// first written: one write per episode, the same size checks.
     fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: &[EpisodeRecord]) -> Result<()> {
         let path = root.join(data_file_path(chunk, file));
         let rows = super::reader::read_whole(&path)?;
@@ -324,11 +325,9 @@ impl DatasetWriter {
                 self.open = Some(self.open_file()?);
             }
             let open = self.open.as_mut().ok_or_else(|| Error::Internal("no open data file".into()))?;
-            if (open.chunk, open.file) != (chunk, file) {
-                return Err(Error::Internal(format!("rewriting data file {chunk}/{file} into {}/{}", open.chunk, open.file)));
-            }
             open.writer.write(&frames).map_err(|e| Error::parquet(&open.tmp, e))?;
-            open.episodes.push(record.clone());
+            // A smaller file bound than the dataset's rolls the old episodes over into new files.
+            open.episodes.push(EpisodeRecord { data_chunk_index: open.chunk, data_file_index: open.file, ..record.clone() });
             if open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
                 self.close_file()?;
             }
