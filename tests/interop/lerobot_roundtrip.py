@@ -7,6 +7,8 @@
    scalar and vector features, several tasks, once with the camera as PNG images and once as
    AV1 video (LeRobot's default); wksp's verbs (info, tokenize, label, events, render, view,
    train-policy) read both.
+3. LeRobot's recorder resumes a dataset wksp has labeled and records more episodes; `wksp label
+   --append` labels only the new ones, and the result equals a label run from scratch.
 
 Usage (LeRobot from the pinned requirements, in a virtual environment):
     python3 -m venv V && V/bin/pip install -r bench/requirements.txt
@@ -138,6 +140,49 @@ def lerobot_writes(root, videos=False):
     return ds
 
 
+def lerobot_resumes(root, episodes):
+    """LeRobot's recorder resuming a dataset (`lerobot-record --resume=true` opens it with
+    `LeRobotDataset(repo_id, root=...)`) and recording `episodes` more."""
+    ds = LeRobotDataset("user/recorded", root=root)
+    side = ds.meta.features["observation.images.global"]["shape"][0]
+    rng = np.random.default_rng(1)
+    start = ds.meta.total_episodes
+    for episode in range(start, start + episodes):
+        for t in range(12):
+            ds.add_frame({
+                "observation.state": rng.normal(size=3).astype(np.float32),
+                "observation.images.global": rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
+                "action": np.array([t / 12], dtype=np.float32),
+                "next.reward": np.array([float(t == 11)], dtype=np.float32),
+                "privileged.event": np.array([t == episode % 7], dtype=bool),
+                "task": "pick the cube",
+            })
+        ds.save_episode()
+    ds.finalize()
+
+
+def data_files(root):
+    info = json.loads((root / "meta/info.json").read_text())
+    return {path: (root / path).read_bytes() for path in info["wksp_data_sha256"]}
+
+
+def wksp_follows(binary, root, work):
+    """A dataset LeRobot's recorder grows: `--append` labels only its new episodes, and the
+    labels equal a run from scratch, file for file."""
+    labels, scratch = work / f"{root.name}-labels", work / f"{root.name}-labels-scratch"
+    wksp(binary, "label", root, "--labeler", "oracle", "--out", labels)
+    lerobot_resumes(root, 2)
+    lerobot_reads(root, root.name)
+    out = wksp(binary, "label", root, "--labeler", "oracle", "--out", labels, "--append")
+    if "appended 2 episodes to 3" not in out:
+        fail(f"wksp label --append over the grown {root.name}:\n{out}")
+    wksp(binary, "label", root, "--labeler", "oracle", "--out", scratch)
+    if data_files(labels) != data_files(scratch):
+        fail(f"{root.name}: the appended labels are not the labels of a run from scratch")
+    lerobot_reads(labels, labels.name)
+    print(f"ok: LeRobot's recorder grew {root.name} to 5 episodes; wksp label --append labeled the 2 new ones, as a run from scratch would")
+
+
 def wksp_reads(binary, root, work):
     info = wksp(binary, "info", root)
     if "36" not in info or "3 episodes" not in info:
@@ -167,6 +212,8 @@ def main():
         lerobot_writes(work / name, videos=videos)
         lerobot_reads(work / name, name)
         wksp_reads(args.wksp, work / name, work)
+    lerobot_writes(work / "lerobot-growing")
+    wksp_follows(args.wksp, work / "lerobot-growing", work)
     print(f"all ok ({work})")
 
 
