@@ -591,3 +591,22 @@ fn appends_that_do_not_fit_are_refused_by_name() {
     let err = DatasetWriter::append(&dir.path().join("none"), t.schema(), meta("fp"), WriterOptions::default()).err().unwrap().to_string();
     assert!(err.contains("not a dataset"), "{err}");
 }
+
+#[test]
+fn an_episodes_table_split_over_files_as_a_resumed_lerobot_recording_leaves_it_reads_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let (one, split) = (dir.path().join("one"), dir.path().join("split"));
+    write(&one, 0..5, WriterOptions::default());
+    write(&split, 0..5, WriterOptions::default());
+    // LeRobot's recorder, resuming, writes the episodes it adds to meta/episodes/.../file-001.
+    let path = split.join("meta/episodes/chunk-000/file-000.parquet");
+    let table = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&path).unwrap()).unwrap().build().unwrap().next().unwrap().unwrap();
+    wksp_operators::dataset::writer::write_parquet(&path, &table.slice(0, 3)).unwrap();
+    wksp_operators::dataset::writer::write_parquet(&path.with_file_name("file-001.parquet"), &table.slice(3, 2)).unwrap();
+    let (a, b) = (Dataset::open(&one).unwrap(), Dataset::open(&split).unwrap());
+    assert_eq!(a.episodes(), b.episodes());
+    assert_eq!(a.episode_records().unwrap(), b.episode_records().unwrap(), "tasks and statistics of every episode");
+    for (x, y) in a.read_episodes().zip(b.read_episodes()) {
+        assert_eq!(x.unwrap(), y.unwrap());
+    }
+}

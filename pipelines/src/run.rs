@@ -372,10 +372,13 @@ fn check_still_the_input(output: &Dataset, input: &Dataset) -> Result<()> {
     Ok(())
 }
 
-/// Equal statistics, a NaN equal to a NaN (the min of a column of points behind the camera).
+/// Equal statistics: counts exactly, the rest up to float32 rounding (LeRobot computes a float32
+/// column's mean in float32 and a timestamp's min from its float64 values, wksp both from the
+/// stored float32 values in float64); a NaN equals a NaN (points behind the camera).
 fn same_stats(a: &wksp_operators::dataset::FeatureStats, b: &wksp_operators::dataset::FeatureStats) -> bool {
-    let same = |x: &[f64], y: &[f64]| x.len() == y.len() && x.iter().zip(y).all(|(x, y)| x.to_bits() == y.to_bits() || x == y);
-    same(&a.min, &b.min) && same(&a.max, &b.max) && same(&a.mean, &b.mean) && same(&a.std, &b.std) && a.count == b.count
+    let close =
+        |x: &[f64], y: &[f64]| x.len() == y.len() && x.iter().zip(y).all(|(x, y)| (x.is_nan() && y.is_nan()) || (x - y).abs() <= 1e-6 * (1.0 + x.abs()));
+    close(&a.min, &b.min) && close(&a.max, &b.max) && close(&a.mean, &b.mean) && close(&a.std, &b.std) && a.count == b.count
 }
 
 fn planned_schema(planned: &Planned) -> arrow::datatypes::SchemaRef {

@@ -18,16 +18,15 @@ use std::path::Path;
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{DataType, Float64Type, SchemaRef, UInt64Type};
 
+use super::Dataset;
 use super::info::EpisodeRecord;
 use super::stats::FeatureStats;
-use super::{Dataset, EPISODES_PATH};
 use crate::core::error::{Error, Location, Result};
 
 /// The dataset's episode rows with their tasks and statistics (`stats/<feature>/<stat>`
 /// columns; LeRobot's nested image statistics flattened), as the writer keeps its own.
 pub(super) fn full_episode_records(dataset: &Dataset) -> Result<Vec<EpisodeRecord>> {
-    let path = dataset.root().join(EPISODES_PATH);
-    let table = super::reader::read_whole(&path)?;
+    let (table, path) = super::reader::read_episodes_table(dataset.root())?;
     let mut records = dataset.episodes().to_vec();
     if table.num_rows() != records.len() {
         return Err(Error::Internal(format!("{} rows in {} but {} episodes read", table.num_rows(), path.display(), records.len())));
@@ -76,6 +75,11 @@ fn flat_numbers(column: &dyn Array, r: usize) -> Option<Vec<f64>> {
     fn flatten(values: &dyn Array, out: &mut Vec<f64>) -> Option<()> {
         match values.data_type() {
             DataType::Float64 => out.extend(values.as_primitive::<Float64Type>().iter().map(|v| v.unwrap_or(f64::NAN))),
+            // LeRobot gives a Boolean feature Boolean min and max (and integer features integers).
+            t if t.is_numeric() || *t == DataType::Boolean => {
+                let values = arrow::compute::cast(values, &DataType::Float64).ok()?;
+                out.extend(values.as_primitive::<Float64Type>().iter().map(|v| v.unwrap_or(f64::NAN)));
+            }
             DataType::List(_) => {
                 let list = values.as_list::<i32>();
                 for i in 0..list.len() {

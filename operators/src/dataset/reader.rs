@@ -66,8 +66,7 @@ impl Dataset {
         let info = DatasetInfo::load(&info_path)?;
         let schema = info.arrow_schema(&info_path)?;
         let tasks = read_tasks(&root.join(TASKS_PATH))?;
-        let episodes_path = root.join(EPISODES_PATH);
-        let table = read_whole(&episodes_path)?;
+        let (table, episodes_path) = read_episodes_table(root)?;
         let mut episodes = read_episode_rows(&table, &episodes_path)?;
         check_totals(&info, &info_path, &episodes, &episodes_path)?;
         let videos = info.video_keys();
@@ -363,6 +362,53 @@ pub fn read_whole(path: &Path) -> Result<RecordBatch> {
     let reader = builder.build().map_err(|e| Error::parquet(path, e))?;
     let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| Error::Parquet { path: path.to_path_buf(), source: e.into() })?;
     batch::concat(&schema, &batches)
+}
+
+/// The episodes table: every `meta/episodes/chunk-XXX/file-YYY.parquet` in order, one batch (a
+/// LeRobot recorder that resumes a dataset adds a file for the episodes it records), and the
+/// path its errors name (the one file, or the `meta/episodes` directory of several).
+pub(crate) fn read_episodes_table(root: &Path) -> Result<(RecordBatch, PathBuf)> {
+    let dir = root.join(EPISODES_PATH).parent().and_then(Path::parent).map(Path::to_path_buf).ok_or_else(|| Error::Internal("episodes path".into()))?;
+    let numbered = |path: &Path, prefix: &str| -> Option<usize> { path.file_stem()?.to_str()?.strip_prefix(prefix)?.parse().ok() };
+    let mut files: Vec<(usize, usize, PathBuf)> = Vec::new();
+    if let Ok(chunks) = std::fs::read_dir(&dir) {
+        for chunk in chunks.flatten().map(|e| e.path()) {
+            let Some(c) = numbered(&chunk, "chunk-") else { continue };
+            for file in std::fs::read_dir(&chunk).map_err(|e| Error::io(&chunk, e))?.flatten().map(|e| e.path()) {
+                if file.extension().is_some_and(|x| x == "parquet")
+                    && let Some(f) = numbered(&file, "file-")
+                {
+                    files.push((c, f, file));
+                }
+            }
+        }
+    }
+    files.sort();
+    match files.as_slice() {
+        [] => Err(Error::data(Location::file(root.join(EPISODES_PATH)), "the episodes table is missing")),
+        [(_, _, only)] => Ok((read_whole(only)?, only.clone())),
+        [(_, _, first), rest @ ..] => {
+            let head = read_whole(first)?;
+            let schema = head.schema();
+            let mut parts = vec![head];
+            for (_, _, path) in rest {
+                let part = read_whole(path)?;
+                // Columns by name, in the first file's order and types.
+                let columns = schema
+                    .fields()
+                    .iter()
+                    .map(|f| {
+                        let column = part
+                            .column_by_name(f.name())
+                            .ok_or_else(|| Error::schema(Location::file(path).column(f.name()), format!("missing (it is in {})", first.display())))?;
+                        Ok(arrow::compute::cast(column, f.data_type())?)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                parts.push(RecordBatch::try_new(schema.clone(), columns).map_err(|e| Error::schema(Location::file(path), e.to_string()))?);
+            }
+            Ok((batch::concat(&schema, &parts)?, dir))
+        }
+    }
 }
 
 /// The task texts by `task_index`. wksp writes them as a `task` column; LeRobot (through pandas)
