@@ -28,6 +28,9 @@ fn tour_commands(readme: &str) -> Vec<Vec<String>> {
 fn substitute(args: &[String], repo: &Path) -> Option<Vec<String>> {
     let line = args.join(" ");
     let to = |s: &str| Some(s.split_whitespace().map(String::from).collect());
+    if args[1] == "bench" && line.contains("--online") {
+        return to("wksp bench --online --online-episodes 20"); // the same steps over a small dataset
+    }
     if args[1] == "bench" {
         return None; // timings: `bench_times_every_quick_case_in_candle` in tests/cli.rs; PyTorch needs bench/requirements.txt
     }
