@@ -54,6 +54,13 @@ pub struct RunSummary {
     pub failures: Vec<String>,
 }
 
+impl RunSummary {
+    /// Nothing was run: `output` already holds this pipeline's output, `info`.
+    fn up_to_date(output: PathBuf, info: DatasetInfo) -> Self {
+        Self { output, up_to_date: true, resumed_episodes: 0, info: Some(info), expert_success: None, grown_from: None, failures: Vec::new() }
+    }
+}
+
 /// The planned source: what it reads, before resuming decides which episodes to skip.
 #[allow(clippy::large_enum_variant)] // one per run
 enum Planned {
@@ -240,15 +247,7 @@ fn run_stages(
     if info_path.exists() && append {
         let existing = DatasetInfo::load(&info_path)?;
         if existing.fingerprint() == wanted {
-            return Ok(RunSummary {
-                output,
-                up_to_date: true,
-                resumed_episodes: 0,
-                info: Some(existing),
-                expert_success: None,
-                grown_from: None,
-                failures: Vec::new(),
-            });
+            return Ok(RunSummary::up_to_date(output, existing));
         }
         if !same_pipeline(&existing.wksp_stages, &meta.stages) {
             return Err(Error::Config(format!(
@@ -275,15 +274,7 @@ fn run_stages(
         let has_frames = existing.features.values().any(|f| f.is_frames());
         let same_storage = !has_frames || existing.video_keys().is_empty() != writer_options.video;
         if existing.fingerprint() == wanted && same_storage {
-            return Ok(RunSummary {
-                output,
-                up_to_date: true,
-                resumed_episodes: 0,
-                info: Some(existing),
-                expert_success: None,
-                grown_from: None,
-                failures: Vec::new(),
-            });
+            return Ok(RunSummary::up_to_date(output, existing));
         }
         if existing.fingerprint() == wanted {
             let (has, asked) = if writer_options.video { ("PNG frames", "as video") } else { ("videos", "as PNG") };
