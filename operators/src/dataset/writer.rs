@@ -187,21 +187,7 @@ impl DatasetWriter {
         }
         let (stored_columns, stored, videos) = stored_layout(&schema, &options)?;
         let staging = partial_dir(root);
-        let progress = match read_progress(&staging)? {
-            Some(p) if p.fingerprint == fingerprint => {
-                discard_uncommitted(&staging, &p)?;
-                p
-            }
-            _ => {
-                if staging.exists() {
-                    std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
-                }
-                std::fs::create_dir_all(staging.join("meta")).map_err(|e| Error::io(&staging, e))?;
-                let p = Progress { fingerprint, ..Progress::default() };
-                write_progress(&staging, &p)?;
-                p
-            }
-        };
+        let progress = staged_progress(&staging, fingerprint, |_, fingerprint| Ok(Progress { fingerprint, ..Progress::default() }))?;
         Ok(Self {
             root: root.to_path_buf(),
             staging,
@@ -260,35 +246,24 @@ impl DatasetWriter {
         });
         let staging = partial_dir(root);
         let key = format!("{}+append:{}", resume_key(&meta.fingerprint(), &options), base.info().identity());
-        let progress = match read_progress(&staging)? {
-            Some(p) if p.fingerprint == key => {
-                discard_uncommitted(&staging, &p)?;
-                p
+        // A fresh staging directory starts with the old files linked in, as closed files.
+        let progress = staged_progress(&staging, key, |staging, fingerprint| {
+            let kept: Vec<(usize, usize)> = files.iter().copied().filter(|f| Some(*f) != rewrite).collect();
+            let episodes: Vec<EpisodeRecord> = records.iter().filter(|r| Some((r.data_chunk_index, r.data_file_index)) != rewrite).cloned().collect();
+            let known = base.info().wksp_data_sha256.clone().unwrap_or_default();
+            let mut hashes: Vec<String> = kept.iter().filter_map(|&(c, f)| known.get(&data_file_path(c, f)).cloned()).collect();
+            if hashes.len() != kept.len() {
+                hashes.clear(); // hashed by reading them at finish
             }
-            _ => {
-                if staging.exists() {
-                    std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
-                }
-                std::fs::create_dir_all(staging.join("meta")).map_err(|e| Error::io(&staging, e))?;
-                let kept: Vec<(usize, usize)> = files.iter().copied().filter(|f| Some(*f) != rewrite).collect();
-                let episodes: Vec<EpisodeRecord> = records.iter().filter(|r| Some((r.data_chunk_index, r.data_file_index)) != rewrite).cloned().collect();
-                let known = base.info().wksp_data_sha256.clone().unwrap_or_default();
-                let mut hashes: Vec<String> = kept.iter().filter_map(|&(c, f)| known.get(&data_file_path(c, f)).cloned()).collect();
-                if hashes.len() != kept.len() {
-                    hashes.clear(); // hashed by reading them at finish
-                }
-                for &(chunk, file) in &kept {
-                    let relative = data_file_path(chunk, file);
-                    super::append::link_or_copy(&root.join(&relative), &staging.join(&relative))?;
-                }
-                for record in &episodes {
-                    link_videos(root, &staging, record)?;
-                }
-                let p = Progress { fingerprint: key, files: kept, hashes, episodes };
-                write_progress(&staging, &p)?;
-                p
+            for &(chunk, file) in &kept {
+                let relative = data_file_path(chunk, file);
+                super::append::link_or_copy(&root.join(&relative), &staging.join(&relative))?;
             }
-        };
+            for record in &episodes {
+                link_videos(root, staging, record)?;
+            }
+            Ok(Progress { fingerprint, files: kept, hashes, episodes })
+        })?;
         let mut writer = Self {
             root: root.to_path_buf(),
             staging,
@@ -619,6 +594,23 @@ fn stored_layout(schema: &SchemaRef, options: &WriterOptions) -> Result<(Vec<usi
 fn parquet_schema(path: &Path) -> Option<SchemaRef> {
     let file = File::open(path).ok()?;
     parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).ok().map(|b| b.schema().clone())
+}
+
+/// The progress of the staging directory `staging`: an interrupted writer's when its key is
+/// `fingerprint` (its uncommitted files discarded), else that of a fresh staging directory,
+/// which `fresh` fills before its progress is recorded.
+fn staged_progress(staging: &Path, fingerprint: String, fresh: impl FnOnce(&Path, String) -> Result<Progress>) -> Result<Progress> {
+    if let Some(p) = read_progress(staging)?.filter(|p| p.fingerprint == fingerprint) {
+        discard_uncommitted(staging, &p)?;
+        return Ok(p);
+    }
+    if staging.exists() {
+        std::fs::remove_dir_all(staging).map_err(|e| Error::io(staging, e))?;
+    }
+    std::fs::create_dir_all(staging.join("meta")).map_err(|e| Error::io(staging, e))?;
+    let p = fresh(staging, fingerprint)?;
+    write_progress(staging, &p)?;
+    Ok(p)
 }
 
 /// Links an old episode's videos (at `root`) into `staging`.
