@@ -126,18 +126,23 @@ def lerobot_writes(root, videos=False):
     ds = LeRobotDataset.create("user/recorded", fps=20, features=features, root=root, use_videos=videos)
     rng = np.random.default_rng(0)
     for episode, task in enumerate(["pick the cube", "open the drawer", "pick the cube"]):
-        for t in range(12):
-            ds.add_frame({
-                "observation.state": rng.normal(size=3).astype(np.float32),
-                "observation.images.global": rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
-                "action": np.array([t / 12], dtype=np.float32),
-                "next.reward": np.array([float(t == 11)], dtype=np.float32),
-                "privileged.event": np.array([t == 4 + episode], dtype=bool),
-                "task": task,
-            })
-        ds.save_episode()
+        record_episode(ds, rng, side, task, event_at=4 + episode)
     ds.finalize()
     return ds
+
+
+def record_episode(ds, rng, side, task, event_at):
+    """One 12-frame episode through the recorder's `add_frame` and `save_episode`."""
+    for t in range(12):
+        ds.add_frame({
+            "observation.state": rng.normal(size=3).astype(np.float32),
+            "observation.images.global": rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
+            "action": np.array([t / 12], dtype=np.float32),
+            "next.reward": np.array([float(t == 11)], dtype=np.float32),
+            "privileged.event": np.array([t == event_at], dtype=bool),
+            "task": task,
+        })
+    ds.save_episode()
 
 
 def lerobot_resumes(root, episodes):
@@ -148,16 +153,7 @@ def lerobot_resumes(root, episodes):
     rng = np.random.default_rng(1)
     start = ds.meta.total_episodes
     for episode in range(start, start + episodes):
-        for t in range(12):
-            ds.add_frame({
-                "observation.state": rng.normal(size=3).astype(np.float32),
-                "observation.images.global": rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
-                "action": np.array([t / 12], dtype=np.float32),
-                "next.reward": np.array([float(t == 11)], dtype=np.float32),
-                "privileged.event": np.array([t == episode % 7], dtype=bool),
-                "task": "pick the cube",
-            })
-        ds.save_episode()
+        record_episode(ds, rng, side, "pick the cube", event_at=episode % 7)
     ds.finalize()
 
 
