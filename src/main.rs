@@ -266,11 +266,17 @@ fn train_encoder(args: &cli::TrainEncoderArgs) -> Result<()> {
         with_step_bar("train-encoder", config.max_steps, |progress| wksp::pipelines::train::train_encoder_on(&dataset, config.clone(), &flags.out, progress))?;
     let (best, at) = state.best_val.unwrap_or((f64::NAN, 0));
     println!(
-        "{}: {} steps on {episodes} episodes in {seconds:.1} s; best validation loss {best:.4} at step {at} (model.safetensors); metrics in metrics.parquet",
+        "{}: {} steps on {episodes} episodes in {seconds:.1} s{}; best validation loss {best:.4} at step {at} (model.safetensors); metrics in metrics.parquet",
         flags.out.display(),
         state.step,
+        peak_memory(),
     );
     Ok(())
+}
+
+/// ", peak resident memory N MB" where the system tells it.
+fn peak_memory() -> String {
+    wksp::operators::learn::training::peak_resident_mb().map_or_else(String::new, |mb| format!(", peak resident memory {mb:.0} MB"))
 }
 
 fn train_policy(args: &cli::TrainPolicyArgs) -> Result<()> {
@@ -283,10 +289,11 @@ fn train_policy(args: &cli::TrainPolicyArgs) -> Result<()> {
         with_step_bar("train-policy", config.max_steps, |progress| wksp::pipelines::train::train_policy_on(&dataset, config.clone(), &flags.out, progress))?;
     let last = state.metrics.last().map_or(f64::NAN, |m| m.loss);
     println!(
-        "{}: {} {} steps on {episodes} episodes in {seconds:.1} s; last loss {last:.4}; EMA weights in model.safetensors",
+        "{}: {} {} steps on {episodes} episodes in {seconds:.1} s{}; last loss {last:.4}; EMA weights in model.safetensors",
         flags.out.display(),
         config.method.name(),
         state.step,
+        peak_memory(),
     );
     Ok(())
 }

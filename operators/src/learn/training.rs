@@ -158,3 +158,25 @@ mod tests {
         assert_eq!(run(Checkpoints { every: 3, max_steps: 7, on_stop: true }, 5), vec![3, 5]);
     }
 }
+
+/// The process's peak resident memory so far in MB (`VmHWM` of `/proc/self/status`; `None`
+/// where the system has no such file), which the trainers report beside their time.
+pub fn peak_resident_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.trim_start_matches("VmHWM:").trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+#[cfg(test)]
+mod resident_tests {
+    #[test]
+    fn peak_resident_memory_grows_with_a_touched_buffer() {
+        let before = super::peak_resident_mb().expect("Linux has /proc/self/status");
+        // 64 MB written page by page, so it is resident.
+        let buffer = vec![1u8; 64 << 20];
+        assert_eq!(buffer.iter().step_by(4096).map(|&b| b as usize).sum::<usize>(), (64 << 20) / 4096);
+        let after = super::peak_resident_mb().unwrap();
+        assert!(after >= before.max(64.0), "peak {before} MB before, {after} MB after a 64 MB buffer");
+    }
+}

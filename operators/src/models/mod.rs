@@ -7,6 +7,7 @@ pub mod attention_pool;
 pub mod conv;
 pub mod diffusion_policy;
 pub mod ema;
+pub mod flash_attention;
 pub mod fused;
 pub mod linear;
 pub mod matching;

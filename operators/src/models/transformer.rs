@@ -100,13 +100,9 @@ impl Attention {
 
     fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
         let (b, h, tq, hd) = q.dims4()?;
-        // Scaled inside the softmax, after the product: scaling the queries first would be
-        // cheaper, but where 1/√d is not a power of two it rounds differently and would change
-        // every trained model.
-        let scores = q.matmul(&k.t()?)?;
-        let probs = super::fused::attention_softmax(&scores, 1.0 / (hd as f64).sqrt(), causal)?;
-        let out = probs.matmul(v)?.transpose(1, 2)?.reshape((b, tq, h * hd))?;
-        self.o.forward(&out)
+        // Never the `[B, H, Tq, Tk]` scores: memory linear in the episode's length.
+        let out = super::flash_attention::attention(q, k, v, 1.0 / (hd as f64).sqrt(), causal)?;
+        self.o.forward(&out.transpose(1, 2)?.reshape((b, tq, h * hd))?)
     }
 
     /// Queries `[B, Tq, D]` attend to `kv` `[B, Tk, D]`, causally or not: with `causal`, query
