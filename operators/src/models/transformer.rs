@@ -204,11 +204,25 @@ impl CrossAttentionBlock {
 
     /// Queries `[B, Q, D]` over one memory token `[B, 1, D]` -> `[B, Q, D]`.
     pub fn forward(&self, q: &Tensor, memory: &Tensor, train: bool) -> Result<Tensor> {
+        self.attend_memory(&self.self_attend(q, train)?, memory, train)
+    }
+
+    /// The first half: `q + self_attn(ln1(q))`, the queries among themselves.
+    pub fn self_attend(&self, q: &Tensor, train: bool) -> Result<Tensor> {
         let h = self.ln1.forward(q)?;
-        let q = (q + dropout(&self.self_attn.forward(&h, &h, false)?, self.dropout, train)?)?;
+        q + dropout(&self.self_attn.forward(&h, &h, false)?, self.dropout, train)?
+    }
+
+    /// The second half, after [`Self::self_attend`]: the memory token, then the MLP.
+    pub fn attend_memory(&self, q: &Tensor, memory: &Tensor, train: bool) -> Result<Tensor> {
         let attended = self.cross_o.forward(&self.cross_v.forward(memory)?)?.broadcast_as(q.shape())?;
-        let q = (&q + dropout(&attended, self.dropout, train)?)?;
+        let q = (q + dropout(&attended, self.dropout, train)?)?;
         &q + dropout(&self.mlp.forward(&self.ln2.forward(&q)?)?, self.dropout, train)?
+    }
+
+    /// Whether training draws dropout masks (then identical inputs give different outputs).
+    pub fn drops_out(&self, train: bool) -> bool {
+        train && self.dropout > 0.0
     }
 }
 

@@ -270,8 +270,19 @@ impl SetDecoder {
     pub fn forward(&self, w: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let n = w.dim(0)?;
         let memory = w.unsqueeze(1)?;
-        let mut q = repeat_rows(&self.queries, n)?; // [N, m, D]
-        for layer in &self.layers {
+        let mut layers = self.layers.iter();
+        // The first layer's self-attention sees only the learned queries, the same for every
+        // set: it runs once on `[1, m, D]` instead of N times (a quarter of the decoder's
+        // memory and time on whole-episode batches), unless dropout makes the N copies differ.
+        let mut q = match self.layers.first() {
+            Some(first) if !first.drops_out(train) => {
+                layers.next();
+                let queries = first.self_attend(&self.queries.unsqueeze(0)?, train)?.squeeze(0)?;
+                first.attend_memory(&repeat_rows(&queries, n)?, &memory, train)?
+            }
+            _ => repeat_rows(&self.queries, n)?, // [N, m, D]
+        };
+        for layer in layers {
             q = layer.forward(&q, &memory, train)?;
         }
         let mut h = self.ln.forward(&q)?;
@@ -367,4 +378,46 @@ pub fn set_loss(features: &Tensor, logits: &Tensor, targets: &[Vec<Vec<f32>>], c
 /// softplus(x) = max(x, 0) + ln(1 + e^{−|x|}), from ops with gradients.
 fn softplus_tensor(x: &Tensor) -> Result<Tensor> {
     x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    use super::*;
+
+    #[test]
+    fn the_first_layers_shared_self_attention_equals_running_it_per_set() {
+        let config = WorkspaceModelConfig { slots: 3, ..WorkspaceModelConfig::state(2, 2) };
+        let map = VarMap::new();
+        let decoder = SetDecoder::new(&config, VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu)).unwrap();
+        let w = Tensor::from_vec((0..5 * config.hidden).map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0).collect::<Vec<_>>(), (5, config.hidden), &Device::Cpu)
+            .unwrap();
+        // Every layer over N copies of the queries, as before the first one was shared.
+        let per_set = || -> Result<(Tensor, Tensor)> {
+            let mut q = repeat_rows(&decoder.queries, 5)?;
+            for layer in &decoder.layers {
+                q = layer.forward(&q, &w.unsqueeze(1)?, true)?;
+            }
+            let mut h = decoder.ln.forward(&q)?;
+            for l in &decoder.trunk {
+                h = l.forward(&h)?.gelu_erf()?;
+            }
+            Ok((decoder.feature.forward(&h)?, decoder.existence.forward(&h)?.squeeze(D::Minus1)?))
+        };
+        let loss = |(f, e): (Tensor, Tensor)| (f.sqr().unwrap().sum_all().unwrap() + e.sum_all().unwrap()).unwrap();
+        let (shared, reference) = (decoder.forward(&w, true).unwrap(), per_set().unwrap());
+        for (a, b) in [(&shared.0, &reference.0), (&shared.1, &reference.1)] {
+            let gap = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(gap < 1e-5, "outputs differ by {gap}");
+        }
+        let (g_shared, g_ref) = (loss(shared).backward().unwrap(), loss(reference).backward().unwrap());
+        for (name, var) in map.data().lock().unwrap().iter() {
+            let (a, b) = (g_shared.get(var.as_tensor()).unwrap(), g_ref.get(var.as_tensor()).unwrap());
+            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap().max(1.0);
+            let gap = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(gap < 1e-4 * scale, "{name}: gradients differ by {gap}");
+        }
+    }
 }
