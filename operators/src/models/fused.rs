@@ -1,6 +1,7 @@
 //! Fused ops with their own backward pass, for the hot paths on CPU: Mish (the U-Net's
 //! activation), softmax over the last dimension (plain, and attention's: scaled and causal
-//! in one op) and layer norm (the transformers').
+//! in one op, which attention itself no longer calls: `flash_attention` never forms the scores;
+//! it stays as that kernel's composed reference) and layer norm (the transformers').
 //!
 //! Composed from candle ops, each is five to nine kernels forward and as many temporaries in
 //! backward (candle's own fused `softmax_last_dim` and `LayerNorm` have no backward at all);
