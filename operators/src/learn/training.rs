@@ -162,21 +162,27 @@ mod tests {
 /// The process's peak resident memory so far in MB (`VmHWM` of `/proc/self/status`; `None`
 /// where the system has no such file), which the trainers report beside their time.
 pub fn peak_resident_mb() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    vm_hwm_mb(&std::fs::read_to_string("/proc/self/status").ok()?)
+}
+
+/// `VmHWM` of a `/proc/PID/status` text, in MB (the kernel writes kB).
+fn vm_hwm_mb(status: &str) -> Option<f64> {
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.trim_start_matches("VmHWM:").trim().trim_end_matches("kB").trim().parse().ok()?;
+    let kb: f64 = line.trim_start_matches("VmHWM:").trim().strip_suffix("kB")?.trim().parse().ok()?;
     Some(kb / 1024.0)
 }
 
 #[cfg(test)]
 mod resident_tests {
     #[test]
-    fn peak_resident_memory_grows_with_a_touched_buffer() {
-        let before = super::peak_resident_mb().expect("Linux has /proc/self/status");
-        // 64 MB written page by page, so it is resident.
+    fn peak_resident_memory_is_read_in_mb() {
+        let status = "Name:\twksp\nVmPeak:\t 9000000 kB\nVmHWM:\t    2048 kB\nVmRSS:\t    1024 kB\n";
+        assert_eq!(super::vm_hwm_mb(status), Some(2.0));
+        assert_eq!(super::vm_hwm_mb("VmHWM:\t 2048 MB\n"), None, "another unit");
+        assert_eq!(super::vm_hwm_mb("VmRSS:\t 2048 kB\n"), None);
+        // This process's own: at least the 64 MB it has written.
         let buffer = vec![1u8; 64 << 20];
         assert_eq!(buffer.iter().step_by(4096).map(|&b| b as usize).sum::<usize>(), (64 << 20) / 4096);
-        let after = super::peak_resident_mb().unwrap();
-        assert!(after >= before.max(64.0), "peak {before} MB before, {after} MB after a 64 MB buffer");
+        assert!(super::peak_resident_mb().expect("Linux has /proc/self/status") >= 64.0);
     }
 }

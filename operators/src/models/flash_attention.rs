@@ -55,8 +55,8 @@ impl Dims {
         if [kb, kh, kd] != [b, h, d] || v != k {
             candle_core::bail!("attention: queries {q:?}, keys {k:?} and values {v:?} do not fit ([B, H, Tq, d], [B, H, Tk, d] twice)");
         }
-        if tk == 0 || d == 0 {
-            candle_core::bail!("attention: no keys or zero width ({k:?})");
+        if tq == 0 || tk == 0 || d == 0 {
+            candle_core::bail!("attention: no queries, no keys or zero width (queries {q:?}, keys {k:?})");
         }
         if causal && tq > tk {
             candle_core::bail!("causal attention: {tq} queries over {tk} keys");
@@ -141,6 +141,9 @@ impl CustomOp3 for FlashAttention {
     fn bwd(&self, q: &Tensor, k: &Tensor, v: &Tensor, out: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let Some(lse) = self.lse.get() else { candle_core::bail!("attention: backward before forward") };
         let grad = grad.contiguous()?;
+        // Read guards of all five at once: fine as long as nothing writes to them in place
+        // meanwhile (candle's backward does not; aliased inputs, `attention(&x, &x, &x)`, take
+        // a shared lock twice, which only a waiting writer could block).
         let read = [q, k, v, out, &grad].map(|t| t.storage_and_layout());
         let [dq, dk, dv] = match lse {
             CpuStorage::F32(lse) => tensors(backward::<f32>(self, &read, lse)?, [q, k, v])?,
@@ -396,5 +399,6 @@ mod tests {
         assert!(attention(&q, &k, &t(&[1, 2, 4, 4]), 1.0, false).is_err(), "keys and values differ");
         assert!(attention(&t(&[2, 3, 4]), &k, &k, 1.0, false).is_err(), "not four dimensions");
         assert!(attention(&q, &t(&[1, 2, 0, 4]), &t(&[1, 2, 0, 4]), 1.0, false).is_err(), "no keys");
+        assert!(attention(&t(&[1, 2, 0, 4]), &k, &k, 1.0, false).is_err(), "no queries");
     }
 }

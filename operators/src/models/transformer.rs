@@ -1,7 +1,7 @@
-//! Transformer layers in candle with gradients everywhere: layer norm and softmax (attention's
-//! scaled and causal in one op, no mask tensor) are our fused ops with their own backward ([`super::fused`];
-//! candle's fused `LayerNorm` and `softmax_last_dim` have none), and self-attention keeps a KV
-//! cache for step-by-step decoding.
+//! Transformer layers in candle with gradients everywhere: layer norm is our fused op with its
+//! own backward ([`super::fused`]; candle's fused `LayerNorm` has none), attention is one op
+//! each way that never forms the score matrix ([`super::flash_attention`]: scale and causal mask
+//! inside), and self-attention keeps a KV cache for step-by-step decoding.
 //!
 //! Shapes: `B` batch, `T` tokens, `D` model width, `H` heads, `D/H` head width.
 

@@ -392,6 +392,11 @@ mod tests {
         let config = WorkspaceModelConfig { slots: 3, ..WorkspaceModelConfig::state(2, 2) };
         let map = VarMap::new();
         let decoder = SetDecoder::new(&config, VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu)).unwrap();
+        // The shared path is the one taken (without dropout), and dropout turns it off.
+        assert!(!decoder.layers[0].drops_out(true));
+        let dropping = WorkspaceModelConfig { dropout: 0.1, ..config.clone() };
+        let with_dropout = SetDecoder::new(&dropping, VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu)).unwrap();
+        assert!(with_dropout.layers[0].drops_out(true) && !with_dropout.layers[0].drops_out(false));
         let w = Tensor::from_vec((0..5 * config.hidden).map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0).collect::<Vec<_>>(), (5, config.hidden), &Device::Cpu)
             .unwrap();
         // Every layer over N copies of the queries, as before the first one was shared.
