@@ -270,22 +270,26 @@ impl SetDecoder {
     pub fn forward(&self, w: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let n = w.dim(0)?;
         let memory = w.unsqueeze(1)?;
-        let mut layers = self.layers.iter();
         // The first layer's self-attention sees only the learned queries, the same for every
         // set: it runs once on `[1, m, D]` instead of N times (a quarter of the decoder's
         // memory and time on whole-episode batches), unless dropout makes the N copies differ.
-        let mut q = match self.layers.first() {
-            Some(first) if !first.drops_out(train) => {
-                layers.next();
+        let shared = self.layers.first().filter(|first| !first.drops_out(train));
+        let mut q = match shared {
+            Some(first) => {
                 let queries = first.self_attend(&self.queries.unsqueeze(0)?, train)?.squeeze(0)?;
                 first.attend_memory(&repeat_rows(&queries, n)?, &memory, train)?
             }
-            _ => repeat_rows(&self.queries, n)?, // [N, m, D]
+            None => repeat_rows(&self.queries, n)?, // [N, m, D]
         };
-        for layer in layers {
+        for layer in &self.layers[usize::from(shared.is_some())..] {
             q = layer.forward(&q, &memory, train)?;
         }
-        let mut h = self.ln.forward(&q)?;
+        self.read_out(&q)
+    }
+
+    /// The slots after the layers `[N, m, D]` -> (features `[N, m, F]`, existence logits `[N, m]`).
+    fn read_out(&self, q: &Tensor) -> Result<(Tensor, Tensor)> {
+        let mut h = self.ln.forward(q)?;
         for l in &self.trunk {
             h = l.forward(&h)?.gelu_erf()?;
         }
@@ -405,11 +409,7 @@ mod tests {
             for layer in &decoder.layers {
                 q = layer.forward(&q, &w.unsqueeze(1)?, true)?;
             }
-            let mut h = decoder.ln.forward(&q)?;
-            for l in &decoder.trunk {
-                h = l.forward(&h)?.gelu_erf()?;
-            }
-            Ok((decoder.feature.forward(&h)?, decoder.existence.forward(&h)?.squeeze(D::Minus1)?))
+            decoder.read_out(&q)
         };
         let loss = |(f, e): (Tensor, Tensor)| (f.sqr().unwrap().sum_all().unwrap() + e.sum_all().unwrap()).unwrap();
         let (shared, reference) = (decoder.forward(&w, true).unwrap(), per_set().unwrap());
