@@ -430,6 +430,86 @@ impl EncoderBatch {
     }
 }
 
+/// The most padded steps one forward pass takes. A batch runs through the model in passes of
+/// whole episodes and their gradients are summed, so a step's memory follows the pass, not the
+/// batch: 32 five-cube CubeDrop episodes (479 steps each) are 15,328 salient sets, whose
+/// decoder activations alone took about 3 GB in one pass. The sum equals the one-pass gradient
+/// (the set loss is a mean over sets and episodes never see each other) up to the order of
+/// float additions; a batch that fits one pass is computed exactly as before.
+const STEPS_PER_PASS: usize = 2048;
+
+/// The set loss of a batch (the mean over its salient sets) and its parts; with gradients of
+/// the total when it was computed for training.
+struct BatchLoss {
+    loss: f64,
+    feature: f64,
+    active: f64,
+    grads: Option<candle_core::backprop::GradStore>,
+}
+
+/// Consecutive runs of `lengths` (episodes in batch order) whose padded size, episodes x the
+/// longest, is at most `budget` steps; an episode longer than that runs alone.
+fn passes(lengths: &[usize], budget: usize) -> Vec<std::ops::Range<usize>> {
+    let mut out = Vec::new();
+    let (mut start, mut longest) = (0, 0);
+    for (i, &len) in lengths.iter().enumerate() {
+        let widened = longest.max(len);
+        if i > start && (i + 1 - start) * widened > budget {
+            out.push(start..i);
+            (start, longest) = (i, len);
+        } else {
+            longest = widened;
+        }
+    }
+    if start < lengths.len() {
+        out.push(start..lengths.len());
+    }
+    out
+}
+
+/// The batch's set loss, in passes of at most `steps_per_pass` padded steps (see
+/// [`STEPS_PER_PASS`]); with `train`, each pass's share of the gradient is added up.
+fn batch_loss(
+    model: &WorkspaceModel,
+    episodes: &[&EncoderEpisode],
+    config: &EncoderTrainingConfig,
+    rng: &mut ChaCha8Rng,
+    train: bool,
+    steps_per_pass: usize,
+) -> candle_core::Result<BatchLoss> {
+    let sets: usize = episodes.iter().map(|e| e.len()).sum();
+    let lengths: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
+    let mut out = BatchLoss { loss: 0.0, feature: 0.0, active: 0.0, grads: None };
+    let vars = model.vars.all_vars();
+    for pass in passes(&lengths, steps_per_pass) {
+        let batch = EncoderBatch::new(&episodes[pass.clone()], config.proprio_dims, &model.encoder, rng)?;
+        let (features, logits) = batch.decode(model, train)?;
+        let l = set_loss(&features, &logits, &batch.targets, &config.loss)?;
+        // This pass's share of the batch mean: its sets over all the batch's sets.
+        let share = batch.targets.len() as f64 / sets as f64;
+        let total = if share == 1.0 { l.total } else { (l.total * share)? };
+        out.loss += f64::from(total.to_scalar::<f32>()?);
+        out.feature += f64::from(l.feature) * share;
+        out.active += f64::from(l.active) * share;
+        if train {
+            let grads = total.backward()?;
+            // Only the weights' gradients, detached: candle's are tensors whose graph reaches
+            // back into this pass's activations, which a kept gradient would keep alive.
+            let sum = out.grads.get_or_insert_with(candle_core::backprop::GradStore::default);
+            for var in &vars {
+                if let Some(g) = grads.get(var) {
+                    let g = match sum.get(var) {
+                        Some(before) => (before + g)?,
+                        None => g.clone(),
+                    };
+                    sum.insert(var, g.detach());
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// Trains on `episodes` into `run`, resuming it if it holds an interrupted run of the same
 /// config and data. `progress(step, max_steps, train_loss)` is called after every step; when it
 /// returns false the run stops there (as if interrupted: a later call resumes from the last
@@ -496,26 +576,22 @@ pub fn train_encoder(
     let (mut state, _) = training::start(run, &model.vars, &mut optimizer, &fingerprint, fresh)?;
     write_json(&run.join("config.json"), &config)?;
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
-    let loss_of = |idx: &[usize], rng: &mut ChaCha8Rng, train: bool| -> candle_core::Result<(Tensor, f32, f32)> {
+    let loss_of = |idx: &[usize], rng: &mut ChaCha8Rng, train: bool| -> candle_core::Result<BatchLoss> {
         let batch: Vec<&EncoderEpisode> = idx.iter().map(|&i| &episodes[i]).collect();
-        let batch = EncoderBatch::new(&batch, config.proprio_dims, &model.encoder, rng)?;
-        let (features, logits) = batch.decode(&model, train)?;
-        let l = set_loss(&features, &logits, &batch.targets, &config.loss)?;
-        Ok((l.total, l.feature, l.active))
+        batch_loss(&model, &batch, &config, rng, train, STEPS_PER_PASS)
     };
     let step = |state: &mut EncoderRunState, optimizer: &mut AdamW| -> Result<f64> {
         let step = state.step;
         let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, step, 1));
         let idx: Vec<usize> = (0..config.batch_size).map(|_| train[rng.random_range(0..train.len())]).collect();
-        let (loss, feature, active) = loss_of(&idx, &mut rng, true).map_err(model_err)?;
-        let mut grads = loss.backward().map_err(model_err)?;
+        let BatchLoss { loss, feature, active, grads } = loss_of(&idx, &mut rng, true).map_err(model_err)?;
+        let mut grads = grads.ok_or_else(|| Error::Internal("a training batch without gradients".into()))?;
         clip_grad_norm(&mut grads, &vars, config.grad_clip).map_err(model_err)?;
-        let loss = f64::from(loss.to_scalar::<f32>().map_err(model_err)?);
         let loss = crate::models::optim::finite_loss("encoder training", step, loss).map_err(|m| Error::data(Location::file(run), m))?;
         let lr = schedule.lr(step);
         optimizer.step(&grads, lr).map_err(model_err)?;
         state.step += 1;
-        state.metrics.push(EncoderMetrics { step: state.step, split: "train".into(), loss, feature: f64::from(feature), active: f64::from(active), lr });
+        state.metrics.push(EncoderMetrics { step: state.step, split: "train".into(), loss, feature, active, lr });
         Ok(loss)
     };
     // A checkpoint validates first and keeps the best weights as the run's model.
@@ -523,10 +599,10 @@ pub fn train_encoder(
         let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, 0, 2));
         let (mut sum, mut f_sum, mut a_sum) = (0.0, 0.0, 0.0);
         for chunk in val.chunks(config.batch_size.max(1)) {
-            let (l, f, a) = loss_of(chunk, &mut rng, false).map_err(model_err)?;
-            sum += f64::from(l.to_scalar::<f32>().map_err(model_err)?) * chunk.len() as f64;
-            f_sum += f64::from(f) * chunk.len() as f64;
-            a_sum += f64::from(a) * chunk.len() as f64;
+            let l = loss_of(chunk, &mut rng, false).map_err(model_err)?;
+            sum += l.loss * chunk.len() as f64;
+            f_sum += l.feature * chunk.len() as f64;
+            a_sum += l.active * chunk.len() as f64;
         }
         let n = val.len() as f64;
         let val_loss = sum / n;
@@ -572,6 +648,58 @@ mod tests {
     fn episode(episode: i64, steps: usize, rng: &mut ChaCha8Rng) -> EncoderEpisode {
         let observation = ObservationInput::Patches { patches: 3, dim: 4 };
         EncoderEpisode { episode, obs: normals(rng, steps * 12), observation, state: normals(rng, steps * 2), state_dim: 2, targets: vec![Vec::new(); steps] }
+    }
+
+    #[test]
+    fn passes_hold_whole_episodes_within_the_budget() {
+        assert_eq!(passes(&[3, 3, 3, 3], 6), vec![0..2, 2..4]);
+        // Padding counts: the longest episode of a pass sets its width.
+        assert_eq!(passes(&[1, 5, 1], 10), vec![0..2, 2..3]);
+        assert_eq!(passes(&[9, 2], 4), vec![0..1, 1..2]);
+        assert_eq!(passes(&[2, 2, 2], 100), vec![0..3]);
+        assert!(passes(&[], 8).is_empty());
+    }
+
+    #[test]
+    fn a_batch_in_passes_has_the_gradient_of_one_pass() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let episodes: Vec<EncoderEpisode> = [4, 7, 5]
+            .into_iter()
+            .enumerate()
+            .map(|(i, steps)| {
+                let mut e = episode(i as i64, steps, &mut rng);
+                e.targets = (0..steps).map(|s| (0..s % 3).map(|_| normals(&mut rng, 4)).collect()).collect();
+                e
+            })
+            .collect();
+        let model_config = WorkspaceModelConfig {
+            observation: episodes[0].observation,
+            hidden: 8,
+            heads: 2,
+            pooler_heads: 2,
+            decoder_heads: 2,
+            trunk_hidden: 8,
+            slots: 2,
+            feature_dim: 4,
+            ..WorkspaceModelConfig::state(2, 2)
+        };
+        let config = EncoderTrainingConfig { model: model_config.clone(), proprio_dims: 2, ..EncoderTrainingConfig::preset("test").unwrap() };
+        let model = WorkspaceModel::new(&model_config, 5).unwrap();
+        let batch: Vec<&EncoderEpisode> = episodes.iter().collect();
+        let mut run = |steps_per_pass| batch_loss(&model, &batch, &config, &mut ChaCha8Rng::seed_from_u64(6), true, steps_per_pass).unwrap();
+        let (whole, apart) = (run(usize::MAX), run(1));
+        assert!((whole.loss - apart.loss).abs() < 1e-6 * whole.loss.abs().max(1.0), "{} vs {}", whole.loss, apart.loss);
+        assert!((whole.feature - apart.feature).abs() < 1e-6 && (whole.active - apart.active).abs() < 1e-6);
+        let (g_whole, g_apart) = (whole.grads.unwrap(), apart.grads.unwrap());
+        let vars = model.vars.data().lock().unwrap().clone();
+        for (name, var) in &vars {
+            let (a, b) = (g_whole.get(var.as_tensor()).unwrap(), g_apart.get(var.as_tensor()).unwrap());
+            // Relative to the gradient's size, with a floor for those that are zero but for
+            // rounding (the self-attention's key bias, which softmax cancels).
+            let scale = a.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-2);
+            let gap = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(gap < 1e-4 * scale, "{name}: gradients differ by {gap} (scale {scale})");
+        }
     }
 
     #[test]
