@@ -39,6 +39,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::model::WorkspaceModel;
+use super::observations::{Observations, SpillFile};
 use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
 use crate::core::schema::OBSERVATION_STATE;
@@ -164,8 +165,8 @@ pub struct EncoderEpisode {
     /// Episode index.
     pub episode: i64,
     /// What the encoder observes: `observation.state` rows `[T, F]`, or patch tokens
-    /// `[T, patches, dim]`, row-major.
-    pub obs: Vec<f32>,
+    /// `[T, patches, dim]`, row-major (spilled to a file by [`load_episodes`]).
+    pub obs: Observations,
     /// The shape of one step of `obs`.
     pub observation: ObservationInput,
     /// `observation.state` rows, `[T, S]` (the proprio input is its first components).
@@ -201,9 +202,18 @@ pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<
     if let Some(tokenizer) = input.tokens.as_deref().and_then(|tokens| tokenizer_of(dataset, tokens)) {
         input.tokenizer = Some(tokenizer);
     }
-    let mut out = Vec::new();
+    let (mut out, mut spill) = (Vec::new(), None);
     for frames in dataset.read_episodes() {
-        out.push(episode_from_batch(&frames?, input)?);
+        let mut episode = episode_from_batch(&frames?, input)?;
+        if matches!(episode.observation, ObservationInput::Patches { .. }) {
+            let file = match &mut spill {
+                Some(file) => file,
+                None => spill.insert(SpillFile::new()?),
+            };
+            let spilled = file.spill(&episode.obs.values()?)?;
+            episode.obs = spilled;
+        }
+        out.push(episode);
     }
     Ok(out)
 }
@@ -226,7 +236,7 @@ pub fn observations(frames: &RecordBatch, input: &EncoderInput) -> Result<Encode
     if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
         return Err(Error::data(loc.column(column).frame((i / step_width(observation)) as i64), "not finite"));
     }
-    Ok(EncoderEpisode { episode, obs, observation, state, state_dim, targets: Vec::new() })
+    Ok(EncoderEpisode { episode, obs: obs.into(), observation, state, state_dim, targets: Vec::new() })
 }
 
 /// One episode's batch (with `observation.state`, the salient-set columns and, for image tasks,
@@ -255,6 +265,7 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
         None => None,
     };
     let width = step_width(observation);
+    let obs = episode.obs.values()?;
     let mut targets = Vec::with_capacity(frames.num_rows());
     for r in 0..frames.num_rows() {
         let at = loc.clone().column(SALIENT_STEP).frame(r as i64);
@@ -266,7 +277,7 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
                 .ok()
                 .filter(|&s| s < frames.num_rows())
                 .ok_or_else(|| Error::data(at.clone(), format!("salient member at step {s} is outside the episode")))?;
-            let source = &episode.obs[s * width..(s + 1) * width];
+            let source = &obs[s * width..(s + 1) * width];
             set.push(match (&image, observation) {
                 (None, _) => source.to_vec(),
                 (Some((patch_lists, points)), ObservationInput::Patches { dim, .. }) => {
@@ -289,6 +300,7 @@ pub fn episode_from_batch(frames: &RecordBatch, input: &EncoderInput) -> Result<
         }
         targets.push(set);
     }
+    drop(obs);
     episode.targets = targets;
     Ok(episode)
 }
@@ -403,7 +415,7 @@ impl EncoderBatch {
         let width = step_width(observation);
         let (mut obs, mut proprio, mut steps) = (vec![0f32; b * t * width], vec![0f32; b * t * proprio_dims], Vec::new());
         for (i, e) in episodes.iter().enumerate() {
-            obs[i * t * width..][..e.obs.len()].copy_from_slice(&e.obs);
+            e.obs.read_into(&mut obs[i * t * width..][..e.obs.len()]).map_err(candle_core::Error::wrap)?;
             for s in 0..e.len() {
                 proprio[(i * t + s) * proprio_dims..][..proprio_dims].copy_from_slice(&e.state[s * e.state_dim..][..proprio_dims]);
                 steps.push((i * t + s) as u32);
@@ -561,7 +573,7 @@ pub fn train_encoder(
     let mut content = crate::dataset::ContentHash::default();
     for e in episodes {
         content.update(&e.episode.to_le_bytes());
-        content.floats(&e.obs);
+        content.floats(&e.obs.values()?);
         content.floats(&e.state);
         e.targets.iter().flatten().for_each(|member| content.floats(member));
         e.targets.iter().for_each(|set| content.update(&set.len().to_le_bytes()));
@@ -647,7 +659,7 @@ mod tests {
 
     fn episode(episode: i64, steps: usize, rng: &mut ChaCha8Rng) -> EncoderEpisode {
         let observation = ObservationInput::Patches { patches: 3, dim: 4 };
-        EncoderEpisode { episode, obs: normals(rng, steps * 12), observation, state: normals(rng, steps * 2), state_dim: 2, targets: vec![Vec::new(); steps] }
+        EncoderEpisode { episode, obs: normals(rng, steps * 12).into(), observation, state: normals(rng, steps * 2), state_dim: 2, targets: vec![Vec::new(); steps] }
     }
 
     #[test]
@@ -686,7 +698,7 @@ mod tests {
         let config = EncoderTrainingConfig { model: model_config.clone(), proprio_dims: 2, ..EncoderTrainingConfig::preset("test").unwrap() };
         let model = WorkspaceModel::new(&model_config, 5).unwrap();
         let batch: Vec<&EncoderEpisode> = episodes.iter().collect();
-        let mut run = |steps_per_pass| batch_loss(&model, &batch, &config, &mut ChaCha8Rng::seed_from_u64(6), true, steps_per_pass).unwrap();
+        let run = |steps_per_pass| batch_loss(&model, &batch, &config, &mut ChaCha8Rng::seed_from_u64(6), true, steps_per_pass).unwrap();
         let (whole, apart) = (run(usize::MAX), run(1));
         assert!((whole.loss - apart.loss).abs() < 1e-6 * whole.loss.abs().max(1.0), "{} vs {}", whole.loss, apart.loss);
         assert!((whole.feature - apart.feature).abs() < 1e-6 && (whole.active - apart.active).abs() < 1e-6);
