@@ -10,7 +10,8 @@ use std::sync::Arc;
 use arrow::array::{AsArray, RecordBatch};
 use wksp_operators::core::batch;
 use wksp_operators::core::op::{StageRef, run_episodes};
-use wksp_operators::learn::encoder::{EncoderInput, EncoderTrainingConfig, WorkspaceModel, episode_from_batch, train_encoder};
+use wksp_operators::learn::encoder::observations::SpillFile;
+use wksp_operators::learn::encoder::{EncoderEpisode, EncoderInput, EncoderTrainingConfig, WorkspaceModel, episode_from_batch, train_encoder};
 use wksp_operators::learn::policy::methods::VanillaDp;
 use wksp_operators::learn::policy::train::episode_from_batch as policy_episode;
 use wksp_operators::learn::policy::{Method, Normalizers};
@@ -125,6 +126,18 @@ fn an_image_encoder_trains_embeds_and_sees_the_recorded_frames() {
         let direct = model.workspace_tokens(e, 10, 5).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!((dim, written), (config.model.hidden, direct));
     }
+
+    // Spilled to a file, as `load_episodes` does with image episodes, the same episodes train
+    // to the same metrics and weights.
+    let mut spill = SpillFile::new().unwrap();
+    let spilled: Vec<EncoderEpisode> = episodes.iter().map(|e| EncoderEpisode { obs: spill.spill(&e.obs.values().unwrap()).unwrap(), ..e.clone() }).collect();
+    assert!(spilled.iter().all(|e| !e.obs.in_memory()) && episodes.iter().all(|e| e.obs.in_memory()));
+    let short = EncoderTrainingConfig { max_steps: 4, eval_every: 2, ..config.clone() };
+    let (held, read_back) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let in_memory = train_encoder(&episodes, &short, held.path(), |_, _, _| true).unwrap();
+    assert_eq!(in_memory.metrics, train_encoder(&spilled, &short, read_back.path(), |_, _, _| true).unwrap().metrics);
+    let weights = |dir: &tempfile::TempDir| std::fs::read(dir.path().join("model.safetensors")).unwrap();
+    assert_eq!(weights(&held), weights(&read_back));
 
     // At deployment the environment renders what the demonstration recorded.
     let env = task().env(episode_seed(SEED, 3));

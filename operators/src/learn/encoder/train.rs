@@ -659,7 +659,14 @@ mod tests {
 
     fn episode(episode: i64, steps: usize, rng: &mut ChaCha8Rng) -> EncoderEpisode {
         let observation = ObservationInput::Patches { patches: 3, dim: 4 };
-        EncoderEpisode { episode, obs: normals(rng, steps * 12).into(), observation, state: normals(rng, steps * 2), state_dim: 2, targets: vec![Vec::new(); steps] }
+        EncoderEpisode {
+            episode,
+            obs: normals(rng, steps * 12).into(),
+            observation,
+            state: normals(rng, steps * 2),
+            state_dim: 2,
+            targets: vec![Vec::new(); steps],
+        }
     }
 
     #[test]
