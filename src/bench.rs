@@ -232,6 +232,51 @@ pub fn bench(presets: &[String], repeats: usize, threads: usize, python: &str, r
     Ok(())
 }
 
+/// `wksp bench --sim`: each Franka task's scripted expert on this thread (physics at 500 Hz,
+/// operational-space control, the task's cameras rendered and PNG-encoded at every recorded
+/// frame; no dataset writing), as simulated seconds per wall second over `episodes` episodes of
+/// seed 1. The camera's share is measured apart: the global camera rendered and encoded 20
+/// times at the start of an episode, times the frames recorded, over the wall time (an
+/// estimate, since scenes differ along an episode; wrist cameras are not in it).
+pub fn sim(episodes: usize) -> Result<()> {
+    use wksp::operators::core::schema::IMAGE_GLOBAL;
+    use wksp::operators::sim::camera::encode_png;
+    use wksp::pipelines::config::TaskConfig;
+
+    let episodes = episodes.max(1) as i64;
+    println!(
+        "| task | episodes | frames | simulated s | wall s | speed | render ms / frame | PNG ms / frame | camera share |\n|---|---|---|---|---|---|---|---|---|"
+    );
+    for name in ["cube-drop", "half-and-half", "balance-bar", "drawer-recall"] {
+        let config: TaskConfig = toml::from_str(&format!("task = \"{name}\""))?;
+        let task = config.build()?;
+        let (mut frames, start) = (0usize, Instant::now());
+        for e in 0..episodes {
+            frames += task.demonstrate(1, e)?.frames.num_rows();
+        }
+        let wall = start.elapsed().as_secs_f64();
+        let simulated = frames as f64 / f64::from(task.fps());
+        let env = task.env(wksp::operators::tasks::episode_seed(1, 0));
+        let (mut render, mut png) = (0.0, 0.0);
+        let repeats = 20;
+        for _ in 0..repeats {
+            let start = Instant::now();
+            let image = env.frame(IMAGE_GLOBAL).with_context(|| format!("{name} has no {IMAGE_GLOBAL} camera"))?;
+            let rendered = Instant::now();
+            std::hint::black_box(encode_png(&image.pixels, image.width, image.height));
+            render += (rendered - start).as_secs_f64() * 1e3 / f64::from(repeats);
+            png += rendered.elapsed().as_secs_f64() * 1e3 / f64::from(repeats);
+        }
+        let share = frames as f64 * (render + png) / 1e3 / wall;
+        println!(
+            "| {name} | {episodes} | {frames} | {simulated:.1} | {wall:.2} | {:.1}x real time | {render:.2} | {png:.3} | {:.0}% |",
+            simulated / wall,
+            share * 100.0
+        );
+    }
+    Ok(())
+}
+
 /// `wksp bench --vision`: tokenization throughput with the built-in backbone on CubeDrop frames
 /// at 64x64 (PNG decoding included, as the tokenize stage runs), labeling against a loopback
 /// server that answers in 50 ms (one request in flight versus 16), and DINOv2 ViT-S/14 at

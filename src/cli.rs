@@ -880,6 +880,9 @@ pub struct BenchArgs {
     /// Time the vision path instead: tokenization frames/s and labeling against a 50 ms loopback server.
     #[arg(long)]
     pub vision: bool,
+    /// Time the simulator instead: each Franka task's scripted expert on one core for --repeats episodes, against real time, with the camera's share.
+    #[arg(long)]
+    pub sim: bool,
     /// Time the online path instead: the PointGoal pipeline over --online-episodes from scratch, grown by 10 with --append, and one frame relabeled.
     #[arg(long)]
     pub online: bool,

@@ -47,6 +47,7 @@ fn main() {
         Command::ExportPolicy(a) => export_policy(a),
         Command::Experiment(a) => experiment(a),
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
+        Command::Bench(a) if a.sim => bench::sim(a.repeats),
         Command::Bench(a) if a.online => bench::online(a.online_episodes, 10, 1),
         Command::Bench(a) if a.serve.is_some() => bench_serve(a),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),
