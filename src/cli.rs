@@ -281,6 +281,14 @@ pub enum PlotFigure {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The manipulation experiment's figure (success per task and method, grouped bars) from its report.json.
+    Manipulation {
+        /// The experiment's report.json.
+        report: PathBuf,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum, Serialize)]

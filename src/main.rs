@@ -68,10 +68,12 @@ fn main() {
             wksp::pipelines::view::episode_view(&request).map(|line| println!("{line}")).map_err(Into::into)
         }
         Command::Probe(a) => probe(a),
-        Command::Plot(a) => {
-            let cli::PlotFigure::Events { dir, episode, out } = &a.figure;
-            inspect::events_figure(dir, *episode, out).map(|line| println!("{line}")).map_err(Into::into)
-        }
+        Command::Plot(a) => match &a.figure {
+            cli::PlotFigure::Events { dir, episode, out } => inspect::events_figure(dir, *episode, out).map(|line| println!("{line}")).map_err(Into::into),
+            cli::PlotFigure::Manipulation { report, out } => {
+                wksp::pipelines::plot::manipulation_figure(report, out).map(|line| println!("{line}")).map_err(Into::into)
+            }
+        },
         Command::Info(a) => Dataset::open(&a.dir).and_then(|d| inspect::summary(&d, true)).map_err(anyhow::Error::from).and_then(|text| write_stdout(&text)),
         Command::Run(a) => run(a),
         Command::CachePrune(a) => cache_prune(a),

@@ -1,5 +1,6 @@
 //! Figures, PNG via plotters: the experiment's success rate versus horizon L (one line per
-//! method, per demo count when there are several, 95% intervals as error bars), a filmstrip
+//! method, per demo count when there are several, 95% intervals as error bars), the
+//! manipulation experiment's success per task and method (grouped bars), a filmstrip
 //! of an episode's frames (and its frames captioned for a video), and an episode's labels over
 //! time with its events. Text is drawn
 //! with DejaVu Sans, shipped in `data/fonts/` so that no system font is needed.
@@ -11,6 +12,7 @@ use plotters::style::{FontStyle, register_font};
 use wksp_operators::vision::RgbImage;
 use wksp_operators::{Error, Result};
 
+use crate::experiments::manipulation::{ManipulationReport, PAPER_AVERAGES};
 use crate::experiments::point_goal::Report;
 
 static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSans.ttf");
@@ -79,6 +81,102 @@ pub fn success_vs_horizon(report: &Report, path: &Path) -> Result<()> {
         root.present().map_err(plot_err)?;
     }
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// The manipulation experiment's figure (the paper's "real-results"): a group of bars per task
+/// and one for the cross-task average, a bar per method, with 95% Wilson intervals (the
+/// average: ± one standard error over tasks) and the paper's averages as black diamonds.
+pub fn success_by_task(report: &ManipulationReport, path: &Path) -> Result<()> {
+    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
+    let tmp = path.with_extension("png.tmp.png");
+    {
+        let (tasks, methods) = (&report.config.tasks, &report.config.methods);
+        let groups = tasks.len() + 1;
+        let root = BitMapBackend::new(&tmp, (300 + 170 * groups as u32, 560)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Success per task and method", ("sans-serif", 26))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(64)
+            // Headroom above 100% for the legend.
+            .build_cartesian_2d(0.0..groups as f64, 0.0f64..1.3)
+            .map_err(plot_err)?;
+        let names: Vec<String> = tasks.iter().cloned().chain(["average".to_string()]).collect();
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(groups * 2 + 1)
+            .x_label_formatter(&|x| {
+                let g = x.floor() as usize;
+                if (x - g as f64 - 0.5).abs() < 1e-6 { names.get(g).cloned().unwrap_or_default() } else { String::new() }
+            })
+            .y_desc("success rate")
+            .y_labels(14)
+            .y_label_formatter(&|v| if *v <= 1.0 + 1e-9 { format!("{:.0}%", v * 100.0) } else { String::new() })
+            .light_line_style(WHITE)
+            .label_style(("sans-serif", 16))
+            .draw()
+            .map_err(plot_err)?;
+        // Bars fill 80% of a group, side by side in method order.
+        let width = 0.8 / methods.len().max(1) as f64;
+        let left = |group: usize, m: usize| group as f64 + 0.1 + m as f64 * width;
+        for (m, method) in methods.iter().enumerate() {
+            let color = COLORS[m % COLORS.len()];
+            // (group, rate, interval) per task the method ran on, then its average.
+            let mut bars: Vec<(usize, f64, [f64; 2])> = tasks
+                .iter()
+                .enumerate()
+                .filter_map(|(g, t)| report.cells.iter().find(|c| &c.task == t && &c.method == method).map(|c| (g, c.eval.success_rate, c.eval.interval)))
+                .collect();
+            let (mean, se) = report.average(method);
+            bars.push((tasks.len(), mean, [(mean - se).max(0.0), (mean + se).min(1.0)]));
+            chart
+                .draw_series(bars.iter().map(|&(g, rate, _)| Rectangle::new([(left(g, m), 0.0), (left(g, m) + width * 0.9, rate)], color.filled())))
+                .map_err(plot_err)?
+                .label(method.clone())
+                .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 16, y + 6)], color.filled()));
+            let centre = |g: usize| left(g, m) + width * 0.45;
+            chart
+                .draw_series(bars.iter().map(|&(g, _, [lo, hi])| PathElement::new(vec![(centre(g), lo), (centre(g), hi)], BLACK.stroke_width(2))))
+                .map_err(plot_err)?;
+        }
+        let paper: Vec<(f64, f64)> = PAPER_AVERAGES
+            .iter()
+            .filter_map(|&(name, mean, _)| methods.iter().position(|m| m == name).map(|m| (left(tasks.len(), m) + width * 0.45, mean)))
+            .collect();
+        if !paper.is_empty() {
+            chart
+                .draw_series(paper.iter().map(|&(x, y)| Polygon::new(diamond(x, y, width * 0.25), BLACK.filled())))
+                .map_err(plot_err)?
+                .label("the paper's average")
+                .legend(|(x, y)| Polygon::new(vec![(x + 8, y - 7), (x + 15, y), (x + 8, y + 7), (x + 1, y)], BLACK.filled()));
+        }
+        chart
+            .configure_series_labels()
+            .label_font(("sans-serif", 16))
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperMiddle)
+            .draw()
+            .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// `wksp plot manipulation REPORT --out PNG`: [`success_by_task`] from a report.json.
+pub fn manipulation_figure(report: &Path, out: &Path) -> Result<String> {
+    let text = std::fs::read_to_string(report).map_err(|e| Error::io(report, e))?;
+    let parsed: ManipulationReport =
+        serde_json::from_str(&text).map_err(|e| Error::data(wksp_operators::Location::file(report), format!("not a manipulation report: {e}")))?;
+    success_by_task(&parsed, out)?;
+    Ok(format!("{}: {} cells", out.display(), parsed.cells.len()))
+}
+
+/// A diamond of half-width `half` (x units) at (x, y), 0.02 tall each way.
+fn diamond(x: f64, y: f64, half: f64) -> Vec<(f64, f64)> {
+    vec![(x - half, y), (x, y + 0.02), (x + half, y), (x, y - 0.02)]
 }
 
 /// One frame of a filmstrip: RGB pixels, its frame index and its marks.

@@ -63,6 +63,7 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
         "cube-drop/wksp/eval/episodes.parquet",
         "cube-drop/keyframe/policy/deployment.json",
         "cube-drop/demos-keyframe/meta/info.json",
+        "success_by_task.png",
     ] {
         assert!(dir.path().join(file).exists(), "{file} missing");
     }
@@ -70,6 +71,12 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     assert!(markdown.contains("| cube-drop |") && markdown.contains("average (± s.e.)"), "{markdown}");
     let saved: ManipulationReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
     assert_eq!(saved.cells, report.cells);
+    // The figure again from the report (`wksp plot manipulation`), and a file that is not one.
+    let figure = dir.path().join("again.png");
+    wksp_pipelines::plot::manipulation_figure(&dir.path().join("report.json"), &figure).unwrap();
+    assert_eq!(std::fs::read(&figure).unwrap(), std::fs::read(dir.path().join("success_by_task.png")).unwrap());
+    let err = wksp_pipelines::plot::manipulation_figure(&dir.path().join("config.json"), &figure).unwrap_err().to_string();
+    assert!(err.contains("config.json") && err.contains("not a manipulation report"), "{err}");
     let logged = std::sync::Mutex::new(Vec::new());
     let again = run_manipulation_experiment(&config, dir.path(), &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     assert_eq!(again.cells, report.cells);

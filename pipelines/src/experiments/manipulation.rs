@@ -21,7 +21,7 @@
 //! DIR/{task}/{demos, demos-wksp, demos-keyframe, demos-encoded}   datasets (LeRobot v3)
 //! DIR/{task}/encoder/                                              the encoder run
 //! DIR/{task}/{method}/policy/, {method}/eval/, {method}/cell.json  policy run, rollouts, the finished cell
-//! DIR/report.json, DIR/report.md
+//! DIR/report.json, DIR/report.md, DIR/success_by_task.png            the report and the paper's figure
 //! ```
 //! A rerun reuses every dataset that is up to date, resumes training runs, and skips a cell
 //! whose `cell.json` matches the configuration.
@@ -219,6 +219,7 @@ pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &
     }
     let report = ManipulationReport { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64() };
     write_report(out, &report, &report.to_markdown())?;
+    crate::plot::success_by_task(&report, &out.join("success_by_task.png"))?;
     Ok(report)
 }
 
@@ -329,7 +330,21 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
     Ok(cells)
 }
 
+/// The paper's cross-task average success and its standard error, where its text gives them
+/// (section "Results"): `(method, mean, s.e.)`.
+pub const PAPER_AVERAGES: [(&str, f64, f64); 2] = [("wksp", 0.915, 0.022), ("keyframe", 0.668, 0.032)];
+
 impl ManipulationReport {
+    /// A method's success rate averaged over the tasks it ran on, with the standard error of
+    /// that mean over tasks (0 for a single task): the paper's "91.5% ± 2.2".
+    pub fn average(&self, method: &str) -> (f64, f64) {
+        let rates: Vec<f64> = self.cells.iter().filter(|x| x.method == method).map(|x| x.eval.success_rate).collect();
+        let n = rates.len() as f64;
+        let mean = rates.iter().sum::<f64>() / n.max(1.0);
+        let se = if rates.len() > 1 { (rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() / n.sqrt() } else { 0.0 };
+        (mean, se)
+    }
+
     /// Success per task and method with its interval, the cross-task average with its standard
     /// error, and failure classes, as Markdown.
     pub fn to_markdown(&self) -> String {
@@ -369,13 +384,10 @@ impl ManipulationReport {
         }
         s.push_str("| average (± s.e.) |");
         for m in &c.methods {
-            let rates: Vec<f64> = self.cells.iter().filter(|x| &x.method == m).map(|x| x.eval.success_rate).collect();
-            let n = rates.len() as f64;
-            let mean = rates.iter().sum::<f64>() / n.max(1.0);
-            let se = if rates.len() > 1 { (rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() / n.sqrt() } else { 0.0 };
+            let (mean, se) = self.average(m);
             s.push_str(&format!(" {:.0}% ± {:.0} |", 100.0 * mean, 100.0 * se));
         }
-        s.push_str("\n\nThe paper (figure real-results): Wksp 91.5% ± 2.2 on average, Keyframe 66.8% ± 3.2.\n\n");
+        s.push_str("\n\nThe paper (figure real-results): Wksp 91.5% ± 2.2 on average, Keyframe 66.8% ± 3.2. The figure: `success_by_task.png`.\n\n");
         s.push_str(
             "| task | method | memory errors | control errors | training steps | final loss | wall s | replan ms |\n|---|---|---|---|---|---|---|---|\n",
         );
