@@ -11,7 +11,6 @@
 use std::borrow::Cow;
 use std::fmt;
 use std::fs::File;
-use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::os::unix::fs::FileExt;
 use std::sync::Arc;
 
@@ -67,7 +66,7 @@ impl Observations {
             Place::Memory(v) => out.copy_from_slice(v),
             Place::Spilled { file, offset, len } => {
                 let mut bytes = vec![0u8; len * 4];
-                file.read_exact_at(&mut bytes, *offset).map_err(|e| Error::Internal(format!("reading spilled observations back: {e}")))?;
+                file.read_exact_at(&mut bytes, *offset).map_err(|e| Error::io(std::env::temp_dir(), e))?;
                 for (value, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
                     *value = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
                 }
@@ -112,13 +111,8 @@ impl SpillFile {
 
     /// Writes `values` at the end of the file and returns where they are.
     pub fn spill(&mut self, values: &[f32]) -> Result<Observations> {
-        let mut writer = BufWriter::new(&*self.file);
-        let failed = |e: std::io::Error| Error::io(std::env::temp_dir(), e);
-        writer.seek(SeekFrom::Start(self.end)).map_err(failed)?;
-        for v in values {
-            writer.write_all(&v.to_le_bytes()).map_err(failed)?;
-        }
-        writer.flush().map_err(failed)?;
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.file.write_all_at(&bytes, self.end).map_err(|e| Error::io(std::env::temp_dir(), e))?;
         let offset = self.end;
         self.end += values.len() as u64 * 4;
         Ok(Observations(Place::Spilled { file: self.file.clone(), offset, len: values.len() }))
