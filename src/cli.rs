@@ -439,6 +439,9 @@ pub struct LabelArgs {
     /// Seed of the oracle's noise.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Oracle: frames a wrong answer lasts (1: each frame on its own; more: bursts, as a VLM errs on frames that look alike).
+    #[arg(long)]
+    pub burst_frames: Option<usize>,
     #[command(flatten)]
     #[serde(flatten)]
     pub vlm: VlmArgs,
@@ -889,7 +892,7 @@ pub struct BenchArgs {
     #[arg(long)]
     pub vision: bool,
     /// Time the simulator instead: each Franka task's scripted expert on one core for --repeats episodes, against real time, with the camera's share.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["vision", "online", "serve"])]
     pub sim: bool,
     /// Time the online path instead: the PointGoal pipeline over --online-episodes from scratch, grown by 10 with --append, and one frame relabeled.
     #[arg(long)]

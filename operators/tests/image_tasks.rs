@@ -10,7 +10,7 @@ use std::sync::Arc;
 use arrow::array::{AsArray, RecordBatch};
 use wksp_operators::core::batch;
 use wksp_operators::core::op::{StageRef, run_episodes};
-use wksp_operators::learn::encoder::observations::SpillFile;
+use wksp_operators::learn::encoder::spill::SpillFile;
 use wksp_operators::learn::encoder::{EncoderEpisode, EncoderInput, EncoderTrainingConfig, WorkspaceModel, episode_from_batch, train_encoder};
 use wksp_operators::learn::policy::methods::VanillaDp;
 use wksp_operators::learn::policy::train::episode_from_batch as policy_episode;
@@ -130,7 +130,8 @@ fn an_image_encoder_trains_embeds_and_sees_the_recorded_frames() {
     // Spilled to a file, as `load_episodes` does with image episodes, the same episodes train
     // to the same metrics and weights.
     let mut spill = SpillFile::new().unwrap();
-    let spilled: Vec<EncoderEpisode> = episodes.iter().map(|e| EncoderEpisode { obs: spill.spill(&e.obs.values().unwrap()).unwrap(), ..e.clone() }).collect();
+    let mut spilled: Vec<EncoderEpisode> = episodes.clone();
+    spilled.iter_mut().for_each(|e| spill.take_observations(e).unwrap());
     assert!(spilled.iter().all(|e| !e.obs.in_memory()) && episodes.iter().all(|e| e.obs.in_memory()));
     let short = EncoderTrainingConfig { max_steps: 4, eval_every: 2, ..config.clone() };
     let (held, read_back) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());

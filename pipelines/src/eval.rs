@@ -89,6 +89,7 @@ pub fn load_policy(
         false_negative_rate: false_negative_rate.unwrap_or(trained.false_negative_rate),
         sample_rate: trained.sample_rate,
         seed,
+        burst_frames: trained.burst_frames,
     };
     let keyframe = record.keyframe(keyframe, dir)?;
     Ok(LoadedPolicy { policy, deployment, encoder, labeler, keyframe })

@@ -8,24 +8,37 @@ use wksp_pipelines::experiments::label_noise::{LabelNoiseConfig, LabelNoiseRepor
 #[test]
 fn label_noise_scores_both_rules_and_a_rerun_gives_the_same_report() {
     let dir = tempfile::tempdir().unwrap();
-    let config = LabelNoiseConfig { horizon: 8, episodes: 12, noise_rates: vec![0.0, 0.3], ..Default::default() };
+    let config = LabelNoiseConfig { horizon: 8, episodes: 12, noise_rates: vec![0.0, 0.3], burst_frames: vec![1, 4], ..Default::default() };
     let report = run_label_noise(&config, dir.path(), &|_| {}).unwrap();
     assert_eq!(
-        report.rows.iter().map(|r| (r.noise_rate, r.rule.as_str())).collect::<Vec<_>>(),
-        [(0.0, "wksp"), (0.0, "keyframe"), (0.3, "wksp"), (0.3, "keyframe")]
+        report.rows.iter().map(|r| (r.burst_frames, r.noise_rate, r.rule.as_str())).collect::<Vec<_>>(),
+        [
+            (1, 0.0, "wksp"),
+            (1, 0.0, "keyframe"),
+            (1, 0.3, "wksp"),
+            (1, 0.3, "keyframe"),
+            (4, 0.0, "wksp"),
+            (4, 0.0, "keyframe"),
+            (4, 0.3, "wksp"),
+            (4, 0.3, "keyframe")
+        ]
     );
-    for clean in &report.rows[..2] {
+    for clean in report.rows.iter().filter(|r| r.noise_rate == 0.0) {
         assert_eq!((clean.events.truth_events, clean.events.exact, clean.events.missed()), (12, 12, 0), "{}", clean.rule);
     }
-    assert!(report.rows[2..].iter().all(|r| r.events.exact < 12), "30% noise moves some events: {:?}", report.rows);
+    assert!(report.rows.iter().filter(|r| r.noise_rate > 0.0).all(|r| r.events.exact < 12), "30% noise moves some events: {:?}", report.rows);
+    // Bursts are other labels than independent errors at the same rate.
+    assert_ne!(report.rows[2].events, report.rows[6].events);
     let markdown = report.to_markdown();
-    assert!(markdown.contains("| clean | 0 | wksp | 0.000 | 12/12 |"), "{markdown}");
+    assert!(markdown.contains("| clean | 0 | 1 | wksp | 0.000 | 12/12 |"), "{markdown}");
     let saved: LabelNoiseReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
     assert_eq!(saved, report);
     assert_eq!(std::fs::read_to_string(dir.path().join("report.md")).unwrap(), markdown);
     assert_eq!(run_label_noise(&config, dir.path(), &|_| {}).unwrap(), report);
     let err = run_label_noise(&LabelNoiseConfig { noise_rates: vec![1.5], ..config }, dir.path(), &|_| {}).unwrap_err().to_string();
     assert!(err.contains("[1.5]"), "{err}");
+    let err = run_label_noise(&LabelNoiseConfig { burst_frames: vec![0], ..LabelNoiseConfig::default() }, dir.path(), &|_| {}).unwrap_err().to_string();
+    assert!(err.contains("burst_frames"), "{err}");
 }
 
 #[test]
@@ -71,6 +84,19 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     assert!(markdown.contains("| cube-drop |") && markdown.contains("average (± s.e.)"), "{markdown}");
     let saved: ManipulationReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
     assert_eq!(saved.cells, report.cells);
+    // `load_episodes` spills the image episodes' patch tokens, and they read back as the
+    // dataset holds them.
+    {
+        use wksp_operators::dataset::Dataset;
+        use wksp_operators::learn::encoder::{EncoderInput, episode_from_batch, load_episodes};
+        use wksp_operators::vision::patch::SupervisionTarget;
+        let salient = Dataset::open(&dir.path().join("cube-drop/demos-wksp")).unwrap();
+        let mut input = EncoderInput { tokens: Some("tokens.global".into()), supervision: SupervisionTarget::Patch, tokenizer: None };
+        let loaded = load_episodes(&salient, &mut input).unwrap();
+        let held: Vec<_> = salient.read_episodes().map(|b| episode_from_batch(&b.unwrap(), &input).unwrap()).collect();
+        assert!(!loaded.is_empty() && loaded.iter().all(|e| !e.obs.in_memory()) && held.iter().all(|e| e.obs.in_memory()));
+        assert_eq!(loaded, held);
+    }
     // The figure again from the report (`wksp plot manipulation`), and a file that is not one.
     let figure = dir.path().join("again.png");
     wksp_pipelines::plot::manipulation_figure(&dir.path().join("report.json"), &figure).unwrap();

@@ -231,7 +231,8 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
     // The episode cap in policy steps, for HistoryDP's span.
     let cap = serde_json::to_value(&task_config).ok().and_then(|v| v["max_steps"].as_u64()).unwrap_or(1) as usize;
     let noise = config.label_noise;
-    let oracle = |sample_rate: usize| OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate, seed: config.seed };
+    let oracle =
+        |sample_rate: usize| OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate, seed: config.seed, burst_frames: 1 };
     let workers = 2;
     let demos = pipeline(
         workers,
@@ -387,7 +388,8 @@ impl ManipulationReport {
             let (mean, se) = self.average(m);
             s.push_str(&format!(" {:.0}% ± {:.0} |", 100.0 * mean, 100.0 * se));
         }
-        s.push_str("\n\nThe paper (figure real-results): Wksp 91.5% ± 2.2 on average, Keyframe 66.8% ± 3.2. The figure: `success_by_task.png`.\n\n");
+        let paper: Vec<String> = PAPER_AVERAGES.iter().map(|(m, mean, se)| format!("{m} {:.1}% ± {:.1}", 100.0 * mean, 100.0 * se)).collect();
+        s.push_str(&format!("\n\nThe paper (figure real-results), on average: {}. The figure: `success_by_task.png`.\n\n", paper.join(", ")));
         s.push_str(
             "| task | method | memory errors | control errors | training steps | final loss | wall s | replan ms |\n|---|---|---|---|---|---|---|---|\n",
         );

@@ -2,7 +2,7 @@
 //! ([`train::train_encoder`]).
 
 pub mod model;
-pub mod observations;
+pub mod spill;
 pub mod train;
 
 pub use model::WorkspaceModel;

@@ -32,6 +32,7 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow::datatypes::{DataType, Field, Int64Type};
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -39,7 +40,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::model::WorkspaceModel;
-use super::observations::{Observations, SpillFile};
+use super::spill::{Observations, SpillFile};
 use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
 use crate::core::schema::OBSERVATION_STATE;
@@ -202,16 +203,13 @@ pub fn load_episodes(dataset: &Dataset, input: &mut EncoderInput) -> Result<Vec<
     if let Some(tokenizer) = input.tokens.as_deref().and_then(|tokens| tokenizer_of(dataset, tokens)) {
         input.tokenizer = Some(tokenizer);
     }
-    let (mut out, mut spill) = (Vec::new(), None);
+    // Image episodes' patch tokens go to disk as each is read: memory holds one at a time.
+    let mut spill = if input.tokens.is_some() { Some(SpillFile::new()?) } else { None };
+    let mut out = Vec::new();
     for frames in dataset.read_episodes() {
         let mut episode = episode_from_batch(&frames?, input)?;
-        if matches!(episode.observation, ObservationInput::Patches { .. }) {
-            let file = match &mut spill {
-                Some(file) => file,
-                None => spill.insert(SpillFile::new()?),
-            };
-            let spilled = file.spill(&episode.obs.values()?)?;
-            episode.obs = spilled;
+        if let Some(file) = &mut spill {
+            file.take_observations(&mut episode)?;
         }
         out.push(episode);
     }
@@ -447,7 +445,8 @@ impl EncoderBatch {
 /// batch: 32 five-cube CubeDrop episodes (479 steps each) are 15,328 salient sets, whose
 /// decoder activations alone took about 3 GB in one pass. The sum equals the one-pass gradient
 /// (the set loss is a mean over sets and episodes never see each other) up to the order of
-/// float additions; a batch that fits one pass is computed exactly as before.
+/// float additions, with learned slots; drawn slots (`SlotInput::Noise`) are drawn per pass, so
+/// their values depend on the split. A batch that fits one pass is computed exactly as before.
 const STEPS_PER_PASS: usize = 2048;
 
 /// The set loss of a batch (the mean over its salient sets) and its parts; with gradients of
@@ -456,7 +455,7 @@ struct BatchLoss {
     loss: f64,
     feature: f64,
     active: f64,
-    grads: Option<candle_core::backprop::GradStore>,
+    grads: Option<GradStore>,
 }
 
 /// Consecutive runs of `lengths` (episodes in batch order) whose padded size, episodes x the
@@ -483,6 +482,7 @@ fn passes(lengths: &[usize], budget: usize) -> Vec<std::ops::Range<usize>> {
 /// [`STEPS_PER_PASS`]); with `train`, each pass's share of the gradient is added up.
 fn batch_loss(
     model: &WorkspaceModel,
+    vars: &[Var],
     episodes: &[&EncoderEpisode],
     config: &EncoderTrainingConfig,
     rng: &mut ChaCha8Rng,
@@ -492,7 +492,6 @@ fn batch_loss(
     let sets: usize = episodes.iter().map(|e| e.len()).sum();
     let lengths: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
     let mut out = BatchLoss { loss: 0.0, feature: 0.0, active: 0.0, grads: None };
-    let vars = model.vars.all_vars();
     for pass in passes(&lengths, steps_per_pass) {
         let batch = EncoderBatch::new(&episodes[pass.clone()], config.proprio_dims, &model.encoder, rng)?;
         let (features, logits) = batch.decode(model, train)?;
@@ -504,22 +503,26 @@ fn batch_loss(
         out.feature += f64::from(l.feature) * share;
         out.active += f64::from(l.active) * share;
         if train {
-            let grads = total.backward()?;
-            // Only the weights' gradients, detached: candle's are tensors whose graph reaches
-            // back into this pass's activations, which a kept gradient would keep alive.
-            let sum = out.grads.get_or_insert_with(candle_core::backprop::GradStore::default);
-            for var in &vars {
-                if let Some(g) = grads.get(var) {
-                    let g = match sum.get(var) {
-                        Some(before) => (before + g)?,
-                        None => g.clone(),
-                    };
-                    sum.insert(var, g.detach());
-                }
-            }
+            accumulate(out.grads.get_or_insert_with(GradStore::default), &total.backward()?, vars)?;
         }
     }
     Ok(out)
+}
+
+/// Adds the gradients `pass` holds for `vars` into `sum`. Only the weights', and detached:
+/// candle's are tensors whose graph reaches back into the pass's activations, which a kept
+/// gradient would keep alive (every pass's at once, before this was detached).
+fn accumulate(sum: &mut GradStore, pass: &GradStore, vars: &[Var]) -> candle_core::Result<()> {
+    for var in vars {
+        if let Some(g) = pass.get(var) {
+            let g = match sum.get(var) {
+                Some(before) => (before + g)?,
+                None => g.clone(),
+            };
+            sum.insert(var, g.detach());
+        }
+    }
+    Ok(())
 }
 
 /// Trains on `episodes` into `run`, resuming it if it holds an interrupted run of the same
@@ -590,7 +593,7 @@ pub fn train_encoder(
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
     let loss_of = |idx: &[usize], rng: &mut ChaCha8Rng, train: bool| -> candle_core::Result<BatchLoss> {
         let batch: Vec<&EncoderEpisode> = idx.iter().map(|&i| &episodes[i]).collect();
-        batch_loss(&model, &batch, &config, rng, train, STEPS_PER_PASS)
+        batch_loss(&model, &vars, &batch, &config, rng, train, STEPS_PER_PASS)
     };
     let step = |state: &mut EncoderRunState, optimizer: &mut AdamW| -> Result<f64> {
         let step = state.step;
@@ -680,6 +683,22 @@ mod tests {
     }
 
     #[test]
+    fn accumulated_gradients_add_up_detached_whichever_pass_first_has_them() {
+        let (a, b) = (Var::new(&[1f32, 2.0], &Device::Cpu).unwrap(), Var::new(&[3f32], &Device::Cpu).unwrap());
+        let vars = [a.clone(), b.clone()];
+        // Squares: candle's gradients (2a, 3b) are then tensors that track the weights.
+        let first = a.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap(); // b has none
+        let second = (a.as_tensor().sum_all().unwrap() + (b.as_tensor().sqr().unwrap() * 1.5).unwrap().sum_all().unwrap()).unwrap().backward().unwrap();
+        assert!(first.get(a.as_tensor()).unwrap().track_op() && second.get(b.as_tensor()).unwrap().track_op());
+        let mut sum = GradStore::default();
+        accumulate(&mut sum, &first, &vars).unwrap();
+        accumulate(&mut sum, &second, &vars).unwrap();
+        assert_eq!(sum.get(a.as_tensor()).unwrap().to_vec1::<f32>().unwrap(), [3.0, 5.0]);
+        assert_eq!(sum.get(b.as_tensor()).unwrap().to_vec1::<f32>().unwrap(), [9.0]);
+        assert!(vars.iter().all(|v| !sum.get(v.as_tensor()).unwrap().track_op()), "detached");
+    }
+
+    #[test]
     fn a_batch_in_passes_has_the_gradient_of_one_pass() {
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let episodes: Vec<EncoderEpisode> = [4, 7, 5]
@@ -705,7 +724,8 @@ mod tests {
         let config = EncoderTrainingConfig { model: model_config.clone(), proprio_dims: 2, ..EncoderTrainingConfig::preset("test").unwrap() };
         let model = WorkspaceModel::new(&model_config, 5).unwrap();
         let batch: Vec<&EncoderEpisode> = episodes.iter().collect();
-        let run = |steps_per_pass| batch_loss(&model, &batch, &config, &mut ChaCha8Rng::seed_from_u64(6), true, steps_per_pass).unwrap();
+        let vars = model.vars.all_vars();
+        let run = |steps_per_pass| batch_loss(&model, &vars, &batch, &config, &mut ChaCha8Rng::seed_from_u64(6), true, steps_per_pass).unwrap();
         let (whole, apart) = (run(usize::MAX), run(1));
         assert!((whole.loss - apart.loss).abs() < 1e-6 * whole.loss.abs().max(1.0), "{} vs {}", whole.loss, apart.loss);
         assert!((whole.feature - apart.feature).abs() < 1e-6 && (whole.active - apart.active).abs() < 1e-6);

@@ -11,6 +11,14 @@
 //! with probability `false_positive_rate`; independently per frame, drawn from
 //! (seed, episode, frame) alone.
 //!
+//! With `burst_frames = B > 1` the errors come in bursts, as a VLM's do on frames that look
+//! alike: a burst starts at frame s with probability rate / B (one draw per (seed, episode, s))
+//! and makes every frame s..s+B−1 answer wrongly (false positives where the truth is "no",
+//! false negatives where it is "yes", each at its own rate). A frame is then wrong with
+//! probability 1 − (1 − rate/B)^B, a little under the rate (0.096 for 0.1 at B = 10), and
+//! errors stay a function of (seed, episode, frame). B = 1 is the independent model, draw for
+//! draw.
+//!
 //! # State
 //! Stateless: each frame is answered on its own.
 
@@ -38,11 +46,19 @@ pub struct OracleLabelerConfig {
     pub sample_rate: usize,
     /// Seed of the noise.
     pub seed: u64,
+    /// Frames a wrong answer lasts: 1 for independent errors, more for bursts (module docs).
+    /// Left out of the stage's recorded configuration when 1, as before the field existed.
+    #[serde(skip_serializing_if = "independent")]
+    pub burst_frames: usize,
+}
+
+fn independent(burst_frames: &usize) -> bool {
+    *burst_frames == 1
 }
 
 impl Default for OracleLabelerConfig {
     fn default() -> Self {
-        Self { false_positive_rate: 0.0, false_negative_rate: 0.0, sample_rate: 1, seed: 0 }
+        Self { false_positive_rate: 0.0, false_negative_rate: 0.0, sample_rate: 1, seed: 0, burst_frames: 1 }
     }
 }
 
@@ -56,13 +72,19 @@ impl OracleLabelerConfig {
         if self.sample_rate == 0 {
             return Err(Error::Config("oracle labeler: sample_rate must be at least 1".into()));
         }
+        if self.burst_frames == 0 {
+            return Err(Error::Config("oracle labeler: burst_frames must be at least 1 (1: independent errors)".into()));
+        }
         Ok(())
     }
 
     /// The noisy answer for a frame whose true answer is `truth`.
     pub fn answer(&self, truth: bool, episode: i64, frame: i64) -> bool {
-        let u = uniform(self.seed, episode as u64, frame as u64);
-        if truth { u >= self.false_negative_rate } else { u < self.false_positive_rate }
+        let rate = if truth { self.false_negative_rate } else { self.false_positive_rate };
+        let burst = self.burst_frames.max(1) as i64;
+        // Wrong if a burst covering this frame started at one of the last `burst` frames.
+        let wrong = (frame + 1 - burst..=frame).any(|s| s >= 0 && uniform(self.seed, episode as u64, s as u64) < rate / burst as f64);
+        truth != wrong
     }
 }
 
@@ -111,5 +133,42 @@ impl BatchOp for OracleLabeler {
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(labels));
         Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The wrong answers among `frames` frames of one truth, and the mean length of their runs.
+    fn errors(config: &OracleLabelerConfig, truth: bool, frames: i64) -> (usize, f64) {
+        let wrong: Vec<bool> = (0..frames).map(|f| config.answer(truth, 3, f) != truth).collect();
+        let runs = wrong.windows(2).filter(|w| w[1] && !w[0]).count() + usize::from(wrong[0]);
+        let count = wrong.iter().filter(|&&w| w).count();
+        (count, count as f64 / runs.max(1) as f64)
+    }
+
+    #[test]
+    fn one_frame_bursts_are_the_independent_model_and_longer_ones_come_in_runs() {
+        let independent = OracleLabelerConfig { false_positive_rate: 0.1, false_negative_rate: 0.2, seed: 9, ..Default::default() };
+        for f in 0..2000 {
+            let u = uniform(9, 3, f as u64);
+            assert_eq!(independent.answer(false, 3, f), u < 0.1, "frame {f}");
+            assert_eq!(independent.answer(true, 3, f), u >= 0.2, "frame {f}");
+        }
+        let frames = 20_000;
+        let (count, run) = errors(&independent, false, frames);
+        assert!((count as f64 / frames as f64 - 0.1).abs() < 0.01 && run < 1.3, "independent: {count} wrong, runs of {run}");
+        let bursts = OracleLabelerConfig { burst_frames: 10, ..independent.clone() };
+        for (truth, rate) in [(false, 0.1f64), (true, 0.2)] {
+            let (count, run) = errors(&bursts, truth, frames);
+            let expected = 1.0 - (1.0 - rate / 10.0).powi(10);
+            assert!((count as f64 / frames as f64 - expected).abs() < 0.015, "truth {truth}: {count} wrong of {frames}, expected {expected}");
+            assert!(run > 8.0, "truth {truth}: runs of {run} frames");
+        }
+        assert!(OracleLabelerConfig { burst_frames: 0, ..Default::default() }.validate().is_err());
+        // The recorded configuration of independent errors is the one from before the field.
+        assert!(independent.config_json().unwrap()["oracle"].get("burst_frames").is_none());
+        assert_eq!(bursts.config_json().unwrap()["oracle"]["burst_frames"], 10);
     }
 }

@@ -6,7 +6,9 @@
 //! [`SpillFile`] writes each episode's rows once, as little-endian f32, to an unnamed temporary
 //! file (in `TMPDIR`, removed by the OS when the last handle closes), and a step reads its
 //! episodes back with positioned reads: resident memory stays that of one pass, whatever the
-//! dataset's size, and the page cache serves the rereads.
+//! number of episodes but for what stays in memory (each step's salient targets and
+//! `observation.state`), and the page cache serves the rereads. `TMPDIR` should be on disk:
+//! on a tmpfs the spilled tokens take memory that no process's resident size shows.
 
 use std::borrow::Cow;
 use std::fmt;
@@ -83,7 +85,8 @@ impl From<Vec<f32>> for Observations {
 }
 
 impl PartialEq for Observations {
-    /// Equal values, wherever they live (an unreadable spill equals nothing).
+    /// Equal values, wherever they live. Reads spilled values back; one that cannot be read
+    /// equals nothing, not even itself.
     fn eq(&self, other: &Self) -> bool {
         self.len() == other.len() && matches!((self.values(), other.values()), (Ok(a), Ok(b)) if a == b)
     }
@@ -117,6 +120,14 @@ impl SpillFile {
         self.end += values.len() as u64 * 4;
         Ok(Observations(Place::Spilled { file: self.file.clone(), offset, len: values.len() }))
     }
+
+    /// Moves `episode`'s observations into the file, as [`super::load_episodes`] does with
+    /// image episodes.
+    pub fn take_observations(&mut self, episode: &mut super::EncoderEpisode) -> Result<()> {
+        let spilled = self.spill(&episode.obs.values()?)?;
+        episode.obs = spilled;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -127,9 +138,10 @@ mod tests {
     fn spilled_values_read_back_as_written() {
         let mut file = SpillFile::new().unwrap();
         let (a, b): (Vec<f32>, Vec<f32>) = ((0..10).map(|i| i as f32 * 0.5 - 2.0).collect(), vec![f32::MIN_POSITIVE, -0.0, 3.25e7]);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         let (sa, sb) = (file.spill(&a).unwrap(), file.spill(&b).unwrap());
         assert!(!sa.in_memory() && sa.len() == 10 && sb.len() == 3);
-        assert_eq!(sb.values().unwrap().as_ref(), b.as_slice());
+        assert_eq!(bits(&sb.values().unwrap()), bits(&b), "bit for bit, the sign of zero too");
         let mut out = vec![0f32; 10];
         sa.read_into(&mut out).unwrap();
         assert_eq!(out, a);
