@@ -515,6 +515,9 @@ pub struct EventsArgs {
     /// Wksp: keep the first N events; Keyframe: FIFO capacity.
     #[arg(long)]
     pub max_events: Option<usize>,
+    /// Wksp: drop segments of fewer positive frames (1, the default: the paper's rule).
+    #[arg(long)]
+    pub min_segment_positives: Option<usize>,
     /// Keyframe: never classify frames before this one.
     #[arg(long)]
     pub ignore_before: Option<i64>,

@@ -51,7 +51,7 @@ fn batch_rule(updates: &[Update], rounds: u64, config: &WkspEventsConfig) -> Vec
                     by_episode.entry(e).or_default().push(f);
                 }
             }
-            by_episode.into_iter().map(|(e, fs)| (e, wksp_events(&fs, config.min_event_separation_steps, config.max_events))).collect()
+            by_episode.into_iter().map(|(e, fs)| (e, wksp_events(&fs, &config))).collect()
         })
         .collect()
 }
@@ -97,7 +97,7 @@ fn differential_rule(updates: Vec<Update>, rounds: u64, config: WkspEventsConfig
 
 #[test]
 fn incremental_equals_batch_on_random_relabelings() {
-    let config = WkspEventsConfig { min_event_separation_steps: 4, max_events: 3 };
+    let config = WkspEventsConfig { min_event_separation_steps: 4, max_events: 3, min_segment_positives: 1 };
     for seed in 0..4 {
         let rounds = 15;
         let updates = random_updates(seed, rounds);

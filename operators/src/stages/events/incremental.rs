@@ -32,7 +32,7 @@ where
     positives.reduce(move |episode: &i64, frames: &[(&i64, isize)], output: &mut Vec<(Vec<i64>, isize)>| {
         on_recompute(*episode);
         let present: Vec<i64> = frames.iter().filter(|(_, count)| *count > 0).map(|(f, _)| **f).collect();
-        output.push((wksp_events(&present, config.min_event_separation_steps, config.max_events), 1));
+        output.push((wksp_events(&present, &config), 1));
     })
 }
 

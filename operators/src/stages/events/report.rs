@@ -15,7 +15,7 @@ use crate::core::error::{Error, Location, Result};
 use crate::core::schema::{EVENT_MEMORY, PRIVILEGED_EVENT};
 use crate::dataset::Dataset;
 
-use super::wksp::wksp_events;
+use super::wksp::{WkspEventsConfig, wksp_events};
 
 /// Totals over episodes.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -81,7 +81,7 @@ impl EventReport {
             .ok_or_else(|| Error::schema(loc.column(EVENT_MEMORY), "missing: run `wksp events` first"))?;
         let indices = batch::frame_indices(frames)?;
         let truth_frames: Vec<i64> = (0..frames.num_rows()).filter(|&r| truth_col.is_valid(r) && truth_col.value(r)).map(|r| indices[r]).collect();
-        let truth = wksp_events(&truth_frames, 1, usize::MAX);
+        let truth = wksp_events(&truth_frames, &WkspEventsConfig { min_event_separation_steps: 1, max_events: usize::MAX, min_segment_positives: 1 });
         let detected: Vec<i64> = match frames.num_rows() {
             0 => Vec::new(),
             n => memory.value(n - 1).as_primitive::<Int64Type>().values().to_vec(),

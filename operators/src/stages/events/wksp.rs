@@ -2,6 +2,11 @@
 //! the gap to the previous positive exceeds `min_event_separation_steps`, take the middle frame
 //! of each segment, keep the first `max_events`.
 //!
+//! Beyond the paper, `min_segment_positives` (default 1: the paper's rule) drops segments of
+//! fewer positive frames before the first `max_events` are kept: an isolated false positive
+//! then neither becomes an event nor displaces a true one. A true event must then be answered
+//! "yes" on that many labeled frames; PointGoal's one-frame event never is.
+//!
 //! # Schema
 //! In: `episode_index`, `frame_index`, `label.event`.
 //! Out: the input plus `event.index` and `event.memory` (every event at or before the frame:
@@ -26,22 +31,34 @@ pub struct WkspEventsConfig {
     pub min_event_separation_steps: i64,
     /// Keep at most this many events (the first ones).
     pub max_events: usize,
+    /// Drop segments of fewer positive frames (1: keep every segment, the paper's rule). Left
+    /// out of the recorded configuration when 1, as before the field existed.
+    #[serde(skip_serializing_if = "keeps_every_segment")]
+    pub min_segment_positives: usize,
+}
+
+fn keeps_every_segment(min_segment_positives: &usize) -> bool {
+    *min_segment_positives == 1
 }
 
 impl Default for WkspEventsConfig {
     fn default() -> Self {
-        Self { min_event_separation_steps: 20, max_events: 5 }
+        Self { min_event_separation_steps: 20, max_events: 5, min_segment_positives: 1 }
     }
 }
 
 /// The events of one episode from its positive frames (in any order, duplicates allowed).
 ///
 /// ```
-/// # use wksp_operators::stages::events::wksp::wksp_events;
+/// # use wksp_operators::stages::events::wksp::{WkspEventsConfig, wksp_events};
 /// // Two runs of positives, 3..=7 and 40..=41, more than 20 frames apart.
-/// assert_eq!(wksp_events(&[3, 4, 5, 6, 7, 40, 41], 20, 5), vec![5, 40]);
+/// let paper = WkspEventsConfig { min_event_separation_steps: 20, max_events: 5, min_segment_positives: 1 };
+/// assert_eq!(wksp_events(&[3, 4, 5, 6, 7, 40, 41], &paper), vec![5, 40]);
+/// // Segments of at least 3 positives: the run at 40 is dropped.
+/// assert_eq!(wksp_events(&[3, 4, 5, 6, 7, 40, 41], &WkspEventsConfig { min_segment_positives: 3, ..paper }), vec![5]);
 /// ```
-pub fn wksp_events(positives: &[i64], min_event_separation_steps: i64, max_events: usize) -> Vec<i64> {
+pub fn wksp_events(positives: &[i64], config: &WkspEventsConfig) -> Vec<i64> {
+    let WkspEventsConfig { min_event_separation_steps, max_events, min_segment_positives } = *config;
     let mut sorted = positives.to_vec();
     sorted.sort_unstable();
     sorted.dedup();
@@ -50,7 +67,7 @@ pub fn wksp_events(positives: &[i64], min_event_separation_steps: i64, max_event
     for i in 1..=sorted.len() {
         if i == sorted.len() || sorted[i] - sorted[i - 1] > min_event_separation_steps {
             let segment = &sorted[start..i];
-            if !segment.is_empty() {
+            if !segment.is_empty() && segment.len() >= min_segment_positives {
                 // The middle position; the lower one for an even count.
                 events.push(segment[(segment.len() - 1) / 2]);
             }
@@ -79,6 +96,9 @@ impl Stage for WkspEventsConfig {
         if self.min_event_separation_steps < 0 {
             return Err(Error::Config("wksp rule: min_event_separation_steps must be >= 0".into()));
         }
+        if self.min_segment_positives == 0 {
+            return Err(Error::Config("wksp rule: min_segment_positives must be at least 1 (1: every segment, the paper's rule)".into()));
+        }
         let output = super::output_schema(input, "events (wksp)")?;
         Ok(Box::new(WholeEpisodes::new(WkspEvents { config: *self, output }, input)))
     }
@@ -98,7 +118,7 @@ impl EpisodeKernel for WkspEvents {
         self.output.clone()
     }
     fn episode(&mut self, frames: RecordBatch, _episode: i64) -> Result<RecordBatch> {
-        let events = wksp_events(&super::positives(&frames)?, self.config.min_event_separation_steps, self.config.max_events);
+        let events = wksp_events(&super::positives(&frames)?, &self.config);
         let (index, memory) = event_columns(batch::frame_indices(&frames)?, &events);
         super::with_event_columns(&frames, &self.output, index, memory)
     }
@@ -108,18 +128,33 @@ impl EpisodeKernel for WkspEvents {
 mod tests {
     use super::*;
 
+    fn rule(min_event_separation_steps: i64, max_events: usize) -> WkspEventsConfig {
+        WkspEventsConfig { min_event_separation_steps, max_events, min_segment_positives: 1 }
+    }
+
+    #[test]
+    fn short_segments_are_dropped_before_the_first_events_are_kept() {
+        // An isolated positive at 2 would be the first of 2 events and displace the one at 60.
+        let positives = [2, 30, 31, 32, 60, 61];
+        assert_eq!(wksp_events(&positives, &rule(5, 2)), vec![2, 31]);
+        assert_eq!(wksp_events(&positives, &WkspEventsConfig { min_segment_positives: 2, ..rule(5, 2) }), vec![31, 60]);
+        assert!(WkspEventsConfig { min_segment_positives: 0, ..rule(5, 2) }.build(&std::sync::Arc::new(arrow::datatypes::Schema::empty())).is_err());
+        // The recorded configuration of the paper's rule is the one from before the field.
+        assert!(rule(5, 2).config_json().unwrap()["wksp"].get("min_segment_positives").is_none());
+    }
+
     #[test]
     fn segments_split_only_on_gaps_larger_than_the_separation() {
         // Gap of exactly 2 joins, gap of 3 splits.
-        assert_eq!(wksp_events(&[10, 12, 15], 2, 9), vec![10, 15]);
-        assert_eq!(wksp_events(&[12, 10, 15, 10], 3, 9), vec![12]);
+        assert_eq!(wksp_events(&[10, 12, 15], &rule(2, 9)), vec![10, 15]);
+        assert_eq!(wksp_events(&[12, 10, 15, 10], &rule(3, 9)), vec![12]);
     }
 
     #[test]
     fn even_segments_take_the_lower_middle_and_max_events_keeps_the_first() {
-        assert_eq!(wksp_events(&[1, 2, 3, 4], 1, 9), vec![2]);
-        assert_eq!(wksp_events(&[0, 50, 100], 10, 2), vec![0, 50]);
-        assert_eq!(wksp_events(&[], 10, 2), Vec::<i64>::new());
+        assert_eq!(wksp_events(&[1, 2, 3, 4], &rule(1, 9)), vec![2]);
+        assert_eq!(wksp_events(&[0, 50, 100], &rule(10, 2)), vec![0, 50]);
+        assert_eq!(wksp_events(&[], &rule(10, 2)), Vec::<i64>::new());
     }
 
     #[test]
