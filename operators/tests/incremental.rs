@@ -51,7 +51,7 @@ fn batch_rule(updates: &[Update], rounds: u64, config: &WkspEventsConfig) -> Vec
                     by_episode.entry(e).or_default().push(f);
                 }
             }
-            by_episode.into_iter().map(|(e, fs)| (e, wksp_events(&fs, &config))).collect()
+            by_episode.into_iter().map(|(e, fs)| (e, wksp_events(&fs, config))).collect()
         })
         .collect()
 }
