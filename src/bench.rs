@@ -247,7 +247,7 @@ pub fn sim(episodes: usize) -> Result<()> {
     println!(
         "| task | episodes | frames | simulated s | wall s | speed | render ms / frame | PNG ms / frame | camera share |\n|---|---|---|---|---|---|---|---|---|"
     );
-    for name in ["cube-drop", "half-and-half", "balance-bar", "drawer-recall"] {
+    for name in wksp::pipelines::experiments::manipulation::TASKS {
         let config: TaskConfig = toml::from_str(&format!("task = \"{name}\""))?;
         let task = config.build()?;
         let (mut frames, start) = (0usize, Instant::now());

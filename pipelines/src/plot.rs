@@ -7,6 +7,7 @@
 
 use std::path::Path;
 
+use plotters::coord::{CoordTranslate, Shift};
 use plotters::prelude::*;
 use plotters::style::{FontStyle, register_font};
 use wksp_operators::vision::RgbImage;
@@ -22,17 +23,43 @@ fn plot_err(e: impl std::fmt::Display) -> Error {
     Error::Internal(format!("plot: {e}"))
 }
 
-/// Draws `report` into the PNG `path` (written next to it, then renamed into place).
-pub fn success_vs_horizon(report: &Report, path: &Path) -> Result<()> {
-    // Registering twice is harmless; the font is the same bytes.
+/// Registers the shipped font (again is harmless: the same bytes).
+fn register_shipped_font() {
     let _ = register_font("sans-serif", FontStyle::Normal, FONT);
+}
+
+/// The series' legend, boxed, at `position`.
+fn draw_legend<'a, CT: CoordTranslate>(chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>, position: SeriesLabelPosition) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 16))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .position(position)
+        .draw()
+        .map_err(plot_err)
+}
+
+/// A `size` PNG at `path`: `draw` paints on a white root, into a file next to `path` that is
+/// then renamed into place, so a reader never sees a half-written figure.
+fn write_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>) -> Result<()> {
+    register_shipped_font();
     let tmp = path.with_extension("png.tmp.png");
     {
-        let root = BitMapBackend::new(&tmp, (900, 560)).into_drawing_area();
+        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
+        draw(&root)?;
+        root.present().map_err(plot_err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Draws `report` into the PNG `path` (written next to it, then renamed into place).
+pub fn success_vs_horizon(report: &Report, path: &Path) -> Result<()> {
+    write_png(path, (900, 560), |root| {
         let horizons = &report.config.horizons;
         let (lo, hi) = (*horizons.iter().min().unwrap_or(&1) as f64, *horizons.iter().max().unwrap_or(&1) as f64);
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption("PointGoal: success vs. horizon L", ("sans-serif", 26))
             .margin(16)
             .x_label_area_size(48)
@@ -70,31 +97,19 @@ pub fn success_vs_horizon(report: &Report, path: &Path) -> Result<()> {
                 chart.draw_series(points.iter().map(|p| PathElement::new(vec![(p.0, p.2[0]), (p.0, p.2[1])], color.stroke_width(1)))).map_err(plot_err)?;
             }
         }
-        chart
-            .configure_series_labels()
-            .label_font(("sans-serif", 16))
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::LowerLeft)
-            .draw()
-            .map_err(plot_err)?;
-        root.present().map_err(plot_err)?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        draw_legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
+        Ok(())
+    })
 }
 
 /// The manipulation experiment's figure (the paper's "real-results"): a group of bars per task
 /// and one for the cross-task average, a bar per method, with 95% Wilson intervals (the
 /// average: ± one standard error over tasks) and the paper's averages as black diamonds.
 pub fn success_by_task(report: &ManipulationReport, path: &Path) -> Result<()> {
-    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
-    let tmp = path.with_extension("png.tmp.png");
-    {
-        let (tasks, methods) = (&report.config.tasks, &report.config.methods);
-        let groups = tasks.len() + 1;
-        let root = BitMapBackend::new(&tmp, (300 + 170 * groups as u32, 560)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
-        let mut chart = ChartBuilder::on(&root)
+    let (tasks, methods) = (&report.config.tasks, &report.config.methods);
+    let groups = tasks.len() + 1;
+    write_png(path, (300 + 170 * groups as u32, 560), |root| {
+        let mut chart = ChartBuilder::on(root)
             .caption("Success per task and method", ("sans-serif", 26))
             .margin(16)
             .x_label_area_size(48)
@@ -152,17 +167,9 @@ pub fn success_by_task(report: &ManipulationReport, path: &Path) -> Result<()> {
                 .label("the paper's average")
                 .legend(|(x, y)| Polygon::new(vec![(x + 8, y - 7), (x + 15, y), (x + 8, y + 7), (x + 1, y)], BLACK.filled()));
         }
-        chart
-            .configure_series_labels()
-            .label_font(("sans-serif", 16))
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperMiddle)
-            .draw()
-            .map_err(plot_err)?;
-        root.present().map_err(plot_err)?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        draw_legend(&mut chart, SeriesLabelPosition::UpperMiddle)?;
+        Ok(())
+    })
 }
 
 /// `wksp plot manipulation REPORT --out PNG`: [`success_by_task`] from a report.json.
@@ -199,15 +206,11 @@ pub struct FilmFrame {
 /// Draws frames in a grid of `columns`, each scaled to `cell` pixels, with its timestep and
 /// mark underneath, into the PNG `path` (written next to it, then renamed into place).
 pub fn filmstrip(title: &str, frames: &[FilmFrame], columns: usize, cell: u32, path: &Path) -> Result<()> {
-    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
     let columns = columns.max(1);
     let rows = frames.len().div_ceil(columns).max(1);
     let (pad, caption, header) = (6u32, 20u32, 30u32);
     let size = (columns as u32 * (cell + pad) + pad, header + rows as u32 * (cell + caption + pad) + pad);
-    let tmp = path.with_extension("png.tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
+    write_png(path, size, |root| {
         root.draw(&Text::new(title.to_string(), (pad as i32, 6), ("sans-serif", 18).into_font().color(&BLACK))).map_err(plot_err)?;
         for (i, f) in frames.iter().enumerate() {
             let (c, r) = ((i % columns) as u32, (i / columns) as u32);
@@ -231,16 +234,15 @@ pub fn filmstrip(title: &str, frames: &[FilmFrame], columns: usize, cell: u32, p
             let color = if f.highlight { RED } else { BLACK };
             root.draw(&Text::new(text, (x0, y0 + cell as i32 + 3), ("sans-serif", 14).into_font().color(&color))).map_err(plot_err)?;
         }
-        root.present().map_err(plot_err)?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        Ok(())
+    })
 }
 
 /// `frame` scaled `scale` times (nearest neighbour) above a caption bar with `title` and its
 /// timestep and mark, with a red border when it is highlighted: one frame of an episode's
 /// video (`wksp render --mp4`, `wksp eval --videos`). Both sides come out even.
 pub fn captioned_frame(title: &str, frame: &FilmFrame, scale: u32) -> Result<RgbImage> {
-    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
+    register_shipped_font();
     let scale = scale.max(1);
     let (w, h) = (frame.width as u32 * scale, frame.height as u32 * scale);
     let (width, bar) = ((w.max(160) + 1) & !1, 34u32);
@@ -286,13 +288,9 @@ pub struct EventTimeline {
 /// yes/no answers, and a vertical line per event; PNG at `path` (written next to it, then
 /// renamed into place).
 pub fn event_timeline(title: &str, timeline: &EventTimeline, path: &Path) -> Result<()> {
-    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
-    let tmp = path.with_extension("png.tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (1000, 320)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
+    write_png(path, (1000, 320), |root| {
         let n = timeline.frames.max(1) as f64;
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 20))
             .margin(12)
             .x_label_area_size(40)
@@ -337,7 +335,6 @@ pub fn event_timeline(title: &str, timeline: &EventTimeline, path: &Path) -> Res
             chart.draw_series(std::iter::once(PathElement::new(vec![(x, 0.3), (x, 2.7)], blue.stroke_width(2)))).map_err(plot_err)?;
             chart.draw_series(std::iter::once(Text::new(format!("{e}"), (x, 2.9), ("sans-serif", 13).into_font().color(&blue)))).map_err(plot_err)?;
         }
-        root.present().map_err(plot_err)?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        Ok(())
+    })
 }

@@ -672,6 +672,21 @@ mod tests {
         }
     }
 
+    /// A model of width 8 over `observation`, reconstructing 4-wide members.
+    fn tiny_model(observation: ObservationInput) -> WorkspaceModelConfig {
+        WorkspaceModelConfig {
+            observation,
+            hidden: 8,
+            heads: 2,
+            pooler_heads: 2,
+            decoder_heads: 2,
+            trunk_hidden: 8,
+            slots: 2,
+            feature_dim: 4,
+            ..WorkspaceModelConfig::state(2, 2)
+        }
+    }
+
     #[test]
     fn passes_hold_whole_episodes_within_the_budget() {
         assert_eq!(passes(&[3, 3, 3, 3], 6), vec![0..2, 2..4]);
@@ -710,17 +725,7 @@ mod tests {
                 e
             })
             .collect();
-        let model_config = WorkspaceModelConfig {
-            observation: episodes[0].observation,
-            hidden: 8,
-            heads: 2,
-            pooler_heads: 2,
-            decoder_heads: 2,
-            trunk_hidden: 8,
-            slots: 2,
-            feature_dim: 4,
-            ..WorkspaceModelConfig::state(2, 2)
-        };
+        let model_config = tiny_model(episodes[0].observation);
         let config = EncoderTrainingConfig { model: model_config.clone(), proprio_dims: 2, ..EncoderTrainingConfig::preset("test").unwrap() };
         let model = WorkspaceModel::new(&model_config, 5).unwrap();
         let batch: Vec<&EncoderEpisode> = episodes.iter().collect();
@@ -745,18 +750,8 @@ mod tests {
     fn padding_does_not_reach_the_real_steps() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let (short, long) = (episode(0, 3, &mut rng), episode(1, 5, &mut rng));
-        let config = WorkspaceModelConfig {
-            observation: short.observation,
-            hidden: 8,
-            heads: 2,
-            pooler_heads: 2,
-            decoder_heads: 2,
-            trunk_hidden: 8,
-            slots: 2,
-            feature_dim: 4,
-            slot: SlotInput::Noise, // the padding check below reuses the batch's drawn slots
-            ..WorkspaceModelConfig::state(2, 2)
-        };
+        // The padding check below reuses the batch's drawn slots.
+        let config = WorkspaceModelConfig { slot: SlotInput::Noise, ..tiny_model(short.observation) };
         let model = WorkspaceModel::new(&config, 3).unwrap();
         let batch = EncoderBatch::new(&[&short, &long], 2, &model.encoder, &mut rng).unwrap();
         assert_eq!(batch.steps.to_vec1::<u32>().unwrap(), vec![0, 1, 2, 5, 6, 7, 8, 9]);
