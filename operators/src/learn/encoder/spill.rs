@@ -1,12 +1,12 @@
 //! Where an episode's observation rows live while the encoder trains: in memory, or spilled to
-//! a file and read back one batch at a time.
+//! a file and read back one pass at a time.
 //!
 //! Patch tokens are most of an image dataset (a five-cube CubeDrop episode is 479 frames of
 //! 64 tokens of 64 floats, 7.8 MB), and a training step needs only its batch's episodes. So
 //! [`SpillFile`] writes each episode's rows once, as little-endian f32, to an unnamed temporary
 //! file (in `TMPDIR`, removed by the OS when the last handle closes), and a step reads its
-//! episodes back with positioned reads: resident memory stays that of one pass, whatever the
-//! number of episodes but for what stays in memory (each step's salient targets and
+//! episodes back with positioned reads: resident memory then grows with the number of
+//! episodes only by what stays in memory (each step's salient targets and
 //! `observation.state`), and the page cache serves the rereads. `TMPDIR` should be on disk:
 //! on a tmpfs the spilled tokens take memory that no process's resident size shows.
 
