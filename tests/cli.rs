@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use arrow::array::{Array, AsArray};
 use wksp::operators::dataset::Dataset;
 use wksp::operators::stages::events::report::EventReport;
 
@@ -950,6 +951,15 @@ fn a_followed_input_grows_the_output_as_it_is_appended_to_and_ctrl_c_closes_it_a
     wait_for(20);
     collect("35", &d("demos"), true);
     wait_for(35);
+    // A correction while it follows (between its batches): the output keeps it as it grows.
+    let label_at = |root: &Path, episode: i64, frame: usize| -> Option<bool> {
+        let frames = Dataset::open(root).unwrap().read_episodes_where(|e| e == episode).next().unwrap().unwrap();
+        let labels = frames.column_by_name("label.event").unwrap().as_boolean().clone();
+        labels.is_valid(frame).then(|| labels.value(frame))
+    };
+    let corrected = label_at(&d("events"), 3, 2) != Some(true);
+    let answer = if corrected { "yes" } else { "no" };
+    ok(&["relabel", s(&d("events")), "--episode", "3", "--frame", "2", "--answer", answer]);
     collect("50", &d("demos"), true);
     wait_for(50);
     assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
@@ -958,7 +968,21 @@ fn a_followed_input_grows_the_output_as_it_is_appended_to_and_ctrl_c_closes_it_a
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("stopped after") && stdout.contains("15 new episodes, 50 episodes"), "{stdout}\n{stderr}");
     assert_eq!(read_as_complete(&d("events")), Some(50));
-    assert_same_dataset(&d("events-all"), &d("events"));
+    assert_eq!(label_at(&d("events"), 3, 2), Some(corrected), "the correction stays");
+    let stages: Vec<String> = Dataset::open(&d("events")).unwrap().info().wksp_stages.iter().map(|r| r.stage.clone()).collect();
+    assert_eq!(stages.last().map(String::as_str), Some("relabel"), "{stages:?}");
+    // Every other answer is the offline run's.
+    let (offline, followed) = (Dataset::open(&d("events-all")).unwrap(), Dataset::open(&d("events")).unwrap());
+    for (a, b) in offline.read_episodes().zip(followed.read_episodes()) {
+        let (a, b) = (a.unwrap(), b.unwrap());
+        let episode = wksp::operators::core::batch::episode_of(&a).unwrap();
+        let (x, y) = (a.column_by_name("label.event").unwrap().as_boolean(), b.column_by_name("label.event").unwrap().as_boolean());
+        for r in 0..x.len() {
+            if (episode, r) != (3, 2) {
+                assert_eq!(x.is_valid(r).then(|| x.value(r)), y.is_valid(r).then(|| y.value(r)), "episode {episode}, frame {r}");
+            }
+        }
+    }
 }
 
 /// The data files of a dataset (its info.json lists them), relative path -> bytes.

@@ -477,20 +477,32 @@ fn append(root: &Path, episodes: std::ops::Range<i64>, options: WriterOptions) -
 
 #[test]
 fn appended_episodes_give_the_files_of_one_writer_of_them_all() {
-    for (name, options) in [("one file", WriterOptions::default()), ("small files", small_files()), ("few-episode files", few_episode_files())] {
+    // The last: a last file of several row groups, whose complete ones an append copies.
+    let cases = [
+        ("one file", WriterOptions::default(), [4, 6, 9]),
+        ("small files", small_files(), [4, 6, 9]),
+        ("few-episode files", few_episode_files(), [4, 6, 9]),
+        ("row groups", WriterOptions::default(), [70, 130, 200]),
+    ];
+    for (name, options, [first, second, total]) in cases {
         let dir = tempfile::tempdir().unwrap();
         let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));
-        write(&whole, 0..9, options);
-        write(&grown, 0..4, options);
-        append(&grown, 4..6, options);
-        let info = append(&grown, 6..9, options);
-        assert_eq!(info.total_episodes, 9, "{name}");
+        write(&whole, 0..total, options);
+        write(&grown, 0..first, options);
+        append(&grown, first..second, options);
+        let info = append(&grown, second..total, options);
+        assert_eq!(info.total_episodes, total as usize, "{name}");
         let (a, b) = (all_files(&whole), all_files(&grown));
         assert_eq!(a.iter().map(|f| &f.0).collect::<Vec<_>>(), b.iter().map(|f| &f.0).collect::<Vec<_>>(), "{name}");
         for ((path, x), (_, y)) in a.iter().zip(&b) {
             assert!(x == y, "{name}: {} differs", path.display());
         }
         assert!(!wksp_operators::dataset::writer::partial_dir(&grown).exists(), "{name}: the old tree is removed");
+        if name == "row groups" {
+            let file = std::fs::File::open(data_file(&grown)).unwrap();
+            let groups = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().metadata().num_row_groups();
+            assert!(groups >= 3, "{name}: {groups} row groups");
+        }
     }
 }
 

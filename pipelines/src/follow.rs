@@ -9,6 +9,10 @@
 //! offline run over the whole input, file for file. Memory stays bounded: a batch flows
 //! through the dataflow's flow control (`RunOptions::max_in_flight`) like an offline run.
 //!
+//! The output may be corrected in place meanwhile (`wksp relabel` in another process): the
+//! corrections stay in it as it grows ([`crate::run`]), and a batch that meets the relabel at
+//! work (the output's lock held, or the output committed under it) waits and runs again.
+//!
 //! A stop request (Ctrl-C in the CLI) is honoured between batches: a batch that has started
 //! finishes and commits first, so the output is closed cleanly.
 
@@ -60,6 +64,7 @@ pub fn follow_pipeline(
             continue;
         };
         if seen.as_ref() != Some(&identity) {
+            let output_before = identity_of(&config.output);
             match run_pipeline(&config, workers()?, writer_options, progress.clone()) {
                 Ok(summary) => {
                     if !summary.up_to_date {
@@ -70,6 +75,10 @@ pub fn follow_pipeline(
                 }
                 // The input was committed again while this run read it: read it once more.
                 Err(_) if identity_of(input).as_ref() != Some(&identity) => continue,
+                // A relabel of the output holds it, or committed while this run read it: try
+                // again once it is done.
+                Err(Error::Busy { dir, .. }) if dir == config.output => {}
+                Err(_) if identity_of(&config.output) != output_before => {}
                 Err(e) => return Err(e),
             }
         }

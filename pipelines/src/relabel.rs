@@ -37,6 +37,9 @@ use wksp_operators::stages::label::{PointConfig, PointerConfig};
 use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::{Error, Result};
 
+/// The provenance record of a relabel (`stage` of its [`StageRecord`]).
+pub const RELABEL_STAGE: &str = "relabel";
+
 /// One corrected answer to the event prompt.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub struct Correction {
@@ -261,12 +264,12 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
         "corrections": corrections.iter().map(|c| (c.episode, c.frame, if c.answer { "yes" } else { "no" })).collect::<Vec<_>>(),
         "recomputed_stages": stage_names,
     });
-    let record = StageRecord { stage: "relabel".into(), fingerprint: fingerprint(&[&info.identity(), "relabel", &config.to_string()]), config };
+    let record = StageRecord { stage: RELABEL_STAGE.into(), fingerprint: fingerprint(&[&info.identity(), "relabel", &config.to_string()]), config };
     let names = info.features.iter().filter_map(|(k, f)| f.names.clone().map(|n| (k.clone(), n))).collect();
     let stages_after = info.wksp_stages.iter().cloned().chain([record]).collect();
     let meta = DatasetMeta { fps: info.fps, robot_type: info.robot_type.clone(), tasks: dataset.tasks().to_vec(), names, stages: stages_after };
     let options = WriterOptions { data_file_bytes: info.data_files_size_in_mb * 1024 * 1024, chunks_size: info.chunks_size.max(1), video: false };
-    // The schema the stages plan (the batch run's; reading back can loosen nullability).
+    // The schema the stages plan over the dataset's, which is the batch run's.
     let mut writer = DatasetWriter::replace(dir, planned.clone(), meta, options)?;
     // The writer holds the dataset's lock from here on; it must still be the dataset read above.
     if DatasetInfo::load(&dir.join(wksp_operators::dataset::INFO_PATH))?.identity() != info.identity() {
@@ -301,7 +304,7 @@ fn later_stages(dir: &Path, records: &[StageRecord]) -> Result<Vec<(StageRecord,
     })?;
     records[label + 1..]
         .iter()
-        .filter(|r| r.stage != "relabel")
+        .filter(|r| r.stage != RELABEL_STAGE)
         .map(|r| {
             let parse_err = |e: serde_json::Error| Error::Config(format!("{}: the recorded config of its {} stage: {e}", dir.display(), r.stage));
             let stage: StageRef = match (r.stage.as_str(), r.config["rule"].as_str()) {

@@ -12,7 +12,9 @@
 //! dataset source processes the input's episodes the output lacks. Each episode the output
 //! already holds must still be the input's (the same length and the same statistics of every
 //! column the two share), or the run is refused: an input episode that changed is never kept
-//! stale.
+//! stale. An output corrected in place by `wksp relabel` grows the same way and is up to date
+//! the same way: its corrections stay, in its rows and in its provenance after the pipeline's
+//! records, so a `--follow` run goes on after a relabel.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -228,8 +230,9 @@ fn run_stages(
     writer_options: WriterOptions,
     progress: Option<Progress>,
 ) -> Result<RunSummary> {
-    let (planned, meta, expected) = plan(source, &stages)?;
+    let (planned, mut meta, expected) = plan(source, &stages)?;
     let wanted = meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default();
+    let made_here = |existing: &DatasetInfo| split_corrections(&existing.wksp_stages).0.last().is_some_and(|s| s.fingerprint == wanted);
     let info_path = output.join(INFO_PATH);
     let mut grown_from = None;
     if let Planned::Stream(..) = &planned {
@@ -246,10 +249,11 @@ fn run_stages(
     }
     if info_path.exists() && append {
         let existing = DatasetInfo::load(&info_path)?;
-        if existing.fingerprint() == wanted {
+        if made_here(&existing) {
             return Ok(RunSummary::up_to_date(output, existing));
         }
-        if !same_pipeline(&existing.wksp_stages, &meta.stages) {
+        let (own, corrections) = split_corrections(&existing.wksp_stages);
+        if !same_pipeline(own, &meta.stages) {
             return Err(Error::Config(format!(
                 "{}: cannot append: it was made by another pipeline (stages {}; this one runs {}); remove it or choose another output",
                 output.display(),
@@ -267,16 +271,19 @@ fn run_stages(
         if let Planned::Read(input) = &planned {
             check_still_the_input(&Dataset::open(&output)?, input)?;
         }
-        grown_from = Some(existing.total_episodes);
+        // Corrections made in place stay: in the rows, which the append keeps, and in the
+        // provenance, after the pipeline's records.
+        meta.stages.extend_from_slice(corrections);
+        grown_from = Some((existing.total_episodes, existing.identity()));
     } else if info_path.exists() {
         let existing = DatasetInfo::load(&info_path)?;
         // The same output stored otherwise (PNG frames or videos) is not up to date.
         let has_frames = existing.features.values().any(|f| f.is_frames());
         let same_storage = !has_frames || existing.video_keys().is_empty() != writer_options.video;
-        if existing.fingerprint() == wanted && same_storage {
+        if made_here(&existing) && same_storage {
             return Ok(RunSummary::up_to_date(output, existing));
         }
-        if existing.fingerprint() == wanted {
+        if made_here(&existing) {
             let (has, asked) = if writer_options.video { ("PNG frames", "as video") } else { ("videos", "as PNG") };
             return Err(Error::Config(format!("{} already holds this pipeline's output with {has}; remove it to store its frames {asked}", output.display())));
         }
@@ -287,20 +294,28 @@ fn run_stages(
         )));
     }
     let schema = dataflow::validate(&planned_schema(&planned), &stages)?;
+    // What the writer resumes by: the provenance's last record.
+    let key = meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default();
     let process_zero = workers.process() == 0;
     // Episodes an interrupted run already wrote: every process skips them alike.
     let (writer, committed) = if process_zero {
-        let writer = if grown_from.is_some() {
-            DatasetWriter::append(&output, schema, meta, writer_options)?
+        let writer = if let Some((_, planned_from)) = &grown_from {
+            let writer = DatasetWriter::append(&output, schema, meta, writer_options)?;
+            // The writer holds the output's lock from here; it must still be the output planned
+            // from (a relabel may have committed in between).
+            if DatasetInfo::load(&info_path)?.identity() != *planned_from {
+                return Err(Error::Config(format!("{}: another writer changed it during this run; run again", output.display())));
+            }
+            writer
         } else {
             DatasetWriter::create(&output, schema, meta, writer_options)?
         };
         let committed: Vec<i64> = writer.committed().iter().map(|e| e.episode_index).collect();
         (Some(writer), committed)
     } else if grown_from.is_some() {
-        (None, DatasetWriter::committed_in_append(&output, &wanted, &writer_options)?)
+        (None, DatasetWriter::committed_in_append(&output, &key, &writer_options)?)
     } else {
-        (None, DatasetWriter::committed_in(&output, &wanted, &writer_options)?.iter().map(|e| e.episode_index).collect())
+        (None, DatasetWriter::committed_in(&output, &key, &writer_options)?.iter().map(|e| e.episode_index).collect())
     };
     let stream = match &planned {
         Planned::Stream(_, source) => Some(source.clone()),
@@ -309,6 +324,7 @@ fn run_stages(
     let (source, collect) = planned.source(&committed);
     let info_slot = Arc::new(Mutex::new(None));
     let slot = info_slot.clone();
+    let grown_from = grown_from.map(|(episodes, _)| episodes);
     let resumed = committed.len() - grown_from.unwrap_or(0).min(committed.len());
     let done = committed.len();
     let make_sink = move || -> Result<Box<dyn EpisodeSink>> {
@@ -319,6 +335,13 @@ fn run_stages(
     let info = info_slot.lock().map_err(|_| Error::Internal("info slot poisoned".into()))?.take();
     let failures = stream.map(|s| s.failures()).unwrap_or_default();
     Ok(RunSummary { output, up_to_date: false, resumed_episodes: resumed, info, expert_success: collect.map(|c| c.successes()), grown_from, failures })
+}
+
+/// An output's provenance split into the pipeline's own records and the in-place corrections
+/// that `wksp relabel` recorded after them.
+fn split_corrections(stages: &[StageRecord]) -> (&[StageRecord], &[StageRecord]) {
+    let own = stages.iter().rposition(|r| r.stage != crate::relabel::RELABEL_STAGE).map_or(0, |i| i + 1);
+    stages.split_at(own)
 }
 
 /// Whether two provenances describe the same pipeline: the same stages with the same configs,

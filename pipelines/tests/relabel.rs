@@ -15,8 +15,12 @@ use wksp_pipelines::{CollectConfig, EventsConfig, LabelConfig, Pipeline, StageCo
 const EPISODES: usize = 24;
 
 fn collect() -> Pipeline {
+    collect_of(EPISODES)
+}
+
+fn collect_of(episodes: usize) -> Pipeline {
     let task = TaskConfig::PointGoal(PointGoalConfig { horizon: 24, ..Default::default() });
-    Pipeline::collect(CollectConfig { task, episodes: EPISODES, seed: 5 }).stage_config(&StageConfig::Label(LabelConfig::Oracle(OracleLabelerConfig {
+    Pipeline::collect(CollectConfig { task, episodes, seed: 5 }).stage_config(&StageConfig::Label(LabelConfig::Oracle(OracleLabelerConfig {
         false_positive_rate: 0.1,
         false_negative_rate: 0.1,
         ..Default::default()
@@ -95,6 +99,36 @@ fn a_relabel_recomputes_the_corrected_episodes_only_and_equals_the_batch_run_ove
     // Relabeling again with the same answers changes nothing.
     let again = relabel(&full, &corrections, "corrections.csv").unwrap();
     assert!(again.info.is_none() && again.changed_frames == 0 && again.recomputed.is_empty());
+}
+
+#[test]
+fn an_output_grows_after_a_relabel_keeping_its_corrections_and_equals_the_whole_run_relabeled() {
+    let dir = tempfile::tempdir().unwrap();
+    let (grown, whole) = (dir.path().join("grown"), dir.path().join("whole"));
+    // 48 episodes of 24 frames, then 64: the last data file has a complete row group to copy.
+    later(collect_of(48)).write(&grown).run(1).unwrap();
+    let corrections: Vec<Correction> = [(3, 5), (40, 2)]
+        .into_iter()
+        .map(|(episode, frame)| Correction { episode, frame, answer: answers(&grown, episode)[frame as usize] != Some(true) })
+        .collect();
+    relabel(&grown, &corrections, "fixes.csv").unwrap();
+
+    let summary = later(collect_of(64)).write(&grown).append().run(2).unwrap();
+    assert_eq!(summary.grown_from, Some(48));
+    for c in &corrections {
+        assert_eq!(answers(&grown, c.episode)[c.frame as usize], Some(c.answer), "episode {} keeps its correction", c.episode);
+    }
+    let stages: Vec<String> = Dataset::open(&grown).unwrap().info().wksp_stages.iter().map(|s| s.stage.clone()).collect();
+    assert_eq!(stages, ["collect", "label", "events", "salient", "relabel"], "the corrections stay in the provenance");
+
+    later(collect_of(64)).write(&whole).run(1).unwrap();
+    relabel(&whole, &corrections, "fixes.csv").unwrap();
+    assert_same_rows(&grown, &whole);
+    assert!(data_files(&grown) == data_files(&whole), "growing a relabeled output gives the files of the whole run relabeled");
+
+    // The grown output is up to date with its pipeline, with or without --append.
+    assert!(later(collect_of(64)).write(&grown).append().run(1).unwrap().up_to_date);
+    assert!(later(collect_of(64)).write(&grown).run(1).unwrap().up_to_date);
 }
 
 #[test]

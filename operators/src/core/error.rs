@@ -131,6 +131,19 @@ pub enum Error {
         /// What failed.
         message: String,
     },
+    /// A directory another process is writing (it holds the directory's lock,
+    /// [`crate::core::lock`]): wait for it to finish, or write elsewhere.
+    #[error("{}: the {what} is in use by pid {pid} (lock {}); wait for it to finish or choose another directory", dir.display(), lock.display())]
+    Busy {
+        /// The directory.
+        dir: PathBuf,
+        /// What it is (`output`, `training run`).
+        what: String,
+        /// The holder's pid, as its lock file gives it (`?` where unreadable).
+        pid: String,
+        /// The lock file.
+        lock: PathBuf,
+    },
     /// An Arrow kernel failed.
     #[error("arrow: {0}")]
     Arrow(#[from] arrow::error::ArrowError),

@@ -39,11 +39,7 @@ impl DirLock {
                     let mut pid = String::new();
                     let _ = file.read_to_string(&mut pid);
                     let pid = if pid.trim().is_empty() { "?".to_string() } else { pid.trim().to_string() };
-                    return Err(Error::Config(format!(
-                        "{}: the {what} is in use by pid {pid} (lock {}); wait for it to finish or choose another directory",
-                        dir.display(),
-                        path.display()
-                    )));
+                    return Err(Error::Busy { dir: dir.to_path_buf(), what: what.to_string(), pid, lock: path });
                 }
                 Err(TryLockError::Error(e)) => return Err(Error::io(&path, e)),
             }
@@ -84,7 +80,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("nested/out");
         let first = DirLock::acquire(&out, "output").unwrap();
-        let err = DirLock::acquire(&out, "output").unwrap_err().to_string();
+        let err = DirLock::acquire(&out, "output").unwrap_err();
+        assert!(matches!(err, Error::Busy { .. }), "{err}");
+        let err = err.to_string();
         assert!(err.contains(&format!("in use by pid {}", std::process::id())) && err.contains("out.lock"), "{err}");
         drop(first);
         assert!(!lock_path(&out).exists());

@@ -15,6 +15,7 @@
 //! dataset that reads as complete, and a rerun resumes from the files it had closed.
 
 mod append;
+pub mod data_file;
 pub mod info;
 pub mod reader;
 pub mod stats;

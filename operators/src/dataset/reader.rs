@@ -18,13 +18,14 @@
 //! order, and enter the batch as an image column of PNG frames, as `dtype: image` ones do, so
 //! every stage reads both alike. [`Dataset::open`] checks that every episode's video files exist.
 
+use std::collections::HashSet;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray, RecordBatch};
 use std::sync::Arc;
 
-use arrow::datatypes::{DataType, Float32Type, Schema, SchemaRef};
+use arrow::datatypes::{DataType, Field, Float32Type, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 
 use super::info::{DatasetInfo, EpisodeRecord, VideoSpan};
@@ -74,7 +75,6 @@ impl Dataset {
         for key in &videos {
             check_video_files(root, &info, key, &episodes, &episodes_path)?;
         }
-        let file_schema = Arc::new(Schema::new(schema.fields().iter().filter(|f| !videos.contains(f.name())).cloned().collect::<Vec<_>>()));
         let mut files: Vec<PathBuf> = Vec::new();
         for e in &episodes {
             let relative = data_file_path(e.data_chunk_index, e.data_file_index);
@@ -92,10 +92,23 @@ impl Dataset {
                 files.push(f);
             }
         }
+        let file_schema = Arc::new(Schema::new(schema.fields().iter().filter(|f| !videos.contains(f.name())).cloned().collect::<Vec<_>>()));
         let mut rows = 0;
+        let mut nulls_allowed: HashSet<String> = HashSet::new();
         for f in &files {
-            rows += check_file_schema(f, &file_schema)?;
+            let (n, nullable) = check_file_schema(f, &file_schema)?;
+            rows += n;
+            nulls_allowed.extend(nullable);
         }
+        // info.json cannot say which columns hold no nulls; the data files' schemas can. A
+        // column that every file declares non-nullable is read so, as it was written (so that
+        // writing it back gives the same files).
+        let exact = |field: &Arc<Field>| {
+            let declared = files.is_empty() || nulls_allowed.contains(field.name()) || videos.contains(field.name()) || schema::image_shape(field).is_some();
+            Arc::new(field.as_ref().clone().with_nullable(field.is_nullable() && declared))
+        };
+        let schema = Arc::new(Schema::new_with_metadata(schema.fields().iter().map(exact).collect::<Vec<_>>(), schema.metadata().clone()));
+        let file_schema = Arc::new(Schema::new(file_schema.fields().iter().map(exact).collect::<Vec<_>>()));
         if rows != info.total_frames {
             return Err(Error::data(Location::file(&info_path), format!("total_frames is {} but the data files hold {rows} rows", info.total_frames)));
         }
@@ -355,10 +368,22 @@ impl Iterator for EpisodeReader<'_> {
 
 /// Reads a whole small Parquet file into one batch.
 pub fn read_whole(path: &Path) -> Result<RecordBatch> {
+    read_parquet(path, None)
+}
+
+/// Row groups `groups` of the Parquet file at `path`, as one batch.
+pub fn read_row_groups(path: &Path, groups: std::ops::Range<usize>) -> Result<RecordBatch> {
+    read_parquet(path, Some(groups.collect()))
+}
+
+fn read_parquet(path: &Path, groups: Option<Vec<usize>>) -> Result<RecordBatch> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
+    let mut builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
     // The builder's schema keeps the file's metadata (pandas' index columns); the reader's does not.
     let schema = builder.schema().clone();
+    if let Some(groups) = groups {
+        builder = builder.with_row_groups(groups);
+    }
     let reader = builder.build().map_err(|e| Error::parquet(path, e))?;
     let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| Error::Parquet { path: path.to_path_buf(), source: e.into() })?;
     batch::concat(&schema, &batches)
@@ -512,8 +537,9 @@ fn check_totals(info: &DatasetInfo, info_path: &Path, episodes: &[EpisodeRecord]
     Ok(())
 }
 
-/// Checks a data file's footer schema against the features; returns its row count.
-fn check_file_schema(path: &Path, expected: &SchemaRef) -> Result<usize> {
+/// Checks a data file's columns against the dataset's; gives its row count and the columns it
+/// declares nullable.
+fn check_file_schema(path: &Path, expected: &SchemaRef) -> Result<(usize, Vec<String>)> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
     let found = builder.schema();
@@ -529,7 +555,8 @@ fn check_file_schema(path: &Path, expected: &SchemaRef) -> Result<usize> {
     if let Some(extra) = found.fields().iter().find(|f| expected.field_with_name(f.name()).is_err()) {
         return Err(Error::schema(Location::file(path).column(extra.name()), "in the data file but not declared in meta/info.json features"));
     }
-    Ok(builder.metadata().file_metadata().num_rows() as usize)
+    let nullable = found.fields().iter().filter(|f| f.is_nullable()).map(|f| f.name().clone()).collect();
+    Ok((builder.metadata().file_metadata().num_rows() as usize, nullable))
 }
 
 /// Reorders and casts a file's batch to the dataset schema, then rejects nulls in key columns

@@ -22,7 +22,9 @@
 //! grown one, never a mix; a killed append leaves the old one and resumes like a write. The
 //! old dataset's last data file, if a writer of the whole would still have added episodes to
 //! it, is written again with the new ones, so that growing a wksp dataset gives the files a
-//! single writer of all its episodes gives.
+//! single writer of all its episodes gives; its complete row groups are copied as bytes and
+//! only the rows of its last row group are encoded again ([`super::data_file`]), so an append
+//! costs what it adds, not the size of the last file.
 //!
 //! [`DatasetWriter::replace`] writes every episode anew and swaps the result in the same way,
 //! for rewrites of rows in place.
@@ -57,6 +59,7 @@ use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use super::data_file::{DataFileWriter, ROW_GROUP_ROWS, complete_row_groups, read_metadata};
 use super::info::{DatasetInfo, EpisodeRecord, StageRecord, VideoSpan, feature_of};
 use super::stats::FeatureStats;
 use super::{CODEBASE_VERSION, DATA_PATH_TEMPLATE, EPISODES_PATH, INFO_PATH, PARTIAL_SUFFIX, STATS_PATH, TASKS_PATH, data_file_path};
@@ -123,7 +126,7 @@ struct OpenFile {
     chunk: usize,
     file: usize,
     tmp: PathBuf,
-    writer: ArrowWriter<HashingFile>,
+    writer: DataFileWriter<HashingFile>,
     episodes: Vec<EpisodeRecord>,
 }
 
@@ -281,29 +284,49 @@ impl DatasetWriter {
         };
         if let Some(file) = rewrite.filter(|f| !writer.progress.files.contains(f)) {
             let episodes: Vec<EpisodeRecord> = records.into_iter().filter(|r| (r.data_chunk_index, r.data_file_index) == file).collect();
-            writer.write_again(root, file, &episodes)?;
+            writer.write_again(root, file, &episodes, base.info().data_files_size_in_mb)?;
         }
         Ok(writer)
     }
 
-    /// Writes the episodes of the old dataset's data file `file` (at `root`) again, as they were
-    /// first written: one write per episode, the same size checks.
-    fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: &[EpisodeRecord]) -> Result<()> {
+    /// Writes the episodes of the old dataset's data file `file` (at `root`) again, as a writer
+    /// of the whole would have written them: its complete row groups are copied as they are
+    /// ([`super::data_file`]), the rows after them encoded again, one write per episode (or
+    /// episode part), with the same size checks. The copy needs a file bound no smaller than
+    /// the one the dataset was written with (`old_bound_mb`, as `info.json` rounds it up): a
+    /// smaller one may close the file after an earlier episode, so then every row is written
+    /// again, and the old episodes roll over into new files.
+    fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: &[EpisodeRecord], old_bound_mb: u64) -> Result<()> {
         let path = root.join(data_file_path(chunk, file));
-        let rows = super::reader::read_whole(&path)?;
+        let source = File::open(&path).map_err(|e| Error::io(&path, e))?;
+        let metadata = read_metadata(&source).map_err(|e| Error::parquet(&path, e))?;
+        let copied_groups = if self.options.data_file_bytes >= old_bound_mb * 1024 * 1024 { complete_row_groups(&metadata) } else { 0 };
+        let copied = copied_groups * ROW_GROUP_ROWS;
+        let rows = super::reader::read_row_groups(&path, copied_groups..metadata.num_row_groups())?;
+        if copied_groups > 0 {
+            let open = self.open.insert(self.open_file()?);
+            open.writer.copy_row_groups(&source, &metadata, 0..copied_groups).map_err(|e| Error::parquet(&open.tmp, e))?;
+        }
         let start = episodes.first().map_or(0, |e| e.dataset_from_index);
-        for record in episodes {
+        for (k, record) in episodes.iter().enumerate() {
             link_videos(root, &self.staging, record)?;
-            let frames = rows.slice((record.dataset_from_index - start) as usize, record.length);
-            let frames = RecordBatch::try_new(self.stored.clone(), frames.columns().to_vec())?;
+            let from = (record.dataset_from_index - start) as usize;
+            let to = from + record.length;
             if self.open.is_none() {
                 self.open = Some(self.open_file()?);
             }
             let open = self.open.as_mut().ok_or_else(|| Error::Internal("no open data file".into()))?;
-            open.writer.write(&frames).map_err(|e| Error::parquet(&open.tmp, e))?;
-            // A smaller file bound than the dataset's rolls the old episodes over into new files.
+            if to > copied {
+                let from = from.max(copied);
+                let frames = rows.slice(from - copied, to - from);
+                let frames = RecordBatch::try_new(self.stored.clone(), frames.columns().to_vec())?;
+                open.writer.write(&frames).map_err(|e| Error::parquet(&open.tmp, e))?;
+            }
             open.episodes.push(EpisodeRecord { data_chunk_index: open.chunk, data_file_index: open.file, ..record.clone() });
-            if open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
+            // An episode inside the copied row groups did not close the file (it went on); the
+            // last one may have.
+            let checked = to > copied || k + 1 == episodes.len();
+            if checked && open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
                 self.close_file()?;
             }
         }
@@ -465,7 +488,7 @@ impl DatasetWriter {
         let tmp = path.with_extension("parquet.tmp");
         let f = HashingFile { file: File::create(&tmp).map_err(|e| Error::io(&tmp, e))?, hash: Sha256::new() };
         let props = WriterProperties::builder().set_compression(Compression::SNAPPY).build();
-        let writer = ArrowWriter::try_new(f, self.stored.clone(), Some(props)).map_err(|e| Error::parquet(&tmp, e))?;
+        let writer = DataFileWriter::try_new(f, self.stored.clone(), props).map_err(|e| Error::parquet(&tmp, e))?;
         Ok(OpenFile { chunk, file, tmp, writer, episodes: Vec::new() })
     }
 
