@@ -91,6 +91,12 @@ fn flat_numbers(column: &dyn Array, r: usize) -> Option<Vec<f64>> {
         Some(())
     }
     let list = column.as_list_opt::<i32>()?;
+    // wksp's own form, a list of doubles without nulls: a slice of the values (slicing the
+    // list per row costs more than the numbers, over every episode and statistic).
+    if let Some(values) = list.values().as_primitive_opt::<Float64Type>().filter(|v| v.null_count() == 0) {
+        let offsets = list.value_offsets();
+        return Some(values.values()[offsets[r] as usize..offsets[r + 1] as usize].to_vec());
+    }
     let mut out = Vec::new();
     flatten(list.value(r).as_ref(), &mut out)?;
     Some(out)
@@ -98,7 +104,12 @@ fn flat_numbers(column: &dyn Array, r: usize) -> Option<Vec<f64>> {
 
 /// Row `r` of a list column of counts (u64 as wksp writes them, i64 as LeRobot's pandas does).
 fn counts(column: &dyn Array, r: usize) -> Option<Vec<u64>> {
-    let values = column.as_list_opt::<i32>()?.value(r);
+    let list = column.as_list_opt::<i32>()?;
+    if let Some(values) = list.values().as_primitive_opt::<UInt64Type>().filter(|v| v.null_count() == 0) {
+        let offsets = list.value_offsets();
+        return Some(values.values()[offsets[r] as usize..offsets[r + 1] as usize].to_vec());
+    }
+    let values = list.value(r);
     match values.data_type() {
         DataType::UInt64 => Some(values.as_primitive::<UInt64Type>().iter().map(|v| v.unwrap_or(0)).collect()),
         DataType::Int64 => Some(values.as_primitive::<arrow::datatypes::Int64Type>().iter().map(|v| v.unwrap_or(0).max(0) as u64).collect()),

@@ -9,7 +9,8 @@
 //! The writer holds the lock `DIR.lock` ([`crate::core::lock`]) while it writes; a second
 //! writer of the same output fails at once. Everything is written under `DIR.partial/`. A data file is written as `*.parquet.tmp` and
 //! renamed when closed; then `progress.json` (rewritten atomically) records it with its
-//! episodes. [`DatasetWriter::finish`] writes the metadata and renames `DIR.partial` to `DIR`.
+//! episodes. [`DatasetWriter::finish`] closes the last file, writes the metadata and renames
+//! `DIR.partial` to `DIR` (a kill before that rename writes the last file's episodes again).
 //! A writer created again with the same fingerprint keeps the closed files and reports their
 //! episodes in [`DatasetWriter::committed`], so the caller skips them; with another
 //! fingerprint the stale staging directory is discarded.
@@ -50,8 +51,11 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float64Array, Float64Builder, Int64Array, ListBuilder, RecordBatch, StringArray, StringBuilder, UInt64Builder};
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use arrow::array::{
+    Array, ArrayRef, ArrowPrimitiveType, Float64Array, Int64Array, ListArray, ListBuilder, PrimitiveArray, RecordBatch, StringArray, StringBuilder,
+};
+use arrow::buffer::{NullBuffer, OffsetBuffer};
+use arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef, UInt64Type};
 use indexmap::IndexMap;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
@@ -284,7 +288,7 @@ impl DatasetWriter {
         };
         if let Some(file) = rewrite.filter(|f| !writer.progress.files.contains(f)) {
             let episodes: Vec<EpisodeRecord> = records.into_iter().filter(|r| (r.data_chunk_index, r.data_file_index) == file).collect();
-            writer.write_again(root, file, &episodes, base.info().data_files_size_in_mb)?;
+            writer.write_again(root, file, episodes, base.info().data_files_size_in_mb)?;
         }
         Ok(writer)
     }
@@ -296,7 +300,7 @@ impl DatasetWriter {
     /// the one the dataset was written with (`old_bound_mb`, as `info.json` rounds it up): a
     /// smaller one may close the file after an earlier episode, so then every row is written
     /// again, and the old episodes roll over into new files.
-    fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: &[EpisodeRecord], old_bound_mb: u64) -> Result<()> {
+    fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: Vec<EpisodeRecord>, old_bound_mb: u64) -> Result<()> {
         let path = root.join(data_file_path(chunk, file));
         let source = File::open(&path).map_err(|e| Error::io(&path, e))?;
         let metadata = read_metadata(&source).map_err(|e| Error::parquet(&path, e))?;
@@ -308,8 +312,9 @@ impl DatasetWriter {
             open.writer.copy_row_groups(&source, &metadata, 0..copied_groups).map_err(|e| Error::parquet(&open.tmp, e))?;
         }
         let start = episodes.first().map_or(0, |e| e.dataset_from_index);
-        for (k, record) in episodes.iter().enumerate() {
-            link_videos(root, &self.staging, record)?;
+        let last = episodes.len().saturating_sub(1);
+        for (k, record) in episodes.into_iter().enumerate() {
+            link_videos(root, &self.staging, &record)?;
             let from = (record.dataset_from_index - start) as usize;
             let to = from + record.length;
             if self.open.is_none() {
@@ -322,10 +327,10 @@ impl DatasetWriter {
                 let frames = RecordBatch::try_new(self.stored.clone(), frames.columns().to_vec())?;
                 open.writer.write(&frames).map_err(|e| Error::parquet(&open.tmp, e))?;
             }
-            open.episodes.push(EpisodeRecord { data_chunk_index: open.chunk, data_file_index: open.file, ..record.clone() });
+            open.episodes.push(EpisodeRecord { data_chunk_index: open.chunk, data_file_index: open.file, ..record });
             // An episode inside the copied row groups did not close the file (it went on); the
             // last one may have.
-            let checked = to > copied || k + 1 == episodes.len();
+            let checked = to > copied || k == last;
             if checked && open.writer.bytes_written() as u64 + open.writer.in_progress_size() as u64 >= self.options.data_file_bytes {
                 self.close_file()?;
             }
@@ -492,8 +497,14 @@ impl DatasetWriter {
         Ok(OpenFile { chunk, file, tmp, writer, episodes: Vec::new() })
     }
 
+    /// Closes the open data file and records it in `progress.json`.
     fn close_file(&mut self) -> Result<()> {
-        let Some(open) = self.open.take() else { return Ok(()) };
+        if self.close_open()? { write_progress(&self.staging, &self.progress) } else { Ok(()) }
+    }
+
+    /// Closes the open data file, if any, and adds it to the progress in memory only.
+    fn close_open(&mut self) -> Result<bool> {
+        let Some(open) = self.open.take() else { return Ok(false) };
         let HashingFile { file, hash } = open.writer.into_inner().map_err(|e| Error::parquet(&open.tmp, e))?;
         file.sync_all().map_err(|e| Error::io(&open.tmp, e))?;
         let path = self.staging.join(data_file_path(open.chunk, open.file));
@@ -503,12 +514,14 @@ impl DatasetWriter {
         }
         self.progress.files.push((open.chunk, open.file));
         self.progress.episodes.extend(open.episodes);
-        write_progress(&self.staging, &self.progress)
+        Ok(true)
     }
 
     /// Closes the last data file, writes the metadata and moves the dataset into place.
     pub fn finish(mut self) -> Result<DatasetInfo> {
-        self.close_file()?;
+        // The commit follows: recording the last file first would cost a write of every
+        // episode's record, and a kill before the commit only has its episodes written again.
+        self.close_open()?;
         let episodes = &self.progress.episodes;
         let total_frames = episodes.last().map_or(0, |e| e.dataset_to_index) as usize;
         let mut data_sha256 = IndexMap::new();
@@ -668,8 +681,11 @@ fn read_progress(staging: &Path) -> Result<Option<Progress>> {
     }
 }
 
+/// `progress.json`, compact: it is rewritten as files close and holds every episode's record.
 fn write_progress(staging: &Path, progress: &Progress) -> Result<()> {
-    write_json(&staging.join("progress.json"), progress)
+    let path = staging.join("progress.json");
+    let bytes = serde_json::to_vec(progress).map_err(|e| Error::Json { path: path.clone(), source: e })?;
+    write_atomic(&path, &bytes)
 }
 
 /// What an interrupted write must match to be resumed: the output's fingerprint, and how its
@@ -770,6 +786,23 @@ fn tasks_batch(tasks: &[String]) -> Result<RecordBatch> {
     )?)
 }
 
+/// A list column of one list of numbers per episode (`row`), null where it gives none; built
+/// from flat buffers, as the list builders would build it value by value.
+fn list_column<T: ArrowPrimitiveType>(episodes: &[EpisodeRecord], row: impl Fn(&EpisodeRecord) -> Option<&[T::Native]>) -> Result<ArrayRef> {
+    let mut values: Vec<T::Native> = Vec::new();
+    let mut lengths = Vec::with_capacity(episodes.len());
+    let mut valid = Vec::with_capacity(episodes.len());
+    for e in episodes {
+        let list = row(e);
+        values.extend_from_slice(list.unwrap_or_default());
+        lengths.push(list.map_or(0, <[T::Native]>::len));
+        valid.push(list.is_some());
+    }
+    let nulls = valid.contains(&false).then(|| NullBuffer::from(valid));
+    let field = Arc::new(Field::new_list_field(T::DATA_TYPE, true));
+    Ok(Arc::new(ListArray::try_new(field, OffsetBuffer::from_lengths(lengths), Arc::new(PrimitiveArray::<T>::from_iter_values(values)), nulls)?))
+}
+
 /// The episodes table: LeRobot's columns, with `stats/<feature>/<stat>` as lists.
 fn episodes_batch(episodes: &[EpisodeRecord]) -> Result<RecordBatch> {
     let mut fields = Vec::new();
@@ -809,28 +842,20 @@ fn episodes_batch(episodes: &[EpisodeRecord]) -> Result<RecordBatch> {
     let features: Vec<String> = episodes.first().map(|e| e.stats.keys().cloned().collect()).unwrap_or_default();
     for feature in features {
         for stat in ["min", "max", "mean", "std"] {
-            let mut b = ListBuilder::new(Float64Builder::new());
-            for e in episodes {
-                let s = e.stats.get(&feature);
-                let v = s.map(|s| match stat {
-                    "min" => &s.min,
-                    "max" => &s.max,
-                    "mean" => &s.mean,
-                    _ => &s.std,
-                });
-                b.append_option(v.map(|v| v.iter().map(|x| Some(*x))));
-            }
-            let a = b.finish();
+            let a = list_column::<Float64Type>(episodes, |e| {
+                e.stats.get(&feature).map(|s| match stat {
+                    "min" => s.min.as_slice(),
+                    "max" => s.max.as_slice(),
+                    "mean" => s.mean.as_slice(),
+                    _ => s.std.as_slice(),
+                })
+            })?;
             fields.push(Field::new(format!("stats/{feature}/{stat}"), a.data_type().clone(), true));
-            columns.push(Arc::new(a));
+            columns.push(a);
         }
-        let mut b = ListBuilder::new(UInt64Builder::new());
-        for e in episodes {
-            b.append_option(e.stats.get(&feature).map(|s| s.count.iter().map(|x| Some(*x))));
-        }
-        let a = b.finish();
+        let a = list_column::<UInt64Type>(episodes, |e| e.stats.get(&feature).map(|s| s.count.as_slice()))?;
         fields.push(Field::new(format!("stats/{feature}/count"), a.data_type().clone(), true));
-        columns.push(Arc::new(a));
+        columns.push(a);
     }
     Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?)
 }
