@@ -419,17 +419,16 @@ fn vit_s14(dir: &std::path::Path) -> Result<()> {
 /// `wksp bench --online`: the PointGoal pipeline (`data/pipelines/point-goal.toml`: collect,
 /// noisy oracle labels, the Wksp rule) run over `episodes` episodes from scratch, then grown by
 /// `added` episodes with `append` (collect the new ones, label them, commit the grown output),
-/// then one frame of the result relabeled in place; each wall time, and the ratio of the
-/// append to the full run, in one run on this machine. Writes into a temporary directory.
-pub fn online(episodes: usize, added: usize, workers: usize) -> Result<()> {
+/// then one frame of the result relabeled in place; `repeats` times, each in a new temporary
+/// directory, with the median and the fastest of each wall time and the append's ratio to the
+/// full run (this machine's timings vary by a fifth from run to run).
+pub fn online(episodes: usize, added: usize, workers: usize, repeats: usize) -> Result<()> {
     use wksp::operators::dataset::WriterOptions;
     use wksp::pipelines::relabel::{Correction, relabel};
     use wksp::pipelines::{PipelineConfig, SourceConfig, run_pipeline};
 
     let text = include_str!("../data/pipelines/point-goal.toml");
     let mut config = PipelineConfig::from_toml(text, "data/pipelines/point-goal.toml")?;
-    let dir = tempfile::tempdir()?;
-    config.output = dir.path().join("point-goal-events");
     let SourceConfig::Collect(collect) = &mut config.source else { anyhow::bail!("the PointGoal pipeline collects its episodes") };
     collect.episodes = episodes;
     let timely = || if workers > 1 { timely::Config::process(workers) } else { timely::Config::thread() };
@@ -438,46 +437,75 @@ pub fn online(episodes: usize, added: usize, workers: usize) -> Result<()> {
         f()?;
         Ok(start.elapsed().as_secs_f64())
     };
-    let full = time(&mut || Ok(run_pipeline(&config, timely(), WriterOptions::default(), None).map(|_| ())?))?;
-    let mut grown = config.clone();
-    grown.append = true;
-    if let SourceConfig::Collect(c) = &mut grown.source {
-        c.episodes = episodes + added;
-    }
-    let append = time(&mut || {
-        let summary = run_pipeline(&grown, timely(), WriterOptions::default(), None)?;
-        anyhow::ensure!(summary.grown_from == Some(episodes), "the output did not grow from {episodes} episodes");
-        Ok(())
-    })?;
-    let output = grown.output.clone();
-    let frames = wksp::operators::dataset::Dataset::open(&output)?.episodes()[0].length;
-    let correction = Correction { episode: (episodes / 2) as i64, frame: (frames / 2) as i64, answer: true };
-    // Whatever the frame held, one of the two answers changes it.
+    let (mut full, mut append, mut relabel_s) = (Vec::new(), Vec::new(), Vec::new());
     let mut relabeled = 0;
-    let relabel_s = time(&mut || {
-        for answer in [true, false] {
-            let summary = relabel(&output, &[Correction { answer, ..correction }], "bench")?;
-            if summary.info.is_some() {
-                relabeled = summary.recomputed.len().max(summary.rewritten.len());
-                return Ok(());
-            }
+    for _ in 0..repeats.max(1) {
+        let dir = tempfile::tempdir()?;
+        config.output = dir.path().join("point-goal-events");
+        full.push(time(&mut || Ok(run_pipeline(&config, timely(), WriterOptions::default(), None).map(|_| ())?))?);
+        let mut grown = config.clone();
+        grown.append = true;
+        if let SourceConfig::Collect(c) = &mut grown.source {
+            c.episodes = episodes + added;
         }
-        anyhow::bail!("neither answer changed the frame")
-    })?;
+        append.push(time(&mut || {
+            let summary = run_pipeline(&grown, timely(), WriterOptions::default(), None)?;
+            anyhow::ensure!(summary.grown_from == Some(episodes), "the output did not grow from {episodes} episodes");
+            Ok(())
+        })?);
+        let output = grown.output.clone();
+        let frames = wksp::operators::dataset::Dataset::open(&output)?.episodes()[0].length;
+        let correction = Correction { episode: (episodes / 2) as i64, frame: (frames / 2) as i64, answer: true };
+        // Whatever the frame held, one of the two answers changes it.
+        relabel_s.push(time(&mut || {
+            for answer in [true, false] {
+                let summary = relabel(&output, &[Correction { answer, ..correction }], "bench")?;
+                if summary.info.is_some() {
+                    relabeled = summary.recomputed.len().max(summary.rewritten.len());
+                    return Ok(());
+                }
+            }
+            anyhow::bail!("neither answer changed the frame")
+        })?);
+    }
+    let (full, append, relabel_s) = (Spread::of(full), Spread::of(append), Spread::of(relabel_s));
     let result = json!({
         "pipeline": "data/pipelines/point-goal.toml",
         "workers": workers,
         "episodes": episodes,
         "added": added,
-        "full_run_s": full,
-        "append_and_rerun_s": append,
-        "append_over_full": append / full,
-        "relabel_one_frame_s": relabel_s,
+        "repeats": repeats.max(1),
+        "full_run_s": full.median,
+        "append_and_rerun_s": append.median,
+        "append_over_full": append.median / full.median,
+        "fastest_full_run_s": full.min,
+        "fastest_append_and_rerun_s": append.min,
+        "fastest_append_over_fastest_full": append.min / full.min,
+        "relabel_one_frame_s": relabel_s.median,
         "relabel_recomputed_episodes": relabeled,
     });
-    println!("full run of {episodes} episodes: {full:.2} s");
-    println!("append {added} and rerun: {append:.3} s ({:.1}% of the full run)", 100.0 * append / full);
-    println!("relabel one frame: {relabel_s:.3} s ({relabeled} episode recomputed)");
+    println!("full run of {episodes} episodes: median {:.3} s, fastest {:.3} s", full.median, full.min);
+    println!(
+        "append {added} and rerun: median {:.3} s ({:.1}% of the full run's), fastest {:.3} s ({:.1}%)",
+        append.median,
+        100.0 * append.median / full.median,
+        append.min,
+        100.0 * append.min / full.min
+    );
+    println!("relabel one frame: median {:.3} s, fastest {:.3} s ({relabeled} episode recomputed)", relabel_s.median, relabel_s.min);
     println!("{result}");
     Ok(())
+}
+
+/// The median and the fastest of repeated wall times.
+struct Spread {
+    median: f64,
+    min: f64,
+}
+
+impl Spread {
+    fn of(mut seconds: Vec<f64>) -> Self {
+        seconds.sort_by(f64::total_cmp);
+        Self { median: seconds[seconds.len() / 2], min: seconds[0] }
+    }
 }

@@ -897,7 +897,7 @@ pub struct BenchArgs {
     /// Time the simulator instead: each Franka task's scripted expert on one core for --repeats episodes, against real time, with the camera's share.
     #[arg(long, conflicts_with_all = ["vision", "online", "serve"])]
     pub sim: bool,
-    /// Time the online path instead: the PointGoal pipeline over --online-episodes from scratch, grown by 10 with --append, and one frame relabeled.
+    /// Time the online path instead: the PointGoal pipeline over --online-episodes from scratch, grown by 10 with --append, and one frame relabeled, --repeats times (median and fastest).
     #[arg(long)]
     pub online: bool,
     /// --online: episodes of the full run.
