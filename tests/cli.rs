@@ -849,10 +849,9 @@ fn an_append_killed_anywhere_leaves_the_old_or_the_grown_dataset_and_resumes_to_
         let start = std::time::Instant::now();
         let mut base_files = None;
         while start.elapsed().as_secs() < 60 {
-            let closed = std::fs::read_to_string(&progress)
-                .ok()
-                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-                .map_or(0, |p| p["files"].as_array().map_or(0, Vec::len));
+            // Counted without parsing the whole file (it holds every episode's record, and a
+            // slow watcher would see the append commit before its kill).
+            let closed = std::fs::read_to_string(&progress).ok().map_or(0, |t| closed_files(&t));
             let base = *base_files.get_or_insert(closed);
             if closed >= base + closed_beyond_the_base && closed > 0 {
                 break;
@@ -959,7 +958,17 @@ fn a_followed_input_grows_the_output_as_it_is_appended_to_and_ctrl_c_closes_it_a
     };
     let corrected = label_at(&d("events"), 3, 2) != Some(true);
     let answer = if corrected { "yes" } else { "no" };
-    ok(&["relabel", s(&d("events")), "--episode", "3", "--frame", "2", "--answer", answer]);
+    // The follower may still hold the output's lock just after its commit: then try again.
+    let start = std::time::Instant::now();
+    loop {
+        let out = wksp(&["relabel", s(&d("events")), "--episode", "3", "--frame", "2", "--answer", answer]);
+        if out.status.success() {
+            break;
+        }
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains("in use by pid") && start.elapsed().as_secs() < 30, "{stderr}");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
     collect("50", &d("demos"), true);
     wait_for(50);
     assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
@@ -971,18 +980,30 @@ fn a_followed_input_grows_the_output_as_it_is_appended_to_and_ctrl_c_closes_it_a
     assert_eq!(label_at(&d("events"), 3, 2), Some(corrected), "the correction stays");
     let stages: Vec<String> = Dataset::open(&d("events")).unwrap().info().wksp_stages.iter().map(|r| r.stage.clone()).collect();
     assert_eq!(stages.last().map(String::as_str), Some("relabel"), "{stages:?}");
-    // Every other answer is the offline run's.
+    // Every other episode is the offline run's, column for column; episode 3's other answers too.
     let (offline, followed) = (Dataset::open(&d("events-all")).unwrap(), Dataset::open(&d("events")).unwrap());
     for (a, b) in offline.read_episodes().zip(followed.read_episodes()) {
         let (a, b) = (a.unwrap(), b.unwrap());
         let episode = wksp::operators::core::batch::episode_of(&a).unwrap();
+        if episode != 3 {
+            assert_eq!(a, b, "episode {episode}");
+            continue;
+        }
         let (x, y) = (a.column_by_name("label.event").unwrap().as_boolean(), b.column_by_name("label.event").unwrap().as_boolean());
-        for r in 0..x.len() {
-            if (episode, r) != (3, 2) {
-                assert_eq!(x.is_valid(r).then(|| x.value(r)), y.is_valid(r).then(|| y.value(r)), "episode {episode}, frame {r}");
-            }
+        for r in (0..x.len()).filter(|&r| r != 2) {
+            assert_eq!(x.is_valid(r).then(|| x.value(r)), y.is_valid(r).then(|| y.value(r)), "episode 3, frame {r}");
         }
     }
+}
+
+/// How many closed files a writer's compact `progress.json` lists (`"files":[[0,0],[0,1]]`).
+fn closed_files(progress: &str) -> usize {
+    let Some(at) = progress.find("\"files\":[") else { return 0 };
+    let rest = &progress[at + "\"files\":[".len()..];
+    if rest.starts_with(']') {
+        return 0;
+    }
+    rest.find("]]").map_or(0, |end| rest[..end].matches('[').count())
 }
 
 /// The data files of a dataset (its info.json lists them), relative path -> bytes.

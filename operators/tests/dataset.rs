@@ -522,6 +522,29 @@ fn an_append_with_a_smaller_file_bound_rolls_the_old_last_file_over_into_new_fil
 }
 
 #[test]
+fn an_append_killed_while_rolling_the_old_last_file_over_resumes_with_every_old_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));
+    write(&whole, 0..9, few_episode_files());
+    write(&grown, 0..6, WriterOptions::default()); // one file with room
+    let t = task();
+    // Appending with a smaller bound rolls the old episodes over into several files; dropped
+    // here, the writer is a killed one with some of them in closed files, the rest open.
+    drop(DatasetWriter::append(&grown, t.schema(), meta("fp"), few_episode_files()).unwrap());
+    let progress = std::fs::read_to_string(wksp_operators::dataset::writer::partial_dir(&grown).join("progress.json")).unwrap();
+    let progress: serde_json::Value = serde_json::from_str(&progress).unwrap();
+    assert!(!progress["files"].as_array().unwrap().is_empty(), "some old episodes are in closed files");
+    let w = DatasetWriter::append(&grown, t.schema(), meta("fp"), few_episode_files()).unwrap();
+    assert_eq!(w.committed().iter().map(|e| e.episode_index).collect::<Vec<_>>(), [0, 1, 2, 3, 4, 5], "the resumed append still has every old episode");
+    drop(w);
+    append(&grown, 6..9, few_episode_files());
+    assert_eq!(
+        all_files(&whole).into_iter().filter(|(p, _)| p.starts_with("data")).collect::<Vec<_>>(),
+        all_files(&grown).into_iter().filter(|(p, _)| p.starts_with("data")).collect::<Vec<_>>()
+    );
+}
+
+#[test]
 fn an_append_killed_before_its_commit_leaves_the_old_dataset_and_resumes_to_the_same_files() {
     let dir = tempfile::tempdir().unwrap();
     let (whole, grown) = (dir.path().join("whole"), dir.path().join("grown"));

@@ -232,7 +232,10 @@ fn run_stages(
 ) -> Result<RunSummary> {
     let (planned, mut meta, expected) = plan(source, &stages)?;
     let wanted = meta.stages.last().map(|s| s.fingerprint.clone()).unwrap_or_default();
-    let made_here = |existing: &DatasetInfo| split_corrections(&existing.wksp_stages).0.last().is_some_and(|s| s.fingerprint == wanted);
+    // Made by this pipeline, corrections in place aside (a pipeline of no stages over a
+    // relabeled input ends in the input's relabel records itself).
+    let made_here =
+        |existing: &DatasetInfo| existing.fingerprint() == wanted || split_corrections(&existing.wksp_stages).0.last().is_some_and(|s| s.fingerprint == wanted);
     let info_path = output.join(INFO_PATH);
     let mut grown_from = None;
     if let Planned::Stream(..) = &planned {

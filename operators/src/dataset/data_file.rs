@@ -73,9 +73,10 @@ impl<W: Write + Send> DataFileWriter<W> {
         Ok(())
     }
 
-    /// Copies row groups `groups` of `source` (whose footer is `metadata`, as
-    /// [`read_metadata`] reads it) into this file as they are: their bytes, column statistics and page index.
-    /// Between row groups only, and from a file of the same schema.
+    /// Copies row groups `groups` of `source` (whose footer is `metadata`, as [`read_metadata`]
+    /// reads it) into this file as they are: their bytes, column statistics and page index.
+    /// Between row groups only, and from a file of the same schema (the writer checks each
+    /// column's descriptor).
     pub fn copy_row_groups(&mut self, source: &File, metadata: &ParquetMetaData, groups: Range<usize>) -> Result<()> {
         if self.open.is_some() {
             return Err(ParquetError::General("row groups are copied between row groups only".into()));

@@ -45,7 +45,7 @@
 //! checks it, and a downstream stage's fingerprint covers it ([`DatasetInfo::identity`]), so a
 //! rebuilt input with other numbers is a new input, not an up-to-date one.
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeSet, HashMap, HashSet};
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -286,9 +286,14 @@ impl DatasetWriter {
             reorder,
             _lock: lock,
         };
-        if let Some(file) = rewrite.filter(|f| !writer.progress.files.contains(f)) {
+        if let Some(file) = rewrite {
             let episodes: Vec<EpisodeRecord> = records.into_iter().filter(|r| (r.data_chunk_index, r.data_file_index) == file).collect();
-            writer.write_again(root, file, episodes, base.info().data_files_size_in_mb)?;
+            // A resumed append may have rolled its first episodes over into closed files already.
+            let committed: HashSet<i64> = writer.progress.episodes.iter().map(|e| e.episode_index).collect();
+            let done = episodes.iter().take_while(|e| committed.contains(&e.episode_index)).count();
+            if done < episodes.len() {
+                writer.write_again(root, file, episodes, done, base.info().data_files_size_in_mb)?;
+            }
         }
         Ok(writer)
     }
@@ -299,12 +304,14 @@ impl DatasetWriter {
     /// episode part), with the same size checks. The copy needs a file bound no smaller than
     /// the one the dataset was written with (`old_bound_mb`, as `info.json` rounds it up): a
     /// smaller one may close the file after an earlier episode, so then every row is written
-    /// again, and the old episodes roll over into new files.
-    fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: Vec<EpisodeRecord>, old_bound_mb: u64) -> Result<()> {
+    /// again, and the old episodes roll over into new files. The first `done` episodes were
+    /// rolled over into closed files by an interrupted append: it goes on after them.
+    fn write_again(&mut self, root: &Path, (chunk, file): (usize, usize), episodes: Vec<EpisodeRecord>, done: usize, old_bound_mb: u64) -> Result<()> {
         let path = root.join(data_file_path(chunk, file));
         let source = File::open(&path).map_err(|e| Error::io(&path, e))?;
         let metadata = read_metadata(&source).map_err(|e| Error::parquet(&path, e))?;
-        let copied_groups = if self.options.data_file_bytes >= old_bound_mb * 1024 * 1024 { complete_row_groups(&metadata) } else { 0 };
+        let copy = done == 0 && self.options.data_file_bytes >= old_bound_mb * 1024 * 1024;
+        let copied_groups = if copy { complete_row_groups(&metadata) } else { 0 };
         let copied = copied_groups * ROW_GROUP_ROWS;
         let rows = super::reader::read_row_groups(&path, copied_groups..metadata.num_row_groups())?;
         if copied_groups > 0 {
@@ -313,7 +320,7 @@ impl DatasetWriter {
         }
         let start = episodes.first().map_or(0, |e| e.dataset_from_index);
         let last = episodes.len().saturating_sub(1);
-        for (k, record) in episodes.into_iter().enumerate() {
+        for (k, record) in episodes.into_iter().enumerate().skip(done) {
             link_videos(root, &self.staging, &record)?;
             let from = (record.dataset_from_index - start) as usize;
             let to = from + record.length;
