@@ -16,6 +16,7 @@
 //! the same way: its corrections stay, in its rows and in its provenance after the pipeline's
 //! records, so a `--follow` run goes on after a relabel.
 
+use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
@@ -24,6 +25,7 @@ use wksp_operators::core::cluster::Workers;
 use wksp_operators::core::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
 use wksp_operators::core::error::Location;
 use wksp_operators::core::op::{Stage, StageRef};
+use wksp_operators::core::schema::LABEL_EVENT;
 use wksp_operators::dataset::writer::DatasetMeta;
 use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, EpisodeRecord, INFO_PATH, StageRecord, WriterOptions, fingerprint};
 use wksp_operators::stages::collect::CollectSource;
@@ -272,7 +274,7 @@ fn run_stages(
             )));
         }
         if let Planned::Read(input) = &planned {
-            check_still_the_input(&Dataset::open(&output)?, input)?;
+            check_still_the_input(&Dataset::open(&output)?, input, &corrected_episodes(corrections))?;
         }
         // Corrections made in place stay: in the rows, which the append keeps, and in the
         // provenance, after the pipeline's records.
@@ -368,7 +370,15 @@ fn stage_names(stages: &[StageRecord]) -> String {
 
 /// Refuses to grow `output` when an episode it holds is no longer `input`'s: missing there, of
 /// another length, or with other statistics in a column both have.
-fn check_still_the_input(output: &Dataset, input: &Dataset) -> Result<()> {
+/// The episodes that `relabel` records name in their corrections.
+fn corrected_episodes(records: &[StageRecord]) -> BTreeSet<i64> {
+    let corrections = records.iter().filter_map(|r| r.config["corrections"].as_array()).flatten();
+    corrections.filter_map(|c| c.get(0).and_then(serde_json::Value::as_i64)).collect()
+}
+
+/// Refuses an input whose episodes are no longer those the output was made from. In the
+/// `corrected` episodes `label.event` may differ: the output's answers were corrected in place.
+fn check_still_the_input(output: &Dataset, input: &Dataset, corrected: &BTreeSet<i64>) -> Result<()> {
     let inputs: std::collections::HashMap<i64, EpisodeRecord> = input.episode_records()?.into_iter().map(|e| (e.episode_index, e)).collect();
     let refuse = |episode: i64, why: String| {
         Error::data(
@@ -382,7 +392,8 @@ fn check_still_the_input(output: &Dataset, input: &Dataset) -> Result<()> {
         if was.length != record.length {
             return Err(refuse(e, format!("the episode has {} frames, not the {} it had", was.length, record.length)));
         }
-        if let Some((column, _)) = record.stats.iter().find(|(column, s)| was.stats.get(*column).is_some_and(|now| !same_stats(now, s))) {
+        let compared = |column: &str| !(column == LABEL_EVENT && corrected.contains(&e));
+        if let Some((column, _)) = record.stats.iter().find(|(column, s)| compared(column) && was.stats.get(*column).is_some_and(|now| !same_stats(now, s))) {
             return Err(refuse(e, format!("its column {column} changed (other statistics)")));
         }
     }

@@ -132,6 +132,24 @@ fn an_output_grows_after_a_relabel_keeping_its_corrections_and_equals_the_whole_
 }
 
 #[test]
+fn an_output_corrected_in_labels_its_input_holds_still_grows_with_the_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let (labels, grown, whole) = (dir.path().join("labels"), dir.path().join("grown"), dir.path().join("whole"));
+    // The labels come from the input here: the relabeled output differs from it in label.event.
+    collect_of(16).write(&labels).run(1).unwrap();
+    later(Pipeline::from_dataset(&labels)).write(&grown).run(1).unwrap();
+    let corrections = vec![Correction { episode: 5, frame: 3, answer: answers(&grown, 5)[3] != Some(true) }];
+    relabel(&grown, &corrections, "fixes.csv").unwrap();
+    collect_of(24).write(&labels).append().run(1).unwrap();
+    let summary = later(Pipeline::from_dataset(&labels)).write(&grown).append().run(1).unwrap();
+    assert_eq!(summary.grown_from, Some(16));
+    assert_eq!(answers(&grown, 5)[3], Some(corrections[0].answer));
+    later(Pipeline::from_dataset(&labels)).write(&whole).run(1).unwrap();
+    relabel(&whole, &corrections, "fixes.csv").unwrap();
+    assert!(data_files(&grown) == data_files(&whole), "the grown output's files are the whole run's, relabeled");
+}
+
+#[test]
 fn corrections_that_do_not_fit_are_refused_by_episode_and_frame() {
     let dir = tempfile::tempdir().unwrap();
     let full = dir.path().join("events");
