@@ -69,8 +69,7 @@ fn median_ms(mut step: impl FnMut() -> candle_core::Result<()>, warmup: usize, r
         step()?;
         times.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
+    Ok(Spread::of(&times).median)
 }
 
 fn u(c: &Value, k: &str) -> usize {
@@ -303,9 +302,8 @@ pub fn vision(repeats: usize) -> Result<()> {
         Ok(start.elapsed().as_secs_f64())
     };
     let tokenize = TokenizeConfig::default();
-    let mut seconds: Vec<f64> = (0..repeats.max(1)).map(|_| time_stage(&tokenize, &frames)).collect::<Result<_>>()?;
-    seconds.sort_by(f64::total_cmp);
-    let median = seconds[seconds.len() / 2];
+    let seconds: Vec<f64> = (0..repeats.max(1)).map(|_| time_stage(&tokenize, &frames)).collect::<Result<_>>()?;
+    let median = Spread::of(&seconds).median;
     println!("| case | figure |\n|---|---|");
     println!(
         "| tokenize, builtin backbone (patch 8, dim 64), 64x64 CubeDrop frames, RAYON_NUM_THREADS={} | {:.0} frames/s (median of {} runs over {n} frames) |",
@@ -346,14 +344,13 @@ pub fn vision(repeats: usize) -> Result<()> {
         .map(|i| wksp::operators::vision::RgbImage { pixels: (0..224 * 224 * 3).map(|j| ((j * 7 + i * 13) % 256) as u8).collect(), width: 224, height: 224 })
         .collect();
     vit.tokens(&frames[..1])?;
-    let mut times: Vec<f64> = (0..repeats.max(1))
+    let times: Vec<f64> = (0..repeats.max(1))
         .map(|_| {
             let start = Instant::now();
             vit.tokens(&frames).map(|_| start.elapsed().as_secs_f64())
         })
         .collect::<std::result::Result<_, _>>()?;
-    times.sort_by(f64::total_cmp);
-    let t = times[times.len() / 2];
+    let t = Spread::of(&times).median;
     println!(
         "| DINOv2 ViT-S/14 (random weights) at 224x224, batches of 8, patch tokens 256 x 384 | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |",
         8.0 / t,
@@ -468,7 +465,7 @@ pub fn online(episodes: usize, added: usize, workers: usize, repeats: usize) -> 
             anyhow::bail!("neither answer changed the frame")
         })?);
     }
-    let (full, append, relabel_s) = (Spread::of(full), Spread::of(append), Spread::of(relabel_s));
+    let (full, append, relabel_s) = (Spread::of(&full), Spread::of(&append), Spread::of(&relabel_s));
     let result = json!({
         "pipeline": "data/pipelines/point-goal.toml",
         "workers": workers,
@@ -504,7 +501,8 @@ struct Spread {
 }
 
 impl Spread {
-    fn of(mut seconds: Vec<f64>) -> Self {
+    fn of(seconds: &[f64]) -> Self {
+        let mut seconds = seconds.to_vec();
         seconds.sort_by(f64::total_cmp);
         Self { median: seconds[seconds.len() / 2], min: seconds[0] }
     }

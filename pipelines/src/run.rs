@@ -368,16 +368,15 @@ fn stage_names(stages: &[StageRecord]) -> String {
     if stages.is_empty() { "none recorded".to_string() } else { stages.iter().map(|s| s.stage.as_str()).collect::<Vec<_>>().join(" -> ") }
 }
 
-/// Refuses to grow `output` when an episode it holds is no longer `input`'s: missing there, of
-/// another length, or with other statistics in a column both have.
 /// The episodes that `relabel` records name in their corrections.
 fn corrected_episodes(records: &[StageRecord]) -> BTreeSet<i64> {
     let corrections = records.iter().filter_map(|r| r.config["corrections"].as_array()).flatten();
     corrections.filter_map(|c| c.get(0).and_then(serde_json::Value::as_i64)).collect()
 }
 
-/// Refuses an input whose episodes are no longer those the output was made from. In the
-/// `corrected` episodes `label.event` may differ: the output's answers were corrected in place.
+/// Refuses to grow `output` when an episode it holds is no longer `input`'s: missing there, of
+/// another length, or with other statistics in a column both have. In the `corrected` episodes
+/// `label.event` may differ: the output's answers were corrected in place.
 fn check_still_the_input(output: &Dataset, input: &Dataset, corrected: &BTreeSet<i64>) -> Result<()> {
     let inputs: std::collections::HashMap<i64, EpisodeRecord> = input.episode_records()?.into_iter().map(|e| (e.episode_index, e)).collect();
     let refuse = |episode: i64, why: String| {

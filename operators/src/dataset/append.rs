@@ -15,7 +15,7 @@
 
 use std::path::Path;
 
-use arrow::array::{Array, AsArray};
+use arrow::array::{Array, ArrowPrimitiveType, AsArray, ListArray};
 use arrow::datatypes::{DataType, Float64Type, SchemaRef, UInt64Type};
 
 use super::Dataset;
@@ -91,23 +91,28 @@ fn flat_numbers(column: &dyn Array, r: usize) -> Option<Vec<f64>> {
         Some(())
     }
     let list = column.as_list_opt::<i32>()?;
-    // wksp's own form, a list of doubles without nulls: a slice of the values (slicing the
-    // list per row costs more than the numbers, over every episode and statistic).
-    if let Some(values) = list.values().as_primitive_opt::<Float64Type>().filter(|v| v.null_count() == 0) {
-        let offsets = list.value_offsets();
-        return Some(values.values()[offsets[r] as usize..offsets[r + 1] as usize].to_vec());
+    if let Some(row) = flat_row::<Float64Type>(list, r) {
+        return Some(row);
     }
     let mut out = Vec::new();
     flatten(list.value(r).as_ref(), &mut out)?;
     Some(out)
 }
 
+/// Row `r` of a list of `T` values without nulls, wksp's own form of the statistics: a slice of
+/// the values (slicing the list per row costs more than the numbers, over every episode and
+/// statistic). None for other forms.
+fn flat_row<T: ArrowPrimitiveType>(list: &ListArray, r: usize) -> Option<Vec<T::Native>> {
+    let values = list.values().as_primitive_opt::<T>().filter(|v| v.null_count() == 0)?;
+    let offsets = list.value_offsets();
+    Some(values.values()[offsets[r] as usize..offsets[r + 1] as usize].to_vec())
+}
+
 /// Row `r` of a list column of counts (u64 as wksp writes them, i64 as LeRobot's pandas does).
 fn counts(column: &dyn Array, r: usize) -> Option<Vec<u64>> {
     let list = column.as_list_opt::<i32>()?;
-    if let Some(values) = list.values().as_primitive_opt::<UInt64Type>().filter(|v| v.null_count() == 0) {
-        let offsets = list.value_offsets();
-        return Some(values.values()[offsets[r] as usize..offsets[r + 1] as usize].to_vec());
+    if let Some(row) = flat_row::<UInt64Type>(list, r) {
+        return Some(row);
     }
     let values = list.value(r);
     match values.data_type() {
