@@ -763,6 +763,16 @@ pub struct ImageFeatureFlags {
     /// Image tasks, the baselines: append each frame's mean patch token from this token column (from `wksp tokenize`, e.g. tokens.global) to its observation; rollouts run the same backbone on the camera.
     #[arg(long = "image-features", value_name = "IMAGE_FEATURES")]
     pub tokens: Option<String>,
+    /// With --image-features: pool each frame's patch tokens with a learned attention pooler this many features wide (4 heads), trained with the policy, instead of taking their frozen mean.
+    #[arg(long = "image-pooler", value_name = "DIM", requires = "tokens")]
+    #[serde(rename = "pooler", serialize_with = "pooler_of_width", skip_serializing_if = "Option::is_none")]
+    pub pooler_dim: Option<usize>,
+}
+
+/// `--image-pooler DIM` as the `image.pooler` table.
+fn pooler_of_width<S: serde::Serializer>(dim: &Option<usize>, s: S) -> Result<S::Ok, S::Error> {
+    use wksp::operators::learn::policy::ImagePooler;
+    dim.map(|dim| ImagePooler { dim, ..ImagePooler::default() }).serialize(s)
 }
 
 #[derive(Args)]

@@ -587,6 +587,22 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
         s(&d("eval-vanilla")),
     ]);
     assert!(evaluated.contains("/2"), "{evaluated}");
+    // With --image-pooler it pools each frame's patch tokens by a pooler trained with it instead
+    // (Keyframe: its keyframes' frames too), in training and in closed loop.
+    let pooled = |method: &str, dir: &str| {
+        let (tokens, out) = (d("tokens"), d(dir));
+        let mut args = vec!["train-policy", s(&tokens), "--method", method, "--image-features", "tokens.global", "--image-pooler", "16"];
+        args.extend(["--preset", "test", "--max-steps", "2", "--out", s(&out)]);
+        ok(&args);
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(d(dir).join("config.json")).unwrap()).unwrap()
+    };
+    let run = pooled("history-dp", "pooled");
+    assert_eq!(run["conditioning"]["image_pooler"], serde_json::json!({ "dim": 16, "heads": 4 }), "{run}");
+    assert_eq!((run["conditioning"]["obs_dim"].clone(), run["normalizers"]["image"]["min"].as_array().map(Vec::len)), (10.into(), Some(64)), "{run}");
+    let weights = candle_core::safetensors::load(d("pooled/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(weights["image_pooler.obs_proj.weight"].dims(), [16, 64]);
+    let evaluated = ok(&["eval", s(&d("pooled")), "--task", "cube-drop", "--task-config", s(&d("task.toml")), "--max-steps", "12", "--episodes", "2", "--out", s(&d("eval-pooled"))]);
+    assert!(evaluated.contains("/2"), "{evaluated}");
     let err = fails(&["train-policy", s(&d("encoded")), "--method", "wksp", "--image-features", "tokens.global", "--preset", "test", "--out", s(&d("bad"))]);
     assert!(err.contains("image features are for the baselines"), "{err}");
 }

@@ -13,7 +13,7 @@ use wksp_operators::core::op::{StageRef, run_episodes};
 use wksp_operators::learn::encoder::spill::SpillFile;
 use wksp_operators::learn::encoder::{EncoderEpisode, EncoderInput, EncoderTrainingConfig, WorkspaceModel, episode_from_batch, train_encoder};
 use wksp_operators::learn::policy::methods::VanillaDp;
-use wksp_operators::learn::policy::train::episode_from_batch as policy_episode;
+use wksp_operators::learn::policy::train::{ImageFeatures, episode_from_batch as policy_episode};
 use wksp_operators::learn::policy::{Method, Normalizers};
 use wksp_operators::models::diffusion_policy::MinMax;
 use wksp_operators::models::workspace::ObservationInput;
@@ -170,7 +170,7 @@ fn baseline_observations_carry_their_frames_mean_patch_token() {
     let identity = MinMax::new(vec![-1.0; 10], vec![1.0; 10]);
     let norm = Normalizers { obs: identity.clone(), action: identity, token: None, image: Some(image.clone()) };
     for (b, means) in demos.iter().zip(&means) {
-        let episode = policy_episode(b, &Method::VanillaDp(VanillaDp), &norm, Some("tokens.global")).unwrap();
+        let episode = policy_episode(b, &Method::VanillaDp(VanillaDp), &norm, Some(&ImageFeatures::mean("tokens.global"))).unwrap();
         let (state, _) = batch::f32_vector_rows(b, "observation.state").unwrap();
         for (t, row) in episode.history.obs.iter().enumerate() {
             assert_eq!(row.len(), 74);
@@ -180,6 +180,6 @@ fn baseline_observations_carry_their_frames_mean_patch_token() {
             assert!(row[10..].iter().all(|v| (-1.0001..=1.0001).contains(v)));
         }
     }
-    let err = policy_episode(&demos[0], &Method::VanillaDp(VanillaDp), &norm, Some("tokens.wrist")).unwrap_err().to_string();
+    let err = policy_episode(&demos[0], &Method::VanillaDp(VanillaDp), &norm, Some(&ImageFeatures::mean("tokens.wrist"))).unwrap_err().to_string();
     assert!(err.contains("tokens.wrist") && err.contains("image features"), "{err}");
 }

@@ -262,3 +262,67 @@ fn rollouts_in_waves_of_any_size_are_the_same_rollouts() {
     assert!(evaluate(task.as_ref(), &policy, &deployment, &eval, |_, _| {}).err().unwrap().to_string().contains("wave"));
     assert!(RolloutSource::new(task, policy, deployment, eval, false).err().unwrap().to_string().contains("wave"));
 }
+
+/// Episodes whose action is where a marked patch lies: each frame has 4 patches of 2 features
+/// (`[marked ? 1 : -1, position]`, positions -1, -1/3, 1/3, 1), the marked patch is drawn per
+/// episode, and every action is its position. The frame's mean token is the same in every
+/// episode, so only a pooler that looks at the patches can act.
+fn marked_patch_episodes(episodes: usize) -> Vec<PolicyEpisode> {
+    let position = |p: usize| -1.0 + 2.0 * p as f32 / 3.0;
+    (0..episodes)
+        .map(|e| {
+            let marked = e % 4;
+            let frame: Vec<f32> = (0..4).flat_map(|p| [if p == marked { 1.0 } else { -1.0 }, position(p)]).collect();
+            PolicyEpisode {
+                episode: e as i64,
+                history: wksp_operators::learn::policy::History { obs: vec![vec![0.0]; 8], patches: vec![frame; 8], ..Default::default() },
+                actions: vec![vec![position(marked)]; 8],
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn a_baseline_learns_with_its_image_pooler_what_the_mean_token_hides() {
+    use wksp_operators::learn::policy::ImagePooler;
+    use wksp_operators::learn::policy::train::ImageFeatures;
+    let data = marked_patch_episodes(32);
+    let mean = |e: &PolicyEpisode| wksp_operators::vision::patch::mean_token(&e.history.patches[0], 2);
+    assert!(data.iter().all(|e| mean(e) == mean(&data[0])), "the mean token tells nothing");
+    let unit = |n: usize| MinMax::new(vec![-1.0; n], vec![1.0; n]);
+    let norm = Normalizers { obs: unit(1), action: unit(1), token: None, image: Some(unit(2)) };
+    let method = Method::VanillaDp(VanillaDp);
+    let image = ImageFeatures { pooler: Some(ImagePooler { dim: 8, heads: 2 }), ..ImageFeatures::mean("tokens.global") };
+    let config = PolicyTrainingConfig { image: Some(image), ..PolicyTrainingConfig::preset("test", method).unwrap() };
+    let dir = tempfile::tempdir().unwrap();
+    train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let policy = TrainedPolicy::load(dir.path()).unwrap();
+    assert_eq!(policy.run.conditioning.cond_dim(), 2 + 2 * 8, "two states, then two pooled frames");
+
+    // The pooler trained with the policy: its weights moved from their initialization.
+    let fresh = TrainedPolicy::new(policy.run.clone()).unwrap();
+    let weights = |p: &TrainedPolicy| p.vars.data().lock().unwrap().get("image_pooler.obs_proj.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(weights(&policy).iter().zip(weights(&fresh)).any(|(a, b)| (a - b).abs() > 1e-3), "the pooler's weights are trained");
+
+    // A training batch's pooled rows are the deployed condition's last features.
+    let (a, b) = (&data[1].history, &data[2].history);
+    let batch = policy.pool_frames(&[Some(&a.patches[2]), Some(&a.patches[3]), Some(&b.patches[0]), Some(&b.patches[0])], 2).unwrap();
+    let rows: Vec<Vec<f32>> = batch.to_vec2().unwrap();
+    for (history, t, row) in [(a, 3, &rows[0]), (b, 0, &rows[1])] {
+        let mut cond = Vec::new();
+        policy.condition(history, t, &mut cond).unwrap();
+        assert!(cond[2..].iter().zip(row).all(|(x, y)| (x - y).abs() < 1e-6), "{cond:?} vs {row:?}");
+    }
+    let empty: Vec<f32> = policy.pool_frames(&[None, Some(&a.patches[0])], 1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert!(empty[..8].iter().all(|&v| v == 0.0) && empty[8..].iter().any(|&v| v != 0.0), "an empty slot pools to zeros");
+
+    // It acts where the marked patch is, for each of the four: every action of the chunk is
+    // nearer that position than any other (the positions are 2/3 apart).
+    for e in &data[..4] {
+        let mut cond = Vec::new();
+        policy.condition(&e.history, 7, &mut cond).unwrap();
+        let chunk = &policy.act(&cond, 3).unwrap()[0];
+        let error = chunk.iter().map(|a| (a[0] - e.actions[0][0]).abs()).fold(0f32, f32::max);
+        assert!(error < 1.0 / 3.0, "episode {}: actions {chunk:?} for position {}", e.episode, e.actions[0][0]);
+    }
+}

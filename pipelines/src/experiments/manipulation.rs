@@ -11,10 +11,10 @@
 //! every policy -> eval (closed loop, 95% Wilson interval, failure class)
 //! ```
 //!
-//! Every method sees the same frozen patch tokens: Wksp through its encoder; the baselines as
-//! each frame's mean patch token beside the state (`--image-features`; not the CNN trained
-//! with the policy of the paper's baselines). HistoryDP sees a strided history covering the
-//! whole episode cap.
+//! Every method sees the same frozen patch tokens: Wksp through its encoder; the baselines
+//! through an attention pooler trained with each policy (`image_pooler`; the paper's baselines
+//! train a CNN with the policy), or, with `image_pooler` unset, as each frame's mean patch
+//! token beside the state. HistoryDP sees a strided history covering the whole episode cap.
 //!
 //! # Output
 //! ```text
@@ -37,7 +37,7 @@ use wksp_operators::learn::encoder::{EncoderInput, EncoderTrainingConfig};
 use wksp_operators::learn::policy::methods::VanillaDp;
 use wksp_operators::learn::policy::rollout::{EvalConfig, EvalSummary};
 use wksp_operators::learn::policy::train::{ImageFeatures, PolicyTrainingConfig};
-use wksp_operators::learn::policy::{Memory, Method, MethodParams};
+use wksp_operators::learn::policy::{ImagePooler, Memory, Method, MethodParams};
 use wksp_operators::stages::encode::EncodeConfig;
 use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
 use wksp_operators::stages::salient::SalientSetsConfig;
@@ -77,6 +77,10 @@ pub struct ManipulationExperimentConfig {
     pub history_stride: usize,
     /// Most members of a salient set (the decoder's slots).
     pub salient_max_size: usize,
+    /// The baselines' image pooler, trained with each policy (None: the frozen mean token, as
+    /// configs written before this field had it).
+    #[serde(default)]
+    pub image_pooler: Option<ImagePooler>,
     /// The frozen backbone that tokenizes the global camera (the built-in one by default; left
     /// out of the config, and so of the cells' fingerprints, when it is the built-in one
     /// without position embedding, which cells fingerprinted before this field used).
@@ -124,6 +128,7 @@ impl ManipulationExperimentConfig {
             label_noise: 0.0,
             history_stride: 20,
             salient_max_size: 8,
+            image_pooler: Some(ImagePooler::default()),
             backbone: BackboneConfig::default(),
             encoder: EncoderTrainingConfig::preset("quick")?,
             policy,
@@ -245,7 +250,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         serde_json::to_string(&ManipulationExperimentConfig { eval: EvalConfig { wave: 0, ..config.eval.clone() }, ..config.clone() }).unwrap_or_default();
     let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, task, method]);
     let reuse = |method: &str| finished_cell(&dir.join(method), |c: &ManipulationCell| c.fingerprint == fingerprint_of(method));
-    let image = || Some(ImageFeatures { tokens: "tokens.global".into(), tokenizer: None, patches: 0 });
+    let image = || Some(ImageFeatures { pooler: config.image_pooler, ..ImageFeatures::mean("tokens.global") });
     let mut cells = Vec::new();
     for name in &config.methods {
         if let Some(cell) = reuse(name) {

@@ -46,12 +46,14 @@ impl Sensors for EnvSensors<'_> {
 }
 
 /// A baseline's image features: the frozen backbone of its tokenize stage, the camera, the
-/// training data's token shape, and their normalizer.
+/// training data's token shape, their normalizer, and whether the policy pools the patches
+/// (else it observes their mean).
 struct ImageFeatures<'a> {
     backbone: Box<dyn Backbone>,
     camera: String,
     shape: [usize; 2],
     norm: &'a MinMax,
+    pooled: bool,
 }
 
 /// A trained policy ready to act: loaded once, shared by every session.
@@ -89,10 +91,16 @@ impl<'a> Controller<'a> {
                     .as_ref()
                     .ok_or_else(|| Error::Config(format!("the policy's image features ({}) name no tokenize stage in its dataset", features.tokens)))?;
                 let norm = policy.run.normalizers.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
-                Some(ImageFeatures { backbone: tokenizer.build_backbone()?, camera: tokenizer.camera.clone(), shape: [features.patches, norm.min.len()], norm })
+                Some(ImageFeatures {
+                    backbone: tokenizer.build_backbone()?,
+                    camera: tokenizer.camera.clone(),
+                    shape: [features.patches, norm.min.len()],
+                    norm,
+                    pooled: conditioning.image_pooler.is_some(),
+                })
             }
         };
-        let state_dim = conditioning.obs_dim - image.as_ref().map_or(0, |i| i.shape[1]);
+        let state_dim = conditioning.obs_dim - image.as_ref().filter(|i| !i.pooled).map_or(0, |i| i.shape[1]);
         Ok(Self { policy, deployment, keyframe, image, state_dim, source: source.into(), labeler_seed_per_session: false })
     }
 
@@ -156,12 +164,17 @@ impl<'a> Controller<'a> {
         if let Some(image) = &self.image {
             let tokens = camera_tokens(sensors, image.backbone.as_ref(), &image.camera, image.shape)?;
             let values = tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| Error::Internal(format!("rollout: {e}")))?;
-            obs.extend(image.norm.normalize(&mean_token(&values, image.shape[1])));
+            if image.pooled {
+                session.history.patches.push(image.norm.normalize(&values));
+            } else {
+                obs.extend(image.norm.normalize(&mean_token(&values, image.shape[1])));
+            }
         }
         session.history.obs.push(obs);
         // A step the memory refuses (no frame, no event answer) leaves the session as it was.
         session.memory.observe(sensors, t, raw, &mut session.history).inspect_err(|_| {
             session.history.obs.pop();
+            session.history.patches.truncate(session.history.obs.len());
         })
     }
 
@@ -186,8 +199,7 @@ impl<'a> Controller<'a> {
     /// The condition row of `session` at its current step (for a caller that batches itself).
     pub fn condition(&self, session: &Session, out: &mut Vec<f32>) -> Result<()> {
         let t = session.history.len().checked_sub(1).ok_or_else(|| Error::Internal("replan before the first observation".into()))?;
-        self.policy.run.conditioning.condition(&session.history, t, out);
-        Ok(())
+        self.policy.condition(&session.history, t, out)
     }
 }
 

@@ -8,7 +8,10 @@
 //! Keyframe rule (`wksp events --rule keyframe`), Wksp needs `workspace.token` (`wksp encode`).
 //! With `image` (image tasks, the baselines), each step's observation is `observation.state`
 //! followed by the mean of that frame's patch tokens (a frozen backbone's features, from `wksp
-//! tokenize`), each part min-max normalized on its own.
+//! tokenize`), each part min-max normalized on its own; or, with `image.pooler`, the state
+//! alone, and every patch token of each observed frame (each channel min-max normalized over
+//! all patches) goes through an attention pooler trained with the policy, whose features end
+//! the condition. Its weights are saved beside the U-Net's under `image_pooler.`.
 //!
 //! # Window at frame t (To = 2, T = 16)
 //! Condition: [`Conditioning::condition`] at t. Actions: `a_{t-To+1} .. a_{t-To+T}`, indices
@@ -30,13 +33,13 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, Float32Array, Float64Array, Int64Array, RecordBatch};
 use arrow::datatypes::{DataType, Field, Int64Type};
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Device, Module, Tensor, Var};
 use candle_nn::VarMap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{Conditioning, History, Memory, Method, Normalizers};
+use super::{Conditioning, History, ImagePooler, Memory, Method, Normalizers};
 use crate::core::batch;
 use crate::core::error::{Error, Location, Result};
 use crate::core::schema::{ACTION, EVENT_MEMORY, OBSERVATION_STATE};
@@ -45,6 +48,7 @@ use crate::dataset::stats::Accumulator;
 use crate::dataset::writer::write_json;
 use crate::learn::run_dir::{commit_checkpoint, read_json, save_optimizer, save_tensors, save_vars};
 use crate::learn::training::{self, Checkpoints, MetricRow, RunState, model_err, named_vars, run_steps, write_metrics};
+use crate::models::attention_pool::AttentionPooler;
 use crate::models::diffusion_policy::{DiffusionPolicy, DiffusionPolicyConfig, MinMax};
 use crate::models::ema::{Ema, EmaConfig};
 use crate::models::noise_scheduler::{NoiseScheduler, NoiseSchedulerConfig, Sampler};
@@ -70,6 +74,17 @@ pub struct ImageFeatures {
     /// must give as many.
     #[serde(default)]
     pub patches: usize,
+    /// Pool every patch token with a learned pooler trained with the policy, instead of
+    /// appending the frozen mean token to the observation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pooler: Option<ImagePooler>,
+}
+
+impl ImageFeatures {
+    /// The mean token of `tokens` (a column of `wksp tokenize`), nothing filled in yet.
+    pub fn mean(tokens: &str) -> Self {
+        Self { tokens: tokens.into(), tokenizer: None, patches: 0, pooler: None }
+    }
 }
 
 /// Policy training parameters.
@@ -217,37 +232,45 @@ pub fn normalizers(dataset: &Dataset, method: &Method) -> Result<Normalizers> {
     Ok(Normalizers { obs: minmax(&stats[0]), action: minmax(&stats[1]), token: stats.get(2).map(minmax), image: None })
 }
 
-/// The min-max normalizer of image features (rows of mean tokens).
-fn image_minmax<'a>(features: impl IntoIterator<Item = &'a Vec<f32>>) -> MinMax {
+/// The min-max normalizer of image features: per channel over `rows` (mean tokens, or patch
+/// tokens), each `dim` wide.
+fn image_minmax<'a>(rows: impl IntoIterator<Item = &'a [f32]>) -> MinMax {
     let mut acc: Option<Accumulator> = None;
-    for row in features {
+    for row in rows {
         let row: Vec<f64> = row.iter().map(|&v| f64::from(v)).collect();
         acc.get_or_insert_with(|| Accumulator::new(row.len())).push(&row);
     }
     acc.map_or_else(|| MinMax::new(Vec::new(), Vec::new()), |a| minmax(&a.finish()))
 }
 
-/// Appends each step's image `features`, normalized by `norm`, to its observation in `history`.
-fn append_image_features(history: &mut History, features: Vec<Vec<f32>>, norm: &MinMax, at: &Location, column: &str) -> Result<()> {
+/// Adds each step's image `features` (as [`frame_features`] gives them), normalized by `norm`,
+/// to `history`: joined to its observation, or with a pooler as its patches.
+fn append_image_features(history: &mut History, features: Vec<Vec<f32>>, norm: &MinMax, pooled: bool, at: &Location, column: &str) -> Result<()> {
     if let Some(t) = features.iter().position(|f| f.iter().any(|v| !v.is_finite())) {
         return Err(Error::data(at.clone().column(column).frame(t as i64), "not finite"));
     }
-    for (row, feature) in history.obs.iter_mut().zip(features) {
-        row.extend(norm.normalize(&feature));
+    if pooled {
+        history.patches = features.iter().map(|f| norm.normalize(f)).collect();
+    } else {
+        for (row, feature) in history.obs.iter_mut().zip(features) {
+            row.extend(norm.normalize(&feature));
+        }
     }
     Ok(())
 }
 
-/// The mean patch token of every frame of `frames` in the token column `column`.
-fn mean_tokens(frames: &RecordBatch, column: &str) -> Result<Vec<Vec<f32>>> {
+/// The image features of every frame of `frames` in the token column `column`: its mean patch
+/// token, or with a pooler all its patch tokens (`P·F`); and the token width F.
+fn frame_features(frames: &RecordBatch, column: &str, pooled: bool) -> Result<(Vec<Vec<f32>>, usize)> {
     let at = Location::default().episode(batch::episode_of(frames)?);
     let (tokens, patches, dim) = tensor_rows(frames, column).map_err(|e| e.in_column(&at, column, "image features"))?;
-    Ok(tokens.chunks(patches * dim).map(|frame| mean_token(frame, dim)).collect())
+    let frame = |tokens: &[f32]| if pooled { tokens.to_vec() } else { mean_token(tokens, dim) };
+    Ok((tokens.chunks(patches * dim).map(frame).collect(), dim))
 }
 
 /// One episode's batch as training data for `method`; `image` names the token column whose
-/// mean joins each observation (normalized by `norm.image`).
-pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normalizers, image: Option<&str>) -> Result<PolicyEpisode> {
+/// features (its `pooler` says which) join each step (normalized by `norm.image`).
+pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normalizers, image: Option<&ImageFeatures>) -> Result<PolicyEpisode> {
     let episode = batch::episode_of(frames)?;
     let loc = Location::default().episode(episode);
     let (obs, obs_dim) =
@@ -259,9 +282,10 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
         }
     }
     let mut history = History { obs: rows(obs, obs_dim, &norm.obs), ..Default::default() };
-    if let Some(column) = image {
+    if let Some(image) = image {
         let image_norm = norm.image.as_ref().ok_or_else(|| Error::Internal("image features without their normalizer".into()))?;
-        append_image_features(&mut history, mean_tokens(frames, column)?, image_norm, &loc, column)?;
+        let pooled = image.pooler.is_some();
+        append_image_features(&mut history, frame_features(frames, &image.tokens, pooled)?.0, image_norm, pooled, &loc, &image.tokens)?;
     }
     match method.memory() {
         Memory::Keyframes => {
@@ -293,7 +317,7 @@ pub fn episode_from_batch(frames: &RecordBatch, method: &Method, norm: &Normaliz
 /// The episodes of `dataset` as training data for `method`, and the normalizers used; `image`
 /// (image features) gets its `tokenizer` from the dataset's provenance.
 pub fn load_episodes(dataset: &Dataset, method: &Method, image: Option<&mut ImageFeatures>) -> Result<(Vec<PolicyEpisode>, Normalizers)> {
-    let column = image.as_ref().map(|i| i.tokens.clone());
+    let column = image.as_ref().map(|i| (i.tokens.clone(), i.pooler.is_some()));
     if let Some(image) = image {
         if let Some(tokenizer) = tokenizer_of(dataset, &image.tokens) {
             image.tokenizer = Some(tokenizer);
@@ -302,18 +326,20 @@ pub fn load_episodes(dataset: &Dataset, method: &Method, image: Option<&mut Imag
     }
     let mut norm = normalizers(dataset, method)?;
     // One pass: image features are kept raw until their normalizer is known.
-    let (mut out, mut features) = (Vec::new(), Vec::new());
+    let (mut out, mut features, mut dim) = (Vec::new(), Vec::new(), 1);
     for frames in dataset.read_episodes() {
         let frames = frames?;
-        if let Some(column) = &column {
-            features.push(mean_tokens(&frames, column)?);
+        if let Some((column, pooled)) = &column {
+            let (rows, width) = frame_features(&frames, column, *pooled)?;
+            features.push(rows);
+            dim = width;
         }
         out.push(episode_from_batch(&frames, method, &norm, None)?);
     }
-    if let Some(column) = &column {
-        let image_norm = image_minmax(features.iter().flatten());
+    if let Some((column, pooled)) = &column {
+        let image_norm = image_minmax(features.iter().flatten().flat_map(|f| f.chunks(dim)));
         for (episode, features) in out.iter_mut().zip(features) {
-            append_image_features(&mut episode.history, features, &image_norm, &Location::default().episode(episode.episode), column)?;
+            append_image_features(&mut episode.history, features, &image_norm, *pooled, &Location::default().episode(episode.episode), column)?;
         }
         norm.image = Some(image_norm);
     }
@@ -385,6 +411,8 @@ pub struct TrainedPolicy {
     pub vars: VarMap,
     /// The resolved run configuration.
     pub run: PolicyRunConfig,
+    /// The image pooler of a baseline trained with one (keys `image_pooler.*`).
+    pub pooler: Option<AttentionPooler>,
 }
 
 impl TrainedPolicy {
@@ -393,9 +421,55 @@ impl TrainedPolicy {
         let vars = VarMap::new();
         let vb = SeededVarMap::builder(&vars, run.training.seed, &Device::Cpu);
         let config = &run.training.policy;
-        let unet = ConditionalUnet1d::new(&config.unet, vb).map_err(model_err)?;
+        let unet = ConditionalUnet1d::new(&config.unet, vb.clone()).map_err(model_err)?;
+        let pooler = match (run.conditioning.image_pooler, &run.normalizers.image) {
+            (Some(p), Some(image)) => Some(AttentionPooler::new(image.min.len(), p.dim, p.heads, vb.pp("image_pooler")).map_err(model_err)?),
+            (Some(_), None) => return Err(Error::Internal("an image pooler without the image normalizer".into())),
+            (None, _) => None,
+        };
         let scheduler = NoiseScheduler::new(config.scheduler.clone())?;
-        Ok(Self { policy: DiffusionPolicy { unet, scheduler, config: config.clone() }, vars, run })
+        Ok(Self { policy: DiffusionPolicy { unet, scheduler, config: config.clone() }, vars, run, pooler })
+    }
+
+    /// Appends the whole condition at step `t` of `history`: the method's part, then (with an
+    /// image pooler) the pooled frames it observes.
+    pub fn condition(&self, history: &History, t: usize, out: &mut Vec<f32>) -> Result<()> {
+        let conditioning = &self.run.conditioning;
+        conditioning.condition(history, t, out);
+        let mut steps = Vec::new();
+        conditioning.pooled_steps(history, t, &mut steps);
+        if steps.is_empty() {
+            return Ok(());
+        }
+        let frames: Vec<Option<&[f32]>> = steps.iter().map(|s| s.map(|s| history.patches[s].as_slice())).collect();
+        let pooled = self.pool_frames(&frames, 1).and_then(|p| p.flatten_all()?.to_vec1::<f32>()).map_err(model_err)?;
+        out.extend(pooled);
+        Ok(())
+    }
+
+    /// The pooled features `[rows, slots·D]` of `frames` (`rows·slots` of them, row by row,
+    /// each `P·F` normalized patch values; `None`, an empty slot, gives zeros), differentiable
+    /// in the pooler's weights.
+    pub fn pool_frames(&self, frames: &[Option<&[f32]>], rows: usize) -> candle_core::Result<Tensor> {
+        let pooler = self.pooler.as_ref().ok_or_else(|| candle_core::Error::Msg("the policy has no image pooler".into()))?;
+        let f = self.run.normalizers.image.as_ref().map_or(1, |m| m.min.len());
+        let size = frames.iter().flatten().next().map_or(f, |x| x.len());
+        if let Some(bad) = frames.iter().flatten().find(|x| x.len() != size || x.is_empty() || !x.len().is_multiple_of(f)) {
+            candle_core::bail!("pooled frames of {} and {} values, in patches of {f}", bad.len(), size);
+        }
+        let (mut data, mut present) = (Vec::with_capacity(frames.len() * size), Vec::with_capacity(frames.len()));
+        for frame in frames {
+            match frame {
+                Some(x) => data.extend_from_slice(x),
+                None => data.resize(data.len() + size, 0.0),
+            }
+            present.push(if frame.is_some() { 1f32 } else { 0.0 });
+        }
+        let n = frames.len();
+        let x = Tensor::from_vec(data, (n, size / f, f), &Device::Cpu)?;
+        let pooled = pooler.forward(&x)?.broadcast_mul(&Tensor::from_vec(present, (n, 1), &Device::Cpu)?)?;
+        let d = pooled.dim(1)?;
+        pooled.reshape((rows, n / rows.max(1) * d))
     }
 
     /// Loads `config.json` and the EMA weights `model.safetensors` of a run directory.
@@ -440,7 +514,8 @@ impl TrainedPolicy {
     }
 }
 
-/// The condition and action window of frame `t` of `episode`, appended to `cond` and `actions`.
+/// The condition (the method's part) and action window of frame `t` of `episode`, appended to
+/// `cond` and `actions`.
 pub fn window(conditioning: &Conditioning, config: &DiffusionPolicyConfig, episode: &PolicyEpisode, t: usize, cond: &mut Vec<f32>, actions: &mut Vec<f32>) {
     conditioning.condition(&episode.history, t, cond);
     let last = episode.actions.len() - 1;
@@ -473,8 +548,20 @@ pub fn train_policy(
     if config.image.is_some() && config.method.memory() == Memory::WorkspaceTokens {
         return Err(Error::Config("wksp policies see frames through their workspace tokens; image features are for the baselines".into()));
     }
-    let conditioning =
-        Conditioning { method: config.method.clone(), obs_horizon: config.policy.obs_horizon, obs_dim, proprio_dims: config.proprio_dims, token_dim };
+    let image_pooler = config.image.as_ref().and_then(|i| i.pooler);
+    if image_pooler.is_some()
+        && let Some(e) = episodes.iter().find(|e| e.history.patches.len() != e.history.len())
+    {
+        return Err(Error::data(Location::default().episode(e.episode), "the image pooler needs every step's patch tokens (load the episodes with the pooler set)"));
+    }
+    let conditioning = Conditioning {
+        method: config.method.clone(),
+        obs_horizon: config.policy.obs_horizon,
+        obs_dim,
+        proprio_dims: config.proprio_dims,
+        token_dim,
+        image_pooler,
+    };
     conditioning.validate().map_err(|m| Error::Config(format!("{}: {m}", config.method.name())))?;
     let mut config = config.clone();
     config.policy.unet.action_dim = action_dim;
@@ -487,7 +574,7 @@ pub fn train_policy(
     let mut content = crate::dataset::ContentHash::default();
     for e in episodes {
         content.update(&e.episode.to_le_bytes());
-        e.actions.iter().chain(&e.history.obs).chain(&e.history.tokens).for_each(|row| content.floats(row));
+        e.actions.iter().chain(&e.history.obs).chain(&e.history.tokens).chain(&e.history.patches).for_each(|row| content.floats(row));
         e.history.memory.iter().for_each(|m| content.update(&m.iter().flat_map(|f| f.to_le_bytes()).collect::<Vec<u8>>()));
     }
     let data_id = content.hex();
@@ -513,18 +600,25 @@ pub fn train_policy(
     let starts: Vec<(usize, usize)> = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.actions.len()).map(move |t| (e, t))).collect();
     let schedule = WarmupCosine { base: config.lr, warmup: config.warmup_steps, total: config.max_steps };
     let (g, h) = (conditioning.cond_dim(), config.policy.pred_horizon);
+    let own = g - conditioning.pooled_dim(); // the method's part of each condition
     let averaged = |ema: &Ema| -> HashMap<String, Tensor> { sorted.iter().map(|(n, _)| n.clone()).zip(ema.averaged()).collect() };
     let step = |state: &mut PolicyRunState, (optimizer, ema): &mut (AdamW, Ema)| -> Result<f64> {
         let step = state.step;
         let mut rng = ChaCha8Rng::seed_from_u64(mix(config.seed, step, 11));
-        let (mut cond, mut actions) = (Vec::with_capacity(config.batch_size * g), Vec::with_capacity(config.batch_size * h * action_dim));
+        let (mut cond, mut actions) = (Vec::with_capacity(config.batch_size * own), Vec::with_capacity(config.batch_size * h * action_dim));
+        let (mut steps, mut frames) = (Vec::new(), Vec::new());
         for _ in 0..config.batch_size {
             let (e, t) = starts[rng.random_range(0..starts.len())];
             window(&conditioning, &config.policy, &episodes[e], t, &mut cond, &mut actions);
+            steps.clear();
+            conditioning.pooled_steps(&episodes[e].history, t, &mut steps);
+            frames.extend(steps.iter().map(|s| s.map(|s| episodes[e].history.patches[s].as_slice())));
         }
         let b = config.batch_size;
         let loss = (|| -> candle_core::Result<(f64, candle_core::backprop::GradStore)> {
-            let cond = Tensor::from_vec(cond, (b, g), &Device::Cpu)?;
+            let cond = Tensor::from_vec(cond, (b, own), &Device::Cpu)?;
+            // The pooled frames, with gradients to the pooler: it trains with the policy.
+            let cond = if frames.is_empty() { cond } else { Tensor::cat(&[cond, model.pool_frames(&frames, b)?], 1)? };
             let actions = Tensor::from_vec(actions, (b, h, action_dim), &Device::Cpu)?;
             let loss = model.policy.loss(&actions, &cond, rng.random())?;
             let mut grads = loss.backward()?;

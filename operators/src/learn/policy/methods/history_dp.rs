@@ -37,4 +37,12 @@ impl PolicyMethod for HistoryDp {
             out.extend_from_slice(&history.obs[t.saturating_sub(j * self.stride)]);
         }
     }
+
+    fn observation_slots(&self, _: &Conditioning) -> usize {
+        self.frames
+    }
+
+    fn observed_steps(&self, _: &Conditioning, _: &History, t: usize, out: &mut Vec<Option<usize>>) {
+        out.extend((0..self.frames).rev().map(|j| Some(t.saturating_sub(j * self.stride))));
+    }
 }

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Memory, MethodParams, PolicyMethod, recent_observations};
+use super::{Memory, MethodParams, PolicyMethod, recent_observations, recent_steps};
 use crate::learn::policy::{Conditioning, History};
 
 /// Keyframe.
@@ -32,9 +32,7 @@ impl PolicyMethod for Keyframe {
     }
 
     fn condition(&self, c: &Conditioning, history: &History, t: usize, out: &mut Vec<f32>) {
-        let memory = &history.memory[t];
-        // The newest keyframes when the FIFO holds more than the context has slots.
-        let kept = &memory[memory.len().saturating_sub(self.keyframes)..];
+        let kept = self.kept(history, t);
         for slot in 0..self.keyframes {
             match kept.get(slot) {
                 Some(&frame) => {
@@ -48,5 +46,24 @@ impl PolicyMethod for Keyframe {
             }
         }
         recent_observations(c, history, t, out);
+    }
+
+    fn observation_slots(&self, c: &Conditioning) -> usize {
+        self.keyframes + c.obs_horizon
+    }
+
+    fn observed_steps(&self, c: &Conditioning, history: &History, t: usize, out: &mut Vec<Option<usize>>) {
+        let kept = self.kept(history, t);
+        out.extend((0..self.keyframes).map(|slot| kept.get(slot).map(|&frame| frame as usize)));
+        recent_steps(c, t, out);
+    }
+}
+
+impl Keyframe {
+    /// The keyframes in context at `t`: the newest ones when the FIFO holds more than the
+    /// context has slots.
+    fn kept<'h>(&self, history: &'h History, t: usize) -> &'h [i64] {
+        let memory = &history.memory[t];
+        &memory[memory.len().saturating_sub(self.keyframes)..]
     }
 }

@@ -61,6 +61,11 @@ pub trait PolicyMethod {
     fn cond_dim(&self, c: &Conditioning) -> usize;
     /// Appends the condition at step `t` of `history` (which holds steps 0..=t at least).
     fn condition(&self, c: &Conditioning, history: &History, t: usize, out: &mut Vec<f32>);
+    /// Observations the condition reads, in its order ([`Self::observed_steps`]'s length).
+    fn observation_slots(&self, c: &Conditioning) -> usize;
+    /// Appends the step of each observation the condition at `t` reads, in its order (`None`:
+    /// an empty slot): where a learned image pooler's features of those frames go.
+    fn observed_steps(&self, c: &Conditioning, history: &History, t: usize, out: &mut Vec<Option<usize>>);
 }
 
 /// Appends the last `c.obs_horizon` observations up to `t`, oldest first: the recent context
@@ -69,6 +74,11 @@ pub(crate) fn recent_observations(c: &Conditioning, history: &History, t: usize,
     for k in (0..c.obs_horizon).rev() {
         out.extend_from_slice(&history.obs[t.saturating_sub(k)]);
     }
+}
+
+/// Appends the steps of [`recent_observations`].
+pub(crate) fn recent_steps(c: &Conditioning, t: usize, out: &mut Vec<Option<usize>>) {
+    out.extend((0..c.obs_horizon).rev().map(|k| Some(t.saturating_sub(k))));
 }
 
 /// The registry: `Variant(file::Type)`, one line per method (it declares the file's module).
@@ -123,6 +133,14 @@ macro_rules! methods {
 
             pub(crate) fn condition(&self, c: &Conditioning, history: &History, t: usize, out: &mut Vec<f32>) {
                 match self { $(Self::$variant(m) => m.condition(c, history, t, out)),* }
+            }
+
+            pub(crate) fn observation_slots(&self, c: &Conditioning) -> usize {
+                match self { $(Self::$variant(m) => m.observation_slots(c)),* }
+            }
+
+            pub(crate) fn observed_steps(&self, c: &Conditioning, history: &History, t: usize, out: &mut Vec<Option<usize>>) {
+                match self { $(Self::$variant(m) => m.observed_steps(c, history, t, out)),* }
             }
         }
     };

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Memory, MethodParams, PolicyMethod, recent_observations};
+use super::{Memory, MethodParams, PolicyMethod, recent_observations, recent_steps};
 use crate::learn::policy::{Conditioning, History};
 
 /// VanillaDP.
@@ -25,5 +25,13 @@ impl PolicyMethod for VanillaDp {
 
     fn condition(&self, c: &Conditioning, history: &History, t: usize, out: &mut Vec<f32>) {
         recent_observations(c, history, t, out);
+    }
+
+    fn observation_slots(&self, c: &Conditioning) -> usize {
+        c.obs_horizon
+    }
+
+    fn observed_steps(&self, c: &Conditioning, _: &History, t: usize, out: &mut Vec<Option<usize>>) {
+        recent_steps(c, t, out);
     }
 }

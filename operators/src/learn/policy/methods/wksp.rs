@@ -37,4 +37,11 @@ impl PolicyMethod for Wksp {
             out.extend_from_slice(&history.obs[s][..c.proprio_dims]);
         }
     }
+
+    /// None: Wksp sees frames only through its workspace tokens.
+    fn observation_slots(&self, _: &Conditioning) -> usize {
+        0
+    }
+
+    fn observed_steps(&self, _: &Conditioning, _: &History, _: usize, _: &mut Vec<Option<usize>>) {}
 }
