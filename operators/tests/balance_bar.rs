@@ -1,6 +1,7 @@
 //! BalanceBar: the first lift at the middle reveals an off-centre mass as a tilt, the expert's
 //! second lift at the centre of mass is level, a second lift at the middle is a memory error,
-//! and grasps that never lift the bar are control errors.
+//! grasps that never lift the bar are control errors, and the expert grasps with one hand
+//! rotation that follows the bar.
 
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Int64Type};
@@ -85,4 +86,24 @@ fn grasps_that_never_lift_the_bar_are_control_errors_not_memory_errors() {
 fn an_episode_cap_of_zero_steps_is_refused_by_name() {
     let err = BalanceBar::new(BalanceBarConfig { max_steps: 0, ..Default::default() }).err().unwrap();
     assert!(err.to_string().contains("balance-bar: max_steps must be at least 1"), "{err}");
+}
+
+#[test]
+fn the_expert_grasps_with_one_hand_rotation_that_follows_the_bar() {
+    // The commanded 6D rotation where the first grasp closes, over bars drawn with yaws of
+    // either sign: one mode (a flip by π would put some grasps 2 apart in these components).
+    let task = task(0.0);
+    let grasps: Vec<Vec<f32>> = (0..12)
+        .map(|seed| {
+            let mut env = task.reset(seed);
+            let (frames, _) = record(&mut env, &task.schema(), 0, 60, task.fps()).unwrap();
+            let (actions, _) = wksp_operators::core::batch::f32_vector_rows(&frames, "action").unwrap();
+            let close = actions.chunks(10).position(|a| a[9] < 0.04).expect("the expert closes within 60 steps");
+            actions[close * 10 + 3..close * 10 + 9].to_vec()
+        })
+        .collect();
+    for g in &grasps {
+        let spread = g.iter().zip(&grasps[0]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(spread < 0.8, "grasp rotations {g:?} and {:?} differ by {spread}: two modes", grasps[0]);
+    }
 }

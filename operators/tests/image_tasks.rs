@@ -148,7 +148,7 @@ fn an_image_encoder_trains_embeds_and_sees_the_recorded_frames() {
 }
 
 #[test]
-fn baseline_observations_carry_their_frames_mean_patch_token() {
+fn baseline_observations_carry_their_frames_mean_patch_token_or_all_its_patches() {
     let demos = salient_demos(2);
     let backbone = BackboneConfig::default().build().unwrap();
     // Brute force: the mean token of every decoded frame, and min-max over both episodes.
@@ -179,6 +179,16 @@ fn baseline_observations_carry_their_frames_mean_patch_token() {
             assert!(row[10..].iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-4), "frame {t}: then the mean token");
             assert!(row[10..].iter().all(|v| (-1.0001..=1.0001).contains(v)));
         }
+    }
+    // With a pooler the observation is the state alone, and every patch token is kept.
+    let pooled = ImageFeatures { pooler: Some(Default::default()), ..ImageFeatures::mean("tokens.global") };
+    let episode = policy_episode(&demos[1], &Method::VanillaDp(VanillaDp), &norm, Some(&pooled)).unwrap();
+    assert!(episode.history.obs.iter().all(|row| row.len() == 10));
+    assert_eq!(episode.history.patches.len(), demos[1].num_rows());
+    for (t, patches) in episode.history.patches.iter().enumerate() {
+        let tokens: Vec<f32> = backbone.tokens(&[frame(&demos[1], t)]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(patches.len(), tokens.len());
+        assert!(patches.iter().zip(image.normalize(&tokens)).all(|(a, b)| (a - b).abs() < 1e-4), "frame {t}: each patch normalized per channel");
     }
     let err = policy_episode(&demos[0], &Method::VanillaDp(VanillaDp), &norm, Some(&ImageFeatures::mean("tokens.wrist"))).unwrap_err().to_string();
     assert!(err.contains("tokens.wrist") && err.contains("image features"), "{err}");

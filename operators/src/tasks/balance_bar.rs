@@ -191,9 +191,12 @@ impl BalanceBarEnv {
         let bar = self.bar_pose();
         let axis = bar.rotation * Vector3::y();
         // Fingers across the bar: top_down(yaw) closes along (sin yaw, -cos yaw), which is
-        // perpendicular to the bar's axis at angle a when yaw = a (or a - π).
+        // perpendicular to the bar's axis at angle a when yaw = a (or a - π). The bar lies near
+        // a = π/2, so the yaw is taken in (0, π]: one hand rotation that varies smoothly with
+        // the bar's. (Folding into [-π/2, π/2] flipped it by π with the sign of the bar's yaw:
+        // two modes of the grasp rotation that a policy cannot tell apart and averages.)
         let a = axis.y.atan2(axis.x);
-        let yaw = if a.abs() > std::f64::consts::FRAC_PI_2 { a - std::f64::consts::PI * a.signum() } else { a };
+        let yaw = if a <= 0.0 { a + std::f64::consts::PI } else { a };
         let at = |offset: f64, z: f64| {
             let p = bar * Point3::new(0.0, offset, 0.0);
             Isometry3::from_parts(Translation3::new(p.x, p.y, z), top_down(yaw))
