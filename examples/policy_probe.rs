@@ -3,7 +3,8 @@
 //! `cargo run --example policy_probe -- POLICY_DIR DATASET_DIR [EPISODES]` (default 3) prints,
 //! per action component, the mean absolute error of the executed part of each chunk (its first
 //! `action_horizon` actions, replanned every `action_horizon` steps as in closed loop), in the
-//! action's units, beside the component's spread in the demos (max - min).
+//! action's units, beside the component's spread in the demos (max - min); and the first
+//! chunk of the first episode beside the expert's.
 use std::path::PathBuf;
 
 use wksp::operators::dataset::Dataset;
@@ -27,6 +28,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             window(&policy.run.conditioning, pc, e, t, &mut unused, &mut expert);
             let expert = norm.denormalize(&expert);
             let chunk = &policy.act(&cond, t as u64)?[0];
+            if t == 0 && e.episode == episodes[0].episode {
+                println!("the first chunk of episode {}, policy | expert:", e.episode);
+                let row = |a: &[f32]| a.iter().map(|v| format!("{v:+.3}")).collect::<Vec<_>>().join(" ");
+                for (k, action) in chunk.iter().enumerate() {
+                    println!("  {k}: {} | {}", row(action), row(&expert[k * dims..(k + 1) * dims]));
+                }
+            }
             for k in (pc.obs_horizon - 1..pc.obs_horizon - 1 + pc.action_horizon).filter(|&k| t + k < e.actions.len() + pc.obs_horizon - 1) {
                 for (d, err) in error.iter_mut().enumerate() {
                     *err += f64::from((chunk[k][d] - expert[k * dims + d]).abs());

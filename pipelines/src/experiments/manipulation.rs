@@ -78,8 +78,8 @@ pub struct ManipulationExperimentConfig {
     /// Most members of a salient set (the decoder's slots).
     pub salient_max_size: usize,
     /// The baselines' image pooler, trained with each policy (None: the frozen mean token, as
-    /// configs written before this field had it).
-    #[serde(default)]
+    /// configs written before this field had it, whose fingerprints it keeps).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_pooler: Option<ImagePooler>,
     /// The frozen backbone that tokenizes the global camera (the built-in one by default; left
     /// out of the config, and so of the cells' fingerprints, when it is the built-in one
