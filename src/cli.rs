@@ -752,6 +752,9 @@ pub struct TrainPolicyArgs {
     pub keyframes: usize,
     #[command(flatten)]
     pub image: ImageFeatureFlags,
+    /// Also keep the EMA weights every this many steps (a multiple of the checkpoint interval, 500 at the quick preset) as OUT/snapshots/step-N, a run directory `wksp eval` takes: a learning curve from one run.
+    #[arg(long)]
+    pub snapshot_every: Option<u64>,
     #[command(flatten)]
     #[serde(flatten)]
     pub training: TrainingFlags,

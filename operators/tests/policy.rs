@@ -89,6 +89,31 @@ fn a_stopped_policy_run_resumes_to_the_same_weights() {
 }
 
 #[test]
+fn snapshots_are_run_directories_of_the_averaged_weights_along_one_run() {
+    let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
+    let (batches, norm) = demos(&task, 8);
+    let method = Method::VanillaDp(VanillaDp);
+    let data = episodes(&batches, &method, &norm);
+    let config = PolicyTrainingConfig { max_steps: 12, checkpoint_every: 4, snapshot_every: 4, batch_size: 8, ..PolicyTrainingConfig::preset("test", method).unwrap() };
+    let dir = tempfile::tempdir().unwrap();
+    train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
+    let snapshot = |step: u64| dir.path().join(format!("snapshots/step-{step}"));
+    let mut models = Vec::new();
+    for step in [4, 8, 12] {
+        TrainedPolicy::load(&snapshot(step)).unwrap();
+        models.push(std::fs::read(snapshot(step).join("model.safetensors")).unwrap());
+    }
+    assert!(models[0] != models[1], "the weights move between snapshots");
+    assert!(models[2] == std::fs::read(dir.path().join("model.safetensors")).unwrap(), "the last snapshot is the run's model");
+    // Snapshots are not the run's identity: without them the finished run is the same run.
+    let state = train_policy(&data, &norm, &PolicyTrainingConfig { snapshot_every: 0, ..config.clone() }, dir.path(), |_, _, _| true).unwrap();
+    assert_eq!(state.step, 12);
+    assert!(models[2] == std::fs::read(dir.path().join("model.safetensors")).unwrap());
+    let err = train_policy(&data, &norm, &PolicyTrainingConfig { snapshot_every: 6, ..config }, dir.path(), |_, _, _| true).unwrap_err().to_string();
+    assert!(err.contains("snapshot_every (6) must be a multiple of checkpoint_every (4)"), "{err}");
+}
+
+#[test]
 fn a_missing_conditioning_column_is_named_with_its_episode() {
     let task = PointGoal::new(PointGoalConfig { horizon: 8, ..Default::default() }).unwrap();
     let demo = task.demonstrate(5, 3).unwrap().frames;

@@ -24,6 +24,7 @@
 //! RUN/model.safetensors      the EMA weights (keys: the U-Net's LeRobot state_dict keys)
 //! RUN/metrics.parquet        step, loss, lr
 //! RUN/last/                  live weights, EMA, optimizer moments and state.json, to resume
+//! RUN/snapshots/step-N/      with `snapshot_every`: config.json and the EMA weights at step N
 //! ```
 //! Batches and noise are drawn from (seed, step), so a resumed run equals an uninterrupted one.
 
@@ -113,6 +114,12 @@ pub struct PolicyTrainingConfig {
     pub ema: EmaConfig,
     /// Save `last/` (and metrics) every this many steps.
     pub checkpoint_every: u64,
+    /// Also keep the EMA weights every this many steps (0: never; a multiple of
+    /// `checkpoint_every`) as a run directory of their own, `RUN/snapshots/step-N/`, which `wksp
+    /// eval` takes: a learning curve from one run (on its learning-rate schedule). Not part of
+    /// the run's identity: changing it resumes the run.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub snapshot_every: u64,
     /// Seed of initialization, batches and noise.
     pub seed: u64,
     /// Image tasks: frozen backbone features appended to each observation (not for Wksp, which
@@ -159,6 +166,7 @@ impl PolicyTrainingConfig {
             grad_clip: 1.0,
             ema: EmaConfig::default(),
             checkpoint_every: 100,
+            snapshot_every: 0,
             seed: 0,
             image: None,
         };
@@ -188,6 +196,10 @@ impl PolicyTrainingConfig {
             other => return Err(Error::Config(format!("unknown policy preset '{other}' (test, quick, paper)"))),
         })
     }
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// The resolved configuration saved as `RUN/config.json`.
@@ -514,6 +526,23 @@ impl TrainedPolicy {
     }
 }
 
+/// Writes a run directory of the EMA weights `averaged` at `path` (`config.json`,
+/// `model.safetensors`), atomically: filled beside it, then renamed into place.
+fn write_snapshot(path: &Path, run: &PolicyRunConfig, averaged: &HashMap<String, Tensor>) -> Result<()> {
+    let io = |p: &Path, e| Error::io(p, e);
+    let next = path.with_extension("next");
+    if next.exists() {
+        std::fs::remove_dir_all(&next).map_err(|e| io(&next, e))?;
+    }
+    std::fs::create_dir_all(&next).map_err(|e| io(&next, e))?;
+    write_json(&next.join("config.json"), run)?;
+    save_tensors(averaged, &next.join("model.safetensors"))?;
+    if path.exists() {
+        std::fs::remove_dir_all(path).map_err(|e| io(path, e))?;
+    }
+    std::fs::rename(&next, path).map_err(|e| io(&next, e))
+}
+
 /// The condition (the method's part) and action window of frame `t` of `episode`, appended to
 /// `cond` and `actions`.
 pub fn window(conditioning: &Conditioning, config: &DiffusionPolicyConfig, episode: &PolicyEpisode, t: usize, cond: &mut Vec<f32>, actions: &mut Vec<f32>) {
@@ -545,6 +574,12 @@ pub fn train_policy(
     let _lock = crate::core::lock::DirLock::acquire(dir, "training run")?;
     crate::models::optim::check_training("policy training", config.lr, config.grad_clip, config.batch_size, ("checkpoint_every", config.checkpoint_every))
         .map_err(Error::Config)?;
+    if !config.snapshot_every.is_multiple_of(config.checkpoint_every) {
+        return Err(Error::Config(format!(
+            "policy training: snapshot_every ({}) must be a multiple of checkpoint_every ({})",
+            config.snapshot_every, config.checkpoint_every
+        )));
+    }
     if config.image.is_some() && config.method.memory() == Memory::WorkspaceTokens {
         return Err(Error::Config("wksp policies see frames through their workspace tokens; image features are for the baselines".into()));
     }
@@ -578,7 +613,8 @@ pub fn train_policy(
         e.history.memory.iter().for_each(|m| content.update(&m.iter().flat_map(|f| f.to_le_bytes()).collect::<Vec<u8>>()));
     }
     let data_id = content.hex();
-    let fingerprint = crate::dataset::fingerprint(&[&serde_json::to_string(&run).unwrap_or_default(), &data_id]);
+    let identity = PolicyRunConfig { training: PolicyTrainingConfig { snapshot_every: 0, ..run.training.clone() }, ..run.clone() };
+    let fingerprint = crate::dataset::fingerprint(&[&serde_json::to_string(&identity).unwrap_or_default(), &data_id]);
     let (named, sorted) = named_vars(&model.vars)?;
     let vars: Vec<Var> = sorted.iter().map(|(_, v)| v.clone()).collect();
     let optimizer = AdamW::new(named, config.optimizer).map_err(model_err)?;
@@ -637,6 +673,10 @@ pub fn train_policy(
     // The run's model is the average of the weights, written at the last step.
     let checkpoint = |state: &mut PolicyRunState, (optimizer, ema): &mut (AdamW, Ema)| -> Result<()> {
         let averaged = averaged(ema);
+        // Before the checkpoint: a run killed in between redoes these steps and this snapshot.
+        if config.snapshot_every > 0 && state.step.is_multiple_of(config.snapshot_every) {
+            write_snapshot(&dir.join("snapshots").join(format!("step-{}", state.step)), &run, &averaged)?;
+        }
         commit_checkpoint(dir, |last| {
             save_vars(&model.vars, &last.join("model.safetensors"))?;
             save_tensors(&averaged, &last.join("ema.safetensors"))?;
