@@ -84,7 +84,7 @@ pub struct Conditioning {
 /// encoder's), trained with the policy: the baselines' stand-in for the paper's image encoder
 /// trained with the policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ImagePooler {
     /// Features per pooled frame.
     pub dim: usize,

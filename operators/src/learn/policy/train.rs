@@ -453,7 +453,8 @@ impl TrainedPolicy {
         if steps.is_empty() {
             return Ok(());
         }
-        let frames: Vec<Option<&[f32]>> = steps.iter().map(|s| s.map(|s| history.patches[s].as_slice())).collect();
+        let frame = |s: usize| history.patches.get(s).map(Vec::as_slice).ok_or_else(|| Error::Internal(format!("no patch tokens of step {s} to pool")));
+        let frames: Vec<Option<&[f32]>> = steps.iter().map(|s| s.map(frame).transpose()).collect::<Result<_>>()?;
         let pooled = self.pool_frames(&frames, 1).and_then(|p| p.flatten_all()?.to_vec1::<f32>()).map_err(model_err)?;
         out.extend(pooled);
         Ok(())
