@@ -87,6 +87,7 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     }
     let markdown = report.to_markdown();
     assert!(markdown.contains("| cube-drop |") && markdown.contains("average (± s.e.)"), "{markdown}");
+    assert!(markdown.contains("64-wide attention pooler trained with the policy"), "{markdown}");
     let saved: ManipulationReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
     assert_eq!(saved.cells, report.cells);
     // `load_episodes` spills the image episodes' patch tokens, and they read back as the

@@ -357,7 +357,7 @@ impl ManipulationReport {
         let c = &self.config;
         let mut s = String::from("# Manipulation: success per task and method\n\n");
         s.push_str(&format!(
-            "{} expert demos per task (the paper: 272, HalfAndHalf 300), {}x{} camera (the paper: 224), CubeDrop with {} cubes (the paper: 5), episode cap {}, oracle labels with {} noise, {} closed-loop rollouts per cell (the paper: 100); policies {} steps (the paper: 500k), encoder {} steps. Wall time {:.0} s.\n\n",
+            "{} expert demos per task (the paper: 272, HalfAndHalf 300), {}x{} camera (the paper: 224), CubeDrop with {} cubes (the paper: 5), episode cap {}, oracle labels with {} noise, {} closed-loop rollouts per cell (the paper: 100); policies {} steps (the paper: 500k), encoder {} steps; the baselines see frames as {} (the paper: a ResNet trained with the policy). Wall time {:.0} s.\n\n",
             c.demos,
             c.image_size,
             c.image_size,
@@ -367,6 +367,10 @@ impl ManipulationReport {
             c.eval.episodes,
             c.policy.max_steps,
             c.encoder.max_steps,
+            c.image_pooler.map_or_else(
+                || "each frame's mean frozen patch token".to_string(),
+                |p| format!("frozen patch tokens through a {}-wide attention pooler trained with the policy", p.dim)
+            ),
             self.wall_seconds
         ));
         s.push_str("| task |");
