@@ -316,7 +316,9 @@ impl DatasetWriter {
         let rows = super::reader::read_row_groups(&path, copied_groups..metadata.num_row_groups())?;
         if copied_groups > 0 {
             let open = self.open.insert(self.open_file()?);
-            open.writer.copy_row_groups(&source, &metadata, 0..copied_groups).map_err(|e| Error::parquet(&open.tmp, e))?;
+            // It reads the old file and writes the new one: the error names both.
+            let into = |e| Error::parquet(&path, parquet::errors::ParquetError::General(format!("copying its row groups into {}: {e}", open.tmp.display())));
+            open.writer.copy_row_groups(&source, &metadata, 0..copied_groups).map_err(into)?;
         }
         let start = episodes.first().map_or(0, |e| e.dataset_from_index);
         let last = episodes.len().saturating_sub(1);
