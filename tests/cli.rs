@@ -601,7 +601,20 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     assert_eq!((run["conditioning"]["obs_dim"].clone(), run["normalizers"]["image"]["min"].as_array().map(Vec::len)), (10.into(), Some(64)), "{run}");
     let weights = candle_core::safetensors::load(d("pooled/model.safetensors"), &candle_core::Device::Cpu).unwrap();
     assert_eq!(weights["image_pooler.obs_proj.weight"].dims(), [16, 64]);
-    let evaluated = ok(&["eval", s(&d("pooled")), "--task", "cube-drop", "--task-config", s(&d("task.toml")), "--max-steps", "12", "--episodes", "2", "--out", s(&d("eval-pooled"))]);
+    let evaluated = ok(&[
+        "eval",
+        s(&d("pooled")),
+        "--task",
+        "cube-drop",
+        "--task-config",
+        s(&d("task.toml")),
+        "--max-steps",
+        "12",
+        "--episodes",
+        "2",
+        "--out",
+        s(&d("eval-pooled")),
+    ]);
     assert!(evaluated.contains("/2"), "{evaluated}");
     let err = fails(&["train-policy", s(&d("encoded")), "--method", "wksp", "--image-features", "tokens.global", "--preset", "test", "--out", s(&d("bad"))]);
     assert!(err.contains("image features are for the baselines"), "{err}");

@@ -94,7 +94,8 @@ fn snapshots_are_run_directories_of_the_averaged_weights_along_one_run() {
     let (batches, norm) = demos(&task, 8);
     let method = Method::VanillaDp(VanillaDp);
     let data = episodes(&batches, &method, &norm);
-    let config = PolicyTrainingConfig { max_steps: 12, checkpoint_every: 4, snapshot_every: 4, batch_size: 8, ..PolicyTrainingConfig::preset("test", method).unwrap() };
+    let config =
+        PolicyTrainingConfig { max_steps: 12, checkpoint_every: 4, snapshot_every: 4, batch_size: 8, ..PolicyTrainingConfig::preset("test", method).unwrap() };
     let dir = tempfile::tempdir().unwrap();
     train_policy(&data, &norm, &config, dir.path(), |_, _, _| true).unwrap();
     let snapshot = |step: u64| dir.path().join(format!("snapshots/step-{step}"));
@@ -326,7 +327,8 @@ fn a_baseline_learns_with_its_image_pooler_what_the_mean_token_hides() {
 
     // The pooler trained with the policy: its weights moved from their initialization.
     let fresh = TrainedPolicy::new(policy.run.clone()).unwrap();
-    let weights = |p: &TrainedPolicy| p.vars.data().lock().unwrap().get("image_pooler.obs_proj.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let weights =
+        |p: &TrainedPolicy| p.vars.data().lock().unwrap().get("image_pooler.obs_proj.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(weights(&policy).iter().zip(weights(&fresh)).any(|(a, b)| (a - b).abs() > 1e-3), "the pooler's weights are trained");
 
     // A training batch's pooled rows are the deployed condition's last features.

@@ -82,7 +82,8 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     }
     // The baselines see frames through a pooler trained with each policy; Wksp through its tokens.
     for (method, pooler) in [("vanilla-dp", true), ("history-dp", true), ("keyframe", true), ("wksp", false)] {
-        let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(format!("cube-drop/{method}/policy/config.json"))).unwrap()).unwrap();
+        let run: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join(format!("cube-drop/{method}/policy/config.json"))).unwrap()).unwrap();
         assert_eq!(run["conditioning"]["image_pooler"].is_object(), pooler, "{method}: {}", run["conditioning"]);
     }
     let markdown = report.to_markdown();

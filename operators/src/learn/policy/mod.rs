@@ -241,7 +241,10 @@ mod tests {
         assert_eq!(pooled(Method::Keyframe(Keyframe { keyframes: 2 }), 6).1, [Some(3), None, Some(5), Some(6)]);
         // Wksp observes no frames, so a pooler is refused.
         assert_eq!(pooled(Method::Wksp(Wksp), 6), (0, vec![]));
-        let c = Conditioning { image_pooler: Some(ImagePooler { dim: 6, heads: 4 }), ..Conditioning { method: Method::VanillaDp(VanillaDp), obs_horizon: 2, obs_dim: 2, proprio_dims: 1, token_dim: 1, image_pooler: None } };
+        let c = Conditioning {
+            image_pooler: Some(ImagePooler { dim: 6, heads: 4 }),
+            ..Conditioning { method: Method::VanillaDp(VanillaDp), obs_horizon: 2, obs_dim: 2, proprio_dims: 1, token_dim: 1, image_pooler: None }
+        };
         assert!(c.validate().unwrap_err().contains("multiple of its 4 heads"));
     }
 }

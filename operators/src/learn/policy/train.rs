@@ -588,7 +588,10 @@ pub fn train_policy(
     if image_pooler.is_some()
         && let Some(e) = episodes.iter().find(|e| e.history.patches.len() != e.history.len())
     {
-        return Err(Error::data(Location::default().episode(e.episode), "the image pooler needs every step's patch tokens (load the episodes with the pooler set)"));
+        return Err(Error::data(
+            Location::default().episode(e.episode),
+            "the image pooler needs every step's patch tokens (load the episodes with the pooler set)",
+        ));
     }
     let conditioning = Conditioning {
         method: config.method.clone(),
