@@ -69,6 +69,7 @@ fn shrink(mut args: Vec<String>, dir: &Path) -> Vec<String> {
                 args[i + 1] = n.min(if verb == "eval" { 2 } else { 3 }).to_string();
             }
             "--preset" if args[i + 1] == "quick" => args[i + 1] = "test".into(),
+            "--max-steps" if verb == "train-encoder" || verb == "train-policy" => args[i + 1] = "2".into(),
             _ => {}
         }
     }
@@ -77,7 +78,9 @@ fn shrink(mut args: Vec<String>, dir: &Path) -> Vec<String> {
         if !has(&args, "--preset") {
             args.extend(["--preset".into(), "test".into()]);
         }
-        args.extend(["--max-steps".into(), "2".into()]);
+        if !has(&args, "--max-steps") {
+            args.extend(["--max-steps".into(), "2".into()]);
+        }
     }
     if verb == "eval" {
         if !has(&args, "--episodes") {
