@@ -4,7 +4,9 @@
 //! A method says what the policy is conditioned on at step t ([`PolicyMethod::condition`],
 //! read from a [`History`] the same way in training and in closed loop) and which memory its
 //! history needs beyond observations ([`Memory`]): none, the Keyframe rule's FIFO (labeled in
-//! the loop at deployment) or the frozen encoder's workspace tokens. Training data, deployment
+//! the loop at deployment) or the frozen encoder's workspace tokens; and which steps' frames
+//! its condition observes ([`PolicyMethod::observed_steps`]: what a baseline's learned image
+//! pooler pools, [`super::ImagePooler`]). Training data, deployment
 //! and recorded rollouts follow from the memory, so adding a method that uses one of the three
 //! is this folder's one new file and its one line in `methods!`.
 
