@@ -554,68 +554,30 @@ fn an_image_encoder_trains_on_patch_tokens_and_rolls_out_with_its_backbone() {
     std::fs::write(d("task64.toml"), "target = 1\n").unwrap();
     let err = fails(&eval(s(&d("task64.toml")), s(&d("eval64"))).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(err.contains("[64, 64]") && err.contains("[16, 64]"), "{err}");
-    // A baseline sees each frame's mean patch token beside the state, in training and in closed loop.
-    ok(&[
-        "train-policy",
-        s(&d("tokens")),
-        "--method",
-        "vanilla-dp",
-        "--image-features",
-        "tokens.global",
-        "--preset",
-        "test",
-        "--max-steps",
-        "2",
-        "--out",
-        s(&d("vanilla")),
-    ]);
-    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("vanilla/config.json")).unwrap()).unwrap();
-    assert_eq!((run["conditioning"]["obs_dim"].clone(), run["normalizers"]["image"]["min"].as_array().map(Vec::len)), (74.into(), Some(64)), "{run}");
-    assert_eq!(run["training"]["image"]["tokenizer"]["camera"], "observation.images.global");
-    let evaluated = ok(&[
-        "eval",
-        s(&d("vanilla")),
-        "--task",
-        "cube-drop",
-        "--task-config",
-        s(&d("task.toml")),
-        "--max-steps",
-        "12",
-        "--episodes",
-        "2",
-        "--out",
-        s(&d("eval-vanilla")),
-    ]);
-    assert!(evaluated.contains("/2"), "{evaluated}");
-    // With --image-pooler it pools each frame's patch tokens by a pooler trained with it instead
-    // (Keyframe: its keyframes' frames too), in training and in closed loop.
-    let pooled = |method: &str, dir: &str| {
-        let (tokens, out) = (d("tokens"), d(dir));
-        let mut args = vec!["train-policy", s(&tokens), "--method", method, "--image-features", "tokens.global", "--image-pooler", "16"];
+    // A baseline trained on the image features (`extra` flags), then rolled out in closed loop:
+    // its run config.
+    let baseline = |method: &str, dir: &str, extra: &[&str]| {
+        let (tokens, out, eval_out, task) = (d("tokens"), d(dir), d(&format!("eval-{dir}")), d("task.toml"));
+        let mut args = vec!["train-policy", s(&tokens), "--method", method, "--image-features", "tokens.global"];
+        args.extend(extra);
         args.extend(["--preset", "test", "--max-steps", "2", "--out", s(&out)]);
         ok(&args);
-        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(d(dir).join("config.json")).unwrap()).unwrap()
+        let eval = ["eval", s(&out), "--task", "cube-drop", "--task-config", s(&task), "--max-steps", "12", "--episodes", "2", "--out", s(&eval_out)];
+        let evaluated = ok(&eval);
+        assert!(evaluated.contains("/2"), "{evaluated}");
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap()
     };
-    let run = pooled("history-dp", "pooled");
+    // It sees each frame's mean patch token beside the state.
+    let run = baseline("vanilla-dp", "vanilla", &[]);
+    assert_eq!((run["conditioning"]["obs_dim"].clone(), run["normalizers"]["image"]["min"].as_array().map(Vec::len)), (74.into(), Some(64)), "{run}");
+    assert_eq!(run["training"]["image"]["tokenizer"]["camera"], "observation.images.global");
+    // With --image-pooler it pools each observed frame's patch tokens (HistoryDP: each of its
+    // strided frames) by a pooler trained with it instead.
+    let run = baseline("history-dp", "pooled", &["--image-pooler", "16"]);
     assert_eq!(run["conditioning"]["image_pooler"], serde_json::json!({ "dim": 16, "heads": 4 }), "{run}");
     assert_eq!((run["conditioning"]["obs_dim"].clone(), run["normalizers"]["image"]["min"].as_array().map(Vec::len)), (10.into(), Some(64)), "{run}");
     let weights = candle_core::safetensors::load(d("pooled/model.safetensors"), &candle_core::Device::Cpu).unwrap();
     assert_eq!(weights["image_pooler.obs_proj.weight"].dims(), [16, 64]);
-    let evaluated = ok(&[
-        "eval",
-        s(&d("pooled")),
-        "--task",
-        "cube-drop",
-        "--task-config",
-        s(&d("task.toml")),
-        "--max-steps",
-        "12",
-        "--episodes",
-        "2",
-        "--out",
-        s(&d("eval-pooled")),
-    ]);
-    assert!(evaluated.contains("/2"), "{evaluated}");
     let err = fails(&["train-policy", s(&d("encoded")), "--method", "wksp", "--image-features", "tokens.global", "--preset", "test", "--out", s(&d("bad"))]);
     assert!(err.contains("image features are for the baselines"), "{err}");
 }
