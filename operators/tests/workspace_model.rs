@@ -1,4 +1,4 @@
-//! The workspace model: the KV-cached step equals the full causal pass, every parameter of the
+//! The workspace model: the KV-cached step (one step or several at once) equals the full causal pass, every parameter of the
 //! encoder and decoder receives a gradient, and the set loss matches its definition.
 
 use candle_core::{DType, Device, IndexOp, Tensor};
@@ -38,6 +38,13 @@ fn the_kv_cached_step_equals_the_full_causal_pass() {
             let diff = (w.squeeze(1).unwrap() - full.i((.., t)).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-5, "{:?} {:?}: step {t} differs by {diff}", c.observation, c.slot);
         }
+        // Several steps at once (a chunk's frames in one batch) after a single one.
+        let mut cache = enc.new_cache();
+        let first = enc.step(&obs.i((.., 0..1)).unwrap(), &proprio.i((.., 0..1)).unwrap(), &z.i((.., 0..1)).unwrap(), &mut cache).unwrap();
+        let rest = enc.step(&obs.i((.., 1..7)).unwrap(), &proprio.i((.., 1..7)).unwrap(), &z.i((.., 1..7)).unwrap(), &mut cache).unwrap();
+        let chunked = Tensor::cat(&[&first, &rest], 1).unwrap();
+        let diff = (chunked - &full).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "{:?} {:?}: a six-step chunk differs by {diff}", c.observation, c.slot);
         // Causality: changing the future leaves the past untouched.
         let mut later = obs.to_vec3::<f32>().ok();
         if let Some(v) = later.as_mut() {

@@ -7,6 +7,7 @@ pub mod experiments;
 pub mod export;
 pub mod follow;
 pub mod inspect;
+pub mod latency;
 pub mod plot;
 pub mod probe;
 pub mod relabel;

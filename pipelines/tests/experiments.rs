@@ -61,7 +61,8 @@ fn image_label_noise_gives_complete_salient_sets_for_clean_labels() {
 fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its_cells() {
     use wksp_pipelines::experiments::manipulation::{ManipulationExperimentConfig, ManipulationReport, run_manipulation_experiment};
     let dir = tempfile::tempdir().unwrap();
-    let config = ManipulationExperimentConfig::preset("test").unwrap();
+    let mut config = ManipulationExperimentConfig::preset("test").unwrap();
+    config.latency.vlm_reply_ms = 20;
     let report = run_manipulation_experiment(&config, dir.path(), &|_| {}).unwrap();
     let cells: Vec<(&str, &str)> = report.cells.iter().map(|c| (c.task.as_str(), c.method.as_str())).collect();
     assert_eq!(cells, [("cube-drop", "vanilla-dp"), ("cube-drop", "history-dp"), ("cube-drop", "keyframe"), ("cube-drop", "wksp")]);
@@ -86,7 +87,26 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
             serde_json::from_str(&std::fs::read_to_string(dir.path().join(format!("cube-drop/{method}/policy/config.json"))).unwrap()).unwrap();
         assert_eq!(run["conditioning"]["image_pooler"].is_object(), pooler, "{method}: {}", run["conditioning"]);
     }
+    // The latency table: every row of the paper's, and Wksp stepwise with its cache (what
+    // `wksp eval` runs); each chunk's time is the sum of its parts.
+    let latency = report.latency.as_ref().expect("a latency table");
+    let rows: Vec<&str> = latency.rows.iter().map(|r| r.variant.as_str()).collect();
+    assert_eq!(rows, ["vanilla-dp", "history-dp", "keyframe", "keyframe+batch", "wksp", "wksp+batch", "wksp+kv", "wksp+batch+kv"]);
+    for r in &latency.rows {
+        assert!(r.chunks > 0 && r.replan_ms > 0.0 && r.perception_ms > 0.0, "{r:?}");
+        assert!((r.mean_ms - r.perception_ms - r.vlm_ms - r.replan_ms).abs() < 1e-9, "{r:?}");
+        // Only Keyframe asks the VLM; one question after another costs at least the server's
+        // reply time each.
+        assert_eq!(r.questions > 0, r.variant.starts_with("keyframe"), "{r:?}");
+    }
+    let (stepwise, batched) = (&latency.rows[2], &latency.rows[3]);
+    assert_eq!(stepwise.questions, batched.questions, "the same frames are asked about");
+    assert!(stepwise.vlm_ms >= 20.0 * stepwise.questions as f64 / stepwise.chunks as f64, "{stepwise:?}");
+    assert!(batched.vlm_ms > 0.0, "{batched:?}");
     let markdown = report.to_markdown();
+    assert!(markdown.contains("## Latency") && markdown.contains("a loopback mock server answering after 20 ms"), "{markdown}");
+    assert!(markdown.contains("| wksp+batch+kv |") && markdown.contains("| 49.2 | 1.19x |"), "{markdown}");
+    deployed_chunks_observe_what_single_steps_do(dir.path());
     assert!(markdown.contains("| cube-drop |") && markdown.contains("average (± s.e.)"), "{markdown}");
     assert!(markdown.contains("64-wide attention pooler trained with the policy"), "{markdown}");
     let saved: ManipulationReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
@@ -114,6 +134,58 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     let again = run_manipulation_experiment(&config, dir.path(), &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     assert_eq!(again.cells, report.cells);
     assert_eq!(logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count(), 4);
+}
+
+/// The experiment's Wksp and pooled VanillaDP policies observe a chunk of steps at once (one
+/// backbone batch, one encoder call) as they observe them one at a time, and the Wksp encoder
+/// without its KV cache gives the tokens it gives with it.
+fn deployed_chunks_observe_what_single_steps_do(dir: &std::path::Path) {
+    use wksp_operators::learn::policy::deployment::KeyframeFlags;
+    use wksp_operators::learn::policy::memory::KeyframeLoop;
+    use wksp_operators::learn::policy::session::{CapturedSensors, Controller, EnvSensors, Sensors};
+    let task = wksp_pipelines::experiments::manipulation::ManipulationExperimentConfig::preset("test").unwrap();
+    let env_task = serde_json::from_value::<wksp_pipelines::TaskConfig>(serde_json::json!({
+        "task": "cube-drop", "target": task.cube_drop_target, "max_steps": 40, "station": { "image_size": task.image_size }
+    }))
+    .unwrap()
+    .build()
+    .unwrap();
+    let close = |a: &[Vec<f32>], b: &[Vec<f32>], what: &str| {
+        assert_eq!(a.len(), b.len(), "{what}");
+        let worst = a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-4, "{what}: differs by {worst}");
+    };
+    for method in ["vanilla-dp", "wksp"] {
+        let loaded = wksp_pipelines::eval::load_policy(&dir.join(format!("cube-drop/{method}/policy")), None, None, None, KeyframeFlags::default(), 1).unwrap();
+        let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe };
+        let controller = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "test").unwrap();
+        let uncached = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "test").unwrap().without_encoder_cache();
+        let (mut one, mut chunked, mut reencoded) = (controller.session(1, 0).unwrap(), controller.session(1, 0).unwrap(), uncached.session(1, 0).unwrap());
+        let mut env = env_task.env(3);
+        let mut captured = Vec::new();
+        for t in 0..11 {
+            let raw = env.observation();
+            controller.observe(&mut one, &EnvSensors(env.as_ref()), t, &raw).unwrap();
+            uncached.observe(&mut reencoded, &EnvSensors(env.as_ref()), t, &raw).unwrap();
+            captured.push((CapturedSensors::capture(env.as_ref(), &controller.cameras()), raw));
+            env.step(&vec![0.0; 10]);
+        }
+        let sensors: Vec<&dyn Sensors> = captured.iter().map(|(c, _)| c as &dyn Sensors).collect();
+        let raws: Vec<&[f32]> = captured.iter().map(|(_, r)| r.as_slice()).collect();
+        controller.observe_chunk(&mut chunked, &sensors[..1], 0, &raws[..1]).unwrap();
+        controller.observe_chunk(&mut chunked, &sensors[1..], 1, &raws[1..]).unwrap();
+        let (a, b) = (one.history(), chunked.history());
+        assert_eq!(a.obs, b.obs, "{method}");
+        close(&a.patches, &b.patches, method);
+        close(&a.tokens, &b.tokens, method);
+        close(&a.tokens, &reencoded.history().tokens, method);
+        assert_eq!(a.patches.is_empty(), method == "wksp");
+        assert_eq!(a.tokens.len(), if method == "wksp" { 11 } else { 0 });
+        // A chunk that starts at the wrong step is refused and leaves the session as it was.
+        let err = controller.observe_chunk(&mut chunked, &sensors[..2], 3, &raws[..2]).unwrap_err().to_string();
+        assert!(err.contains("step 3 observed") && err.contains("at step 11"), "{err}");
+        assert_eq!(chunked.history().len(), 11);
+    }
 }
 
 #[test]

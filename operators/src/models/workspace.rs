@@ -215,15 +215,18 @@ impl WorkspaceEncoder {
         vec![KvCache::default(); self.blocks.len()]
     }
 
-    /// One timestep t (= the number of steps already in `cache`): obs `[B, 1, ..]`, proprio
-    /// `[B, 1, p]`, z `[B, 1, D]` -> w_t `[B, 1, D]`, equal to `forward`'s output at t.
+    /// The next n timesteps t.. t+n-1 (t = the number of steps already in `cache`): obs
+    /// `[B, n, ..]`, proprio `[B, n, p]`, z `[B, n, D]` -> w `[B, n, D]`, equal to `forward`'s
+    /// outputs at those steps. One step at a time is n = 1; a deployment that batches the frames
+    /// of a whole action chunk passes them at once.
     pub fn step(&self, obs: &Tensor, proprio: &Tensor, z: &Tensor, cache: &mut [KvCache]) -> Result<Tensor> {
         let t = cache.first().map_or(0, |c| c.len() / 3);
         let mut x = self.tokens(obs, proprio, z, t)?;
         for (block, c) in self.blocks.iter().zip(cache.iter_mut()) {
             x = block.step(&x, c)?;
         }
-        self.ln_f.forward(&x.i((.., 2..3))?)
+        let (b, n, d) = x.dims3()?;
+        self.ln_f.forward(&x.reshape((b, n / 3, 3, d))?.i((.., .., 2))?)
     }
 
     /// The configuration.

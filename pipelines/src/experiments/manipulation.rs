@@ -23,10 +23,12 @@
 //! DIR/{task}/{method}/policy/, {method}/eval/, {method}/cell.json  policy run, rollouts, the finished cell
 //! DIR/report.json, DIR/report.md, DIR/success_by_task.png            the report and the paper's figure
 //! ```
+//! The report ends with the latency table ([`crate::latency`]), measured on the first task
+//! with its cells' policies by every run (it is cheap, and timings belong to the machine).
 //! A rerun reuses every dataset that is up to date, resumes training runs, and skips a cell
 //! whose `cell.json` matches the configuration.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -49,6 +51,7 @@ use wksp_operators::{Error, Result};
 
 use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
+use crate::latency::{self, LatencyConfig, LatencyReport};
 use crate::probe::{ProbeConfig, ProbeReport, probe};
 
 /// The Franka tasks, in report order.
@@ -92,6 +95,14 @@ pub struct ManipulationExperimentConfig {
     pub policy: PolicyTrainingConfig,
     /// Rollouts (the Keyframe labeler and rule are each task's).
     pub eval: EvalConfig,
+    /// The latency table, measured on the first task with its cells' policies (not part of
+    /// any cell's fingerprint; left out of the config when default).
+    #[serde(default, skip_serializing_if = "is_default_latency")]
+    pub latency: LatencyConfig,
+}
+
+fn is_default_latency(latency: &LatencyConfig) -> bool {
+    *latency == LatencyConfig::default()
 }
 
 /// The backbone of cells made before the config named one (and before the built-in backbone's
@@ -133,6 +144,7 @@ impl ManipulationExperimentConfig {
             encoder: EncoderTrainingConfig::preset("quick")?,
             policy,
             eval: EvalConfig { episodes: 20, ..EvalConfig::default() },
+            latency: LatencyConfig::default(),
         };
         Ok(match name {
             "test" => Self {
@@ -203,6 +215,9 @@ pub struct ManipulationReport {
     pub cells: Vec<ManipulationCell>,
     /// Seconds the whole run took (a rerun that reuses cells takes less).
     pub wall_seconds: f64,
+    /// The latency table on the first task (measured again by every run).
+    #[serde(default)]
+    pub latency: Option<LatencyReport>,
 }
 
 /// Runs the experiment into `out`, resuming whatever an earlier run finished.
@@ -222,7 +237,16 @@ pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &
     for task in &config.tasks {
         cells.extend(run_task(config, task, &out.join(task), log)?);
     }
-    let report = ManipulationReport { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64() };
+    let latency = match config.tasks.first() {
+        Some(task) => {
+            let policies: Vec<PathBuf> = config.methods.iter().map(|m| out.join(task).join(m).join("policy")).collect();
+            let report = latency::measure(&policies, &config.task_config(task)?, &config.latency)?;
+            log(&format!("{task} latency:\n{}", report.to_markdown()));
+            Some(report)
+        }
+        None => None,
+    };
+    let report = ManipulationReport { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64(), latency };
     write_report(out, &report, &report.to_markdown())?;
     crate::plot::success_by_task(&report, &out.join("success_by_task.png"))?;
     Ok(report)
@@ -246,8 +270,12 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         dir.join("demos"),
     )?;
     // The eval's `wave` changes how rollouts are scheduled, not what they compute.
-    let identity =
-        serde_json::to_string(&ManipulationExperimentConfig { eval: EvalConfig { wave: 0, ..config.eval.clone() }, ..config.clone() }).unwrap_or_default();
+    let identity = serde_json::to_string(&ManipulationExperimentConfig {
+        eval: EvalConfig { wave: 0, ..config.eval.clone() },
+        latency: LatencyConfig::default(),
+        ..config.clone()
+    })
+    .unwrap_or_default();
     let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, task, method]);
     let reuse = |method: &str| finished_cell(&dir.join(method), |c: &ManipulationCell| c.fingerprint == fingerprint_of(method));
     let image = || Some(ImageFeatures { pooler: config.image_pooler, ..ImageFeatures::mean("tokens.global") });
@@ -415,6 +443,10 @@ impl ManipulationReport {
                 x.wall_seconds,
                 x.eval.mean_replan_ms
             ));
+        }
+        if let Some(latency) = &self.latency {
+            s.push_str("\n## Latency (the paper's table \"latency\")\n\n");
+            s.push_str(&latency.to_markdown());
         }
         for x in self.cells.iter().filter(|x| x.probe.is_some()) {
             if let Some(p) = &x.probe {

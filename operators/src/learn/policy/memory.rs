@@ -5,7 +5,8 @@
 //! runs the frozen backbone of the tokenize stage it was trained after on the camera's frame).
 //!
 //! [`Deployment`] is loaded once per evaluation; [`Deployment::start`] gives each rollout its own
-//! [`RolloutMemory`], which the closed loop ([`super::rollout`]) asks to observe every step.
+//! [`RolloutMemory`], which the closed loop ([`super::rollout`]) asks to observe every step, or
+//! a chunk's steps at once where the deployment batches them ([`super::latency`]).
 
 use std::path::Path;
 
@@ -49,6 +50,15 @@ pub trait RolloutMemory: Send {
     /// event answer where the method reads them) and pushes this step's memory into `history`
     /// (whose `obs` already holds step `t`).
     fn observe(&mut self, sensors: &dyn Sensors, t: usize, raw: &[f32], history: &mut History) -> Result<()>;
+    /// Observes the steps `t0..t0 + raws.len()` at once (`sensors[i]` and `raws[i]` of step
+    /// `t0 + i`; `history.obs` already holds them all): by default one step after another; the
+    /// Wksp encoder runs its backbone and its encoder once over them all.
+    fn observe_chunk(&mut self, sensors: &[&dyn Sensors], t0: usize, raws: &[&[f32]], history: &mut History) -> Result<()> {
+        for (i, (sensors, raw)) in sensors.iter().zip(raws).enumerate() {
+            self.observe(*sensors, t0 + i, raw, history)?;
+        }
+        Ok(())
+    }
     /// This step's values of the method's recorded columns ([`recording::method_fields`] after
     /// `eval.replan`).
     fn recorded(&self) -> Result<Vec<FrameValue>>;
@@ -104,14 +114,17 @@ impl Deployment {
     }
 
     /// A fresh memory for rollout `episode` of an evaluation seeded with `seed`.
-    /// `labeler_seed` seeds a Keyframe memory's in-loop labeler.
+    /// `labeler_seed` seeds a Keyframe memory's in-loop labeler; `encoder_cache: false` makes a
+    /// Wksp memory re-encode the whole history at every step instead of extending the encoder's
+    /// KV cache (the same tokens, at a cost quadratic in the episode's length: the paper's
+    /// latency table's row without KV).
     pub fn start<'a>(
         &'a self,
         keyframe: KeyframeLoop<'a>,
         labeler_seed: u64,
         normalizers: &'a Normalizers,
-        seed: u64,
-        episode: i64,
+        (seed, episode): (u64, i64),
+        encoder_cache: bool,
     ) -> Result<Box<dyn RolloutMemory + 'a>> {
         Ok(match self {
             Self::Observations => Box::new(NoMemory),
@@ -125,7 +138,8 @@ impl Deployment {
                 model,
                 backbone: backbone.as_ref().map(|(b, camera)| (b.as_ref(), camera.as_str())),
                 normalizer: normalizers.token.as_ref().ok_or_else(|| Error::Internal("wksp policy without a token normalizer".into()))?,
-                cache: model.encoder.new_cache(),
+                cache: encoder_cache.then(|| model.encoder.new_cache()),
+                inputs: Vec::new(),
                 z_rng: ChaCha8Rng::seed_from_u64(mix(seed, episode as u64, 3)),
                 token: Vec::new(),
             }),
@@ -174,36 +188,65 @@ impl RolloutMemory for KeyframeMemory<'_> {
     }
 }
 
-/// The frozen encoder, one step at a time.
+/// The frozen encoder, run over each new step or chunk of steps.
 struct WorkspaceMemory<'a> {
     model: &'a WorkspaceModel,
     backbone: Option<(&'a dyn Backbone, &'a str)>,
     normalizer: &'a crate::models::diffusion_policy::MinMax,
-    cache: Vec<KvCache>,
+    /// The encoder's KV cache; None: re-encode the whole history at every call.
+    cache: Option<Vec<KvCache>>,
+    /// Without a cache: the encoder's inputs (observation, proprio, slot) of every chunk so far.
+    inputs: Vec<[Tensor; 3]>,
     z_rng: ChaCha8Rng,
     /// This step's token, not normalized (what is recorded).
     token: Vec<f32>,
 }
 
-impl RolloutMemory for WorkspaceMemory<'_> {
-    fn observe(&mut self, sensors: &dyn Sensors, _: usize, raw: &[f32], history: &mut History) -> Result<()> {
+impl WorkspaceMemory<'_> {
+    /// Encodes the steps whose observations are `raws` (and, for an image encoder, whose
+    /// frames `sensors` give) with one backbone call and one encoder call.
+    fn observe_steps(&mut self, sensors: &[&dyn Sensors], raws: &[&[f32]], history: &mut History) -> Result<()> {
         let model_err = |e: candle_core::Error| Error::Internal(format!("rollout: {e}"));
-        let state = Tensor::from_slice(raw, (1, 1, raw.len()), &Device::Cpu).map_err(model_err)?;
+        let (n, width) = (raws.len(), raws.first().map_or(0, |r| r.len()));
+        let state = Tensor::from_vec(raws.concat(), (1, n, width), &Device::Cpu).map_err(model_err)?;
         let obs = match (self.backbone, self.model.config.observation) {
             (Some((backbone, camera)), ObservationInput::Patches { patches, dim }) => {
                 camera_tokens(sensors, backbone, camera, [patches, dim])?.unsqueeze(0).map_err(model_err)?
             }
             _ => state.clone(),
         };
-        let (model, z_rng, cache) = (self.model, &mut self.z_rng, &mut self.cache);
-        let mut step = || -> candle_core::Result<Vec<f32>> {
+        let (model, z_rng) = (self.model, &mut self.z_rng);
+        let (cache, inputs) = (&mut self.cache, &mut self.inputs);
+        let encode = || -> candle_core::Result<Vec<Vec<f32>>> {
             let proprio = state.narrow(2, 0, model.config.proprio_dim)?.contiguous()?;
-            let z = model.encoder.slot_inputs(1, 1, |n| normals(z_rng, n))?;
-            model.encoder.step(&obs, &proprio, &z, cache)?.flatten_all()?.to_vec1::<f32>()
+            let z = model.encoder.slot_inputs(1, n, |k| normals(z_rng, k))?;
+            let w = match cache {
+                Some(cache) => model.encoder.step(&obs, &proprio, &z, cache)?,
+                None => {
+                    inputs.push([obs, proprio, z]);
+                    let all = |k: usize| Tensor::cat(&inputs.iter().map(|x| &x[k]).collect::<Vec<_>>(), 1);
+                    let w = model.encoder.forward(&all(0)?, &all(1)?, &all(2)?, false)?;
+                    let steps = w.dim(1)?;
+                    w.narrow(1, steps - n, n)?
+                }
+            };
+            w.squeeze(0)?.to_vec2::<f32>()
         };
-        self.token = step().map_err(model_err)?;
-        history.tokens.push(self.normalizer.normalize(&self.token));
+        let tokens = encode().map_err(model_err)?;
+        for token in &tokens {
+            history.tokens.push(self.normalizer.normalize(token));
+        }
+        self.token = tokens.last().cloned().unwrap_or_default();
         Ok(())
+    }
+}
+
+impl RolloutMemory for WorkspaceMemory<'_> {
+    fn observe(&mut self, sensors: &dyn Sensors, _: usize, raw: &[f32], history: &mut History) -> Result<()> {
+        self.observe_steps(&[sensors], &[raw], history)
+    }
+    fn observe_chunk(&mut self, sensors: &[&dyn Sensors], _: usize, raws: &[&[f32]], history: &mut History) -> Result<()> {
+        self.observe_steps(sensors, raws, history)
     }
     fn recorded(&self) -> Result<Vec<FrameValue>> {
         let probabilities = recording::slot_probabilities(self.model, &self.token)?;
@@ -212,12 +255,15 @@ impl RolloutMemory for WorkspaceMemory<'_> {
     }
 }
 
-/// The patch tokens `[1, patches, dim]` of the current frame of `camera`, which must have the
-/// training data's `shape`.
-pub(crate) fn camera_tokens(sensors: &dyn Sensors, backbone: &dyn Backbone, camera: &str, shape: [usize; 2]) -> Result<Tensor> {
-    let frame = sensors.frame(camera).ok_or_else(|| Error::Config(format!("the policy observes {camera} but no such camera frame was given")))?;
-    let tokens = backbone.tokens(&[frame])?;
-    if tokens.dims() != [1, shape[0], shape[1]] {
+/// The patch tokens `[n, patches, dim]` of the current frames of `camera` that `sensors` (n of
+/// them) give, in one backbone call; they must have the training data's `shape`.
+pub(crate) fn camera_tokens(sensors: &[&dyn Sensors], backbone: &dyn Backbone, camera: &str, shape: [usize; 2]) -> Result<Tensor> {
+    let frames = sensors
+        .iter()
+        .map(|s| s.frame(camera).ok_or_else(|| Error::Config(format!("the policy observes {camera} but no such camera frame was given"))))
+        .collect::<Result<Vec<_>>>()?;
+    let tokens = backbone.tokens(&frames)?;
+    if tokens.dims() != [frames.len(), shape[0], shape[1]] {
         return Err(Error::Config(format!(
             "{camera} frames give {:?} tokens but the training data had {shape:?}: roll out at the demonstrations' image size",
             &tokens.dims()[1..]

@@ -22,6 +22,7 @@
 //! step in closed loop ([`rollout`]), and [`Conditioning::condition`] reads it the same way in both.
 
 pub mod deployment;
+pub mod latency;
 pub mod memory;
 pub mod methods;
 pub mod recording;

@@ -45,6 +45,30 @@ impl Sensors for EnvSensors<'_> {
     }
 }
 
+/// A step's sensors captured from an environment (its frames of `cameras` and its event
+/// answer), for a caller that observes them later: a chunk observed at once, or timing that
+/// leaves the camera's rendering out.
+pub struct CapturedSensors {
+    frames: Vec<(String, RgbImage)>,
+    event: Option<bool>,
+}
+
+impl CapturedSensors {
+    /// The frames of `cameras` that `env` has, and its event answer, now.
+    pub fn capture(env: &dyn Env, cameras: &[String]) -> Self {
+        Self { frames: cameras.iter().filter_map(|c| env.frame(c).map(|f| (c.clone(), f))).collect(), event: Some(env.event()) }
+    }
+}
+
+impl Sensors for CapturedSensors {
+    fn frame(&self, column: &str) -> Option<RgbImage> {
+        self.frames.iter().find(|(c, _)| c == column).map(|(_, f)| f.clone())
+    }
+    fn event(&self) -> Option<bool> {
+        self.event
+    }
+}
+
 /// A baseline's image features: the frozen backbone of its tokenize stage, the camera, the
 /// training data's token shape, their normalizer, and whether the policy pools the patches
 /// (else it observes their mean).
@@ -71,6 +95,8 @@ pub struct Controller<'a> {
     /// clients seed their sessions as `wksp eval` seeds its run) rather than with the
     /// labeler's configured seed (an evaluation).
     labeler_seed_per_session: bool,
+    /// Whether a Wksp session extends the encoder's KV cache (else it re-encodes its history).
+    encoder_cache: bool,
 }
 
 impl<'a> Controller<'a> {
@@ -101,12 +127,20 @@ impl<'a> Controller<'a> {
             }
         };
         let state_dim = conditioning.obs_dim - image.as_ref().filter(|i| !i.pooled).map_or(0, |i| i.shape[1]);
-        Ok(Self { policy, deployment, keyframe, image, state_dim, source: source.into(), labeler_seed_per_session: false })
+        Ok(Self { policy, deployment, keyframe, image, state_dim, source: source.into(), labeler_seed_per_session: false, encoder_cache: true })
     }
 
     /// Seeds each session's in-loop labeler with the session's seed (what a server needs).
     pub fn with_labeler_seed_per_session(mut self) -> Self {
         self.labeler_seed_per_session = true;
+        self
+    }
+
+    /// Makes every Wksp session re-encode its whole history at each observation instead of
+    /// extending the encoder's KV cache: the same tokens (to rounding), for measuring what the
+    /// cache saves.
+    pub fn without_encoder_cache(mut self) -> Self {
+        self.encoder_cache = false;
         self
     }
 
@@ -137,7 +171,7 @@ impl<'a> Controller<'a> {
             seed,
             episode,
             history: History::default(),
-            memory: self.deployment.start(self.keyframe, labeler_seed, &self.policy.run.normalizers, seed, episode)?,
+            memory: self.deployment.start(self.keyframe, labeler_seed, &self.policy.run.normalizers, (seed, episode), self.encoder_cache)?,
             queue: VecDeque::new(),
             replans: 0,
         })
@@ -146,35 +180,59 @@ impl<'a> Controller<'a> {
     /// Records step `t` of `session`: `raw` is the state (not normalized), `sensors` what else
     /// the method reads.
     pub fn observe(&self, session: &mut Session, sensors: &dyn Sensors, t: usize, raw: &[f32]) -> Result<()> {
-        if raw.len() != self.state_dim {
-            return Err(Error::Config(format!(
-                "{}: its observations are {} wide, but the policy observes {} (was it trained on another task?)",
-                self.source,
-                raw.len(),
-                self.state_dim
-            )));
+        self.observe_chunk(session, &[sensors], t, &[raw])
+    }
+
+    /// Records the steps `t0..t0 + raws.len()` of `session` at once (`sensors[i]` and `raws[i]`
+    /// of step `t0 + i`): each frame batch goes through the backbone, and the Wksp encoder, in
+    /// one call. The history is the one [`Controller::observe`] step by step would give (to
+    /// the rounding of batched arithmetic); a chunk refused leaves the session as it was.
+    pub fn observe_chunk(&self, session: &mut Session, sensors: &[&dyn Sensors], t0: usize, raws: &[&[f32]]) -> Result<()> {
+        if sensors.len() != raws.len() || raws.is_empty() {
+            return Err(Error::Internal(format!("observe_chunk: {} sensors for {} observations", sensors.len(), raws.len())));
         }
-        if t != session.history.len() {
-            return Err(Error::Config(format!("{}: step {t} observed, but the session is at step {}", self.source, session.history.len())));
+        if t0 != session.history.len() {
+            return Err(Error::Config(format!("{}: step {t0} observed, but the session is at step {}", self.source, session.history.len())));
         }
-        if raw.iter().any(|v| !v.is_finite()) {
-            return Err(Error::Config(format!("{}: step {t}: the state is not finite", self.source)));
+        for (i, raw) in raws.iter().enumerate() {
+            let t = t0 + i;
+            if raw.len() != self.state_dim {
+                return Err(Error::Config(format!(
+                    "{}: its observations are {} wide, but the policy observes {} (was it trained on another task?)",
+                    self.source,
+                    raw.len(),
+                    self.state_dim
+                )));
+            }
+            if raw.iter().any(|v| !v.is_finite()) {
+                return Err(Error::Config(format!("{}: step {t}: the state is not finite", self.source)));
+            }
+            if self.needs_event() && t.is_multiple_of(self.event_every()) && sensors[i].event().is_none() {
+                return Err(Error::Config(format!("{}: step {t}: a keyframe policy needs the event answer on its labeler's sampled steps", self.source)));
+            }
         }
-        let mut obs = self.policy.run.normalizers.obs.normalize(raw);
+        let mut rows: Vec<Vec<f32>> = raws.iter().map(|raw| self.policy.run.normalizers.obs.normalize(raw)).collect();
+        let mut patches = Vec::new();
         if let Some(image) = &self.image {
             let tokens = camera_tokens(sensors, image.backbone.as_ref(), &image.camera, image.shape)?;
             let values = tokens.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| Error::Internal(format!("rollout: {e}")))?;
-            if image.pooled {
-                session.history.patches.push(image.norm.normalize(&values));
-            } else {
-                obs.extend(image.norm.normalize(&mean_token(&values, image.shape[1])));
+            for (obs, frame) in rows.iter_mut().zip(values.chunks(image.shape[0] * image.shape[1])) {
+                if image.pooled {
+                    patches.push(image.norm.normalize(frame));
+                } else {
+                    obs.extend(image.norm.normalize(&mean_token(frame, image.shape[1])));
+                }
             }
         }
-        session.history.obs.push(obs);
-        // A step the memory refuses (no frame, no event answer) leaves the session as it was.
-        session.memory.observe(sensors, t, raw, &mut session.history).inspect_err(|_| {
-            session.history.obs.pop();
-            session.history.patches.truncate(session.history.obs.len());
+        let history = &mut session.history;
+        history.obs.extend(rows);
+        history.patches.extend(patches);
+        // A chunk the memory refuses (no frame) leaves the session as it was.
+        session.memory.observe_chunk(sensors, t0, raws, history).inspect_err(|_| {
+            history.obs.truncate(t0);
+            history.patches.truncate(t0);
+            history.memory.truncate(t0);
+            history.tokens.truncate(t0);
         })
     }
 
@@ -225,6 +283,10 @@ impl Session<'_> {
     /// Steps observed so far.
     pub fn steps(&self) -> usize {
         self.history.len()
+    }
+    /// What the session has observed, as the policy's condition reads it.
+    pub fn history(&self) -> &History {
+        &self.history
     }
     /// The seed of the next chunk's noise: (seed, episode, replan count) alone.
     pub fn noise_seed(&self) -> u64 {
