@@ -47,6 +47,8 @@ pub enum Command {
     Eval(EvalArgs),
     /// Serve a trained policy over HTTP: one session per episode, replans batched across sessions.
     Serve(ServeArgs),
+    /// The paper's latency table for trained policies: the mean time per action chunk (perception of the previous chunk plus the replan), one environment at a time, per method and variant (batched frames, the encoder's KV cache), relative to vanilla-dp.
+    Latency(LatencyArgs),
     /// Export a VanillaDP policy on state observations as a LeRobot pretrained_model directory (DiffusionPolicy.from_pretrained loads it).
     ExportPolicy(ExportPolicyArgs),
     /// Run a whole experiment: `point-goal` (success vs. horizon, all methods) or `label-noise` (event rules under noisy labels).
@@ -776,6 +778,53 @@ pub struct ImageFeatureFlags {
 fn pooler_of_width<S: serde::Serializer>(dim: &Option<usize>, s: S) -> Result<S::Ok, S::Error> {
     use wksp::operators::learn::policy::ImagePooler;
     dim.map(|dim| ImagePooler { dim, ..ImagePooler::default() }).serialize(s)
+}
+
+#[derive(Args)]
+pub struct LatencyArgs {
+    /// `wksp train-policy` run directories, one per method (vanilla-dp first gives the relative column its unit).
+    #[arg(required = true)]
+    pub policies: Vec<PathBuf>,
+    /// Task to roll out in (as in the training demos).
+    #[arg(long, value_parser = task_names(), default_value = "point-goal")]
+    pub task: String,
+    /// PointGoal: episode length L.
+    #[arg(long, default_value_t = 32)]
+    pub horizon: usize,
+    /// CubeDrop: cubes to put in the bowl.
+    #[arg(long)]
+    pub target: Option<usize>,
+    /// Franka tasks: episode cap in policy steps.
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// TOML file with the task's keys, as `wksp collect --config` takes them (flags override it).
+    #[arg(long)]
+    pub task_config: Option<PathBuf>,
+    /// Rollouts timed per row.
+    #[arg(long, default_value_t = 1)]
+    pub episodes: usize,
+    /// Seed of the environments and of sampling.
+    #[arg(long, default_value_t = 1_000_003)]
+    pub seed: u64,
+    /// Keyframe's VLM: the reply time of the loopback mock server it is timed against, ms (without --vlm-endpoint).
+    #[arg(long, default_value_t = 100)]
+    pub vlm_reply_ms: u64,
+    /// Keyframe's VLM: a real OpenAI-compatible server to time instead (base URL, e.g. http://localhost:8000/v1).
+    #[arg(long, requires = "vlm_model")]
+    pub vlm_endpoint: Option<String>,
+    /// The served model's name at --vlm-endpoint.
+    #[arg(long)]
+    pub vlm_model: Option<String>,
+    /// Also write the table as JSON here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+impl LatencyArgs {
+    /// The task flags, as a table over `--task-config`.
+    pub fn task_flags(&self) -> EvalTaskFlags<'_> {
+        EvalTaskFlags { task: &self.task, horizon: (self.task == "point-goal").then_some(self.horizon), target: self.target, max_steps: self.max_steps }
+    }
 }
 
 #[derive(Args)]

@@ -44,6 +44,7 @@ fn main() {
         Command::TrainPolicy(a) => train_policy(a),
         Command::Eval(a) => eval(a),
         Command::Serve(a) => serve(a),
+        Command::Latency(a) => latency(a),
         Command::ExportPolicy(a) => export_policy(a),
         Command::Experiment(a) => experiment(a),
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
@@ -298,6 +299,25 @@ fn train_policy(args: &cli::TrainPolicyArgs) -> Result<()> {
         state.step,
         peak_memory(),
     );
+    Ok(())
+}
+
+fn latency(args: &cli::LatencyArgs) -> Result<()> {
+    use wksp::operators::stages::label::openai::ClientConfig;
+    use wksp::pipelines::latency::{LatencyConfig, measure};
+    let task = resolve_table(toml::Table::new(), args.task_config.as_deref(), &args.task_flags())?;
+    let vlm = args.vlm_endpoint.as_ref().map(|url| ClientConfig {
+        endpoints: vec![url.clone()],
+        model: args.vlm_model.clone().unwrap_or_default(),
+        ..ClientConfig::default()
+    });
+    let config = LatencyConfig { episodes: args.episodes, seed: args.seed, vlm_reply_ms: args.vlm_reply_ms, vlm };
+    let report = measure(&args.policies, &task, &config)?;
+    print!("{}", report.to_markdown());
+    if let Some(out) = &args.out {
+        wksp::operators::dataset::writer::write_json(out, &report)?;
+        println!("table: {}", out.display());
+    }
     Ok(())
 }
 

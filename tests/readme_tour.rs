@@ -82,10 +82,10 @@ fn shrink(mut args: Vec<String>, dir: &Path) -> Vec<String> {
             args.extend(["--max-steps".into(), "2".into()]);
         }
     }
-    if verb == "eval" {
-        if !has(&args, "--episodes") {
-            args.extend(["--episodes".into(), "2".into()]);
-        }
+    if verb == "eval" && !has(&args, "--episodes") {
+        args.extend(["--episodes".into(), "2".into()]);
+    }
+    if verb == "eval" || verb == "latency" {
         if has(&args, "--task") {
             args.extend(["--max-steps".into(), "20".into()]);
         }

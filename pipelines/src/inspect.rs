@@ -235,11 +235,27 @@ pub fn episode_video(dir: &Path, episode: i64, camera: &str, out: &Path) -> Resu
 pub fn episode_filmstrip(request: &FilmstripRequest) -> Result<String> {
     let FilmstripRequest { dir, episode, camera, every, columns, out } = request;
     let (dataset, frames) = read_episode(dir, *episode)?;
+    let what = format!("{} episode {episode}", dir.display());
+    let shown = draw_filmstrip(&frames, camera, *every, *columns, &format!("{}  episode {episode}", episode_task(&dataset, &frames)), &what, out)?;
+    Ok(format!("{}: {shown} frames of episode {episode} -> {}", dir.display(), out.display()))
+}
+
+/// Draws one recorded rollout's frames of `camera` (about 32 of them, with every keyframe and
+/// firing slot) as a filmstrip titled `title` into the PNG `out`.
+pub fn rollout_filmstrip(frames: &RecordBatch, camera: &str, title: &str, out: &Path) -> Result<()> {
+    draw_filmstrip(frames, camera, None, 8, title, title, out).map(|_| ())
+}
+
+/// Every `every`-th frame (None: about 32 in all) and every marked one, under `title`; returns
+/// the frames shown.
+fn draw_filmstrip(frames: &RecordBatch, camera: &str, every: Option<usize>, columns: usize, title: &str, what: &str, out: &Path) -> Result<usize> {
     let n = frames.num_rows();
-    let all = film_frames(&frames, camera, &format!("{} episode {episode}", dir.display()))?;
+    let all = film_frames(frames, camera, what)?;
     let every = every.unwrap_or_else(|| n.div_ceil(32)).max(1);
     let film: Vec<FilmFrame> = all.into_iter().filter(|f| (f.frame as usize).is_multiple_of(every) || f.highlight).collect();
-    let title = format!("{}  episode {episode}  ({n} frames, every {every}th shown; red: events)", episode_task(&dataset, &frames));
-    filmstrip(&title, &film, *columns, 128, out)?;
-    Ok(format!("{}: {} frames of episode {episode} -> {}", dir.display(), film.len(), out.display()))
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    filmstrip(&format!("{title}  ({n} frames, one in {every} shown; red: marked)"), &film, columns, 128, out)?;
+    Ok(film.len())
 }

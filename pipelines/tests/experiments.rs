@@ -70,6 +70,11 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
         assert_eq!(c.eval.episodes, 2, "{c:?}");
         assert_eq!(c.eval.outcomes.values().sum::<usize>(), 2);
         assert!(c.final_loss.is_finite() && c.training_steps >= 2, "{c:?}");
+        // The first rollout of each outcome, drawn.
+        assert!(c.filmstrips.keys().eq(c.eval.outcomes.keys()), "{c:?}");
+        for path in c.filmstrips.values() {
+            assert!(std::fs::read(dir.path().join(path)).unwrap().starts_with(b"\x89PNG"), "{}", path.display());
+        }
     }
     for file in [
         "report.md",
@@ -104,6 +109,7 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     assert!(stepwise.vlm_ms >= 20.0 * stepwise.questions as f64 / stepwise.chunks as f64, "{stepwise:?}");
     assert!(batched.vlm_ms > 0.0, "{batched:?}");
     let markdown = report.to_markdown();
+    assert!(markdown.contains("## Filmstrips") && markdown.contains("- cube-drop: "), "{markdown}");
     assert!(markdown.contains("## Latency") && markdown.contains("a loopback mock server answering after 20 ms"), "{markdown}");
     assert!(markdown.contains("| wksp+batch+kv |") && markdown.contains("| 49.2 | 1.19x |"), "{markdown}");
     deployed_chunks_observe_what_single_steps_do(dir.path());

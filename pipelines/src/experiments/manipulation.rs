@@ -28,10 +28,12 @@
 //! A rerun reuses every dataset that is up to date, resumes training runs, and skips a cell
 //! whose `cell.json` matches the configuration.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
+use wksp_operators::core::schema::IMAGE_GLOBAL;
 use wksp_operators::dataset::Dataset;
 use wksp_operators::dataset::writer::write_json;
 use wksp_operators::learn::encoder::train as encoder_training;
@@ -204,6 +206,10 @@ pub struct ManipulationCell {
     /// tokens, tell it at each offset from the first true event (on the demos).
     #[serde(default)]
     pub probe: Option<ProbeReport>,
+    /// The first rollout of each outcome as a filmstrip PNG, by outcome, relative to the
+    /// experiment's directory (empty for cells made before filmstrips).
+    #[serde(default)]
+    pub filmstrips: BTreeMap<String, PathBuf>,
 }
 
 /// The experiment's report.
@@ -338,7 +344,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         let method_dir = dir.join(name);
         let training = PolicyTrainingConfig { method, image: features, proprio_dims: 10, ..config.policy.clone() };
         let eval = EvalConfig { labeler: oracle(labeling.keyframe.sample_rate.max(1) as usize), keyframe: labeling.keyframe, ..config.eval.clone() };
-        let (state, summary) = train_and_evaluate(env.as_ref(), &data, training, encoder.as_deref(), &eval, &method_dir)?;
+        let (state, summary, filmstrips) = train_and_evaluate(env.as_ref(), &data, training, encoder.as_deref(), &eval, &method_dir, Some(IMAGE_GLOBAL))?;
         let tail = &state.metrics[state.metrics.len().saturating_sub(100)..];
         let cell = ManipulationCell {
             task: task.to_string(),
@@ -349,6 +355,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
             wall_seconds: started.elapsed().as_secs_f64(),
             fingerprint: fingerprint_of(name),
             probe: memory_probe,
+            filmstrips: filmstrips.into_iter().map(|(outcome, path)| (outcome, Path::new(task).join(name).join(path))).collect(),
         };
         write_json(&method_dir.join("cell.json"), &cell)?;
         log(&format!(
@@ -364,6 +371,9 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
     Ok(cells)
 }
 
+/// The baselines whose memory failure a task's filmstrips show, in order of preference.
+const FILMSTRIP_BASELINES: [&str; 3] = ["vanilla-dp", "history-dp", "keyframe"];
+
 /// The paper's cross-task average success and its standard error, where its text gives them
 /// (section "Results"): `(method, mean, s.e.)`.
 pub const PAPER_AVERAGES: [(&str, f64, f64); 2] = [("wksp", 0.915, 0.022), ("keyframe", 0.668, 0.032)];
@@ -377,6 +387,27 @@ impl ManipulationReport {
         let mean = rates.iter().sum::<f64>() / n.max(1.0);
         let se = if rates.len() > 1 { (rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() / n.sqrt() } else { 0.0 };
         (mean, se)
+    }
+
+    /// Per task, the filmstrips of one Wksp success and one baseline memory failure (the
+    /// paper's figure "filmstrips" shows demonstrations; these are rollouts).
+    fn filmstrips_markdown(&self) -> String {
+        let mut s = String::from(
+            "\n## Filmstrips\n\nPer task, the first Wksp rollout that succeeded and the first memory failure of a baseline (about 32 frames each; red: keyframes, firing decoder slots).\n\n",
+        );
+        for t in &self.config.tasks {
+            let cell = |m: &str| self.cells.iter().find(|x| &x.task == t && x.method == m);
+            let wksp = match cell("wksp").and_then(|c| c.filmstrips.get("success")) {
+                Some(path) => format!("wksp success: ![]({})", path.display()),
+                None => "wksp: no success to show".to_string(),
+            };
+            let failure = FILMSTRIP_BASELINES
+                .iter()
+                .find_map(|m| cell(m).and_then(|c| c.filmstrips.get("memory-error")).map(|p| format!("{m} memory error: ![]({})", p.display())))
+                .unwrap_or_else(|| "no baseline memory error to show".to_string());
+            s.push_str(&format!("- {t}: {wksp}; {failure}\n"));
+        }
+        s
     }
 
     /// Success per task and method with its interval, the cross-task average with its standard
@@ -444,6 +475,7 @@ impl ManipulationReport {
                 x.eval.mean_replan_ms
             ));
         }
+        s.push_str(&self.filmstrips_markdown());
         if let Some(latency) = &self.latency {
             s.push_str("\n## Latency (the paper's table \"latency\")\n\n");
             s.push_str(&latency.to_markdown());

@@ -12,13 +12,19 @@ pub mod label_noise;
 pub mod manipulation;
 pub mod point_goal;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+
+use arrow::array::{Array, AsArray, RecordBatch};
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
+use wksp_operators::core::batch;
+use wksp_operators::core::schema::EPISODE_INDEX;
 use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::dataset::{Dataset, WriterOptions};
-use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, write_results};
+use wksp_operators::learn::policy::recording::EVAL_OUTCOME;
+use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, evaluate_into, write_results};
 use wksp_operators::learn::policy::train::{PolicyRunState, PolicyTrainingConfig, TrainedPolicy};
 use wksp_operators::tasks::Task;
 use wksp_operators::{Error, Result};
@@ -56,7 +62,8 @@ pub fn finished_cell<C: DeserializeOwned>(dir: &Path, current: impl Fn(&C) -> bo
 
 /// One method's cell: trains `training` on the dataset `data` into `dir/policy` (with its
 /// `deployment.json`), then rolls it out on `task` into `dir/eval`; a Wksp policy deploys the
-/// `encoder` run.
+/// `encoder` run. With `filmstrip_camera` (an image task's camera column), the first rollout of
+/// each outcome is drawn as `dir/eval/{outcome}.png`; returned as (outcome, path under `dir`).
 pub fn train_and_evaluate(
     task: &dyn Task,
     data: &Path,
@@ -64,15 +71,48 @@ pub fn train_and_evaluate(
     encoder: Option<&Path>,
     eval: &EvalConfig,
     dir: &Path,
-) -> Result<(PolicyRunState, EvalSummary)> {
+    filmstrip_camera: Option<&str>,
+) -> Result<(PolicyRunState, EvalSummary, BTreeMap<String, PathBuf>)> {
     let run = dir.join("policy");
     let method = training.method.clone();
     let (state, _) = crate::train::train_policy_on(&Dataset::open(data)?, training, &run, &mut |_, _, _| true)?;
     let policy = TrainedPolicy::load(&run)?;
     let deployment = Deployment::for_method(&method, encoder)?;
-    let (results, summary) = evaluate(task, &policy, &deployment, eval, |_, _| {})?;
+    let mut filmstrips = BTreeMap::new();
+    let (results, summary) = match filmstrip_camera {
+        None => evaluate(task, &policy, &deployment, eval, |_, _| {})?,
+        Some(camera) => {
+            // Only the first rollout of each outcome is kept, so memory stays one episode's.
+            let mut first: BTreeMap<String, RecordBatch> = BTreeMap::new();
+            let evaluated = evaluate_into(
+                task,
+                &policy,
+                &deployment,
+                eval,
+                |_, _| {},
+                |frames| {
+                    let outcome = frames
+                        .column_by_name(EVAL_OUTCOME)
+                        .and_then(|c| c.as_string_opt::<i32>())
+                        .filter(|c| !c.is_empty())
+                        .map(|c| c.value(0).to_string())
+                        .ok_or_else(|| Error::Internal(format!("a recorded rollout without its {EVAL_OUTCOME}")))?;
+                    first.entry(outcome).or_insert(frames);
+                    Ok(())
+                },
+            )?;
+            for (outcome, frames) in &first {
+                let path = PathBuf::from("eval").join(format!("{outcome}.png"));
+                let episode = batch::i64_column(frames, EPISODE_INDEX)?.value(0);
+                let title = format!("{} on {}: rollout {episode}, {outcome}", method.name(), task.name());
+                crate::inspect::rollout_filmstrip(frames, camera, &title, &dir.join(&path))?;
+                filmstrips.insert(outcome.clone(), path);
+            }
+            evaluated
+        }
+    };
     write_results(&dir.join("eval"), &results, &summary)?;
-    Ok((state, summary))
+    Ok((state, summary, filmstrips))
 }
 
 /// Checks that every noise rate is a probability.

@@ -255,7 +255,7 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         let training = PolicyTrainingConfig { method, ..config.policy.clone() };
         let eval =
             EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe, ..config.eval.clone() };
-        let (state, summary) = train_and_evaluate(&task, &data, training, encoder.as_deref(), &eval, &method_dir)?;
+        let (state, summary, _) = train_and_evaluate(&task, &data, training, encoder.as_deref(), &eval, &method_dir, None)?;
         let cell = Cell {
             method: name.clone(),
             horizon,
