@@ -1,4 +1,5 @@
-//! Parity with Hugging Face `transformers` (5.27.1) on tiny random DINOv2 and DINOv3 models:
+//! Parity with Hugging Face `transformers` (5.27.1) on tiny random DINOv2 and DINOv3 (ViT and
+//! ConvNeXt) models:
 //! the processor's pixel values (center crop, rescale, normalize) and the model's last hidden
 //! state to 1e-4, and our resize within two 8-bit levels of the processor's. Golden files:
 //! `data/golden/make_dino_golden.py`.
@@ -87,6 +88,34 @@ fn dinov3_matches_transformers() {
     // As a backbone: the 36 patch rows after CLS and 2 registers, over the whole frame.
     assert_eq!(model.grid(24, 24).unwrap(), TokenGrid::full([6, 6]));
     assert!(worst(&flat(model.tokens(&[frame]).unwrap()), &want[3 * 32..]) < 1e-4);
+}
+
+#[test]
+fn dinov3_convnext_matches_transformers() {
+    use wksp_operators::vision::BackboneConfig;
+    use wksp_operators::vision::dinov3_convnext::Dinov3ConvNext;
+    let model = Dinov3ConvNext::load(&golden_dir("dinov3-convnext-tiny")).unwrap();
+    let (want, frame) = parity("dinov3-convnext-tiny", |x| flat(model.forward(x).unwrap()));
+    // As a backbone: the 3x3 positions of the stride-32 grid after the pooled token, 32 wide.
+    assert_eq!(model.grid(96, 96).unwrap(), TokenGrid::full([3, 3]));
+    assert!(worst(&flat(model.tokens(std::slice::from_ref(&frame)).unwrap()), &want[32..]) < 1e-4);
+    // `dinov3:DIR` reads the architecture from config.json, for the plan and for the build.
+    let config = BackboneConfig::parse(&format!("dinov3:{}", golden_dir("dinov3-convnext-tiny").display())).unwrap();
+    assert_eq!(config.token_shape(96, 96).unwrap(), (TokenGrid::full([3, 3]), 32));
+    let built = config.build().unwrap();
+    assert_eq!(built.name(), "dinov3-convnext");
+    assert!(worst(&flat(built.tokens(&[frame]).unwrap()), &want[32..]) < 1e-4);
+    // A frame the grid does not divide: the last partial 32-pixel rows and columns are dropped.
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(golden_dir("dinov3-convnext-tiny")).unwrap().flatten() {
+        std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+    }
+    let processor = dir.path().join("preprocessor_config.json");
+    let text = std::fs::read_to_string(&processor).unwrap().replace("\"height\": 96", "\"height\": 80");
+    std::fs::write(&processor, text).unwrap();
+    let grid = Dinov3ConvNext::load(dir.path()).unwrap().grid(96, 96).unwrap();
+    assert_eq!(grid.grid, [2, 3]);
+    assert!((grid.view[3] - 64.0 / 80.0).abs() < 1e-12, "{grid:?}");
 }
 
 #[test]

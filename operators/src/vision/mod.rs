@@ -10,6 +10,7 @@
 pub mod builtin;
 pub mod dinov2;
 pub mod dinov3;
+pub mod dinov3_convnext;
 pub mod patch;
 pub mod preprocess;
 mod vit;
@@ -65,7 +66,8 @@ pub enum BackboneConfig {
         /// The directory with config.json, model.safetensors, preprocessor_config.json.
         path: std::path::PathBuf,
     },
-    /// DINOv3 (ViT) from a Hugging Face model directory.
+    /// DINOv3 from a Hugging Face model directory: a ViT (`model_type` `dinov3_vit`) or a
+    /// ConvNeXt (`dinov3_convnext`), as its `config.json` says.
     Dinov3 {
         /// The directory with config.json, model.safetensors, preprocessor_config.json.
         path: std::path::PathBuf,
@@ -98,6 +100,7 @@ impl BackboneConfig {
                 Ok((backbone.grid(height, width)?, backbone.dim()))
             }
             Self::Dinov2 { path } => vit::token_shape(path, height, width, "dinov2"),
+            Self::Dinov3 { path } if is_convnext(path)? => dinov3_convnext::token_shape(path, height, width),
             Self::Dinov3 { path } => vit::token_shape(path, height, width, "dinov3"),
         }
     }
@@ -116,9 +119,19 @@ impl BackboneConfig {
         match self {
             Self::Builtin(c) => Ok(Box::new(BuiltinBackbone::new(c.clone())?)),
             Self::Dinov2 { path } => Ok(Box::new(dinov2::Dinov2::load(path)?)),
+            Self::Dinov3 { path } if is_convnext(path)? => Ok(Box::new(dinov3_convnext::Dinov3ConvNext::load(path)?)),
             Self::Dinov3 { path } => Ok(Box::new(dinov3::Dinov3::load(path)?)),
         }
     }
+}
+
+/// Whether the DINOv3 directory `dir` holds a ConvNeXt (its `config.json`'s `model_type`),
+/// not a ViT.
+fn is_convnext(dir: &std::path::Path) -> Result<bool> {
+    let path = dir.join("config.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| crate::core::error::Error::io(&path, e))?;
+    let config: serde_json::Value = serde_json::from_str(&text).map_err(|e| crate::core::error::Error::Json { path: path.clone(), source: e })?;
+    Ok(config["model_type"] == "dinov3_convnext")
 }
 
 /// candle errors inside a backbone, as this crate's error.
