@@ -278,8 +278,8 @@ pub fn sim(episodes: usize) -> Result<()> {
 
 /// `wksp bench --vision`: tokenization throughput with the built-in backbone on CubeDrop frames
 /// at 64x64 (PNG decoding included, as the tokenize stage runs), labeling against a loopback
-/// server that answers in 50 ms (one request in flight versus 16), and DINOv2 ViT-S/14 at
-/// 224x224 (random weights of the real architecture).
+/// server that answers in 50 ms (one request in flight versus 16), and DINOv2 ViT-S/14 and
+/// DINOv3 ConvNeXt-tiny at 224x224 (random weights of the real architectures).
 pub fn vision(repeats: usize) -> Result<()> {
     use std::time::Instant;
     use wksp::operators::core::op::{Stage, drive_episodes};
@@ -357,6 +357,72 @@ pub fn vision(repeats: usize) -> Result<()> {
         1000.0 * t / 8.0,
         times.len()
     );
+
+    let dir = tempfile::tempdir()?;
+    convnext_tiny(dir.path())?;
+    let convnext = wksp::operators::vision::BackboneConfig::Dinov3 { path: dir.path().to_path_buf() }.build()?;
+    convnext.tokens(&frames[..1])?;
+    let times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let start = Instant::now();
+            convnext.tokens(&frames).map(|_| start.elapsed().as_secs_f64())
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    let t = Spread::of(&times).median;
+    println!(
+        "| DINOv3 ConvNeXt-tiny (random weights) at 224x224, batches of 8, patch tokens 49 x 768 | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |",
+        8.0 / t,
+        1000.0 * t / 8.0,
+        times.len()
+    );
+    Ok(())
+}
+
+/// A DINOv3 ConvNeXt-tiny model directory with random weights (the architecture of
+/// `facebook/dinov3-convnext-tiny-pretrain-lvd1689m`: stages of width 96, 192, 384, 768 and
+/// depth 3, 3, 9, 3) and a processor that takes 224 x 224 frames as they are.
+fn convnext_tiny(dir: &std::path::Path) -> Result<()> {
+    use candle_core::{Device, Tensor};
+    let (widths, depths) = ([96usize, 192, 384, 768], [3usize, 3, 9, 3]);
+    let config =
+        json!({"hidden_sizes": widths, "depths": depths, "hidden_act": "gelu", "layer_norm_eps": 1e-6, "num_channels": 3, "model_type": "dinov3_convnext"});
+    std::fs::write(dir.join("config.json"), config.to_string())?;
+    let processor = json!({"do_resize": true, "size": {"height": 224, "width": 224}, "resample": 2, "do_rescale": true, "rescale_factor": 1.0 / 255.0,
+        "do_normalize": true, "image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]});
+    std::fs::write(dir.join("preprocessor_config.json"), processor.to_string())?;
+    let mut shapes: Vec<(String, Vec<usize>)> = vec![("layer_norm.weight".into(), vec![768]), ("layer_norm.bias".into(), vec![768])];
+    for (s, (&c, &depth)) in widths.iter().zip(&depths).enumerate() {
+        let d = format!("stages.{s}.downsample_layers");
+        let (input, kernel) = if s == 0 { (3, 4) } else { (widths[s - 1], 2) };
+        let (conv, norm, norm_width) = if s == 0 { ("0", "1", c) } else { ("1", "0", input) };
+        shapes.extend([
+            (format!("{d}.{conv}.weight"), vec![c, input, kernel, kernel]),
+            (format!("{d}.{conv}.bias"), vec![c]),
+            (format!("{d}.{norm}.weight"), vec![norm_width]),
+            (format!("{d}.{norm}.bias"), vec![norm_width]),
+        ]);
+        for i in 0..depth {
+            let l = format!("stages.{s}.layers.{i}");
+            for (name, shape) in [
+                ("depthwise_conv.weight", vec![c, 1, 7, 7]),
+                ("depthwise_conv.bias", vec![c]),
+                ("layer_norm.weight", vec![c]),
+                ("layer_norm.bias", vec![c]),
+                ("pointwise_conv1.weight", vec![4 * c, c]),
+                ("pointwise_conv1.bias", vec![4 * c]),
+                ("pointwise_conv2.weight", vec![c, 4 * c]),
+                ("pointwise_conv2.bias", vec![c]),
+                ("gamma", vec![c]),
+            ] {
+                shapes.push((format!("{l}.{name}"), shape));
+            }
+        }
+    }
+    let tensors = shapes
+        .into_iter()
+        .map(|(name, shape)| Ok((name, Tensor::randn(0f32, 0.02, shape, &Device::Cpu)?)))
+        .collect::<Result<std::collections::HashMap<_, _>>>()?;
+    candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))?;
     Ok(())
 }
 

@@ -64,7 +64,7 @@ pub enum Command {
     /// Memory probe: how well each feature column tells an episode's hidden variable, by frames
     /// after its first event (held-out ridge classifier, folds by episode).
     Probe(ProbeArgs),
-    /// Figures of a dataset: `events` draws an episode's per-frame labels over time with its events marked.
+    /// Figures of a dataset: `events` draws an episode's per-frame labels over time with its events marked; `decoder` its decoder slots' firing; `tokens` its workspace tokens' principal components.
     Plot(PlotArgs),
     /// Run a whole pipeline described by a TOML file as one timely dataflow.
     Run(RunArgs),
@@ -279,6 +279,34 @@ pub enum PlotFigure {
         /// Episode index.
         #[arg(long, default_value_t = 0)]
         episode: i64,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// One episode's decoder slot existence probabilities per step, the true event onsets and the post-processed events marked (also as OUT.csv).
+    Decoder {
+        /// A dataset with `workspace.token` (an encoded dataset or a recorded rollout), or any dataset the encoder reads with --encoder.
+        dir: PathBuf,
+        /// Episode index.
+        #[arg(long, default_value_t = 0)]
+        episode: i64,
+        /// The encoder run (`wksp train-encoder`) whose decoder reads the tokens; the episode is encoded anew with it.
+        #[arg(long)]
+        encoder: Option<PathBuf>,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// One episode's workspace tokens on their first two principal components over time, beside each frame's mean patch token, events marked (also as OUT.csv).
+    Tokens {
+        /// A dataset with `workspace.token`, or any dataset the encoder reads with --encoder.
+        dir: PathBuf,
+        /// Episode index.
+        #[arg(long, default_value_t = 0)]
+        episode: i64,
+        /// The encoder run to encode the episode with.
+        #[arg(long)]
+        encoder: Option<PathBuf>,
         /// Output PNG.
         #[arg(long)]
         out: PathBuf,

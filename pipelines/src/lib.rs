@@ -18,6 +18,7 @@ pub mod source;
 pub mod stream;
 pub mod train;
 pub mod view;
+pub mod workspace_figures;
 
 pub use config::{CollectConfig, EventsConfig, LabelConfig, PipelineConfig, SourceConfig, StageConfig, TaskConfig};
 pub use run::{Pipeline, Progress, RunSummary, run_pipeline};

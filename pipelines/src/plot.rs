@@ -338,3 +338,106 @@ pub fn event_timeline(title: &str, timeline: &EventTimeline, path: &Path) -> Res
         Ok(())
     })
 }
+
+/// Where an episode's events are, for the workspace figures.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeMarks {
+    /// Frames in the episode.
+    pub frames: usize,
+    /// True event onsets (`privileged.event` turning true).
+    pub onsets: Vec<i64>,
+    /// Post-processed events (frames with `event.index`).
+    pub events: Vec<i64>,
+}
+
+const ONSET_GREEN: RGBColor = RGBColor(44, 160, 44);
+const EVENT_BLUE: RGBColor = RGBColor(31, 119, 180);
+
+/// Each slot's existence probability over the frames (one line per slot), the 0.5 threshold,
+/// and the true onsets (green) and post-processed events (blue) as vertical lines (the paper's
+/// figure "decoder_firing"); PNG at `path`.
+pub fn slot_firing(title: &str, slots: &[Vec<f32>], marks: &EpisodeMarks, path: &Path) -> Result<()> {
+    write_png(path, (1000, 420), |root| {
+        let n = marks.frames.max(1) as f64;
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..n, 0.0f64..1.05)
+            .map_err(plot_err)?;
+        chart.configure_mesh().x_desc("frame").y_desc("p(slot exists)").label_style(("sans-serif", 15)).draw().map_err(plot_err)?;
+        for (lines, color, label) in [(&marks.onsets, ONSET_GREEN, "true event onset"), (&marks.events, EVENT_BLUE, "post-processed event")] {
+            for (i, &e) in lines.iter().enumerate() {
+                let x = e as f64;
+                let series = chart.draw_series(std::iter::once(PathElement::new(vec![(x, 0.0), (x, 1.05)], color.stroke_width(2)))).map_err(plot_err)?;
+                if i == 0 {
+                    series.label(label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                }
+            }
+        }
+        chart.draw_series(std::iter::once(PathElement::new(vec![(0.0, 0.5), (n, 0.5)], BLACK.mix(0.4)))).map_err(plot_err)?;
+        for (k, series) in slots.iter().enumerate() {
+            let color = Palette99::pick(k).to_rgba();
+            chart
+                .draw_series(LineSeries::new(series.iter().enumerate().map(|(t, &p)| (t as f64, f64::from(p))), color.stroke_width(2)))
+                .map_err(plot_err)?
+                .label(format!("slot {k}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        }
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)
+    })
+}
+
+/// A feature's path through its first two principal components over an episode.
+#[derive(Debug, Clone)]
+pub struct TokenPath {
+    /// The feature's name.
+    pub name: String,
+    /// Per frame, its first two component scores.
+    pub points: Vec<[f32; 2]>,
+    /// The two components' shares of the variance.
+    pub shares: [f64; 2],
+}
+
+/// One panel per path: the frames' points joined in time order, coloured from blue (first
+/// frame) to red (last), the true onsets (green) and post-processed events (blue) ringed (the
+/// paper's figure "generalization", right); PNG at `path`.
+pub fn token_paths(title: &str, paths: &[TokenPath], marks: &EpisodeMarks, path: &Path) -> Result<()> {
+    let panels = paths.len().max(1);
+    write_png(path, (520 * panels as u32, 540), |root| {
+        let (header, body) = root.split_vertically(34);
+        header.draw(&Text::new(title.to_string(), (10, 8), ("sans-serif", 18).into_font().color(&BLACK))).map_err(plot_err)?;
+        for (area, p) in body.split_evenly((1, panels)).iter().zip(paths) {
+            let range = |i: usize| {
+                let (lo, hi) = p.points.iter().map(|q| f64::from(q[i])).fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(v), hi.max(v)));
+                let pad = ((hi - lo) * 0.08).max(1e-6);
+                if lo <= hi { (lo - pad)..(hi + pad) } else { -1.0..1.0 }
+            };
+            let mut chart = ChartBuilder::on(area)
+                .caption(&p.name, ("sans-serif", 16))
+                .margin(10)
+                .x_label_area_size(36)
+                .y_label_area_size(50)
+                .build_cartesian_2d(range(0), range(1))
+                .map_err(plot_err)?;
+            chart
+                .configure_mesh()
+                .x_desc(format!("PC1 ({:.0}%)", 100.0 * p.shares[0]))
+                .y_desc(format!("PC2 ({:.0}%)", 100.0 * p.shares[1]))
+                .label_style(("sans-serif", 13))
+                .draw()
+                .map_err(plot_err)?;
+            let n = p.points.len().max(2) as f64 - 1.0;
+            let color = |t: usize| HSLColor(0.66 * (1.0 - t as f64 / n), 0.8, 0.45);
+            let at = |t: usize| (f64::from(p.points[t][0]), f64::from(p.points[t][1]));
+            chart.draw_series((1..p.points.len()).map(|t| PathElement::new(vec![at(t - 1), at(t)], color(t).stroke_width(2)))).map_err(plot_err)?;
+            chart.draw_series((0..p.points.len()).map(|t| Circle::new(at(t), 2, color(t).filled()))).map_err(plot_err)?;
+            for (frames, ring) in [(&marks.onsets, ONSET_GREEN), (&marks.events, EVENT_BLUE)] {
+                let shown = frames.iter().filter_map(|&e| usize::try_from(e).ok()).filter(|&t| t < p.points.len());
+                chart.draw_series(shown.map(|t| Circle::new(at(t), 7, ring.stroke_width(2)))).map_err(plot_err)?;
+            }
+        }
+        Ok(())
+    })
+}

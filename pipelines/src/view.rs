@@ -114,13 +114,13 @@ pub fn episode_view(request: &ViewRequest) -> Result<String> {
 
 /// An episode's workspace tokens (rows of `dim`) and the decoder's slot probabilities (rows of
 /// `slots`), each where known.
-struct Workspace {
-    tokens: Option<(Vec<f32>, usize)>,
-    slots: Option<(Vec<f32>, usize)>,
+pub(crate) struct Workspace {
+    pub tokens: Option<(Vec<f32>, usize)>,
+    pub slots: Option<(Vec<f32>, usize)>,
 }
 
 /// The tokens and slot probabilities a recorded rollout or an encoded dataset holds, if any.
-fn recorded_workspace(frames: &RecordBatch) -> Result<Option<Workspace>> {
+pub(crate) fn recorded_workspace(frames: &RecordBatch) -> Result<Option<Workspace>> {
     let tokens = frames.column_by_name(WORKSPACE_TOKEN).is_some().then(|| batch::f32_vector_rows(frames, WORKSPACE_TOKEN)).transpose()?;
     let slots = crate::inspect::slot_probability_rows(frames)?;
     Ok((tokens.is_some() || slots.is_some()).then_some(Workspace { tokens, slots }))
@@ -128,7 +128,7 @@ fn recorded_workspace(frames: &RecordBatch) -> Result<Option<Workspace>> {
 
 /// The episode embedded by the encoder of `run` (the encode stage itself, seed 0 like `wksp
 /// encode`'s default) and read by its decoder.
-fn encoded_workspace(run: &Path, frames: &RecordBatch, what: &str) -> Result<Workspace> {
+pub(crate) fn encoded_workspace(run: &Path, frames: &RecordBatch, what: &str) -> Result<Workspace> {
     // The stage appends its own token column: drop a recorded one first.
     let keep: Vec<usize> =
         (0..frames.num_columns()).filter(|&i| ![WORKSPACE_TOKEN, SLOT_PROBABILITY].contains(&frames.schema().field(i).name().as_str())).collect();

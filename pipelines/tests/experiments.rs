@@ -113,6 +113,7 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     assert!(markdown.contains("## Latency") && markdown.contains("a loopback mock server answering after 20 ms"), "{markdown}");
     assert!(markdown.contains("| wksp+batch+kv |") && markdown.contains("| 49.2 | 1.19x |"), "{markdown}");
     deployed_chunks_observe_what_single_steps_do(dir.path());
+    the_workspace_figures_draw_an_encoded_episode(dir.path());
     assert!(markdown.contains("| cube-drop |") && markdown.contains("average (± s.e.)"), "{markdown}");
     assert!(markdown.contains("64-wide attention pooler trained with the policy"), "{markdown}");
     let saved: ManipulationReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
@@ -140,6 +141,39 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     let again = run_manipulation_experiment(&config, dir.path(), &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     assert_eq!(again.cells, report.cells);
     assert_eq!(logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count(), 4);
+}
+
+/// `wksp plot decoder` and `wksp plot tokens` on the experiment's encoded demos: a PNG and a
+/// CSV with a row per frame, the tokens from the dataset or encoded anew by the encoder run.
+fn the_workspace_figures_draw_an_encoded_episode(dir: &std::path::Path) {
+    use wksp_pipelines::workspace_figures::{WorkspaceFigureRequest, decoder_firing, token_trajectory};
+    let encoded = dir.join("cube-drop/demos-encoded");
+    let frames = wksp_operators::dataset::Dataset::open(&encoded).unwrap().read_episodes().next().unwrap().unwrap().num_rows();
+    let slots = 4; // the test preset's salient_max_size
+    for (encoder, figure) in [(None, "tokens"), (Some(dir.join("cube-drop/encoder")), "tokens"), (Some(dir.join("cube-drop/encoder")), "decoder")] {
+        let out = dir.join(format!("{figure}-{}.png", encoder.is_some()));
+        let request = WorkspaceFigureRequest { dir: encoded.clone(), episode: 0, encoder, out: out.clone() };
+        let line = if figure == "decoder" { decoder_firing(&request) } else { token_trajectory(&request) }.unwrap();
+        assert!(std::fs::read(&out).unwrap().starts_with(b"\x89PNG"), "{line}");
+        let csv = std::fs::read_to_string(out.with_extension("csv")).unwrap();
+        let header = csv.lines().next().unwrap();
+        let want = if figure == "decoder" {
+            (0..slots).fold("frame".to_string(), |h, k| format!("{h},slot_{k}"))
+        } else {
+            "frame,token_pc1,token_pc2,camera_pc1,camera_pc2".into()
+        };
+        assert_eq!((header, csv.lines().count()), (want.as_str(), frames + 1), "{line}");
+        assert!(csv.lines().skip(1).all(|l| l.split(',').skip(1).all(|v| v.parse::<f32>().is_ok_and(f32::is_finite))), "{csv}");
+    }
+    // The dataset's own tokens and the encoder's agree (the encode stage's seed 0).
+    let [own, anew] = ["tokens-false.csv", "tokens-true.csv"].map(|f| std::fs::read_to_string(dir.join(f)).unwrap());
+    assert_eq!(own, anew);
+    // Demos without tokens need the encoder; a decoder figure needs it for slot probabilities.
+    let request = WorkspaceFigureRequest { dir: dir.join("cube-drop/demos"), episode: 0, encoder: None, out: dir.join("x.png") };
+    let err = decoder_firing(&request).unwrap_err().to_string();
+    assert!(err.contains("demos episode 0") && err.contains("--encoder"), "{err}");
+    let request = WorkspaceFigureRequest { dir: encoded, encoder: None, ..request };
+    assert!(decoder_firing(&request).unwrap_err().to_string().contains("--encoder"));
 }
 
 /// The experiment's Wksp and pooled VanillaDP policies observe a chunk of steps at once (one
