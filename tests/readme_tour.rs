@@ -44,8 +44,8 @@ fn substitute(args: &[String], repo: &Path) -> Option<Vec<String>> {
         return to("wksp point EV --pointer oracle --jitter-px 2 --drop-rate 0.1 --task cube-drop --out PT"); // no pointing server: the line's alternative
     }
     if line.contains("dinov3:") {
-        // No downloaded weights: the tiny DINOv3 directory of the goldens, on the 64x64 frames.
-        let dino = repo.join("data/golden/dinov3-tiny");
+        // No downloaded weights: the tiny DINOv3 ConvNeXt directory of the goldens, on the 64x64 frames.
+        let dino = repo.join("data/golden/dinov3-convnext-tiny");
         return Some(vec![
             "wksp".into(),
             "tokenize".into(),

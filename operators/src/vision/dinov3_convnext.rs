@@ -77,9 +77,12 @@ impl Block {
 
     /// `[B, C, H, W] -> [B, C, H, W]`.
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = depthwise_conv7(x, &self.depthwise.0, &self.depthwise.1)?.permute((0, 2, 3, 1))?;
-        let h = self.down.forward(&self.up.forward(&self.norm.forward(&h)?)?.gelu_erf()?)?.broadcast_mul(&self.gamma)?;
-        x + h.permute((0, 3, 1, 2))?
+        let (b, c, h, w) = x.dims4()?;
+        // Positions as the rows of one matrix: one large matmul per pointwise layer (candle
+        // runs a 4-D input's matmul as one small matmul per leading index).
+        let rows = depthwise_conv7(x, &self.depthwise.0, &self.depthwise.1)?.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
+        let rows = self.down.forward(&self.up.forward(&self.norm.forward(&rows)?)?.gelu_erf()?)?.broadcast_mul(&self.gamma)?;
+        x + rows.reshape((b, h, w, c))?.permute((0, 3, 1, 2))?
     }
 }
 
