@@ -896,6 +896,9 @@ pub struct EvalArgs {
     /// keyframe: false-positive rate of the labeler in the loop (default: the training labels' rate, from RUN/deployment.json).
     #[arg(long)]
     pub false_positive_rate: Option<f64>,
+    /// keyframe on `openai` labels: the OpenAI-compatible server (base URL) of the VLM asked in the loop, the training labels' model and prompts (from RUN/deployment.json).
+    #[arg(long, conflicts_with = "server")]
+    pub vlm_endpoint: Option<String>,
     /// keyframe: false-negative rate of the labeler in the loop (default: the training labels' rate).
     #[arg(long)]
     pub false_negative_rate: Option<f64>,

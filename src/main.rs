@@ -350,6 +350,7 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
                 seed: args.seed,
                 false_positive_rate: args.false_positive_rate,
                 false_negative_rate: args.false_negative_rate,
+                vlm_endpoint: args.vlm_endpoint.clone(),
                 keyframe: KeyframeFlags {
                     ignore_before: args.ignore_before,
                     sample_rate: args.sample_rate,

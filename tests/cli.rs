@@ -1102,3 +1102,48 @@ fn relabel_corrects_one_frame_in_place_and_names_a_bad_correction() {
     let err = fails(&["relabel", s(&events), "--episode", "1", "--frame", "0", "--answer", "maybe"]);
     assert!(err.contains("--answer maybe"), "{err}");
 }
+
+#[test]
+fn a_keyframe_policy_on_vlm_labels_asks_its_vlm_in_the_loop() {
+    use wksp::operators::stages::label::openai::mock::{MockVlm, MockVlmConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    std::fs::write(d("task.toml"), "target = 1\nmax_steps = 30\n[station]\nimage_size = 32\n").unwrap();
+    ok(&["collect", "--task", "cube-drop", "--config", s(&d("task.toml")), "--episodes", "3", "--seed", "3", "--out", s(&d("demos"))]);
+    let server = MockVlm::start(MockVlmConfig::default()).unwrap();
+    let (demos, policy, task) = (d("demos"), d("policy"), d("task.toml"));
+    let label = ["label", s(&demos), "--labeler", "openai", "--endpoint", server.url(), "--model", "mock", "--prompts", "cube-drop"];
+    ok(&[&label[..], &["--sample-rate", "5", "--cache-dir", s(&d("cache")), "--out", s(&d("labels"))]].concat());
+    ok(&["events", s(&d("labels")), "--rule", "keyframe", "--task", "cube-drop", "--out", s(&d("keyframes"))]);
+    ok(&["train-policy", s(&d("keyframes")), "--method", "keyframe", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
+    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("policy/deployment.json")).unwrap()).unwrap();
+    assert_eq!(
+        (record["vlm"]["client"]["model"].as_str(), record["vlm"]["sample_rate"].as_u64(), record["labeler"].is_null()),
+        (Some("mock"), Some(5), true),
+        "{record}"
+    );
+    // Without a server to ask, eval says which flag gives it (it used to fall back to the oracle).
+    let eval = ["eval", s(&policy), "--task", "cube-drop", "--task-config", s(&task), "--episodes", "2"];
+    let err = fails(&[&eval[..], &["--out", s(&d("eval0"))]].concat());
+    assert!(err.contains("--vlm-endpoint") && err.contains("mock"), "{err}");
+    // With one, every sampled step of every rollout asks it about that step's frame.
+    let before = server.stats().requests.load(std::sync::atomic::Ordering::SeqCst);
+    ok(&[&eval[..], &["--vlm-endpoint", server.url(), "--out", s(&d("eval"))]].concat());
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("eval/summary.json")).unwrap()).unwrap();
+    let steps: u64 = {
+        use arrow::array::AsArray;
+        let file = std::fs::File::open(d("eval/episodes.parquet")).unwrap();
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+        let batches: Vec<_> = reader.map(Result::unwrap).collect();
+        batches
+            .iter()
+            .flat_map(|b| b.column_by_name("steps").unwrap().as_primitive::<arrow::datatypes::Int64Type>().values().to_vec())
+            .map(|n| (n as u64).div_ceil(5))
+            .sum()
+    };
+    let asked = server.stats().requests.load(std::sync::atomic::Ordering::SeqCst) - before;
+    assert_eq!((asked, summary["episodes"].as_u64()), (steps, Some(2)), "one question per sampled step: {summary}");
+    // The policy server refuses such a policy instead of answering with the oracle.
+    let err = fails(&["serve", s(&policy), "--listen", "127.0.0.1:0"]);
+    assert!(err.contains("wksp eval --vlm-endpoint"), "{err}");
+}

@@ -18,6 +18,7 @@ use wksp_operators::learn::policy::rollout_source::{RolloutProgress, RolloutSour
 use wksp_operators::learn::policy::train::TrainedPolicy;
 use wksp_operators::stages::events::KeyframeConfig;
 use wksp_operators::stages::label::OracleLabelerConfig;
+use wksp_operators::stages::label::openai::{ClientConfig, OpenAiLabelerConfig};
 use wksp_operators::tasks::TaskConfig;
 use wksp_operators::{Error, Result};
 
@@ -40,6 +41,8 @@ pub struct EvalRequest {
     pub false_negative_rate: Option<f64>,
     /// Keyframe: rule settings, each of which must agree with the recorded rule.
     pub keyframe: KeyframeFlags,
+    /// Keyframe on `openai` labels: the server (base URL) of the VLM asked in the loop.
+    pub vlm_endpoint: Option<String>,
     /// Rollouts alive at once, per worker (a wave is replanned in one batch).
     pub wave: usize,
     /// Worker threads the waves are spread over (the results do not depend on it).
@@ -66,6 +69,26 @@ pub struct LoadedPolicy {
     pub labeler: OracleLabelerConfig,
     /// Keyframe: the rule run on its answers.
     pub keyframe: KeyframeConfig,
+    /// Keyframe on `openai` labels: the training labels' VLM settings (model, prompts, sample
+    /// rate, camera; the server is the caller's to give, [`LoadedPolicy::in_loop_vlm`]).
+    pub vlm: Option<OpenAiLabelerConfig>,
+}
+
+impl LoadedPolicy {
+    /// The VLM to ask in the loop, at `endpoint`: None for a policy on oracle labels (or none);
+    /// an error for a policy on `openai` labels without a server to ask.
+    pub fn in_loop_vlm(&self, endpoint: Option<&str>) -> Result<Option<OpenAiLabelerConfig>> {
+        match (&self.vlm, endpoint) {
+            (None, _) => Ok(None),
+            (Some(vlm), Some(url)) => {
+                Ok(Some(OpenAiLabelerConfig { client: ClientConfig { endpoints: vec![url.to_string()], ..vlm.client.clone() }, ..vlm.clone() }))
+            }
+            (Some(vlm), None) => Err(Error::Config(format!(
+                "the policy's keyframes came from the VLM {} (labels of `wksp label --labeler openai`): give the server to ask in the loop (--vlm-endpoint URL)",
+                vlm.client.model
+            ))),
+        }
+    }
 }
 
 /// Loads the policy run `dir` for deployment: `encoder` overrides the recorded encoder run,
@@ -92,7 +115,7 @@ pub fn load_policy(
         burst_frames: trained.burst_frames,
     };
     let keyframe = record.keyframe(keyframe, dir)?;
-    Ok(LoadedPolicy { policy, deployment, encoder, labeler, keyframe })
+    Ok(LoadedPolicy { policy, deployment, encoder, labeler, keyframe, vlm: record.vlm })
 }
 
 /// Runs `request` as a dataflow on `request.workers` threads (the rollouts of [`RolloutSource`],
@@ -106,9 +129,11 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
         return Err(Error::Config("no rollouts to record (--episodes 0)".into()));
     }
     let task = request.task.build()?;
-    let LoadedPolicy { policy, deployment, encoder, labeler, keyframe } =
+    let loaded =
         load_policy(&request.policy, request.encoder.as_deref(), request.false_positive_rate, request.false_negative_rate, request.keyframe, request.seed)?;
-    let config = EvalConfig { episodes: request.episodes, seed: request.seed, labeler, keyframe, wave: request.wave };
+    let vlm = loaded.in_loop_vlm(request.vlm_endpoint.as_deref())?;
+    let LoadedPolicy { policy, deployment, encoder, labeler, keyframe, .. } = loaded;
+    let config = EvalConfig { episodes: request.episodes, seed: request.seed, labeler, keyframe, vlm, wave: request.wave };
     let method = policy.run.conditioning.method.clone();
     let camera = match request.videos {
         0 => None,

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use wksp_operators::core::schema::IMAGE_GLOBAL;
 use wksp_operators::learn::policy::deployment::KeyframeFlags;
 use wksp_operators::learn::policy::latency::{LatencyMeasurement, LatencyVariant, VlmQuestions, measure_latency};
-use wksp_operators::learn::policy::memory::KeyframeLoop;
+use wksp_operators::learn::policy::memory::{InLoopVlm, KeyframeLoop};
 use wksp_operators::learn::policy::session::Controller;
 use wksp_operators::stages::label::openai::mock::{MockVlm, MockVlmConfig};
 use wksp_operators::stages::label::openai::{ClientConfig, PromptsConfig, VlmClient};
@@ -89,10 +89,15 @@ pub fn measure(policies: &[PathBuf], task: &TaskConfig, config: &LatencyConfig) 
     let prompts = PromptsConfig { task: task.name().to_string(), ..Default::default() }.resolve("latency").ok();
     let mut rows = Vec::new();
     for dir in policies {
-        let LoadedPolicy { policy, deployment, labeler, keyframe, .. } = load_policy(dir, None, None, None, KeyframeFlags::default(), config.seed)?;
+        let loaded = load_policy(dir, None, None, None, KeyframeFlags::default(), config.seed)?;
+        // A Keyframe policy on VLM labels asks its VLM in the loop, here the timed server: its
+        // replies are then part of the perception time.
+        let in_loop = loaded.in_loop_vlm(client_config.endpoints.first().map(String::as_str))?.map(|v| InLoopVlm::new(&v)).transpose()?;
+        let LoadedPolicy { policy, deployment, labeler, keyframe, .. } = loaded;
         let method = policy.run.conditioning.method.name().to_string();
         for variant in LatencyVariant::for_method(&method) {
-            let controller = Controller::new(&policy, &deployment, KeyframeLoop { labeler: &labeler, rule: &keyframe }, format!("task {}", task.name()))?;
+            let keyframe = KeyframeLoop { labeler: &labeler, rule: &keyframe, vlm: in_loop.as_ref() };
+            let controller = Controller::new(&policy, &deployment, keyframe, format!("task {}", task.name()))?;
             let controller = if variant.kv_cache { controller } else { controller.without_encoder_cache() };
             let questions = prompts.as_ref().map(|prompts| VlmQuestions { client: &client, prompts, camera: IMAGE_GLOBAL });
             let questions = questions.filter(|_| env_task.schema().field_with_name(IMAGE_GLOBAL).is_ok());

@@ -197,7 +197,7 @@ fn deployed_chunks_observe_what_single_steps_do(dir: &std::path::Path) {
     };
     for method in ["vanilla-dp", "wksp"] {
         let loaded = wksp_pipelines::eval::load_policy(&dir.join(format!("cube-drop/{method}/policy")), None, None, None, KeyframeFlags::default(), 1).unwrap();
-        let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe };
+        let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe, vlm: None };
         let controller = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "test").unwrap();
         let uncached = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "test").unwrap().without_encoder_cache();
         let (mut one, mut chunked, mut reencoded) = (controller.session(1, 0).unwrap(), controller.session(1, 0).unwrap(), uncached.session(1, 0).unwrap());

@@ -16,6 +16,7 @@ use crate::dataset::Dataset;
 use crate::dataset::writer::write_json;
 use crate::stages::events::KeyframeConfig;
 use crate::stages::label::OracleLabelerConfig;
+use crate::stages::label::openai::OpenAiLabelerConfig;
 
 /// The record's file in a policy run directory.
 pub const DEPLOYMENT_PATH: &str = "deployment.json";
@@ -28,6 +29,11 @@ pub struct DeploymentRecord {
     pub keyframe: Option<KeyframeConfig>,
     /// Keyframe: the oracle labeler of the training data's (last) label stage.
     pub labeler: Option<OracleLabelerConfig>,
+    /// Keyframe: the `openai` labeler of the training data's (last) label stage, as its
+    /// provenance records it (model, prompts, sample rate, camera; not the servers), which
+    /// deployment asks in the loop.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vlm: Option<OpenAiLabelerConfig>,
     /// Wksp: the encoder run of the training data's encode stage.
     pub encoder: Option<PathBuf>,
 }
@@ -40,6 +46,11 @@ impl DeploymentRecord {
             Memory::Keyframes => Self {
                 keyframe: last("events").filter(|c| c["rule"] == "keyframe").and_then(|c| serde_json::from_value(c["keyframe"].clone()).ok()),
                 labeler: last("label").filter(|c| c["labeler"] == "oracle").and_then(|c| serde_json::from_value(c["oracle"].clone()).ok()),
+                vlm: last("label").filter(|c| c["labeler"] == "openai").and_then(|c| {
+                    let mut c = c.clone();
+                    c.as_object_mut()?.remove("labeler");
+                    serde_json::from_value(c).ok()
+                }),
                 encoder: None,
             },
             // Absolute where it can be: the record is read from wherever eval runs.

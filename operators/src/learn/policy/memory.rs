@@ -24,9 +24,10 @@ use crate::models::transformer::KvCache;
 use crate::models::workspace::ObservationInput;
 use crate::stages::events::KeyframeConfig;
 use crate::stages::events::keyframe::KeyframeState;
+use crate::stages::label::openai::{ChatRequest, ClientConfig, OpenAiLabelerConfig, PromptsConfig, VlmClient, parse_yes_no};
 use crate::stages::label::{OracleLabelerConfig, mix};
 use crate::tasks::recorder::FrameValue;
-use crate::vision::Backbone;
+use crate::vision::{Backbone, RgbImage};
 
 /// What a method needs besides the policy at deployment, by its [`Memory`].
 pub enum Deployment {
@@ -67,10 +68,48 @@ pub trait RolloutMemory: Send {
 /// Where the Keyframe memory comes from at deployment.
 #[derive(Clone, Copy)]
 pub struct KeyframeLoop<'a> {
-    /// The labeler asked in the loop.
+    /// The labeler asked in the loop (unless `vlm` is given).
     pub labeler: &'a OracleLabelerConfig,
     /// The rule run on its answers.
     pub rule: &'a KeyframeConfig,
+    /// A VLM asked in the loop instead of the oracle: what a policy trained on `openai` labels
+    /// deploys with.
+    pub vlm: Option<&'a InLoopVlm>,
+}
+
+impl KeyframeLoop<'_> {
+    /// Ask every this many steps: the VLM's labeler's rate, else the oracle's.
+    pub fn sample_rate(&self) -> usize {
+        self.vlm.map_or(self.labeler.sample_rate, |v| v.sample_rate).max(1)
+    }
+}
+
+/// A VLM behind an OpenAI-compatible server, asked the training labels' event question about
+/// the camera's frame on the sampled steps of a Keyframe rollout.
+pub struct InLoopVlm {
+    client: VlmClient,
+    prompts: PromptsConfig,
+    /// The camera column shown to the model.
+    pub camera: String,
+    sample_rate: usize,
+}
+
+impl InLoopVlm {
+    /// The client of `config` (the label stage's settings; no reply cache: a rollout's frames
+    /// are new) with its prompts resolved.
+    pub fn new(config: &OpenAiLabelerConfig) -> Result<Self> {
+        let what = "keyframe: the VLM in the loop";
+        let client = VlmClient::new(&ClientConfig { cache_dir: Default::default(), ..config.client.clone() }, 0, what)?;
+        Ok(Self { client, prompts: config.prompts.resolve(what)?, camera: config.camera.clone(), sample_rate: config.sample_rate.max(1) })
+    }
+
+    /// The model's answer about step `t`'s frame; None for a reply that says neither yes nor no
+    /// (the step stays unlabeled, as the label stage leaves such a frame).
+    fn ask(&self, frame: &RgbImage, t: usize) -> Result<Option<bool>> {
+        let png = crate::sim::camera::encode_png(&frame.pixels, frame.width, frame.height);
+        let reply = self.client.complete(&ChatRequest { prompt: &self.prompts.event_prompt(t as i64), png: &png })?;
+        Ok(parse_yes_no(&reply))
+    }
 }
 
 impl Deployment {
@@ -131,6 +170,7 @@ impl Deployment {
             Self::Keyframe => Box::new(KeyframeMemory {
                 state: KeyframeState::new(keyframe.rule),
                 labeler: OracleLabelerConfig { seed: labeler_seed, ..keyframe.labeler.clone() },
+                vlm: keyframe.vlm,
                 rule: keyframe.rule,
                 episode,
             }),
@@ -158,26 +198,33 @@ impl RolloutMemory for NoMemory {
     }
 }
 
-/// The labeler answers on its sampled frames; the causal rule keeps its FIFO.
+/// The labeler (the oracle, or a VLM) answers on its sampled frames; the causal rule keeps its
+/// FIFO.
 struct KeyframeMemory<'a> {
     state: KeyframeState,
     labeler: OracleLabelerConfig,
+    vlm: Option<&'a InLoopVlm>,
     rule: &'a KeyframeConfig,
     episode: i64,
 }
 
 impl RolloutMemory for KeyframeMemory<'_> {
     fn observe(&mut self, sensors: &dyn Sensors, t: usize, _: &[f32], history: &mut History) -> Result<()> {
-        let labeler = &self.labeler;
-        let sampled = t.is_multiple_of(labeler.sample_rate.max(1));
-        let label = match sampled {
-            true => {
+        let rate = self.vlm.map_or(self.labeler.sample_rate, |v| v.sample_rate).max(1);
+        let label = match (t.is_multiple_of(rate), self.vlm) {
+            (false, _) => None,
+            (true, Some(vlm)) => {
+                let frame = sensors
+                    .frame(&vlm.camera)
+                    .ok_or_else(|| Error::Config(format!("step {t}: a keyframe policy's VLM sees {}, but no such camera frame was given", vlm.camera)))?;
+                vlm.ask(&frame, t)?
+            }
+            (true, None) => {
                 let truth = sensors
                     .event()
                     .ok_or_else(|| Error::Config(format!("step {t}: a keyframe policy needs the event answer on its labeler's sampled steps")))?;
-                Some(labeler.answer(truth, self.episode, t as i64))
+                Some(self.labeler.answer(truth, self.episode, t as i64))
             }
-            false => None,
         };
         self.state.push(self.rule, t as i64, label);
         history.memory.push(self.state.memory());

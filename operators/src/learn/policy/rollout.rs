@@ -25,7 +25,7 @@ use arrow::array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, S
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use serde::{Deserialize, Serialize};
 
-use super::memory::KeyframeLoop;
+use super::memory::{InLoopVlm, KeyframeLoop};
 use super::recording;
 use super::session::{Controller, EnvSensors, Session};
 use super::train::TrainedPolicy;
@@ -35,6 +35,7 @@ use crate::core::error::{Error, Result};
 use crate::dataset::writer::{write_json, write_parquet};
 use crate::stages::events::KeyframeConfig;
 use crate::stages::label::OracleLabelerConfig;
+use crate::stages::label::openai::OpenAiLabelerConfig;
 use crate::tasks::recorder::{FrameRecorder, FrameValue};
 use crate::tasks::{Env, Outcome, Task, episode_seed};
 
@@ -50,6 +51,10 @@ pub struct EvalConfig {
     pub labeler: OracleLabelerConfig,
     /// Keyframe: the rule run on its answers (as in training).
     pub keyframe: KeyframeConfig,
+    /// Keyframe: a VLM asked in the loop instead of `labeler` (a policy trained on `openai`
+    /// labels: the label stage's settings with the server to ask).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vlm: Option<OpenAiLabelerConfig>,
     /// Rollouts alive at once (their environments, encoder caches and recorded frames):
     /// episodes run in waves of this many, which bounds memory. A rollout's noise is its own, so the
     /// wave changes only the last bits of the network's batched arithmetic.
@@ -63,7 +68,7 @@ fn default_wave() -> usize {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { episodes: 100, seed: 1_000_003, labeler: OracleLabelerConfig::default(), keyframe: KeyframeConfig::default(), wave: default_wave() }
+        Self { episodes: 100, seed: 1_000_003, labeler: OracleLabelerConfig::default(), keyframe: KeyframeConfig::default(), vlm: None, wave: default_wave() }
     }
 }
 
@@ -176,7 +181,9 @@ fn run(
     mut record: Option<&mut dyn FnMut(RecordBatch) -> Result<()>>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<EpisodeResult>, EvalSummary)> {
-    let controller = Controller::new(policy, deployment, KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe }, format!("task {}", task.name()))?;
+    let vlm = config.vlm.as_ref().map(InLoopVlm::new).transpose()?;
+    let keyframe = KeyframeLoop { labeler: &config.labeler, rule: &config.keyframe, vlm: vlm.as_ref() };
+    let controller = Controller::new(policy, deployment, keyframe, format!("task {}", task.name()))?;
     let method = &policy.run.conditioning.method;
     let step_schema = if record.is_some() { Some(recording::step_schema(task, method, deployment.encoder_shape())?) } else { None };
     let mut results = Vec::with_capacity(config.episodes);

@@ -22,7 +22,7 @@ use std::sync::{Arc, Mutex};
 
 use arrow::datatypes::{Schema, SchemaRef};
 
-use super::memory::{Deployment, KeyframeLoop};
+use super::memory::{Deployment, InLoopVlm, KeyframeLoop};
 use super::recording;
 use super::rollout::{EpisodeResult, EvalConfig, run_wave, waves};
 use super::session::Controller;
@@ -40,6 +40,8 @@ pub struct RolloutSource {
     policy: Arc<TrainedPolicy>,
     deployment: Arc<Deployment>,
     config: EvalConfig,
+    /// Keyframe: the VLM in the loop that `config.vlm` names.
+    vlm: Option<InLoopVlm>,
     /// The recorded frames' schema before `eval.outcome`; None when not recording.
     step_schema: Option<SchemaRef>,
     /// What flows: the recording's schema, or none.
@@ -66,6 +68,7 @@ impl RolloutSource {
             task,
             policy,
             deployment,
+            vlm: config.vlm.as_ref().map(InLoopVlm::new).transpose()?,
             config,
             step_schema,
             schema,
@@ -94,7 +97,7 @@ impl FrameSource for RolloutSource {
     }
 
     fn items(&self, worker: usize, peers: usize) -> Result<Box<dyn Iterator<Item = Result<SourceItem>> + '_>> {
-        let keyframe = KeyframeLoop { labeler: &self.config.labeler, rule: &self.config.keyframe };
+        let keyframe = KeyframeLoop { labeler: &self.config.labeler, rule: &self.config.keyframe, vlm: self.vlm.as_ref() };
         let controller = Controller::new(&self.policy, &self.deployment, keyframe, format!("task {}", self.task.name()))?;
         let mine: Vec<_> = waves(&self.config)?.into_iter().skip(worker).step_by(peers.max(1)).collect();
         Ok(Box::new(mine.into_iter().flat_map(move |wave| {

@@ -151,17 +151,28 @@ impl<'a> Controller<'a> {
         if let Some(camera) = self.deployment.camera() {
             cameras.push(camera.to_string());
         }
+        if let Some(vlm) = self.keyframe.vlm.filter(|_| matches!(self.deployment, Deployment::Keyframe))
+            && !cameras.contains(&vlm.camera)
+        {
+            cameras.push(vlm.camera.clone());
+        }
         cameras
     }
 
-    /// Whether the method reads the event answer (Keyframe's in-loop labeler).
+    /// Whether the method reads the event answer (Keyframe's in-loop oracle; a VLM in the
+    /// loop reads the frame instead).
     pub fn needs_event(&self) -> bool {
-        matches!(self.deployment, Deployment::Keyframe)
+        matches!(self.deployment, Deployment::Keyframe) && self.keyframe.vlm.is_none()
     }
 
-    /// The steps on which a Keyframe policy reads the event answer: every this many.
+    /// Whether a VLM answers in the loop (Keyframe on `openai` labels).
+    pub fn asks_vlm(&self) -> bool {
+        matches!(self.deployment, Deployment::Keyframe) && self.keyframe.vlm.is_some()
+    }
+
+    /// The steps on which a Keyframe policy's labeler answers: every this many.
     pub fn event_every(&self) -> usize {
-        self.keyframe.labeler.sample_rate.max(1)
+        self.keyframe.sample_rate()
     }
 
     /// A fresh session for episode `episode` of a run seeded with `seed`.
