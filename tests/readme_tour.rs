@@ -85,10 +85,8 @@ fn shrink(mut args: Vec<String>, dir: &Path) -> Vec<String> {
     if verb == "eval" && !has(&args, "--episodes") {
         args.extend(["--episodes".into(), "2".into()]);
     }
-    if verb == "eval" || verb == "latency" {
-        if has(&args, "--task") {
-            args.extend(["--max-steps".into(), "20".into()]);
-        }
+    if (verb == "eval" || verb == "latency") && has(&args, "--task") {
+        args.extend(["--max-steps".into(), "20".into()]);
     }
     if verb == "experiment" && args[2] == "point-goal" {
         let config = dir.join("tiny-experiment.toml");

@@ -208,7 +208,7 @@ fn deployed_chunks_observe_what_single_steps_do(dir: &std::path::Path) {
             controller.observe(&mut one, &EnvSensors(env.as_ref()), t, &raw).unwrap();
             uncached.observe(&mut reencoded, &EnvSensors(env.as_ref()), t, &raw).unwrap();
             captured.push((CapturedSensors::capture(env.as_ref(), &controller.cameras()), raw));
-            env.step(&vec![0.0; 10]);
+            env.step(&[0.0; 10]);
         }
         let sensors: Vec<&dyn Sensors> = captured.iter().map(|(c, _)| c as &dyn Sensors).collect();
         let raws: Vec<&[f32]> = captured.iter().map(|(_, r)| r.as_slice()).collect();
