@@ -810,7 +810,7 @@ fn pooler_of_width<S: serde::Serializer>(dim: &Option<usize>, s: S) -> Result<S:
 
 #[derive(Args)]
 pub struct LatencyArgs {
-    /// `wksp train-policy` run directories, one per method (vanilla-dp first gives the relative column its unit).
+    /// `wksp train-policy` run directories, one per method (a vanilla-dp run gives the relative column its unit).
     #[arg(required = true)]
     pub policies: Vec<PathBuf>,
     /// Task to roll out in (as in the training demos).

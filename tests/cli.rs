@@ -1143,6 +1143,16 @@ fn a_keyframe_policy_on_vlm_labels_asks_its_vlm_in_the_loop() {
     };
     let asked = server.stats().requests.load(std::sync::atomic::Ordering::SeqCst) - before;
     assert_eq!((asked, summary["episodes"].as_u64()), (steps, Some(2)), "one question per sampled step: {summary}");
+    // Flags that would change nothing are refused: the oracle's error rates here, and a VLM
+    // server for a policy on oracle labels.
+    let err = fails(&[&eval[..], &["--vlm-endpoint", server.url(), "--false-positive-rate", "0.1", "--out", s(&d("eval1"))]].concat());
+    assert!(err.contains("--false-positive-rate") && err.contains("asks its VLM"), "{err}");
+    ok(&["label", s(&demos), "--labeler", "oracle", "--task", "cube-drop", "--out", s(&d("oracle"))]);
+    ok(&["events", s(&d("oracle")), "--rule", "keyframe", "--task", "cube-drop", "--out", s(&d("oracle-keyframes"))]);
+    ok(&["train-policy", s(&d("oracle-keyframes")), "--method", "keyframe", "--preset", "test", "--max-steps", "2", "--out", s(&d("oracle-policy"))]);
+    let err =
+        fails(&["eval", s(&d("oracle-policy")), "--task", "cube-drop", "--task-config", s(&task), "--vlm-endpoint", server.url(), "--out", s(&d("eval2"))]);
+    assert!(err.contains("--vlm-endpoint") && err.contains("asks no VLM"), "{err}");
     // The policy server refuses such a policy instead of answering with the oracle.
     let err = fails(&["serve", s(&policy), "--listen", "127.0.0.1:0"]);
     assert!(err.contains("wksp eval --vlm-endpoint"), "{err}");

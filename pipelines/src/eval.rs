@@ -89,6 +89,17 @@ impl LoadedPolicy {
             ))),
         }
     }
+
+    /// An error for a policy that asks a VLM in the loop, for `what` (a verb that cannot).
+    pub fn refuse_in_loop_vlm(&self, what: &str) -> Result<()> {
+        match &self.vlm {
+            None => Ok(()),
+            Some(vlm) => Err(Error::Config(format!(
+                "{what}: the policy's keyframes came from the VLM {}, which {what} does not ask in the loop yet; evaluate it with `wksp eval --vlm-endpoint URL`",
+                vlm.client.model
+            ))),
+        }
+    }
 }
 
 /// Loads the policy run `dir` for deployment: `encoder` overrides the recorded encoder run,
@@ -132,6 +143,18 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
     let loaded =
         load_policy(&request.policy, request.encoder.as_deref(), request.false_positive_rate, request.false_negative_rate, request.keyframe, request.seed)?;
     let vlm = loaded.in_loop_vlm(request.vlm_endpoint.as_deref())?;
+    // Flags that would change nothing are refused rather than ignored.
+    match (&vlm, &request.vlm_endpoint) {
+        (None, Some(_)) => {
+            return Err(Error::Config("--vlm-endpoint: the policy asks no VLM in the loop (only a Keyframe policy on openai labels does)".into()));
+        }
+        (Some(_), _) if request.false_positive_rate.is_some() || request.false_negative_rate.is_some() => {
+            return Err(Error::Config(
+                "--false-positive-rate / --false-negative-rate set the oracle's errors, but this policy asks its VLM in the loop".into(),
+            ));
+        }
+        _ => {}
+    }
     let LoadedPolicy { policy, deployment, encoder, labeler, keyframe, .. } = loaded;
     let config = EvalConfig { episodes: request.episodes, seed: request.seed, labeler, keyframe, vlm, wave: request.wave };
     let method = policy.run.conditioning.method.clone();

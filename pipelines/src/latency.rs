@@ -16,11 +16,11 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 use wksp_operators::core::schema::IMAGE_GLOBAL;
 use wksp_operators::learn::policy::deployment::KeyframeFlags;
-use wksp_operators::learn::policy::latency::{LatencyMeasurement, LatencyVariant, VlmQuestions, measure_latency};
+use wksp_operators::learn::policy::latency::{LatencyMeasurement, LatencyVariant, measure_latency};
 use wksp_operators::learn::policy::memory::{InLoopVlm, KeyframeLoop};
 use wksp_operators::learn::policy::session::Controller;
 use wksp_operators::stages::label::openai::mock::{MockVlm, MockVlmConfig};
-use wksp_operators::stages::label::openai::{ClientConfig, PromptsConfig, VlmClient};
+use wksp_operators::stages::label::openai::{ClientConfig, OpenAiLabelerConfig, PromptsConfig};
 use wksp_operators::tasks::TaskConfig;
 use wksp_operators::{Error, Result};
 
@@ -85,8 +85,18 @@ pub fn measure(policies: &[PathBuf], task: &TaskConfig, config: &LatencyConfig) 
             (Some(mock), client, format!("a loopback mock server answering after {} ms", config.vlm_reply_ms))
         }
     };
-    let client = VlmClient::new(&client_config, 0, "latency: the Keyframe VLM")?;
-    let prompts = PromptsConfig { task: task.name().to_string(), ..Default::default() }.resolve("latency").ok();
+    // The VLM asked beside a Keyframe policy on oracle labels: the task's event question about
+    // its global camera's frame; a task without either has no such time, and the report says so.
+    let has_camera = env_task.schema().field_with_name(IMAGE_GLOBAL).is_ok();
+    let prompts = PromptsConfig { task: task.name().to_string(), ..Default::default() };
+    let beside = match (has_camera, prompts.resolve("latency")) {
+        (true, Ok(_)) => Some(InLoopVlm::new(&OpenAiLabelerConfig { client: client_config.clone(), prompts, camera: IMAGE_GLOBAL.into(), sample_rate: 1 })?),
+        _ => None,
+    };
+    let vlm = match beside {
+        Some(_) => vlm,
+        None => format!("none asked ({} has no {IMAGE_GLOBAL} or no built-in prompts)", task.name()),
+    };
     let mut rows = Vec::new();
     for dir in policies {
         let loaded = load_policy(dir, None, None, None, KeyframeFlags::default(), config.seed)?;
@@ -99,9 +109,7 @@ pub fn measure(policies: &[PathBuf], task: &TaskConfig, config: &LatencyConfig) 
             let keyframe = KeyframeLoop { labeler: &labeler, rule: &keyframe, vlm: in_loop.as_ref() };
             let controller = Controller::new(&policy, &deployment, keyframe, format!("task {}", task.name()))?;
             let controller = if variant.kv_cache { controller } else { controller.without_encoder_cache() };
-            let questions = prompts.as_ref().map(|prompts| VlmQuestions { client: &client, prompts, camera: IMAGE_GLOBAL });
-            let questions = questions.filter(|_| env_task.schema().field_with_name(IMAGE_GLOBAL).is_ok());
-            rows.push(measure_latency(env_task.as_ref(), &controller, variant, questions.as_ref(), config.seed, 0..config.episodes as i64)?);
+            rows.push(measure_latency(env_task.as_ref(), &controller, variant, beside.as_ref(), config.seed, 0..config.episodes as i64)?);
         }
     }
     Ok(LatencyReport { task: task.name().to_string(), episodes: config.episodes, vlm, rows })

@@ -43,6 +43,6 @@ pub fn policy_preset(name: &str, method: Method) -> Result<PolicyTrainingConfig>
 pub fn train_policy_on(dataset: &Dataset, mut config: PolicyTrainingConfig, out: &Path, progress: StepProgress<'_>) -> Result<(PolicyRunState, usize)> {
     let (episodes, normalizers) = load_policy_episodes(dataset, &config.method, config.image.as_mut())?;
     let state = train_policy(&episodes, &normalizers, &config, out, progress)?;
-    DeploymentRecord::of_dataset(dataset, &config.method).save(out)?;
+    DeploymentRecord::of_dataset(dataset, &config.method)?.save(out)?;
     Ok((state, episodes.len()))
 }

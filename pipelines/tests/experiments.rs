@@ -225,6 +225,17 @@ fn deployed_chunks_observe_what_single_steps_do(dir: &std::path::Path) {
         let err = controller.observe_chunk(&mut chunked, &sensors[..2], 3, &raws[..2]).unwrap_err().to_string();
         assert!(err.contains("step 3 observed") && err.contains("at step 11"), "{err}");
         assert_eq!(chunked.history().len(), 11);
+        // So is one whose last frame is missing: a retry with it gives what one pass gives
+        // (the encoder's cache and slot noise untouched by the failure).
+        let (mut retried, blind) = (controller.session(1, 0).unwrap(), CapturedSensors::capture(env.as_ref(), &[]));
+        let mut missing = sensors.clone();
+        missing[10] = &blind;
+        let err = controller.observe_chunk(&mut retried, &missing, 0, &raws).unwrap_err().to_string();
+        assert!(err.contains("no such camera frame"), "{err}");
+        assert!(retried.history().is_empty());
+        controller.observe_chunk(&mut retried, &sensors, 0, &raws).unwrap();
+        close(&retried.history().tokens, &one.history().tokens, method);
+        close(&retried.history().patches, &one.history().patches, method);
     }
 }
 

@@ -21,9 +21,10 @@
 //! DIR/{task}/{demos, demos-wksp, demos-keyframe, demos-encoded}   datasets (LeRobot v3)
 //! DIR/{task}/encoder/                                              the encoder run
 //! DIR/{task}/{method}/policy/, {method}/eval/, {method}/cell.json  policy run, rollouts, the finished cell
+//! DIR/{task}/{method}/eval/{outcome}.png                           the first rollout of each outcome, a filmstrip
 //! DIR/report.json, DIR/report.md, DIR/success_by_task.png            the report and the paper's figure
 //! ```
-//! The report ends with the latency table ([`crate::latency`]), measured on the first task
+//! The report also holds the latency table ([`crate::latency`]), measured on the first task
 //! with its cells' policies by every run (it is cheap, and timings belong to the machine).
 //! A rerun reuses every dataset that is up to date, resumes training runs, and skips a cell
 //! whose `cell.json` matches the configuration.

@@ -125,12 +125,7 @@ fn clients_against(server: &str, task: &dyn Task, n: usize, episodes: usize, see
 
 /// The in-process time of each replanning step (observe, then replan one session), ms.
 fn in_process_replans(loaded: &LoadedPolicy, task: &dyn Task, episodes: usize, seed: u64) -> Result<Vec<f64>> {
-    if let Some(vlm) = &loaded.vlm {
-        return Err(Error::Config(format!(
-            "serve: the policy's keyframes came from the VLM {}, which a served session does not ask in the loop yet; evaluate it with `wksp eval --vlm-endpoint URL`",
-            vlm.client.model
-        )));
-    }
+    loaded.refuse_in_loop_vlm("bench --serve")?;
     let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe, vlm: None };
     let controller = Controller::new(&loaded.policy, &loaded.deployment, keyframe, format!("task {}", task.name()))?;
     let mut times = Vec::new();

@@ -124,15 +124,10 @@ pub fn serve(loaded: &LoadedPolicy, config: &ServeConfig, stop: &AtomicBool, rea
     if config.threads == 0 || config.max_batch == 0 || config.max_sessions == 0 {
         return Err(Error::Config("serve: threads, max_batch and max_sessions must be at least 1".into()));
     }
+    loaded.refuse_in_loop_vlm("serve")?;
     let server =
         tiny_http::Server::http(&config.listen).map_err(|e| Error::Remote { endpoint: config.listen.clone(), message: format!("cannot listen: {e}") })?;
     let address = server.server_addr().to_ip().ok_or_else(|| Error::Internal("the server has no IP address".into()))?;
-    if let Some(vlm) = &loaded.vlm {
-        return Err(Error::Config(format!(
-            "serve: the policy's keyframes came from the VLM {}, which a served session does not ask in the loop yet; evaluate it with `wksp eval --vlm-endpoint URL`",
-            vlm.client.model
-        )));
-    }
     let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe, vlm: None };
     let controller = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "the client")?.with_labeler_seed_per_session();
     let (jobs, queue) = crossbeam_channel::unbounded();

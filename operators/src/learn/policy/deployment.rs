@@ -39,18 +39,28 @@ pub struct DeploymentRecord {
 }
 
 impl DeploymentRecord {
-    /// What `method` needs of `dataset`'s provenance (only what it uses).
-    pub fn of_dataset(dataset: &Dataset, method: &Method) -> Self {
+    /// What `method` needs of `dataset`'s provenance (only what it uses); an error where its
+    /// label stage is a VLM whose settings do not read back (deployment would otherwise ask
+    /// another labeler than training did).
+    pub fn of_dataset(dataset: &Dataset, method: &Method) -> Result<Self> {
         let last = |stage: &str| dataset.info().wksp_stages.iter().rev().find(|s| s.stage == stage).map(|s| &s.config);
-        match method.memory() {
+        let vlm = match last("label").filter(|c| c["labeler"] == "openai") {
+            None => None,
+            Some(c) => {
+                let mut c = c.clone();
+                if let Some(fields) = c.as_object_mut() {
+                    fields.remove("labeler");
+                }
+                let labels =
+                    serde_json::from_value(c).map_err(|e| Error::Config(format!("the dataset's openai label stage does not read back as a labeler: {e}")))?;
+                Some(labels)
+            }
+        };
+        Ok(match method.memory() {
             Memory::Keyframes => Self {
                 keyframe: last("events").filter(|c| c["rule"] == "keyframe").and_then(|c| serde_json::from_value(c["keyframe"].clone()).ok()),
                 labeler: last("label").filter(|c| c["labeler"] == "oracle").and_then(|c| serde_json::from_value(c["oracle"].clone()).ok()),
-                vlm: last("label").filter(|c| c["labeler"] == "openai").and_then(|c| {
-                    let mut c = c.clone();
-                    c.as_object_mut()?.remove("labeler");
-                    serde_json::from_value(c).ok()
-                }),
+                vlm,
                 encoder: None,
             },
             // Absolute where it can be: the record is read from wherever eval runs.
@@ -59,7 +69,7 @@ impl DeploymentRecord {
                 Self { encoder: run.map(|r| r.canonicalize().unwrap_or(r)), ..Self::default() }
             }
             Memory::Observations => Self::default(),
-        }
+        })
     }
 
     /// Writes `RUN/deployment.json` under the run's lock, so that it never lands beside the

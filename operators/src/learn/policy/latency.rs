@@ -12,18 +12,24 @@
 //! questions in flight at once) instead of each at its step; without `kv_cache` the Wksp
 //! encoder re-encodes the whole history at each call instead of extending its KV cache.
 //!
-//! The in-loop labeler that the Keyframe memory reads stays the policy's (the oracle, so that
-//! the rollout is the one it was trained for); the VLM's cost is its [`VlmQuestions`]: the
-//! task's event prompt with the frame, sent through the `openai` client to a server and
-//! answered, every reply awaited (its answer is not used).
+//! The in-loop labeler that the Keyframe memory reads stays the policy's. For a policy on oracle
+//! labels (so that the rollout is the one it was trained for), the VLM's cost is measured by
+//! asking a VLM beside it ([`measure_latency`]'s `vlm`): the task's event prompt with the
+//! frame, through the `openai` client, every reply awaited, its answer not used; that time is
+//! the row's `vlm_ms`. A policy on VLM labels asks its own VLM in the loop ([`InLoopVlm`]):
+//! then that time is part of `perception_ms`, and no questions are asked beside it.
+//!
+//! # Output
+//! [`LatencyMeasurement`]: the row's name, the chunks timed, the mean chunk time and its parts
+//! (perception, side VLM questions, replan), in ms.
 
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use super::memory::InLoopVlm;
 use super::session::{CapturedSensors, Controller, Sensors};
 use crate::core::error::{Error, Result};
-use crate::stages::label::openai::{ChatRequest, PromptsConfig, VlmClient};
 use crate::tasks::{Task, episode_seed};
 use crate::vision::RgbImage;
 
@@ -61,32 +67,6 @@ impl LatencyVariant {
     }
 }
 
-/// Keyframe's in-loop VLM questions: the task's event prompt and one frame of `camera` per
-/// request, through `client`.
-pub struct VlmQuestions<'a> {
-    /// The client (its cache should be off: a cached reply costs nothing).
-    pub client: &'a VlmClient,
-    /// The prompts (resolved).
-    pub prompts: &'a PromptsConfig,
-    /// The camera whose frames the VLM sees.
-    pub camera: &'a str,
-}
-
-impl VlmQuestions<'_> {
-    /// Asks about each `(frame index, frame)`, one request after another or all in flight at
-    /// once, and waits for every reply.
-    fn ask(&self, frames: &[(usize, RgbImage)], at_once: bool) -> Result<()> {
-        let pngs: Vec<(String, Vec<u8>)> =
-            frames.iter().map(|(t, f)| (self.prompts.event_prompt(*t as i64), crate::sim::camera::encode_png(&f.pixels, f.width, f.height))).collect();
-        let requests: Vec<ChatRequest> = pngs.iter().map(|(prompt, png)| ChatRequest { prompt, png }).collect();
-        if at_once {
-            self.client.complete_all(&requests).into_iter().try_for_each(|r| r.map(|_| ()))
-        } else {
-            requests.iter().try_for_each(|r| self.client.complete(r).map(|_| ()))
-        }
-    }
-}
-
 /// One (method, variant) measurement.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LatencyMeasurement {
@@ -98,34 +78,42 @@ pub struct LatencyMeasurement {
     pub mean_ms: f64,
     /// Of which the backbone, encoder and Keyframe rule.
     pub perception_ms: f64,
-    /// Of which the VLM's questions.
+    /// Of which the VLM questions asked beside a policy on oracle labels.
     pub vlm_ms: f64,
-    /// VLM questions asked in the timed chunks.
+    /// Those questions, in the timed chunks.
     pub questions: usize,
     /// Of which the replan.
     pub replan_ms: f64,
 }
 
 /// Rolls out `controller`'s policy on `task` for the episodes `episodes` of an evaluation seeded
-/// with `seed`, one environment at a time, timing each chunk as the module docs say. `vlm`:
-/// Keyframe's questions (None: no VLM time, for methods without one or tasks without frames).
-/// A controller made [`Controller::without_encoder_cache`] measures a variant without KV.
+/// with `seed`, one environment at a time, timing each chunk as the module docs say. `vlm`: the
+/// VLM asked beside a Keyframe policy on oracle labels (None: no such time, for methods
+/// without one or tasks without frames). The controller must match the variant: made
+/// [`Controller::without_encoder_cache`] exactly when `variant.kv_cache` is false.
 pub fn measure_latency(
     task: &dyn Task,
     controller: &Controller,
     variant: LatencyVariant,
-    vlm: Option<&VlmQuestions>,
+    vlm: Option<&InLoopVlm>,
     seed: u64,
     episodes: std::ops::Range<i64>,
 ) -> Result<LatencyMeasurement> {
     let method = controller.policy.run.conditioning.method.name();
+    if controller.uses_encoder_cache() != variant.kv_cache {
+        return Err(Error::Internal(format!(
+            "latency: a controller with the encoder cache {} for the row {}",
+            controller.uses_encoder_cache(),
+            variant.label(method)
+        )));
+    }
     // The VLM's camera is captured too where Keyframe asks it (before the timed work: the
     // camera's rendering is hardware's).
     let mut cameras = controller.cameras();
     if let Some(q) = vlm.filter(|_| controller.needs_event())
-        && !cameras.iter().any(|c| c == q.camera)
+        && !cameras.contains(&q.camera)
     {
-        cameras.push(q.camera.to_string());
+        cameras.push(q.camera.clone());
     }
     let ms = |since: Instant| since.elapsed().as_secs_f64() * 1e3;
     let (mut perception, mut asked, mut replanning, mut chunks, mut questions) = (0.0, 0.0, 0.0, 0usize, 0usize);
@@ -140,7 +128,7 @@ pub fn measure_latency(
             let question = vlm.filter(|_| controller.needs_event() && t.is_multiple_of(controller.event_every()));
             let captured = CapturedSensors::capture(env.as_ref(), &cameras);
             if let Some(q) = question
-                && captured.frame(q.camera).is_none()
+                && captured.frame(&q.camera).is_none()
             {
                 return Err(Error::Config(format!("latency: task {} has no camera {} for the VLM", task.name(), q.camera)));
             }
@@ -152,9 +140,9 @@ pub fn measure_latency(
                 let started = Instant::now();
                 controller.observe(&mut session, &captured, t, &raw)?;
                 chunk_perception += ms(started);
-                if let Some((q, frame)) = question.and_then(|q| captured.frame(q.camera).map(|f| (q, f))) {
+                if let Some((q, frame)) = question.and_then(|q| captured.frame(&q.camera).map(|f| (q, f))) {
                     let started = Instant::now();
-                    q.ask(&[(t, frame)], false)?;
+                    q.ask_all(&[(t, frame)], false)?;
                     chunk_vlm += ms(started);
                     chunk_questions += 1;
                 }
@@ -172,11 +160,11 @@ pub fn measure_latency(
                             .iter()
                             .enumerate()
                             .filter(|(i, _)| (t0 + i).is_multiple_of(controller.event_every()))
-                            .filter_map(|(i, (c, _))| c.frame(q.camera).map(|f| (t0 + i, f)))
+                            .filter_map(|(i, (c, _))| c.frame(&q.camera).map(|f| (t0 + i, f)))
                             .collect();
                         if !frames.is_empty() {
                             let started = Instant::now();
-                            q.ask(&frames, true)?;
+                            q.ask_all(&frames, true)?;
                             chunk_vlm += ms(started);
                             chunk_questions += frames.len();
                         }
@@ -199,7 +187,14 @@ pub fn measure_latency(
             env.step(&action);
         }
     }
-    let n = chunks.max(1) as f64;
+    if chunks == 0 {
+        return Err(Error::Config(format!(
+            "latency: no chunk to time on {}: its rollouts end within their first action chunk ({} steps)",
+            task.name(),
+            controller.policy.run.training.policy.action_horizon
+        )));
+    }
+    let n = chunks as f64;
     Ok(LatencyMeasurement {
         variant: variant.label(method),
         chunks,

@@ -96,19 +96,22 @@ pub struct InLoopVlm {
 
 impl InLoopVlm {
     /// The client of `config` (the label stage's settings; no reply cache: a rollout's frames
-    /// are new) with its prompts resolved.
+    /// are new, and a cached reply would hide the VLM's time) with its prompts resolved.
     pub fn new(config: &OpenAiLabelerConfig) -> Result<Self> {
         let what = "keyframe: the VLM in the loop";
         let client = VlmClient::new(&ClientConfig { cache_dir: Default::default(), ..config.client.clone() }, 0, what)?;
         Ok(Self { client, prompts: config.prompts.resolve(what)?, camera: config.camera.clone(), sample_rate: config.sample_rate.max(1) })
     }
 
-    /// The model's answer about step `t`'s frame; None for a reply that says neither yes nor no
-    /// (the step stays unlabeled, as the label stage leaves such a frame).
-    fn ask(&self, frame: &RgbImage, t: usize) -> Result<Option<bool>> {
-        let png = crate::sim::camera::encode_png(&frame.pixels, frame.width, frame.height);
-        let reply = self.client.complete(&ChatRequest { prompt: &self.prompts.event_prompt(t as i64), png: &png })?;
-        Ok(parse_yes_no(&reply))
+    /// The model's answers about each `(step, frame)`, asked one after another or all in
+    /// flight at once; None for a reply that says neither yes nor no (the step stays
+    /// unlabeled, as the label stage leaves such a frame).
+    pub fn ask_all(&self, frames: &[(usize, RgbImage)], at_once: bool) -> Result<Vec<Option<bool>>> {
+        let asked: Vec<(String, Vec<u8>)> =
+            frames.iter().map(|(t, f)| (self.prompts.event_prompt(*t as i64), crate::sim::camera::encode_png(&f.pixels, f.width, f.height))).collect();
+        let requests: Vec<ChatRequest> = asked.iter().map(|(prompt, png)| ChatRequest { prompt, png }).collect();
+        let replies = if at_once { self.client.complete_all(&requests) } else { requests.iter().map(|r| self.client.complete(r)).collect() };
+        replies.into_iter().map(|r| r.map(|reply| parse_yes_no(&reply))).collect()
     }
 }
 
@@ -171,6 +174,7 @@ impl Deployment {
                 state: KeyframeState::new(keyframe.rule),
                 labeler: OracleLabelerConfig { seed: labeler_seed, ..keyframe.labeler.clone() },
                 vlm: keyframe.vlm,
+                sample_rate: keyframe.sample_rate(),
                 rule: keyframe.rule,
                 episode,
             }),
@@ -204,30 +208,56 @@ struct KeyframeMemory<'a> {
     state: KeyframeState,
     labeler: OracleLabelerConfig,
     vlm: Option<&'a InLoopVlm>,
+    /// Label every this many steps ([`KeyframeLoop::sample_rate`]).
+    sample_rate: usize,
     rule: &'a KeyframeConfig,
     episode: i64,
 }
 
+impl KeyframeMemory<'_> {
+    /// The labels of steps `t0..`: the VLM's answers (asked all at once) or the oracle's, on
+    /// the sampled steps; None elsewhere. Nothing changes here, so a failure leaves the memory
+    /// as it was.
+    fn labels(&self, sensors: &[&dyn Sensors], t0: usize) -> Result<Vec<Option<bool>>> {
+        let sampled = |i: usize| (t0 + i).is_multiple_of(self.sample_rate);
+        match self.vlm {
+            Some(vlm) => {
+                let mut frames = Vec::new();
+                for (i, s) in sensors.iter().enumerate().filter(|(i, _)| sampled(*i)) {
+                    let t = t0 + i;
+                    let frame = s
+                        .frame(&vlm.camera)
+                        .ok_or_else(|| Error::Config(format!("step {t}: a keyframe policy's VLM sees {}, but no such camera frame was given", vlm.camera)))?;
+                    frames.push((t, frame));
+                }
+                let mut answers = vlm.ask_all(&frames, true)?.into_iter();
+                Ok((0..sensors.len()).map(|i| if sampled(i) { answers.next().flatten() } else { None }).collect())
+            }
+            None => (0..sensors.len())
+                .map(|i| {
+                    let t = t0 + i;
+                    if !sampled(i) {
+                        return Ok(None);
+                    }
+                    let truth = sensors[i]
+                        .event()
+                        .ok_or_else(|| Error::Config(format!("step {t}: a keyframe policy needs the event answer on its labeler's sampled steps")))?;
+                    Ok(Some(self.labeler.answer(truth, self.episode, t as i64)))
+                })
+                .collect(),
+        }
+    }
+}
+
 impl RolloutMemory for KeyframeMemory<'_> {
-    fn observe(&mut self, sensors: &dyn Sensors, t: usize, _: &[f32], history: &mut History) -> Result<()> {
-        let rate = self.vlm.map_or(self.labeler.sample_rate, |v| v.sample_rate).max(1);
-        let label = match (t.is_multiple_of(rate), self.vlm) {
-            (false, _) => None,
-            (true, Some(vlm)) => {
-                let frame = sensors
-                    .frame(&vlm.camera)
-                    .ok_or_else(|| Error::Config(format!("step {t}: a keyframe policy's VLM sees {}, but no such camera frame was given", vlm.camera)))?;
-                vlm.ask(&frame, t)?
-            }
-            (true, None) => {
-                let truth = sensors
-                    .event()
-                    .ok_or_else(|| Error::Config(format!("step {t}: a keyframe policy needs the event answer on its labeler's sampled steps")))?;
-                Some(self.labeler.answer(truth, self.episode, t as i64))
-            }
-        };
-        self.state.push(self.rule, t as i64, label);
-        history.memory.push(self.state.memory());
+    fn observe(&mut self, sensors: &dyn Sensors, t: usize, raw: &[f32], history: &mut History) -> Result<()> {
+        self.observe_chunk(&[sensors], t, &[raw], history)
+    }
+    fn observe_chunk(&mut self, sensors: &[&dyn Sensors], t0: usize, _: &[&[f32]], history: &mut History) -> Result<()> {
+        for (i, label) in self.labels(sensors, t0)?.into_iter().enumerate() {
+            self.state.push(self.rule, (t0 + i) as i64, label);
+            history.memory.push(self.state.memory());
+        }
         Ok(())
     }
     fn recorded(&self) -> Result<Vec<FrameValue>> {
@@ -262,24 +292,32 @@ impl WorkspaceMemory<'_> {
             }
             _ => state.clone(),
         };
-        let (model, z_rng) = (self.model, &mut self.z_rng);
+        // A failed call leaves the memory as it was: the slot noise is drawn from a copy, and
+        // the cache and the kept inputs change only once the encoder has run.
+        let (model, mut z_rng) = (self.model, self.z_rng.clone());
         let (cache, inputs) = (&mut self.cache, &mut self.inputs);
-        let encode = || -> candle_core::Result<Vec<Vec<f32>>> {
+        let encode = || -> candle_core::Result<(Vec<Vec<f32>>, ChaCha8Rng)> {
             let proprio = state.narrow(2, 0, model.config.proprio_dim)?.contiguous()?;
-            let z = model.encoder.slot_inputs(1, n, |k| normals(z_rng, k))?;
+            let z = model.encoder.slot_inputs(1, n, |k| normals(&mut z_rng, k))?;
             let w = match cache {
-                Some(cache) => model.encoder.step(&obs, &proprio, &z, cache)?,
+                Some(cache) => {
+                    let mut extended = cache.clone();
+                    let w = model.encoder.step(&obs, &proprio, &z, &mut extended)?;
+                    *cache = extended;
+                    w
+                }
                 None => {
-                    inputs.push([obs, proprio, z]);
-                    let all = |k: usize| Tensor::cat(&inputs.iter().map(|x| &x[k]).collect::<Vec<_>>(), 1);
+                    let all = |k: usize| Tensor::cat(&inputs.iter().map(|x| &x[k]).chain([[&obs, &proprio, &z][k]]).collect::<Vec<_>>(), 1);
                     let w = model.encoder.forward(&all(0)?, &all(1)?, &all(2)?, false)?;
+                    inputs.push([obs, proprio, z]);
                     let steps = w.dim(1)?;
                     w.narrow(1, steps - n, n)?
                 }
             };
-            w.squeeze(0)?.to_vec2::<f32>()
+            Ok((w.squeeze(0)?.to_vec2::<f32>()?, z_rng))
         };
-        let tokens = encode().map_err(model_err)?;
+        let (tokens, z_rng) = encode().map_err(model_err)?;
+        self.z_rng = z_rng;
         for token in &tokens {
             history.tokens.push(self.normalizer.normalize(token));
         }

@@ -165,9 +165,9 @@ impl<'a> Controller<'a> {
         matches!(self.deployment, Deployment::Keyframe) && self.keyframe.vlm.is_none()
     }
 
-    /// Whether a VLM answers in the loop (Keyframe on `openai` labels).
-    pub fn asks_vlm(&self) -> bool {
-        matches!(self.deployment, Deployment::Keyframe) && self.keyframe.vlm.is_some()
+    /// Whether a Wksp session extends the encoder's KV cache (else it re-encodes its history).
+    pub fn uses_encoder_cache(&self) -> bool {
+        self.encoder_cache
     }
 
     /// The steps on which a Keyframe policy's labeler answers: every this many.
@@ -199,7 +199,10 @@ impl<'a> Controller<'a> {
     /// one call. The history is the one [`Controller::observe`] step by step would give (to
     /// the rounding of batched arithmetic); a chunk refused leaves the session as it was.
     pub fn observe_chunk(&self, session: &mut Session, sensors: &[&dyn Sensors], t0: usize, raws: &[&[f32]]) -> Result<()> {
-        if sensors.len() != raws.len() || raws.is_empty() {
+        if raws.is_empty() {
+            return Err(Error::Internal("observe_chunk: an empty chunk".into()));
+        }
+        if sensors.len() != raws.len() {
             return Err(Error::Internal(format!("observe_chunk: {} sensors for {} observations", sensors.len(), raws.len())));
         }
         if t0 != session.history.len() {
