@@ -240,19 +240,24 @@ pub fn episode_filmstrip(request: &FilmstripRequest) -> Result<String> {
     Ok(format!("{}: {shown} frames of episode {episode} -> {}", dir.display(), out.display()))
 }
 
-/// Draws one recorded rollout's frames of `camera` (about 32 of them, with every keyframe and
-/// firing slot) as a filmstrip titled `title` into the PNG `out`.
+/// Draws one recorded rollout's frames of `camera` (about 32 of them, with each keyframe and
+/// each frame where a decoder slot starts to fire) as a filmstrip titled `title` into the PNG
+/// `out`.
 pub fn rollout_filmstrip(frames: &RecordBatch, camera: &str, title: &str, out: &Path) -> Result<()> {
     draw_filmstrip(frames, camera, None, 8, title, title, out).map(|_| ())
 }
 
-/// Every `every`-th frame (None: about 32 in all) and every marked one, under `title`; returns
-/// the frames shown.
+/// Every `every`-th frame (None: about 32 in all) and each frame where a mark begins, under
+/// `title`; returns the frames shown.
 fn draw_filmstrip(frames: &RecordBatch, camera: &str, every: Option<usize>, columns: usize, title: &str, what: &str, out: &Path) -> Result<usize> {
     let n = frames.num_rows();
     let all = film_frames(frames, camera, what)?;
     let every = every.unwrap_or_else(|| n.div_ceil(32)).max(1);
-    let film: Vec<FilmFrame> = all.into_iter().filter(|f| (f.frame as usize).is_multiple_of(every) || f.highlight).collect();
+    // A marked frame is shown where its mark begins: a decoder slot that fires for the rest of
+    // the episode marks one frame, not hundreds.
+    let begins: Vec<bool> = (0..all.len()).map(|t| all[t].highlight && (t == 0 || !all[t - 1].highlight)).collect();
+    let begins = |t: usize| begins[t];
+    let film: Vec<FilmFrame> = all.into_iter().enumerate().filter(|(t, f)| (f.frame as usize).is_multiple_of(every) || begins(*t)).map(|(_, f)| f).collect();
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
