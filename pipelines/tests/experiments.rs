@@ -141,6 +141,12 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     let again = run_manipulation_experiment(&config, dir.path(), &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     assert_eq!(again.cells, report.cells);
     assert_eq!(logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count(), 4);
+    // Fewer methods (or other tasks beside) reuse the cells they share.
+    let logged = std::sync::Mutex::new(Vec::new());
+    let fewer = ManipulationExperimentConfig { methods: vec!["wksp".into(), "vanilla-dp".into()], ..config.clone() };
+    let subset = run_manipulation_experiment(&fewer, dir.path(), &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(subset.cells, vec![report.cells[3].clone(), report.cells[0].clone()]);
+    assert_eq!(logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count(), 2);
 }
 
 /// `wksp plot decoder` and `wksp plot tokens` on the experiment's encoded demos: a PNG and a

@@ -276,8 +276,12 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         vec![StageConfig::Tokenize(TokenizeConfig { backbone: config.backbone.clone(), ..TokenizeConfig::default() })],
         dir.join("demos"),
     )?;
-    // The eval's `wave` changes how rollouts are scheduled, not what they compute.
+    // A cell is what makes it: the eval's `wave` changes how rollouts are scheduled, not what
+    // they compute, and which other tasks and methods run beside it changes nothing of it (the
+    // fingerprint adds its own task and method).
     let identity = serde_json::to_string(&ManipulationExperimentConfig {
+        tasks: Vec::new(),
+        methods: Vec::new(),
         eval: EvalConfig { wave: 0, ..config.eval.clone() },
         latency: LatencyConfig::default(),
         ..config.clone()
