@@ -27,7 +27,8 @@
 //! The report also holds the latency table ([`crate::latency`]), measured on the first task
 //! with its cells' policies by every run (it is cheap, and timings belong to the machine).
 //! A rerun reuses every dataset that is up to date, resumes training runs, and skips a cell
-//! whose `cell.json` matches the configuration.
+//! whose `cell.json` matches the configuration (that of its own task and method: which other
+//! tasks and methods the run holds does not enter a cell's fingerprint).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
