@@ -337,44 +337,43 @@ pub fn vision(repeats: usize) -> Result<()> {
     }
     println!("| labeling speedup, 16 in flight vs 1 | {:.1}x |", label_seconds[0] / label_seconds[1]);
 
-    let dir = tempfile::tempdir()?;
-    vit_s14(dir.path())?;
-    let vit = wksp::operators::vision::BackboneConfig::Dinov2 { path: dir.path().to_path_buf() }.build()?;
     let frames: Vec<wksp::operators::vision::RgbImage> = (0..8)
         .map(|i| wksp::operators::vision::RgbImage { pixels: (0..224 * 224 * 3).map(|j| ((j * 7 + i * 13) % 256) as u8).collect(), width: 224, height: 224 })
         .collect();
-    vit.tokens(&frames[..1])?;
-    let times: Vec<f64> = (0..repeats.max(1))
-        .map(|_| {
-            let start = Instant::now();
-            vit.tokens(&frames).map(|_| start.elapsed().as_secs_f64())
-        })
-        .collect::<std::result::Result<_, _>>()?;
-    let t = Spread::of(&times).median;
-    println!(
-        "| DINOv2 ViT-S/14 (random weights) at 224x224, batches of 8, patch tokens 256 x 384 | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |",
-        8.0 / t,
-        1000.0 * t / 8.0,
-        times.len()
-    );
+    type Case = (&'static str, fn(&std::path::Path) -> Result<()>, fn(std::path::PathBuf) -> wksp::operators::vision::BackboneConfig);
+    let cases: [Case; 2] = [
+        ("DINOv2 ViT-S/14 (random weights) at 224x224, batches of 8, patch tokens 256 x 384", vit_s14, |path| {
+            wksp::operators::vision::BackboneConfig::Dinov2 { path }
+        }),
+        ("DINOv3 ConvNeXt-tiny (random weights) at 224x224, batches of 8, patch tokens 49 x 768", convnext_tiny, |path| {
+            wksp::operators::vision::BackboneConfig::Dinov3 { path }
+        }),
+    ];
+    for (case, write_dir, config) in cases {
+        let dir = tempfile::tempdir()?;
+        write_dir(dir.path())?;
+        let backbone = config(dir.path().to_path_buf()).build()?;
+        backbone.tokens(&frames[..1])?;
+        let times: Vec<f64> = (0..repeats.max(1))
+            .map(|_| {
+                let start = Instant::now();
+                backbone.tokens(&frames).map(|_| start.elapsed().as_secs_f64())
+            })
+            .collect::<std::result::Result<_, _>>()?;
+        let t = Spread::of(&times).median;
+        println!("| {case} | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |", 8.0 / t, 1000.0 * t / 8.0, times.len());
+    }
+    Ok(())
+}
 
-    let dir = tempfile::tempdir()?;
-    convnext_tiny(dir.path())?;
-    let convnext = wksp::operators::vision::BackboneConfig::Dinov3 { path: dir.path().to_path_buf() }.build()?;
-    convnext.tokens(&frames[..1])?;
-    let times: Vec<f64> = (0..repeats.max(1))
-        .map(|_| {
-            let start = Instant::now();
-            convnext.tokens(&frames).map(|_| start.elapsed().as_secs_f64())
-        })
-        .collect::<std::result::Result<_, _>>()?;
-    let t = Spread::of(&times).median;
-    println!(
-        "| DINOv3 ConvNeXt-tiny (random weights) at 224x224, batches of 8, patch tokens 49 x 768 | {:.1} frames/s ({:.0} ms per frame; median of {} batches) |",
-        8.0 / t,
-        1000.0 * t / 8.0,
-        times.len()
-    );
+/// `DIR/model.safetensors` holding N(0, 0.02) tensors of the named shapes.
+fn random_weights(shapes: &[(String, Vec<usize>)], dir: &std::path::Path) -> Result<()> {
+    use candle_core::{Device, Tensor};
+    let tensors = shapes
+        .iter()
+        .map(|(name, shape)| Ok((name.clone(), Tensor::randn(0f32, 0.02, shape.as_slice(), &Device::Cpu)?)))
+        .collect::<Result<std::collections::HashMap<_, _>>>()?;
+    candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))?;
     Ok(())
 }
 
@@ -382,7 +381,6 @@ pub fn vision(repeats: usize) -> Result<()> {
 /// `facebook/dinov3-convnext-tiny-pretrain-lvd1689m`: stages of width 96, 192, 384, 768 and
 /// depth 3, 3, 9, 3) and a processor that takes 224 x 224 frames as they are.
 fn convnext_tiny(dir: &std::path::Path) -> Result<()> {
-    use candle_core::{Device, Tensor};
     let (widths, depths) = ([96usize, 192, 384, 768], [3usize, 3, 9, 3]);
     let config =
         json!({"hidden_sizes": widths, "depths": depths, "hidden_act": "gelu", "layer_norm_eps": 1e-6, "num_channels": 3, "model_type": "dinov3_convnext"});
@@ -418,19 +416,13 @@ fn convnext_tiny(dir: &std::path::Path) -> Result<()> {
             }
         }
     }
-    let tensors = shapes
-        .into_iter()
-        .map(|(name, shape)| Ok((name, Tensor::randn(0f32, 0.02, shape, &Device::Cpu)?)))
-        .collect::<Result<std::collections::HashMap<_, _>>>()?;
-    candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))?;
-    Ok(())
+    random_weights(&shapes, dir)
 }
 
 /// A DINOv2 ViT-S/14 model directory with random weights (the architecture of
 /// `facebook/dinov2-small`: 12 layers of width 384, 6 heads, MLP 1536, a 37 x 37 position grid)
 /// and a processor that crops 224 x 224 frames without resizing: timing needs no download.
 fn vit_s14(dir: &std::path::Path) -> Result<()> {
-    use candle_core::{Device, Tensor};
     let (d, layers, grid) = (384usize, 12usize, 37usize);
     let config = json!({"hidden_size": d, "num_hidden_layers": layers, "num_attention_heads": 6, "mlp_ratio": 4, "patch_size": 14, "image_size": 518,
         "layer_norm_eps": 1e-6, "hidden_act": "gelu", "qkv_bias": true, "use_swiglu_ffn": false, "model_type": "dinov2"});
@@ -471,12 +463,7 @@ fn vit_s14(dir: &std::path::Path) -> Result<()> {
             shapes.push((format!("{l}.{name}"), shape));
         }
     }
-    let tensors = shapes
-        .into_iter()
-        .map(|(name, shape)| Ok((name, Tensor::randn(0f32, 0.02, shape, &Device::Cpu)?)))
-        .collect::<Result<std::collections::HashMap<_, _>>>()?;
-    candle_core::safetensors::save(&tensors, dir.join("model.safetensors"))?;
-    Ok(())
+    random_weights(&shapes, dir)
 }
 
 /// `wksp bench --online`: the PointGoal pipeline (`data/pipelines/point-goal.toml`: collect,

@@ -813,21 +813,8 @@ pub struct LatencyArgs {
     /// `wksp train-policy` run directories, one per method (a vanilla-dp run gives the relative column its unit).
     #[arg(required = true)]
     pub policies: Vec<PathBuf>,
-    /// Task to roll out in (as in the training demos).
-    #[arg(long, value_parser = task_names(), default_value = "point-goal")]
-    pub task: String,
-    /// PointGoal: episode length L.
-    #[arg(long, default_value_t = 32)]
-    pub horizon: usize,
-    /// CubeDrop: cubes to put in the bowl.
-    #[arg(long)]
-    pub target: Option<usize>,
-    /// Franka tasks: episode cap in policy steps.
-    #[arg(long)]
-    pub max_steps: Option<usize>,
-    /// TOML file with the task's keys, as `wksp collect --config` takes them (flags override it).
-    #[arg(long)]
-    pub task_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub rollout: RolloutTaskArgs,
     /// Rollouts timed per row.
     #[arg(long, default_value_t = 1)]
     pub episodes: usize,
@@ -848,21 +835,9 @@ pub struct LatencyArgs {
     pub out: Option<PathBuf>,
 }
 
-impl LatencyArgs {
-    /// The task flags, as a table over `--task-config`.
-    pub fn task_flags(&self) -> EvalTaskFlags<'_> {
-        EvalTaskFlags { task: &self.task, horizon: (self.task == "point-goal").then_some(self.horizon), target: self.target, max_steps: self.max_steps }
-    }
-}
-
+/// The task a policy rolls out in (`eval`, `latency`): the keys of [`wksp::pipelines::TaskConfig`].
 #[derive(Args)]
-pub struct EvalArgs {
-    /// A `wksp train-policy` run directory (not with --server, whose policy it is).
-    #[arg(required_unless_present = "server")]
-    pub policy: Option<PathBuf>,
-    /// Drive the rollouts through a running `wksp serve` at this address (host:port) instead of in process.
-    #[arg(long, conflicts_with_all = ["policy", "encoder", "record", "false_positive_rate", "false_negative_rate", "ignore_before", "sample_rate", "cooldown", "max_events"])]
-    pub server: Option<String>,
+pub struct RolloutTaskArgs {
     /// Task to roll out in.
     #[arg(long, value_parser = task_names(), default_value = "point-goal")]
     pub task: String,
@@ -878,6 +853,18 @@ pub struct EvalArgs {
     /// TOML file with the task's keys, as `wksp collect --config` takes them (flags override it).
     #[arg(long)]
     pub task_config: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// A `wksp train-policy` run directory (not with --server, whose policy it is).
+    #[arg(required_unless_present = "server")]
+    pub policy: Option<PathBuf>,
+    /// Drive the rollouts through a running `wksp serve` at this address (host:port) instead of in process.
+    #[arg(long, conflicts_with_all = ["policy", "encoder", "record", "false_positive_rate", "false_negative_rate", "ignore_before", "sample_rate", "cooldown", "max_events"])]
+    pub server: Option<String>,
+    #[command(flatten)]
+    pub rollout: RolloutTaskArgs,
     /// wksp: the encoder run whose tokens the policy was trained on (default: the one RUN/deployment.json records).
     #[arg(long)]
     pub encoder: Option<PathBuf>,
@@ -1098,7 +1085,7 @@ pub struct EvalTaskFlags<'a> {
     max_steps: Option<usize>,
 }
 
-impl EvalArgs {
+impl RolloutTaskArgs {
     /// The task flags, as a table over `--task-config`.
     pub fn task_flags(&self) -> EvalTaskFlags<'_> {
         EvalTaskFlags { task: &self.task, horizon: (self.task == "point-goal").then_some(self.horizon), target: self.target, max_steps: self.max_steps }

@@ -311,7 +311,7 @@ fn train_policy(args: &cli::TrainPolicyArgs) -> Result<()> {
 fn latency(args: &cli::LatencyArgs) -> Result<()> {
     use wksp::operators::stages::label::openai::ClientConfig;
     use wksp::pipelines::latency::{LatencyConfig, measure};
-    let task = resolve_table(toml::Table::new(), args.task_config.as_deref(), &args.task_flags())?;
+    let task = resolve_table(toml::Table::new(), args.rollout.task_config.as_deref(), &args.rollout.task_flags())?;
     let vlm = args.vlm_endpoint.as_ref().map(|url| ClientConfig {
         endpoints: vec![url.clone()],
         model: args.vlm_model.clone().unwrap_or_default(),
@@ -330,7 +330,7 @@ fn latency(args: &cli::LatencyArgs) -> Result<()> {
 fn eval(args: &cli::EvalArgs) -> Result<()> {
     use wksp::operators::learn::policy::deployment::KeyframeFlags;
     use wksp::pipelines::eval::{EvalRequest, run_eval, run_remote_eval};
-    let task = resolve_table(toml::Table::new(), args.task_config.as_deref(), &args.task_flags())?;
+    let task = resolve_table(toml::Table::new(), args.rollout.task_config.as_deref(), &args.rollout.task_flags())?;
     let bar = ProgressBar::new(args.episodes as u64);
     bar.set_style(
         ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {elapsed}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "),
