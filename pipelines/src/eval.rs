@@ -7,12 +7,11 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use arrow::array::RecordBatch;
-use arrow::array::{Array, AsArray};
 use wksp_operators::core::dataflow::{self, EpisodeSink, FrameSource, RunOptions};
 
 use wksp_operators::dataset::DatasetInfo;
 use wksp_operators::learn::policy::deployment::{DeploymentRecord, KeyframeFlags};
-use wksp_operators::learn::policy::recording::{EVAL_OUTCOME, RecordingWriter};
+use wksp_operators::learn::policy::recording::{RecordingWriter, outcome_of};
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, summarize, write_results};
 use wksp_operators::learn::policy::rollout_source::{RolloutProgress, RolloutSource};
 use wksp_operators::learn::policy::train::TrainedPolicy;
@@ -226,10 +225,7 @@ impl RolloutVideos {
     /// Films `frames` (one recorded rollout, in episode order) if its outcome has fewer than
     /// `per_outcome` videos yet.
     fn offer(&mut self, frames: &RecordBatch) -> Result<()> {
-        let outcome = frames
-            .column_by_name(EVAL_OUTCOME)
-            .and_then(|c| c.as_string_opt::<i32>().filter(|s| !s.is_empty()).map(|s| s.value(0).to_string()))
-            .ok_or_else(|| Error::Internal("a recorded rollout without its outcome".into()))?;
+        let outcome = outcome_of(frames)?.to_string();
         let count = self.written.entry(outcome.clone()).or_default();
         if *count >= self.per_outcome {
             return Ok(());

@@ -256,11 +256,7 @@ fn draw_filmstrip(frames: &RecordBatch, camera: &str, every: Option<usize>, colu
     // A marked frame is shown where its mark begins: a decoder slot that fires for the rest of
     // the episode marks one frame, not hundreds.
     let begins: Vec<bool> = (0..all.len()).map(|t| all[t].highlight && (t == 0 || !all[t - 1].highlight)).collect();
-    let begins = |t: usize| begins[t];
-    let film: Vec<FilmFrame> = all.into_iter().enumerate().filter(|(t, f)| (f.frame as usize).is_multiple_of(every) || begins(*t)).map(|(_, f)| f).collect();
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
+    let film: Vec<FilmFrame> = all.into_iter().zip(begins).filter(|(f, begins)| (f.frame as usize).is_multiple_of(every) || *begins).map(|(f, _)| f).collect();
     filmstrip(&format!("{title}  ({n} frames, one in {every} shown; red: marked)"), &film, columns, 128, out)?;
     Ok(film.len())
 }

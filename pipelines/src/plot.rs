@@ -40,10 +40,13 @@ fn draw_legend<'a, CT: CoordTranslate>(chart: &mut ChartContext<'a, BitMapBacken
         .map_err(plot_err)
 }
 
-/// A `size` PNG at `path`: `draw` paints on a white root, into a file next to `path` that is
+/// A `size` PNG at `path` (its directory made): `draw` paints on a white root, into a file next to `path` that is
 /// then renamed into place, so a reader never sees a half-written figure.
 fn write_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>) -> Result<()> {
     register_shipped_font();
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
     let tmp = path.with_extension("png.tmp.png");
     {
         let root = BitMapBackend::new(&tmp, size).into_drawing_area();

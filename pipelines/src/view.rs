@@ -138,10 +138,17 @@ pub(crate) fn encoded_workspace(run: &Path, frames: &RecordBatch, what: &str) ->
         run_episodes(&[stage], &input.schema(), [Ok(input.clone())]).map_err(|e| Error::Config(format!("{what}: encoding with {}: {e}", run.display())))?;
     let encoded = encoded.first().ok_or_else(|| Error::Internal("the encode stage gave no batch for one episode".into()))?;
     let (tokens, dim) = batch::f32_vector_rows(encoded, WORKSPACE_TOKEN)?;
+    let slots = decoded_slots(run, &tokens, dim)?;
+    Ok(Workspace { tokens: Some((tokens, dim)), slots: Some(slots) })
+}
+
+/// The slot probabilities (rows of `slots`) that the decoder of `run` reads from `tokens`
+/// (rows of `dim`).
+pub(crate) fn decoded_slots(run: &Path, tokens: &[f32], dim: usize) -> Result<(Vec<f32>, usize)> {
     let model = WorkspaceModel::load(run)?;
-    let slots: Vec<f32> = tokens.chunks(dim).map(|w| slot_probabilities(&model, w)).collect::<Result<Vec<_>>>()?.concat();
-    let width = slots.len() / frames.num_rows().max(1);
-    Ok(Workspace { tokens: Some((tokens, dim)), slots: Some((slots, width)) })
+    let slots: Vec<f32> = tokens.chunks(dim.max(1)).map(|w| slot_probabilities(&model, w)).collect::<Result<Vec<_>>>()?.concat();
+    let width = slots.len() / (tokens.len() / dim.max(1)).max(1);
+    Ok((slots, width))
 }
 
 /// The first `k` principal components of `rows` (row-major, `dim` wide) over the rows: each

@@ -23,15 +23,13 @@ use std::path::PathBuf;
 use arrow::array::{Array, AsArray, RecordBatch};
 use wksp_operators::core::schema::{EVENT_INDEX, PRIVILEGED_EVENT};
 use wksp_operators::dataset::writer::write_atomic;
-use wksp_operators::learn::encoder::WorkspaceModel;
-use wksp_operators::learn::policy::recording::slot_probabilities;
 use wksp_operators::stages::tokenize::{TOKENS_PREFIX, tensor_rows};
 use wksp_operators::vision::patch::mean_token;
 use wksp_operators::{Error, Result};
 
 use crate::inspect::read_episode;
 use crate::plot::{EpisodeMarks, TokenPath, slot_firing, token_paths};
-use crate::view::{Workspace, encoded_workspace, principal_components, recorded_workspace};
+use crate::view::{Workspace, decoded_slots, encoded_workspace, principal_components, recorded_workspace};
 
 /// One episode's figure.
 #[derive(Debug, Clone)]
@@ -51,28 +49,15 @@ pub fn decoder_firing(request: &WorkspaceFigureRequest) -> Result<String> {
     let (frames, workspace, what) = episode_workspace(request)?;
     let (values, slots) = match (workspace.slots, workspace.tokens, &request.encoder) {
         (Some(slots), _, _) => slots,
-        (None, Some((tokens, dim)), Some(run)) => {
-            let model = WorkspaceModel::load(run)?;
-            let values = tokens.chunks(dim).map(|w| slot_probabilities(&model, w)).collect::<Result<Vec<_>>>()?.concat();
-            let slots = values.len() / frames.num_rows().max(1);
-            (values, slots)
-        }
+        (None, Some((tokens, dim)), Some(run)) => decoded_slots(run, &tokens, dim)?,
         _ => return Err(Error::Config(format!("{what}: no slot probabilities to draw; give the encoder run with --encoder"))),
     };
     let series: Vec<Vec<f32>> = (0..slots).map(|k| values.iter().skip(k).step_by(slots.max(1)).copied().collect()).collect();
     let marks = marks(&frames)?;
     let title = format!("{what}: decoder slot existence probabilities ({slots} slots)");
     slot_firing(&title, &series, &marks, &request.out)?;
-    let mut csv = String::from("frame");
-    (0..slots).for_each(|k| csv.push_str(&format!(",slot_{k}")));
-    csv.push('\n');
-    for t in 0..frames.num_rows() {
-        csv.push_str(&t.to_string());
-        series.iter().for_each(|s| csv.push_str(&format!(",{}", s[t])));
-        csv.push('\n');
-    }
-    let csv_path = request.out.with_extension("csv");
-    write_atomic(&csv_path, csv.as_bytes())?;
+    let names: Vec<String> = (0..slots).map(|k| format!("slot_{k}")).collect();
+    let csv_path = write_columns(&request.out, &names, &series, frames.num_rows())?;
     let fired = series.iter().filter(|s| s.iter().any(|&p| p >= 0.5)).count();
     Ok(format!("{what}: {slots} slots over {} frames ({fired} fire at p >= 0.5) -> {}, {}", frames.num_rows(), request.out.display(), csv_path.display()))
 }
@@ -91,21 +76,9 @@ pub fn token_trajectory(request: &WorkspaceFigureRequest) -> Result<String> {
     }
     let marks = marks(&frames)?;
     token_paths(&format!("{what}: first two principal components over the episode"), &paths, &marks, &request.out)?;
-    let mut csv = String::from("frame,token_pc1,token_pc2");
-    if paths.len() > 1 {
-        csv.push_str(",camera_pc1,camera_pc2");
-    }
-    csv.push('\n');
-    for t in 0..frames.num_rows() {
-        csv.push_str(&t.to_string());
-        for p in &paths {
-            let [a, b] = p.points.get(t).copied().unwrap_or([f32::NAN; 2]);
-            csv.push_str(&format!(",{a},{b}"));
-        }
-        csv.push('\n');
-    }
-    let csv_path = request.out.with_extension("csv");
-    write_atomic(&csv_path, csv.as_bytes())?;
+    let names: Vec<String> = ["token", "camera"].iter().take(paths.len()).flat_map(|p| [format!("{p}_pc1"), format!("{p}_pc2")]).collect();
+    let columns: Vec<Vec<f32>> = paths.iter().flat_map(|p| [0, 1].map(|i| p.points.iter().map(|q| q[i]).collect())).collect();
+    let csv_path = write_columns(&request.out, &names, &columns, frames.num_rows())?;
     let shares: Vec<String> = paths.iter().map(|p| format!("{} {:.0}%", p.name, 100.0 * (p.shares[0] + p.shares[1]))).collect();
     Ok(format!(
         "{what}: {} frames, variance in the first two components: {} -> {}, {}",
@@ -114,6 +87,21 @@ pub fn token_trajectory(request: &WorkspaceFigureRequest) -> Result<String> {
         request.out.display(),
         csv_path.display()
     ))
+}
+
+/// Writes `OUT.csv` beside the figure `out`: `frame`, then a column per name, one row per frame
+/// (NaN where a column is short); returns its path.
+fn write_columns(out: &std::path::Path, names: &[String], columns: &[Vec<f32>], frames: usize) -> Result<PathBuf> {
+    let mut csv = std::iter::once("frame".to_string()).chain(names.iter().cloned()).collect::<Vec<_>>().join(",");
+    csv.push('\n');
+    for t in 0..frames {
+        csv.push_str(&t.to_string());
+        columns.iter().for_each(|c| csv.push_str(&format!(",{}", c.get(t).copied().unwrap_or(f32::NAN))));
+        csv.push('\n');
+    }
+    let path = out.with_extension("csv");
+    write_atomic(&path, csv.as_bytes())?;
+    Ok(path)
 }
 
 /// The first two principal components of `rows` (`dim` wide), named.

@@ -15,7 +15,7 @@ pub mod point_goal;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use arrow::array::{Array, AsArray, RecordBatch};
+use arrow::array::RecordBatch;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -23,7 +23,7 @@ use wksp_operators::core::batch;
 use wksp_operators::core::schema::EPISODE_INDEX;
 use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::dataset::{Dataset, WriterOptions};
-use wksp_operators::learn::policy::recording::EVAL_OUTCOME;
+use wksp_operators::learn::policy::recording::outcome_of;
 use wksp_operators::learn::policy::rollout::{Deployment, EvalConfig, EvalSummary, evaluate, evaluate_into, write_results};
 use wksp_operators::learn::policy::train::{PolicyRunState, PolicyTrainingConfig, TrainedPolicy};
 use wksp_operators::tasks::Task;
@@ -91,13 +91,7 @@ pub fn train_and_evaluate(
                 eval,
                 |_, _| {},
                 |frames| {
-                    let outcome = frames
-                        .column_by_name(EVAL_OUTCOME)
-                        .and_then(|c| c.as_string_opt::<i32>())
-                        .filter(|c| !c.is_empty())
-                        .map(|c| c.value(0).to_string())
-                        .ok_or_else(|| Error::Internal(format!("a recorded rollout without its {EVAL_OUTCOME}")))?;
-                    first.entry(outcome).or_insert(frames);
+                    first.entry(outcome_of(&frames)?.to_string()).or_insert(frames);
                     Ok(())
                 },
             )?;

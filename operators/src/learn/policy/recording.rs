@@ -19,7 +19,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{RecordBatch, StringArray};
+use arrow::array::{Array, AsArray, RecordBatch, StringArray};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 
 use candle_core::{Device, Tensor};
@@ -86,6 +86,16 @@ pub fn with_outcome(frames: RecordBatch, outcome: &str) -> Result<RecordBatch> {
     let mut columns = frames.columns().to_vec();
     columns.push(Arc::new(StringArray::from(vec![outcome; frames.num_rows()])));
     Ok(RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?)
+}
+
+/// The outcome of one recorded rollout (its `eval.outcome`, the same on every frame).
+pub fn outcome_of(frames: &RecordBatch) -> Result<&str> {
+    frames
+        .column_by_name(EVAL_OUTCOME)
+        .and_then(|c| c.as_string_opt::<i32>())
+        .filter(|c| !c.is_empty() && c.is_valid(0))
+        .map(|c| c.value(0))
+        .ok_or_else(|| Error::Internal(format!("a recorded rollout without its {EVAL_OUTCOME}")))
 }
 
 /// The schema of a recorded rollout as written: [`step_schema`] then `eval.outcome`.
