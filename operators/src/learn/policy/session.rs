@@ -221,9 +221,6 @@ impl<'a> Controller<'a> {
             if raw.iter().any(|v| !v.is_finite()) {
                 return Err(Error::Config(format!("{}: step {t}: the state is not finite", self.source)));
             }
-            if self.needs_event() && t.is_multiple_of(self.event_every()) && sensors[i].event().is_none() {
-                return Err(Error::Config(format!("{}: step {t}: a keyframe policy needs the event answer on its labeler's sampled steps", self.source)));
-            }
         }
         let mut rows: Vec<Vec<f32>> = raws.iter().map(|raw| self.policy.run.normalizers.obs.normalize(raw)).collect();
         let mut patches = Vec::new();
