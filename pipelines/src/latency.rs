@@ -78,10 +78,11 @@ pub fn measure(policies: &[PathBuf], task: &TaskConfig, config: &LatencyConfig) 
     let env_task = task.build()?;
     // The mock lives as long as the measurement; a real server is the user's.
     let (_mock, client_config, vlm) = match &config.vlm {
-        Some(c) => (None, ClientConfig { cache_dir: PathBuf::new(), ..c.clone() }, format!("{} at {}", c.model, c.endpoints.join(", "))),
+        // `InLoopVlm` turns the reply cache off: a cached reply would hide the VLM's time.
+        Some(c) => (None, c.clone(), format!("{} at {}", c.model, c.endpoints.join(", "))),
         None => {
             let mock = MockVlm::start(MockVlmConfig { delay_ms: config.vlm_reply_ms, ..Default::default() })?;
-            let client = ClientConfig { endpoints: vec![mock.url().to_string()], model: "mock".into(), cache_dir: PathBuf::new(), ..Default::default() };
+            let client = ClientConfig { endpoints: vec![mock.url().to_string()], model: "mock".into(), ..Default::default() };
             (Some(mock), client, format!("a loopback mock server answering after {} ms", config.vlm_reply_ms))
         }
     };
