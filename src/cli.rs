@@ -1013,6 +1013,10 @@ pub enum ExperimentName {
     ImageLabelNoise,
     /// The four methods on the Franka tasks (the paper's main result): success, failure classes.
     Manipulation,
+    /// The encoder supervised by patch, point or image targets (the paper's table), on a manipulation run's cells.
+    Supervision,
+    /// Wksp and Keyframe success as the oracle's label noise grows, on a manipulation run's cells.
+    NoiseSuccess,
 }
 
 #[derive(Args)]
@@ -1020,10 +1024,10 @@ pub struct ExperimentArgs {
     /// Which experiment.
     #[arg(value_enum)]
     pub experiment: ExperimentName,
-    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos); manipulation: test, quick.
+    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos); manipulation, supervision, noise-success: test, quick.
     #[arg(long, default_value = "quick")]
     pub preset: String,
-    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig, ManipulationExperimentConfig).
+    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig, ManipulationExperimentConfig; supervision and noise-success take the manipulation run's file, whose `methods` and, for noise-success, `label_noise` they replace).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// point-goal: horizons to run (comma-separated), instead of the preset's.
@@ -1032,12 +1036,21 @@ pub struct ExperimentArgs {
     /// point-goal: threads running horizons side by side.
     #[arg(long)]
     pub jobs: Option<usize>,
-    /// manipulation: tasks to run (comma-separated), instead of the preset's.
+    /// manipulation, supervision, noise-success: tasks to run (comma-separated), instead of the preset's (or the file's).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Option<Vec<String>>,
     /// manipulation: the backbone that tokenizes the camera, as for `wksp tokenize` (`builtin`, `dinov2:DIR`, `dinov3:DIR`).
     #[arg(long)]
     pub backbone: Option<String>,
+    /// supervision: targets to compare (comma-separated: patch, point, image; default all three).
+    #[arg(long, value_delimiter = ',')]
+    pub targets: Option<Vec<String>>,
+    /// noise-success: the oracle's false positive = false negative rates (comma-separated; default 0,0.05,0.1,0.2).
+    #[arg(long, value_delimiter = ',')]
+    pub noise_rates: Option<Vec<f64>>,
+    /// noise-success: methods (comma-separated, of wksp, keyframe; default both).
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Option<Vec<String>>,
     /// image-label-noise: CubeDrop demonstrations to label.
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
@@ -1063,7 +1076,7 @@ impl ExperimentArgs {
                 set("horizons", self.horizons.as_ref().map(|h| h.iter().map(|&l| toml::Value::Integer(l as i64)).collect::<Vec<_>>().into()));
                 set("jobs", self.jobs.map(|j| toml::Value::Integer(j as i64)));
             }
-            ExperimentName::Manipulation => {
+            ExperimentName::Manipulation | ExperimentName::Supervision | ExperimentName::NoiseSuccess => {
                 set("tasks", self.tasks.as_ref().map(|t| t.iter().map(|n| toml::Value::String(n.clone())).collect::<Vec<_>>().into()))
             }
             ExperimentName::ImageLabelNoise => {

@@ -567,10 +567,26 @@ fn quickstart(out: &Path) -> Result<()> {
     point_goal_experiment("quick", None, &toml::Table::new(), out)
 }
 
+/// The manipulation experiment's config from `preset`, with `--config`'s keys, the flags and
+/// `--backbone` laid over it.
+fn manipulation_config(
+    args: &ExperimentArgs,
+    preset: wksp::pipelines::experiments::manipulation::ManipulationExperimentConfig,
+) -> Result<wksp::pipelines::experiments::manipulation::ManipulationExperimentConfig> {
+    let mut config = resolve_flags(&preset, args.config.as_deref(), &args.flags())?;
+    if let Some(b) = &args.backbone {
+        config.backbone = wksp::operators::vision::BackboneConfig::parse(b)?;
+    }
+    Ok(config)
+}
+
 fn experiment(args: &ExperimentArgs) -> Result<()> {
+    use wksp::operators::vision::patch::SupervisionTarget;
     use wksp::pipelines::experiments::image_label_noise::{ImageLabelNoiseConfig, run_image_label_noise};
     use wksp::pipelines::experiments::label_noise::{LabelNoiseConfig, run_label_noise};
     use wksp::pipelines::experiments::manipulation::{ManipulationExperimentConfig, run_manipulation_experiment};
+    use wksp::pipelines::experiments::noise_success::{NoiseSuccessConfig, run_noise_success};
+    use wksp::pipelines::experiments::supervision::{SupervisionExperimentConfig, run_supervision_experiment};
     let started = std::time::Instant::now();
     let log = |line: &str| println!("[{:>5.0} s] {line}", started.elapsed().as_secs_f64());
     let (file, flags) = (args.config.as_deref(), args.flags());
@@ -581,11 +597,36 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
             run_label_noise(&resolve_flags(&LabelNoiseConfig::default(), file, &flags)?, &args.out, &log)?.to_markdown()
         }
         ExperimentName::Manipulation => {
-            let mut config = resolve_flags(&ManipulationExperimentConfig::preset(&args.preset)?, file, &flags)?;
-            if let Some(b) = &args.backbone {
-                config.backbone = wksp::operators::vision::BackboneConfig::parse(b)?;
-            }
+            let config = manipulation_config(args, ManipulationExperimentConfig::preset(&args.preset)?)?;
             run_manipulation_experiment(&config, &args.out, &log)?.to_markdown()
+        }
+        ExperimentName::Supervision => {
+            let preset = SupervisionExperimentConfig::preset(&args.preset)?;
+            let targets = match &args.targets {
+                Some(names) => names
+                    .iter()
+                    .map(|n| {
+                        serde_json::from_value::<SupervisionTarget>(serde_json::Value::String(n.clone()))
+                            .with_context(|| format!("--targets: '{n}' is not a supervision target (patch, point, image)"))
+                    })
+                    .collect::<Result<_>>()?,
+                None => preset.targets,
+            };
+            let config = SupervisionExperimentConfig { manipulation: manipulation_config(args, preset.manipulation)?, targets };
+            let markdown = run_supervision_experiment(&config, &args.out, &log)?.to_markdown();
+            println!("\n{markdown}\nReport: {0}/supervision.md, {0}/supervision.json, {0}/supervision.png.", args.out.display());
+            return Ok(());
+        }
+        ExperimentName::NoiseSuccess => {
+            let preset = NoiseSuccessConfig::preset(&args.preset)?;
+            let config = NoiseSuccessConfig {
+                manipulation: manipulation_config(args, preset.manipulation)?,
+                noise_rates: args.noise_rates.clone().unwrap_or(preset.noise_rates),
+                methods: args.methods.clone().unwrap_or(preset.methods),
+            };
+            let markdown = run_noise_success(&config, &args.out, &log)?.to_markdown();
+            println!("\n{markdown}\nReport: {0}/noise-success.md, {0}/noise-success.json, {0}/noise-success.png.", args.out.display());
+            return Ok(());
         }
         ExperimentName::ImageLabelNoise => {
             run_image_label_noise(&resolve_flags(&ImageLabelNoiseConfig::default(), file, &flags)?, &args.out, &log)?.to_markdown()

@@ -105,29 +105,38 @@ pub fn success_vs_horizon(report: &Report, path: &Path) -> Result<()> {
     })
 }
 
-/// The manipulation experiment's figure (the paper's "real-results"): a group of bars per task
-/// and one for the cross-task average, a bar per method, with 95% Wilson intervals (the
-/// average: ± one standard error over tasks) and the paper's averages as black diamonds.
-pub fn success_by_task(report: &ManipulationReport, path: &Path) -> Result<()> {
-    let (tasks, methods) = (&report.config.tasks, &report.config.methods);
-    let groups = tasks.len() + 1;
-    write_png(path, (300 + 170 * groups as u32, 560), |root| {
+/// One series of [`grouped_success`]: per group, a success rate with the interval its error
+/// bar spans (None: no bar), and the paper's number (a black diamond) where it gives one.
+#[derive(Debug, Clone)]
+pub struct BarSeries {
+    /// The legend's name.
+    pub name: String,
+    /// Per group: (rate, [low, high]).
+    pub bars: Vec<Option<(f64, [f64; 2])>>,
+    /// Per group: the paper's rate.
+    pub paper: Vec<Option<f64>>,
+}
+
+/// Grouped bars of success rates: a group per name of `groups`, a bar per series in order,
+/// error bars, and the paper's numbers as black diamonds.
+pub fn grouped_success(title: &str, groups: &[String], series: &[BarSeries], path: &Path) -> Result<()> {
+    let count = groups.len();
+    write_png(path, (300 + 170 * count as u32, 560), |root| {
         let mut chart = ChartBuilder::on(root)
-            .caption("Success per task and method", ("sans-serif", 26))
+            .caption(title, ("sans-serif", 26))
             .margin(16)
             .x_label_area_size(48)
             .y_label_area_size(64)
             // Headroom above 100% for the legend.
-            .build_cartesian_2d(0.0..groups as f64, 0.0f64..1.3)
+            .build_cartesian_2d(0.0..count as f64, 0.0f64..1.3)
             .map_err(plot_err)?;
-        let names: Vec<String> = tasks.iter().cloned().chain(["average".to_string()]).collect();
         chart
             .configure_mesh()
             .disable_x_mesh()
-            .x_labels(groups * 2 + 1)
+            .x_labels(count * 2 + 1)
             .x_label_formatter(&|x| {
                 let g = x.floor() as usize;
-                if (x - g as f64 - 0.5).abs() < 1e-6 { names.get(g).cloned().unwrap_or_default() } else { String::new() }
+                if (x - g as f64 - 0.5).abs() < 1e-6 { groups.get(g).cloned().unwrap_or_default() } else { String::new() }
             })
             .y_desc("success rate")
             .y_labels(14)
@@ -136,43 +145,59 @@ pub fn success_by_task(report: &ManipulationReport, path: &Path) -> Result<()> {
             .label_style(("sans-serif", 16))
             .draw()
             .map_err(plot_err)?;
-        // Bars fill 80% of a group, side by side in method order.
-        let width = 0.8 / methods.len().max(1) as f64;
+        // Bars fill 80% of a group, side by side in series order.
+        let width = 0.8 / series.len().max(1) as f64;
         let left = |group: usize, m: usize| group as f64 + 0.1 + m as f64 * width;
-        for (m, method) in methods.iter().enumerate() {
+        let mut diamonds = Vec::new();
+        for (m, one) in series.iter().enumerate() {
             let color = COLORS[m % COLORS.len()];
-            // (group, rate, interval) per task the method ran on, then its average.
-            let mut bars: Vec<(usize, f64, [f64; 2])> = tasks
-                .iter()
-                .enumerate()
-                .filter_map(|(g, t)| report.cells.iter().find(|c| &c.task == t && &c.method == method).map(|c| (g, c.eval.success_rate, c.eval.interval)))
-                .collect();
-            let (mean, se) = report.average(method);
-            bars.push((tasks.len(), mean, [(mean - se).max(0.0), (mean + se).min(1.0)]));
+            let bars: Vec<(usize, f64, [f64; 2])> = one.bars.iter().enumerate().filter_map(|(g, b)| b.map(|(rate, interval)| (g, rate, interval))).collect();
             chart
                 .draw_series(bars.iter().map(|&(g, rate, _)| Rectangle::new([(left(g, m), 0.0), (left(g, m) + width * 0.9, rate)], color.filled())))
                 .map_err(plot_err)?
-                .label(method.clone())
+                .label(one.name.clone())
                 .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 16, y + 6)], color.filled()));
             let centre = |g: usize| left(g, m) + width * 0.45;
             chart
                 .draw_series(bars.iter().map(|&(g, _, [lo, hi])| PathElement::new(vec![(centre(g), lo), (centre(g), hi)], BLACK.stroke_width(2))))
                 .map_err(plot_err)?;
+            diamonds.extend(one.paper.iter().enumerate().filter_map(|(g, p)| p.map(|rate| (centre(g), rate))));
         }
-        let paper: Vec<(f64, f64)> = PAPER_AVERAGES
-            .iter()
-            .filter_map(|&(name, mean, _)| methods.iter().position(|m| m == name).map(|m| (left(tasks.len(), m) + width * 0.45, mean)))
-            .collect();
-        if !paper.is_empty() {
+        if !diamonds.is_empty() {
             chart
-                .draw_series(paper.iter().map(|&(x, y)| Polygon::new(diamond(x, y, width * 0.25), BLACK.filled())))
+                .draw_series(diamonds.iter().map(|&(x, y)| Polygon::new(diamond(x, y, width * 0.25), BLACK.filled())))
                 .map_err(plot_err)?
-                .label("the paper's average")
+                .label("the paper")
                 .legend(|(x, y)| Polygon::new(vec![(x + 8, y - 7), (x + 15, y), (x + 8, y + 7), (x + 1, y)], BLACK.filled()));
         }
         draw_legend(&mut chart, SeriesLabelPosition::UpperMiddle)?;
         Ok(())
     })
+}
+
+/// The manipulation experiment's figure (the paper's "real-results"): a group of bars per task
+/// and one for the cross-task average, a bar per method, with 95% Wilson intervals (the
+/// average: ± one standard error over tasks) and the paper's averages as black diamonds.
+pub fn success_by_task(report: &ManipulationReport, path: &Path) -> Result<()> {
+    let tasks = &report.config.tasks;
+    let groups: Vec<String> = tasks.iter().cloned().chain(["average".to_string()]).collect();
+    let series: Vec<BarSeries> = report
+        .config
+        .methods
+        .iter()
+        .map(|method| {
+            let mut bars: Vec<Option<(f64, [f64; 2])>> = tasks
+                .iter()
+                .map(|t| report.cells.iter().find(|c| &c.task == t && &c.method == method).map(|c| (c.eval.success_rate, c.eval.interval)))
+                .collect();
+            let (mean, se) = report.average(method);
+            bars.push(Some((mean, [(mean - se).max(0.0), (mean + se).min(1.0)])));
+            let mut paper = vec![None; tasks.len()];
+            paper.push(PAPER_AVERAGES.iter().find(|(name, ..)| name == method).map(|&(_, mean, _)| mean));
+            BarSeries { name: method.clone(), bars, paper }
+        })
+        .collect();
+    grouped_success("Success per task and method", &groups, &series, path)
 }
 
 /// `wksp plot manipulation REPORT --out PNG`: [`success_by_task`] from a report.json.

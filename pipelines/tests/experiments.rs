@@ -147,6 +147,72 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     let subset = run_manipulation_experiment(&fewer, dir.path(), &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     assert_eq!(subset.cells, vec![report.cells[3].clone(), report.cells[0].clone()]);
     assert_eq!(logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count(), 2);
+    the_ablations_share_the_experiments_cells(dir.path(), &config, &report);
+}
+
+/// `wksp experiment supervision` and `noise-success` on the experiment's directory: the
+/// paper's default variant (patch targets, clean labels) is the experiment's own cell, reused;
+/// the others train beside it in their own directories, and a rerun reuses them all.
+fn the_ablations_share_the_experiments_cells(
+    dir: &std::path::Path,
+    config: &wksp_pipelines::experiments::manipulation::ManipulationExperimentConfig,
+    report: &wksp_pipelines::experiments::manipulation::ManipulationReport,
+) {
+    use wksp_operators::vision::patch::SupervisionTarget;
+    use wksp_pipelines::experiments::noise_success::{NoiseSuccessConfig, NoiseSuccessReport, run_noise_success};
+    use wksp_pipelines::experiments::supervision::{SupervisionExperimentConfig, SupervisionReport, run_supervision_experiment};
+    let (wksp, keyframe) = (&report.cells[3], &report.cells[2]);
+    let reused = |logged: &std::sync::Mutex<Vec<String>>| logged.lock().unwrap().iter().filter(|l| l.contains("reused")).count();
+
+    let supervision = SupervisionExperimentConfig { manipulation: config.clone(), ..SupervisionExperimentConfig::preset("test").unwrap() };
+    assert_eq!(supervision.targets, SupervisionTarget::ALL);
+    let logged = std::sync::Mutex::new(Vec::new());
+    let ablation = run_supervision_experiment(&supervision, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(reused(&logged), 1, "{:?}", logged.lock().unwrap());
+    let targets: Vec<SupervisionTarget> = ablation.cells.iter().map(|c| c.target).collect();
+    assert_eq!(targets, SupervisionTarget::ALL);
+    assert_eq!(&ablation.cells[0].cell, wksp);
+    for target in ["point", "image"] {
+        let encoder: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(format!("cube-drop/encoder-{target}/config.json"))).unwrap()).unwrap();
+        assert_eq!(encoder["input"]["supervision"], target, "{encoder}");
+        assert!(dir.join(format!("cube-drop/wksp-{target}/cell.json")).exists() && dir.join(format!("cube-drop/demos-encoded-{target}")).exists());
+    }
+    assert!(
+        ablation.cells[1].cell.fingerprint != wksp.fingerprint && ablation.cells[1].cell.filmstrips.values().all(|p| p.starts_with("cube-drop/wksp-point"))
+    );
+    let markdown = ablation.to_markdown();
+    assert!(markdown.contains("| task | patch | point | image |") && markdown.contains("| cube-drop |") && markdown.contains("(92) |"), "{markdown}");
+    let saved: SupervisionReport = serde_json::from_str(&std::fs::read_to_string(dir.join("supervision.json")).unwrap()).unwrap();
+    assert_eq!(saved.cells, ablation.cells);
+    assert!(std::fs::read(dir.join("supervision.png")).unwrap().starts_with(b"\x89PNG"));
+
+    let noise = NoiseSuccessConfig { manipulation: config.clone(), noise_rates: vec![0.0, 0.2], ..NoiseSuccessConfig::preset("test").unwrap() };
+    let logged = std::sync::Mutex::new(Vec::new());
+    let ablation = run_noise_success(&noise, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(reused(&logged), 2, "{:?}", logged.lock().unwrap());
+    let cells: Vec<(f64, &str)> = ablation.cells.iter().map(|c| (c.noise, c.cell.method.as_str())).collect();
+    assert_eq!(cells, [(0.0, "wksp"), (0.0, "keyframe"), (0.2, "wksp"), (0.2, "keyframe")]);
+    assert_eq!((&ablation.cells[0].cell, &ablation.cells[1].cell), (wksp, keyframe));
+    // The noisy Keyframe policy is labeled in the loop by the noisy oracle it was trained on.
+    let deployment: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cube-drop/keyframe-noise0.2/policy/deployment.json")).unwrap()).unwrap();
+    assert!(deployment.to_string().contains("\"false_positive_rate\":0.2"), "{deployment}");
+    for path in ["demos-wksp-noise0.2", "demos-keyframe-noise0.2", "encoder-noise0.2/model.safetensors", "wksp-noise0.2/cell.json"] {
+        assert!(dir.join("cube-drop").join(path).exists(), "{path} missing");
+    }
+    let markdown = ablation.to_markdown();
+    assert!(markdown.contains("| cube-drop | 0.2 |") && markdown.contains("| wksp | memory / control errors | keyframe |"), "{markdown}");
+    let saved: NoiseSuccessReport = serde_json::from_str(&std::fs::read_to_string(dir.join("noise-success.json")).unwrap()).unwrap();
+    assert_eq!(saved.cells, ablation.cells);
+    // A method that reads no labels is refused: noise cannot change it.
+    let err = run_noise_success(&NoiseSuccessConfig { methods: vec!["vanilla-dp".into()], ..noise.clone() }, dir, &|_| {}).unwrap_err().to_string();
+    assert!(err.contains("vanilla-dp reads no labels"), "{err}");
+    // Rerun from the cells: nothing trains.
+    let logged = std::sync::Mutex::new(Vec::new());
+    run_supervision_experiment(&supervision, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    run_noise_success(&noise, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(reused(&logged), 7, "{:?}", logged.lock().unwrap());
 }
 
 /// `wksp plot decoder` and `wksp plot tokens` on the experiment's encoded demos: a PNG and a

@@ -84,6 +84,18 @@ pub enum SupervisionTarget {
 }
 
 impl SupervisionTarget {
+    /// Every target, in the paper's table order.
+    pub const ALL: [Self; 3] = [Self::Patch, Self::Point, Self::Image];
+
+    /// The target's name, as in configs (`patch`, `point`, `image`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Patch => "patch",
+            Self::Point => "point",
+            Self::Image => "image",
+        }
+    }
+
     /// Width of the target for tokens of width `dim`.
     pub fn width(self, dim: usize) -> usize {
         match self {

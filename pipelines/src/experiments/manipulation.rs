@@ -80,6 +80,10 @@ pub struct ManipulationExperimentConfig {
     pub max_steps: Option<usize>,
     /// False positive = false negative rate of the oracle's labels (0: clean).
     pub label_noise: f64,
+    /// What the Wksp encoder reconstructs for a salient member (the paper's method: the patch
+    /// token; left out of the config, and so of the cells' fingerprints, when it is).
+    #[serde(default, skip_serializing_if = "is_patch")]
+    pub supervision: SupervisionTarget,
     /// HistoryDP: one frame every this many steps.
     pub history_stride: usize,
     /// Most members of a salient set (the decoder's slots).
@@ -103,6 +107,10 @@ pub struct ManipulationExperimentConfig {
     /// any cell's fingerprint; left out of the config when default).
     #[serde(default, skip_serializing_if = "is_default_latency")]
     pub latency: LatencyConfig,
+}
+
+fn is_patch(target: &SupervisionTarget) -> bool {
+    *target == SupervisionTarget::Patch
 }
 
 fn is_default_latency(latency: &LatencyConfig) -> bool {
@@ -141,6 +149,7 @@ impl ManipulationExperimentConfig {
             cube_drop_target: 5,
             max_steps: None,
             label_noise: 0.0,
+            supervision: SupervisionTarget::Patch,
             history_stride: 20,
             salient_max_size: 8,
             image_pooler: Some(ImagePooler::default()),
@@ -177,6 +186,44 @@ impl ManipulationExperimentConfig {
             json["max_steps"] = cap.into();
         }
         serde_json::from_value(json).map_err(|e| Error::Config(format!("manipulation: task {task}: {e}")))
+    }
+
+    /// The name of a method's directory under its task's, and of the datasets and runs it
+    /// alone depends on: the method's name, then what of this configuration shapes its
+    /// memory when it differs from the paper's clean patch-supervised default
+    /// (`-noise0.1` for the labels of Keyframe and Wksp, `-point` or `-image` for Wksp's
+    /// encoder), so that the ablations' variants live beside the main cells.
+    pub fn variant_name(&self, base: &str, memory: Memory) -> String {
+        let mut name = base.to_string();
+        if memory != Memory::Observations && self.label_noise != 0.0 {
+            name.push_str(&format!("-noise{}", self.label_noise));
+        }
+        if memory == Memory::WorkspaceTokens && self.supervision != SupervisionTarget::Patch {
+            name.push_str(&format!("-{}", self.supervision.name()));
+        }
+        name
+    }
+
+    /// This configuration as far as it shapes a cell of memory `memory`, for its fingerprint:
+    /// the eval's `wave` changes how rollouts are scheduled, not what they compute; which
+    /// other tasks and methods run beside it changes nothing of it (the fingerprint adds its
+    /// own task and method); label noise does not reach a method that reads no labels, nor
+    /// the supervision target one without an encoder.
+    fn identity(&self, memory: Memory) -> String {
+        let mut config = Self {
+            tasks: Vec::new(),
+            methods: Vec::new(),
+            eval: EvalConfig { wave: 0, ..self.eval.clone() },
+            latency: LatencyConfig::default(),
+            ..self.clone()
+        };
+        if memory == Memory::Observations {
+            config.label_noise = 0.0;
+        }
+        if memory != Memory::WorkspaceTokens {
+            config.supervision = SupervisionTarget::Patch;
+        }
+        serde_json::to_string(&config).unwrap_or_default()
     }
 
     /// `cap`: the episode cap (HistoryDP's span); `keyframes`: the Keyframe rule's FIFO size.
@@ -243,7 +290,7 @@ pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &
     write_json(&out.join("config.json"), config)?;
     let mut cells = Vec::new();
     for task in &config.tasks {
-        cells.extend(run_task(config, task, &out.join(task), log)?);
+        cells.extend(run_cells(config, task, &out.join(task), log)?);
     }
     let latency = match config.tasks.first() {
         Some(task) => {
@@ -260,8 +307,10 @@ pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &
     Ok(report)
 }
 
-/// Every method on one task.
-fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: Log) -> Result<Vec<ManipulationCell>> {
+/// Every method of `config` on `task`, in `dir` (the experiment's `DIR/{task}`): each cell
+/// reused when finished by this configuration, else trained and evaluated. The ablations call
+/// it with their variants of one configuration, so that they share its datasets and cells.
+pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: Log) -> Result<Vec<ManipulationCell>> {
     let task_config = config.task_config(task)?;
     let env = task_config.build()?;
     let labeling = builtin_labeling(task).ok_or_else(|| Error::Internal(format!("{task} has no labeling parameters")))?;
@@ -277,29 +326,20 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
         vec![StageConfig::Tokenize(TokenizeConfig { backbone: config.backbone.clone(), ..TokenizeConfig::default() })],
         dir.join("demos"),
     )?;
-    // A cell is what makes it: the eval's `wave` changes how rollouts are scheduled, not what
-    // they compute, and which other tasks and methods run beside it changes nothing of it (the
-    // fingerprint adds its own task and method).
-    let identity = serde_json::to_string(&ManipulationExperimentConfig {
-        tasks: Vec::new(),
-        methods: Vec::new(),
-        eval: EvalConfig { wave: 0, ..config.eval.clone() },
-        latency: LatencyConfig::default(),
-        ..config.clone()
-    })
-    .unwrap_or_default();
-    let fingerprint_of = |method: &str| wksp_operators::dataset::fingerprint(&[&identity, task, method]);
-    let reuse = |method: &str| finished_cell(&dir.join(method), |c: &ManipulationCell| c.fingerprint == fingerprint_of(method));
     let image = || Some(ImageFeatures { pooler: config.image_pooler, ..ImageFeatures::mean("tokens.global") });
     let mut cells = Vec::new();
     for name in &config.methods {
-        if let Some(cell) = reuse(name) {
-            log(&format!("{task} {name}: reused ({:.0}% success)", 100.0 * cell.eval.success_rate));
+        let method = config.method(name, cap, labeling.keyframe.max_events)?;
+        let memory = method.memory();
+        let variant = |base: &str| config.variant_name(base, memory);
+        let method_dir = dir.join(variant(name));
+        let fingerprint = wksp_operators::dataset::fingerprint(&[&config.identity(memory), task, name]);
+        if let Some(cell) = finished_cell(&method_dir, |c: &ManipulationCell| c.fingerprint == fingerprint) {
+            log(&format!("{task} {}: reused ({:.0}% success)", variant(name), 100.0 * cell.eval.success_rate));
             cells.push(cell);
             continue;
         }
         let started = Instant::now();
-        let method = config.method(name, cap, labeling.keyframe.max_events)?;
         let mut memory_probe = None;
         let (data, encoder, extra_steps, features) = match method.memory() {
             Memory::Observations => (demos.clone(), None, 0, image()),
@@ -308,7 +348,7 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
                     StageConfig::Label(LabelConfig::Oracle(oracle(labeling.keyframe.sample_rate.max(1) as usize))),
                     StageConfig::Events(EventsConfig::Keyframe(labeling.keyframe)),
                 ];
-                (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join("demos-keyframe"))?, None, 0, image())
+                (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join(variant("demos-keyframe")))?, None, 0, image())
             }
             Memory::WorkspaceTokens => {
                 let point = PointConfig {
@@ -322,17 +362,20 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
                     StageConfig::Point(point),
                     StageConfig::Salient(SalientSetsConfig { max_size: config.salient_max_size, ..Default::default() }),
                 ];
-                let salient = pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join("demos-wksp"))?;
+                // The salient sets depend on the labels, not on the supervision target.
+                let labels = ManipulationExperimentConfig { supervision: SupervisionTarget::Patch, ..config.clone() };
+                let salient_dir = dir.join(labels.variant_name("demos-wksp", Memory::WorkspaceTokens));
+                let salient = pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, salient_dir)?;
                 let mut encoder = config.encoder.clone();
-                encoder.input = EncoderInput { tokens: Some("tokens.global".into()), supervision: SupervisionTarget::Patch, tokenizer: None };
+                encoder.input = EncoderInput { tokens: Some("tokens.global".into()), supervision: config.supervision, tokenizer: None };
                 encoder.model.slots = config.salient_max_size;
                 encoder.proprio_dims = 10;
                 let episodes = encoder_training::load_episodes(&Dataset::open(&salient)?, &mut encoder.input)?;
-                let encoder_dir = dir.join("encoder");
+                let encoder_dir = dir.join(variant("encoder"));
                 let state = encoder_training::train_encoder(&episodes, &encoder, &encoder_dir, |_, _, _| true)?;
-                log(&format!("{task} encoder: {} steps, best val loss {:.4}", state.step, state.best_val.map_or(f64::NAN, |b| b.0)));
+                log(&format!("{task} {}: {} steps, best val loss {:.4}", variant("encoder"), state.step, state.best_val.map_or(f64::NAN, |b| b.0)));
                 let encode = vec![StageConfig::Encode(EncodeConfig { run: encoder_dir.clone(), seed: 0 })];
-                let encoded = pipeline(workers, SourceConfig::Dataset { path: salient }, encode, dir.join("demos-encoded"))?;
+                let encoded = pipeline(workers, SourceConfig::Dataset { path: salient }, encode, dir.join(variant("demos-encoded")))?;
                 if let Some(hidden) = builtin_hidden_variable(task) {
                     let features = vec![wksp_operators::core::schema::WORKSPACE_TOKEN.into(), "tokens.global".into()];
                     // A diagnostic: a run too small to probe (one class among its demos) goes on without it.
@@ -347,7 +390,6 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
                 (encoded, Some(encoder_dir), state.step, None)
             }
         };
-        let method_dir = dir.join(name);
         let training = PolicyTrainingConfig { method, image: features, proprio_dims: 10, ..config.policy.clone() };
         let eval = EvalConfig { labeler: oracle(labeling.keyframe.sample_rate.max(1) as usize), keyframe: labeling.keyframe, ..config.eval.clone() };
         let (state, summary, filmstrips) = train_and_evaluate(env.as_ref(), &data, training, encoder.as_deref(), &eval, &method_dir, Some(IMAGE_GLOBAL))?;
@@ -359,13 +401,14 @@ fn run_task(config: &ManipulationExperimentConfig, task: &str, dir: &Path, log: 
             training_steps: state.step + extra_steps,
             final_loss: tail.iter().map(|m| m.loss).sum::<f64>() / tail.len().max(1) as f64,
             wall_seconds: started.elapsed().as_secs_f64(),
-            fingerprint: fingerprint_of(name),
+            fingerprint,
             probe: memory_probe,
-            filmstrips: filmstrips.into_iter().map(|(outcome, path)| (outcome, Path::new(task).join(name).join(path))).collect(),
+            filmstrips: filmstrips.into_iter().map(|(outcome, path)| (outcome, Path::new(task).join(variant(name)).join(path))).collect(),
         };
         write_json(&method_dir.join("cell.json"), &cell)?;
         log(&format!(
-            "{task} {name}: {:.0}% success [{:.0}%, {:.0}%], outcomes {:?} ({:.0} s)",
+            "{task} {}: {:.0}% success [{:.0}%, {:.0}%], outcomes {:?} ({:.0} s)",
+            variant(name),
             100.0 * cell.eval.success_rate,
             100.0 * cell.eval.interval[0],
             100.0 * cell.eval.interval[1],

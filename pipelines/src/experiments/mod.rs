@@ -6,11 +6,15 @@
 //! - [`label_noise`]: the event rules' event-time error on PointGoal under label noise.
 //! - [`image_label_noise`]: the same on CubeDrop with points, and the salient sets' recall.
 //! - [`manipulation`]: the paper's main result, the four methods on the Franka tasks.
+//! - [`supervision`]: the paper's supervision ablation, on the manipulation experiment's cells.
+//! - [`noise_success`]: Wksp and Keyframe success as the labels grow noisy, on the same cells.
 
 pub mod image_label_noise;
 pub mod label_noise;
 pub mod manipulation;
+pub mod noise_success;
 pub mod point_goal;
+pub mod supervision;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
