@@ -472,6 +472,12 @@ pub struct LabelArgs {
     /// Oracle: frames a wrong answer lasts (1: each frame on its own; more: bursts, as a VLM errs on frames that look alike).
     #[arg(long)]
     pub burst_frames: Option<usize>,
+    /// Oracle: standard deviation, in frames, of each true "yes" segment's shift (start and end together), as a VLM sees an event begin early or late.
+    #[arg(long)]
+    pub shift_frames: Option<f64>,
+    /// Oracle: most frames each true "yes" segment's end is stretched by (uniform in 0..=K), as a VLM keeps seeing an event after it ended.
+    #[arg(long)]
+    pub stretch_frames: Option<usize>,
     #[command(flatten)]
     #[serde(flatten)]
     pub vlm: VlmArgs,

@@ -19,7 +19,7 @@ fn demos(seed: u64, episodes: i64) -> (arrow::datatypes::SchemaRef, Vec<RecordBa
 }
 
 fn pipelines(seed: u64) -> Vec<Vec<StageRef>> {
-    let noisy = OracleLabelerConfig { false_positive_rate: 0.15, false_negative_rate: 0.1, sample_rate: 2, seed, burst_frames: 1 };
+    let noisy = OracleLabelerConfig { false_positive_rate: 0.15, false_negative_rate: 0.1, sample_rate: 2, seed, burst_frames: 1, ..Default::default() };
     vec![
         vec![Arc::new(noisy.clone())],
         vec![Arc::new(noisy.clone()), Arc::new(WkspEventsConfig { min_event_separation_steps: 3, max_events: 2, min_segment_positives: 1 })],

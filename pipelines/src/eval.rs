@@ -123,6 +123,10 @@ pub fn load_policy(
         sample_rate: trained.sample_rate,
         seed,
         burst_frames: trained.burst_frames,
+        // The in-loop oracle answers each frame as it comes: a moved segment needs the truth
+        // of frames ahead, so only the training labels' flips are reproduced.
+        shift_frames: 0.0,
+        stretch_frames: 0,
     };
     let keyframe = record.keyframe(keyframe, dir)?;
     Ok(LoadedPolicy { policy, deployment, encoder, labeler, keyframe, vlm: record.vlm })

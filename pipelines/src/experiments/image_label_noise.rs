@@ -88,7 +88,14 @@ pub fn run_image_label_noise(config: &ImageLabelNoiseConfig, out: &Path, log: Lo
     log(&format!("collected and tokenized {} CubeDrop demos at {}x{}", config.episodes, config.image_size, config.image_size));
     let rules = [("wksp", EventsConfig::Wksp(LABELING.wksp)), ("keyframe", EventsConfig::Keyframe(LABELING.keyframe))];
     let run_cell = |name: &str, rate: f64, rule: &EventsConfig, jitter_px: f64| -> Result<PathBuf> {
-        let label = OracleLabelerConfig { false_positive_rate: rate, false_negative_rate: rate, sample_rate: LABELING.sample_rate, seed: 7, burst_frames: 1 };
+        let label = OracleLabelerConfig {
+            false_positive_rate: rate,
+            false_negative_rate: rate,
+            sample_rate: LABELING.sample_rate,
+            seed: 7,
+            burst_frames: 1,
+            ..Default::default()
+        };
         let point = PointConfig {
             pointer: PointerConfig::Oracle(OraclePointerConfig { jitter_px, drop_rate: rate, seed: 7 }),
             tracking_interval: LABELING.tracking_interval,

@@ -97,7 +97,14 @@ pub fn run_label_noise(config: &LabelNoiseConfig, out: &Path, log: Log) -> Resul
     log(&format!("collected {} demos at L = {}", config.episodes, config.horizon));
     let mut rows = Vec::new();
     for (&burst_frames, &rate) in config.burst_frames.iter().flat_map(|b| config.noise_rates.iter().map(move |r| (b, r))) {
-        let label = OracleLabelerConfig { false_positive_rate: rate, false_negative_rate: rate, sample_rate: 1, seed: config.noise_seed, burst_frames };
+        let label = OracleLabelerConfig {
+            false_positive_rate: rate,
+            false_negative_rate: rate,
+            sample_rate: 1,
+            seed: config.noise_seed,
+            burst_frames,
+            ..Default::default()
+        };
         // Independent errors keep the directory names they had before bursts existed.
         let name = if burst_frames == 1 { format!("{rate}") } else { format!("{rate}-burst{burst_frames}") };
         let labels = pipeline(

@@ -317,8 +317,14 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
     // The episode cap in policy steps, for HistoryDP's span.
     let cap = serde_json::to_value(&task_config).ok().and_then(|v| v["max_steps"].as_u64()).unwrap_or(1) as usize;
     let noise = config.label_noise;
-    let oracle =
-        |sample_rate: usize| OracleLabelerConfig { false_positive_rate: noise, false_negative_rate: noise, sample_rate, seed: config.seed, burst_frames: 1 };
+    let oracle = |sample_rate: usize| OracleLabelerConfig {
+        false_positive_rate: noise,
+        false_negative_rate: noise,
+        sample_rate,
+        seed: config.seed,
+        burst_frames: 1,
+        ..Default::default()
+    };
     let workers = 2;
     let demos = pipeline(
         workers,

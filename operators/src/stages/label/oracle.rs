@@ -19,8 +19,18 @@
 //! errors stay a function of (seed, episode, frame). B = 1 is the independent model, draw for
 //! draw.
 //!
+//! A VLM also errs where the event is: it sees it begin a little early or late, and keeps
+//! seeing it after it ended. `shift_frames = S > 0` moves each true "yes" segment (a maximal
+//! run of frames whose truth is "yes"), start and end together, by round(N(0, S²)) frames;
+//! `stretch_frames = K > 0` extends its end by a uniform whole number of frames in 0..=K.
+//! Both are drawn once per segment from (seed, episode, the segment's first true frame), on
+//! their own streams; the flips above then apply to the moved answers. A segment moved
+//! outside the episode is lost, as a VLM that never saw the event.
+//!
 //! # State
-//! Stateless: each frame is answered on its own.
+//! Stateless per frame, unless `shift_frames` or `stretch_frames` is set: the moved segments
+//! need the truth of other frames, so the stage then holds each episode until it ends
+//! ([`WholeEpisodes`]).
 
 use std::sync::Arc;
 
@@ -28,10 +38,10 @@ use arrow::array::{Array, AsArray, BooleanArray, RecordBatch};
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use serde::{Deserialize, Serialize};
 
-use super::uniform;
+use super::{mix, uniform};
 use crate::core::batch;
 use crate::core::error::{Error, Result};
-use crate::core::op::{BatchOp, Stage};
+use crate::core::op::{BatchOp, EpisodeKernel, Stage, WholeEpisodes};
 use crate::core::schema::{self, EPISODE_INDEX, FRAME_INDEX, LABEL_EVENT, PRIVILEGED_EVENT};
 
 /// Oracle labeler parameters.
@@ -50,15 +60,31 @@ pub struct OracleLabelerConfig {
     /// Left out of the stage's recorded configuration when 1, as before the field existed.
     #[serde(skip_serializing_if = "independent")]
     pub burst_frames: usize,
+    /// Standard deviation, in frames, of each true "yes" segment's shift (module docs; 0:
+    /// none, and left out of the recorded configuration).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub shift_frames: f64,
+    /// Most frames each true "yes" segment's end is stretched by (module docs; 0: none, and
+    /// left out of the recorded configuration).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub stretch_frames: usize,
 }
 
 fn independent(burst_frames: &usize) -> bool {
     *burst_frames == 1
 }
 
+fn is_zero<T: Default + PartialEq>(value: &T) -> bool {
+    *value == T::default()
+}
+
+/// Stream tags of the segment draws, apart from the flips' (seed, episode, frame).
+const SHIFT_STREAM: u64 = 0x0053_4849_4654;
+const STRETCH_STREAM: u64 = 0x0053_5452_4554_4348;
+
 impl Default for OracleLabelerConfig {
     fn default() -> Self {
-        Self { false_positive_rate: 0.0, false_negative_rate: 0.0, sample_rate: 1, seed: 0, burst_frames: 1 }
+        Self { false_positive_rate: 0.0, false_negative_rate: 0.0, sample_rate: 1, seed: 0, burst_frames: 1, shift_frames: 0.0, stretch_frames: 0 }
     }
 }
 
@@ -75,7 +101,58 @@ impl OracleLabelerConfig {
         if self.burst_frames == 0 {
             return Err(Error::Config("oracle labeler: burst_frames must be at least 1 (1: independent errors)".into()));
         }
+        if !(self.shift_frames.is_finite() && self.shift_frames >= 0.0) {
+            return Err(Error::Config(format!("oracle labeler: shift_frames must be a standard deviation of at least 0 frames, got {}", self.shift_frames)));
+        }
         Ok(())
+    }
+
+    /// Whether the answers move true segments, and so need whole episodes.
+    pub fn moves_segments(&self) -> bool {
+        self.shift_frames > 0.0 || self.stretch_frames > 0
+    }
+
+    /// The frames `[start, end)` a true "yes" segment `[start, end)` of `episode` is answered
+    /// "yes" on, before flips (module docs).
+    pub fn moved_segment(&self, episode: i64, start: i64, end: i64) -> (i64, i64) {
+        let shift = if self.shift_frames > 0.0 {
+            // Box-Muller from two counter-based uniforms.
+            let stream = mix(self.seed, SHIFT_STREAM, 0);
+            let (u1, u2) = (uniform(stream, episode as u64, 2 * start as u64), uniform(stream, episode as u64, 2 * start as u64 + 1));
+            let normal = (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+            (self.shift_frames * normal).round() as i64
+        } else {
+            0
+        };
+        let stretch = (uniform(mix(self.seed, STRETCH_STREAM, 0), episode as u64, start as u64) * (self.stretch_frames + 1) as f64) as i64;
+        (start + shift, end + shift + stretch)
+    }
+
+    /// The answers to one episode's frames (`frames` in order, `truth` null where unknown):
+    /// null on frames not sampled or without a truth, else the noisy answer.
+    pub fn answer_episode(&self, episode: i64, frames: &[i64], truth: &[Option<bool>]) -> Vec<Option<bool>> {
+        let mut said: Vec<Option<bool>> = truth.to_vec();
+        if self.moves_segments() {
+            let mut moved = Vec::new();
+            let mut r = 0;
+            while r < frames.len() {
+                if truth[r] == Some(true) {
+                    let start = r;
+                    while r < frames.len() && truth[r] == Some(true) {
+                        r += 1;
+                    }
+                    moved.push(self.moved_segment(episode, frames[start], frames[r - 1] + 1));
+                } else {
+                    r += 1;
+                }
+            }
+            for (answer, &f) in said.iter_mut().zip(frames) {
+                if answer.is_some() {
+                    *answer = Some(moved.iter().any(|&(a, b)| a <= f && f < b));
+                }
+            }
+        }
+        frames.iter().zip(said).map(|(&f, truth)| truth.filter(|_| f.rem_euclid(self.sample_rate as i64) == 0).map(|t| self.answer(t, episode, f))).collect()
     }
 
     /// The noisy answer for a frame whose true answer is `truth`.
@@ -102,7 +179,8 @@ impl Stage for OracleLabelerConfig {
         schema::require(input, FRAME_INDEX, stage, "Int64", |t| t == &DataType::Int64)?;
         schema::require(input, PRIVILEGED_EVENT, stage, "Boolean ground truth of the event question", |t| t == &DataType::Boolean)?;
         let output = schema::with_appended(input, vec![Field::new(LABEL_EVENT, DataType::Boolean, true)], stage)?;
-        Ok(Box::new(OracleLabeler { config: self.clone(), output }))
+        let labeler = OracleLabeler { config: self.clone(), output };
+        Ok(if self.moves_segments() { Box::new(WholeEpisodes::new(labeler, input)) } else { Box::new(labeler) })
     }
 }
 
@@ -130,9 +208,34 @@ impl BatchOp for OracleLabeler {
                 sampled.then(|| self.config.answer(truth.value(r), e, f))
             })
             .collect();
+        self.with_labels(frames, labels)
+    }
+}
+
+impl OracleLabeler {
+    fn with_labels(&self, frames: RecordBatch, labels: BooleanArray) -> Result<Vec<RecordBatch>> {
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(labels));
         Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?])
+    }
+}
+
+/// With moved segments: one whole episode at a time.
+impl EpisodeKernel for OracleLabeler {
+    fn name(&self) -> &'static str {
+        "OracleLabeler"
+    }
+    fn output_schema(&self) -> SchemaRef {
+        self.output.clone()
+    }
+    fn episode(&mut self, frames: RecordBatch, episode: i64) -> Result<RecordBatch> {
+        let indices: Vec<i64> = batch::i64_column(&frames, FRAME_INDEX)?.values().to_vec();
+        let truth: Vec<Option<bool>> = frames
+            .column_by_name(PRIVILEGED_EVENT)
+            .map(|c| c.as_boolean().iter().collect())
+            .ok_or_else(|| Error::Internal("validated column vanished".into()))?;
+        let labels: BooleanArray = self.config.answer_episode(episode, &indices, &truth).into_iter().collect();
+        self.with_labels(frames, labels)?.pop().ok_or_else(|| Error::Internal("a labeled episode vanished".into()))
     }
 }
 
@@ -170,5 +273,81 @@ mod tests {
         // The recorded configuration of independent errors is the one from before the field.
         assert!(independent.config_json().unwrap()["oracle"].get("burst_frames").is_none());
         assert_eq!(bursts.config_json().unwrap()["oracle"]["burst_frames"], 10);
+    }
+
+    /// The first run of "yes" answers: (start frame, length).
+    fn first_run(answers: &[Option<bool>]) -> Option<(i64, i64)> {
+        let start = answers.iter().position(|a| *a == Some(true))?;
+        let length = answers[start..].iter().take_while(|a| **a == Some(true)).count();
+        Some((start as i64, length as i64))
+    }
+
+    #[test]
+    fn segments_shift_by_a_gaussian_and_stretch_by_a_uniform_number_of_frames() {
+        let frames: Vec<i64> = (0..300).collect();
+        let truth: Vec<Option<bool>> = frames.iter().map(|f| Some((100..120).contains(f))).collect();
+        let shifted = OracleLabelerConfig { shift_frames: 4.0, seed: 3, ..Default::default() };
+        let shifts: Vec<f64> = (0..4000)
+            .map(|e| {
+                let (start, length) = first_run(&shifted.answer_episode(e, &frames, &truth)).unwrap();
+                assert_eq!(length, 20, "episode {e}: a shift keeps the segment's length");
+                (start - 100) as f64
+            })
+            .collect();
+        let mean = shifts.iter().sum::<f64>() / shifts.len() as f64;
+        let sd = (shifts.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / shifts.len() as f64).sqrt();
+        assert!(mean.abs() < 0.2 && (sd - 4.0).abs() < 0.2, "shift mean {mean}, sd {sd}");
+        let stretched = OracleLabelerConfig { stretch_frames: 10, seed: 3, ..Default::default() };
+        let extra: Vec<i64> = (0..4000)
+            .map(|e| {
+                let (start, length) = first_run(&stretched.answer_episode(e, &frames, &truth)).unwrap();
+                assert_eq!(start, 100, "episode {e}: a stretch keeps the onset");
+                length - 20
+            })
+            .collect();
+        let mean = extra.iter().sum::<i64>() as f64 / extra.len() as f64;
+        assert!(*extra.iter().min().unwrap() == 0 && *extra.iter().max().unwrap() == 10 && (mean - 5.0).abs() < 0.2, "stretch mean {mean}");
+        // Without moved segments the episode's answers are the per-frame ones, null where no truth.
+        let mut unknown = truth.clone();
+        unknown[7] = None;
+        let flips = OracleLabelerConfig { false_positive_rate: 0.1, sample_rate: 2, seed: 3, ..Default::default() };
+        let answers = flips.answer_episode(5, &frames, &unknown);
+        for (f, a) in answers.iter().enumerate() {
+            let expected = (f % 2 == 0 && f != 7).then(|| flips.answer(truth[f].unwrap(), 5, f as i64));
+            assert_eq!(*a, expected, "frame {f}");
+        }
+        assert!(OracleLabelerConfig { shift_frames: -1.0, ..Default::default() }.validate().is_err());
+        assert!(flips.config_json().unwrap()["oracle"].get("shift_frames").is_none());
+        assert_eq!(shifted.config_json().unwrap()["oracle"]["shift_frames"], 4.0);
+    }
+
+    #[test]
+    fn the_stage_holds_an_episode_whose_segments_move_until_it_ends() {
+        use arrow::array::Int64Array;
+        use arrow::datatypes::Schema;
+        let input: SchemaRef = Arc::new(Schema::new(vec![
+            Field::new(EPISODE_INDEX, DataType::Int64, false),
+            Field::new(FRAME_INDEX, DataType::Int64, false),
+            Field::new(PRIVILEGED_EVENT, DataType::Boolean, true),
+        ]));
+        let part = |frames: std::ops::Range<i64>| {
+            let truth: BooleanArray = frames.clone().map(|f| Some((30..40).contains(&f))).collect();
+            RecordBatch::try_new(
+                input.clone(),
+                vec![Arc::new(Int64Array::from(vec![2; frames.clone().count()])), Arc::new(Int64Array::from_iter_values(frames)), Arc::new(truth)],
+            )
+            .unwrap()
+        };
+        let config = OracleLabelerConfig { shift_frames: 6.0, stretch_frames: 3, seed: 1, ..Default::default() };
+        let mut op = config.build(&input).unwrap();
+        assert!(op.process(part(0..35)).unwrap().is_empty() && op.process(part(35..80)).unwrap().is_empty());
+        let out = op.end_episode(2).unwrap();
+        let labels: Vec<Option<bool>> = out[0].column_by_name(LABEL_EVENT).unwrap().as_boolean().iter().collect();
+        let truth: Vec<Option<bool>> = (0..80).map(|f| Some((30..40).contains(&f))).collect();
+        assert_eq!(labels, config.answer_episode(2, &(0..80).collect::<Vec<_>>(), &truth));
+        let (start, end) = config.moved_segment(2, 30, 40);
+        assert_eq!(first_run(&labels), Some((start.max(0), end.min(80) - start.max(0))));
+        // Without moved segments, each batch is answered as it comes.
+        assert_eq!(OracleLabelerConfig::default().build(&input).unwrap().process(part(0..35)).unwrap().len(), 1);
     }
 }
