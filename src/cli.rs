@@ -1023,6 +1023,8 @@ pub enum ExperimentName {
     Supervision,
     /// Wksp and Keyframe success as the oracle's label noise grows, on a manipulation run's cells.
     NoiseSuccess,
+    /// Keyframe on oracle and jittered keyframe timings (the paper's aliasing study), on a manipulation run's cells.
+    Jitter,
 }
 
 #[derive(Args)]
@@ -1030,10 +1032,10 @@ pub struct ExperimentArgs {
     /// Which experiment.
     #[arg(value_enum)]
     pub experiment: ExperimentName,
-    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos); manipulation, supervision, noise-success: test, quick.
+    /// point-goal: test (seconds), quick (about 15 minutes on 2 cores), paper (L up to 128, 50-400 demos); manipulation, supervision, noise-success, jitter: test, quick.
     #[arg(long, default_value = "quick")]
     pub preset: String,
-    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig, ManipulationExperimentConfig; supervision and noise-success take the manipulation run's file, whose `methods` and, for noise-success, `label_noise` they replace).
+    /// TOML file with the experiment config's keys laid over its preset or defaults (PointGoalExperimentConfig, LabelNoiseConfig, ImageLabelNoiseConfig, ManipulationExperimentConfig; supervision, noise-success and jitter take the manipulation run's file, whose `methods` and, for noise-success, `label_noise` they replace).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// point-goal: horizons to run (comma-separated), instead of the preset's.
@@ -1042,7 +1044,7 @@ pub struct ExperimentArgs {
     /// point-goal: threads running horizons side by side.
     #[arg(long)]
     pub jobs: Option<usize>,
-    /// manipulation, supervision, noise-success: tasks to run (comma-separated), instead of the preset's (or the file's).
+    /// manipulation, supervision, noise-success, jitter: tasks to run (comma-separated), instead of the preset's (or the file's).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Option<Vec<String>>,
     /// manipulation: the backbone that tokenizes the camera, as for `wksp tokenize` (`builtin`, `dinov2:DIR`, `dinov3:DIR`).
@@ -1054,6 +1056,9 @@ pub struct ExperimentArgs {
     /// noise-success: the oracle's false positive = false negative rates (comma-separated; default 0,0.05,0.1,0.2).
     #[arg(long, value_delimiter = ',')]
     pub noise_rates: Option<Vec<f64>>,
+    /// jitter: standard deviations, in frames, of the training event times' jitter under oracle timings (comma-separated; default 0,5,10,20).
+    #[arg(long, value_delimiter = ',')]
+    pub shift_frames: Option<Vec<f64>>,
     /// noise-success: methods (comma-separated, of wksp, keyframe; default both).
     #[arg(long, value_delimiter = ',')]
     pub methods: Option<Vec<String>>,
@@ -1082,7 +1087,7 @@ impl ExperimentArgs {
                 set("horizons", self.horizons.as_ref().map(|h| h.iter().map(|&l| toml::Value::Integer(l as i64)).collect::<Vec<_>>().into()));
                 set("jobs", self.jobs.map(|j| toml::Value::Integer(j as i64)));
             }
-            ExperimentName::Manipulation | ExperimentName::Supervision | ExperimentName::NoiseSuccess => {
+            ExperimentName::Manipulation | ExperimentName::Supervision | ExperimentName::NoiseSuccess | ExperimentName::Jitter => {
                 set("tasks", self.tasks.as_ref().map(|t| t.iter().map(|n| toml::Value::String(n.clone())).collect::<Vec<_>>().into()))
             }
             ExperimentName::ImageLabelNoise => {

@@ -583,6 +583,7 @@ fn manipulation_config(
 fn experiment(args: &ExperimentArgs) -> Result<()> {
     use wksp::operators::vision::patch::SupervisionTarget;
     use wksp::pipelines::experiments::image_label_noise::{ImageLabelNoiseConfig, run_image_label_noise};
+    use wksp::pipelines::experiments::jitter::{JitterConfig, run_jitter_experiment};
     use wksp::pipelines::experiments::label_noise::{LabelNoiseConfig, run_label_noise};
     use wksp::pipelines::experiments::manipulation::{ManipulationExperimentConfig, run_manipulation_experiment};
     use wksp::pipelines::experiments::noise_success::{NoiseSuccessConfig, run_noise_success};
@@ -626,6 +627,16 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
             };
             let markdown = run_noise_success(&config, &args.out, &log)?.to_markdown();
             println!("\n{markdown}\nReport: {0}/noise-success.md, {0}/noise-success.json, {0}/noise-success.png.", args.out.display());
+            return Ok(());
+        }
+        ExperimentName::Jitter => {
+            let preset = JitterConfig::preset(&args.preset)?;
+            let config = JitterConfig {
+                manipulation: manipulation_config(args, preset.manipulation)?,
+                shift_frames: args.shift_frames.clone().unwrap_or(preset.shift_frames),
+            };
+            let markdown = run_jitter_experiment(&config, &args.out, &log)?.to_markdown();
+            println!("\n{markdown}\nReport: {0}/jitter.md, {0}/jitter.json, {0}/jitter.png.", args.out.display());
             return Ok(());
         }
         ExperimentName::ImageLabelNoise => {

@@ -159,6 +159,7 @@ fn the_ablations_share_the_experiments_cells(
     report: &wksp_pipelines::experiments::manipulation::ManipulationReport,
 ) {
     use wksp_operators::vision::patch::SupervisionTarget;
+    use wksp_pipelines::experiments::jitter::{JitterConfig, JitterReport, run_jitter_experiment};
     use wksp_pipelines::experiments::noise_success::{NoiseSuccessConfig, NoiseSuccessReport, run_noise_success};
     use wksp_pipelines::experiments::supervision::{SupervisionExperimentConfig, SupervisionReport, run_supervision_experiment};
     let (wksp, keyframe) = (&report.cells[3], &report.cells[2]);
@@ -208,11 +209,40 @@ fn the_ablations_share_the_experiments_cells(
     // A method that reads no labels is refused: noise cannot change it.
     let err = run_noise_success(&NoiseSuccessConfig { methods: vec!["vanilla-dp".into()], ..noise.clone() }, dir, &|_| {}).unwrap_err().to_string();
     assert!(err.contains("vanilla-dp reads no labels"), "{err}");
+
+    let jitter = JitterConfig { manipulation: config.clone(), shift_frames: vec![0.0, 3.0] };
+    let logged = std::sync::Mutex::new(Vec::new());
+    let study = run_jitter_experiment(&jitter, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(reused(&logged), 1, "{:?}", logged.lock().unwrap());
+    let shorts: Vec<&str> = study.rows.iter().map(|r| r.short.as_str()).collect();
+    assert_eq!(shorts, ["rule", "rule, oracle at test", "oracle, σ = 0", "oracle, σ = 3"]);
+    assert_eq!(&study.rows[0].cell, keyframe);
+    for cell in ["keyframe-oracle-deployment", "keyframe-oracle", "keyframe-oracle-shift3"] {
+        assert!(dir.join("cube-drop").join(cell).join("cell.json").exists(), "{cell} missing");
+    }
+    // The keyframes come from the training labels alone: oracle timings ask every frame, the
+    // jitter shifts the true segments; deployment with oracle timings makes no dataset.
+    let label_stage = |dataset: &str| -> serde_json::Value {
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("cube-drop").join(dataset).join("meta/info.json")).unwrap()).unwrap();
+        info["wksp_stages"].as_array().unwrap().iter().find(|s| s["stage"] == "label").unwrap()["config"]["oracle"].clone()
+    };
+    assert_eq!(label_stage("demos-keyframe-oracle-training")["sample_rate"], 1);
+    assert_eq!(label_stage("demos-keyframe-oracle-training-shift3")["shift_frames"], 3.0);
+    assert!(label_stage("demos-keyframe")["sample_rate"].as_u64().unwrap() > 1);
+    assert!(!dir.join("cube-drop/demos-keyframe-oracle-deployment").exists());
+    let markdown = study.to_markdown();
+    assert!(markdown.contains("| cube-drop | oracle timings jittered by σ = 3, deployed with oracle timings |"), "{markdown}");
+    assert!(std::fs::read(dir.join("jitter.png")).unwrap().starts_with(b"\x89PNG"));
+    let saved: JitterReport = serde_json::from_str(&std::fs::read_to_string(dir.join("jitter.json")).unwrap()).unwrap();
+    assert_eq!(saved.rows, study.rows);
+
     // Rerun from the cells: nothing trains.
     let logged = std::sync::Mutex::new(Vec::new());
     run_supervision_experiment(&supervision, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     run_noise_success(&noise, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
-    assert_eq!(reused(&logged), 7, "{:?}", logged.lock().unwrap());
+    run_jitter_experiment(&jitter, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(reused(&logged), 11, "{:?}", logged.lock().unwrap());
 }
 
 /// `wksp plot decoder` and `wksp plot tokens` on the experiment's encoded demos: a PNG and a

@@ -45,6 +45,7 @@ use wksp_operators::learn::policy::rollout::{EvalConfig, EvalSummary};
 use wksp_operators::learn::policy::train::{ImageFeatures, PolicyTrainingConfig};
 use wksp_operators::learn::policy::{ImagePooler, Memory, Method, MethodParams};
 use wksp_operators::stages::encode::EncodeConfig;
+use wksp_operators::stages::events::KeyframeConfig;
 use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
 use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::stages::tokenize::TokenizeConfig;
@@ -80,6 +81,20 @@ pub struct ManipulationExperimentConfig {
     pub max_steps: Option<usize>,
     /// False positive = false negative rate of the oracle's labels (0: clean).
     pub label_noise: f64,
+    /// Standard deviation, in frames, of each true event segment's shift in the training
+    /// labels (the oracle's `shift_frames`; Keyframe and Wksp; 0: none, left out of the config).
+    /// Keyframe's in-loop labeler answers frame by frame, without it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub label_shift_frames: f64,
+    /// Keyframe's training labels asked at every frame, so that with clean labels its
+    /// keyframes are the true event onsets (the paper's "oracle keyframe timings"; false: the
+    /// task's Keyframe sample rate, left out of the config).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub keyframe_oracle_training: bool,
+    /// The same for Keyframe's in-loop labeler at deployment (clean labels at every frame, so
+    /// the true onsets, whatever `label_noise`).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub keyframe_oracle_deployment: bool,
     /// What the Wksp encoder reconstructs for a salient member (the paper's method: the patch
     /// token; left out of the config, and so of the cells' fingerprints, when it is).
     #[serde(default, skip_serializing_if = "is_patch")]
@@ -107,6 +122,14 @@ pub struct ManipulationExperimentConfig {
     /// any cell's fingerprint; left out of the config when default).
     #[serde(default, skip_serializing_if = "is_default_latency")]
     pub latency: LatencyConfig,
+}
+
+fn is_zero(value: &f64) -> bool {
+    *value == 0.0
+}
+
+fn is_false(value: &bool) -> bool {
+    !*value
 }
 
 fn is_patch(target: &SupervisionTarget) -> bool {
@@ -149,6 +172,9 @@ impl ManipulationExperimentConfig {
             cube_drop_target: 5,
             max_steps: None,
             label_noise: 0.0,
+            label_shift_frames: 0.0,
+            keyframe_oracle_training: false,
+            keyframe_oracle_deployment: false,
             supervision: SupervisionTarget::Patch,
             history_stride: 20,
             salient_max_size: 8,
@@ -191,12 +217,24 @@ impl ManipulationExperimentConfig {
     /// The name of a method's directory under its task's, and of the datasets and runs it
     /// alone depends on: the method's name, then what of this configuration shapes its
     /// memory when it differs from the paper's clean patch-supervised default
-    /// (`-noise0.1` for the labels of Keyframe and Wksp, `-point` or `-image` for Wksp's
-    /// encoder), so that the ablations' variants live beside the main cells.
+    /// (`-noise0.1` and `-shift5` for the labels of Keyframe and Wksp, `-oracle`,
+    /// `-oracle-training` or `-oracle-deployment` for Keyframe's oracle timings, `-point` or `-image` for Wksp's encoder), so that the
+    /// ablations' variants live beside the main cells.
     pub fn variant_name(&self, base: &str, memory: Memory) -> String {
         let mut name = base.to_string();
+        if memory == Memory::Keyframes {
+            match (self.keyframe_oracle_training, self.keyframe_oracle_deployment) {
+                (true, true) => name.push_str("-oracle"),
+                (true, false) => name.push_str("-oracle-training"),
+                (false, true) => name.push_str("-oracle-deployment"),
+                (false, false) => {}
+            }
+        }
         if memory != Memory::Observations && self.label_noise != 0.0 {
             name.push_str(&format!("-noise{}", self.label_noise));
+        }
+        if memory != Memory::Observations && self.label_shift_frames != 0.0 {
+            name.push_str(&format!("-shift{}", self.label_shift_frames));
         }
         if memory == Memory::WorkspaceTokens && self.supervision != SupervisionTarget::Patch {
             name.push_str(&format!("-{}", self.supervision.name()));
@@ -219,6 +257,10 @@ impl ManipulationExperimentConfig {
         };
         if memory == Memory::Observations {
             config.label_noise = 0.0;
+            config.label_shift_frames = 0.0;
+        }
+        if memory != Memory::Keyframes {
+            (config.keyframe_oracle_training, config.keyframe_oracle_deployment) = (false, false);
         }
         if memory != Memory::WorkspaceTokens {
             config.supervision = SupervisionTarget::Patch;
@@ -317,14 +359,18 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
     // The episode cap in policy steps, for HistoryDP's span.
     let cap = serde_json::to_value(&task_config).ok().and_then(|v| v["max_steps"].as_u64()).unwrap_or(1) as usize;
     let noise = config.label_noise;
+    // The training labels; the in-loop labeler answers without the shift (see the field).
     let oracle = |sample_rate: usize| OracleLabelerConfig {
         false_positive_rate: noise,
         false_negative_rate: noise,
         sample_rate,
         seed: config.seed,
-        burst_frames: 1,
+        shift_frames: config.label_shift_frames,
         ..Default::default()
     };
+    // Keyframe's rule and labels at its sample rate, or with oracle timings at every frame.
+    let keyframe_rule = |oracle: bool| if oracle { KeyframeConfig { sample_rate: 1, ..labeling.keyframe } } else { labeling.keyframe };
+    let keyframe_rate = |oracle: bool| keyframe_rule(oracle).sample_rate.max(1) as usize;
     let workers = 2;
     let demos = pipeline(
         workers,
@@ -351,10 +397,13 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
             Memory::Observations => (demos.clone(), None, 0, image()),
             Memory::Keyframes => {
                 let stages = vec![
-                    StageConfig::Label(LabelConfig::Oracle(oracle(labeling.keyframe.sample_rate.max(1) as usize))),
-                    StageConfig::Events(EventsConfig::Keyframe(labeling.keyframe)),
+                    StageConfig::Label(LabelConfig::Oracle(oracle(keyframe_rate(config.keyframe_oracle_training)))),
+                    StageConfig::Events(EventsConfig::Keyframe(keyframe_rule(config.keyframe_oracle_training))),
                 ];
-                (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join(variant("demos-keyframe")))?, None, 0, image())
+                // The keyframes depend on the training labels, not on the deployment's.
+                let training = ManipulationExperimentConfig { keyframe_oracle_deployment: false, ..config.clone() };
+                let keyframes = dir.join(training.variant_name("demos-keyframe", Memory::Keyframes));
+                (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, keyframes)?, None, 0, image())
             }
             Memory::WorkspaceTokens => {
                 let point = PointConfig {
@@ -397,7 +446,12 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
             }
         };
         let training = PolicyTrainingConfig { method, image: features, proprio_dims: 10, ..config.policy.clone() };
-        let eval = EvalConfig { labeler: oracle(labeling.keyframe.sample_rate.max(1) as usize), keyframe: labeling.keyframe, ..config.eval.clone() };
+        let deployed = config.keyframe_oracle_deployment;
+        let labeler = match deployed {
+            true => OracleLabelerConfig { sample_rate: 1, seed: config.seed, ..Default::default() },
+            false => OracleLabelerConfig { shift_frames: 0.0, ..oracle(keyframe_rate(false)) },
+        };
+        let eval = EvalConfig { labeler, keyframe: keyframe_rule(deployed), ..config.eval.clone() };
         let (state, summary, filmstrips) = train_and_evaluate(env.as_ref(), &data, training, encoder.as_deref(), &eval, &method_dir, Some(IMAGE_GLOBAL))?;
         let tail = &state.metrics[state.metrics.len().saturating_sub(100)..];
         let cell = ManipulationCell {

@@ -8,8 +8,10 @@
 //! - [`manipulation`]: the paper's main result, the four methods on the Franka tasks.
 //! - [`supervision`]: the paper's supervision ablation, on the manipulation experiment's cells.
 //! - [`noise_success`]: Wksp and Keyframe success as the labels grow noisy, on the same cells.
+//! - [`jitter`]: Keyframe on exact and jittered keyframe timings (the paper's aliasing study).
 
 pub mod image_label_noise;
+pub mod jitter;
 pub mod label_noise;
 pub mod manipulation;
 pub mod noise_success;

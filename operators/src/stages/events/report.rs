@@ -34,6 +34,12 @@ pub struct EventReport {
     pub abs_error_sum: f64,
     /// The episode length, summed over missed truth events.
     pub miss_penalty_sum: f64,
+    /// Sum of detected - truth over pairs (0 in reports written before it).
+    #[serde(default)]
+    pub signed_error_sum: f64,
+    /// Sum of (detected - truth)² over pairs (0 in reports written before it).
+    #[serde(default)]
+    pub squared_error_sum: f64,
 }
 
 impl EventReport {
@@ -46,6 +52,8 @@ impl EventReport {
             self.paired += 1;
             self.exact += usize::from(t == d);
             self.abs_error_sum += (t - d).abs() as f64;
+            self.signed_error_sum += (d - t) as f64;
+            self.squared_error_sum += ((d - t) as f64).powi(2);
         }
         self.miss_penalty_sum += truth.len().saturating_sub(detected.len()) as f64 * length as f64;
     }
@@ -62,6 +70,17 @@ impl EventReport {
     pub fn mean_abs_error(&self) -> f64 {
         if self.paired == 0 { f64::NAN } else { self.abs_error_sum / self.paired as f64 }
     }
+    /// The jitter of the detections: the standard deviation of detected - truth over pairs,
+    /// which a constant lag (a rising edge against the middle of its segment) does not enter.
+    pub fn error_sd(&self) -> f64 {
+        if self.paired < 2 {
+            return f64::NAN;
+        }
+        let n = self.paired as f64;
+        let mean = self.signed_error_sum / n;
+        ((self.squared_error_sum - n * mean * mean) / (n - 1.0)).max(0.0).sqrt()
+    }
+
     /// Mean error per truth event, misses counted as the episode length.
     pub fn mean_penalized_error(&self) -> f64 {
         if self.truth_events == 0 { f64::NAN } else { (self.abs_error_sum + self.miss_penalty_sum) / self.truth_events as f64 }
@@ -112,5 +131,29 @@ impl EventReport {
             self.episodes,
             self.mean_penalized_error()
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_jitter_is_the_spread_of_the_signed_errors() {
+        let mut report = EventReport::default();
+        report.push(&[10, 50], &[13, 49], 100);
+        report.push(&[30], &[36], 100);
+        report.push(&[40, 80], &[41], 100);
+        // Brute force over the pairs' detected - truth: 3, -1, 6, 1.
+        let errors = [3.0f64, -1.0, 6.0, 1.0];
+        let mean = errors.iter().sum::<f64>() / 4.0;
+        let sd = (errors.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / 3.0).sqrt();
+        assert!((report.error_sd() - sd).abs() < 1e-12, "{} vs {sd}", report.error_sd());
+        assert_eq!((report.paired, report.missed(), report.mean_abs_error()), (4, 1, 11.0 / 4.0));
+        // A constant lag does not enter it.
+        let mut lagged = EventReport::default();
+        lagged.push(&[10, 50, 90], &[15, 55, 95], 100);
+        assert_eq!(lagged.error_sd(), 0.0);
+        assert!(EventReport::default().error_sd().is_nan());
     }
 }
