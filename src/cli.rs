@@ -311,6 +311,23 @@ pub enum PlotFigure {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The encoder's attention around the salient step: per layer, relative to the mean attention at the same distance, averaged over episodes, the true event shaded (also as OUT.csv).
+    Attention {
+        /// A dataset with the encoder's observation columns and `event.index` (its salient sets, or the encoded demos).
+        dir: PathBuf,
+        /// The encoder run (`wksp train-encoder`).
+        #[arg(long)]
+        encoder: PathBuf,
+        /// Episodes to average over (the paper: 10).
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Steps each side of the salient step.
+        #[arg(long, default_value_t = 40)]
+        window: usize,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The manipulation experiment's figure (success per task and method, grouped bars) from its report.json.
     Manipulation {
         /// The experiment's report.json.

@@ -77,6 +77,11 @@ fn main() {
                 let drawn = if matches!(a.figure, cli::PlotFigure::Decoder { .. }) { decoder_firing(&request) } else { token_trajectory(&request) };
                 drawn.map(|line| println!("{line}")).map_err(Into::into)
             }
+            cli::PlotFigure::Attention { dir, encoder, episodes, window, out } => {
+                use wksp::pipelines::workspace_figures::{AttentionRequest, encoder_attention};
+                let request = AttentionRequest { dir: dir.clone(), encoder: encoder.clone(), episodes: *episodes, window: *window, out: out.clone() };
+                encoder_attention(&request).map(|line| println!("{line}")).map_err(Into::into)
+            }
             cli::PlotFigure::Manipulation { report, out } => {
                 wksp::pipelines::plot::manipulation_figure(report, out).map(|line| println!("{line}")).map_err(Into::into)
             }

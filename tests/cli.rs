@@ -749,6 +749,22 @@ fn the_point_goal_experiment_writes_its_report_and_a_rerun_reuses_every_cell() {
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let again = ok(&["experiment", "point-goal", "--preset", "test", "--config", s(&config), "--out", s(&out)]);
     assert_eq!(again.matches("reused").count(), 2, "{again}");
+    // `wksp plot attention` on the salient sets: a row per offset around the salient step, each
+    // layer's relative attention positive; with clean labels the salient step is PointGoal's
+    // one-frame event. A window wider than every episode is refused by name.
+    let figure = dir.path().join("attention.png");
+    let (salient, encoder) = (out.join("L8-N12/demos-wksp"), out.join("L8-N12/encoder"));
+    let drawn = ok(&["plot", "attention", s(&salient), "--encoder", s(&encoder), "--episodes", "3", "--window", "2", "--out", s(&figure)]);
+    assert!(drawn.contains("2 layers over 3 episodes") && std::fs::read(&figure).unwrap().starts_with(b"\x89PNG"), "{drawn}");
+    let csv = std::fs::read_to_string(figure.with_extension("csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next().unwrap(), "offset,layer_0,layer_0_raw,layer_1,layer_1_raw,event_share");
+    let rows: Vec<Vec<f64>> = lines.map(|r| r.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert_eq!(rows.iter().map(|r| r[0]).collect::<Vec<_>>(), [-2.0, -1.0, 0.0, 1.0, 2.0]);
+    assert_eq!(rows.iter().map(|r| r[5]).collect::<Vec<_>>(), [0.0, 0.0, 1.0, 0.0, 0.0]);
+    assert!(rows.iter().all(|r| r[1..5].iter().all(|v| v.is_finite() && *v > 0.0) && r[2] <= 1.0 && r[4] <= 1.0), "{csv}");
+    let refused = fails(&["plot", "attention", s(&salient), "--encoder", s(&encoder), "--window", "10000", "--out", s(&figure)]);
+    assert!(refused.contains("demos-wksp") && refused.contains("--window"), "{refused}");
     // The parts run alone: train-policy and eval on the experiment's keyframe demos.
     let run = dir.path().join("policy");
     let trained =

@@ -417,6 +417,45 @@ pub fn slot_firing(title: &str, slots: &[Vec<f32>], marks: &EpisodeMarks, path: 
     })
 }
 
+/// The encoder's relative attention per layer against the key's offset from the salient step,
+/// the true event's share of episodes shaded grey, 1 (no preference) dashed.
+pub fn attention_offsets(title: &str, offsets: &[i64], layers: &[Vec<f32>], event_share: &[f32], path: &Path) -> Result<()> {
+    write_png(path, (1000, 440), |root| {
+        let (lo, hi) = (offsets.first().copied().unwrap_or(0) as f64, offsets.last().copied().unwrap_or(0) as f64);
+        let top = layers.iter().flatten().copied().fold(1.0f32, f32::max) as f64 * 1.1;
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(lo..hi.max(lo + 1.0), 0.0f64..top)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("key step - salient step")
+            .y_desc("attention / mean at its distance")
+            .label_style(("sans-serif", 15))
+            .draw()
+            .map_err(plot_err)?;
+        let shaded = offsets.iter().zip(event_share).filter(|(_, s)| **s > 0.0);
+        chart
+            .draw_series(shaded.map(|(&d, &s)| Rectangle::new([(d as f64 - 0.5, 0.0), (d as f64 + 0.5, top)], BLACK.mix(0.25 * f64::from(s)).filled())))
+            .map_err(plot_err)?
+            .label("true event (share of episodes)")
+            .legend(|(x, y)| Rectangle::new([(x, y - 6), (x + 16, y + 6)], BLACK.mix(0.25).filled()));
+        chart.draw_series(DashedLineSeries::new([(lo, 1.0), (hi, 1.0)], 6, 4, BLACK.mix(0.5).stroke_width(1))).map_err(plot_err)?;
+        for (l, series) in layers.iter().enumerate() {
+            let color = Palette99::pick(l).to_rgba();
+            chart
+                .draw_series(LineSeries::new(offsets.iter().zip(series).map(|(&d, &v)| (d as f64, f64::from(v))), color.stroke_width(2)))
+                .map_err(plot_err)?
+                .label(format!("layer {l}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        }
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)
+    })
+}
+
 /// A feature's path through its first two principal components over an episode.
 #[derive(Debug, Clone)]
 pub struct TokenPath {

@@ -1,5 +1,6 @@
-//! `wksp plot decoder` and `wksp plot tokens`: what a workspace model does over one episode (the
-//! paper's figures "decoder_firing" and "generalization", right).
+//! `wksp plot decoder`, `wksp plot tokens` and `wksp plot attention`: what a workspace model
+//! does over an episode (the paper's figures "decoder_firing", "generalization", right, and
+//! "jitter_attn_big", right).
 //!
 //! - Decoder firing: each decoder slot's existence probability per step, with the true event
 //!   onsets (`privileged.event` turning true) and the post-processed events (`event.index`)
@@ -7,6 +8,16 @@
 //! - Token smoothness: the episode's workspace tokens on their first two principal components,
 //!   step by step, beside the same for each frame's mean patch token (what a baseline without a
 //!   pooler observes of the camera), the events marked on both.
+//!
+//! - Attention over time: how the encoder's workspace tokens attend to the steps around the
+//!   salient step s (the first post-processed event, `event.index`), over several episodes:
+//!   per layer, the attention of step t's slot token on step k (its three tokens summed, mean
+//!   over heads), divided by the mean attention at the same distance t - k over the episode (the
+//!   paper: "relative to the average score at a given offset from the current timestep"), then
+//!   averaged over the queries t >= s + window that see the whole window, and over episodes,
+//!   at each key offset k - s in -window..=window. Above 1: the encoder looks there more than
+//!   at other steps as far back. The true event's share of episodes at each offset is drawn
+//!   shaded (the paper's grey segments).
 //!
 //! # Schema in
 //! One episode of a dataset with `workspace.token` (an encoded dataset, a recorded rollout, which
@@ -16,7 +27,8 @@
 //! # Out
 //! The PNG, and its numbers beside it as CSV (`OUT.csv`): `frame`, then per slot `slot_{k}`
 //! (decoder), or `token_pc1`, `token_pc2` and, where the dataset has patch tokens,
-//! `camera_pc1`, `camera_pc2` (tokens).
+//! `camera_pc1`, `camera_pc2` (tokens); for attention `offset`, per layer `layer_{l}` (the
+//! relative attention) and `layer_{l}_raw` (the mean attention itself), `event_share`.
 
 use std::path::PathBuf;
 
@@ -28,7 +40,7 @@ use wksp_operators::vision::patch::mean_token;
 use wksp_operators::{Error, Result};
 
 use crate::inspect::read_episode;
-use crate::plot::{EpisodeMarks, TokenPath, slot_firing, token_paths};
+use crate::plot::{EpisodeMarks, TokenPath, attention_offsets, slot_firing, token_paths};
 use crate::view::{Workspace, decoded_slots, encoded_workspace, principal_components, recorded_workspace};
 
 /// One episode's figure.
@@ -136,4 +148,105 @@ fn marks(frames: &RecordBatch) -> Result<EpisodeMarks> {
         None => Vec::new(),
     };
     Ok(EpisodeMarks { frames: frames.num_rows(), onsets, events })
+}
+
+/// `wksp plot attention`: the encoder's attention around the salient step over episodes.
+#[derive(Debug, Clone)]
+pub struct AttentionRequest {
+    /// A dataset with the encoder's observation columns, `event.index` and `privileged.event`
+    /// (the salient sets, or the encoded demos).
+    pub dir: PathBuf,
+    /// The encoder run.
+    pub encoder: PathBuf,
+    /// Episodes to average over (the first ones with a salient step and a query past the window).
+    pub episodes: usize,
+    /// Steps each side of the salient step.
+    pub window: usize,
+    /// The PNG to write (its CSV goes beside it).
+    pub out: PathBuf,
+}
+
+/// The relative attention profile (module docs); returns a line saying what was drawn.
+pub fn encoder_attention(request: &AttentionRequest) -> Result<String> {
+    use wksp_operators::dataset::Dataset;
+    use wksp_operators::learn::encoder::{EncoderTrainingConfig, WorkspaceModel, observations};
+    let what = request.dir.display().to_string();
+    let training: EncoderTrainingConfig = wksp_operators::learn::run_dir::read_json(&request.encoder.join("config.json"))?;
+    let model = WorkspaceModel::load(&request.encoder)?;
+    let w = request.window as i64;
+    let offsets = 2 * request.window + 1;
+    // Per layer and offset: sums of relative and raw attention, and their count; the event's count.
+    let (mut relative, mut raw, mut counts, mut event) = (Vec::<Vec<f64>>::new(), Vec::<Vec<f64>>::new(), vec![0usize; offsets], vec![0usize; offsets]);
+    let mut used = 0;
+    for frames in Dataset::open(&request.dir)?.read_episodes() {
+        if used == request.episodes {
+            break;
+        }
+        let frames = frames?;
+        let Some(s) = frames.column_by_name(EVENT_INDEX).and_then(|c| (0..c.len()).find(|&t| c.is_valid(t))) else { continue };
+        let t_len = frames.num_rows();
+        let s = s as i64;
+        if s - w < 0 || s + w >= t_len as i64 {
+            continue;
+        }
+        let episode = observations(&frames, &training.input)?;
+        let layers = model.step_attention(&episode, training.proprio_dims, 0)?;
+        relative.resize(layers.len(), vec![0.0; offsets]);
+        raw.resize(layers.len(), vec![0.0; offsets]);
+        for (l, a) in layers.iter().enumerate() {
+            let at = |t: usize, k: usize| f64::from(a[t * t_len + k]);
+            // The mean attention at each distance back from the query, over the episode.
+            let by_distance: Vec<f64> = (0..t_len).map(|d| (d..t_len).map(|t| at(t, t - d)).sum::<f64>() / (t_len - d) as f64).collect();
+            for (i, delta) in (-w..=w).enumerate() {
+                let k = (s + delta) as usize;
+                for t in (s + w) as usize..t_len {
+                    relative[l][i] += at(t, k) / by_distance[t - k].max(f64::MIN_POSITIVE);
+                    raw[l][i] += at(t, k);
+                    if l == 0 {
+                        counts[i] += 1;
+                    }
+                }
+            }
+        }
+        if let Some(truth) = frames.column_by_name(PRIVILEGED_EVENT).and_then(|c| c.as_boolean_opt().cloned()) {
+            for (i, delta) in (-w..=w).enumerate() {
+                let k = (s + delta) as usize;
+                event[i] += usize::from(truth.is_valid(k) && truth.value(k));
+            }
+        }
+        used += 1;
+    }
+    if used == 0 {
+        return Err(Error::Config(format!(
+            "{what}: no episode has a salient step (event.index) with {} steps of window each side; try a smaller --window",
+            request.window
+        )));
+    }
+    let mean = |sums: &[f64]| -> Vec<f32> { sums.iter().zip(&counts).map(|(v, &n)| (v / n.max(1) as f64) as f32).collect() };
+    let profiles: Vec<Vec<f32>> = relative.iter().map(|r| mean(r)).collect();
+    let raws: Vec<Vec<f32>> = raw.iter().map(|r| mean(r)).collect();
+    let share: Vec<f32> = event.iter().map(|&n| n as f32 / used as f32).collect();
+    let offsets_axis: Vec<i64> = (-w..=w).collect();
+    let title = format!("{what}: encoder attention around the salient step ({used} episodes)");
+    attention_offsets(&title, &offsets_axis, &profiles, &share, &request.out)?;
+    let mut names = Vec::new();
+    let mut columns = vec![offsets_axis.iter().map(|&d| d as f32).collect::<Vec<f32>>()];
+    for (l, (p, r)) in profiles.iter().zip(&raws).enumerate() {
+        names.extend([format!("layer_{l}"), format!("layer_{l}_raw")]);
+        columns.extend([p.clone(), r.clone()]);
+    }
+    names.push("event_share".into());
+    columns.push(share);
+    let csv = std::iter::once("offset".to_string()).chain(names).collect::<Vec<_>>().join(",") + "\n";
+    let rows: String = (0..offsets).map(|i| columns.iter().map(|c| c[i].to_string()).collect::<Vec<_>>().join(",") + "\n").collect();
+    let csv_path = request.out.with_extension("csv");
+    write_atomic(&csv_path, (csv + &rows).as_bytes())?;
+    let peak = profiles.last().and_then(|p| p.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|(i, v)| (offsets_axis[i], *v)));
+    Ok(format!(
+        "{what}: {} layers over {used} episodes, last layer's peak {} -> {}, {}",
+        profiles.len(),
+        peak.map_or_else(|| "-".to_string(), |(d, v)| format!("{v:.2}x at offset {d}")),
+        request.out.display(),
+        csv_path.display()
+    ))
 }

@@ -114,6 +114,24 @@ impl Attention {
         self.attend(&q, &k, &v, causal)
     }
 
+    /// The attention probabilities of `x` `[B, T, D]` attending to itself, `[B, H, T, T]`
+    /// (query, key), causally or not: what [`Attention::forward`] weighs its values by. For
+    /// analysis only: it materializes the scores that the forward never does.
+    pub fn weights(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        let q = self.split(&self.q.forward(x)?)?;
+        let k = self.split(&self.k.forward(x)?)?;
+        let (_, _, t, hd) = q.dims4()?;
+        let scores = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? * (1.0 / (hd as f64).sqrt()))?;
+        let scores = match causal {
+            true => {
+                let mask: Vec<f32> = (0..t).flat_map(|i| (0..t).map(move |j| if j > i { f32::NEG_INFINITY } else { 0.0 })).collect();
+                scores.broadcast_add(&Tensor::from_vec(mask, (t, t), x.device())?.to_dtype(scores.dtype())?)?
+            }
+            false => scores,
+        };
+        candle_nn::ops::softmax_last_dim(&scores)
+    }
+
     /// Self-attention of new tokens `[B, n, D]` over the cache plus themselves (causally
     /// among the new ones), extending the cache.
     pub fn step(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
@@ -160,6 +178,11 @@ impl SelfAttentionBlock {
         let x = (x + dropout(&self.attn.forward(&h, &h, causal)?, self.dropout, train)?)?;
         let h = self.mlp.forward(&self.ln2.forward(&x)?)?;
         &x + dropout(&h, self.dropout, train)?
+    }
+
+    /// The block's attention probabilities over `x` `[B, T, D]` (its input), `[B, H, T, T]`.
+    pub fn attention_weights(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        self.attn.weights(&self.ln1.forward(x)?, causal)
     }
 
     /// New tokens `[B, n, D]` through the block with a KV cache (inference).
@@ -264,5 +287,29 @@ mod tests {
             assert!(!k.track_op() && !v.track_op(), "step {t}");
         }
         assert_eq!(cache.len(), 3);
+    }
+
+    #[test]
+    fn the_weights_are_what_the_forward_weighs_its_values_by() {
+        let map = VarMap::new();
+        let attn = Attention::new(8, 2, VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu)).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 8), &Device::Cpu).unwrap();
+        for causal in [true, false] {
+            let weights = attn.weights(&x, causal).unwrap();
+            assert_eq!(weights.dims(), [2, 2, 5, 5]);
+            // Brute force: the heads' values weighted by them, joined and projected.
+            let v = attn.split(&attn.v.forward(&x).unwrap()).unwrap();
+            let joined = weights.matmul(&v).unwrap().transpose(1, 2).unwrap().reshape((2, 5, 8)).unwrap();
+            let expected = attn.o.forward(&joined).unwrap();
+            let got = attn.forward(&x, &x, causal).unwrap();
+            let gap = (got - expected).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(gap < 1e-5, "causal {causal}: {gap}");
+            let rows = weights.flatten_to(2).unwrap().to_vec2::<f32>().unwrap();
+            for (r, row) in rows.iter().enumerate() {
+                assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5, "row {r}");
+                let query = r % 5;
+                assert!(!causal || row[query + 1..].iter().all(|&p| p == 0.0), "row {r} sees ahead: {row:?}");
+            }
+        }
     }
 }

@@ -210,6 +210,19 @@ impl WorkspaceEncoder {
         self.ln_f.forward(&x.reshape((b, n / 3, 3, d))?.i((.., .., 2))?)
     }
 
+    /// Each layer's attention probabilities over the 3T tokens of a whole history (step t's
+    /// observation, proprio and slot tokens at 3t, 3t + 1, 3t + 2), `[B, H, 3T, 3T]` per layer,
+    /// as [`WorkspaceEncoder::forward`] weighs them.
+    pub fn attention(&self, obs: &Tensor, proprio: &Tensor, z: &Tensor) -> Result<Vec<Tensor>> {
+        let mut x = self.tokens(obs, proprio, z, 0)?;
+        let mut weights = Vec::with_capacity(self.blocks.len());
+        for block in &self.blocks {
+            weights.push(block.attention_weights(&x, true)?);
+            x = block.forward(&x, true, false)?;
+        }
+        Ok(weights)
+    }
+
     /// Fresh per-layer caches for [`WorkspaceEncoder::step`].
     pub fn new_cache(&self) -> Vec<KvCache> {
         vec![KvCache::default(); self.blocks.len()]

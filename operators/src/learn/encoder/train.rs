@@ -390,6 +390,28 @@ impl WorkspaceModel {
         };
         run().map_err(model_err)
     }
+
+    /// Per layer, how each step's workspace token attends over the episode's steps: row t is
+    /// the attention of step t's slot token (whose output is w_t) on each step k <= t, its
+    /// three tokens summed, averaged over heads; `[T * T]` row-major, each row summing to 1.
+    /// The slots are drawn as [`WorkspaceModel::workspace_tokens`] draws them.
+    pub fn step_attention(&self, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<Vec<Vec<f32>>> {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
+        let mut run = || -> candle_core::Result<Vec<Vec<f32>>> {
+            let batch = EncoderBatch::new(&[episode], proprio_dims, &self.encoder, &mut rng)?;
+            let t = episode.len();
+            let mut layers = Vec::new();
+            for weights in self.encoder.attention(&batch.obs, &batch.proprio, &batch.z)? {
+                // [1, H, 3T, 3T] -> the slot tokens' rows, mean over heads, keys summed per step.
+                let (_, heads, n, _) = weights.dims4()?;
+                let slots = weights.squeeze(0)?.reshape((heads, t, 3, n))?.narrow(2, 2, 1)?.squeeze(2)?;
+                let per_step = slots.reshape((heads, t, t, 3))?.sum(3)?.mean(0)?;
+                layers.push(per_step.flatten_all()?.to_vec1::<f32>()?);
+            }
+            Ok(layers)
+        };
+        run().map_err(model_err)
+    }
 }
 
 /// A batch of episodes padded at the end to the longest, T steps.
