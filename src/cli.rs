@@ -307,6 +307,9 @@ pub enum PlotFigure {
         /// The encoder run to encode the episode with.
         #[arg(long)]
         encoder: Option<PathBuf>,
+        /// A baseline policy run with an image pooler (`--image-pooler`): its pooled view of each frame drawn beside, for contrast.
+        #[arg(long)]
+        policy: Option<PathBuf>,
         /// Output PNG.
         #[arg(long)]
         out: PathBuf,

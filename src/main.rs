@@ -71,11 +71,16 @@ fn main() {
         Command::Probe(a) => probe(a),
         Command::Plot(a) => match &a.figure {
             cli::PlotFigure::Events { dir, episode, out } => inspect::events_figure(dir, *episode, out).map(|line| println!("{line}")).map_err(Into::into),
-            cli::PlotFigure::Decoder { dir, episode, encoder, out } | cli::PlotFigure::Tokens { dir, episode, encoder, out } => {
-                use wksp::pipelines::workspace_figures::{WorkspaceFigureRequest, decoder_firing, token_trajectory};
-                let request = WorkspaceFigureRequest { dir: dir.clone(), episode: *episode, encoder: encoder.clone(), out: out.clone() };
-                let drawn = if matches!(a.figure, cli::PlotFigure::Decoder { .. }) { decoder_firing(&request) } else { token_trajectory(&request) };
-                drawn.map(|line| println!("{line}")).map_err(Into::into)
+            cli::PlotFigure::Decoder { dir, episode, encoder, out } => {
+                use wksp::pipelines::workspace_figures::{WorkspaceFigureRequest, decoder_firing};
+                let request = WorkspaceFigureRequest { dir: dir.clone(), episode: *episode, encoder: encoder.clone(), policy: None, out: out.clone() };
+                decoder_firing(&request).map(|line| println!("{line}")).map_err(Into::into)
+            }
+            cli::PlotFigure::Tokens { dir, episode, encoder, policy, out } => {
+                use wksp::pipelines::workspace_figures::{WorkspaceFigureRequest, token_trajectory};
+                let request =
+                    WorkspaceFigureRequest { dir: dir.clone(), episode: *episode, encoder: encoder.clone(), policy: policy.clone(), out: out.clone() };
+                token_trajectory(&request).map(|line| println!("{line}")).map_err(Into::into)
             }
             cli::PlotFigure::Attention { dir, encoder, episodes, window, out } => {
                 use wksp::pipelines::workspace_figures::{AttentionRequest, encoder_attention};

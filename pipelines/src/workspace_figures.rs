@@ -7,7 +7,9 @@
 //!   marked.
 //! - Token smoothness: the episode's workspace tokens on their first two principal components,
 //!   step by step, beside the same for each frame's mean patch token (what a baseline without a
-//!   pooler observes of the camera), the events marked on both.
+//!   pooler observes of the camera) and, with `--policy`, a baseline policy's pooled view of
+//!   each frame (what its attention pooler, trained with it, makes of the patch tokens), the
+//!   events marked on each.
 //!
 //! - Attention over time: how the encoder's workspace tokens attend to the steps around the
 //!   salient step s (the first post-processed event, `event.index`), over several episodes:
@@ -27,7 +29,7 @@
 //! # Out
 //! The PNG, and its numbers beside it as CSV (`OUT.csv`): `frame`, then per slot `slot_{k}`
 //! (decoder), or `token_pc1`, `token_pc2` and, where the dataset has patch tokens,
-//! `camera_pc1`, `camera_pc2` (tokens); for attention `offset`, per layer `layer_{l}` (the
+//! `camera_pc1`, `camera_pc2`, with `--policy` `pooled_pc1`, `pooled_pc2` (tokens); for attention `offset`, per layer `layer_{l}` (the
 //! relative attention) and `layer_{l}_raw` (the mean attention itself), `event_share`.
 
 use std::path::PathBuf;
@@ -52,6 +54,9 @@ pub struct WorkspaceFigureRequest {
     pub episode: i64,
     /// An encoder run to encode the episode with (else the dataset's own tokens).
     pub encoder: Option<PathBuf>,
+    /// Tokens only: a baseline policy run whose image pooler's view of each frame is drawn
+    /// beside them, for contrast.
+    pub policy: Option<PathBuf>,
     /// The PNG to write (its CSV goes beside it).
     pub out: PathBuf,
 }
@@ -86,9 +91,17 @@ pub fn token_trajectory(request: &WorkspaceFigureRequest) -> Result<String> {
         let means: Vec<f32> = patches.chunks((count * channels).max(1)).flat_map(|frame| mean_token(frame, channels)).collect();
         paths.push(path_of(&format!("{camera} (mean patch token)"), &means, channels));
     }
+    if let Some(run) = &request.policy {
+        let policy = wksp_operators::learn::policy::train::TrainedPolicy::load(run)?;
+        let (pooled, width) = policy.pooled_observations(&frames).map_err(|e| Error::Config(format!("--policy {}: {e}", run.display())))?;
+        paths.push(path_of(&format!("{} (its pooled camera)", policy.run.conditioning.method.name()), &pooled, width));
+    }
     let marks = marks(&frames)?;
     token_paths(&format!("{what}: first two principal components over the episode"), &paths, &marks, &request.out)?;
-    let names: Vec<String> = ["token", "camera"].iter().take(paths.len()).flat_map(|p| [format!("{p}_pc1"), format!("{p}_pc2")]).collect();
+    let mut kinds = vec!["token"];
+    kinds.extend(frames.column_by_name(&camera).map(|_| "camera"));
+    kinds.extend(request.policy.as_ref().map(|_| "pooled"));
+    let names: Vec<String> = kinds.iter().flat_map(|p| [format!("{p}_pc1"), format!("{p}_pc2")]).collect();
     let columns: Vec<Vec<f32>> = paths.iter().flat_map(|p| [0, 1].map(|i| p.points.iter().map(|q| q[i]).collect())).collect();
     let csv_path = write_columns(&request.out, &names, &columns, frames.num_rows())?;
     let shares: Vec<String> = paths.iter().map(|p| format!("{} {:.0}%", p.name, 100.0 * (p.shares[0] + p.shares[1]))).collect();

@@ -254,7 +254,7 @@ fn the_workspace_figures_draw_an_encoded_episode(dir: &std::path::Path) {
     let slots = 4; // the test preset's salient_max_size
     for (encoder, figure) in [(None, "tokens"), (Some(dir.join("cube-drop/encoder")), "tokens"), (Some(dir.join("cube-drop/encoder")), "decoder")] {
         let out = dir.join(format!("{figure}-{}.png", encoder.is_some()));
-        let request = WorkspaceFigureRequest { dir: encoded.clone(), episode: 0, encoder, out: out.clone() };
+        let request = WorkspaceFigureRequest { dir: encoded.clone(), episode: 0, encoder, policy: None, out: out.clone() };
         let line = if figure == "decoder" { decoder_firing(&request) } else { token_trajectory(&request) }.unwrap();
         assert!(std::fs::read(&out).unwrap().starts_with(b"\x89PNG"), "{line}");
         let csv = std::fs::read_to_string(out.with_extension("csv")).unwrap();
@@ -271,7 +271,21 @@ fn the_workspace_figures_draw_an_encoded_episode(dir: &std::path::Path) {
     let [own, anew] = ["tokens-false.csv", "tokens-true.csv"].map(|f| std::fs::read_to_string(dir.join(f)).unwrap());
     assert_eq!(own, anew);
     // Demos without tokens need the encoder; a decoder figure needs it for slot probabilities.
-    let request = WorkspaceFigureRequest { dir: dir.join("cube-drop/demos"), episode: 0, encoder: None, out: dir.join("x.png") };
+    // A baseline's pooled view of each frame beside them; a policy without a pooler is refused.
+    let out = dir.join("tokens-pooled.png");
+    let request =
+        WorkspaceFigureRequest { dir: encoded.clone(), episode: 0, encoder: None, policy: Some(dir.join("cube-drop/vanilla-dp/policy")), out: out.clone() };
+    let line = token_trajectory(&request).unwrap();
+    let csv = std::fs::read_to_string(out.with_extension("csv")).unwrap();
+    assert_eq!(csv.lines().next().unwrap(), "frame,token_pc1,token_pc2,camera_pc1,camera_pc2,pooled_pc1,pooled_pc2", "{line}");
+    assert!(csv.lines().skip(1).all(|l| l.split(',').skip(1).all(|v| v.parse::<f32>().is_ok_and(f32::is_finite))), "{csv}");
+    // The pooled columns are not a copy of the camera's mean token.
+    let column = |i: usize| csv.lines().skip(1).map(|l| l.split(',').nth(i).unwrap().to_string()).collect::<Vec<_>>();
+    assert_ne!(column(3), column(5));
+    let wksp = WorkspaceFigureRequest { policy: Some(dir.join("cube-drop/wksp/policy")), ..request };
+    let err = token_trajectory(&wksp).unwrap_err().to_string();
+    assert!(err.contains("--policy") && err.contains("no image features"), "{err}");
+    let request = WorkspaceFigureRequest { dir: dir.join("cube-drop/demos"), episode: 0, encoder: None, policy: None, out: dir.join("x.png") };
     let err = decoder_firing(&request).unwrap_err().to_string();
     assert!(err.contains("demos episode 0") && err.contains("--encoder"), "{err}");
     let request = WorkspaceFigureRequest { dir: encoded, encoder: None, ..request };

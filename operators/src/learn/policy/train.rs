@@ -485,6 +485,30 @@ impl TrainedPolicy {
         pooled.reshape((rows, n / rows.max(1) * d))
     }
 
+    /// What this policy's image pooler makes of each frame of one episode's `frames` (its
+    /// token column, normalized as in training): `[T * D]` row-major and D, the pooled width.
+    /// The baselines' view of the camera, for contrast with workspace tokens.
+    pub fn pooled_observations(&self, frames: &RecordBatch) -> Result<(Vec<f32>, usize)> {
+        let (Some(image), Some(norm)) = (&self.run.training.image, &self.run.normalizers.image) else {
+            return Err(Error::Config("the policy has no image features to pool (trained without --image-features)".into()));
+        };
+        if self.pooler.is_none() {
+            return Err(Error::Config(format!("the policy sees {} as each frame's mean token, without a pooler (--image-pooler)", image.tokens)));
+        }
+        let at = Location::default().episode(batch::episode_of(frames)?);
+        let (features, _) = frame_features(frames, &image.tokens, true)?;
+        let normalized: Vec<Vec<f32>> = features.iter().map(|f| norm.normalize(f)).collect();
+        let mut rows = Vec::new();
+        for chunk in normalized.chunks(64) {
+            let frames: Vec<Option<&[f32]>> = chunk.iter().map(|f| Some(f.as_slice())).collect();
+            let pooled =
+                self.pool_frames(&frames, frames.len()).and_then(|p| p.flatten_all()?.to_vec1::<f32>()).map_err(|e| Error::data(at.clone(), e.to_string()))?;
+            rows.extend(pooled);
+        }
+        let width = rows.len() / normalized.len().max(1);
+        Ok((rows, width))
+    }
+
     /// Loads `config.json` and the EMA weights `model.safetensors` of a run directory.
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join("config.json");
