@@ -191,7 +191,13 @@ pub fn encoder_attention(request: &AttentionRequest) -> Result<String> {
     // Per layer and offset: sums of relative and raw attention, and their count; the event's count.
     let (mut relative, mut raw, mut counts, mut event) = (Vec::<Vec<f64>>::new(), Vec::<Vec<f64>>::new(), vec![0usize; offsets], vec![0usize; offsets]);
     let mut used = 0;
-    for frames in Dataset::open(&request.dir)?.read_episodes() {
+    let dataset = Dataset::open(&request.dir)?;
+    if dataset.schema().field_with_name(EVENT_INDEX).is_err() {
+        return Err(Error::Config(format!(
+            "{what}: no {EVENT_INDEX} column to find the salient step in (the salient sets or encoded demos have it; run `wksp events` first)"
+        )));
+    }
+    for frames in dataset.read_episodes() {
         if used == request.episodes {
             break;
         }

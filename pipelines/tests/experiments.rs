@@ -160,6 +160,7 @@ fn the_ablations_share_the_experiments_cells(
 ) {
     use wksp_operators::vision::patch::SupervisionTarget;
     use wksp_pipelines::experiments::jitter::{JitterConfig, JitterReport, run_jitter_experiment};
+    use wksp_pipelines::experiments::manipulation::ManipulationExperimentConfig;
     use wksp_pipelines::experiments::noise_success::{NoiseSuccessConfig, NoiseSuccessReport, run_noise_success};
     use wksp_pipelines::experiments::supervision::{SupervisionExperimentConfig, SupervisionReport, run_supervision_experiment};
     let (wksp, keyframe) = (&report.cells[3], &report.cells[2]);
@@ -206,6 +207,12 @@ fn the_ablations_share_the_experiments_cells(
     assert!(markdown.contains("| cube-drop | 0.2 |") && markdown.contains("| wksp | memory / control errors | keyframe |"), "{markdown}");
     let saved: NoiseSuccessReport = serde_json::from_str(&std::fs::read_to_string(dir.join("noise-success.json")).unwrap()).unwrap();
     assert_eq!(saved.cells, ablation.cells);
+    // An ablation on another configuration than the run that made the directory would retrain
+    // its cells in place: refused, naming the run's config.
+    let other =
+        ManipulationExperimentConfig { eval: wksp_operators::learn::policy::rollout::EvalConfig { episodes: 3, ..config.eval.clone() }, ..config.clone() };
+    let err = run_noise_success(&NoiseSuccessConfig { manipulation: other, ..noise.clone() }, dir, &|_| {}).unwrap_err().to_string();
+    assert!(err.contains("config.json") && err.contains("another manipulation configuration"), "{err}");
     // A method that reads no labels is refused: noise cannot change it.
     let err = run_noise_success(&NoiseSuccessConfig { methods: vec!["vanilla-dp".into()], ..noise.clone() }, dir, &|_| {}).unwrap_err().to_string();
     assert!(err.contains("vanilla-dp reads no labels"), "{err}");

@@ -4,7 +4,7 @@
 //! jittered by a Gaussian of growing standard deviation (the oracle's `shift_frames` on the
 //! training labels) and still deployed with oracle timings; beside them Keyframe on its own
 //! rule's timings, deployed with them and with oracle timings, and the natural jitter of that
-//! rule: the spread of its training keyframes against the true events.
+//! rule: the spread of its training keyframes against the true event onsets.
 //!
 //! It runs on the manipulation experiment's directory and configuration: the rule's cell is the
 //! main experiment's Keyframe cell (reused when finished), the others its variants beside it
@@ -22,12 +22,11 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use wksp_operators::dataset::Dataset;
 use wksp_operators::dataset::writer::{write_atomic, write_json};
-use wksp_operators::learn::policy::Memory;
-use wksp_operators::stages::events::report::EventReport;
+use wksp_operators::stages::events::report::{EventReport, TruthPoint};
 use wksp_operators::{Error, Result};
 
 use super::Log;
-use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, TASKS, run_cells};
+use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, run_cells};
 use crate::plot::{BarSeries, grouped_success};
 
 /// The paper's numbers in its text: the Keyframe rule's natural jitter (σ ≈ 10.1 frames) and
@@ -70,8 +69,14 @@ impl JitterConfig {
             ),
         ];
         for &sigma in &self.shift_frames {
-            let config =
-                ManipulationExperimentConfig { keyframe_oracle_training: true, keyframe_oracle_deployment: true, label_shift_frames: sigma, ..base.clone() };
+            // Oracle timings: clean labels, whatever the base's noise.
+            let config = ManipulationExperimentConfig {
+                keyframe_oracle_training: true,
+                keyframe_oracle_deployment: true,
+                label_shift_frames: sigma,
+                label_noise: 0.0,
+                ..base.clone()
+            };
             let label = if sigma == 0.0 { "oracle timings".to_string() } else { format!("oracle timings jittered by σ = {sigma}") };
             rows.push((label + ", deployed with oracle timings", format!("oracle, σ = {sigma}"), config));
         }
@@ -88,8 +93,8 @@ pub struct JitterRow {
     pub short: String,
     /// The jitter added to the training event times (frames, standard deviation).
     pub shift_frames: f64,
-    /// The training keyframes against the true events: their spread (the jitter) and their
-    /// mean distance.
+    /// The training keyframes against the true event onsets: their spread (the jitter) and
+    /// their mean distance.
     pub training_events: EventReport,
     /// The cell.
     pub cell: ManipulationCell,
@@ -112,19 +117,15 @@ pub fn run_jitter_experiment(config: &JitterConfig, out: &Path, log: Log) -> Res
     if config.shift_frames.iter().any(|s| !(s.is_finite() && *s >= 0.0)) {
         return Err(Error::Config(format!("jitter: shift_frames must be standard deviations of at least 0 frames, got {:?}", config.shift_frames)));
     }
-    for t in &config.manipulation.tasks {
-        if !TASKS.contains(&t.as_str()) {
-            return Err(Error::Config(format!("jitter: unknown manipulation task '{t}' (one of {TASKS:?})")));
-        }
-    }
+    config.manipulation.check("jitter")?;
+    config.manipulation.check_shared_cells("jitter", out)?;
     let mut rows = Vec::new();
     for task in &config.manipulation.tasks {
         for (label, short, variant) in config.rows() {
             let dir = out.join(task);
             let cells = run_cells(&variant, task, &dir, log)?;
-            let training = ManipulationExperimentConfig { keyframe_oracle_deployment: false, ..variant.clone() };
-            let keyframes = Dataset::open(&dir.join(training.variant_name("demos-keyframe", Memory::Keyframes)))?;
-            let training_events = EventReport::of_dataset(&keyframes)?;
+            let keyframes = Dataset::open(&dir.join(variant.keyframe_dataset_name()))?;
+            let training_events = EventReport::of_dataset_against(&keyframes, TruthPoint::Onset)?;
             log(&format!("{task} {label}: training keyframes' jitter {:.2} frames", training_events.error_sd()));
             rows.extend(cells.into_iter().map(|cell| JitterRow {
                 label: label.clone(),
@@ -148,10 +149,10 @@ impl JitterReport {
         let m = &self.config.manipulation;
         let mut s = String::from("# Jitter and aliasing: Keyframe on exact and jittered keyframe timings\n\n");
         s.push_str(&format!(
-            "Keyframe cells of the manipulation experiment ({} demos, policies {} steps, {} rollouts per cell). Oracle timings: clean labels at every frame, so the keyframes are the true onsets; jitter: each true event segment of the training labels shifted by round(N(0, σ²)) frames. The training keyframes' jitter is the standard deviation of (keyframe - true event) over the demos' paired events (true event: the middle of its segment). The paper: natural jitter σ ≈ {PAPER_NATURAL_JITTER}, success with an oracle at test time about {:.0}%. Wall time {:.0} s.\n\n",
+            "Keyframe cells of the manipulation experiment ({} demos, policies {} steps, {} rollouts per cell). Oracle timings: clean labels at every frame, so the keyframes are the true onsets; jitter: each true event segment of the training labels shifted by round(N(0, σ²)) frames. The training keyframes' jitter is the standard deviation of (keyframe - true onset) over the demos' paired events, their distance the mean of its absolute value. The paper: natural jitter σ ≈ {PAPER_NATURAL_JITTER}, success with an oracle at test time about {:.0}%. Wall time {:.0} s.\n\n",
             m.demos, m.policy.max_steps, m.eval.episodes, 100.0 * PAPER_ORACLE_AT_TEST, self.wall_seconds
         ));
-        s.push_str("| task | Keyframe trained on | training keyframes' jitter (frames) | mean distance to the true event | success | memory errors | control errors |\n|---|---|---|---|---|---|---|\n");
+        s.push_str("| task | Keyframe trained on | training keyframes' jitter (frames) | mean distance to the true onset | success | memory errors | control errors |\n|---|---|---|---|---|---|---|\n");
         for r in &self.rows {
             let get = |k: &str| r.cell.eval.outcomes.get(k).copied().unwrap_or(0);
             s.push_str(&format!(

@@ -242,6 +242,43 @@ impl ManipulationExperimentConfig {
         name
     }
 
+    /// The name of the dataset of Keyframe's training keyframes: they depend on the training
+    /// labels, not on the deployment's.
+    pub fn keyframe_dataset_name(&self) -> String {
+        Self { keyframe_oracle_deployment: false, ..self.clone() }.variant_name("demos-keyframe", Memory::Keyframes)
+    }
+
+    /// Checks what can be checked before anything runs: the tasks, the label shift.
+    pub fn check(&self, experiment: &str) -> Result<()> {
+        if let Some(t) = self.tasks.iter().find(|t| !TASKS.contains(&t.as_str())) {
+            return Err(Error::Config(format!("{experiment}: unknown manipulation task '{t}' (one of {TASKS:?})")));
+        }
+        if !(self.label_shift_frames.is_finite() && self.label_shift_frames >= 0.0) {
+            return Err(Error::Config(format!(
+                "{experiment}: label_shift_frames must be a standard deviation of at least 0 frames, got {}",
+                self.label_shift_frames
+            )));
+        }
+        Ok(())
+    }
+
+    /// For an ablation in `dir`: refuses when `dir` holds a manipulation run (its
+    /// `config.json`) made by another configuration than `self`, whose cells the ablation would
+    /// otherwise retrain in place. Which tasks and methods either ran does not matter.
+    pub fn check_shared_cells(&self, experiment: &str, dir: &Path) -> Result<()> {
+        let path = dir.join("config.json");
+        let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
+        let saved: Self = serde_json::from_str(&text)
+            .map_err(|e| Error::data(wksp_operators::Location::file(&path), format!("not a manipulation experiment's config: {e}")))?;
+        if saved.identity(Memory::WorkspaceTokens) != self.identity(Memory::WorkspaceTokens) {
+            return Err(Error::Config(format!(
+                "{experiment}: {} was made by another manipulation configuration, whose cells this would retrain in place; pass the --preset and --config of that run",
+                path.display()
+            )));
+        }
+        Ok(())
+    }
+
     /// This configuration as far as it shapes a cell of memory `memory`, for its fingerprint:
     /// the eval's `wave` changes how rollouts are scheduled, not what they compute; which
     /// other tasks and methods run beside it changes nothing of it (the fingerprint adds its
@@ -320,11 +357,7 @@ pub struct ManipulationReport {
 /// Runs the experiment into `out`, resuming whatever an earlier run finished.
 pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &Path, log: Log) -> Result<ManipulationReport> {
     let started = Instant::now();
-    for t in &config.tasks {
-        if !TASKS.contains(&t.as_str()) {
-            return Err(Error::Config(format!("unknown manipulation task '{t}' (one of {TASKS:?})")));
-        }
-    }
+    config.check("manipulation")?;
     for m in &config.methods {
         config.method(m, 1, 1)?;
     }
@@ -336,7 +369,8 @@ pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &
     }
     let latency = match config.tasks.first() {
         Some(task) => {
-            let policies: Vec<PathBuf> = config.methods.iter().map(|m| out.join(task).join(m).join("policy")).collect();
+            let cell = |m: &String| -> Result<PathBuf> { Ok(out.join(task).join(config.variant_name(m, config.method(m, 1, 1)?.memory())).join("policy")) };
+            let policies: Vec<PathBuf> = config.methods.iter().map(cell).collect::<Result<_>>()?;
             let report = latency::measure(&policies, &config.task_config(task)?, &config.latency)?;
             log(&format!("{task} latency:\n{}", report.to_markdown()));
             Some(report)
@@ -400,10 +434,7 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
                     StageConfig::Label(LabelConfig::Oracle(oracle(keyframe_rate(config.keyframe_oracle_training)))),
                     StageConfig::Events(EventsConfig::Keyframe(keyframe_rule(config.keyframe_oracle_training))),
                 ];
-                // The keyframes depend on the training labels, not on the deployment's.
-                let training = ManipulationExperimentConfig { keyframe_oracle_deployment: false, ..config.clone() };
-                let keyframes = dir.join(training.variant_name("demos-keyframe", Memory::Keyframes));
-                (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, keyframes)?, None, 0, image())
+                (pipeline(workers, SourceConfig::Dataset { path: demos.clone() }, stages, dir.join(config.keyframe_dataset_name()))?, None, 0, image())
             }
             Memory::WorkspaceTokens => {
                 let point = PointConfig {
@@ -446,7 +477,7 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
             }
         };
         let training = PolicyTrainingConfig { method, image: features, proprio_dims: 10, ..config.policy.clone() };
-        let deployed = config.keyframe_oracle_deployment;
+        let deployed = memory == Memory::Keyframes && config.keyframe_oracle_deployment;
         let labeler = match deployed {
             true => OracleLabelerConfig { sample_rate: 1, seed: config.seed, ..Default::default() },
             false => OracleLabelerConfig { shift_frames: 0.0, ..oracle(keyframe_rate(false)) },

@@ -23,7 +23,7 @@ use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::learn::policy::{Memory, Method, MethodParams};
 use wksp_operators::{Error, Result};
 
-use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, TASKS, run_cells};
+use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, run_cells};
 use super::{Log, check_rates};
 use crate::plot::{BarSeries, grouped_success};
 
@@ -85,11 +85,8 @@ pub fn run_noise_success(config: &NoiseSuccessConfig, out: &Path, log: Log) -> R
             return Err(Error::Config(format!("noise-success: {m} reads no labels, so noise cannot change it (wksp, keyframe)")));
         }
     }
-    for t in &config.manipulation.tasks {
-        if !TASKS.contains(&t.as_str()) {
-            return Err(Error::Config(format!("noise-success: unknown manipulation task '{t}' (one of {TASKS:?})")));
-        }
-    }
+    config.manipulation.check("noise-success")?;
+    config.manipulation.check_shared_cells("noise-success", out)?;
     let mut cells = Vec::new();
     for task in &config.manipulation.tasks {
         for &noise in &config.noise_rates {

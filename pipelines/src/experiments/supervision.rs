@@ -23,7 +23,7 @@ use wksp_operators::vision::patch::SupervisionTarget;
 use wksp_operators::{Error, Result};
 
 use super::Log;
-use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, TASKS, run_cells};
+use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, run_cells};
 use crate::plot::{BarSeries, grouped_success};
 
 /// The paper's table "supervision": success per target on CubeDrop, DrawerRecall, BalanceBar.
@@ -87,11 +87,8 @@ pub fn run_supervision_experiment(config: &SupervisionExperimentConfig, out: &Pa
     if config.targets.is_empty() {
         return Err(Error::Config("supervision: no targets to compare".into()));
     }
-    for t in &config.manipulation.tasks {
-        if !TASKS.contains(&t.as_str()) {
-            return Err(Error::Config(format!("supervision: unknown manipulation task '{t}' (one of {TASKS:?})")));
-        }
-    }
+    config.manipulation.check("supervision")?;
+    config.manipulation.check_shared_cells("supervision", out)?;
     let mut cells = Vec::new();
     for task in &config.manipulation.tasks {
         for &target in &config.targets {

@@ -1,7 +1,8 @@
 //! Event-time error of post-processed events against the privileged ground truth.
 //!
 //! Truth events are the middle frames of the runs of consecutive `privileged.event` frames
-//! (for PointGoal: `t_s`). Detected events are the `event.memory` of an episode's last frame.
+//! (for PointGoal: `t_s`), or their first frames ([`TruthPoint::Onset`], what a rising-edge
+//! rule's jitter is measured against). Detected events are the `event.memory` of an episode's last frame.
 //! The i-th truth event is paired with the i-th detected event, in time order: the pair's
 //! error is their distance in frames; unpaired truths are misses, unpaired detections are
 //! spurious. `penalized` also counts each miss as an error of the episode's length, so that a
@@ -34,12 +35,21 @@ pub struct EventReport {
     pub abs_error_sum: f64,
     /// The episode length, summed over missed truth events.
     pub miss_penalty_sum: f64,
-    /// Sum of detected - truth over pairs (0 in reports written before it).
+    /// Sum of detected - truth over pairs (None in reports written before it).
     #[serde(default)]
-    pub signed_error_sum: f64,
-    /// Sum of (detected - truth)² over pairs (0 in reports written before it).
+    pub signed_error_sum: Option<f64>,
+    /// Sum of (detected - truth)² over pairs (None in reports written before it).
     #[serde(default)]
-    pub squared_error_sum: f64,
+    pub squared_error_sum: Option<f64>,
+}
+
+/// Which frame of a true event's run of `privileged.event` frames is its time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TruthPoint {
+    /// The middle frame (the median rule's target).
+    Middle,
+    /// The first frame (a rising edge's).
+    Onset,
 }
 
 impl EventReport {
@@ -52,8 +62,8 @@ impl EventReport {
             self.paired += 1;
             self.exact += usize::from(t == d);
             self.abs_error_sum += (t - d).abs() as f64;
-            self.signed_error_sum += (d - t) as f64;
-            self.squared_error_sum += ((d - t) as f64).powi(2);
+            *self.signed_error_sum.get_or_insert(0.0) += (d - t) as f64;
+            *self.squared_error_sum.get_or_insert(0.0) += ((d - t) as f64).powi(2);
         }
         self.miss_penalty_sum += truth.len().saturating_sub(detected.len()) as f64 * length as f64;
     }
@@ -71,14 +81,16 @@ impl EventReport {
         if self.paired == 0 { f64::NAN } else { self.abs_error_sum / self.paired as f64 }
     }
     /// The jitter of the detections: the standard deviation of detected - truth over pairs,
-    /// which a constant lag (a rising edge against the middle of its segment) does not enter.
+    /// which a constant lag does not enter (NaN below two pairs, or for a report written
+    /// before the sums were kept).
     pub fn error_sd(&self) -> f64 {
+        let (Some(signed), Some(squared)) = (self.signed_error_sum, self.squared_error_sum) else { return f64::NAN };
         if self.paired < 2 {
             return f64::NAN;
         }
         let n = self.paired as f64;
-        let mean = self.signed_error_sum / n;
-        ((self.squared_error_sum - n * mean * mean) / (n - 1.0)).max(0.0).sqrt()
+        let mean = signed / n;
+        ((squared - n * mean * mean) / (n - 1.0)).max(0.0).sqrt()
     }
 
     /// Mean error per truth event, misses counted as the episode length.
@@ -88,6 +100,11 @@ impl EventReport {
 
     /// Adds the episodes of a batch stream with `privileged.event` and `event.memory`.
     pub fn push_episode_batch(&mut self, frames: &RecordBatch) -> Result<()> {
+        self.push_episode_batch_against(frames, TruthPoint::Middle)
+    }
+
+    /// [`EventReport::push_episode_batch`] with the true events at `point` of their runs.
+    pub fn push_episode_batch_against(&mut self, frames: &RecordBatch, point: TruthPoint) -> Result<()> {
         let episode = batch::episode_of(frames)?;
         let loc = Location::default().episode(episode);
         let truth_col = frames
@@ -100,7 +117,12 @@ impl EventReport {
             .ok_or_else(|| Error::schema(loc.column(EVENT_MEMORY), "missing: run `wksp events` first"))?;
         let indices = batch::frame_indices(frames)?;
         let truth_frames: Vec<i64> = (0..frames.num_rows()).filter(|&r| truth_col.is_valid(r) && truth_col.value(r)).map(|r| indices[r]).collect();
-        let truth = wksp_events(&truth_frames, &WkspEventsConfig { min_event_separation_steps: 1, max_events: usize::MAX, min_segment_positives: 1 });
+        let truth = match point {
+            TruthPoint::Middle => {
+                wksp_events(&truth_frames, &WkspEventsConfig { min_event_separation_steps: 1, max_events: usize::MAX, min_segment_positives: 1 })
+            }
+            TruthPoint::Onset => truth_frames.iter().enumerate().filter(|&(i, &f)| i == 0 || truth_frames[i - 1] != f - 1).map(|(_, &f)| f).collect(),
+        };
         let detected: Vec<i64> = match frames.num_rows() {
             0 => Vec::new(),
             n => memory.value(n - 1).as_primitive::<Int64Type>().values().to_vec(),
@@ -111,9 +133,14 @@ impl EventReport {
 
     /// The report over every episode of a dataset.
     pub fn of_dataset(dataset: &Dataset) -> Result<Self> {
+        Self::of_dataset_against(dataset, TruthPoint::Middle)
+    }
+
+    /// The report over every episode of a dataset, the true events at `point` of their runs.
+    pub fn of_dataset_against(dataset: &Dataset, point: TruthPoint) -> Result<Self> {
         let mut report = Self::default();
         for frames in dataset.read_episodes() {
-            report.push_episode_batch(&frames?)?;
+            report.push_episode_batch_against(&frames?, point)?;
         }
         Ok(report)
     }
@@ -155,5 +182,10 @@ mod tests {
         lagged.push(&[10, 50, 90], &[15, 55, 95], 100);
         assert_eq!(lagged.error_sd(), 0.0);
         assert!(EventReport::default().error_sd().is_nan());
+        // A report written before the sums were kept has no jitter to tell.
+        let old: EventReport =
+            serde_json::from_str(r#"{"episodes":1,"truth_events":2,"detected_events":2,"paired":2,"exact":0,"abs_error_sum":4.0,"miss_penalty_sum":0.0}"#)
+                .unwrap();
+        assert!(old.error_sd().is_nan());
     }
 }

@@ -200,7 +200,10 @@ impl BatchOp for OracleLabeler {
     fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
         let episodes = batch::i64_column(&frames, EPISODE_INDEX)?;
         let indices = batch::i64_column(&frames, FRAME_INDEX)?;
-        let truth = frames.column_by_name(PRIVILEGED_EVENT).map(|c| c.as_boolean()).ok_or_else(|| Error::Internal("validated column vanished".into()))?;
+        let truth = frames
+            .column_by_name(PRIVILEGED_EVENT)
+            .map(|c| c.as_boolean())
+            .ok_or_else(|| Error::Internal(format!("label (oracle): {PRIVILEGED_EVENT} vanished after the plan validated it")))?;
         let labels: BooleanArray = (0..frames.num_rows())
             .map(|r| {
                 let (e, f) = (episodes.value(r), indices.value(r));
@@ -233,9 +236,9 @@ impl EpisodeKernel for OracleLabeler {
         let truth: Vec<Option<bool>> = frames
             .column_by_name(PRIVILEGED_EVENT)
             .map(|c| c.as_boolean().iter().collect())
-            .ok_or_else(|| Error::Internal("validated column vanished".into()))?;
+            .ok_or_else(|| Error::Internal(format!("label (oracle): episode {episode}: {PRIVILEGED_EVENT} vanished after the plan validated it")))?;
         let labels: BooleanArray = self.config.answer_episode(episode, &indices, &truth).into_iter().collect();
-        self.with_labels(frames, labels)?.pop().ok_or_else(|| Error::Internal("a labeled episode vanished".into()))
+        self.with_labels(frames, labels)?.pop().ok_or_else(|| Error::Internal(format!("label (oracle): episode {episode}: its labeled batch vanished")))
     }
 }
 
