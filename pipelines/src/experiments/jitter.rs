@@ -149,8 +149,9 @@ impl JitterReport {
         let m = &self.config.manipulation;
         let mut s = String::from("# Jitter and aliasing: Keyframe on exact and jittered keyframe timings\n\n");
         s.push_str(&format!(
-            "Keyframe cells of the manipulation experiment ({} demos, policies {} steps, {} rollouts per cell). Oracle timings: clean labels at every frame, so the keyframes are the true onsets; jitter: each true event segment of the training labels shifted by round(N(0, σ²)) frames. The training keyframes' jitter is the standard deviation of (keyframe - true onset) over the demos' paired events, their distance the mean of its absolute value. The paper: natural jitter σ ≈ {PAPER_NATURAL_JITTER}, success with an oracle at test time about {:.0}%. Wall time {:.0} s.\n\n",
-            m.demos, m.policy.max_steps, m.eval.episodes, 100.0 * PAPER_ORACLE_AT_TEST, self.wall_seconds
+            "Keyframe cells of the manipulation experiment ({} demos, policies {} steps, {} rollouts per cell). Oracle timings: clean labels at every frame, so the keyframes are the true onsets; jitter: each true event segment of the training labels shifted by round(N(0, σ²)) frames. The training keyframes' jitter is the standard deviation of (keyframe - true onset) over the demos' paired events, their distance the mean of its absolute value. The paper: natural jitter σ ≈ {PAPER_NATURAL_JITTER}, success with an oracle at test time about {:.0}%. Wall time {:.0} s; the cells' own training and evaluation, when each was made: {:.0} s.\n\n",
+            m.demos, m.policy.max_steps, m.eval.episodes, 100.0 * PAPER_ORACLE_AT_TEST, self.wall_seconds,
+            self.rows.iter().map(|r| r.cell.wall_seconds).sum::<f64>()
         ));
         s.push_str("| task | Keyframe trained on | training keyframes' jitter (frames) | mean distance to the true onset | success | memory errors | control errors |\n|---|---|---|---|---|---|---|\n");
         for r in &self.rows {

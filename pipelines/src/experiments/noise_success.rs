@@ -112,8 +112,9 @@ impl NoiseSuccessReport {
         let m = &c.manipulation;
         let mut s = String::from("# Label noise to success\n\n");
         s.push_str(&format!(
-            "The manipulation experiment's cells ({} demos, encoder {} steps, policies {} steps, {} rollouts per cell) with oracle labels whose false-positive and false-negative rates both equal the noise rate, independently per frame; Keyframe is labeled in the loop by the same noisy oracle. Wall time {:.0} s.\n\n",
-            m.demos, m.encoder.max_steps, m.policy.max_steps, m.eval.episodes, self.wall_seconds
+            "The manipulation experiment's cells ({} demos, encoder {} steps, policies {} steps, {} rollouts per cell) with oracle labels whose false-positive and false-negative rates both equal the noise rate, independently per frame; Keyframe is labeled in the loop by the same noisy oracle. Wall time {:.0} s; the cells' own training and evaluation, when each was made: {:.0} s.\n\n",
+            m.demos, m.encoder.max_steps, m.policy.max_steps, m.eval.episodes, self.wall_seconds,
+            self.cells.iter().map(|c| c.cell.wall_seconds).sum::<f64>()
         ));
         s.push_str("| task | noise |");
         for method in &c.methods {

@@ -124,8 +124,9 @@ impl SupervisionReport {
         let (c, targets) = (&self.config.manipulation, &self.config.targets);
         let mut s = String::from("# Supervision: what the encoder reconstructs (the paper's table \"supervision\")\n\n");
         s.push_str(&format!(
-            "The manipulation experiment's Wksp cells ({} demos per task, encoder {} steps, policies {} steps, {} rollouts per cell), with the encoder's salient members reconstructed as each target. Success (95% Wilson interval), the paper's in parentheses. Wall time {:.0} s.\n\n",
-            c.demos, c.encoder.max_steps, c.policy.max_steps, c.eval.episodes, self.wall_seconds
+            "The manipulation experiment's Wksp cells ({} demos per task, encoder {} steps, policies {} steps, {} rollouts per cell), with the encoder's salient members reconstructed as each target. Success (95% Wilson interval), the paper's in parentheses. Wall time {:.0} s; the cells' own training and evaluation, when each was made: {:.0} s.\n\n",
+            c.demos, c.encoder.max_steps, c.policy.max_steps, c.eval.episodes, self.wall_seconds,
+            self.cells.iter().map(|c| c.cell.wall_seconds).sum::<f64>()
         ));
         s.push_str("| task |");
         for t in targets {
