@@ -218,8 +218,8 @@ impl ManipulationExperimentConfig {
     /// alone depends on: the method's name, then what of this configuration shapes its
     /// memory when it differs from the paper's clean patch-supervised default
     /// (`-noise0.1` and `-shift5` for the labels of Keyframe and Wksp, `-oracle`,
-    /// `-oracle-training` or `-oracle-deployment` for Keyframe's oracle timings, `-point` or `-image` for Wksp's encoder), so that the
-    /// ablations' variants live beside the main cells.
+    /// `-oracle-training` or `-oracle-deployment` for Keyframe's oracle timings, `-point` or
+    /// `-image` for Wksp's encoder), so that the ablations' variants live beside the main cells.
     pub fn variant_name(&self, base: &str, memory: Memory) -> String {
         let mut name = base.to_string();
         if memory == Memory::Keyframes {
