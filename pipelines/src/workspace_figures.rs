@@ -74,7 +74,7 @@ pub fn decoder_firing(request: &WorkspaceFigureRequest) -> Result<String> {
     let title = format!("{what}: decoder slot existence probabilities ({slots} slots)");
     slot_firing(&title, &series, &marks, &request.out)?;
     let names: Vec<String> = (0..slots).map(|k| format!("slot_{k}")).collect();
-    let csv_path = write_columns(&request.out, &names, &series, frames.num_rows())?;
+    let csv_path = write_columns(&request.out, ("frame", &frame_numbers(&frames)), &names, &series)?;
     let fired = series.iter().filter(|s| s.iter().any(|&p| p >= 0.5)).count();
     Ok(format!("{what}: {slots} slots over {} frames ({fired} fire at p >= 0.5) -> {}, {}", frames.num_rows(), request.out.display(), csv_path.display()))
 }
@@ -103,7 +103,7 @@ pub fn token_trajectory(request: &WorkspaceFigureRequest) -> Result<String> {
     kinds.extend(request.policy.as_ref().map(|_| "pooled"));
     let names: Vec<String> = kinds.iter().flat_map(|p| [format!("{p}_pc1"), format!("{p}_pc2")]).collect();
     let columns: Vec<Vec<f32>> = paths.iter().flat_map(|p| [0, 1].map(|i| p.points.iter().map(|q| q[i]).collect())).collect();
-    let csv_path = write_columns(&request.out, &names, &columns, frames.num_rows())?;
+    let csv_path = write_columns(&request.out, ("frame", &frame_numbers(&frames)), &names, &columns)?;
     let shares: Vec<String> = paths.iter().map(|p| format!("{} {:.0}%", p.name, 100.0 * (p.shares[0] + p.shares[1]))).collect();
     Ok(format!(
         "{what}: {} frames, variance in the first two components: {} -> {}, {}",
@@ -114,19 +114,25 @@ pub fn token_trajectory(request: &WorkspaceFigureRequest) -> Result<String> {
     ))
 }
 
-/// Writes `OUT.csv` beside the figure `out`: `frame`, then a column per name, one row per frame
-/// (NaN where a column is short); returns its path.
-fn write_columns(out: &std::path::Path, names: &[String], columns: &[Vec<f32>], frames: usize) -> Result<PathBuf> {
-    let mut csv = std::iter::once("frame".to_string()).chain(names.iter().cloned()).collect::<Vec<_>>().join(",");
+/// Writes `OUT.csv` beside the figure `out`: the index column (its name, then a row per value),
+/// then a column per name (NaN where a column is short); returns its path.
+fn write_columns(out: &std::path::Path, index: (&str, &[i64]), names: &[String], columns: &[Vec<f32>]) -> Result<PathBuf> {
+    let (index_name, rows) = index;
+    let mut csv = std::iter::once(index_name.to_string()).chain(names.iter().cloned()).collect::<Vec<_>>().join(",");
     csv.push('\n');
-    for t in 0..frames {
-        csv.push_str(&t.to_string());
+    for (t, row) in rows.iter().enumerate() {
+        csv.push_str(&row.to_string());
         columns.iter().for_each(|c| csv.push_str(&format!(",{}", c.get(t).copied().unwrap_or(f32::NAN))));
         csv.push('\n');
     }
     let path = out.with_extension("csv");
     write_atomic(&path, csv.as_bytes())?;
     Ok(path)
+}
+
+/// Row numbers 0..T of an episode's frames, the CSVs' index.
+fn frame_numbers(frames: &RecordBatch) -> Vec<i64> {
+    (0..frames.num_rows() as i64).collect()
 }
 
 /// The first two principal components of `rows` (`dim` wide), named.
@@ -248,18 +254,14 @@ pub fn encoder_attention(request: &AttentionRequest) -> Result<String> {
     let offsets_axis: Vec<i64> = (-w..=w).collect();
     let title = format!("{what}: encoder attention around the salient step ({used} episodes)");
     attention_offsets(&title, &offsets_axis, &profiles, &share, &request.out)?;
-    let mut names = Vec::new();
-    let mut columns = vec![offsets_axis.iter().map(|&d| d as f32).collect::<Vec<f32>>()];
+    let (mut names, mut columns) = (Vec::new(), Vec::new());
     for (l, (p, r)) in profiles.iter().zip(&raws).enumerate() {
         names.extend([format!("layer_{l}"), format!("layer_{l}_raw")]);
         columns.extend([p.clone(), r.clone()]);
     }
     names.push("event_share".into());
     columns.push(share);
-    let csv = std::iter::once("offset".to_string()).chain(names).collect::<Vec<_>>().join(",") + "\n";
-    let rows: String = (0..offsets).map(|i| columns.iter().map(|c| c[i].to_string()).collect::<Vec<_>>().join(",") + "\n").collect();
-    let csv_path = request.out.with_extension("csv");
-    write_atomic(&csv_path, (csv + &rows).as_bytes())?;
+    let csv_path = write_columns(&request.out, ("offset", &offsets_axis), &names, &columns)?;
     let peak = profiles.last().and_then(|p| p.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|(i, v)| (offsets_axis[i], *v)));
     Ok(format!(
         "{what}: {} layers over {used} episodes, last layer's peak {} -> {}, {}",
