@@ -577,6 +577,11 @@ fn quickstart(out: &Path) -> Result<()> {
     point_goal_experiment("quick", None, &toml::Table::new(), out)
 }
 
+/// An ablation's report, and where its files are (beside the manipulation run's in `dir`).
+fn print_ablation(markdown: &str, dir: &Path, stem: &str) {
+    println!("\n{markdown}\nReport: {0}/{stem}.md, {0}/{stem}.json, {0}/{stem}.png.", dir.display());
+}
+
 /// The manipulation experiment's config from `preset`, with `--config`'s keys, the flags and
 /// `--backbone` laid over it.
 fn manipulation_config(
@@ -625,7 +630,7 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
             };
             let config = SupervisionExperimentConfig { manipulation: manipulation_config(args, preset.manipulation)?, targets };
             let markdown = run_supervision_experiment(&config, &args.out, &log)?.to_markdown();
-            println!("\n{markdown}\nReport: {0}/supervision.md, {0}/supervision.json, {0}/supervision.png.", args.out.display());
+            print_ablation(&markdown, &args.out, "supervision");
             return Ok(());
         }
         ExperimentName::NoiseSuccess => {
@@ -636,7 +641,7 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
                 methods: args.methods.clone().unwrap_or(preset.methods),
             };
             let markdown = run_noise_success(&config, &args.out, &log)?.to_markdown();
-            println!("\n{markdown}\nReport: {0}/noise-success.md, {0}/noise-success.json, {0}/noise-success.png.", args.out.display());
+            print_ablation(&markdown, &args.out, "noise-success");
             return Ok(());
         }
         ExperimentName::Jitter => {
@@ -646,7 +651,7 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
                 shift_frames: args.shift_frames.clone().unwrap_or(preset.shift_frames),
             };
             let markdown = run_jitter_experiment(&config, &args.out, &log)?.to_markdown();
-            println!("\n{markdown}\nReport: {0}/jitter.md, {0}/jitter.json, {0}/jitter.png.", args.out.display());
+            print_ablation(&markdown, &args.out, "jitter");
             return Ok(());
         }
         ExperimentName::ImageLabelNoise => {

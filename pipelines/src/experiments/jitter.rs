@@ -20,13 +20,12 @@ use std::path::Path;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
+use wksp_operators::Result;
 use wksp_operators::dataset::Dataset;
-use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::stages::events::report::{EventReport, TruthPoint};
-use wksp_operators::{Error, Result};
 
-use super::Log;
 use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, run_cells};
+use super::{Log, write_report_as};
 use crate::plot::{BarSeries, grouped_success};
 
 /// The paper's numbers in its text: the Keyframe rule's natural jitter (σ ≈ 10.1 frames) and
@@ -114,10 +113,10 @@ pub struct JitterReport {
 /// Runs the study in the manipulation experiment's directory `out`, reusing its cells.
 pub fn run_jitter_experiment(config: &JitterConfig, out: &Path, log: Log) -> Result<JitterReport> {
     let started = Instant::now();
-    if config.shift_frames.iter().any(|s| !(s.is_finite() && *s >= 0.0)) {
-        return Err(Error::Config(format!("jitter: shift_frames must be standard deviations of at least 0 frames, got {:?}", config.shift_frames)));
+    // Every row's configuration, its tasks and label shift, before any cell runs.
+    for (_, _, variant) in config.rows() {
+        variant.check("jitter")?;
     }
-    config.manipulation.check("jitter")?;
     config.manipulation.check_shared_cells("jitter", out)?;
     let mut rows = Vec::new();
     for task in &config.manipulation.tasks {
@@ -137,8 +136,7 @@ pub fn run_jitter_experiment(config: &JitterConfig, out: &Path, log: Log) -> Res
         }
     }
     let report = JitterReport { config: config.clone(), rows, wall_seconds: started.elapsed().as_secs_f64() };
-    write_json(&out.join("jitter.json"), &report)?;
-    write_atomic(&out.join("jitter.md"), report.to_markdown().as_bytes())?;
+    write_report_as(out, "jitter", &report, &report.to_markdown())?;
     report.figure(&out.join("jitter.png"))?;
     Ok(report)
 }

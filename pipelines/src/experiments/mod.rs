@@ -55,8 +55,14 @@ pub fn pipeline(workers: usize, source: SourceConfig, stages: Vec<StageConfig>, 
 
 /// Writes `DIR/report.json` and `DIR/report.md`, each atomically.
 pub fn write_report<R: Serialize>(dir: &Path, report: &R, markdown: &str) -> Result<()> {
-    write_json(&dir.join("report.json"), report)?;
-    write_atomic(&dir.join("report.md"), markdown.as_bytes())
+    write_report_as(dir, "report", report, markdown)
+}
+
+/// Writes `DIR/{stem}.json` and `DIR/{stem}.md`, each atomically (the ablations, which share
+/// a manipulation run's directory and its `report.*`).
+pub fn write_report_as<R: Serialize>(dir: &Path, stem: &str, report: &R, markdown: &str) -> Result<()> {
+    write_json(&dir.join(format!("{stem}.json")), report)?;
+    write_atomic(&dir.join(format!("{stem}.md")), markdown.as_bytes())
 }
 
 /// A cell's `dir/cell.json` from an earlier run, when `current` says it was made by this

@@ -19,12 +19,11 @@ use std::path::Path;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::learn::policy::{Memory, Method, MethodParams};
 use wksp_operators::{Error, Result};
 
 use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, run_cells};
-use super::{Log, check_rates};
+use super::{Log, check_rates, write_report_as};
 use crate::plot::{BarSeries, grouped_success};
 
 /// Ablation parameters.
@@ -95,8 +94,7 @@ pub fn run_noise_success(config: &NoiseSuccessConfig, out: &Path, log: Log) -> R
         }
     }
     let report = NoiseSuccessReport { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64() };
-    write_json(&out.join("noise-success.json"), &report)?;
-    write_atomic(&out.join("noise-success.md"), report.to_markdown().as_bytes())?;
+    write_report_as(out, "noise-success", &report, &report.to_markdown())?;
     report.figure(&out.join("noise-success.png"))?;
     Ok(report)
 }

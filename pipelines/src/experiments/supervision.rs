@@ -18,12 +18,11 @@ use std::path::Path;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use wksp_operators::dataset::writer::{write_atomic, write_json};
 use wksp_operators::vision::patch::SupervisionTarget;
 use wksp_operators::{Error, Result};
 
-use super::Log;
 use super::manipulation::{ManipulationCell, ManipulationExperimentConfig, run_cells};
+use super::{Log, write_report_as};
 use crate::plot::{BarSeries, grouped_success};
 
 /// The paper's table "supervision": success per target on CubeDrop, DrawerRecall, BalanceBar.
@@ -99,8 +98,7 @@ pub fn run_supervision_experiment(config: &SupervisionExperimentConfig, out: &Pa
         }
     }
     let report = SupervisionReport { config: config.clone(), cells, wall_seconds: started.elapsed().as_secs_f64() };
-    write_json(&out.join("supervision.json"), &report)?;
-    write_atomic(&out.join("supervision.md"), report.to_markdown().as_bytes())?;
+    write_report_as(out, "supervision", &report, &report.to_markdown())?;
     report.figure(&out.join("supervision.png"))?;
     Ok(report)
 }

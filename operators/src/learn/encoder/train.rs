@@ -383,12 +383,17 @@ impl WorkspaceModel {
     /// The workspace tokens w_t `[T, D]` of one episode, in one causal pass (slots z, when
     /// drawn, from (`seed`, episode)).
     pub fn workspace_tokens(&self, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<Tensor> {
-        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
-        let mut run = || -> candle_core::Result<Tensor> {
-            let batch = EncoderBatch::new(&[episode], proprio_dims, &self.encoder, &mut rng)?;
+        let run = || -> candle_core::Result<Tensor> {
+            let batch = self.episode_batch(episode, proprio_dims, seed)?;
             self.encoder.forward(&batch.obs, &batch.proprio, &batch.z, false)?.squeeze(0)
         };
         run().map_err(model_err)
+    }
+
+    /// One episode as the encoder's input, its slots (when drawn) from (`seed`, episode).
+    fn episode_batch(&self, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> candle_core::Result<EncoderBatch> {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
+        EncoderBatch::new(&[episode], proprio_dims, &self.encoder, &mut rng)
     }
 
     /// Per layer, how each step's workspace token attends over the episode's steps: row t is
@@ -396,9 +401,8 @@ impl WorkspaceModel {
     /// three tokens summed, averaged over heads; `[T * T]` row-major, each row summing to 1.
     /// The slots are drawn as [`WorkspaceModel::workspace_tokens`] draws them.
     pub fn step_attention(&self, episode: &EncoderEpisode, proprio_dims: usize, seed: u64) -> Result<Vec<Vec<f32>>> {
-        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, episode.episode as u64, 3));
-        let mut run = || -> candle_core::Result<Vec<Vec<f32>>> {
-            let batch = EncoderBatch::new(&[episode], proprio_dims, &self.encoder, &mut rng)?;
+        let run = || -> candle_core::Result<Vec<Vec<f32>>> {
+            let batch = self.episode_batch(episode, proprio_dims, seed)?;
             let t = episode.len();
             let mut layers = Vec::new();
             for weights in self.encoder.attention(&batch.obs, &batch.proprio, &batch.z)? {

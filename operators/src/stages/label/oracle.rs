@@ -34,7 +34,7 @@
 
 use std::sync::Arc;
 
-use arrow::array::{Array, AsArray, BooleanArray, RecordBatch};
+use arrow::array::{AsArray, BooleanArray, RecordBatch};
 use arrow::datatypes::{DataType, Field, SchemaRef};
 use serde::{Deserialize, Serialize};
 
@@ -198,28 +198,31 @@ impl BatchOp for OracleLabeler {
         self.output.clone()
     }
     fn process(&mut self, frames: RecordBatch) -> Result<Vec<RecordBatch>> {
-        let episodes = batch::i64_column(&frames, EPISODE_INDEX)?;
-        let indices = batch::i64_column(&frames, FRAME_INDEX)?;
-        let truth = frames
-            .column_by_name(PRIVILEGED_EVENT)
-            .map(|c| c.as_boolean())
-            .ok_or_else(|| Error::Internal(format!("label (oracle): {PRIVILEGED_EVENT} vanished after the plan validated it")))?;
-        let labels: BooleanArray = (0..frames.num_rows())
-            .map(|r| {
-                let (e, f) = (episodes.value(r), indices.value(r));
-                let sampled = f.rem_euclid(self.config.sample_rate as i64) == 0 && truth.is_valid(r);
-                sampled.then(|| self.config.answer(truth.value(r), e, f))
-            })
-            .collect();
-        self.with_labels(frames, labels)
+        if frames.num_rows() == 0 {
+            // No episode to name: an empty batch passes with an empty label column.
+            return Ok(vec![self.with_labels(frames, BooleanArray::from(Vec::<Option<bool>>::new()))?]);
+        }
+        let episode = batch::episode_of(&frames)?;
+        Ok(vec![self.label(frames, episode)?])
     }
 }
 
 impl OracleLabeler {
-    fn with_labels(&self, frames: RecordBatch, labels: BooleanArray) -> Result<Vec<RecordBatch>> {
+    /// One episode's frames (a part of it, unless segments move) with their answers.
+    fn label(&self, frames: RecordBatch, episode: i64) -> Result<RecordBatch> {
+        let indices: Vec<i64> = batch::i64_column(&frames, FRAME_INDEX)?.values().to_vec();
+        let truth: Vec<Option<bool>> = frames
+            .column_by_name(PRIVILEGED_EVENT)
+            .map(|c| c.as_boolean().iter().collect())
+            .ok_or_else(|| Error::Internal(format!("label (oracle): episode {episode}: {PRIVILEGED_EVENT} vanished after the plan validated it")))?;
+        let labels: BooleanArray = self.config.answer_episode(episode, &indices, &truth).into_iter().collect();
+        self.with_labels(frames, labels)
+    }
+
+    fn with_labels(&self, frames: RecordBatch, labels: BooleanArray) -> Result<RecordBatch> {
         let mut columns = frames.columns().to_vec();
         columns.push(Arc::new(labels));
-        Ok(vec![RecordBatch::try_new(self.output.clone(), columns)?])
+        Ok(RecordBatch::try_new(self.output.clone(), columns)?)
     }
 }
 
@@ -232,13 +235,7 @@ impl EpisodeKernel for OracleLabeler {
         self.output.clone()
     }
     fn episode(&mut self, frames: RecordBatch, episode: i64) -> Result<RecordBatch> {
-        let indices: Vec<i64> = batch::i64_column(&frames, FRAME_INDEX)?.values().to_vec();
-        let truth: Vec<Option<bool>> = frames
-            .column_by_name(PRIVILEGED_EVENT)
-            .map(|c| c.as_boolean().iter().collect())
-            .ok_or_else(|| Error::Internal(format!("label (oracle): episode {episode}: {PRIVILEGED_EVENT} vanished after the plan validated it")))?;
-        let labels: BooleanArray = self.config.answer_episode(episode, &indices, &truth).into_iter().collect();
-        self.with_labels(frames, labels)?.pop().ok_or_else(|| Error::Internal(format!("label (oracle): episode {episode}: its labeled batch vanished")))
+        self.label(frames, episode)
     }
 }
 
