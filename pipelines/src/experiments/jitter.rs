@@ -153,7 +153,6 @@ impl JitterReport {
         ));
         s.push_str("| task | Keyframe trained on | training keyframes' jitter (frames) | mean distance to the true onset | success | memory errors | control errors |\n|---|---|---|---|---|---|---|\n");
         for r in &self.rows {
-            let get = |k: &str| r.cell.eval.outcomes.get(k).copied().unwrap_or(0);
             s.push_str(&format!(
                 "| {} | {} | {:.2} | {:.2} | {:.0}% [{:.0}, {:.0}] | {} | {} |\n",
                 r.cell.task,
@@ -163,8 +162,8 @@ impl JitterReport {
                 100.0 * r.cell.eval.success_rate,
                 100.0 * r.cell.eval.interval[0],
                 100.0 * r.cell.eval.interval[1],
-                get("memory-error"),
-                get("control-error")
+                r.cell.eval.outcome_count("memory-error"),
+                r.cell.eval.outcome_count("control-error")
             ));
         }
         s.push_str("\nThe figure: `jitter.png` (the first task).\n");

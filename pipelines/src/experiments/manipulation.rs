@@ -602,13 +602,12 @@ impl ManipulationReport {
             "| task | method | memory errors | control errors | training steps | final loss | wall s | replan ms |\n|---|---|---|---|---|---|---|---|\n",
         );
         for x in &self.cells {
-            let get = |k: &str| x.eval.outcomes.get(k).copied().unwrap_or(0);
             s.push_str(&format!(
                 "| {} | {} | {} | {} | {} | {:.4} | {:.0} | {:.2} |\n",
                 x.task,
                 x.method,
-                get("memory-error"),
-                get("control-error"),
+                x.eval.outcome_count("memory-error"),
+                x.eval.outcome_count("control-error"),
                 x.training_steps,
                 x.final_loss,
                 x.wall_seconds,

@@ -124,17 +124,14 @@ impl NoiseSuccessReport {
                 s.push_str(&format!("| {task} | {noise} |"));
                 for method in &c.methods {
                     match self.cell(task, noise, method) {
-                        Some(x) => {
-                            let get = |k: &str| x.eval.outcomes.get(k).copied().unwrap_or(0);
-                            s.push_str(&format!(
-                                " {:.0}% [{:.0}, {:.0}] | {} / {} |",
-                                100.0 * x.eval.success_rate,
-                                100.0 * x.eval.interval[0],
-                                100.0 * x.eval.interval[1],
-                                get("memory-error"),
-                                get("control-error")
-                            ))
-                        }
+                        Some(x) => s.push_str(&format!(
+                            " {:.0}% [{:.0}, {:.0}] | {} / {} |",
+                            100.0 * x.eval.success_rate,
+                            100.0 * x.eval.interval[0],
+                            100.0 * x.eval.interval[1],
+                            x.eval.outcome_count("memory-error"),
+                            x.eval.outcome_count("control-error")
+                        )),
                         None => s.push_str(" - | - |"),
                     }
                 }

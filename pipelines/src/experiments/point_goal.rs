@@ -309,14 +309,13 @@ pub fn render_markdown(report: &Report) -> String {
     }
     s.push_str("\n| L | demos | method | memory errors | control errors | training steps | wall s | replan ms |\n|---|---|---|---|---|---|---|---|\n");
     for x in &report.cells {
-        let get = |k: &str| x.eval.outcomes.get(k).copied().unwrap_or(0);
         s.push_str(&format!(
             "| {} | {} | {} | {} | {} | {} | {:.0} | {:.2} |\n",
             x.horizon,
             x.demos,
             x.method,
-            get("memory-error"),
-            get("control-error"),
+            x.eval.outcome_count("memory-error"),
+            x.eval.outcome_count("control-error"),
             x.training_steps,
             x.wall_seconds,
             x.eval.mean_replan_ms

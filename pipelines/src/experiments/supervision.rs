@@ -155,13 +155,12 @@ impl SupervisionReport {
         }
         s.push_str("\n\nThe figure: `supervision.png`.\n\n| task | target | memory errors | control errors | encoder + policy steps | final loss | wall s |\n|---|---|---|---|---|---|---|\n");
         for x in &self.cells {
-            let get = |k: &str| x.cell.eval.outcomes.get(k).copied().unwrap_or(0);
             s.push_str(&format!(
                 "| {} | {} | {} | {} | {} | {:.4} | {:.0} |\n",
                 x.cell.task,
                 x.target.name(),
-                get("memory-error"),
-                get("control-error"),
+                x.cell.eval.outcome_count("memory-error"),
+                x.cell.eval.outcome_count("control-error"),
                 x.cell.training_steps,
                 x.cell.final_loss,
                 x.cell.wall_seconds

@@ -109,6 +109,13 @@ pub struct EvalSummary {
     pub mean_replan_ms: f64,
 }
 
+impl EvalSummary {
+    /// Rollouts that ended in `outcome` (`success`, `memory-error`, ...; 0 for one none did).
+    pub fn outcome_count(&self, outcome: &str) -> usize {
+        self.outcomes.get(outcome).copied().unwrap_or(0)
+    }
+}
+
 /// The 95% Wilson score interval of `k` successes in `n` trials.
 pub fn wilson_interval(k: usize, n: usize) -> [f64; 2] {
     if n == 0 {
