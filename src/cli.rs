@@ -574,6 +574,9 @@ pub struct EventsArgs {
     /// Wksp: drop segments of fewer positive frames (1, the default: the paper's rule).
     #[arg(long)]
     pub min_segment_positives: Option<usize>,
+    /// Wksp: replace each labeled answer by the majority within R labeled frames of it before segments form (0, the default: the paper's rule).
+    #[arg(long)]
+    pub vote_radius: Option<usize>,
     /// Keyframe: never classify frames before this one.
     #[arg(long)]
     pub ignore_before: Option<i64>,

@@ -257,7 +257,11 @@ fn point(args: &cli::PointArgs) -> Result<()> {
 
 fn events(args: &cli::EventsArgs) -> Result<()> {
     let rule = args.rule.unwrap_or(RuleName::Wksp);
-    let wksp_only = [("min_event_separation_steps", args.min_event_separation_steps.is_some())];
+    let wksp_only = [
+        ("min_event_separation_steps", args.min_event_separation_steps.is_some()),
+        ("min_segment_positives", args.min_segment_positives.is_some()),
+        ("vote_radius", args.vote_radius.is_some()),
+    ];
     let keyframe_only = [("ignore_before", args.ignore_before.is_some()), ("cooldown", args.cooldown.is_some()), ("sample_rate", args.sample_rate.is_some())];
     let misplaced = if rule == RuleName::Wksp { &keyframe_only[..] } else { &wksp_only[..] };
     if let Some((flag, _)) = misplaced.iter().find(|(_, given)| *given) {

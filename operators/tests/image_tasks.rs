@@ -41,7 +41,7 @@ fn salient_demos(episodes: i64) -> Vec<RecordBatch> {
     let stages: Vec<StageRef> = vec![
         Arc::new(TokenizeConfig::default()),
         Arc::new(OracleLabelerConfig::default()),
-        Arc::new(WkspEventsConfig { min_event_separation_steps: 20, max_events: 5, min_segment_positives: 1 }),
+        Arc::new(WkspEventsConfig::paper(20, 5)),
         Arc::new(PointConfig { pointer: PointerConfig::Oracle(OraclePointerConfig::default()), tracking_interval: 2, ..Default::default() }),
         Arc::new(SalientSetsConfig { max_size: 4, ..Default::default() }),
     ];

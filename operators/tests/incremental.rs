@@ -1,5 +1,5 @@
 //! The incremental Wksp rule (differential dataflow) against the batch rule, over seeded random
-//! sequences of label insertions and retractions, on 1 and 2 workers; and a check that a change
+//! sequences of label insertions and retractions (with and without the vote over neighbours), on 1 and 2 workers; and a check that a change
 //! recomputes only the episode it touches.
 
 use std::cell::RefCell;
@@ -13,23 +13,27 @@ use rand_chacha::ChaCha8Rng;
 use timely::dataflow::operators::capture::{Capture, Extract};
 use wksp_operators::stages::events::WkspEventsConfig;
 use wksp_operators::stages::events::incremental::wksp_events_incremental;
-use wksp_operators::stages::events::wksp::wksp_events;
+use wksp_operators::stages::events::wksp::wksp_events_of_answers;
 
-type Update = ((i64, i64), u64, isize);
+/// `(episode, (frame, answer))` at a round, inserted (+1) or retracted (-1).
+type Update = ((i64, (i64, bool)), u64, isize);
 
-/// Rounds of random relabelings: each inserts or retracts positives (never below zero).
+/// Rounds of random relabelings: each sets some frames' answer to "yes", "no" or unlabeled,
+/// retracting the old answer and inserting the new one.
 fn random_updates(seed: u64, rounds: u64) -> Vec<Update> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut present: BTreeSet<(i64, i64)> = BTreeSet::new();
+    let mut present: BTreeMap<(i64, i64), bool> = BTreeMap::new();
     let mut updates = Vec::new();
     for round in 0..rounds {
         for _ in 0..rng.random_range(1..12) {
-            let key = (rng.random_range(0..6), rng.random_range(0..60));
-            if present.remove(&key) {
-                updates.push((key, round, -1));
-            } else {
-                present.insert(key);
-                updates.push((key, round, 1));
+            let (episode, frame) = (rng.random_range(0..6), rng.random_range(0..60));
+            let new: Option<bool> = [None, Some(false), Some(true)][rng.random_range(0..3)];
+            if let Some(old) = present.remove(&(episode, frame)) {
+                updates.push(((episode, (frame, old)), round, -1));
+            }
+            if let Some(answer) = new {
+                present.insert((episode, frame), answer);
+                updates.push(((episode, (frame, answer)), round, 1));
             }
         }
     }
@@ -40,18 +44,17 @@ fn random_updates(seed: u64, rounds: u64) -> Vec<Update> {
 fn batch_rule(updates: &[Update], rounds: u64, config: &WkspEventsConfig) -> Vec<BTreeMap<i64, Vec<i64>>> {
     (0..rounds)
         .map(|round| {
-            let mut count: BTreeMap<(i64, i64), isize> = BTreeMap::new();
-            for &(key, t, d) in updates.iter().filter(|u| u.1 <= round) {
-                let _ = t;
+            let mut count: BTreeMap<(i64, (i64, bool)), isize> = BTreeMap::new();
+            for &(key, _, d) in updates.iter().filter(|u| u.1 <= round) {
                 *count.entry(key).or_default() += d;
             }
-            let mut by_episode: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
-            for ((e, f), c) in count {
+            let mut by_episode: BTreeMap<i64, Vec<(i64, bool)>> = BTreeMap::new();
+            for ((e, answer), c) in count {
                 if c > 0 {
-                    by_episode.entry(e).or_default().push(f);
+                    by_episode.entry(e).or_default().push(answer);
                 }
             }
-            by_episode.into_iter().map(|(e, fs)| (e, wksp_events(&fs, config))).collect()
+            by_episode.into_iter().map(|(e, answers)| (e, wksp_events_of_answers(&answers, config))).collect()
         })
         .collect()
 }
@@ -97,14 +100,17 @@ fn differential_rule(updates: Vec<Update>, rounds: u64, config: WkspEventsConfig
 
 #[test]
 fn incremental_equals_batch_on_random_relabelings() {
-    let config = WkspEventsConfig { min_event_separation_steps: 4, max_events: 3, min_segment_positives: 1 };
-    for seed in 0..4 {
-        let rounds = 15;
-        let updates = random_updates(seed, rounds);
-        let expected = batch_rule(&updates, rounds, &config);
-        for workers in [1, 2] {
-            let got = differential_rule(updates.clone(), rounds, config, workers);
-            assert_eq!(got, expected, "seed {seed}, {workers} workers");
+    let paper = WkspEventsConfig::paper(4, 3);
+    // The vote reads negative answers: an answer changed from "no" to unlabeled can move events.
+    for config in [paper, WkspEventsConfig { vote_radius: 1, min_segment_positives: 2, ..paper }] {
+        for seed in 0..4 {
+            let rounds = 15;
+            let updates = random_updates(seed, rounds);
+            let expected = batch_rule(&updates, rounds, &config);
+            for workers in [1, 2] {
+                let got = differential_rule(updates.clone(), rounds, config, workers);
+                assert_eq!(got, expected, "{config:?}, seed {seed}, {workers} workers");
+            }
         }
     }
 }
@@ -121,14 +127,14 @@ fn relabeling_one_frame_recomputes_only_its_episode() {
             (input, out.probe().0)
         });
         for episode in 0..5 {
-            input.update((episode, 10), 1);
-            input.update((episode, 11), 1);
+            input.update((episode, (10, true)), 1);
+            input.update((episode, (11, true)), 1);
         }
         input.advance_to(1);
         input.flush();
         worker.step_while(|| probe.less_than(input.time()));
         *round.borrow_mut() = 1;
-        input.update((3, 40), 1); // a new positive frame in episode 3
+        input.update((3, (40, true)), 1); // a new positive frame in episode 3
         input.advance_to(2);
         input.flush();
         worker.step_while(|| probe.less_than(input.time()));

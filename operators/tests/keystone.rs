@@ -22,13 +22,9 @@ fn pipelines(seed: u64) -> Vec<Vec<StageRef>> {
     let noisy = OracleLabelerConfig { false_positive_rate: 0.15, false_negative_rate: 0.1, sample_rate: 2, seed, burst_frames: 1, ..Default::default() };
     vec![
         vec![Arc::new(noisy.clone())],
-        vec![Arc::new(noisy.clone()), Arc::new(WkspEventsConfig { min_event_separation_steps: 3, max_events: 2, min_segment_positives: 1 })],
+        vec![Arc::new(noisy.clone()), Arc::new(WkspEventsConfig::paper(3, 2))],
         vec![Arc::new(noisy.clone()), Arc::new(KeyframeConfig { ignore_before: 1, sample_rate: 2, cooldown: 4, max_events: 2 })],
-        vec![
-            Arc::new(noisy),
-            Arc::new(WkspEventsConfig { min_event_separation_steps: 2, max_events: 3, min_segment_positives: 1 }),
-            Arc::new(SalientSetsConfig { max_size: 3, tracking_interval: 3, ..Default::default() }),
-        ],
+        vec![Arc::new(noisy), Arc::new(WkspEventsConfig::paper(2, 3)), Arc::new(SalientSetsConfig { max_size: 3, tracking_interval: 3, ..Default::default() })],
     ]
 }
 

@@ -18,7 +18,7 @@ fn salient_episodes(horizon: usize, episodes: i64) -> (Vec<EncoderEpisode>, Vec<
     let task = PointGoal::new(PointGoalConfig { horizon, ..Default::default() }).unwrap();
     let stages: Vec<StageRef> = vec![
         Arc::new(OracleLabelerConfig::default()),
-        Arc::new(WkspEventsConfig { min_event_separation_steps: 1, max_events: 1, min_segment_positives: 1 }),
+        Arc::new(WkspEventsConfig::paper(1, 1)),
         Arc::new(SalientSetsConfig { max_size: 2, tracking_interval: 0, ..Default::default() }),
     ];
     let mut truth = Vec::new();

@@ -154,7 +154,7 @@ fn points_become_salient_patches() {
     let (frames, _) = demo(2);
     let n = frames.num_rows();
     let label: StageRef = Arc::new(OracleLabelerConfig::default());
-    let events: StageRef = Arc::new(WkspEventsConfig { min_event_separation_steps: 20, max_events: 5, min_segment_positives: 1 });
+    let events: StageRef = Arc::new(WkspEventsConfig::paper(20, 5));
     let tokenize: StageRef = Arc::new(TokenizeConfig::default());
     let point = |pointer: PointerConfig| -> StageRef { Arc::new(PointConfig { pointer, tracking_interval: 2, ..Default::default() }) };
     let salient: StageRef = Arc::new(SalientSetsConfig { max_size: 8, ..Default::default() });

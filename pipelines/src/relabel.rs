@@ -11,9 +11,10 @@
 //! dataset sees a new input.
 //!
 //! # How
-//! The positive answers of every episode are loaded into the Wksp rule's differential dataflow
-//! ([`update_events`]) and the corrections applied as one update: the episodes it recomputes are
-//! those whose positives changed, whatever the dataset's size. Those episodes go through the
+//! The labeled answers of every episode are loaded into the Wksp rule's differential dataflow
+//! ([`update_events`]) and the corrections applied as one update (the old answer retracted, the
+//! new one inserted): the episodes it recomputes are those whose answers changed, whatever the
+//! dataset's size. Those episodes go through the
 //! recorded later stages again (for the Wksp rule, the stage's events are checked against the
 //! dataflow's); the dataset is written again around them by [`DatasetWriter::replace`] and
 //! swapped in atomically, so a reader never meets a half-relabeled dataset and a killed relabel
@@ -59,7 +60,7 @@ pub struct RelabelSummary {
     /// Frames whose `label.event` changed.
     pub changed_frames: usize,
     /// Episodes recomputed: with the Wksp rule, those its differential dataflow recomputed
-    /// (their positives changed); otherwise those with a changed frame.
+    /// (their answers changed); otherwise those with a changed frame.
     pub recomputed: Vec<i64>,
     /// Episodes written again (a changed frame), in order.
     pub rewritten: Vec<i64>,
@@ -172,12 +173,12 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
     let (input, planned) = input_schema(dir, &schema, &stages, &later)?;
     let corrections = checked(&dataset, corrections, origin)?;
 
-    // Pass 1: every episode's positives, and the corrected episodes as they are.
+    // Pass 1: every episode's answers, and the corrected episodes as they are.
     let wanted: BTreeMap<i64, Vec<Correction>> = corrections.iter().fold(BTreeMap::new(), |mut m, c| {
         m.entry(c.episode).or_insert_with(Vec::new).push(*c);
         m
     });
-    let mut positives = Vec::new();
+    let mut answers_before = Vec::new();
     let mut changes = Vec::new();
     let mut relabeled: BTreeMap<i64, RecordBatch> = BTreeMap::new();
     let mut originals: BTreeMap<i64, RecordBatch> = BTreeMap::new();
@@ -187,7 +188,7 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
         let episode = batch::episode_of(&frames)?;
         let labels = labels_of(&frames)?;
         let indices = batch::frame_indices(&frames)?;
-        positives.extend((0..frames.num_rows()).filter(|&r| labels.is_valid(r) && labels.value(r)).map(|r| (episode, indices[r])));
+        answers_before.extend((0..frames.num_rows()).filter(|&r| labels.is_valid(r)).map(|r| (episode, (indices[r], labels.value(r)))));
         let Some(fixes) = wanted.get(&episode) else { continue };
         let mut answers: Vec<Option<bool>> = (0..frames.num_rows()).map(|r| labels.is_valid(r).then(|| labels.value(r))).collect();
         let mut changed = false;
@@ -197,11 +198,10 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
             if was != Some(c.answer) {
                 changed = true;
                 changed_frames += 1;
-                match (was == Some(true), c.answer) {
-                    (false, true) => changes.push(((episode, c.frame), 1)),
-                    (true, false) => changes.push(((episode, c.frame), -1)),
-                    _ => {}
+                if let Some(was) = was {
+                    changes.push(((episode, (c.frame, was)), -1));
                 }
+                changes.push(((episode, (c.frame, c.answer)), 1));
                 answers[row] = Some(c.answer);
             }
         }
@@ -229,7 +229,7 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
         .find_map(|(r, _)| (r.stage == "events" && r.config["rule"] == "wksp").then(|| serde_json::from_value::<WkspEventsConfig>(r.config["wksp"].clone())));
     let differential = match rule {
         Some(config) => {
-            Some(update_events(positives, changes, config.map_err(|e| Error::Config(format!("{}: its events stage's config: {e}", dir.display())))?))
+            Some(update_events(answers_before, changes, config.map_err(|e| Error::Config(format!("{}: its events stage's config: {e}", dir.display())))?))
         }
         None => None,
     };

@@ -28,8 +28,11 @@ fn collect_of(episodes: usize) -> Pipeline {
 }
 
 fn later(p: Pipeline) -> Pipeline {
-    p.stage_config(&StageConfig::Events(EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 4, max_events: 1, min_segment_positives: 1 })))
-        .stage_config(&StageConfig::Salient(SalientSetsConfig { max_size: 4, tracking_interval: 4, ..Default::default() }))
+    p.stage_config(&StageConfig::Events(EventsConfig::Wksp(WkspEventsConfig::paper(4, 1)))).stage_config(&StageConfig::Salient(SalientSetsConfig {
+        max_size: 4,
+        tracking_interval: 4,
+        ..Default::default()
+    }))
 }
 
 /// The answer each frame of `episode` holds.

@@ -20,7 +20,7 @@ fn task() -> TaskConfig {
 fn stages() -> Vec<StageConfig> {
     vec![
         StageConfig::Label(LabelConfig::Oracle(OracleLabelerConfig { false_positive_rate: 0.1, false_negative_rate: 0.1, ..Default::default() })),
-        StageConfig::Events(EventsConfig::Wksp(WkspEventsConfig { min_event_separation_steps: 4, max_events: 1, min_segment_positives: 1 })),
+        StageConfig::Events(EventsConfig::Wksp(WkspEventsConfig::paper(4, 1))),
     ]
 }
 

@@ -42,7 +42,7 @@ use crate::sim::scene::{Look, colors, cuboid, to_pose};
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 2,
     sample_rate: 4,
-    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 16, max_events: 1, min_segment_positives: 1 },
+    wksp: crate::stages::events::WkspEventsConfig::paper(16, 1),
     keyframe: crate::stages::events::KeyframeConfig { ignore_before: 22, sample_rate: 2, cooldown: 96, max_events: 1 },
 };
 

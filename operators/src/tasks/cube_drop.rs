@@ -35,7 +35,7 @@ use crate::sim::scene::colors;
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 2,
     sample_rate: 5,
-    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 20, max_events: 5, min_segment_positives: 1 },
+    wksp: crate::stages::events::WkspEventsConfig::paper(20, 5),
     keyframe: crate::stages::events::KeyframeConfig { ignore_before: 0, sample_rate: 5, cooldown: 30, max_events: 5 },
 };
 

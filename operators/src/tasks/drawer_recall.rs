@@ -40,7 +40,7 @@ pub const HIDDEN_VARIABLE: &str = "privileged.drawer";
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 2,
     sample_rate: 5,
-    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 15, max_events: 1, min_segment_positives: 1 },
+    wksp: crate::stages::events::WkspEventsConfig::paper(15, 1),
     keyframe: crate::stages::events::KeyframeConfig { ignore_before: 100, sample_rate: 15, cooldown: 1300, max_events: 1 },
 };
 

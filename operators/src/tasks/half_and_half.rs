@@ -38,7 +38,7 @@ use crate::sim::scene::colors;
 pub const LABELING: manipulation::Labeling = manipulation::Labeling {
     tracking_interval: 0,
     sample_rate: 5,
-    wksp: crate::stages::events::WkspEventsConfig { min_event_separation_steps: 75, max_events: 4, min_segment_positives: 1 },
+    wksp: crate::stages::events::WkspEventsConfig::paper(75, 4),
     keyframe: crate::stages::events::KeyframeConfig { ignore_before: 50, sample_rate: 5, cooldown: 300, max_events: 4 },
 };
 

@@ -40,7 +40,7 @@ use crate::core::schema::{self, ACTION, OBSERVATION_STATE, PRIVILEGED_EVENT};
 
 /// PointGoal's Wksp event rule, defined once: one event per episode; positives closer than 4
 /// frames are one run (the experiment, `wksp experiment label-noise` and the README's tour).
-pub const WKSP_EVENTS: crate::stages::events::WkspEventsConfig = crate::stages::events::WkspEventsConfig { min_event_separation_steps: 4, max_events: 1, min_segment_positives: 1 };
+pub const WKSP_EVENTS: crate::stages::events::WkspEventsConfig = crate::stages::events::WkspEventsConfig::paper(4, 1);
 /// PointGoal's Keyframe rule: every labeled frame classified, a FIFO of one keyframe.
 pub const KEYFRAME: crate::stages::events::KeyframeConfig =
     crate::stages::events::KeyframeConfig { ignore_before: 0, sample_rate: 1, cooldown: 1, max_events: 1 };

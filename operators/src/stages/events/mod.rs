@@ -39,11 +39,11 @@ fn labels(frames: &RecordBatch) -> Result<&BooleanArray> {
     frames.column_by_name(LABEL_EVENT).and_then(|c| c.as_boolean_opt()).ok_or_else(|| Error::Internal("validated label.event vanished".into()))
 }
 
-/// The positive frames of a batch.
-fn positives(frames: &RecordBatch) -> Result<Vec<i64>> {
+/// The labeled frames of a batch with their answers, `(frame, answer)`.
+pub fn answers(frames: &RecordBatch) -> Result<Vec<(i64, bool)>> {
     let labels = labels(frames)?;
     let indices = crate::core::batch::frame_indices(frames)?;
-    Ok((0..frames.num_rows()).filter(|&r| labels.is_valid(r) && labels.value(r)).map(|r| indices[r]).collect())
+    Ok((0..frames.num_rows()).filter(|&r| labels.is_valid(r)).map(|r| (indices[r], labels.value(r))).collect())
 }
 
 /// Appends `event.index` and `event.memory` to `frames`.

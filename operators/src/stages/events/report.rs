@@ -118,9 +118,7 @@ impl EventReport {
         let indices = batch::frame_indices(frames)?;
         let truth_frames: Vec<i64> = (0..frames.num_rows()).filter(|&r| truth_col.is_valid(r) && truth_col.value(r)).map(|r| indices[r]).collect();
         let truth = match point {
-            TruthPoint::Middle => {
-                wksp_events(&truth_frames, &WkspEventsConfig { min_event_separation_steps: 1, max_events: usize::MAX, min_segment_positives: 1 })
-            }
+            TruthPoint::Middle => wksp_events(&truth_frames, &WkspEventsConfig::paper(1, usize::MAX)),
             TruthPoint::Onset => truth_frames.iter().enumerate().filter(|&(i, &f)| i == 0 || truth_frames[i - 1] != f - 1).map(|(_, &f)| f).collect(),
         };
         let detected: Vec<i64> = match frames.num_rows() {

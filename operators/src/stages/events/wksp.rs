@@ -7,6 +7,12 @@
 //! then neither becomes an event nor displaces a true one. A true event must then be answered
 //! "yes" on that many labeled frames; PointGoal's one-frame event never is.
 //!
+//! Also beyond the paper, `vote_radius = r` (default 0: no vote, the paper's rule) first replaces
+//! each labeled answer by the majority of the answers of the labeled frames within r of it in
+//! frame order (2r + 1 answers, itself included; a tie, possible only at an episode's ends,
+//! keeps its own answer). An isolated wrong answer is outvoted, in either direction, before
+//! segments form; a true event must be answered "yes" on more than r consecutive labeled frames.
+//!
 //! # Schema
 //! In: `episode_index`, `frame_index`, `label.event`.
 //! Out: the input plus `event.index` and `event.memory` (every event at or before the frame:
@@ -35,15 +41,31 @@ pub struct WkspEventsConfig {
     /// out of the recorded configuration when 1, as before the field existed.
     #[serde(skip_serializing_if = "keeps_every_segment")]
     pub min_segment_positives: usize,
+    /// Replace each labeled answer by the majority within this many labeled frames of it before
+    /// segments form (0: no vote, the paper's rule; module docs). Left out of the recorded
+    /// configuration when 0, as before the field existed.
+    #[serde(skip_serializing_if = "no_vote")]
+    pub vote_radius: usize,
 }
 
 fn keeps_every_segment(min_segment_positives: &usize) -> bool {
     *min_segment_positives == 1
 }
 
+fn no_vote(vote_radius: &usize) -> bool {
+    *vote_radius == 0
+}
+
 impl Default for WkspEventsConfig {
     fn default() -> Self {
-        Self { min_event_separation_steps: 20, max_events: 5, min_segment_positives: 1 }
+        Self::paper(20, 5)
+    }
+}
+
+impl WkspEventsConfig {
+    /// The paper's rule with these parameters: every segment kept, no vote.
+    pub const fn paper(min_event_separation_steps: i64, max_events: usize) -> Self {
+        Self { min_event_separation_steps, max_events, min_segment_positives: 1, vote_radius: 0 }
     }
 }
 
@@ -52,13 +74,16 @@ impl Default for WkspEventsConfig {
 /// ```
 /// # use wksp_operators::stages::events::wksp::{WkspEventsConfig, wksp_events};
 /// // Two runs of positives, 3..=7 and 40..=41, more than 20 frames apart.
-/// let paper = WkspEventsConfig { min_event_separation_steps: 20, max_events: 5, min_segment_positives: 1 };
+/// let paper = WkspEventsConfig::paper(20, 5);
 /// assert_eq!(wksp_events(&[3, 4, 5, 6, 7, 40, 41], &paper), vec![5, 40]);
 /// // Segments of at least 3 positives: the run at 40 is dropped.
 /// assert_eq!(wksp_events(&[3, 4, 5, 6, 7, 40, 41], &WkspEventsConfig { min_segment_positives: 3, ..paper }), vec![5]);
 /// ```
+///
+/// The vote needs the negative answers too: see [`wksp_events_of_answers`]; this function
+/// ignores `vote_radius`.
 pub fn wksp_events(positives: &[i64], config: &WkspEventsConfig) -> Vec<i64> {
-    let WkspEventsConfig { min_event_separation_steps, max_events, min_segment_positives } = *config;
+    let WkspEventsConfig { min_event_separation_steps, max_events, min_segment_positives, .. } = *config;
     let mut sorted = positives.to_vec();
     sorted.sort_unstable();
     sorted.dedup();
@@ -76,6 +101,49 @@ pub fn wksp_events(positives: &[i64], config: &WkspEventsConfig) -> Vec<i64> {
     }
     events.truncate(max_events);
     events
+}
+
+/// The events of one episode from its labeled answers `(frame, answer)`, one per frame, in any
+/// order: the vote over neighbours when `vote_radius > 0`, then [`wksp_events`] of the positives.
+///
+/// ```
+/// # use wksp_operators::stages::events::wksp::{WkspEventsConfig, wksp_events_of_answers};
+/// // Labeled every 5th frame: a lone false "yes" at 10, a true event on 40..=60 with a lone "no" at 50.
+/// let answers: Vec<(i64, bool)> = (0..14).map(|i| (5 * i, [2, 8, 9, 11, 12].contains(&i))).collect();
+/// let paper = WkspEventsConfig::paper(10, 1);
+/// assert_eq!(wksp_events_of_answers(&answers, &paper), vec![10]);
+/// assert_eq!(wksp_events_of_answers(&answers, &WkspEventsConfig { vote_radius: 1, ..paper }), vec![50]);
+/// ```
+pub fn wksp_events_of_answers(answers: &[(i64, bool)], config: &WkspEventsConfig) -> Vec<i64> {
+    let mut sorted = answers.to_vec();
+    sorted.sort_unstable();
+    sorted.dedup();
+    let positives: Vec<i64> = vote(&sorted, config.vote_radius).into_iter().filter(|(_, yes)| *yes).map(|(frame, _)| frame).collect();
+    wksp_events(&positives, config)
+}
+
+/// Each answer of `answers` (sorted by frame) replaced by the majority of the answers within
+/// `radius` positions of it, itself included; a tie keeps its own answer (module docs).
+pub fn vote(answers: &[(i64, bool)], radius: usize) -> Vec<(i64, bool)> {
+    if radius == 0 {
+        return answers.to_vec();
+    }
+    // yes_before[i]: the "yes" answers among the first i.
+    let yes_before: Vec<usize> = std::iter::once(0)
+        .chain(answers.iter().scan(0, |n, (_, yes)| {
+            *n += *yes as usize;
+            Some(*n)
+        }))
+        .collect();
+    answers
+        .iter()
+        .enumerate()
+        .map(|(i, &(frame, own))| {
+            let (lo, hi) = (i.saturating_sub(radius), (i + radius + 1).min(answers.len()));
+            let (yes, all) = (yes_before[hi] - yes_before[lo], hi - lo);
+            (frame, if 2 * yes == all { own } else { 2 * yes > all })
+        })
+        .collect()
 }
 
 /// Per-frame `event.index` and `event.memory` for `frame_indices` given an episode's events.
@@ -99,10 +167,19 @@ impl Stage for WkspEventsConfig {
         if self.min_segment_positives == 0 {
             return Err(Error::Config("wksp rule: min_segment_positives must be at least 1 (1: every segment, the paper's rule)".into()));
         }
+        if self.vote_radius > MAX_VOTE_RADIUS {
+            return Err(Error::Config(format!(
+                "wksp rule: vote_radius {} is above {MAX_VOTE_RADIUS} labeled frames; a vote that wide erases whole events",
+                self.vote_radius
+            )));
+        }
         let output = super::output_schema(input, "events (wksp)")?;
         Ok(Box::new(WholeEpisodes::new(WkspEvents { config: *self, output }, input)))
     }
 }
+
+/// The widest vote accepted.
+pub const MAX_VOTE_RADIUS: usize = 50;
 
 /// The Wksp rule's core; see the module docs.
 pub struct WkspEvents {
@@ -118,7 +195,7 @@ impl EpisodeKernel for WkspEvents {
         self.output.clone()
     }
     fn episode(&mut self, frames: RecordBatch, _episode: i64) -> Result<RecordBatch> {
-        let events = wksp_events(&super::positives(&frames)?, &self.config);
+        let events = wksp_events_of_answers(&super::answers(&frames)?, &self.config);
         let (index, memory) = event_columns(batch::frame_indices(&frames)?, &events);
         super::with_event_columns(&frames, &self.output, index, memory)
     }
@@ -129,7 +206,36 @@ mod tests {
     use super::*;
 
     fn rule(min_event_separation_steps: i64, max_events: usize) -> WkspEventsConfig {
-        WkspEventsConfig { min_event_separation_steps, max_events, min_segment_positives: 1 }
+        WkspEventsConfig::paper(min_event_separation_steps, max_events)
+    }
+
+    #[test]
+    fn the_vote_takes_the_majority_of_its_neighbours_and_keeps_ties() {
+        let answers = |bits: &[u8]| -> Vec<(i64, bool)> { bits.iter().enumerate().map(|(i, &b)| (10 * i as i64, b == 1)).collect() };
+        let bits = |voted: Vec<(i64, bool)>| -> Vec<u8> { voted.into_iter().map(|(_, yes)| yes as u8).collect() };
+        // Radius 1: a lone "yes" and a lone "no" are outvoted; the ends tie and keep their own.
+        assert_eq!(bits(vote(&answers(&[1, 0, 0, 1, 0, 0, 1, 1, 0, 1, 1, 1]), 1)), vec![1, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1]);
+        // Radius 2 over a run of three "yes": kept whole.
+        assert_eq!(bits(vote(&answers(&[0, 0, 0, 1, 1, 1, 0, 0, 0]), 2)), vec![0, 0, 0, 1, 1, 1, 0, 0, 0]);
+        // Brute force: every answer against its window, for random answers and radii.
+        let mut state = 12345u64;
+        for radius in 0..4 {
+            let random: Vec<u8> = (0..40)
+                .map(|_| {
+                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    (state >> 63) as u8
+                })
+                .collect();
+            let voted = bits(vote(&answers(&random), radius));
+            for i in 0..random.len() {
+                let window = &random[i.saturating_sub(radius)..(i + radius + 1).min(random.len())];
+                let yes = window.iter().filter(|&&b| b == 1).count();
+                let expected = if 2 * yes == window.len() { random[i] } else { (2 * yes > window.len()) as u8 };
+                assert_eq!(voted[i], expected, "radius {radius}, answer {i}");
+            }
+        }
+        assert!(WkspEventsConfig { vote_radius: MAX_VOTE_RADIUS + 1, ..rule(5, 2) }.build(&std::sync::Arc::new(arrow::datatypes::Schema::empty())).is_err());
+        assert!(rule(5, 2).config_json().unwrap()["wksp"].get("vote_radius").is_none());
     }
 
     #[test]
