@@ -238,6 +238,9 @@ fn the_ablations_share_the_experiments_cells(
     assert_eq!(label_stage("demos-keyframe-oracle-training-shift3")["shift_frames"], 3.0);
     assert!(label_stage("demos-keyframe")["sample_rate"].as_u64().unwrap() > 1);
     assert!(!dir.join("cube-drop/demos-keyframe-oracle-deployment").exists());
+    // Nor a policy: it rolls out the main Keyframe cell's, trained on the same keyframes.
+    assert!(!dir.join("cube-drop/keyframe-oracle-deployment/policy").exists());
+    assert!(dir.join("cube-drop/keyframe-oracle-deployment/eval").exists());
     let markdown = study.to_markdown();
     assert!(markdown.contains("| cube-drop | oracle timings jittered by σ = 3, deployed with oracle timings |"), "{markdown}");
     assert!(std::fs::read(dir.join("jitter.png")).unwrap().starts_with(b"\x89PNG"));

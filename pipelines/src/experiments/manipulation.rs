@@ -54,7 +54,7 @@ use wksp_operators::vision::BackboneConfig;
 use wksp_operators::vision::patch::SupervisionTarget;
 use wksp_operators::{Error, Result};
 
-use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
+use super::{CellDirs, Log, finished_cell, pipeline, train_and_evaluate, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 use crate::latency::{self, LatencyConfig, LatencyReport};
 use crate::probe::{ProbeConfig, ProbeReport, probe};
@@ -483,7 +483,21 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
             false => OracleLabelerConfig { shift_frames: 0.0, ..oracle(keyframe_rate(false)) },
         };
         let eval = EvalConfig { labeler, keyframe: keyframe_rule(deployed), ..config.eval.clone() };
-        let (state, summary, filmstrips) = train_and_evaluate(env.as_ref(), &data, training, encoder.as_deref(), &eval, &method_dir, Some(IMAGE_GLOBAL))?;
+        // A policy depends on its training data alone: Keyframe deployed with oracle timings
+        // rolls out the policy of the cell trained on the same keyframes, trained there once.
+        let trained_in = match deployed {
+            true => dir.join(ManipulationExperimentConfig { keyframe_oracle_deployment: false, ..config.clone() }.variant_name(name, memory)),
+            false => method_dir.clone(),
+        };
+        let (state, summary, filmstrips) = train_and_evaluate(
+            env.as_ref(),
+            &data,
+            training,
+            encoder.as_deref(),
+            &eval,
+            CellDirs { policy: &trained_in.join("policy"), cell: &method_dir },
+            Some(IMAGE_GLOBAL),
+        )?;
         let tail = &state.metrics[state.metrics.len().saturating_sub(100)..];
         let cell = ManipulationCell {
             task: task.to_string(),

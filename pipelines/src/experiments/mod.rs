@@ -72,23 +72,34 @@ pub fn finished_cell<C: DeserializeOwned>(dir: &Path, current: impl Fn(&C) -> bo
     serde_json::from_str::<C>(&text).ok().filter(current)
 }
 
-/// One method's cell: trains `training` on the dataset `data` into `dir/policy` (with its
-/// `deployment.json`), then rolls it out on `task` into `dir/eval`; a Wksp policy deploys the
-/// `encoder` run. With `filmstrip_camera` (an image task's camera column), the first rollout of
-/// each outcome is drawn as `dir/eval/{outcome}.png`; returned as (outcome, path under `dir`).
+/// Where a cell's policy trains and where its evaluation goes.
+#[derive(Debug, Clone, Copy)]
+pub struct CellDirs<'a> {
+    /// The policy's run directory: the cell's own `policy/`, or another cell's whose policy it
+    /// shares (a finished run resumes at its last step and trains no more).
+    pub policy: &'a Path,
+    /// The cell's directory: `eval/` and the filmstrips go here.
+    pub cell: &'a Path,
+}
+
+/// One method's cell: trains `training` on the dataset `data` into `dirs.policy` (with its
+/// `deployment.json`), then rolls it out on `task` into `dirs.cell/eval`; a Wksp policy deploys
+/// the `encoder` run. With `filmstrip_camera` (an image task's camera column), the first rollout
+/// of each outcome is drawn as `dirs.cell/eval/{outcome}.png`; returned as (outcome, path under
+/// `dirs.cell`).
 pub fn train_and_evaluate(
     task: &dyn Task,
     data: &Path,
     training: PolicyTrainingConfig,
     encoder: Option<&Path>,
     eval: &EvalConfig,
-    dir: &Path,
+    dirs: CellDirs<'_>,
     filmstrip_camera: Option<&str>,
 ) -> Result<(PolicyRunState, EvalSummary, BTreeMap<String, PathBuf>)> {
-    let run = dir.join("policy");
+    let (run, dir) = (dirs.policy, dirs.cell);
     let method = training.method.clone();
-    let (state, _) = crate::train::train_policy_on(&Dataset::open(data)?, training, &run, &mut |_, _, _| true)?;
-    let policy = TrainedPolicy::load(&run)?;
+    let (state, _) = crate::train::train_policy_on(&Dataset::open(data)?, training, run, &mut |_, _, _| true)?;
+    let policy = TrainedPolicy::load(run)?;
     let deployment = Deployment::for_method(&method, encoder)?;
     let mut filmstrips = BTreeMap::new();
     let (results, summary) = match filmstrip_camera {

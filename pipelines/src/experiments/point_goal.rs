@@ -40,7 +40,7 @@ use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::tasks::point_goal::{PointGoal, PointGoalConfig};
 use wksp_operators::{Error, Result};
 
-use super::{Log, finished_cell, pipeline, train_and_evaluate, write_report};
+use super::{CellDirs, Log, finished_cell, pipeline, train_and_evaluate, write_report};
 use crate::config::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
 
 /// Experiment parameters.
@@ -255,7 +255,8 @@ fn run_horizon(config: &PointGoalExperimentConfig, horizon: usize, demos: usize,
         let training = PolicyTrainingConfig { method, ..config.policy.clone() };
         let eval =
             EvalConfig { labeler: OracleLabelerConfig { seed: config.eval.seed, ..config.labeler.clone() }, keyframe: config.keyframe, ..config.eval.clone() };
-        let (state, summary, _) = train_and_evaluate(&task, &data, training, encoder.as_deref(), &eval, &method_dir, None)?;
+        let (state, summary, _) =
+            train_and_evaluate(&task, &data, training, encoder.as_deref(), &eval, CellDirs { policy: &method_dir.join("policy"), cell: &method_dir }, None)?;
         let cell = Cell {
             method: name.clone(),
             horizon,
