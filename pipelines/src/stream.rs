@@ -28,15 +28,22 @@
 //! episode is in progress until its next batch or its end-of-stream marker arrives), and the
 //! output closes as an offline run would. Each worker takes items from a channel of [`QUEUE`]
 //! items; a reader finding it full stops reading its socket, so TCP's flow control stalls the
-//! sender. That bounds what waits to enter the dataflow, not what is inside it: episodes wait
-//! for the output in episode order, so the episodes a fast sender finishes ahead of a slow one
-//! are held in memory until the slow one passes them.
+//! sender. That bounds what waits to enter the dataflow. Inside it, episodes wait for the
+//! output in episode order, so what a fast sender finishes ahead of a slow one is held until
+//! the slow one passes it; each sender's lane is therefore gated too: a lane starts episode E
+//! only while E is below every other open lane's position plus the window
+//! ([`LANE_WINDOW`] episodes by default, [`StreamSource::lane_window`]), where a lane's
+//! position is the episode it is in, or was in last. Until then its reader stops
+//! reading and TCP stalls that sender, so the slow sender is never starved: the lane at the
+//! lowest position is never held. A lane counts from the moment its sender connects (at 0
+//! until its first episode arrives) until its stream ends; senders that have not connected yet
+//! are not waited for.
 
 use std::collections::{BTreeSet, HashMap};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::Duration;
 
 use arrow::array::RecordBatch;
@@ -55,6 +62,9 @@ pub const CONNECT_PATIENCE: Duration = Duration::from_secs(10);
 
 /// Items a worker's channel holds before readers wait.
 pub const QUEUE: usize = 64;
+
+/// Episodes a sender may run ahead of the slowest open sender, by default (module docs).
+pub const LANE_WINDOW: i64 = 8;
 
 /// Set by [`stop_streams`]: every stream source of the process then ends.
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -85,12 +95,49 @@ struct Shared {
     skip: Mutex<BTreeSet<i64>>,
     /// Set when the dataflow failed ([`FrameSource::cancel`]): every reader stops.
     cancelled: AtomicBool,
+    /// Each open lane's position (module docs), and the window it is held to.
+    lanes: Mutex<HashMap<usize, i64>>,
+    moved: Condvar,
+    window: AtomicI64,
 }
 
 impl Shared {
     /// Whether readers should stop: Ctrl-C, or the dataflow failed.
     fn stopping(&self) -> bool {
         STOP.load(Ordering::SeqCst) || self.cancelled.load(Ordering::SeqCst)
+    }
+
+    /// Moves `lane` to `position` and wakes the lanes waiting on it.
+    fn move_lane(&self, lane: usize, position: Option<i64>) {
+        if let Ok(mut lanes) = self.lanes.lock() {
+            match position {
+                Some(p) => lanes.insert(lane, p),
+                None => lanes.remove(&lane),
+            };
+        }
+        self.moved.notify_all();
+    }
+
+    /// Moves `lane` to `episode`, then waits until the episode is within the window of every
+    /// other open lane's position; false when the source stops meanwhile.
+    fn begin(&self, lane: usize, episode: i64) -> bool {
+        self.move_lane(lane, Some(episode));
+        let window = self.window.load(Ordering::SeqCst);
+        let Ok(mut lanes) = self.lanes.lock() else { return false };
+        loop {
+            if self.stopping() {
+                return false;
+            }
+            let slowest = lanes.iter().filter(|(l, _)| **l != lane).map(|(_, p)| *p).min();
+            if slowest.is_none_or(|slowest| episode < slowest.saturating_add(window)) {
+                return true;
+            }
+            // Timed, so that a stop is seen without a notification.
+            lanes = match self.moved.wait_timeout(lanes, Duration::from_millis(50)) {
+                Ok((lanes, _)) => lanes,
+                Err(_) => return false,
+            };
+        }
     }
 
     fn fail(&self, line: String) {
@@ -110,7 +157,15 @@ impl StreamSource {
         }
         let listener = TcpListener::bind(address).map_err(|e| Error::Config(format!("stream source: cannot listen on {address}: {e}")))?;
         let address = listener.local_addr().map_err(|e| Error::Config(format!("stream source on {address}: {e}")))?;
-        Ok(Self { schema, address, senders, listener: Mutex::new(Some(listener)), receivers: OnceLock::new(), shared: Arc::default() })
+        let shared = Arc::new(Shared { window: AtomicI64::new(LANE_WINDOW), ..Shared::default() });
+        Ok(Self { schema, address, senders, listener: Mutex::new(Some(listener)), receivers: OnceLock::new(), shared })
+    }
+
+    /// Episodes a sender may run ahead of the slowest open sender (at least 1; default
+    /// [`LANE_WINDOW`]; module docs).
+    pub fn lane_window(self, episodes: i64) -> Self {
+        self.shared.window.store(episodes.max(1), Ordering::SeqCst);
+        self
     }
 
     /// The address it listens on.
@@ -230,6 +285,7 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
             }
         }
     };
+    shared.move_lane(lane, Some(0));
     let result = (|| -> std::result::Result<(), String> {
         socket.set_nonblocking(false).map_err(|e| e.to_string())?;
         socket.set_read_timeout(Some(Duration::from_millis(100))).map_err(|e| e.to_string())?;
@@ -289,7 +345,11 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
                             return Err(format!("episode {episode} already came from {other}"));
                         }
                         claimed.insert(episode, sender.clone());
+                        drop(claimed);
                         current = Some((episode, sent));
+                        if !shared.begin(lane, episode) {
+                            return Ok(());
+                        }
                     }
                     if current.is_some_and(|(_, sent)| sent) && !send(LaneItem::Frames(frames)) {
                         return Ok(());
@@ -314,6 +374,7 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
         }
     }
     // Abandoned above before its lane closes, so the sink knows it by the time the episode ends.
+    shared.move_lane(lane, None);
     send(LaneItem::Close);
 }
 

@@ -127,3 +127,72 @@ fn a_stream_that_does_not_fit_or_breaks_off_is_named_and_never_reaches_the_outpu
     assert!(failures.contains("sender 127.0.0.1:") && failures.contains("its schema has no column"), "{failures}");
     assert!(failures.contains("episode 4: the stream broke off") && failures.contains("dropped"), "{failures}");
 }
+
+/// What reached the sink: the farthest episode whose frames arrived ahead of the next episode
+/// to complete, at worst.
+#[derive(Default)]
+struct Lead {
+    completed: i64,
+    farthest: i64,
+    worst: i64,
+}
+
+struct LeadSink(Arc<std::sync::Mutex<Lead>>);
+
+impl wksp_operators::core::dataflow::EpisodeSink for LeadSink {
+    fn frames(&mut self, frames: &RecordBatch) -> wksp_operators::Result<()> {
+        let mut lead = self.0.lock().unwrap();
+        lead.farthest = lead.farthest.max(wksp_operators::core::batch::episode_of(frames)?);
+        lead.worst = lead.worst.max(lead.farthest - lead.completed);
+        Ok(())
+    }
+    fn episode(&mut self, frames: RecordBatch) -> wksp_operators::Result<()> {
+        let mut lead = self.0.lock().unwrap();
+        assert_eq!(wksp_operators::core::batch::episode_of(&frames)?, lead.completed, "episodes in order");
+        lead.completed += 1;
+        Ok(())
+    }
+}
+
+#[test]
+fn a_fast_sender_is_held_within_the_window_of_a_slow_one() {
+    use wksp_operators::core::dataflow::{RunOptions, run as run_dataflow};
+    use wksp_pipelines::stream::StreamSource;
+    let schema = task().build().unwrap().schema();
+    let window = 2;
+    for workers in [1, 2] {
+        let source = StreamSource::bind("127.0.0.1:0", schema.clone(), 2).unwrap().lane_window(window);
+        let address = source.address().to_string();
+        // Sender 1 connects first, and after sender 0 has connected makes each odd episode in
+        // 20 ms; sender 0 has its even episodes at once. (A sender not connected yet is not
+        // waited for.)
+        let senders: Vec<_> = (0..2)
+            .map(|k| {
+                let (address, schema) = (address.clone(), schema.clone());
+                std::thread::spawn(move || {
+                    if k == 0 {
+                        std::thread::sleep(std::time::Duration::from_millis(100));
+                    }
+                    let episodes = expert_episodes((k..60).step_by(2)).into_iter().enumerate().map(move |(i, episode)| {
+                        if k == 1 {
+                            std::thread::sleep(std::time::Duration::from_millis(if i == 0 { 500 } else { 20 }));
+                        }
+                        episode
+                    });
+                    send_episodes(&address, &schema, episodes).unwrap()
+                })
+            })
+            .collect();
+        let lead = Arc::new(std::sync::Mutex::new(Lead::default()));
+        let sink = LeadSink(lead.clone());
+        let timely = if workers > 1 { timely::Config::process(workers) } else { timely::Config::thread() };
+        run_dataflow(timely, Arc::new(source), Vec::new(), move || Ok(Box::new(sink)), RunOptions::default()).unwrap();
+        for s in senders {
+            assert_eq!(s.join().unwrap(), 30);
+        }
+        let lead = lead.lock().unwrap();
+        assert_eq!(lead.completed, 60);
+        // Ungated, sender 0's 30 episodes would all arrive while sender 1 is at its first few.
+        assert!(lead.worst <= 2 * window + 2, "{workers} workers: frames of episode {} ahead of the next to complete, window {window}", lead.worst);
+    }
+}
