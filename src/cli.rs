@@ -859,6 +859,9 @@ pub struct LatencyArgs {
     /// The served model's name at --vlm-endpoint.
     #[arg(long)]
     pub vlm_model: Option<String>,
+    /// The environment variable holding --vlm-endpoint's API key (sent as a bearer token).
+    #[arg(long, requires = "vlm_endpoint")]
+    pub vlm_api_key_env: Option<String>,
     /// Also write the table as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -915,6 +918,9 @@ pub struct EvalArgs {
     /// keyframe on `openai` labels: the OpenAI-compatible server (base URL) of the VLM asked in the loop, the training labels' model and prompts (from RUN/deployment.json).
     #[arg(long, conflicts_with = "server")]
     pub vlm_endpoint: Option<String>,
+    /// keyframe on `openai` labels: the environment variable holding --vlm-endpoint's API key (sent as a bearer token; not recorded with the labels).
+    #[arg(long, requires = "vlm_endpoint")]
+    pub vlm_api_key_env: Option<String>,
     /// keyframe: false-negative rate of the labeler in the loop (default: the training labels' rate).
     #[arg(long)]
     pub false_negative_rate: Option<f64>,

@@ -329,6 +329,7 @@ fn latency(args: &cli::LatencyArgs) -> Result<()> {
     let vlm = args.vlm_endpoint.as_ref().map(|url| ClientConfig {
         endpoints: vec![url.clone()],
         model: args.vlm_model.clone().unwrap_or_default(),
+        api_key_env: args.vlm_api_key_env.clone().unwrap_or_default(),
         ..ClientConfig::default()
     });
     let config = LatencyConfig { episodes: args.episodes, seed: args.seed, vlm_reply_ms: args.vlm_reply_ms, vlm };
@@ -365,6 +366,7 @@ fn eval(args: &cli::EvalArgs) -> Result<()> {
                 false_positive_rate: args.false_positive_rate,
                 false_negative_rate: args.false_negative_rate,
                 vlm_endpoint: args.vlm_endpoint.clone(),
+                vlm_api_key_env: args.vlm_api_key_env.clone(),
                 keyframe: KeyframeFlags {
                     ignore_before: args.ignore_before,
                     sample_rate: args.sample_rate,

@@ -1159,6 +1159,17 @@ fn a_keyframe_policy_on_vlm_labels_asks_its_vlm_in_the_loop() {
     };
     let asked = server.stats().requests.load(std::sync::atomic::Ordering::SeqCst) - before;
     assert_eq!((asked, summary["episodes"].as_u64()), (steps, Some(2)), "one question per sampled step: {summary}");
+    // A key for the server comes from the variable --vlm-api-key-env names, which must be set.
+    let keyed = [&eval[..], &["--vlm-endpoint", server.url(), "--vlm-api-key-env", "WKSP_TEST_VLM_KEY"]].concat();
+    let err = fails(&[&keyed[..], &["--out", s(&d("eval-unset"))]].concat());
+    assert!(err.contains("WKSP_TEST_VLM_KEY") && err.contains("not set"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_wksp"))
+        .args([&keyed[..], &["--out", s(&d("eval-keyed"))]].concat())
+        .env("WKSP_TEST_VLM_KEY", "sk-test")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(server.stats().bearers.lock().unwrap().get("sk-test").is_some_and(|&n| n > 0), "the key reached the server");
     // Flags that would change nothing are refused: the oracle's error rates here, and a VLM
     // server for a policy on oracle labels.
     let err = fails(&[&eval[..], &["--vlm-endpoint", server.url(), "--false-positive-rate", "0.1", "--out", s(&d("eval1"))]].concat());

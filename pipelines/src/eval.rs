@@ -42,6 +42,8 @@ pub struct EvalRequest {
     pub keyframe: KeyframeFlags,
     /// Keyframe on `openai` labels: the server (base URL) of the VLM asked in the loop.
     pub vlm_endpoint: Option<String>,
+    /// The environment variable holding that server's API key (None: no key sent).
+    pub vlm_api_key_env: Option<String>,
     /// Rollouts alive at once, per worker (a wave is replanned in one batch).
     pub wave: usize,
     /// Worker threads the waves are spread over (the results do not depend on it).
@@ -76,11 +78,13 @@ pub struct LoadedPolicy {
 impl LoadedPolicy {
     /// The VLM to ask in the loop, at `endpoint`: None for a policy on oracle labels (or none);
     /// an error for a policy on `openai` labels without a server to ask.
-    pub fn in_loop_vlm(&self, endpoint: Option<&str>) -> Result<Option<OpenAiLabelerConfig>> {
+    pub fn in_loop_vlm(&self, endpoint: Option<&str>, api_key_env: Option<&str>) -> Result<Option<OpenAiLabelerConfig>> {
         match (&self.vlm, endpoint) {
             (None, _) => Ok(None),
             (Some(vlm), Some(url)) => {
-                Ok(Some(OpenAiLabelerConfig { client: ClientConfig { endpoints: vec![url.to_string()], ..vlm.client.clone() }, ..vlm.clone() }))
+                // The key's variable is not in the recorded labeler: credentials are not provenance.
+                let api_key_env = api_key_env.map_or_else(|| vlm.client.api_key_env.clone(), str::to_string);
+                Ok(Some(OpenAiLabelerConfig { client: ClientConfig { endpoints: vec![url.to_string()], api_key_env, ..vlm.client.clone() }, ..vlm.clone() }))
             }
             (Some(vlm), None) => Err(Error::Config(format!(
                 "the policy's keyframes came from the VLM {} (labels of `wksp label --labeler openai`): give the server to ask in the loop (--vlm-endpoint URL)",
@@ -145,7 +149,7 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
     let task = request.task.build()?;
     let loaded =
         load_policy(&request.policy, request.encoder.as_deref(), request.false_positive_rate, request.false_negative_rate, request.keyframe, request.seed)?;
-    let vlm = loaded.in_loop_vlm(request.vlm_endpoint.as_deref())?;
+    let vlm = loaded.in_loop_vlm(request.vlm_endpoint.as_deref(), request.vlm_api_key_env.as_deref())?;
     // Flags that would change nothing are refused rather than ignored.
     match (&vlm, &request.vlm_endpoint) {
         (None, Some(_)) => {

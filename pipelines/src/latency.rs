@@ -103,7 +103,10 @@ pub fn measure(policies: &[PathBuf], task: &TaskConfig, config: &LatencyConfig) 
         let loaded = load_policy(dir, None, None, None, KeyframeFlags::default(), config.seed)?;
         // A Keyframe policy on VLM labels asks its VLM in the loop, here the timed server: its
         // replies are then part of the perception time.
-        let in_loop = loaded.in_loop_vlm(client_config.endpoints.first().map(String::as_str))?.map(|v| InLoopVlm::new(&v)).transpose()?;
+        let in_loop = loaded
+            .in_loop_vlm(client_config.endpoints.first().map(String::as_str), Some(client_config.api_key_env.as_str()).filter(|k| !k.is_empty()))?
+            .map(|v| InLoopVlm::new(&v))
+            .transpose()?;
         let LoadedPolicy { policy, deployment, labeler, keyframe, .. } = loaded;
         let method = policy.run.conditioning.method.name().to_string();
         for variant in LatencyVariant::for_method(&method) {

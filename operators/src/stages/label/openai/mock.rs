@@ -47,6 +47,8 @@ pub struct MockStats {
     pub active: AtomicU64,
     /// The most requests ever served at once.
     pub peak_active: AtomicU64,
+    /// Requests per bearer token of their `Authorization` header ("" for none).
+    pub bearers: Mutex<HashMap<String, u64>>,
 }
 
 /// A running mock server; stops when dropped.
@@ -131,7 +133,7 @@ fn connection(stream: TcpStream, stats: &MockStats, config: &MockVlmConfig) {
         }
         let mut parts = line.split_whitespace();
         let (method, path) = (parts.next().unwrap_or("").to_string(), parts.next().unwrap_or("").to_string());
-        let mut length = 0usize;
+        let (mut length, mut bearer) = (0usize, String::new());
         loop {
             let mut header = String::new();
             if reader.read_line(&mut header).map_or(true, |n| n == 0) {
@@ -141,9 +143,14 @@ fn connection(stream: TcpStream, stats: &MockStats, config: &MockVlmConfig) {
             if header.is_empty() {
                 break;
             }
-            if let Some((_, v)) = header.split_once(':').filter(|(k, _)| k.trim().eq_ignore_ascii_case("content-length")) {
-                length = v.trim().parse().unwrap_or(0);
+            match header.split_once(':').map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim())) {
+                Some((k, v)) if k == "content-length" => length = v.parse().unwrap_or(0),
+                Some((k, v)) if k == "authorization" => bearer = v.strip_prefix("Bearer ").unwrap_or(v).to_string(),
+                _ => {}
             }
+        }
+        if let Ok(mut bearers) = stats.bearers.lock() {
+            *bearers.entry(bearer).or_default() += 1;
         }
         let mut body = vec![0; length];
         if reader.read_exact(&mut body).is_err() {
