@@ -987,6 +987,12 @@ pub struct ServeArgs {
     /// keyframe: false-negative rate of the in-loop labeler.
     #[arg(long)]
     pub false_negative_rate: Option<f64>,
+    /// keyframe on `openai` labels: the OpenAI-compatible server (base URL) of the VLM this server asks about each session's sampled frames.
+    #[arg(long, conflicts_with_all = ["false_positive_rate", "false_negative_rate"])]
+    pub vlm_endpoint: Option<String>,
+    /// The environment variable holding --vlm-endpoint's API key (sent as a bearer token).
+    #[arg(long, requires = "vlm_endpoint")]
+    pub vlm_api_key_env: Option<String>,
 }
 
 #[derive(Args)]

@@ -467,6 +467,8 @@ fn serve(args: &cli::ServeArgs) -> Result<()> {
         idle_timeout: std::time::Duration::from_secs_f64(args.idle_timeout),
         max_sessions: args.max_sessions,
         batch_window: std::time::Duration::from_secs_f64(args.batch_window_ms / 1e3),
+        vlm_endpoint: args.vlm_endpoint.clone(),
+        vlm_api_key_env: args.vlm_api_key_env.clone(),
         ..ServeConfig::default()
     };
     let stop = Arc::new(AtomicBool::new(false));

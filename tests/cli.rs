@@ -1180,7 +1180,7 @@ fn a_keyframe_policy_on_vlm_labels_asks_its_vlm_in_the_loop() {
     let err =
         fails(&["eval", s(&d("oracle-policy")), "--task", "cube-drop", "--task-config", s(&task), "--vlm-endpoint", server.url(), "--out", s(&d("eval2"))]);
     assert!(err.contains("--vlm-endpoint") && err.contains("asks no VLM"), "{err}");
-    // The policy server refuses such a policy instead of answering with the oracle.
+    // The policy server refuses such a policy without its VLM, instead of answering with the oracle.
     let err = fails(&["serve", s(&policy), "--listen", "127.0.0.1:0"]);
-    assert!(err.contains("wksp eval --vlm-endpoint"), "{err}");
+    assert!(err.contains("--vlm-endpoint") && err.contains("mock"), "{err}");
 }

@@ -1,8 +1,9 @@
 //! `wksp serve` and `wksp eval --server`: rollouts through the policy server give the same
 //! episodes as in-process evaluation (PointGoal with a Keyframe policy, whose in-loop labeler
 //! needs the event answers; CubeDrop with an image encoder's Wksp policy, whose frames travel
-//! as raw RGB); malformed requests get a 4xx with one line and the server serves on; SIGINT
-//! stops it after the requests in flight.
+//! as raw RGB; CubeDrop with a Keyframe policy on VLM labels, whose VLM the server asks);
+//! malformed requests get a 4xx with one line and the server serves on; SIGINT stops it after
+//! the requests in flight.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
@@ -27,8 +28,11 @@ struct Server {
 
 impl Server {
     fn start(policy: &Path) -> Self {
+        Self::start_with(policy, &[])
+    }
+    fn start_with(policy: &Path, flags: &[&str]) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_wksp"))
-            .args(["serve", s(policy), "--listen", "127.0.0.1:0", "--idle-timeout", "60"])
+            .args([&["serve", s(policy), "--listen", "127.0.0.1:0", "--idle-timeout", "60"], flags].concat())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
@@ -218,5 +222,31 @@ fn an_image_wksp_policy_served_to_cube_drop_rollouts_gives_the_in_process_episod
     args.extend(["--out", s(&remote)]);
     wksp(&args);
     assert_eq!(episodes(&remote), episodes(&local));
+    assert!(server.stop().success());
+}
+
+#[test]
+fn a_keyframe_policy_on_vlm_labels_served_with_its_vlm_gives_the_in_process_episodes() {
+    use wksp::operators::stages::label::openai::mock::{MockVlm, MockVlmConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    std::fs::write(d("task.toml"), "target = 1\nmax_steps = 30\n[station]\nimage_size = 32\n").unwrap();
+    let vlm = MockVlm::start(MockVlmConfig::default()).unwrap();
+    wksp(&["collect", "--task", "cube-drop", "--config", s(&d("task.toml")), "--episodes", "3", "--seed", "3", "--out", s(&d("demos"))]);
+    let ask = ["--labeler", "openai", "--endpoint", vlm.url(), "--model", "mock", "--prompts", "cube-drop", "--sample-rate", "5"];
+    wksp(&[&["label", s(&d("demos"))], &ask[..], &["--out", s(&d("labels"))]].concat());
+    wksp(&["events", s(&d("labels")), "--rule", "keyframe", "--task", "cube-drop", "--out", s(&d("keyframes"))]);
+    wksp(&["train-policy", s(&d("keyframes")), "--method", "keyframe", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
+    let config = d("task.toml");
+    let task = ["--task", "cube-drop", "--task-config", s(&config), "--episodes", "2"];
+    wksp(&[&["eval", s(&d("policy"))], &task[..], &["--vlm-endpoint", vlm.url(), "--out", s(&d("local"))]].concat());
+    let asked_in_process = vlm.stats().requests.load(std::sync::atomic::Ordering::SeqCst);
+    let server = Server::start_with(&d("policy"), &["--vlm-endpoint", vlm.url()]);
+    let (status, body) = server.post("/v1/sessions", "");
+    assert_eq!(status, 201, "{body}");
+    assert!(body.contains("\"cameras\":[\"observation.images.global\"]"), "the server asks its VLM about the camera's frames: {body}");
+    wksp(&[&["eval", "--server", server.addr.as_str()], &task[..], &["--out", s(&d("remote"))]].concat());
+    assert_eq!(episodes(&d("remote")), episodes(&d("local")));
+    assert!(vlm.stats().requests.load(std::sync::atomic::Ordering::SeqCst) > asked_in_process, "the served rollouts asked the VLM");
     assert!(server.stop().success());
 }

@@ -8,6 +8,11 @@
 //! step requests are in flight that may join, then samples them in one call. Each session's
 //! noise is its own, so a session's actions do not depend on who shares its batch.
 //!
+//! A Keyframe policy trained on VLM labels asks that VLM in the loop: given `vlm_endpoint`, the
+//! server asks it about each sampled step's frame (its camera is then among the session's
+//! `cameras`, and no step needs the client's `event` answer); without it, such a policy is
+//! refused at start.
+//!
 //! Sessions idle for `idle_timeout` are closed. A malformed request gets a 4xx and a one-line
 //! reason, and a handler that panics costs its request only. When `stop` is set, every handler
 //! finishes its request in flight, and the server returns.
@@ -31,7 +36,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
-use wksp_operators::learn::policy::memory::KeyframeLoop;
+use wksp_operators::learn::policy::memory::{InLoopVlm, KeyframeLoop};
 use wksp_operators::learn::policy::session::{Controller, Session};
 use wksp_operators::{Error, Result};
 
@@ -53,6 +58,11 @@ pub struct ServeConfig {
     pub batch_window: Duration,
     /// Replans per batch at most.
     pub max_batch: usize,
+    /// A Keyframe policy on `openai` labels: the server (base URL) of the VLM this server asks
+    /// about each session's frames, as `wksp eval --vlm-endpoint` does.
+    pub vlm_endpoint: Option<String>,
+    /// The environment variable holding that VLM server's API key (None: no key sent).
+    pub vlm_api_key_env: Option<String>,
 }
 
 impl Default for ServeConfig {
@@ -64,6 +74,8 @@ impl Default for ServeConfig {
             max_sessions: 1024,
             batch_window: Duration::from_millis(5),
             max_batch: 64,
+            vlm_endpoint: None,
+            vlm_api_key_env: None,
         }
     }
 }
@@ -124,11 +136,16 @@ pub fn serve(loaded: &LoadedPolicy, config: &ServeConfig, stop: &AtomicBool, rea
     if config.threads == 0 || config.max_batch == 0 || config.max_sessions == 0 {
         return Err(Error::Config("serve: threads, max_batch and max_sessions must be at least 1".into()));
     }
-    loaded.refuse_in_loop_vlm("serve")?;
+    // A policy on VLM labels: this server asks the VLM about the frames sessions send.
+    let vlm = loaded.in_loop_vlm(config.vlm_endpoint.as_deref(), config.vlm_api_key_env.as_deref())?;
+    if vlm.is_none() && config.vlm_endpoint.is_some() {
+        return Err(Error::Config("serve --vlm-endpoint: the policy asks no VLM in the loop (only a Keyframe policy on openai labels does)".into()));
+    }
+    let vlm = vlm.as_ref().map(InLoopVlm::new).transpose()?;
     let server =
         tiny_http::Server::http(&config.listen).map_err(|e| Error::Remote { endpoint: config.listen.clone(), message: format!("cannot listen: {e}") })?;
     let address = server.server_addr().to_ip().ok_or_else(|| Error::Internal("the server has no IP address".into()))?;
-    let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe, vlm: None };
+    let keyframe = KeyframeLoop { labeler: &loaded.labeler, rule: &loaded.keyframe, vlm: vlm.as_ref() };
     let controller = Controller::new(&loaded.policy, &loaded.deployment, keyframe, "the client")?.with_labeler_seed_per_session();
     let (jobs, queue) = crossbeam_channel::unbounded();
     let shared = Shared {
