@@ -4,6 +4,9 @@
 //! DINOv3 patches of 768, table B.1's U-Net with a 10-D end-effector action). The cases are
 //! defined once, here; `bench/pytorch_step_times.py` reads them from a JSON file.
 //!
+//! `--vision`, `--sim`, `--online` and `--scaling` time the other paths instead (the functions
+//! of those names).
+//!
 //! The paper-size encoder runs on 16-step windows (the paper trains on whole episodes on a GPU;
 //! a CPU step over hundreds of steps of 49 patches would take minutes).
 
@@ -559,4 +562,79 @@ impl Spread {
         seconds.sort_by(f64::total_cmp);
         Self { median: seconds[seconds.len() / 2], min: seconds[0] }
     }
+}
+
+/// `wksp bench --scaling`: each data stage of the image pipeline (collect, tokenize, label,
+/// events, point, salient, encode) run alone over the previous stage's output, on 1 and on 2
+/// workers, `repeats` times each (alternating, median); the speed-up is the 1-worker median
+/// over the 2-worker median. CubeDrop with the paper's labeling parameters and five cubes,
+/// `episodes` demos at 64x64, the built-in backbone, oracle labels and points; the encoder
+/// `encode` runs is the test preset trained 2 steps (what a step costs does not depend on the
+/// weights). The first stage's source is the expert itself; every other stage reads a dataset.
+pub fn scaling(episodes: usize, repeats: usize) -> Result<()> {
+    use wksp::operators::dataset::Dataset;
+    use wksp::operators::stages::encode::EncodeConfig;
+    use wksp::operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
+    use wksp::operators::stages::salient::SalientSetsConfig;
+    use wksp::operators::stages::tokenize::TokenizeConfig;
+    use wksp::operators::tasks::cube_drop::{CubeDropConfig, LABELING};
+    use wksp::pipelines::experiments::pipeline;
+    use wksp::pipelines::{CollectConfig, EventsConfig, LabelConfig, SourceConfig, StageConfig, TaskConfig};
+
+    let dir = tempfile::tempdir()?;
+    let collect = SourceConfig::Collect(CollectConfig { task: TaskConfig::CubeDrop(CubeDropConfig::default()), episodes, seed: 1 });
+    let label = OracleLabelerConfig { sample_rate: LABELING.sample_rate, seed: 7, ..Default::default() };
+    let point = PointConfig {
+        pointer: PointerConfig::Oracle(OraclePointerConfig { seed: 7, ..Default::default() }),
+        tracking_interval: LABELING.tracking_interval,
+        ..Default::default()
+    };
+    let stages: Vec<(&str, Option<StageConfig>)> = vec![
+        ("collect", None),
+        ("tokenize", Some(StageConfig::Tokenize(TokenizeConfig::default()))),
+        ("label", Some(StageConfig::Label(LabelConfig::Oracle(label)))),
+        ("events", Some(StageConfig::Events(EventsConfig::Wksp(LABELING.wksp)))),
+        ("point", Some(StageConfig::Point(point))),
+        ("salient", Some(StageConfig::Salient(SalientSetsConfig::default()))),
+    ];
+    let mut rows = Vec::new();
+    // Times `stage` over `input` (the expert for collect) and returns its 1-worker output.
+    let mut measure = |name: &str, stage: Option<StageConfig>, input: Option<&std::path::Path>| -> Result<std::path::PathBuf> {
+        let source = input.map_or_else(|| collect.clone(), |path| SourceConfig::Dataset { path: path.to_path_buf() });
+        let (mut seconds, mut output) = ([Vec::new(), Vec::new()], None);
+        for k in 0..repeats.max(1) {
+            for (w, workers) in [1, 2].into_iter().enumerate() {
+                let out = dir.path().join(format!("{name}-{workers}w-{k}"));
+                let start = Instant::now();
+                pipeline(workers, source.clone(), stage.iter().cloned().collect(), out.clone())?;
+                seconds[w].push(start.elapsed().as_secs_f64());
+                output.get_or_insert(out);
+            }
+        }
+        let (one, two) = (Spread::of(&seconds[0]).median, Spread::of(&seconds[1]).median);
+        println!("{name}: 1 worker {one:.2} s, 2 workers {two:.2} s, {:.2}x", one / two);
+        rows.push(json!({ "stage": name, "one_worker_s": one, "two_workers_s": two, "speedup": one / two }));
+        output.context("no run")
+    };
+    let mut input = None;
+    for (name, stage) in stages {
+        input = Some(measure(name, stage, input.as_deref())?);
+    }
+    // The encoder that `encode` runs, trained on the salient sets (not timed).
+    let salient = input.context("the salient sets")?;
+    let dataset = Dataset::open(&salient)?;
+    let mut config = wksp::pipelines::train::encoder_preset(&dataset, "test")?;
+    config.input.tokens = Some("tokens.global".into());
+    config.proprio_dims = 10;
+    config.max_steps = 2;
+    let run = dir.path().join("encoder");
+    wksp::pipelines::train::train_encoder_on(&dataset, config, &run, &mut |_, _, _| true)?;
+    measure("encode", Some(StageConfig::Encode(EncodeConfig { run, seed: 0 })), Some(&salient))?;
+    println!("\n| stage | 1 worker s | 2 workers s | speed-up |\n|---|---|---|---|");
+    for r in &rows {
+        let number = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        println!("| {} | {:.2} | {:.2} | {:.2}x |", r["stage"].as_str().unwrap_or(""), number("one_worker_s"), number("two_workers_s"), number("speedup"));
+    }
+    println!("{}", json!({ "task": "cube-drop", "episodes": episodes, "repeats": repeats.max(1), "stages": rows }));
+    Ok(())
 }

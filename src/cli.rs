@@ -1021,6 +1021,12 @@ pub struct BenchArgs {
     /// Time the online path instead: the PointGoal pipeline over --online-episodes from scratch, grown by 10 with --append, and one frame relabeled, --repeats times (median and fastest).
     #[arg(long)]
     pub online: bool,
+    /// Time the data stages' scaling instead: each stage of the CubeDrop image pipeline (collect, tokenize, label, events, point, salient, encode) on 1 and 2 workers over --scaling-episodes demos, --repeats times (medians, speed-up).
+    #[arg(long)]
+    pub scaling: bool,
+    /// --scaling: five-cube CubeDrop demos.
+    #[arg(long, default_value_t = 8)]
+    pub scaling_episodes: usize,
     /// --online: episodes of the full run.
     #[arg(long, default_value_t = 1000, requires = "online")]
     pub online_episodes: usize,

@@ -49,6 +49,7 @@ fn main() {
         Command::Experiment(a) => experiment(a),
         Command::Bench(a) if a.vision => bench::vision(a.repeats),
         Command::Bench(a) if a.sim => bench::sim(a.repeats),
+        Command::Bench(a) if a.scaling => bench::scaling(a.scaling_episodes, a.repeats),
         Command::Bench(a) if a.online => bench::online(a.online_episodes, 10, 1, a.repeats),
         Command::Bench(a) if a.serve.is_some() => bench_serve(a),
         Command::Bench(a) => bench::bench(&a.presets, a.repeats, a.threads, &a.python, a.rust_only),

@@ -797,6 +797,18 @@ fn bench_times_every_quick_case_in_candle() {
 }
 
 #[test]
+fn bench_scaling_times_every_data_stage_on_one_and_two_workers() {
+    let out = ok(&["bench", "--scaling", "--scaling-episodes", "1", "--repeats", "1"]);
+    let report: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let stages: Vec<&str> = report["stages"].as_array().unwrap().iter().map(|r| r["stage"].as_str().unwrap()).collect();
+    assert_eq!(stages, ["collect", "tokenize", "label", "events", "point", "salient", "encode"]);
+    for row in report["stages"].as_array().unwrap() {
+        let (one, two) = (row["one_worker_s"].as_f64().unwrap(), row["two_workers_s"].as_f64().unwrap());
+        assert!(one > 0.0 && two > 0.0 && (row["speedup"].as_f64().unwrap() - one / two).abs() < 1e-9, "{row}");
+    }
+}
+
+#[test]
 fn dash_h_is_help_on_every_verb_and_the_hostfile_is_spelled_out() {
     for verb in ["collect", "label", "events", "point", "salient", "tokenize", "encode", "run", "train-encoder", "eval"] {
         let out = ok(&[verb, "-h"]);
