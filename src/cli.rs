@@ -1103,6 +1103,12 @@ pub struct ExperimentArgs {
     /// noise-success: methods (comma-separated, of wksp, keyframe; default both).
     #[arg(long, value_delimiter = ',')]
     pub methods: Option<Vec<String>>,
+    /// noise-success: the Wksp rule's minimum segment, beyond the paper (1, the default: the paper's rule); its cells and report are the `-kN` variants.
+    #[arg(long)]
+    pub min_segment_positives: Option<usize>,
+    /// noise-success: the Wksp rule's vote over R labeled neighbours, beyond the paper (0, the default: none); `-voteR` variants.
+    #[arg(long)]
+    pub vote_radius: Option<usize>,
     /// image-label-noise: CubeDrop demonstrations to label.
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,

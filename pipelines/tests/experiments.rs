@@ -253,6 +253,20 @@ fn the_ablations_share_the_experiments_cells(
     run_noise_success(&noise, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     run_jitter_experiment(&jitter, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     assert_eq!(reused(&logged), 11, "{:?}", logged.lock().unwrap());
+
+    // The Wksp rule's minimum segment, beyond the paper: its own cells and report beside the
+    // paper rule's, Keyframe's reused.
+    let k3 = NoiseSuccessConfig { noise_rates: vec![0.2], wksp_min_segment_positives: 3, ..noise.clone() };
+    let logged = std::sync::Mutex::new(Vec::new());
+    let ablation = run_noise_success(&k3, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
+    assert_eq!(reused(&logged), 1, "{:?}", logged.lock().unwrap());
+    assert_eq!(ablation.cells.len(), 2);
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("cube-drop/demos-wksp-noise0.2-k3/meta/info.json")).unwrap()).unwrap();
+    let events = info["wksp_stages"].as_array().unwrap().iter().find(|s| s["stage"] == "events").unwrap().clone();
+    assert_eq!(events["config"]["wksp"]["min_segment_positives"], 3, "{events}");
+    assert!(dir.join("cube-drop/wksp-noise0.2-k3/cell.json").exists());
+    assert!(ablation.to_markdown().contains("fewer than 3 positive frames"));
+    assert!(dir.join("noise-success-k3.md").exists() && dir.join("noise-success.md").exists());
 }
 
 /// `wksp plot decoder` and `wksp plot tokens` on the experiment's encoded demos: a PNG and a

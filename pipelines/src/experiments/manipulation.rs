@@ -45,7 +45,7 @@ use wksp_operators::learn::policy::rollout::{EvalConfig, EvalSummary};
 use wksp_operators::learn::policy::train::{ImageFeatures, PolicyTrainingConfig};
 use wksp_operators::learn::policy::{ImagePooler, Memory, Method, MethodParams};
 use wksp_operators::stages::encode::EncodeConfig;
-use wksp_operators::stages::events::KeyframeConfig;
+use wksp_operators::stages::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::stages::label::{OracleLabelerConfig, OraclePointerConfig, PointConfig, PointerConfig};
 use wksp_operators::stages::salient::SalientSetsConfig;
 use wksp_operators::stages::tokenize::TokenizeConfig;
@@ -99,6 +99,14 @@ pub struct ManipulationExperimentConfig {
     /// token; left out of the config, and so of the cells' fingerprints, when it is).
     #[serde(default, skip_serializing_if = "is_patch")]
     pub supervision: SupervisionTarget,
+    /// The Wksp rule's minimum segment, beyond the paper (`WkspEventsConfig`'s
+    /// `min_segment_positives`; 1: the paper's rule, left out of the config).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub wksp_min_segment_positives: usize,
+    /// The Wksp rule's vote over neighbours, beyond the paper (`vote_radius`; 0: none, left out
+    /// of the config).
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub wksp_vote_radius: usize,
     /// HistoryDP: one frame every this many steps.
     pub history_stride: usize,
     /// Most members of a salient set (the decoder's slots).
@@ -126,6 +134,18 @@ pub struct ManipulationExperimentConfig {
 
 fn is_zero(value: &f64) -> bool {
     *value == 0.0
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(value: &usize) -> bool {
+    *value == 1
+}
+
+fn is_zero_usize(value: &usize) -> bool {
+    *value == 0
 }
 
 fn is_false(value: &bool) -> bool {
@@ -176,6 +196,8 @@ impl ManipulationExperimentConfig {
             keyframe_oracle_training: false,
             keyframe_oracle_deployment: false,
             supervision: SupervisionTarget::Patch,
+            wksp_min_segment_positives: 1,
+            wksp_vote_radius: 0,
             history_stride: 20,
             salient_max_size: 8,
             image_pooler: Some(ImagePooler::default()),
@@ -219,7 +241,8 @@ impl ManipulationExperimentConfig {
     /// memory when it differs from the paper's clean patch-supervised default
     /// (`-noise0.1` and `-shift5` for the labels of Keyframe and Wksp, `-oracle`,
     /// `-oracle-training` or `-oracle-deployment` for Keyframe's oracle timings, `-point` or
-    /// `-image` for Wksp's encoder), so that the ablations' variants live beside the main cells.
+    /// `-image` for Wksp's encoder, `-kN` and `-voteR` for the Wksp rule's options beyond the
+    /// paper), so that the ablations' variants live beside the main cells.
     pub fn variant_name(&self, base: &str, memory: Memory) -> String {
         let mut name = base.to_string();
         if memory == Memory::Keyframes {
@@ -238,6 +261,12 @@ impl ManipulationExperimentConfig {
         }
         if memory == Memory::WorkspaceTokens && self.supervision != SupervisionTarget::Patch {
             name.push_str(&format!("-{}", self.supervision.name()));
+        }
+        if memory == Memory::WorkspaceTokens && self.wksp_min_segment_positives != 1 {
+            name.push_str(&format!("-k{}", self.wksp_min_segment_positives));
+        }
+        if memory == Memory::WorkspaceTokens && self.wksp_vote_radius != 0 {
+            name.push_str(&format!("-vote{}", self.wksp_vote_radius));
         }
         name
     }
@@ -301,6 +330,7 @@ impl ManipulationExperimentConfig {
         }
         if memory != Memory::WorkspaceTokens {
             config.supervision = SupervisionTarget::Patch;
+            (config.wksp_min_segment_positives, config.wksp_vote_radius) = (1, 0);
         }
         serde_json::to_string(&config).unwrap_or_default()
     }
@@ -444,7 +474,7 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
                 };
                 let stages = vec![
                     StageConfig::Label(LabelConfig::Oracle(oracle(labeling.sample_rate))),
-                    StageConfig::Events(EventsConfig::Wksp(labeling.wksp)),
+                    StageConfig::Events(EventsConfig::Wksp(wksp_rule(config, labeling.wksp))),
                     StageConfig::Point(point),
                     StageConfig::Salient(SalientSetsConfig { max_size: config.salient_max_size, ..Default::default() }),
                 ];
@@ -523,6 +553,11 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
         cells.push(cell);
     }
     Ok(cells)
+}
+
+/// The task's Wksp rule with this configuration's options beyond the paper.
+fn wksp_rule(config: &ManipulationExperimentConfig, task_rule: WkspEventsConfig) -> WkspEventsConfig {
+    WkspEventsConfig { min_segment_positives: config.wksp_min_segment_positives, vote_radius: config.wksp_vote_radius, ..task_rule }
 }
 
 /// The baselines whose memory failure a task's filmstrips show, in order of preference.
