@@ -720,7 +720,7 @@ pub struct ProbeArgs {
     /// Dataset directory.
     #[serde(skip)]
     pub dir: PathBuf,
-    /// Feature columns, comma-separated, each probed on its own (float vectors or tensors; default workspace.token).
+    /// Feature columns, comma-separated, each probed on its own (float vectors or tensors; default workspace.token); `pooled:RUN` probes what the baseline policy run RUN's image pooler makes of each frame.
     #[arg(long, value_delimiter = ',')]
     pub features: Option<Vec<String>>,
     /// The hidden variable: a scalar column constant within each episode (default privileged.com_offset).

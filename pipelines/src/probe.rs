@@ -5,7 +5,9 @@
 //! # In
 //! A dataset with
 //! - one or more feature columns: float vectors or tensors (`workspace.token`,
-//!   `tokens.global`, `observation.state`), each probed on its own, flattened per frame;
+//!   `tokens.global`, `observation.state`), each probed on its own, flattened per frame; or
+//!   `pooled:RUN`, what the baseline policy run RUN's image pooler makes of each frame's tokens
+//!   (its view of the camera: can a Keyframe policy read the variable from its keyframe?);
 //! - the target: a scalar column constant within each episode, each distinct value a class
 //!   (BalanceBar's `privileged.com_offset`, DrawerRecall's drawer);
 //! - the anchor: a bool column whose first true frame is offset 0 (`privileged.event`).
@@ -25,7 +27,11 @@ use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use wksp_operators::core::error::Location;
 use wksp_operators::dataset::Dataset;
+use wksp_operators::learn::policy::train::TrainedPolicy;
 use wksp_operators::{Error, Result};
+
+/// A feature `pooled:RUN`: the policy run RUN's pooled view of each frame (module docs).
+pub const POOLED: &str = "pooled:";
 
 /// Probe parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -108,6 +114,9 @@ pub fn probe(root: &Path, config: &ProbeConfig) -> Result<ProbeReport> {
         )));
     }
     let dataset = Dataset::open(root)?;
+    // The policies of `pooled:RUN` features, loaded once.
+    let pooled: Vec<Option<TrainedPolicy>> =
+        config.features.iter().map(|f| f.strip_prefix(POOLED).map(|run| TrainedPolicy::load(Path::new(run))).transpose()).collect::<Result<_>>()?;
     let offsets: Vec<i64> = (config.from..=config.to).step_by(config.step).collect();
     let mut class_names: Vec<String> = Vec::new();
     let mut episodes = Vec::new();
@@ -125,7 +134,8 @@ pub fn probe(root: &Path, config: &ProbeConfig) -> Result<ProbeReport> {
             class_names.push(class);
             class_names.len() - 1
         });
-        let features: Vec<(Vec<f32>, usize)> = config.features.iter().map(|f| float_rows(&batch, f, &loc)).collect::<Result<_>>()?;
+        let features: Vec<(Vec<f32>, usize)> =
+            config.features.iter().zip(&pooled).map(|(f, policy)| feature_rows(&batch, f, policy.as_ref(), &loc)).collect::<Result<_>>()?;
         let rows = offsets
             .iter()
             .map(|&o| {
@@ -163,6 +173,15 @@ pub fn probe(root: &Path, config: &ProbeConfig) -> Result<ProbeReport> {
         })
         .collect();
     Ok(ProbeReport { dataset: root.display().to_string(), config: config.clone(), classes, without_anchor, points })
+}
+
+/// One episode's rows of the feature `name`, flattened per frame, and their width: the
+/// column's values, or with `policy` (a `pooled:RUN` feature) its pooled view of each frame.
+pub fn feature_rows(batch: &RecordBatch, name: &str, policy: Option<&TrainedPolicy>, loc: &Location) -> Result<(Vec<f32>, usize)> {
+    match policy {
+        Some(policy) => policy.pooled_observations(batch),
+        None => float_rows(batch, name, loc),
+    }
 }
 
 /// The most frequent class's share (0 for no samples).

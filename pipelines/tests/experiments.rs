@@ -114,6 +114,7 @@ fn the_manipulation_experiment_runs_every_method_on_a_franka_task_and_reuses_its
     assert!(markdown.contains("| wksp+batch+kv |") && markdown.contains("| 49.2 | 1.19x |"), "{markdown}");
     deployed_chunks_observe_what_single_steps_do(dir.path());
     the_workspace_figures_draw_an_encoded_episode(dir.path());
+    a_baselines_pooled_view_is_probed_like_a_column(dir.path());
     assert!(markdown.contains("| cube-drop |") && markdown.contains("average (± s.e.)"), "{markdown}");
     assert!(markdown.contains("64-wide attention pooler trained with the policy"), "{markdown}");
     let saved: ManipulationReport = serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap()).unwrap();
@@ -267,6 +268,26 @@ fn the_ablations_share_the_experiments_cells(
     assert!(dir.join("cube-drop/wksp-noise0.2-k3/cell.json").exists());
     assert!(ablation.to_markdown().contains("fewer than 3 positive frames"));
     assert!(dir.join("noise-success-k3.md").exists() && dir.join("noise-success.md").exists());
+}
+
+/// `pooled:RUN` probes a baseline policy's pooled view of each frame as it would a column;
+/// a run that does not load is named before anything is read.
+fn a_baselines_pooled_view_is_probed_like_a_column(dir: &std::path::Path) {
+    use wksp_operators::core::error::Location;
+    use wksp_operators::learn::policy::train::TrainedPolicy;
+    use wksp_pipelines::probe::{ProbeConfig, feature_rows, probe};
+    let demos = wksp_operators::dataset::Dataset::open(&dir.join("cube-drop/demos")).unwrap();
+    let batch = demos.read_episodes().next().unwrap().unwrap();
+    let policy = TrainedPolicy::load(&dir.join("cube-drop/vanilla-dp/policy")).unwrap();
+    let (rows, width) = feature_rows(&batch, "pooled:whatever", Some(&policy), &Location::default()).unwrap();
+    assert_eq!((rows.clone(), width), policy.pooled_observations(&batch).unwrap());
+    assert_eq!(rows.len(), batch.num_rows() * width);
+    let (tokens, token_width) = feature_rows(&batch, "tokens.global", None, &Location::default()).unwrap();
+    assert_eq!(tokens.len(), batch.num_rows() * token_width);
+    assert_ne!(width, token_width, "the pooled view is the pooler's width, not the patches'");
+    let missing = ProbeConfig { features: vec!["tokens.global".into(), "pooled:/nonexistent/run".into()], ..ProbeConfig::default() };
+    let err = probe(&dir.join("cube-drop/demos"), &missing).unwrap_err().to_string();
+    assert!(err.contains("/nonexistent/run"), "{err}");
 }
 
 /// `wksp plot decoder` and `wksp plot tokens` on the experiment's encoded demos: a PNG and a
