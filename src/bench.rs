@@ -608,7 +608,12 @@ pub fn scaling(episodes: usize, repeats: usize) -> Result<()> {
                 let start = Instant::now();
                 pipeline(workers, source.clone(), stage.iter().cloned().collect(), out.clone())?;
                 seconds[w].push(start.elapsed().as_secs_f64());
-                output.get_or_insert(out);
+                // The first output feeds the next stage; the others only took time and disk.
+                if output.is_none() {
+                    output = Some(out);
+                } else {
+                    std::fs::remove_dir_all(&out).with_context(|| format!("removing {}", out.display()))?;
+                }
             }
         }
         let (one, two) = (Spread::of(&seconds[0]).median, Spread::of(&seconds[1]).median);

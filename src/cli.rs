@@ -1022,10 +1022,10 @@ pub struct BenchArgs {
     #[arg(long)]
     pub online: bool,
     /// Time the data stages' scaling instead: each stage of the CubeDrop image pipeline (collect, tokenize, label, events, point, salient, encode) on 1 and 2 workers over --scaling-episodes demos, --repeats times (medians, speed-up).
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["vision", "sim", "online", "serve"])]
     pub scaling: bool,
     /// --scaling: five-cube CubeDrop demos.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, requires = "scaling")]
     pub scaling_episodes: usize,
     /// --online: episodes of the full run.
     #[arg(long, default_value_t = 1000, requires = "online")]
@@ -1050,7 +1050,7 @@ pub struct BenchArgs {
     pub serve_episodes: usize,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
 pub enum ExperimentName {
     /// Success vs. horizon L for all four methods (paper section 2).
     PointGoal,
@@ -1103,10 +1103,10 @@ pub struct ExperimentArgs {
     /// noise-success: methods (comma-separated, of wksp, keyframe; default both).
     #[arg(long, value_delimiter = ',')]
     pub methods: Option<Vec<String>>,
-    /// noise-success: the Wksp rule's minimum segment, beyond the paper (1, the default: the paper's rule); its cells and report are the `-kN` variants.
+    /// manipulation, supervision, noise-success: the Wksp rule's minimum segment, beyond the paper (the config's `wksp_min_segment_positives`; 1, the default: the paper's rule); the Wksp cells (and noise-success's report) are the `-kN` variants.
     #[arg(long)]
     pub min_segment_positives: Option<usize>,
-    /// noise-success: the Wksp rule's vote over R labeled neighbours, beyond the paper (0, the default: none); `-voteR` variants.
+    /// manipulation, supervision, noise-success: the Wksp rule's vote over R labeled neighbours, beyond the paper (`wksp_vote_radius`; 0, the default: none); `-voteR` variants.
     #[arg(long)]
     pub vote_radius: Option<usize>,
     /// image-label-noise: CubeDrop demonstrations to label.
@@ -1135,7 +1135,11 @@ impl ExperimentArgs {
                 set("jobs", self.jobs.map(|j| toml::Value::Integer(j as i64)));
             }
             ExperimentName::Manipulation | ExperimentName::Supervision | ExperimentName::NoiseSuccess | ExperimentName::Jitter => {
-                set("tasks", self.tasks.as_ref().map(|t| t.iter().map(|n| toml::Value::String(n.clone())).collect::<Vec<_>>().into()))
+                set("tasks", self.tasks.as_ref().map(|t| t.iter().map(|n| toml::Value::String(n.clone())).collect::<Vec<_>>().into()));
+                if self.experiment != ExperimentName::Jitter {
+                    set("wksp_min_segment_positives", self.min_segment_positives.map(|k| toml::Value::Integer(k as i64)));
+                    set("wksp_vote_radius", self.vote_radius.map(|r| toml::Value::Integer(r as i64)));
+                }
             }
             ExperimentName::ImageLabelNoise => {
                 set("episodes", Some(toml::Value::Integer(self.episodes as i64)));

@@ -648,8 +648,6 @@ fn experiment(args: &ExperimentArgs) -> Result<()> {
                 manipulation: manipulation_config(args, preset.manipulation)?,
                 noise_rates: args.noise_rates.clone().unwrap_or(preset.noise_rates),
                 methods: args.methods.clone().unwrap_or(preset.methods),
-                wksp_min_segment_positives: args.min_segment_positives.unwrap_or(preset.wksp_min_segment_positives),
-                wksp_vote_radius: args.vote_radius.unwrap_or(preset.wksp_vote_radius),
             };
             let markdown = run_noise_success(&config, &args.out, &log)?.to_markdown();
             print_ablation(&markdown, &args.out, &config.stem());

@@ -233,20 +233,24 @@ fn a_keyframe_policy_on_vlm_labels_served_with_its_vlm_gives_the_in_process_epis
     std::fs::write(d("task.toml"), "target = 1\nmax_steps = 30\n[station]\nimage_size = 32\n").unwrap();
     let vlm = MockVlm::start(MockVlmConfig::default()).unwrap();
     wksp(&["collect", "--task", "cube-drop", "--config", s(&d("task.toml")), "--episodes", "3", "--seed", "3", "--out", s(&d("demos"))]);
-    let ask = ["--labeler", "openai", "--endpoint", vlm.url(), "--model", "mock", "--prompts", "cube-drop", "--sample-rate", "5"];
+    let cache = d("cache");
+    let ask = ["--labeler", "openai", "--endpoint", vlm.url(), "--model", "mock", "--prompts", "cube-drop", "--sample-rate", "5", "--cache-dir", s(&cache)];
     wksp(&[&["label", s(&d("demos"))], &ask[..], &["--out", s(&d("labels"))]].concat());
     wksp(&["events", s(&d("labels")), "--rule", "keyframe", "--task", "cube-drop", "--out", s(&d("keyframes"))]);
     wksp(&["train-policy", s(&d("keyframes")), "--method", "keyframe", "--preset", "test", "--max-steps", "2", "--out", s(&d("policy"))]);
     let config = d("task.toml");
     let task = ["--task", "cube-drop", "--task-config", s(&config), "--episodes", "2"];
     wksp(&[&["eval", s(&d("policy"))], &task[..], &["--vlm-endpoint", vlm.url(), "--out", s(&d("local"))]].concat());
-    let asked_in_process = vlm.stats().requests.load(std::sync::atomic::Ordering::SeqCst);
+    let asked = || vlm.stats().requests.load(std::sync::atomic::Ordering::SeqCst);
+    let before_local = asked();
+    wksp(&[&["eval", s(&d("policy"))], &task[..], &["--vlm-endpoint", vlm.url(), "--out", s(&d("local-again"))]].concat());
+    let asked_locally = asked() - before_local;
     let server = Server::start_with(&d("policy"), &["--vlm-endpoint", vlm.url()]);
     let (status, body) = server.post("/v1/sessions", "");
     assert_eq!(status, 201, "{body}");
     assert!(body.contains("\"cameras\":[\"observation.images.global\"]"), "the server asks its VLM about the camera's frames: {body}");
     wksp(&[&["eval", "--server", server.addr.as_str()], &task[..], &["--out", s(&d("remote"))]].concat());
     assert_eq!(episodes(&d("remote")), episodes(&d("local")));
-    assert!(vlm.stats().requests.load(std::sync::atomic::Ordering::SeqCst) > asked_in_process, "the served rollouts asked the VLM");
+    assert_eq!(asked() - before_local - asked_locally, asked_locally, "the served rollouts ask the VLM as often as the in-process ones");
     assert!(server.stop().success());
 }

@@ -84,6 +84,14 @@ pub struct StreamConfig {
     /// The run ends once this many senders have connected and ended their streams.
     #[serde(default = "default_senders")]
     pub senders: usize,
+    /// A sender's own episodes it may run ahead of the slowest connected sender, so that what
+    /// waits for the output stays bounded (0: no gate; `wksp_pipelines::stream`).
+    #[serde(default = "default_lane_window")]
+    pub lane_window: usize,
+}
+
+fn default_lane_window() -> usize {
+    crate::stream::LANE_WINDOW
 }
 
 fn default_listen() -> String {

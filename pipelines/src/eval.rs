@@ -82,8 +82,9 @@ impl LoadedPolicy {
         match (&self.vlm, endpoint) {
             (None, _) => Ok(None),
             (Some(vlm), Some(url)) => {
-                // The key's variable is not in the recorded labeler: credentials are not provenance.
-                let api_key_env = api_key_env.map_or_else(|| vlm.client.api_key_env.clone(), str::to_string);
+                // The key's variable is never recorded with the labels (credentials are not
+                // provenance), so it comes from the caller or not at all.
+                let api_key_env = api_key_env.unwrap_or_default().to_string();
                 Ok(Some(OpenAiLabelerConfig { client: ClientConfig { endpoints: vec![url.to_string()], api_key_env, ..vlm.client.clone() }, ..vlm.clone() }))
             }
             (Some(vlm), None) => Err(Error::Config(format!(

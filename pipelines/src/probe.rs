@@ -115,8 +115,22 @@ pub fn probe(root: &Path, config: &ProbeConfig) -> Result<ProbeReport> {
     }
     let dataset = Dataset::open(root)?;
     // The policies of `pooled:RUN` features, loaded once.
-    let pooled: Vec<Option<TrainedPolicy>> =
-        config.features.iter().map(|f| f.strip_prefix(POOLED).map(|run| TrainedPolicy::load(Path::new(run))).transpose()).collect::<Result<_>>()?;
+    let pooled: Vec<Option<TrainedPolicy>> = config
+        .features
+        .iter()
+        .map(|f| {
+            let load = |run: &str| {
+                let policy = TrainedPolicy::load(Path::new(run))?;
+                if policy.pooler.is_none() {
+                    return Err(Error::Config(format!(
+                        "probe feature {f}: the policy has no image pooler to pool frames with (trained without --image-pooler)"
+                    )));
+                }
+                Ok(policy)
+            };
+            f.strip_prefix(POOLED).map(load).transpose()
+        })
+        .collect::<Result<_>>()?;
     let offsets: Vec<i64> = (config.from..=config.to).step_by(config.step).collect();
     let mut class_names: Vec<String> = Vec::new();
     let mut episodes = Vec::new();

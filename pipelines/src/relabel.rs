@@ -11,9 +11,10 @@
 //! dataset sees a new input.
 //!
 //! # How
-//! The labeled answers of every episode are loaded into the Wksp rule's differential dataflow
-//! ([`update_events`]) and the corrections applied as one update (the old answer retracted, the
-//! new one inserted): the episodes it recomputes are those whose answers changed, whatever the
+//! The labeled answers of every episode (its positives alone, unless the rule votes over
+//! neighbours) are loaded into the Wksp rule's differential dataflow ([`update_events`]) and
+//! the corrections applied as one update (the old answer retracted, the new one inserted): the
+//! episodes it recomputes are those whose answers the rule reads changed, whatever the
 //! dataset's size. Those episodes go through the
 //! recorded later stages again (for the Wksp rule, the stage's events are checked against the
 //! dataflow's); the dataset is written again around them by [`DatasetWriter::replace`] and
@@ -32,7 +33,7 @@ use wksp_operators::core::op::{StageRef, plan_chain, run_episodes};
 use wksp_operators::core::schema::{EPISODE_INDEX, EVENT_INDEX, FRAME_INDEX, LABEL_EVENT};
 use wksp_operators::dataset::writer::DatasetMeta;
 use wksp_operators::dataset::{Dataset, DatasetInfo, DatasetWriter, StageRecord, WriterOptions, fingerprint};
-use wksp_operators::stages::events::incremental::update_events;
+use wksp_operators::stages::events::incremental::{Answer, update_events};
 use wksp_operators::stages::events::{KeyframeConfig, WkspEventsConfig};
 use wksp_operators::stages::label::{PointConfig, PointerConfig};
 use wksp_operators::stages::salient::SalientSetsConfig;
@@ -60,7 +61,7 @@ pub struct RelabelSummary {
     /// Frames whose `label.event` changed.
     pub changed_frames: usize,
     /// Episodes recomputed: with the Wksp rule, those its differential dataflow recomputed
-    /// (their answers changed); otherwise those with a changed frame.
+    /// (the answers it reads changed); otherwise those with a changed frame.
     pub recomputed: Vec<i64>,
     /// Episodes written again (a changed frame), in order.
     pub rewritten: Vec<i64>,
@@ -188,7 +189,7 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
         let episode = batch::episode_of(&frames)?;
         let labels = labels_of(&frames)?;
         let indices = batch::frame_indices(&frames)?;
-        answers_before.extend((0..frames.num_rows()).filter(|&r| labels.is_valid(r)).map(|r| (episode, (indices[r], labels.value(r)))));
+        answers_before.extend(wksp_operators::stages::events::answers(&frames)?.into_iter().map(|answer| (episode, answer)));
         let Some(fixes) = wanted.get(&episode) else { continue };
         let mut answers: Vec<Option<bool>> = (0..frames.num_rows()).map(|r| labels.is_valid(r).then(|| labels.value(r))).collect();
         let mut changed = false;
@@ -229,7 +230,13 @@ pub fn relabel(dir: &Path, corrections: &[Correction], origin: &str) -> Result<R
         .find_map(|(r, _)| (r.stage == "events" && r.config["rule"] == "wksp").then(|| serde_json::from_value::<WkspEventsConfig>(r.config["wksp"].clone())));
     let differential = match rule {
         Some(config) => {
-            Some(update_events(answers_before, changes, config.map_err(|e| Error::Config(format!("{}: its events stage's config: {e}", dir.display())))?))
+            let config = config.map_err(|e| Error::Config(format!("{}: its events stage's config: {e}", dir.display())))?;
+            // Without the vote the rule reads the positives alone: the "no" answers stay out,
+            // so a correction between "no" and unlabeled recomputes nothing.
+            let read = |answer: bool| answer || config.vote_radius > 0;
+            let answers: Vec<Answer> = answers_before.into_iter().filter(|(_, (_, a))| read(*a)).collect();
+            let changes: Vec<(Answer, isize)> = changes.into_iter().filter(|((_, (_, a)), _)| read(*a)).collect();
+            Some(update_events(answers, changes, config))
         }
         None => None,
     };

@@ -114,7 +114,7 @@ fn plan(source: &SourceConfig, stages: &[StageRef]) -> Result<(Planned, DatasetM
             let config_json = serde_json::json!({ "task": task.name(), "config": task.config_json(), "senders": c.senders });
             let record = StageRecord { stage: "stream".into(), fingerprint: fingerprint(&["stream", &config_json.to_string()]), config: config_json };
             let meta = DatasetMeta { fps: task.fps(), robot_type: None, tasks: vec![task.description()], names: task.names(), stages: vec![record] };
-            let source = Arc::new(StreamSource::bind(&c.listen, task.schema(), c.senders)?);
+            let source = Arc::new(StreamSource::bind(&c.listen, task.schema(), c.senders)?.lane_window(c.lane_window));
             (Planned::Stream(task, source), meta, 0)
         }
     };

@@ -31,13 +31,16 @@
 //! sender. That bounds what waits to enter the dataflow. Inside it, episodes wait for the
 //! output in episode order, so what a fast sender finishes ahead of a slow one is held until
 //! the slow one passes it; each sender's lane is therefore gated too: a lane starts episode E
-//! only while E is below every other open lane's position plus the window
-//! ([`LANE_WINDOW`] episodes by default, [`StreamSource::lane_window`]), where a lane's
-//! position is the episode it is in, or was in last. Until then its reader stops
-//! reading and TCP stalls that sender, so the slow sender is never starved: the lane at the
-//! lowest position is never held. A lane counts from the moment its sender connects (at 0
-//! until its first episode arrives) until its stream ends; senders that have not connected yet
-//! are not waited for.
+//! only while E is below every other open lane's position plus the window, where a lane's
+//! position is the episode it is in, or was in last. The window is [`LANE_WINDOW`] of a
+//! sender's own episodes by default ([`StreamSource::lane_window`], `lane_window` in the
+//! source's config; 0 turns the gate off), so `senders` times as many episode indices, since
+//! senders usually interleave theirs. Until then its reader stops reading and TCP stalls that
+//! sender, so the slow sender is never starved: the lane at the lowest position is never held.
+//! A lane counts from the moment its sender connects (at the first episode the output lacks
+//! until its own first episode arrives: a connected sender that sends nothing holds the others,
+//! as it holds the output) until its stream ends; senders that have not connected yet are not
+//! waited for. Episodes a resumed output already holds are read and dropped without waiting.
 
 use std::collections::{BTreeSet, HashMap};
 use std::io::{Read, Write};
@@ -63,8 +66,9 @@ pub const CONNECT_PATIENCE: Duration = Duration::from_secs(10);
 /// Items a worker's channel holds before readers wait.
 pub const QUEUE: usize = 64;
 
-/// Episodes a sender may run ahead of the slowest open sender, by default (module docs).
-pub const LANE_WINDOW: i64 = 8;
+/// A sender's own episodes it may run ahead of the slowest open sender, by default (module
+/// docs).
+pub const LANE_WINDOW: usize = 8;
 
 /// Set by [`stop_streams`]: every stream source of the process then ends.
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -118,11 +122,20 @@ impl Shared {
         self.moved.notify_all();
     }
 
-    /// Moves `lane` to `episode`, then waits until the episode is within the window of every
-    /// other open lane's position; false when the source stops meanwhile.
+    /// Where a lane starts: the first episode the output does not hold yet.
+    fn start_position(&self) -> i64 {
+        self.skip.lock().ok().and_then(|s| s.last().map(|last| last + 1)).unwrap_or(0)
+    }
+
+    /// Moves `lane` to `episode`, then waits until the episode is within the window (in
+    /// episode indices) of every other open lane's position; false when the source stops
+    /// meanwhile. A window of 0 waits for nothing.
     fn begin(&self, lane: usize, episode: i64) -> bool {
         self.move_lane(lane, Some(episode));
         let window = self.window.load(Ordering::SeqCst);
+        if window == 0 {
+            return !self.stopping();
+        }
         let Ok(mut lanes) = self.lanes.lock() else { return false };
         loop {
             if self.stopping() {
@@ -157,14 +170,15 @@ impl StreamSource {
         }
         let listener = TcpListener::bind(address).map_err(|e| Error::Config(format!("stream source: cannot listen on {address}: {e}")))?;
         let address = listener.local_addr().map_err(|e| Error::Config(format!("stream source on {address}: {e}")))?;
-        let shared = Arc::new(Shared { window: AtomicI64::new(LANE_WINDOW), ..Shared::default() });
+        let shared = Arc::new(Shared { window: AtomicI64::new(LANE_WINDOW.saturating_mul(senders) as i64), ..Shared::default() });
         Ok(Self { schema, address, senders, listener: Mutex::new(Some(listener)), receivers: OnceLock::new(), shared })
     }
 
-    /// Episodes a sender may run ahead of the slowest open sender (at least 1; default
-    /// [`LANE_WINDOW`]; module docs).
-    pub fn lane_window(self, episodes: i64) -> Self {
-        self.shared.window.store(episodes.max(1), Ordering::SeqCst);
+    /// A sender's own episodes it may run ahead of the slowest open sender (default
+    /// [`LANE_WINDOW`]; 0: no gate; module docs).
+    pub fn lane_window(self, episodes: usize) -> Self {
+        let indices = (episodes as i64).saturating_mul(self.senders as i64);
+        self.shared.window.store(indices, Ordering::SeqCst);
         self
     }
 
@@ -285,7 +299,7 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
             }
         }
     };
-    shared.move_lane(lane, Some(0));
+    shared.move_lane(lane, Some(shared.start_position()));
     let result = (|| -> std::result::Result<(), String> {
         socket.set_nonblocking(false).map_err(|e| e.to_string())?;
         socket.set_read_timeout(Some(Duration::from_millis(100))).map_err(|e| e.to_string())?;
@@ -347,8 +361,11 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
                         claimed.insert(episode, sender.clone());
                         drop(claimed);
                         current = Some((episode, sent));
-                        if !shared.begin(lane, episode) {
+                        // An episode only dropped costs no memory: it moves the lane, unheld.
+                        if sent && !shared.begin(lane, episode) {
                             return Ok(());
+                        } else if !sent {
+                            shared.move_lane(lane, Some(episode));
                         }
                     }
                     if current.is_some_and(|(_, sent)| sent) && !send(LaneItem::Frames(frames)) {

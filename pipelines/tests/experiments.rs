@@ -257,7 +257,11 @@ fn the_ablations_share_the_experiments_cells(
 
     // The Wksp rule's minimum segment, beyond the paper: its own cells and report beside the
     // paper rule's, Keyframe's reused.
-    let k3 = NoiseSuccessConfig { noise_rates: vec![0.2], wksp_min_segment_positives: 3, ..noise.clone() };
+    let k3 = NoiseSuccessConfig {
+        noise_rates: vec![0.2],
+        manipulation: ManipulationExperimentConfig { wksp_min_segment_positives: 3, ..noise.manipulation.clone() },
+        ..noise.clone()
+    };
     let logged = std::sync::Mutex::new(Vec::new());
     let ablation = run_noise_success(&k3, dir, &|line| logged.lock().unwrap().push(line.to_string())).unwrap();
     assert_eq!(reused(&logged), 1, "{:?}", logged.lock().unwrap());

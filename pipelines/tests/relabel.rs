@@ -28,7 +28,11 @@ fn collect_of(episodes: usize) -> Pipeline {
 }
 
 fn later(p: Pipeline) -> Pipeline {
-    p.stage_config(&StageConfig::Events(EventsConfig::Wksp(WkspEventsConfig::paper(4, 1)))).stage_config(&StageConfig::Salient(SalientSetsConfig {
+    later_with(p, WkspEventsConfig::paper(4, 1))
+}
+
+fn later_with(p: Pipeline, rule: WkspEventsConfig) -> Pipeline {
+    p.stage_config(&StageConfig::Events(EventsConfig::Wksp(rule))).stage_config(&StageConfig::Salient(SalientSetsConfig {
         max_size: 4,
         tracking_interval: 4,
         ..Default::default()
@@ -65,9 +69,17 @@ fn assert_same_rows(a: &Path, b: &Path) {
 
 #[test]
 fn a_relabel_recomputes_the_corrected_episodes_only_and_equals_the_batch_run_over_the_corrected_labels() {
+    // The paper's rule, and the vote over neighbours, whose differential input holds the "no"
+    // answers too (relabel checks the dataflow's events against the stage's).
+    for rule in [WkspEventsConfig::paper(4, 1), WkspEventsConfig { vote_radius: 1, ..WkspEventsConfig::paper(4, 1) }] {
+        relabel_equals_the_batch_run(rule);
+    }
+}
+
+fn relabel_equals_the_batch_run(rule: WkspEventsConfig) {
     let dir = tempfile::tempdir().unwrap();
     let (full, labels) = (dir.path().join("events"), dir.path().join("labels"));
-    later(collect()).write(&full).run(1).unwrap();
+    later_with(collect(), rule).write(&full).run(1).unwrap();
     collect().write(&labels).run(1).unwrap();
     // Flip one frame's answer in three episodes, and repeat one correction verbatim.
     let corrections: Vec<Correction> = [(3, 5), (7, 0), (12, 17), (3, 5)]
@@ -94,7 +106,7 @@ fn a_relabel_recomputes_the_corrected_episodes_only_and_equals_the_batch_run_ove
     let plain = relabel(&labels, &corrections, "corrections.csv").unwrap();
     assert!(plain.stages.is_empty());
     let batch = dir.path().join("batch");
-    later(Pipeline::from_dataset(&labels)).write(&batch).run(2).unwrap();
+    later_with(Pipeline::from_dataset(&labels), rule).write(&batch).run(2).unwrap();
     assert_same_rows(&full, &batch);
     assert!(data_files(&full) == data_files(&batch), "the relabeled dataset's files are the batch run's");
     assert_eq!(Dataset::open(&full).unwrap().stats().unwrap(), Dataset::open(&batch).unwrap().stats().unwrap());

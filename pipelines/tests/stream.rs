@@ -38,7 +38,7 @@ fn run(config: &PipelineConfig, workers: usize) -> wksp_operators::Result<RunSum
 /// A streaming run on its own thread, listening at `address` for `senders`.
 fn streaming(address: &str, senders: usize, output: PathBuf, workers: usize) -> std::thread::JoinHandle<wksp_operators::Result<RunSummary>> {
     let config = PipelineConfig {
-        source: SourceConfig::Stream(StreamConfig { task: task(), listen: address.to_string(), senders }),
+        source: SourceConfig::Stream(StreamConfig { task: task(), listen: address.to_string(), senders, lane_window: wksp_pipelines::stream::LANE_WINDOW }),
         stages: stages(),
         output,
         append: false,
@@ -159,8 +159,8 @@ fn a_fast_sender_is_held_within_the_window_of_a_slow_one() {
     use wksp_operators::core::dataflow::{RunOptions, run as run_dataflow};
     use wksp_pipelines::stream::StreamSource;
     let schema = task().build().unwrap().schema();
-    let window = 2;
-    for workers in [1, 2] {
+    // (window, workers): a window of 2 of each sender's episodes, and 0 (no gate) for contrast.
+    for (window, workers) in [(2, 1), (2, 2), (0, 1)] {
         let source = StreamSource::bind("127.0.0.1:0", schema.clone(), 2).unwrap().lane_window(window);
         let address = source.address().to_string();
         // Sender 1 connects first, and after sender 0 has connected makes each odd episode in
@@ -192,7 +192,12 @@ fn a_fast_sender_is_held_within_the_window_of_a_slow_one() {
         }
         let lead = lead.lock().unwrap();
         assert_eq!(lead.completed, 60);
-        // Ungated, sender 0's 30 episodes would all arrive while sender 1 is at its first few.
-        assert!(lead.worst <= 2 * window + 2, "{workers} workers: frames of episode {} ahead of the next to complete, window {window}", lead.worst);
+        // Two senders interleave their episodes: a window of 2 of a sender's own is 4 indices.
+        // Ungated, sender 0's 30 episodes all arrive while sender 1 is at its first few.
+        let at = format!("{workers} workers, window {window}: frames {} episodes ahead of the next to complete", lead.worst);
+        match window {
+            0 => assert!(lead.worst > 20, "{at}"),
+            _ => assert!(lead.worst <= 2 * window as i64 * 2 + 2, "{at}"),
+        }
     }
 }

@@ -262,13 +262,34 @@ impl ManipulationExperimentConfig {
         if memory == Memory::WorkspaceTokens && self.supervision != SupervisionTarget::Patch {
             name.push_str(&format!("-{}", self.supervision.name()));
         }
-        if memory == Memory::WorkspaceTokens && self.wksp_min_segment_positives != 1 {
-            name.push_str(&format!("-k{}", self.wksp_min_segment_positives));
-        }
-        if memory == Memory::WorkspaceTokens && self.wksp_vote_radius != 0 {
-            name.push_str(&format!("-vote{}", self.wksp_vote_radius));
+        if memory == Memory::WorkspaceTokens {
+            name.push_str(&self.wksp_rule_suffix());
         }
         name
+    }
+
+    /// The run directory of method `name`'s policy under its task's directory `task_dir`: its
+    /// cell's `policy/`, except that a policy depends on its training data alone, so Keyframe
+    /// deployed with oracle timings rolls out (and trains, once) the policy of the cell trained
+    /// on the same keyframes.
+    pub fn policy_dir(&self, task_dir: &Path, name: &str, memory: Memory) -> PathBuf {
+        let trained_by = match memory == Memory::Keyframes && self.keyframe_oracle_deployment {
+            true => Self { keyframe_oracle_deployment: false, ..self.clone() },
+            false => self.clone(),
+        };
+        task_dir.join(trained_by.variant_name(name, memory)).join("policy")
+    }
+
+    /// `-kN` and `-voteR` for the Wksp rule's options beyond the paper ("" for its own rule).
+    pub fn wksp_rule_suffix(&self) -> String {
+        let mut suffix = String::new();
+        if self.wksp_min_segment_positives != 1 {
+            suffix.push_str(&format!("-k{}", self.wksp_min_segment_positives));
+        }
+        if self.wksp_vote_radius != 0 {
+            suffix.push_str(&format!("-vote{}", self.wksp_vote_radius));
+        }
+        suffix
     }
 
     /// The name of the dataset of Keyframe's training keyframes: they depend on the training
@@ -282,6 +303,16 @@ impl ManipulationExperimentConfig {
         if let Some(t) = self.tasks.iter().find(|t| !TASKS.contains(&t.as_str())) {
             return Err(Error::Config(format!("{experiment}: unknown manipulation task '{t}' (one of {TASKS:?})")));
         }
+        if self.wksp_min_segment_positives == 0 {
+            return Err(Error::Config(format!("{experiment}: wksp_min_segment_positives must be at least 1 (1: the paper's rule)")));
+        }
+        if self.wksp_vote_radius > wksp_operators::stages::events::wksp::MAX_VOTE_RADIUS {
+            return Err(Error::Config(format!(
+                "{experiment}: wksp_vote_radius {} is above {} labeled frames",
+                self.wksp_vote_radius,
+                wksp_operators::stages::events::wksp::MAX_VOTE_RADIUS
+            )));
+        }
         if !(self.label_shift_frames.is_finite() && self.label_shift_frames >= 0.0) {
             return Err(Error::Config(format!(
                 "{experiment}: label_shift_frames must be a standard deviation of at least 0 frames, got {}",
@@ -293,19 +324,38 @@ impl ManipulationExperimentConfig {
 
     /// For an ablation in `dir`: refuses when `dir` holds a manipulation run (its
     /// `config.json`) made by another configuration than `self`, whose cells the ablation would
-    /// otherwise retrain in place. Which tasks and methods either ran does not matter.
+    /// otherwise retrain in place. Which tasks and methods either ran does not matter, nor the
+    /// fields that only choose a variant ([`Self::shared_identity`]).
     pub fn check_shared_cells(&self, experiment: &str, dir: &Path) -> Result<()> {
         let path = dir.join("config.json");
         let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
         let saved: Self = serde_json::from_str(&text)
             .map_err(|e| Error::data(wksp_operators::Location::file(&path), format!("not a manipulation experiment's config: {e}")))?;
-        if saved.identity(Memory::WorkspaceTokens) != self.identity(Memory::WorkspaceTokens) {
+        if saved.shared_identity() != self.shared_identity() {
             return Err(Error::Config(format!(
                 "{experiment}: {} was made by another manipulation configuration, whose cells this would retrain in place; pass the --preset and --config of that run",
                 path.display()
             )));
         }
         Ok(())
+    }
+
+    /// What the cells of every variant share: the configuration without the fields that only
+    /// choose a variant's directory (label noise and shift, Keyframe's oracle timings, the
+    /// supervision target, the Wksp rule's options), which [`Self::check_shared_cells`] lets
+    /// differ, since they never retrain another variant's cells.
+    fn shared_identity(&self) -> String {
+        let paper = Self {
+            label_noise: 0.0,
+            label_shift_frames: 0.0,
+            keyframe_oracle_training: false,
+            keyframe_oracle_deployment: false,
+            supervision: SupervisionTarget::Patch,
+            wksp_min_segment_positives: 1,
+            wksp_vote_radius: 0,
+            ..self.clone()
+        };
+        paper.identity(Memory::WorkspaceTokens)
     }
 
     /// This configuration as far as it shapes a cell of memory `memory`, for its fingerprint:
@@ -399,7 +449,7 @@ pub fn run_manipulation_experiment(config: &ManipulationExperimentConfig, out: &
     }
     let latency = match config.tasks.first() {
         Some(task) => {
-            let cell = |m: &String| -> Result<PathBuf> { Ok(out.join(task).join(config.variant_name(m, config.method(m, 1, 1)?.memory())).join("policy")) };
+            let cell = |m: &String| -> Result<PathBuf> { Ok(config.policy_dir(&out.join(task), m, config.method(m, 1, 1)?.memory())) };
             let policies: Vec<PathBuf> = config.methods.iter().map(cell).collect::<Result<_>>()?;
             let report = latency::measure(&policies, &config.task_config(task)?, &config.latency)?;
             log(&format!("{task} latency:\n{}", report.to_markdown()));
@@ -513,19 +563,13 @@ pub fn run_cells(config: &ManipulationExperimentConfig, task: &str, dir: &Path, 
             false => OracleLabelerConfig { shift_frames: 0.0, ..oracle(keyframe_rate(false)) },
         };
         let eval = EvalConfig { labeler, keyframe: keyframe_rule(deployed), ..config.eval.clone() };
-        // A policy depends on its training data alone: Keyframe deployed with oracle timings
-        // rolls out the policy of the cell trained on the same keyframes, trained there once.
-        let trained_in = match deployed {
-            true => dir.join(ManipulationExperimentConfig { keyframe_oracle_deployment: false, ..config.clone() }.variant_name(name, memory)),
-            false => method_dir.clone(),
-        };
         let (state, summary, filmstrips) = train_and_evaluate(
             env.as_ref(),
             &data,
             training,
             encoder.as_deref(),
             &eval,
-            CellDirs { policy: &trained_in.join("policy"), cell: &method_dir },
+            CellDirs { policy: &config.policy_dir(dir, name, memory), cell: &method_dir },
             Some(IMAGE_GLOBAL),
         )?;
         let tail = &state.metrics[state.metrics.len().saturating_sub(100)..];

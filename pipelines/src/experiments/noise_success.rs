@@ -6,9 +6,10 @@
 //! It runs on the manipulation experiment's directory and configuration: the clean cells are
 //! the main experiment's own (reused when finished), the noisy ones its variants beside them
 //! (`DIR/{task}/demos-wksp-noise0.1`, `encoder-noise0.1`, `wksp-noise0.1`,
-//! `keyframe-noise0.1`, ...), sharing the demos. With the Wksp rule's options beyond the paper
-//! (`wksp_min_segment_positives`, `wksp_vote_radius`), the Wksp cells are their `-kN` /
-//! `-voteR` variants, clean labels included; Keyframe's are unchanged.
+//! `keyframe-noise0.1`, ...), sharing the demos. With the manipulation config's Wksp rule
+//! options beyond the paper (`wksp_min_segment_positives`, `wksp_vote_radius`), the Wksp cells
+//! are their `-kN` / `-voteR` variants, clean labels included, and the report is
+//! `noise-success-kN...`; Keyframe's cells are unchanged.
 //!
 //! # Output
 //! ```text
@@ -39,25 +40,6 @@ pub struct NoiseSuccessConfig {
     pub noise_rates: Vec<f64>,
     /// Methods that read labels (of `wksp`, `keyframe`).
     pub methods: Vec<String>,
-    /// The Wksp rule's minimum segment in the noisy cells (1: the paper's rule; beyond the
-    /// paper, `-kN` cells).
-    #[serde(default = "one", skip_serializing_if = "is_one")]
-    pub wksp_min_segment_positives: usize,
-    /// The Wksp rule's vote over neighbours in the noisy cells (0: none; `-voteR` cells).
-    #[serde(default, skip_serializing_if = "is_zero")]
-    pub wksp_vote_radius: usize,
-}
-
-fn one() -> usize {
-    1
-}
-
-fn is_one(value: &usize) -> bool {
-    *value == 1
-}
-
-fn is_zero(value: &usize) -> bool {
-    *value == 0
 }
 
 impl NoiseSuccessConfig {
@@ -68,13 +50,7 @@ impl NoiseSuccessConfig {
         if name != "test" {
             manipulation.tasks = vec!["drawer-recall".into()];
         }
-        Ok(Self {
-            manipulation,
-            noise_rates: vec![0.0, 0.05, 0.1, 0.2],
-            methods: vec!["wksp".into(), "keyframe".into()],
-            wksp_min_segment_positives: 1,
-            wksp_vote_radius: 0,
-        })
+        Ok(Self { manipulation, noise_rates: vec![0.0, 0.05, 0.1, 0.2], methods: vec!["wksp".into(), "keyframe".into()] })
     }
 }
 
@@ -82,14 +58,7 @@ impl NoiseSuccessConfig {
     /// The report's file stem: `noise-success`, then `-kN` / `-voteR` for the Wksp rule's
     /// options, so that each rule's report stands beside the paper rule's.
     pub fn stem(&self) -> String {
-        let mut stem = String::from("noise-success");
-        if self.wksp_min_segment_positives != 1 {
-            stem.push_str(&format!("-k{}", self.wksp_min_segment_positives));
-        }
-        if self.wksp_vote_radius != 0 {
-            stem.push_str(&format!("-vote{}", self.wksp_vote_radius));
-        }
-        stem
+        format!("noise-success{}", self.manipulation.wksp_rule_suffix())
     }
 }
 
@@ -127,20 +96,11 @@ pub fn run_noise_success(config: &NoiseSuccessConfig, out: &Path, log: Log) -> R
         }
     }
     config.manipulation.check("noise-success")?;
-    if config.wksp_min_segment_positives == 0 {
-        return Err(Error::Config("noise-success: wksp_min_segment_positives must be at least 1 (1: the paper's rule)".into()));
-    }
     config.manipulation.check_shared_cells("noise-success", out)?;
     let mut cells = Vec::new();
     for task in &config.manipulation.tasks {
         for &noise in &config.noise_rates {
-            let variant = ManipulationExperimentConfig {
-                methods: config.methods.clone(),
-                label_noise: noise,
-                wksp_min_segment_positives: config.wksp_min_segment_positives,
-                wksp_vote_radius: config.wksp_vote_radius,
-                ..config.manipulation.clone()
-            };
+            let variant = ManipulationExperimentConfig { methods: config.methods.clone(), label_noise: noise, ..config.manipulation.clone() };
             cells.extend(run_cells(&variant, task, &out.join(task), log)?.into_iter().map(|cell| NoiseCell { noise, cell }));
         }
     }
@@ -165,10 +125,10 @@ impl NoiseSuccessReport {
             m.demos, m.encoder.max_steps, m.policy.max_steps, m.eval.episodes, self.wall_seconds,
             self.cells.iter().map(|c| c.cell.wall_seconds).sum::<f64>()
         ));
-        if c.wksp_min_segment_positives != 1 || c.wksp_vote_radius != 0 {
+        if m.wksp_min_segment_positives != 1 || m.wksp_vote_radius != 0 {
             s.push_str(&format!(
                 "Wksp's event rule goes beyond the paper's here: segments of fewer than {} positive frames dropped, a vote over {} labeled neighbours on each side (1 and 0: the paper's rule).\n\n",
-                c.wksp_min_segment_positives, c.wksp_vote_radius
+                m.wksp_min_segment_positives, m.wksp_vote_radius
             ));
         }
         s.push_str("| task | noise |");

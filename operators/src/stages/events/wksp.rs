@@ -11,7 +11,8 @@
 //! each labeled answer by the majority of the answers of the labeled frames within r of it in
 //! frame order (2r + 1 answers, itself included; a tie, possible only at an episode's ends,
 //! keeps its own answer). An isolated wrong answer is outvoted, in either direction, before
-//! segments form; a true event must be answered "yes" on more than r consecutive labeled frames.
+//! segments form; a true event inside an episode must be answered "yes" on more than r
+//! consecutive labeled frames (at an episode's ends, where the window is cut, fewer can do).
 //!
 //! # Schema
 //! In: `episode_index`, `frame_index`, `label.event`.
