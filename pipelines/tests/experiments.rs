@@ -242,6 +242,9 @@ fn the_ablations_share_the_experiments_cells(
     // Nor a policy: it rolls out the main Keyframe cell's, trained on the same keyframes.
     assert!(!dir.join("cube-drop/keyframe-oracle-deployment/policy").exists());
     assert!(dir.join("cube-drop/keyframe-oracle-deployment/eval").exists());
+    // Oracle timings in training too: its own policy, in its own cell.
+    assert!(dir.join("cube-drop/keyframe-oracle/policy/model.safetensors").exists());
+    assert!(!dir.join("cube-drop/keyframe-oracle-training").exists());
     let markdown = study.to_markdown();
     assert!(markdown.contains("| cube-drop | oracle timings jittered by σ = 3, deployed with oracle timings |"), "{markdown}");
     assert!(std::fs::read(dir.join("jitter.png")).unwrap().starts_with(b"\x89PNG"));

@@ -270,10 +270,13 @@ impl ManipulationExperimentConfig {
 
     /// The run directory of method `name`'s policy under its task's directory `task_dir`: its
     /// cell's `policy/`, except that a policy depends on its training data alone, so Keyframe
-    /// deployed with oracle timings rolls out (and trains, once) the policy of the cell trained
-    /// on the same keyframes.
+    /// trained on its rule's timings and deployed with oracle timings rolls out (and trains,
+    /// once) the policy of the cell deployed with its rule's, `keyframe` or its noise variant.
+    /// (`-oracle`, oracle timings in training too, keeps its own: the cell it would share with,
+    /// `-oracle-training`, is not one the experiments run.)
     pub fn policy_dir(&self, task_dir: &Path, name: &str, memory: Memory) -> PathBuf {
-        let trained_by = match memory == Memory::Keyframes && self.keyframe_oracle_deployment {
+        let shared = memory == Memory::Keyframes && self.keyframe_oracle_deployment && !self.keyframe_oracle_training;
+        let trained_by = match shared {
             true => Self { keyframe_oracle_deployment: false, ..self.clone() },
             false => self.clone(),
         };
