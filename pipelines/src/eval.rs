@@ -94,6 +94,16 @@ impl LoadedPolicy {
         }
     }
 
+    /// [`Self::in_loop_vlm`] for a verb whose `--vlm-endpoint` is this policy's alone (eval,
+    /// serve): an endpoint given for a policy that asks no VLM is refused rather than ignored.
+    pub fn own_in_loop_vlm(&self, endpoint: Option<&str>, api_key_env: Option<&str>) -> Result<Option<OpenAiLabelerConfig>> {
+        let vlm = self.in_loop_vlm(endpoint, api_key_env)?;
+        if vlm.is_none() && endpoint.is_some() {
+            return Err(Error::Config("--vlm-endpoint: the policy asks no VLM in the loop (only a Keyframe policy on openai labels does)".into()));
+        }
+        Ok(vlm)
+    }
+
     /// An error for a policy that asks a VLM in the loop, for `what` (a verb that cannot).
     pub fn refuse_in_loop_vlm(&self, what: &str) -> Result<()> {
         match &self.vlm {
@@ -150,18 +160,10 @@ pub fn run_eval(request: &EvalRequest, progress: Option<RolloutProgress>) -> Res
     let task = request.task.build()?;
     let loaded =
         load_policy(&request.policy, request.encoder.as_deref(), request.false_positive_rate, request.false_negative_rate, request.keyframe, request.seed)?;
-    let vlm = loaded.in_loop_vlm(request.vlm_endpoint.as_deref(), request.vlm_api_key_env.as_deref())?;
+    let vlm = loaded.own_in_loop_vlm(request.vlm_endpoint.as_deref(), request.vlm_api_key_env.as_deref())?;
     // Flags that would change nothing are refused rather than ignored.
-    match (&vlm, &request.vlm_endpoint) {
-        (None, Some(_)) => {
-            return Err(Error::Config("--vlm-endpoint: the policy asks no VLM in the loop (only a Keyframe policy on openai labels does)".into()));
-        }
-        (Some(_), _) if request.false_positive_rate.is_some() || request.false_negative_rate.is_some() => {
-            return Err(Error::Config(
-                "--false-positive-rate / --false-negative-rate set the oracle's errors, but this policy asks its VLM in the loop".into(),
-            ));
-        }
-        _ => {}
+    if vlm.is_some() && (request.false_positive_rate.is_some() || request.false_negative_rate.is_some()) {
+        return Err(Error::Config("--false-positive-rate / --false-negative-rate set the oracle's errors, but this policy asks its VLM in the loop".into()));
     }
     let LoadedPolicy { policy, deployment, encoder, labeler, keyframe, .. } = loaded;
     let config = EvalConfig { episodes: request.episodes, seed: request.seed, labeler, keyframe, vlm, wave: request.wave };

@@ -127,11 +127,10 @@ impl Shared {
         self.skip.lock().ok().and_then(|s| s.last().map(|last| last + 1)).unwrap_or(0)
     }
 
-    /// Moves `lane` to `episode`, then waits until the episode is within the window (in
-    /// episode indices) of every other open lane's position; false when the source stops
-    /// meanwhile. A window of 0 waits for nothing.
-    fn begin(&self, lane: usize, episode: i64) -> bool {
-        self.move_lane(lane, Some(episode));
+    /// Waits until `lane`'s `episode` is within the window (in episode indices) of every other
+    /// open lane's position; false when the source stops meanwhile. A window of 0 waits for
+    /// nothing.
+    fn wait_for_window(&self, lane: usize, episode: i64) -> bool {
         let window = self.window.load(Ordering::SeqCst);
         if window == 0 {
             return !self.stopping();
@@ -361,11 +360,10 @@ fn read_stream(lane: usize, socket: TcpStream, from: SocketAddr, schema: &Schema
                         claimed.insert(episode, sender.clone());
                         drop(claimed);
                         current = Some((episode, sent));
+                        shared.move_lane(lane, Some(episode));
                         // An episode only dropped costs no memory: it moves the lane, unheld.
-                        if sent && !shared.begin(lane, episode) {
+                        if sent && !shared.wait_for_window(lane, episode) {
                             return Ok(());
-                        } else if !sent {
-                            shared.move_lane(lane, Some(episode));
                         }
                     }
                     if current.is_some_and(|(_, sent)| sent) && !send(LaneItem::Frames(frames)) {

@@ -137,10 +137,7 @@ pub fn serve(loaded: &LoadedPolicy, config: &ServeConfig, stop: &AtomicBool, rea
         return Err(Error::Config("serve: threads, max_batch and max_sessions must be at least 1".into()));
     }
     // A policy on VLM labels: this server asks the VLM about the frames sessions send.
-    let vlm = loaded.in_loop_vlm(config.vlm_endpoint.as_deref(), config.vlm_api_key_env.as_deref())?;
-    if vlm.is_none() && config.vlm_endpoint.is_some() {
-        return Err(Error::Config("serve --vlm-endpoint: the policy asks no VLM in the loop (only a Keyframe policy on openai labels does)".into()));
-    }
+    let vlm = loaded.own_in_loop_vlm(config.vlm_endpoint.as_deref(), config.vlm_api_key_env.as_deref())?;
     let vlm = vlm.as_ref().map(InLoopVlm::new).transpose()?;
     let server =
         tiny_http::Server::http(&config.listen).map_err(|e| Error::Remote { endpoint: config.listen.clone(), message: format!("cannot listen: {e}") })?;
